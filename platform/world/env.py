@@ -1,0 +1,343 @@
+"""The paper's driving MDP as a gymnasium environment on highway-env.
+
+A closed town map (town03 for training, town05 unseen) with a constant number of background
+vehicles, continuous [longitudinal, steering] actions, the 307-dim ego-frame observation and the
+paper's reward with every term reported in `info`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from highway_env.envs.common.abstract import AbstractEnv
+from highway_env.road.lane import AbstractLane
+from highway_env.road.road import LaneIndex, Road, RoadNetwork
+from highway_env.utils import wrap_to_pi
+from highway_env.vehicle.kinematics import Vehicle
+
+from didrive.data.layout import OBS_DIM, ROUTE_WAYPOINTS
+from didrive.platform.world import maps, traffic
+from didrive.platform.world.config import WorldConfig
+from didrive.platform.world.fast_road import FastRoad, FastRoadNetwork
+from didrive.platform.world.lidar import ego_lidar, ego_lidar_reference
+from didrive.platform.world.observation import (
+    EgoMotion,
+    FrontVehicle,
+    RouteTracker,
+    assemble_observation,
+    find_front_vehicle,
+    lane_errors,
+    nearest_vehicles_block,
+    route_waypoints,
+    to_ego_frame,
+)
+from didrive.platform.world.reward import RewardInputs, reward_terms, total_reward
+
+ROUTE_PLAN_LENGTH = 1500.0
+"""Metres of route planned ahead at reset; extended whenever fewer than ROUTE_MIN_AHEAD remain."""
+ROUTE_MIN_AHEAD = 300.0
+EGO_CLEARANCE = 25.0
+"""No background vehicle is placed closer than this to the ego's start [m]."""
+
+
+class EgoVehicle(Vehicle):
+    """The controlled car: a kinematic bicycle whose speed never goes below zero.
+
+    highway-env's continuous-action ego has MIN_SPEED = -40, so hard braking drives it backwards;
+    here the speed is clamped at 0 (a stop, not a reverse gear).
+    """
+
+    MIN_SPEED = 0.0
+    MAX_SPEED = 20.0
+    MAX_ACCELERATION = 3.0
+    """Acceleration at longitudinal action +1 [m/s^2]."""
+    MAX_BRAKING = 6.0
+    """Deceleration at longitudinal action -1 [m/s^2]."""
+    MAX_STEERING = np.pi / 6
+    """Front-wheel angle at steering action +-1 [rad]."""
+
+    def apply_action(self, action: np.ndarray) -> None:
+        longitudinal, steer = float(action[0]), float(action[1])
+        scale = self.MAX_ACCELERATION if longitudinal >= 0 else self.MAX_BRAKING
+        self.act({"acceleration": longitudinal * scale, "steering": steer * self.MAX_STEERING})
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        self.speed = float(np.clip(self.speed, self.MIN_SPEED, self.MAX_SPEED))
+
+
+def validate_action(action: Any) -> np.ndarray:
+    """A finite [longitudinal, steering] pair, clipped to [-1, 1]^2; ValueError otherwise."""
+    try:
+        array = np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"action: expected 2 numbers [longitudinal, steering] ({error})") from None
+    if array.shape != (2,):
+        raise ValueError(
+            f"action: expected shape (2,) [longitudinal, steering], got shape {array.shape}"
+        )
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"action: must be finite, got {array.tolist()}")
+    return np.clip(array, -1.0, 1.0)
+
+
+class DrivingEnv(AbstractEnv):
+    """Closed-loop driving on a town map; see WorldConfig for every setting."""
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(
+        self,
+        config: WorldConfig | None = None,
+        render_mode: str | None = None,
+        **overrides: Any,
+    ) -> None:
+        self.world = with_overrides(config or WorldConfig(), overrides)
+        self._network: RoadNetwork | None = None
+        self.ego: EgoVehicle | None = None
+        self.route: RouteTracker | None = None
+        self.route_lane: LaneIndex | None = None
+        self.front_vehicle = FrontVehicle(gap=0.0, closing_speed=0.0)
+        super().__init__(config=self._highway_config(), render_mode=render_mode)
+        self.metadata = {**self.metadata, "render_fps": self.world.policy_frequency}
+
+    def _highway_config(self) -> dict[str, Any]:
+        return {
+            "simulation_frequency": self.world.simulation_frequency,
+            "policy_frequency": self.world.policy_frequency,
+            "screen_width": 640,
+            "screen_height": 640,
+            "centering_position": [0.5, 0.5],
+            "scaling": 4.0,
+            "offscreen_rendering": True,
+            "show_trajectories": False,
+            "render_agent": True,
+        }
+
+    # -- gymnasium API -------------------------------------------------------------------------
+
+    def define_spaces(self) -> None:
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict | None = None
+    ) -> tuple[np.ndarray, dict]:
+        gym.Env.reset(self, seed=seed)
+        if options:
+            raise ValueError(f"options: not supported, got {sorted(options)}")
+        self.time = self.steps = 0
+        self.episode_step = 0
+        self.done = False
+        self._build_scene()
+        self._prev_action = np.zeros(2)
+        self._progress = 0.0
+        self._step_progress = 0.0
+        obs, info = self._observe(self._motion(prev_speed=self.ego.speed, prev_heading=None))
+        return obs, info
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
+        if self.ego is None:
+            raise RuntimeError("call reset() before step()")
+        action = validate_action(action)
+        prev_position = self.ego.position.copy()
+        prev_speed, prev_heading = self.ego.speed, self.ego.heading
+        self.ego.apply_action(action)
+        frames = self.world.simulation_frequency // self.world.policy_frequency
+        for _ in range(frames):
+            self.road.act()
+            self.road.step(1.0 / self.world.simulation_frequency)
+            self.steps += 1
+        self.time += self.world.dt
+        self.episode_step += 1
+        self._prev_action = action
+        self._advance_progress(prev_position)
+        motion = self._motion(prev_speed=prev_speed, prev_heading=prev_heading)
+        obs, info = self._observe(motion)
+        terminated = bool(info["crashed"] or info["offroad"])
+        truncated = bool(not terminated and self.episode_step >= self.world.max_steps)
+        info["success"] = truncated
+        self.done = terminated or truncated
+        return obs, info["reward"], terminated, truncated, info
+
+    # -- scene ---------------------------------------------------------------------------------
+
+    @property
+    def network(self) -> RoadNetwork:
+        if self._network is None:
+            network_cls = FastRoadNetwork if self.world.fast else RoadNetwork
+            self._network = maps.build_network(self.world.map, network_cls=network_cls)
+        return self._network
+
+    def _build_scene(self) -> None:
+        road_cls = FastRoad if self.world.fast else Road
+        self.road = road_cls(
+            network=self.network,
+            np_random=self.np_random,
+            record_history=False,
+            neighbour_vehicles_connected_lanes=True,
+        )
+        start_lane, longitudinal = maps.start_pose(self.network, self.np_random)
+        lane = self.network.get_lane(start_lane)
+        speed = float(self.np_random.uniform(0.5, 0.9) * self.world.reward.v_des)
+        self.ego = EgoVehicle(
+            self.road, lane.position(longitudinal, 0.0), lane.heading_at(longitudinal), speed
+        )
+        self.road.vehicles.append(self.ego)
+        self.controlled_vehicles = [self.ego]
+        route = maps.plan_route(self.network, start_lane, self.np_random, ROUTE_PLAN_LENGTH)
+        self.route = RouteTracker(self.network, route)
+        traffic.populate_traffic(
+            self.road,
+            self.world.vehicles,
+            self.np_random,
+            keep_clear=[(self.ego.position.copy(), EGO_CLEARANCE)],
+        )
+
+    def _keep_route(self) -> None:
+        """Follow the ego along its route; replan from wherever it is when it leaves the route."""
+        assert self.route is not None and self.ego is not None
+        self.route_lane = self.route.locate(self.ego.position, self.ego.lane_index)
+        if self.route_lane is None:
+            fresh = maps.plan_route(
+                self.network, self.ego.lane_index, self.np_random, ROUTE_PLAN_LENGTH
+            )
+            self.route = RouteTracker(self.network, fresh)
+            self.route_lane = self.ego.lane_index
+        elif self.route.remaining_length() < ROUTE_MIN_AHEAD:
+            last = self.route.route[-1]
+            self.route.extend(
+                maps.plan_route(self.network, last, self.np_random, ROUTE_PLAN_LENGTH)
+            )
+
+    # -- sensing -------------------------------------------------------------------------------
+
+    def route_pieces(self, horizon: float) -> list[tuple[AbstractLane, float]]:
+        """(lane, offset) pairs covering `horizon` metres along the route (see RouteTracker)."""
+        lane = self.network.get_lane(self.route_lane)
+        longitudinal, _ = lane.local_coordinates(self.ego.position)
+        return self.route.lanes_ahead(self.route_lane, longitudinal, horizon)
+
+    def _motion(self, prev_speed: float, prev_heading: float | None) -> EgoMotion:
+        ego, dt = self.ego, self.world.dt
+        yaw_rate = 0.0 if prev_heading is None else wrap_to_pi(ego.heading - prev_heading) / dt
+        return EgoMotion(
+            speed=float(ego.speed),
+            accel_long=float((ego.speed - prev_speed) / dt),
+            accel_lat=float(ego.speed * yaw_rate),
+            yaw_rate=float(yaw_rate),
+            steering=float(ego.action["steering"]),
+            prev_throttle=float(self._prev_action[0]),
+            prev_steer=float(self._prev_action[1]),
+        )
+
+    def _advance_progress(self, prev_position: np.ndarray) -> None:
+        lane = self.ego.lane
+        s, _ = lane.local_coordinates(self.ego.position)
+        heading = lane.heading_at(s)
+        step = float(np.dot(self.ego.position - prev_position, [np.cos(heading), np.sin(heading)]))
+        self._step_progress = max(0.0, step)
+        self._progress += self._step_progress
+
+    def _observe(self, motion: EgoMotion) -> tuple[np.ndarray, dict]:
+        ego, world = self.ego, self.world
+        self._keep_route()
+        others = [v for v in self.road.vehicles if v is not ego]
+        positions = np.array([v.position for v in others]).reshape(-1, 2)
+        velocities = np.array([v.velocity for v in others]).reshape(-1, 2)
+        horizon = max(world.front_range, world.waypoint_spacing * ROUTE_WAYPOINTS)
+        pieces = self.route_pieces(horizon)
+        front = find_front_vehicle(ego, others, positions, pieces, world.front_range)
+        self.front_vehicle = front
+        lateral_offset, heading_error = lane_errors(pieces[0][0], ego.position, ego.heading)
+        lidar_fn = ego_lidar if world.fast else ego_lidar_reference
+        lidar = lidar_fn(
+            ego.position,
+            ego.heading,
+            ego.velocity,
+            others + list(self.road.objects),
+            max_range=world.lidar_range,
+        )
+        vehicles = nearest_vehicles_block(
+            ego.position,
+            ego.heading,
+            ego.velocity,
+            positions,
+            velocities,
+            radius=world.vehicle_range,
+        )
+        waypoints = route_waypoints(pieces, world.waypoint_spacing)
+        obs = assemble_observation(
+            motion,
+            front,
+            lateral_offset,
+            heading_error,
+            lidar,
+            vehicles,
+            to_ego_frame(waypoints, ego.position, ego.heading),
+        )
+        offroad = not ego.on_road
+        terms = reward_terms(
+            RewardInputs(
+                speed=motion.speed,
+                lateral_offset=lateral_offset,
+                accel_lat=motion.accel_lat,
+                d_front=front.gap,
+                collision=bool(ego.crashed),
+                offroad=offroad,
+            ),
+            world.reward,
+        )
+        info = self._info_dict(motion, front, lateral_offset, heading_error, lidar, terms)
+        info["offroad"] = offroad
+        return obs, info
+
+    def _info_dict(
+        self,
+        motion: EgoMotion,
+        front: FrontVehicle,
+        lateral_offset: float,
+        heading_error: float,
+        lidar: np.ndarray,
+        terms: dict[str, float],
+    ) -> dict[str, Any]:
+        ego = self.ego
+        return {
+            "reward": total_reward(terms),
+            **terms,
+            "crashed": bool(ego.crashed),
+            "success": False,
+            "episode_step": self.episode_step,
+            "progress": self._progress,
+            "step_progress": self._step_progress,
+            "speed": motion.speed,
+            "lateral_deviation": abs(lateral_offset),
+            "heading_error": heading_error,
+            "accel_lat": motion.accel_lat,
+            "ttc": front.ttc,
+            "d_front": front.gap,
+            "delta_v": front.closing_speed,
+            "throttle": float(self._prev_action[0]),
+            "steer": float(self._prev_action[1]),
+            "min_lidar": float(np.min(lidar[:, 0])),
+            "risk_inputs": np.array(
+                [motion.speed, abs(lateral_offset), front.gap, front.closing_speed],
+                dtype=np.float32,
+            ),
+            "position": ego.position.copy(),
+            "lane_index": self.route_lane,
+        }
+
+
+def with_overrides(config: WorldConfig, overrides: dict[str, Any]) -> WorldConfig:
+    """WorldConfig with keyword overrides; unknown names raise ValueError naming them."""
+    if not overrides:
+        return config
+    unknown = set(overrides) - {f.name for f in dataclasses.fields(WorldConfig)}
+    if unknown:
+        raise ValueError(f"WorldConfig: unknown field(s) {sorted(unknown)}")
+    return dataclasses.replace(config, **overrides)
