@@ -25,8 +25,13 @@ from didrive.data.layout import (
 from didrive.platform.world import ENV_IDS
 from didrive.platform.world.config import RewardConfig, WorldConfig
 from didrive.platform.world.env import DrivingEnv
-from didrive.platform.world.policies import ExpertPolicy, UniformRandomPolicy
+from didrive.platform.world.policies import (
+    ExpertPolicy,
+    ExplorationPolicy,
+    UniformRandomPolicy,
+)
 from didrive.platform.world.reward import REWARD_TERMS, RewardInputs, reward_terms, total_reward
+from didrive.platform.world.rollout import run_episode
 from didrive.platform.world.traffic import TownVehicle
 
 
@@ -187,17 +192,21 @@ def test_truncation_at_max_steps_is_success() -> None:
     assert last_info["progress"] > 25 * 0.1 * 2.0  # moved at > 2 m/s on average
 
 
-def test_uniform_random_policy_leaves_the_road_quickly(env: DrivingEnv) -> None:
-    policy = UniformRandomPolicy()
-    obs, _ = env.reset(seed=11)
-    policy.reset(env, 11)
-    steps_survived = 0
-    for _ in range(200):
-        obs, _, terminated, _, _ = env.step(policy.act(obs, env))
-        if terminated:
-            break
-        steps_survived += 1
-    assert terminated and steps_survived < 150
+def test_random_policies_drive_worse_than_the_expert() -> None:
+    """Uniform actions barely move the car; exploration drives on but departs from the expert."""
+    env = DrivingEnv(WorldConfig(map="town03", vehicles=40))
+    seeds = range(4)
+    expert = [run_episode(env, ExpertPolicy(), seed=s, max_steps=250) for s in seeds]
+    uniform = [run_episode(env, UniformRandomPolicy(), seed=s, max_steps=250) for s in seeds]
+    explore = [run_episode(env, ExplorationPolicy(), seed=s, max_steps=250) for s in seeds]
+    expert_distance = np.mean([e.distance for e in expert])
+    assert all(e.success or e.steps == 250 for e in expert)
+    assert not any(e.crashed or e.offroad for e in expert)
+    assert np.mean([e.distance for e in uniform]) < 0.3 * expert_distance
+    assert np.mean([e.distance for e in explore]) > 0.4 * expert_distance
+    assert np.mean([e.episode_return for e in explore]) < np.mean(
+        [e.episode_return for e in expert]
+    )
 
 
 # -- determinism -------------------------------------------------------------------------------

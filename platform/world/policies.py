@@ -198,14 +198,16 @@ class ExplorationConfig:
     collisions, off-road exits and recoveries while still covering useful distance.
     """
 
-    noise_scale: float = 0.3
+    noise_scale: float = 0.2
     """Stationary standard deviation of the OU noise added to the expert's action."""
     noise_theta: float = 0.15
     """OU mean reversion per step (correlation time ~ 1/theta steps)."""
     burst_rate: float = 0.02
     """Probability per step of starting a random manoeuvre."""
-    burst_steps: tuple[int, int] = (5, 30)
-    """Range of a manoeuvre's length in steps (0.5-3 s at 10 Hz)."""
+    burst_steps: tuple[int, int] = (3, 16)
+    """Range of a manoeuvre's length in steps (0.3-1.5 s at 10 Hz)."""
+    burst_steer_max: float = 0.35
+    """Largest steering action of a manoeuvre (full lock for a second always leaves the road)."""
 
 
 class ExplorationPolicy:
@@ -234,7 +236,12 @@ class ExplorationPolicy:
         expert_action = self.expert.act(observation, env)
         if self._burst_left == 0 and self._rng.random() < config.burst_rate:
             self._burst_left = int(self._rng.integers(config.burst_steps[0], config.burst_steps[1]))
-            self._burst_action = self._rng.uniform(-1.0, 1.0, size=2)
+            self._burst_action = np.array(
+                [
+                    self._rng.uniform(-1.0, 1.0),
+                    self._rng.uniform(-config.burst_steer_max, config.burst_steer_max),
+                ]
+            )
         if self._burst_left > 0:
             self._burst_left -= 1
             return self._burst_action.copy()
