@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Callable, Sequence
@@ -128,7 +129,7 @@ def cmd_world_info(args: argparse.Namespace) -> int:
         "env_ids": ENV_IDS,
         "observation_dim": OBS_DIM,
         "observation_layout": layout_table(),
-        "maps": {name: map_info(name).to_dict() for name in ENV_IDS},
+        "maps": {name: dataclasses.asdict(map_info(name)) for name in ENV_IDS},
         "defaults": WorldConfig().to_dict(),
     }
     print(json.dumps(payload, indent=2, default=str))

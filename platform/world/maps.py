@@ -106,9 +106,9 @@ def _lane_offsets() -> list[float]:
 
 
 def _line_types(lane_id: int) -> tuple[int, int]:
-    """Solid road edges, a dashed line between lanes (drawn once, by the lower lane id)."""
-    low = LineType.CONTINUOUS_LINE if lane_id == 0 else LineType.NONE
-    high = LineType.CONTINUOUS_LINE if lane_id == LANES_PER_ROAD - 1 else LineType.STRIPED
+    """Solid road edges (CONTINUOUS is drawn along arcs), a dashed line between lanes."""
+    low = LineType.CONTINUOUS if lane_id == 0 else LineType.NONE
+    high = LineType.CONTINUOUS if lane_id == LANES_PER_ROAD - 1 else LineType.STRIPED
     return low, high
 
 
