@@ -7,6 +7,7 @@ frames, so the env renders offscreen (offscreen_rendering=True) and no display i
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,8 @@ def record_episode(
     from didrive.platform.world.env import DrivingEnv
 
     os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
+    # SDL complains on stderr when there is no runtime dir (headless machines, CI).
+    os.environ.setdefault("XDG_RUNTIME_DIR", tempfile.gettempdir())
     env = DrivingEnv(world, render_mode="rgb_array")
     frames: list[Image.Image] = []
 
