@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib
 import json
 import sys
 from collections.abc import Callable, Sequence
@@ -158,7 +159,17 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
 # -- parser --------------------------------------------------------------------------------------
 
 
-def _add_bench(subparsers: Any) -> None:
+COMMAND_MODULES: tuple[str, ...] = ()
+"""Modules of didrive.platform.commands whose register(commands, bench) adds subcommands."""
+
+
+def _add_command_modules(subparsers: Any, bench_kinds: Any) -> None:
+    for name in COMMAND_MODULES:
+        module = importlib.import_module(f"didrive.platform.commands.{name}")
+        module.register(subparsers, bench_kinds)
+
+
+def _add_bench(subparsers: Any) -> Any:
     bench = subparsers.add_parser("bench", help="benchmarks (human lines; --json adds a JSON line)")
     kinds = bench.add_subparsers(dest="bench", required=True)
 
@@ -176,6 +187,7 @@ def _add_bench(subparsers: Any) -> None:
     expert.add_argument("--seed", type=int, default=1000)
     expert.add_argument("--json", action="store_true")
     expert.set_defaults(func=cmd_bench_expert)
+    return kinds
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -206,7 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
     info = world_commands.add_parser("info", help="maps, env ids, observation layout, defaults")
     info.set_defaults(func=cmd_world_info)
 
-    _add_bench(subparsers)
+    bench_kinds = _add_bench(subparsers)
+    _add_command_modules(subparsers, bench_kinds)
     return parser
 
 

@@ -1,0 +1,104 @@
+"""The offline dataset's schema: what one episode holds and how shards lay it out.
+
+Shards are HDF5 files with D4RL-compatible root arrays plus per-step info signals and a
+per-episode index; this module is the single description both the writer and the validator use.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from didrive.data.layout import OBS_DIM
+
+SCHEMA_VERSION = 1
+ACTION_DIM = 2
+
+ROOT_ARRAYS: dict[str, tuple[str, tuple[int, ...]]] = {
+    "observations": ("float32", (OBS_DIM,)),
+    "actions": ("float32", (ACTION_DIM,)),
+    "rewards": ("float32", ()),
+    "terminals": ("bool", ()),
+    "timeouts": ("bool", ()),
+    "next_observations": ("float32", (OBS_DIM,)),
+}
+"""D4RL root arrays: name -> (dtype, per-step shape). Rows are steps in episode order."""
+
+INFO_ARRAYS: dict[str, tuple[str, tuple[int, ...]]] = {
+    "r_speed": ("float32", ()),
+    "r_lane": ("float32", ()),
+    "r_smooth": ("float32", ()),
+    "r_stop": ("float32", ()),
+    "r_collision": ("float32", ()),
+    "r_offroad": ("float32", ()),
+    "speed": ("float32", ()),
+    "lateral_deviation": ("float32", ()),
+    "heading_error": ("float32", ()),
+    "accel_lat": ("float32", ()),
+    "ttc": ("float32", ()),
+    "d_front": ("float32", ()),
+    "delta_v": ("float32", ()),
+    "throttle": ("float32", ()),
+    "steer": ("float32", ()),
+    "min_lidar": ("float32", ()),
+    "progress": ("float32", ()),
+    "crashed": ("bool", ()),
+    "offroad": ("bool", ()),
+    "risk_inputs": ("float32", (4,)),
+}
+"""Per-step signals under `infos/`, named as the env's `info` keys (after the step)."""
+
+POLICY_NAMES: tuple[str, ...] = ("expert", "random")
+"""Behaviour policies, stored in the episode index as their position in this tuple."""
+
+
+@dataclass(frozen=True)
+class EpisodeMeta:
+    """One row of the per-episode index (`episodes/` group, one array per field)."""
+
+    episode_id: int
+    seed: int
+    policy: str
+    map: str
+    vehicles: int
+    length: int
+    episode_return: float
+    success: bool
+    collision: bool
+    offroad: bool
+    distance: float
+
+
+EPISODE_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(EpisodeMeta))
+
+
+@dataclass
+class EpisodeRecord:
+    """Everything one collected episode contributes to a shard."""
+
+    meta: EpisodeMeta
+    arrays: dict[str, np.ndarray]
+    """ROOT_ARRAYS names -> (length, *shape) arrays."""
+    infos: dict[str, np.ndarray]
+    """INFO_ARRAYS names -> (length, *shape) arrays."""
+
+    def check(self) -> None:
+        """ValueError naming the first array whose name, dtype or shape is off."""
+        for group, spec, values in (
+            ("arrays", ROOT_ARRAYS, self.arrays),
+            ("infos", INFO_ARRAYS, self.infos),
+        ):
+            missing = set(spec) - set(values)
+            if missing:
+                raise ValueError(f"episode {self.meta.episode_id}: {group} missing {sorted(missing)}")
+            for name, (dtype, shape) in spec.items():
+                array = values[name]
+                expected = (self.meta.length, *shape)
+                if array.shape != expected or array.dtype != np.dtype(dtype):
+                    raise ValueError(
+                        f"episode {self.meta.episode_id}: {group}/{name} is "
+                        f"{array.dtype}{array.shape}, expected {dtype}{expected}"
+                    )
+        if self.meta.policy not in POLICY_NAMES:
+            raise ValueError(f"episode {self.meta.episode_id}: unknown policy {self.meta.policy!r}")
