@@ -72,6 +72,26 @@ class EpisodeMeta:
 
 EPISODE_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(EpisodeMeta))
 
+EPISODE_DTYPES: dict[str, str] = {
+    "episode_id": "int64",
+    "seed": "int64",
+    "policy": "uint8",  # position in POLICY_NAMES
+    "map": "S",  # fixed-length ASCII bytes, as wide as the longest name in the shard
+    "vehicles": "int32",
+    "length": "int64",
+    "episode_return": "float64",
+    "success": "bool",
+    "collision": "bool",
+    "offroad": "bool",
+    "distance": "float64",
+}
+"""On-disk dtype of each `episodes/<field>` array."""
+
+EPISODE_START = "start"
+"""`episodes/start`: the episode's first row in the shard's root arrays (int64)."""
+
+assert tuple(EPISODE_DTYPES) == EPISODE_FIELDS
+
 
 @dataclass
 class EpisodeRecord:
@@ -91,7 +111,9 @@ class EpisodeRecord:
         ):
             missing = set(spec) - set(values)
             if missing:
-                raise ValueError(f"episode {self.meta.episode_id}: {group} missing {sorted(missing)}")
+                raise ValueError(
+                    f"episode {self.meta.episode_id}: {group} missing {sorted(missing)}"
+                )
             for name, (dtype, shape) in spec.items():
                 array = values[name]
                 expected = (self.meta.length, *shape)
