@@ -28,6 +28,7 @@ from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark, Obstacle, RoadObject
 
+from didrive.platform.world import fast_road
 from didrive.platform.world.fast_road import FastRoad, FastRoadNetwork, to_fast
 from didrive.platform.world.lidar import ego_lidar, ego_lidar_reference
 
@@ -391,6 +392,43 @@ def test_neighbour_vehicles_identical(name: str, connected: bool) -> None:
             v.position += rng.uniform(-2, 2, 2)
 
 
+@pytest.mark.parametrize("name", ["loops", *(TOWN_MAPS if maps else ())])
+def test_neighbour_shortcut_agrees_near_ties(name: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Vehicles spaced around the filters' tolerance along a lane: wherever the approximate
+    shortcut decides, and wherever it defers to the exact scan, the stock neighbours result."""
+    network = _networks()[name]()
+    stock = Road(network, neighbour_vehicles_connected_lanes=True)
+    rng = np.random.default_rng(4)
+    lanes = _lane_indexes(network)
+    for _ in range(12):
+        lane = network.get_lane(lanes[int(rng.integers(len(lanes)))])
+        s = float(rng.uniform(0, lane.length - 3))
+        for gap in (0.0, 3e-7, 1.2e-6, 2.5e-6, 1e-5, 1.0):  # around fast_road._TOL = 1e-6
+            s += gap
+            stock.vehicles.append(IDMVehicle(stock, lane.position(s, 0.0), lane.heading_at(s), 5))
+    fast = FastRoad(
+        FastRoadNetwork.from_network(network),
+        vehicles=stock.vehicles,
+        road_objects=stock.objects,
+        neighbour_vehicles_connected_lanes=True,
+    )
+    decided: list[bool] = []
+    shortcut = fast_road._decided
+
+    def counting(*args: object) -> object:
+        result = shortcut(*args)
+        decided.append(result is not None)
+        return result
+
+    monkeypatch.setattr(fast_road, "_decided", counting)
+    for v in stock.vehicles:
+        for lane_index in (None, *network.side_lanes(v.lane_index)):
+            a = stock.neighbour_vehicles(v, lane_index)
+            b = fast.neighbour_vehicles(v, lane_index)
+            assert a[0] is b[0] and a[1] is b[1], lane_index
+    assert any(decided) and not all(decided)
+
+
 def test_deepcopy_drops_fast_caches() -> None:
     road = FastRoad(FastRoadNetwork.from_network(loops_network(1)))
     _random_entities(road, np.random.default_rng(0), 12)
@@ -402,6 +440,118 @@ def test_deepcopy_drops_fast_caches() -> None:
     for original, copied in zip(road.vehicles, clone.vehicles, strict=True):
         expected = [position.get(id(x)) for x in road.neighbour_vehicles(original)]
         assert [clone_position.get(id(x)) for x in clone.neighbour_vehicles(copied)] == expected
+
+
+# -- sensing and expert shortcuts ----------------------------------------------------------------
+
+
+@needs_maps
+@pytest.mark.parametrize("name", TOWN_MAPS)
+def test_on_lane_prefilter_is_conservative(name: str) -> None:
+    """observation.maybe_on_lanes is False only where the stock on_lane(margin=1) is False."""
+    observation = pytest.importorskip("didrive.platform.world.observation")
+    network = maps.build_network(name)
+    lanes = network.lanes_list()
+    rng = np.random.default_rng(6)
+    points = [p for p, _ in _tricky_points(network, rng, 400)]
+    for lane in lanes:  # exactly on the borders of on_lane(margin=1)
+        for s in (-lane.VEHICLE_LENGTH, lane.length + lane.VEHICLE_LENGTH, lane.length / 2):
+            points += [lane.position(s, lateral) for lane in (lane,) for lateral in (3.0, -3.0)]
+    positions = np.array(points)
+    maybe = observation.maybe_on_lanes(positions, lanes, margin=1.0)
+    for p, lane in enumerate(lanes):
+        for i in np.flatnonzero(~maybe[:, p]).tolist():
+            assert not lane.on_lane(positions[i], margin=1.0), (p, positions[i])
+    assert (~maybe).mean() > 0.5
+
+
+Pieces = list[tuple[AbstractLane, float]]
+
+
+def _front_vehicle_reference(
+    ego: Vehicle, others: list[Vehicle], positions: np.ndarray, pieces: Pieces, horizon: float
+) -> tuple[float, float]:
+    """observation.find_front_vehicle without its prefilter (the stock test on every lane)."""
+    best_gap, best_speed = horizon, None
+    near = np.flatnonzero(np.hypot(*(positions - ego.position).T) < horizon + 2 * Vehicle.LENGTH)
+    for i in near:
+        other = others[i]
+        for lane, offset in pieces:
+            s, lat = lane.local_coordinates(other.position)
+            if not lane.on_lane(other.position, s, lat, margin=1.0):
+                continue
+            centre_gap = offset + s
+            if centre_gap > 0:
+                gap = centre_gap - (ego.LENGTH + other.LENGTH) / 2
+                if gap < best_gap:
+                    best_gap, best_speed = gap, other.speed
+            break
+    closing = 0.0 if best_speed is None else ego.speed - best_speed
+    return float(min(best_gap, horizon)), float(closing)
+
+
+def _conflict_gap_reference(expert: object, env: object, pieces: Pieces) -> float | None:
+    """ExpertPolicy._conflict_gap one candidate at a time."""
+    config, ego = expert.config, env.ego
+    times = np.arange(0.25, config.conflict_horizon + 1e-9, 0.25)
+    ego_speed = max(ego.speed, 2.0)
+    reach = ego_speed * config.conflict_horizon + 2 * config.conflict_radius
+    others = [v for v in env.road.vehicles if v is not ego]
+    positions = np.array([v.position for v in others])
+    velocities = np.array([v.velocity for v in others])
+    candidates = np.hypot(*(positions - ego.position).T) < reach + 8.0 * config.conflict_horizon
+    lane, offset = pieces[0]
+    s_ego = lane.local_coordinates(ego.position)[0] + offset
+    travel = ego_speed * times
+    policies = pytest.importorskip("didrive.platform.world.policies")
+    ego_path = np.array([policies.position_along(pieces, s_ego + d) for d in travel])
+    for i in np.flatnonzero(candidates):
+        s_other, lat_other = lane.local_coordinates(others[i].position)
+        if s_other + offset < s_ego and abs(lat_other) < lane.width_at(s_other) / 2:
+            continue
+        predicted = positions[i] + velocities[i] * times[:, None]
+        hits = np.flatnonzero(np.hypot(*(predicted - ego_path).T) < config.conflict_radius)
+        if len(hits):
+            return float(max(0.0, travel[hits[0]] - config.conflict_margin))
+    return None
+
+
+@needs_maps
+@pytest.mark.parametrize("name", TOWN_MAPS)
+def test_sensing_and_expert_shortcuts_equal_their_plain_loops(name: str) -> None:
+    """The front-vehicle prefilter, the batched conflict prediction and the nearest-vehicle
+    block built from the selected vehicles' velocities give exactly the plain loops' values."""
+    env_module = pytest.importorskip("didrive.platform.world.env")
+    policies = pytest.importorskip("didrive.platform.world.policies")
+    observation = pytest.importorskip("didrive.platform.world.observation")
+    config = pytest.importorskip("didrive.platform.world.config")
+    env = env_module.DrivingEnv(config.WorldConfig(map=name, vehicles=60))
+    obs, _ = env.reset(seed=0)
+    expert = policies.ExpertPolicy()
+    conflicts = 0
+    for _ in range(130):  # the expert meets conflicts from step ~105 on with this seed
+        ego = env.ego
+        others = [v for v in env.road.vehicles if v is not ego]
+        positions = np.array([v.position for v in others])
+        pieces = env.route_pieces(100.0)
+        front = observation.find_front_vehicle(ego, others, positions, pieces, 100.0)
+        reference = _front_vehicle_reference(ego, others, positions, pieces, 100.0)
+        assert (front.gap, front.closing_speed) == reference
+        pieces = env.route_pieces(horizon=80.0)
+        gap = expert._conflict_gap(env, pieces)
+        assert gap == _conflict_gap_reference(expert, env, pieces)
+        conflicts += gap is not None
+        velocities = np.array([v.velocity for v in others])
+        args = (ego.position, ego.heading, ego.velocity, positions, velocities)
+        order = observation.nearest_order(ego.position, positions)
+        np.testing.assert_array_equal(
+            observation.nearest_vehicles_block(*args),
+            observation.vehicles_block(*args[:3], positions[order], velocities[order]),
+        )
+        obs, _, terminated, truncated, _ = env.step(expert.act(obs, env))
+        if terminated or truncated:
+            obs, _ = env.reset(seed=1)
+    assert conflicts > 0
 
 
 # -- LiDAR ---------------------------------------------------------------------------------------

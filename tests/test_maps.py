@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import itertools
 import math
 
@@ -10,6 +11,7 @@ import pytest
 from highway_env.road.lane import CircularLane, StraightLane
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
 from didrive.platform.world import maps, traffic
@@ -319,3 +321,74 @@ def test_overlapping_background_vehicles_do_not_deadlock() -> None:
     for v, p in zip(pair, start, strict=True):
         assert np.linalg.norm(v.position - p) > 15.0
         assert v.speed >= 0.0
+
+
+# -- scalar arithmetic of background vehicles ----------------------------------------------------
+
+
+def test_scalar_lanes_match_stock_lane_geometry(name: str) -> None:
+    """ScalarLane (float math) gives the stock local coordinates, headings and on_lane."""
+    network = maps.build_network(name)
+    rng = np.random.default_rng(3)
+    for lane in network.lanes_list():
+        scalar = traffic.scalar_lane(lane)
+        assert traffic.scalar_lane(lane) is scalar
+        for _ in range(20):
+            point = lane.position(
+                float(rng.uniform(-10, lane.length + 10)), float(rng.uniform(-4, 4))
+            )
+            s, lateral = lane.local_coordinates(point)
+            assert scalar.local(*point.tolist()) == pytest.approx((s, lateral), abs=1e-9)
+            assert scalar.heading_at(s) == pytest.approx(lane.heading_at(s), abs=1e-12)
+            assert scalar.on_lane(s, lateral, margin=1.0) == lane.on_lane(
+                point, s, lateral, margin=1
+            )
+
+
+def _stock_lane_distance(vehicle: traffic.TownVehicle, other: Vehicle) -> float:
+    """TownVehicle.lane_distance_to written with the stock lane geometry."""
+    s = vehicle.lane.local_coordinates(vehicle.position)[0]
+    for lane, offset in traffic._connected_lanes(vehicle.road.network, vehicle.lane_index):
+        s_v, lat_v = lane.local_coordinates(other.position)
+        if lane.on_lane(other.position, s_v, lat_v, margin=1):
+            return s_v + offset - s
+    return float(np.linalg.norm(other.position - vehicle.position))
+
+
+def test_town_vehicle_float_math_matches_the_stock_formulas(name: str) -> None:
+    """Lane following, IDM, desired gap, lane distance and the bicycle step equal the stock
+    numpy code up to rounding."""
+    road = _road(name, seed=4)
+    vehicles = traffic.populate_traffic(road, 30, np.random.default_rng(4))
+    for _ in range(30):
+        road.act()
+        road.step(0.1)
+    road.act()
+    for v in vehicles:
+        target = v.target_lane_index
+        stock_steering = ControlledVehicle.steering_control(v, target)
+        assert v.steering_control(target) == pytest.approx(stock_steering, abs=1e-9)
+        assert v.acceleration(v) == pytest.approx(IDMVehicle.acceleration(v, v), abs=1e-9)
+        front, _ = road.neighbour_vehicles(v)
+        if front is not None:
+            assert v.lane_distance_to(front) == pytest.approx(
+                _stock_lane_distance(v, front), abs=1e-9
+            )
+            assert v.desired_gap(v, front) == pytest.approx(
+                IDMVehicle.desired_gap(v, v, front), abs=1e-9
+            )
+            if v.lane_distance_to(front) >= v.OVERLAP_GAP:
+                assert v.acceleration(v, front) == pytest.approx(
+                    IDMVehicle.acceleration(v, v, front), abs=1e-9
+                )
+        twin = copy.copy(v)
+        twin.position, twin.action = v.position.copy(), dict(v.action)
+        floor = -max(twin.speed, 0.0) / 0.1  # TownVehicle never reverses
+        twin.action["acceleration"] = max(float(twin.action["acceleration"]), floor)
+        IDMVehicle.step(twin, 0.1)  # stock dynamics (numpy)
+        v.step(0.1)
+        assert v.position.tolist() == pytest.approx(twin.position.tolist(), abs=1e-9)
+        assert (v.heading, v.speed, v.timer) == pytest.approx(
+            (twin.heading, twin.speed, twin.timer), abs=1e-12
+        )
+        assert v.lane_index == twin.lane_index

@@ -31,9 +31,10 @@ from didrive.platform.world.observation import (
     assemble_observation,
     find_front_vehicle,
     lane_errors,
-    nearest_vehicles_block,
+    nearest_order,
     route_waypoints,
     to_ego_frame,
+    vehicles_block,
 )
 from didrive.platform.world.reward import RewardInputs, reward_terms, total_reward
 
@@ -248,7 +249,6 @@ class DrivingEnv(AbstractEnv):
         self._keep_route()
         others = [v for v in self.road.vehicles if v is not ego]
         positions = np.array([v.position for v in others]).reshape(-1, 2)
-        velocities = np.array([v.velocity for v in others]).reshape(-1, 2)
         horizon = max(world.front_range, world.waypoint_spacing * ROUTE_WAYPOINTS)
         pieces = self.route_pieces(horizon)
         front = find_front_vehicle(ego, others, positions, pieces, world.front_range)
@@ -262,12 +262,13 @@ class DrivingEnv(AbstractEnv):
             others + list(self.road.objects),
             max_range=world.lidar_range,
         )
-        vehicles = nearest_vehicles_block(
+        nearest = nearest_order(ego.position, positions, radius=world.vehicle_range)
+        vehicles = vehicles_block(  # velocities of the selected vehicles only
             ego.position,
             ego.heading,
             ego.velocity,
-            positions,
-            velocities,
+            positions[nearest],
+            np.array([others[i].velocity for i in nearest.tolist()]).reshape(-1, 2),
             radius=world.vehicle_range,
         )
         waypoints = route_waypoints(pieces, world.waypoint_spacing)

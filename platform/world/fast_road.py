@@ -9,8 +9,11 @@ unchanged stock scalar code on the few survivors, in stock order:
 - the filters compute approximate values with numpy (which may differ from the stock scalar
   arithmetic in the last bits, e.g. BLAS dot products use FMA) and only discard what is provably
   irrelevant by a margin ``_TOL`` far above any rounding error;
-- every value that decides an outcome (a distance compared in an argmin, a coordinate compared in
-  the neighbour search, the collision test itself) is recomputed by the stock code.
+- every comparison that the approximations cannot settle by more than ``_TOL`` (near-tied
+  distances in an argmin, near-tied coordinates in the neighbour search, the collision test
+  itself) is made on values recomputed by the stock code. Where a single candidate survives (the
+  closest lane) or the nearest neighbour ahead / behind is ``_TOL`` clear of everyone else (the
+  neighbour search, ``_decided``), the outcome is read off directly: it is the stock outcome.
 
 So trajectories, lane indices and crash flags are bit-identical to ``Road`` / ``RoadNetwork``.
 Vehicle dynamics are untouched. Supported lane types are exactly ``StraightLane`` and
@@ -473,6 +476,10 @@ class _Group:
     certain: list[int]
     """Those entities, in ``values`` order."""
     uncertain: list[int]
+    lane: AbstractLane
+    """The searched lane (first of the list)."""
+    row: int | None
+    """Its lane-table row (None: not in the table)."""
 
 
 def _group(index: _NeighbourIndex, lanes_offsets: LanesOffsets) -> _Group:
@@ -488,7 +495,9 @@ def _group(index: _NeighbourIndex, lanes_offsets: LanesOffsets) -> _Group:
                 tries[k].append(pair)
     pairs = sorted((a, k) for k, (sure, a) in first.items() if sure)
     uncertain = [k for k, (sure, _) in first.items() if not sure]
-    return _Group(tries, [a for a, _ in pairs], [k for _, k in pairs], uncertain)
+    lane = lanes_offsets[0][0]
+    row = index.table.row_of.get(id(lane))
+    return _Group(tries, [a for a, _ in pairs], [k for _, k in pairs], uncertain, lane, row)
 
 
 @dataclass
@@ -509,6 +518,10 @@ class _NeighbourIndex:
     flat_k: list[int] = field(repr=False)
     flat_sure: list[bool] = field(repr=False)
     flat_s: list[float] = field(repr=False)
+    s: np.ndarray = field(repr=False)
+    """Approximate s per (lane row, entity)."""
+    reliable: np.ndarray = field(repr=False)
+    """Where ``s`` is within rounding of the stock value (not at an arc's cut, not another type)."""
     members: dict[int, _LaneMembers] = field(default_factory=dict, repr=False)
     groups: dict[tuple, _Group] = field(default_factory=dict, repr=False)
 
@@ -523,6 +536,12 @@ class _NeighbourIndex:
             cached = _LaneMembers(self.flat_k[lo:hi], self.flat_sure[lo:hi], self.flat_s[lo:hi])
             self.members[row] = cached
         return cached
+
+    def approx_s(self, row: int | None, k: int | None) -> float | None:
+        """The approximate s of entity k on lane row ``row``; None where it may be far off."""
+        if row is None or k is None or not self.reliable.item(row, k):
+            return None
+        return self.s.item(row, k)
 
     def matches(self, entities: list[RoadObject], positions: np.ndarray) -> bool:
         return (
@@ -547,11 +566,13 @@ def _positions(entities: list[RoadObject]) -> np.ndarray | None:
 
 def _membership(
     table: LaneTable, positions: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(s, maybe, sure) per (lane row, entity) for the stock ``on_lane(margin=1)``.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(s, maybe, sure, reliable) per (lane row, entity) for the stock ``on_lane(margin=1)``.
 
     ``maybe`` is False only where the stock test is certainly False, ``sure`` True only where it
     is certainly True (margins ``_TOL``); circular lanes near their +-pi cut are never sure.
+    ``reliable``: ``s`` is within rounding of the stock value (finite, not at an arc's cut, not
+    a lane type handled by stock code).
     """
     s_group, r_group, _, unsure = _lane_coordinates(
         table, np.ascontiguousarray(positions[:, 0]), np.ascontiguousarray(positions[:, 1])
@@ -565,20 +586,23 @@ def _membership(
     half = table.half_width[:, None]
     maybe = (lat <= half + _TOL) & (s >= low - _TOL) & (s < high + _TOL)
     sure = (lat <= half - _TOL) & (s >= low + _TOL) & (s < high - _TOL)
+    reliable = np.isfinite(s)
     if len(table.circular):
         rows = table.circular
         maybe[rows] |= unsure & (lat[rows] <= half[rows] + _TOL)
         sure[rows] &= ~unsure
+        reliable[rows] &= ~unsure
     if table.other:
         maybe[table.other] = True
         sure[table.other] = False
-    return s, maybe, sure
+        reliable[table.other] = False
+    return s, maybe, sure, reliable
 
 
 def _build_index(
     road: Road, table: LaneTable, entities: list[RoadObject], positions: np.ndarray
 ) -> _NeighbourIndex:
-    s, maybe, sure = _membership(table, positions)
+    s, maybe, sure, reliable = _membership(table, positions)
     rows, cols = np.nonzero(maybe)  # row-major: by lane row, then entity (stock) order
     bounds = np.searchsorted(rows, np.arange(table.size + 1)).tolist()
     ids = [id(v) for v in entities]
@@ -596,6 +620,8 @@ def _build_index(
         flat_k=cols.tolist(),
         flat_sure=sure[rows, cols].tolist(),
         flat_s=s[rows, cols].tolist(),
+        s=s,
+        reliable=reliable,
     )
 
 
@@ -655,6 +681,50 @@ def _plan(index: _NeighbourIndex, group: _Group, s: float, vehicle: RoadObject) 
         i -= 1
     lo = bisect_left(values, values[i] - _TOL) if i >= 0 else 0
     return [(k, tries[k]) for k in sorted(group.uncertain + ids[lo:hi])]
+
+
+def _next_other(ids: list[int], m: int, step: int, self_k: int) -> int:
+    """The first position from ``m`` on (moving by ``step``) not holding the searching entity."""
+    while 0 <= m < len(ids) and ids[m] == self_k:
+        m += step
+    return m
+
+
+def _decided(
+    index: _NeighbourIndex, group: _Group, s: float, vehicle: RoadObject
+) -> tuple[RoadObject | None, RoadObject | None] | None:
+    """The stock result read off the approximate values alone, or None when they cannot tell.
+
+    When every entity of the group is certainly on its first searched lane, the one nearest
+    ahead lies ``_TOL`` beyond ``s`` and ``_TOL`` before any other one, and likewise the one
+    nearest behind, the stock comparisons on the exact values select exactly those two, so the
+    exact scan can be skipped. ``s`` may be the stock value or the snapshot's approximation:
+    every approximation errs by far less than ``_TOL`` / 2.
+    """
+    if group.uncertain or index.duplicates:
+        return None
+    values, ids = group.values, group.certain
+    n = len(values)
+    self_k = index.pos_of.get(id(vehicle), -1)
+    ahead = bisect_left(values, s + _TOL)
+    behind = bisect_left(values, s - _TOL) - 1
+    if _next_other(ids, behind + 1, 1, self_k) < ahead:  # an entity too close to s to classify
+        return None
+    ahead = _next_other(ids, ahead, 1, self_k)
+    front = None
+    if ahead < n:
+        runner_up = _next_other(ids, ahead + 1, 1, self_k)
+        if runner_up < n and values[runner_up] <= values[ahead] + _TOL:
+            return None
+        front = index.entities[ids[ahead]]
+    behind = _next_other(ids, behind, -1, self_k)
+    rear = None
+    if behind >= 0:
+        runner_up = _next_other(ids, behind - 1, -1, self_k)
+        if runner_up >= 0 and values[runner_up] >= values[behind] - _TOL:
+            return None
+        rear = index.entities[ids[behind]]
+    return front, rear
 
 
 # --------------------------------------------------------------------------------------------
@@ -840,16 +910,25 @@ class FastRoad(Road):
             return None, None
         if not isinstance(lane_index, tuple) or len(lane_index) != 3 or lane_index[2] is None:
             return super().neighbour_vehicles(vehicle, lane_index)
-        lane = self.network.get_lane(lane_index)
-        s = lane.local_coordinates(vehicle.position)[0]
-        lanes_offsets = self._lanes_offsets(lane_index, lane)
         index = self._current_index()
         if index is None:
             return super().neighbour_vehicles(vehicle, lane_index)
         key = (lane_index, bool(self.neighbour_vehicles_connected_lanes))
         group = index.groups.get(key)
         if group is None:
-            group = index.groups[key] = _group(index, lanes_offsets)
+            lane = self.network.get_lane(lane_index)
+            group = index.groups[key] = _group(index, self._lanes_offsets(lane_index, lane))
+        # Usually the snapshot's approximate s of the vehicle decides (see _decided); else the
+        # stock s and, where even that cannot decide, the stock loop over the candidates.
+        s_approx = index.approx_s(group.row, index.pos_of.get(id(vehicle)))
+        if s_approx is not None:
+            decided = _decided(index, group, s_approx, vehicle)
+            if decided is not None:
+                return decided
+        s = group.lane.local_coordinates(vehicle.position)[0]
+        decided = _decided(index, group, s, vehicle)
+        if decided is not None:
+            return decided
         return _scan(index.entities, _plan(index, group, s, vehicle), vehicle, s)
 
     # -- simulation --------------------------------------------------------------------------

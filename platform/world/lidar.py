@@ -249,7 +249,6 @@ def ego_lidar(
     length = np.array([float(o.LENGTH) for o in seen])
     width = np.array([float(o.WIDTH) for o in seen])
     headings = np.array([float(o.heading) for o in seen])
-    velocity = np.array([o.velocity for o in seen], dtype=np.float64).reshape(n, 2)
 
     dir_x, dir_y = _ray_axes(heading, rays)
     rqx, rqy, rq_norm = _ray_segments(ox, oy, dir_x, dir_y, max_range)
@@ -281,5 +280,10 @@ def ego_lidar(
     hit = best <= max_range
     w = winner[hit]
     grid[hit, 0] = best[hit]
-    grid[hit, 1] = _radial_speed(velocity[w, 0], velocity[w, 1], ovx, ovy, dir_x[hit], dir_y[hit])
+    if len(w):  # velocities of the obstacles that won a ray only
+        needed = np.unique(w)
+        velocity = np.array([seen[k].velocity for k in needed.tolist()], dtype=np.float64)
+        rows = np.searchsorted(needed, w)
+        vx, vy = velocity[rows, 0], velocity[rows, 1]
+        grid[hit, 1] = _radial_speed(vx, vy, ovx, ovy, dir_x[hit], dir_y[hit])
     return grid

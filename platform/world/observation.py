@@ -11,7 +11,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from highway_env.road.lane import AbstractLane
+from highway_env.road.lane import AbstractLane, CircularLane, StraightLane
 from highway_env.road.road import LaneIndex, RoadNetwork
 from highway_env.utils import wrap_to_pi
 from highway_env.vehicle.kinematics import Vehicle
@@ -57,16 +57,52 @@ def nearest_vehicles_block(
     Empty slots read (radius, 0, 0, 0): a vehicle at the edge of sensing range straight ahead
     that moves with the ego, which keeps the block continuous as vehicles enter and leave range.
     """
+    order = nearest_order(ego_position, positions, count, radius)
+    return vehicles_block(
+        ego_position,
+        ego_heading,
+        ego_velocity,
+        positions[order],
+        velocities[order],
+        count,
+        radius,
+    )
+
+
+def nearest_order(
+    ego_position: np.ndarray,
+    positions: np.ndarray,
+    count: int = NEAREST_VEHICLES,
+    radius: float = 50.0,
+) -> np.ndarray:
+    """Indices of the `count` positions nearest to the ego within `radius`, nearest first."""
+    if not len(positions):
+        return np.zeros(0, dtype=np.intp)
+    offsets = positions - ego_position
+    distances = np.hypot(offsets[:, 0], offsets[:, 1])
+    order = np.argsort(distances, kind="stable")
+    return order[distances[order] < radius][:count]
+
+
+def vehicles_block(
+    ego_position: np.ndarray,
+    ego_heading: float,
+    ego_velocity: np.ndarray,
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    count: int = NEAREST_VEHICLES,
+    radius: float = 50.0,
+) -> np.ndarray:
+    """The nearest-vehicle block of already selected vehicles (see nearest_vehicles_block).
+
+    Split out so that a caller can fetch the velocities of the selected vehicles only.
+    """
     block = np.zeros((count, 4))
     block[:, 0] = radius
     if len(positions):
-        offsets = positions - ego_position
-        distances = np.hypot(offsets[:, 0], offsets[:, 1])
-        order = np.argsort(distances, kind="stable")
-        order = order[distances[order] < radius][:count]
         rotation = rotation_to_ego(ego_heading)
-        block[: len(order), :2] = offsets[order] @ rotation.T
-        block[: len(order), 2:] = (velocities[order] - ego_velocity) @ rotation.T
+        block[: len(positions), :2] = (positions - ego_position) @ rotation.T
+        block[: len(positions), 2:] = (velocities - ego_velocity) @ rotation.T
     return block.reshape(-1)
 
 
@@ -186,9 +222,12 @@ def find_front_vehicle(
         near = np.flatnonzero(
             np.hypot(*(positions - ego.position).T) < horizon + 2 * Vehicle.LENGTH
         )
-        for i in near:
+        maybe = maybe_on_lanes(positions[near], [lane for lane, _ in pieces], margin=1.0)
+        for j, i in enumerate(near):
             other = others[i]
-            for lane, offset in pieces:
+            for p, (lane, offset) in enumerate(pieces):
+                if not maybe[j, p]:  # certainly not on this lane: on_lane below would say so
+                    continue
                 s, lat = lane.local_coordinates(other.position)
                 if not lane.on_lane(other.position, s, lat, margin=1.0):
                     continue
@@ -200,6 +239,39 @@ def find_front_vehicle(
                 break
     closing = 0.0 if best_speed is None else ego.speed - best_speed
     return FrontVehicle(gap=float(min(best_gap, horizon)), closing_speed=float(closing))
+
+
+_MAYBE_TOL = 1e-6
+"""Margin [m] of ``maybe_on_lanes`` over its rounding errors (~1e-12)."""
+
+
+def maybe_on_lanes(
+    positions: np.ndarray, lanes: Sequence[AbstractLane], margin: float
+) -> np.ndarray:
+    """(points, lanes) mask, False only where stock ``lane.on_lane(point, margin=margin)`` is.
+
+    A vectorised, conservative prefilter: the stock test is still made (and decides) wherever
+    this says True, so results do not change; it only saves the stock per-point arithmetic.
+    Straight lanes: lateral and longitudinal bounds; arcs: the lateral bound (distance to the
+    circle); other lane types: always True.
+    """
+    maybe = np.ones((len(positions), len(lanes)), dtype=bool)
+    if not len(positions):
+        return maybe
+    x, y = positions[:, 0], positions[:, 1]
+    for p, lane in enumerate(lanes):
+        if type(lane) is StraightLane:
+            dx, dy = x - lane.start[0], y - lane.start[1]
+            s = dx * lane.direction[0] + dy * lane.direction[1]
+            lat = dx * lane.direction_lateral[0] + dy * lane.direction_lateral[1]
+            low, high = -lane.VEHICLE_LENGTH - _MAYBE_TOL, lane.length + lane.VEHICLE_LENGTH
+            maybe[:, p] = (np.abs(lat) <= lane.width / 2 + margin + _MAYBE_TOL) & (
+                (s >= low) & (s < high + _MAYBE_TOL)
+            )
+        elif type(lane) is CircularLane:
+            r = np.hypot(x - lane.center[0], y - lane.center[1])
+            maybe[:, p] = np.abs(lane.radius - r) <= lane.width / 2 + margin + _MAYBE_TOL
+    return maybe
 
 
 @dataclass(frozen=True)

@@ -128,24 +128,27 @@ class ExpertPolicy:
         if not others:
             return None
         positions = np.array([v.position for v in others])
-        velocities = np.array([v.velocity for v in others])
         distance = np.hypot(*(positions - ego.position).T)
-        candidates = distance < reach + 8.0 * config.conflict_horizon
-        if not candidates.any():
+        candidates = np.flatnonzero(distance < reach + 8.0 * config.conflict_horizon)
+        if not len(candidates):
             return None
         lane, offset = pieces[0]
         s_ego = lane.local_coordinates(ego.position)[0] + offset
         travel = ego_speed * times
         ego_path = np.array([position_along(pieces, s_ego + d) for d in travel])
-        for i in np.flatnonzero(candidates):
-            other = others[i]
+        # All candidates' predictions at once (the same elementwise arithmetic as one by one);
+        # only candidates with a predicted encounter need the behind-in-my-lane test.
+        velocities = np.array([others[i].velocity for i in candidates.tolist()])
+        predicted = positions[candidates][:, None, :] + velocities[:, None, :] * times[:, None]
+        offsets = predicted - ego_path
+        close = np.hypot(offsets[..., 0], offsets[..., 1]) < config.conflict_radius
+        for row in np.flatnonzero(close.any(axis=1)).tolist():
+            other = others[candidates[row]]
             s_other, lat_other = lane.local_coordinates(other.position)
             if s_other + offset < s_ego and abs(lat_other) < lane.width_at(s_other) / 2:
                 continue
-            predicted = positions[i] + velocities[i] * times[:, None]
-            hits = np.flatnonzero(np.hypot(*(predicted - ego_path).T) < config.conflict_radius)
-            if len(hits):
-                return float(max(0.0, travel[hits[0]] - config.conflict_margin))
+            first = int(np.argmax(close[row]))
+            return float(max(0.0, travel[first] - config.conflict_margin))
         return None
 
 

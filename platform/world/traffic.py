@@ -11,12 +11,13 @@ deadlock of two vehicles each seeing the other as its leader.
 
 from __future__ import annotations
 
+import math
 import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from highway_env.road.lane import AbstractLane, StraightLane
+from highway_env.road.lane import AbstractLane, CircularLane, StraightLane
 from highway_env.road.road import LaneIndex, Road, RoadNetwork, Route
 from highway_env.utils import Vector
 from highway_env.vehicle.behavior import IDMVehicle
@@ -33,6 +34,12 @@ class TownVehicle(IDMVehicle):
     """Urban IDM/MOBIL vehicle with a random, self-extending route.
 
     Constants are overridden on this subclass only, never on IDMVehicle / ControlledVehicle.
+
+    The per-step arithmetic (lane following, IDM, the lane-change guards, the bicycle step) is
+    the stock model written with Python floats and ``math`` (see ``ScalarLane``): the stock code
+    spends most of a dense step in ``np.clip`` / ``np.linalg.norm`` / tiny arrays on scalars.
+    Results equal the stock formulas up to float rounding; both simulators run this same code,
+    so the fast simulator stays bit-identical to the stock one.
     """
 
     TARGET_SPEED_RANGE: tuple[float, float] = (4.0, 6.5)
@@ -73,25 +80,102 @@ class TownVehicle(IDMVehicle):
         )
         self.check_collisions = False
 
-    # -- route -----------------------------------------------------------------------------------
+    # -- decision --------------------------------------------------------------------------------
 
     def act(self, action: dict | str | None = None) -> None:
-        if not self.crashed:
-            self.route = extend_route(
-                self.road.network,
-                sync_route(self.route, self.target_lane_index),
-                self.road.np_random,
-                self.ROUTE_HORIZON,
+        """Stock ``IDMVehicle.act`` (MOBIL, lane following, IDM) after extending the route."""
+        if self.crashed:
+            return
+        self.route = extend_route(
+            self.road.network,
+            sync_route(self.route, self.target_lane_index),
+            self.road.np_random,
+            self.ROUTE_HORIZON,
+        )
+        self.follow_road()
+        if self.enable_lane_change:
+            self.change_lane_policy()
+        steering = self.steering_control(self.target_lane_index)
+        front, rear = self.road.neighbour_vehicles(self, self.lane_index)
+        acceleration = self.acceleration(self, front, rear)
+        if self.lane_index != self.target_lane_index:  # changing lane: mind both lanes
+            front, rear = self.road.neighbour_vehicles(self, self.target_lane_index)
+            acceleration = min(acceleration, self.acceleration(self, front, rear))
+        acceleration = _clamp(acceleration, -self.ACC_MAX, self.ACC_MAX)
+        self.action = {"steering": steering, "acceleration": acceleration}
+
+    def follow_road(self) -> None:
+        """Stock ``follow_road``: at the end of the target lane, switch to the next one."""
+        network = self.road.network
+        lane = scalar_lane(network.get_lane(self.target_lane_index))
+        s, _ = lane.local(*self.position.tolist())
+        if s > lane.length - lane.vehicle_length / 2:
+            self.target_lane_index = network.next_lane(
+                self.target_lane_index,
+                route=self.route,
+                position=self.position,
+                np_random=self.road.np_random,
             )
-        super().act(action)
 
     # -- lateral ---------------------------------------------------------------------------------
 
+    def steering_control(self, target_lane_index: LaneIndex) -> float:
+        """Stock ``ControlledVehicle.steering_control`` (lane-following law) in float math."""
+        lane = scalar_lane(self.road.network.get_lane(target_lane_index))
+        s, lateral = lane.local(*self.position.tolist())
+        speed = self.speed
+        future_heading = lane.heading_at(s + speed * self.TAU_PURSUIT)
+        lateral_speed_command = -self.KP_LATERAL * lateral
+        heading_command = math.asin(_clamp(lateral_speed_command / _not_zero(speed), -1.0, 1.0))
+        heading_ref = future_heading + _clamp(heading_command, -_PI / 4, _PI / 4)
+        heading_rate_command = self.KP_HEADING * _wrap_to_pi(heading_ref - self.heading)
+        slip_angle = math.asin(
+            _clamp(self.LENGTH / 2 / _not_zero(speed) * heading_rate_command, -1.0, 1.0)
+        )
+        steering = math.atan(2 * math.tan(slip_angle))
+        return _clamp(steering, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE)
+
     def change_lane_policy(self) -> None:
-        """MOBIL, but only where a lane change can finish on the same straight piece."""
-        if self.lane_index == self.target_lane_index and not self._lane_change_allowed():
+        """Stock MOBIL policy, but only where a lane change can finish on the same straight piece.
+
+        Stock logic: an ongoing change on the planned road is aborted when another vehicle
+        changes into the same lane just ahead; otherwise, once per LANE_CHANGE_DELAY, each
+        reachable side lane is offered to MOBIL.
+        """
+        if self.lane_index != self.target_lane_index:
+            if self.lane_index[:2] == self.target_lane_index[:2]:
+                self._abort_conflicting_change()
             return
-        super().change_lane_policy()
+        if not self.timer > self.LANE_CHANGE_DELAY:  # stock utils.do_every (cheap: test first)
+            return
+        if not self._lane_change_allowed():
+            return
+        self.timer = 0
+        network = self.road.network
+        x, y = self.position.tolist()
+        for lane_index in network.side_lanes(self.lane_index):
+            if not _reachable(network.get_lane(lane_index), x, y):
+                continue
+            if abs(self.speed) < 1:
+                continue
+            if self.mobil(lane_index):
+                self.target_lane_index = lane_index
+
+    def _abort_conflicting_change(self) -> None:
+        """Stock: give up a lane change when someone else changes into that lane just ahead."""
+        target = self.target_lane_index
+        for v in self.road.vehicles:
+            if (
+                v is not self
+                and v.lane_index != target
+                and isinstance(v, ControlledVehicle)
+                and v.target_lane_index == target
+            ):
+                d = self.lane_distance_to(v)
+                d_star = self.desired_gap(self, v)
+                if 0 < d < d_star:
+                    self.target_lane_index = self.lane_index
+                    break
 
     def _lane_change_allowed(self) -> bool:
         """On a straight, clear of its end and of a fork/merge it starts at.
@@ -101,7 +185,7 @@ class TownVehicle(IDMVehicle):
         """
         if not isinstance(self.lane, StraightLane):
             return False
-        s, _ = self.lane.local_coordinates(self.position)
+        s, _ = scalar_lane(self.lane).local(*self.position.tolist())
         after = (
             self.JUNCTION_GUARD_AFTER if self.lane_index[0] in _junctions(self.road.network) else 0
         )
@@ -115,14 +199,46 @@ class TownVehicle(IDMVehicle):
         front_vehicle: Vehicle | None = None,
         rear_vehicle: Vehicle | None = None,
     ) -> float:
-        """IDM, ignoring a background leader that already overlaps a background follower."""
-        if (
-            isinstance(ego_vehicle, TownVehicle)
-            and isinstance(front_vehicle, TownVehicle)
-            and ego_vehicle.lane_distance_to(front_vehicle) < self.OVERLAP_GAP
-        ):
-            front_vehicle = None
-        return super().acceleration(ego_vehicle, front_vehicle, rear_vehicle)
+        """Stock IDM, ignoring a background leader that already overlaps a background follower.
+
+        ``ego_vehicle`` need not be a TownVehicle (MOBIL asks about the ego too); this vehicle's
+        IDM constants are used, as in stock.
+        """
+        if not ego_vehicle or not isinstance(ego_vehicle, Vehicle):
+            return 0.0
+        target_speed = getattr(ego_vehicle, "target_speed", 0)
+        lane = ego_vehicle.lane
+        if lane and lane.speed_limit is not None:
+            target_speed = _clamp(target_speed, 0, lane.speed_limit)
+        ratio = max(ego_vehicle.speed, 0) / abs(_not_zero(target_speed))
+        acceleration = self.COMFORT_ACC_MAX * (1 - ratio**self.DELTA)
+        if front_vehicle:
+            d = ego_vehicle.lane_distance_to(front_vehicle)
+            if (
+                d < self.OVERLAP_GAP
+                and isinstance(ego_vehicle, TownVehicle)
+                and isinstance(front_vehicle, TownVehicle)
+            ):
+                return acceleration
+            gap = self.desired_gap(ego_vehicle, front_vehicle) / _not_zero(d)
+            acceleration -= self.COMFORT_ACC_MAX * gap * gap
+        return acceleration
+
+    def desired_gap(
+        self, ego_vehicle: Vehicle, front_vehicle: Vehicle = None, projected: bool = True
+    ) -> float:
+        """Stock IDM desired gap; the projected closing speed from speeds and headings."""
+        speed = ego_vehicle.speed
+        if projected:
+            c, s = math.cos(ego_vehicle.heading), math.sin(ego_vehicle.heading)
+            front_speed, front_heading = front_vehicle.speed, front_vehicle.heading
+            dv = (speed * c - front_speed * math.cos(front_heading)) * c + (
+                speed * s - front_speed * math.sin(front_heading)
+            ) * s
+        else:
+            dv = speed - front_vehicle.speed
+        ab = -self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN
+        return self.DISTANCE_WANTED + speed * self.TIME_WANTED + speed * dv / (2 * math.sqrt(ab))
 
     def lane_distance_to(self, other: RoadObject | None, lane: AbstractLane | None = None) -> float:
         """Distance along the road to `other`, measured where Road.neighbour_vehicles found it.
@@ -134,19 +250,191 @@ class TownVehicle(IDMVehicle):
         """
         if other is None or lane is not None or self.lane_index is None:
             return super().lane_distance_to(other, lane)
-        s = self.lane.local_coordinates(self.position)[0]
-        for search_lane, offset in _connected_lanes(self.road.network, self.lane_index):
-            s_v, lat_v = search_lane.local_coordinates(other.position)
-            if search_lane.on_lane(other.position, s_v, lat_v, margin=1):
+        x, y = self.position.tolist()
+        s = scalar_lane(self.lane).local(x, y)[0]
+        ox, oy = other.position.tolist()
+        for search_lane, offset in _connected_scalar_lanes(self.road.network, self.lane_index):
+            s_v, lat_v = search_lane.local(ox, oy)
+            if search_lane.on_lane(s_v, lat_v, margin=1.0):
                 return s_v + offset - s
-        return float(np.linalg.norm(other.position - self.position))
+        return math.hypot(ox - x, oy - y)
+
+    # -- dynamics --------------------------------------------------------------------------------
 
     def step(self, dt: float) -> None:
-        """Step, braking at most to a standstill: IDM must not drive a vehicle backwards."""
+        """Stock ``IDMVehicle.step`` (kinematic bicycle) in float math, never reversing.
+
+        IDM must not drive a vehicle backwards: braking stops at a standstill.
+        """
+        action = self.action
         if not self.crashed and dt > 0:
             floor = -max(self.speed, 0.0) / dt
-            self.action["acceleration"] = max(float(self.action["acceleration"]), floor)
-        super().step(dt)
+            action["acceleration"] = max(float(action["acceleration"]), floor)
+        self.timer += dt
+        self.clip_actions()
+        speed, heading = self.speed, self.heading
+        beta = math.atan(1 / 2 * math.tan(action["steering"]))
+        x, y = self.position.tolist()
+        position = self.position
+        position[0] = x + speed * math.cos(heading + beta) * dt
+        position[1] = y + speed * math.sin(heading + beta) * dt
+        if self.impact is not None:
+            position += self.impact
+            self.crashed = True
+            self.impact = None
+        self.heading = heading + speed * math.sin(beta) / (self.LENGTH / 2) * dt
+        self.speed = speed + action["acceleration"] * dt
+        self.on_state_update()
+
+    def clip_actions(self) -> None:
+        """Stock ``Vehicle.clip_actions`` without numpy."""
+        action, speed = self.action, self.speed
+        if self.crashed:
+            action["steering"] = 0
+            action["acceleration"] = -1.0 * speed
+        action["steering"] = float(action["steering"])
+        acceleration = float(action["acceleration"])
+        if speed > self.MAX_SPEED:
+            acceleration = min(acceleration, 1.0 * (self.MAX_SPEED - speed))
+        elif speed < self.MIN_SPEED:
+            acceleration = max(acceleration, 1.0 * (self.MIN_SPEED - speed))
+        action["acceleration"] = acceleration
+
+
+# -- scalar helpers ------------------------------------------------------------------------------
+
+_PI = math.pi
+_TWO_PI = 2 * math.pi
+
+
+def _clamp(x: float, low: float, high: float) -> float:
+    """``np.clip`` for one Python number (np.clip costs ~2 us per scalar call)."""
+    return low if x < low else high if x > high else x
+
+
+def _not_zero(x: float, eps: float = 1e-2) -> float:
+    """``highway_env.utils.not_zero``."""
+    if abs(x) > eps:
+        return x
+    return eps if x >= 0 else -eps
+
+
+def _wrap_to_pi(x: float) -> float:
+    """``highway_env.utils.wrap_to_pi`` for one Python float."""
+    return ((x + _PI) % _TWO_PI) - _PI
+
+
+class ScalarLane:
+    """A lane's geometry for one point at a time, in Python floats.
+
+    Stock lanes compute ``local_coordinates`` with 2-element numpy arrays (``np.dot``,
+    ``np.linalg.norm``), which costs microseconds per call; background vehicles call it dozens
+    of times per step. Subclasses give the same formulas for StraightLane / CircularLane; this
+    base class defers to the stock lane (any other lane type). Lanes are treated as immutable.
+    """
+
+    __slots__ = ("half_width", "lane", "length", "vehicle_length")
+
+    def __init__(self, lane: AbstractLane) -> None:
+        self.lane = lane
+        self.length = float(lane.length)
+        # the half width is constant on StraightLane / CircularLane; other types ask the lane
+        self.half_width = float(lane.width_at(0.0)) / 2
+        self.vehicle_length = float(lane.VEHICLE_LENGTH)
+
+    def local(self, x: float, y: float) -> tuple[float, float]:
+        """(longitudinal, lateral) lane coordinates of the world point (x, y)."""
+        s, r = self.lane.local_coordinates(np.array([x, y]))
+        return float(s), float(r)
+
+    def heading_at(self, s: float) -> float:
+        return float(self.lane.heading_at(s))
+
+    def half_width_at(self, s: float) -> float:
+        return self.lane.width_at(s) / 2
+
+    def on_lane(self, s: float, lateral: float, margin: float = 0.0) -> bool:
+        """Stock ``AbstractLane.on_lane`` given the lane coordinates."""
+        return (
+            abs(lateral) <= self.half_width_at(s) + margin
+            and -self.vehicle_length <= s < self.length + self.vehicle_length
+        )
+
+
+class _StraightScalarLane(ScalarLane):
+    __slots__ = ("heading", "sx", "sy", "ux", "uy")
+
+    def __init__(self, lane: StraightLane) -> None:
+        super().__init__(lane)
+        self.sx, self.sy = (float(v) for v in lane.start)
+        self.ux, self.uy = (float(v) for v in lane.direction)
+        self.heading = float(lane.heading)
+
+    def local(self, x: float, y: float) -> tuple[float, float]:
+        dx, dy = x - self.sx, y - self.sy
+        return dx * self.ux + dy * self.uy, dy * self.ux - dx * self.uy
+
+    def heading_at(self, s: float) -> float:
+        return self.heading
+
+    def half_width_at(self, s: float) -> float:
+        return self.half_width
+
+
+class _CircularScalarLane(ScalarLane):
+    __slots__ = ("cx", "cy", "direction", "phase", "radius")
+
+    def __init__(self, lane: CircularLane) -> None:
+        super().__init__(lane)
+        self.cx, self.cy = (float(v) for v in lane.center)
+        self.radius = float(lane.radius)
+        self.phase = float(lane.start_phase)
+        self.direction = float(lane.direction)
+
+    def local(self, x: float, y: float) -> tuple[float, float]:
+        dx, dy = x - self.cx, y - self.cy
+        offset = _wrap_to_pi(math.atan2(dy, dx) - self.phase)
+        s = self.direction * offset * self.radius
+        return s, self.direction * (self.radius - math.hypot(dx, dy))
+
+    def heading_at(self, s: float) -> float:
+        phi = self.direction * s / self.radius + self.phase
+        return phi + _PI / 2 * self.direction
+
+    def half_width_at(self, s: float) -> float:
+        return self.half_width
+
+
+_SCALAR_LANES: dict[int, tuple[AbstractLane, ScalarLane]] = {}
+_SCALAR_LANES_MAX = 50_000
+"""Bound of the cache (cleared when full); a town map has ~100 lanes."""
+
+
+def scalar_lane(lane: AbstractLane) -> ScalarLane:
+    """The cached ScalarLane of a lane object (exact types only: a SineLane is not straight)."""
+    entry = _SCALAR_LANES.get(id(lane))
+    if entry is not None and entry[0] is lane:
+        return entry[1]
+    kind = type(lane)
+    if kind is StraightLane:
+        scalar: ScalarLane = _StraightScalarLane(lane)
+    elif kind is CircularLane:
+        scalar = _CircularScalarLane(lane)
+    else:
+        scalar = ScalarLane(lane)
+    if len(_SCALAR_LANES) >= _SCALAR_LANES_MAX:
+        _SCALAR_LANES.clear()
+    _SCALAR_LANES[id(lane)] = (lane, scalar)
+    return scalar
+
+
+def _reachable(lane: AbstractLane, x: float, y: float) -> bool:
+    """Stock ``AbstractLane.is_reachable_from``."""
+    if lane.forbidden:
+        return False
+    scalar = scalar_lane(lane)
+    s, lateral = scalar.local(x, y)
+    return abs(lateral) <= 2 * lane.width_at(s) and 0 <= s < scalar.length + scalar.vehicle_length
 
 
 # -- routes --------------------------------------------------------------------------------------
@@ -154,6 +442,8 @@ class TownVehicle(IDMVehicle):
 
 def sync_route(route: Route | None, current: LaneIndex) -> Route:
     """The route from the current road on (lane ids left free), or just the current road."""
+    if route and route[0][0] == current[0] and route[0][1] == current[1]:
+        return list(route)  # the usual case: still on the route's first road
     road = tuple(current[:2])
     keys = [tuple(step[:2]) for step in route or []]
     if road in keys:
@@ -167,7 +457,8 @@ def extend_route(network: RoadNetwork, route: Route, rng: Rng, horizon: float) -
     Lane ids stay None so that highway-env keeps the lane id across joins (lane counts match on
     these maps) and MOBIL stays free to change lanes for speed.
     """
-    ahead = sum(network.get_lane((a, b, 0)).length for a, b, _ in route[1:])
+    graph = network.graph
+    ahead = sum(graph[a][b][0].length for a, b, _ in route[1:])  # network.get_lane((a, b, 0))
     while ahead < horizon or len(route) < 2:
         nexts = list(network.graph.get(route[-1][1], {}))
         if not nexts:
@@ -204,6 +495,25 @@ def _connected_lanes(network: RoadNetwork, index: LaneIndex) -> list[tuple[Abstr
             previous = lanes[k] if k < len(lanes) else lanes[0]
             pairs.append((previous, -previous.length))
     table[key] = pairs
+    return pairs
+
+
+_CONNECTED_SCALAR: weakref.WeakKeyDictionary[
+    RoadNetwork, dict[LaneIndex, list[tuple[ScalarLane, float]]]
+] = weakref.WeakKeyDictionary()
+
+
+def _connected_scalar_lanes(
+    network: RoadNetwork, index: LaneIndex
+) -> list[tuple[ScalarLane, float]]:
+    """``_connected_lanes`` as (ScalarLane, offset) pairs, cached."""
+    table = _CONNECTED_SCALAR.get(network)
+    if table is None:
+        table = _CONNECTED_SCALAR[network] = {}
+    pairs = table.get(index)
+    if pairs is None:
+        pairs = [(scalar_lane(lane), offset) for lane, offset in _connected_lanes(network, index)]
+        table[index] = pairs
     return pairs
 
 
