@@ -68,7 +68,7 @@ class EgoVehicle(Vehicle):
 
     def step(self, dt: float) -> None:
         super().step(dt)
-        self.speed = float(np.clip(self.speed, self.MIN_SPEED, self.MAX_SPEED))
+        self.speed = min(max(float(self.speed), self.MIN_SPEED), self.MAX_SPEED)
 
 
 def validate_action(action: Any) -> np.ndarray:
@@ -89,6 +89,11 @@ def validate_action(action: Any) -> np.ndarray:
 class DrivingEnv(AbstractEnv):
     """Closed-loop driving on a town map; see WorldConfig for every setting."""
 
+    ego: EgoVehicle
+    route: RouteTracker
+    route_lane: LaneIndex
+    """The route lane the ego is on (see RouteTracker.locate)."""
+
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(
@@ -99,12 +104,10 @@ class DrivingEnv(AbstractEnv):
     ) -> None:
         self.world = with_overrides(config or WorldConfig(), overrides)
         self._network: RoadNetwork | None = None
-        self.ego: EgoVehicle | None = None
-        self.route: RouteTracker | None = None
-        self.route_lane: LaneIndex | None = None
         self.front_vehicle = FrontVehicle(gap=0.0, closing_speed=0.0)
+        # AbstractEnv.__init__ calls reset(), which builds the scene: ego, route and route lane
+        # exist from here on.
         super().__init__(config=self._highway_config(), render_mode=render_mode)
-        self.metadata = {**self.metadata, "render_fps": self.world.policy_frequency}
 
     def _highway_config(self) -> dict[str, Any]:
         return {
@@ -142,8 +145,6 @@ class DrivingEnv(AbstractEnv):
         return obs, info
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
-        if self.ego is None:
-            raise RuntimeError("call reset() before step()")
         action = validate_action(action)
         prev_position = self.ego.position.copy()
         prev_speed, prev_heading = self.ego.speed, self.ego.heading
@@ -201,15 +202,16 @@ class DrivingEnv(AbstractEnv):
 
     def _keep_route(self) -> None:
         """Follow the ego along its route; replan from wherever it is when it leaves the route."""
-        assert self.route is not None and self.ego is not None
-        self.route_lane = self.route.locate(self.ego.position, self.ego.lane_index)
-        if self.route_lane is None:
+        located = self.route.locate(self.ego.position, self.ego.lane_index)
+        if located is None:
             fresh = maps.plan_route(
                 self.network, self.ego.lane_index, self.np_random, ROUTE_PLAN_LENGTH
             )
             self.route = RouteTracker(self.network, fresh)
             self.route_lane = self.ego.lane_index
-        elif self.route.remaining_length() < ROUTE_MIN_AHEAD:
+            return
+        self.route_lane = located
+        if self.route.remaining_length() < ROUTE_MIN_AHEAD:
             last = self.route.route[-1]
             self.route.extend(
                 maps.plan_route(self.network, last, self.np_random, ROUTE_PLAN_LENGTH)

@@ -224,7 +224,7 @@ def find_front_vehicle(
         )
         maybe = maybe_on_lanes(positions[near], [lane for lane, _ in pieces], margin=1.0)
         for j, i in enumerate(near):
-            other = others[i]
+            other = others[int(i)]
             for p, (lane, offset) in enumerate(pieces):
                 if not maybe[j, p]:  # certainly not on this lane: on_lane below would say so
                     continue
