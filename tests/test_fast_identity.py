@@ -28,17 +28,13 @@ from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark, Obstacle, RoadObject
 
-from didrive.platform.world import fast_road
+from didrive.platform.world import config as world_config
+from didrive.platform.world import env as env_module
+from didrive.platform.world import fast_road, maps, observation, policies, traffic
 from didrive.platform.world.fast_road import FastRoad, FastRoadNetwork, to_fast
 from didrive.platform.world.lidar import ego_lidar, ego_lidar_reference
 
-try:
-    from didrive.platform.world import maps, traffic
-except ImportError:  # the project maps are optional for these tests
-    maps = traffic = None
-
 TOWN_MAPS = ("town03", "town05")
-needs_maps = pytest.mark.skipif(maps is None, reason="didrive.platform.world.maps not available")
 
 
 # -- helpers -------------------------------------------------------------------------------------
@@ -237,7 +233,6 @@ def town_scene(name: str, count: int, fast: bool, seed: int = 0) -> Road:
     return road
 
 
-@needs_maps
 @pytest.mark.parametrize("name", TOWN_MAPS)
 def test_town_identical_with_crash(name: str) -> None:
     stock = town_scene(name, 30, fast=False)
@@ -249,30 +244,32 @@ def test_town_identical_with_crash(name: str) -> None:
         add_rammer(road, victim.lane_index, max(s - 12.0, 0.0), 12.0)
         lane = road.network.get_lane(road.vehicles[5].lane_index)
         road.objects.append(Obstacle(road, lane.position(lane.length / 2, 0)))
-    run_pair(stock, fast, steps=120, dt=0.1, check_neighbours_every=15)
+    run_pair(stock, fast, steps=300, dt=0.1, check_neighbours_every=15)
     assert crashed_count(stock) >= 1
     assert crashed_count(stock) == crashed_count(fast)
 
 
-@needs_maps
 @pytest.mark.parametrize("name", TOWN_MAPS)
 def test_driving_env_fast_equals_stock(name: str) -> None:
     """The project env with fast=True (FastRoad + ego_lidar) matches fast=False bit for bit."""
-    env_module = pytest.importorskip("didrive.platform.world.env")
-    policies = pytest.importorskip("didrive.platform.world.policies")
-    config = pytest.importorskip("didrive.platform.world.config")
     runs = []
     for fast in (False, True):
-        env = env_module.DrivingEnv(config.WorldConfig(map=name, vehicles=40, fast=fast))
-        obs, _ = env.reset(seed=5)
-        expert = policies.ExpertPolicy()
-        expert.reset(env, 5)
-        trace = [obs]
-        for _ in range(50):
-            obs, reward, terminated, truncated, _ = env.step(expert.act(obs, env))
-            trace += [obs, np.float64(reward)]
-            if terminated or truncated:
-                break
+        env = env_module.DrivingEnv(world_config.WorldConfig(map=name, vehicles=40, fast=fast))
+        trace, episodes_ended = [], 0
+        explore = policies.ExplorationPolicy()
+        for seed, swerve in ((5, False), (6, True)):  # a swerve ends the episode off the road
+            obs, _ = env.reset(seed=seed)
+            explore.reset(env, seed)
+            trace.append(obs)
+            for _ in range(120):
+                action = np.array([0.5, 0.4]) if swerve else explore.act(obs, env)
+                obs, reward, terminated, truncated, info = env.step(action)
+                trace += [obs, np.float64(reward), np.asarray(info["crashed"] or info["offroad"])]
+                trace.append(np.asarray([v.position for v in env.road.vehicles]))
+                if terminated or truncated:
+                    episodes_ended += int(terminated)
+                    break
+        assert episodes_ended >= 1, "no crash or off-road exit: the comparison missed that path"
         runs.append(trace)
     assert len(runs[0]) == len(runs[1])
     for step, (a, b) in enumerate(zip(*runs, strict=True)):
@@ -445,11 +442,9 @@ def test_deepcopy_drops_fast_caches() -> None:
 # -- sensing and expert shortcuts ----------------------------------------------------------------
 
 
-@needs_maps
 @pytest.mark.parametrize("name", TOWN_MAPS)
 def test_on_lane_prefilter_is_conservative(name: str) -> None:
     """observation.maybe_on_lanes is False only where the stock on_lane(margin=1) is False."""
-    observation = pytest.importorskip("didrive.platform.world.observation")
     network = maps.build_network(name)
     lanes = network.lanes_list()
     rng = np.random.default_rng(6)
@@ -503,7 +498,6 @@ def _conflict_gap_reference(expert: object, env: object, pieces: Pieces) -> floa
     lane, offset = pieces[0]
     s_ego = lane.local_coordinates(ego.position)[0] + offset
     travel = ego_speed * times
-    policies = pytest.importorskip("didrive.platform.world.policies")
     ego_path = np.array([policies.position_along(pieces, s_ego + d) for d in travel])
     for i in np.flatnonzero(candidates):
         s_other, lat_other = lane.local_coordinates(others[i].position)
@@ -516,14 +510,10 @@ def _conflict_gap_reference(expert: object, env: object, pieces: Pieces) -> floa
     return None
 
 
-@needs_maps
 @pytest.mark.parametrize("name", TOWN_MAPS)
 def test_sensing_and_expert_shortcuts_equal_their_plain_loops(name: str) -> None:
     """The front-vehicle prefilter, the batched conflict prediction and the nearest-vehicle
     block built from the selected vehicles' velocities give exactly the plain loops' values."""
-    env_module = pytest.importorskip("didrive.platform.world.env")
-    policies = pytest.importorskip("didrive.platform.world.policies")
-    observation = pytest.importorskip("didrive.platform.world.observation")
     config = pytest.importorskip("didrive.platform.world.config")
     env = env_module.DrivingEnv(config.WorldConfig(map=name, vehicles=60))
     obs, _ = env.reset(seed=0)
