@@ -159,7 +159,7 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
 # -- parser --------------------------------------------------------------------------------------
 
 
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("collect", "data")
 """Modules of didrive.platform.commands whose register(commands, bench) adds subcommands."""
 
 

@@ -1,0 +1,136 @@
+"""`didrive collect` (offline dataset with Ray collector actors) and `didrive bench collect`."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+PRESET_NAMES = ("tiny", "paper")
+OVERRIDES: dict[str, str] = {
+    "map": "map",
+    "vehicles": "densities",
+    "episodes": "episodes",
+    "seed": "seed",
+    "expert_fraction": "expert_fraction",
+    "shard_episodes": "shard_episodes",
+    "max_steps": "max_steps",
+}
+"""CLI argument -> CollectConfig field; a flag given on the command line overrides the preset."""
+
+
+def parse_density_list(text: str) -> tuple[int, ...]:
+    """'20,40,60' -> (20, 40, 60); ValueError naming --vehicles for anything else."""
+    try:
+        values = tuple(int(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        raise ValueError(f"--vehicles: expected comma-separated integers, got {text!r}") from None
+    if not values:
+        raise ValueError(f"--vehicles: expected comma-separated integers, got {text!r}")
+    return values
+
+
+def resolve_config(args: argparse.Namespace) -> Any:
+    """The CollectConfig of a `collect` command line: the preset (if any) plus explicit flags."""
+    from didrive.platform.collect import PRESETS, CollectConfig
+
+    if args.preset is None and args.episodes is None:
+        raise ValueError("--episodes: required unless a --preset is given")
+    values: dict[str, Any] = {}
+    for argument, field in OVERRIDES.items():
+        value = getattr(args, argument)
+        if value is not None:
+            values[field] = parse_density_list(value) if argument == "vehicles" else value
+    base = PRESETS[args.preset] if args.preset else CollectConfig()
+    return dataclasses.replace(base, **values)
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    from didrive.platform.collect import CollectError, RunOptions, collect, format_seconds
+
+    config = resolve_config(args)
+    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    options = RunOptions(
+        workers=workers, address=args.address, resume=args.resume, progress=not args.no_progress
+    )
+    out = Path(args.out)
+    try:
+        result = collect(config, out, options)
+    except CollectError as error:
+        print(f"didrive: error: {error}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(
+            f"didrive: interrupted; {out} keeps only complete shards, finish with --resume",
+            file=sys.stderr,
+        )
+        return 130
+    manifest = result.manifest
+    print(
+        f"dataset {out}: {manifest.total_episodes} episodes, {manifest.total_steps:,} steps in "
+        f"{len(manifest.shards)} shards ({len(result.shards_written)} written, "
+        f"{len(result.shards_kept)} kept); this run {result.steps:,} steps in "
+        f"{format_seconds(result.seconds)} ({result.steps_per_s:,.0f} steps/s)"
+        + (f"; {len(result.failures)} failed attempt(s) redone" if result.failures else "")
+    )
+    return 0
+
+
+def cmd_bench_collect(args: argparse.Namespace) -> int:
+    from didrive.platform.bench.collect import run_collect_bench
+
+    report = run_collect_bench(
+        episodes=args.episodes,
+        max_steps=args.max_steps,
+        densities=parse_density_list(args.vehicles),
+        seed=args.seed,
+        shard_episodes=args.shard_episodes,
+        repeats=args.repeats,
+    )
+    for line in report.pop("lines"):
+        print(line)
+    if args.json:
+        import json
+
+        print(json.dumps(report, sort_keys=True))
+    return 0
+
+
+def register(commands: Any, bench: Any) -> None:
+    """Add `collect` to the top-level commands and `collect` to `didrive bench`."""
+    collect = commands.add_parser(
+        "collect",
+        help="collect an offline dataset with Ray collector actors (HDF5 shards + manifest)",
+        description="Episodes are planned from --seed alone (seeds, densities, policy labels); "
+        "shards are written atomically and the manifest after each, so an interrupted run "
+        "finishes with --resume. Flags override the --preset's values.",
+    )
+    collect.add_argument("--out", required=True, help="dataset directory")
+    collect.add_argument("--preset", choices=PRESET_NAMES, help="tiny (CI) or paper (>7k ep)")
+    collect.add_argument("--map", help="town03 (training, default) or town05")
+    collect.add_argument("--vehicles", help="densities, comma-separated (default 20,40,60)")
+    collect.add_argument("--episodes", type=int, help="episodes (required without --preset)")
+    collect.add_argument("--seed", type=int, help="dataset seed (default 0)")
+    collect.add_argument("--expert-fraction", type=float, help="expert share (default 0.8)")
+    collect.add_argument("--shard-episodes", type=int, help="episodes per shard (default 50)")
+    collect.add_argument("--max-steps", type=int, help="episode horizon (default 1000)")
+    collect.add_argument("--workers", type=int, help="collector actors (default: CPU count)")
+    collect.add_argument("--address", help="existing Ray cluster (default: start a local Ray)")
+    collect.add_argument("--resume", action="store_true", help="finish an interrupted --out")
+    collect.add_argument("--no-progress", action="store_true", help="no progress bar")
+    collect.set_defaults(func=cmd_collect)
+
+    kind = bench.add_parser(
+        "collect", help="collection steps/s with 1 and 2 workers, scaling, bare env rate"
+    )
+    kind.add_argument("--episodes", type=int, default=12, help="episodes per run")
+    kind.add_argument("--max-steps", type=int, default=200, help="episode horizon")
+    kind.add_argument("--vehicles", default="40", help="densities, comma-separated")
+    kind.add_argument("--shard-episodes", type=int, default=1, help="episodes per shard")
+    kind.add_argument("--repeats", type=int, default=2, help="best of this many runs each")
+    kind.add_argument("--seed", type=int, default=0)
+    kind.add_argument("--json", action="store_true")
+    kind.set_defaults(func=cmd_bench_collect)
