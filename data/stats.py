@@ -169,7 +169,10 @@ def heavy_tail(episodes: pl.DataFrame, steps: pl.DataFrame) -> dict[str, float]:
 
 
 def _fmt(value: Any) -> str:
+    """Three decimals; tiny non-zero values (a heavy tail's shares) in scientific notation."""
     if isinstance(value, float):
+        if value != 0 and abs(value) < 5e-3:
+            return f"{value:.2e}"
         return f"{value:.3f}" if abs(value) < 1e4 else f"{value:.0f}"
     return str(value)
 
