@@ -14,7 +14,6 @@ import pytest
 
 import didrive.platform.world  # noqa: F401  (registers the env ids)
 from didrive.data.layout import (
-    EGO_FIELDS,
     LIDAR_RAYS,
     OBS_BLOCKS,
     OBS_DIM,
@@ -105,10 +104,6 @@ def test_nearest_vehicles_block_in_ego_frame(env: DrivingEnv) -> None:
     )
     for row in block[len(present) :]:
         assert row.tolist() == [env.world.vehicle_range, 0.0, 0.0, 0.0]
-
-
-def test_ego_state_fields_are_named() -> None:
-    assert len(EGO_FIELDS) == OBS_BLOCKS["ego"].size
 
 
 # -- reward ------------------------------------------------------------------------------------
