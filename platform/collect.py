@@ -440,16 +440,18 @@ def record_episode(
 
 @dataclass(frozen=True)
 class FaultInjection:
-    """Tests only: the collector running shard `shard_index` calls os._exit(1) once.
+    """Tests only: the collector running shard `shard_index` fails once.
 
-    It dies after the first episode whose end brings the shard to >= `after_steps` steps, before
+    It fails after the first episode whose end brings the shard to >= `after_steps` steps, before
     the shard is written, and only if `marker` does not exist yet (it creates it first), so the
-    retried task succeeds.
+    retried task succeeds. `hang=False` calls os._exit(1) (a dead actor); `hang=True` sleeps
+    for an hour instead (a stuck actor, which only RunOptions.shard_timeout can detect).
     """
 
     shard_index: int
     after_steps: int
     marker: str
+    hang: bool = False
 
 
 @dataclass(frozen=True)
@@ -549,7 +551,9 @@ def _maybe_fail(task: ShardTask, steps: int) -> None:
     marker = Path(fault.marker)
     if marker.exists():
         return
-    marker.write_text(f"pid {os.getpid()} exited in shard {task.shard.index} after {steps} steps")
+    marker.write_text(f"pid {os.getpid()} failed in shard {task.shard.index} after {steps} steps")
+    if fault.hang:
+        time.sleep(3600.0)
     os._exit(1)
 
 
@@ -593,6 +597,10 @@ class CollectError(RuntimeError):
     """Collection could not finish (a shard failed on every attempt)."""
 
 
+class ShardTimeoutError(RuntimeError):
+    """A shard ran longer than RunOptions.shard_timeout (its actor is presumed stuck)."""
+
+
 class PlanMismatchError(ValueError):
     """The output directory holds a dataset of a different plan."""
 
@@ -618,6 +626,9 @@ class RunOptions:
     """Driver submissions of one shard (each to a live or a fresh actor) before giving up."""
     wait_timeout: float = 0.5
     """Seconds per ray.wait; also the progress bar's refresh period."""
+    shard_timeout: float | None = None
+    """Seconds a shard may run before its actor is presumed stuck, killed and the shard
+    resubmitted to a fresh actor (None: wait forever). Size it well above the slowest shard."""
     fault: FaultInjection | None = None
     """Tests only; see FaultInjection."""
 
@@ -626,6 +637,8 @@ class RunOptions:
             raise ValueError(f"--workers: must be an integer > 0, got {self.workers!r}")
         if self.max_shard_attempts <= 0:
             raise ValueError("max_shard_attempts: must be > 0")
+        if self.shard_timeout is not None and not self.shard_timeout > 0:
+            raise ValueError(f"--shard-timeout: must be > 0, got {self.shard_timeout!r}")
 
 
 @dataclass
@@ -940,6 +953,8 @@ class _Driver:
         self.queue = list(todo)
         self.attempts: dict[int, int] = {}
         self.pending: dict[Any, tuple[Any, ShardPlan]] = {}
+        self.submitted: dict[Any, float] = {}
+        """perf_counter() at submission of each pending task, for shard_timeout."""
         self.idle: list[Any] = []
         self.board_name = f"didrive-progress-{uuid.uuid4().hex}"
         self.board: Any = None
@@ -972,6 +987,7 @@ class _Driver:
             ready, _ = ray.wait(list(self.pending), num_returns=1, timeout=timeout)
             for ref in ready:
                 self.finish(ref)
+            self.expire()
             if self.progress.bar is not None:
                 self.progress.update(ray.get(self.board.snapshot.remote()))
         self.result.seconds = time.perf_counter() - started
@@ -983,10 +999,25 @@ class _Driver:
     def submit(self, shard: ShardPlan, actor: Any) -> None:
         self.attempts[shard.index] = self.attempts.get(shard.index, 0) + 1
         task = ShardTask(shard, self.config, str(self.out), self.attrs, self.options.fault)
-        self.pending[actor.collect_shard.remote(task)] = (actor, shard)
+        ref = actor.collect_shard.remote(task)
+        self.pending[ref] = (actor, shard)
+        self.submitted[ref] = time.perf_counter()
+
+    def expire(self) -> None:
+        """Kill the actors of shards running longer than shard_timeout and resubmit the shards."""
+        limit = self.options.shard_timeout
+        if limit is None:
+            return
+        now = time.perf_counter()
+        for ref in [r for r, at in self.submitted.items() if now - at > limit]:
+            actor, shard = self.pending.pop(ref)
+            del self.submitted[ref]
+            self.board.forget.remote(shard.index)
+            self.retry(actor, shard, ShardTimeoutError(f"still running after {limit:g} s"))
 
     def finish(self, ref: Any) -> None:
         actor, shard = self.pending.pop(ref)
+        del self.submitted[ref]
         self.board.forget.remote(shard.index)
         try:
             shard_result = ray.get(ref)
@@ -1006,7 +1037,7 @@ class _Driver:
                 f"shard {shard.name} failed {attempt} times; last error: {_first_line(error)}"
             )
         self.queue.insert(0, shard)
-        if isinstance(error, RayActorError):
+        if isinstance(error, RayActorError | ShardTimeoutError):
             ray.kill(actor, no_restart=True)
             actor = self.new_actor()
         self.idle.append(actor)

@@ -300,6 +300,28 @@ def test_actor_gone_for_good_is_replaced_by_the_driver(
     assert validate_dataset(out).ok
 
 
+def test_stuck_actor_is_killed_after_the_shard_timeout_and_its_shard_redone(
+    reference: dict[str, str], tmp_path: Path
+) -> None:
+    out, marker = tmp_path / "data", tmp_path / "fault"
+    fault = FaultInjection(shard_index=1, after_steps=1, marker=str(marker), hang=True)
+    options = RunOptions(workers=2, progress=False, fault=fault, shard_timeout=20.0)
+    started = time.monotonic()
+    result = collect(PLAN, out, options)
+    assert marker.exists(), "the collector never hung"
+    assert time.monotonic() - started < 120  # not the hour the stuck actor sleeps
+    assert len(result.failures) == 1 and "shard 1" in result.failures[0]
+    assert "still running after 20 s" in result.failures[0]
+    assert episode_ids(out) == list(range(PLAN.episodes))
+    assert digests(out) == reference
+    assert validate_dataset(out).ok
+
+
+def test_shard_timeout_must_be_positive() -> None:
+    with pytest.raises(ValueError, match="--shard-timeout"):
+        RunOptions(shard_timeout=0.0)
+
+
 def wait_for_shards(out: Path, process: subprocess.Popen, count: int, limit: float = 90) -> int:
     deadline = time.monotonic() + limit
     while time.monotonic() < deadline:

@@ -54,7 +54,11 @@ def cmd_collect(args: argparse.Namespace) -> int:
     config = resolve_config(args)
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
     options = RunOptions(
-        workers=workers, address=args.address, resume=args.resume, progress=not args.no_progress
+        workers=workers,
+        address=args.address,
+        resume=args.resume,
+        progress=not args.no_progress,
+        shard_timeout=args.shard_timeout,
     )
     out = Path(args.out)
     try:
@@ -121,6 +125,12 @@ def register(commands: Any, bench: Any) -> None:
     collect.add_argument("--address", help="existing Ray cluster (default: start a local Ray)")
     collect.add_argument("--resume", action="store_true", help="finish an interrupted --out")
     collect.add_argument("--no-progress", action="store_true", help="no progress bar")
+    collect.add_argument(
+        "--shard-timeout",
+        type=float,
+        default=None,
+        help="seconds before a shard's actor is presumed stuck, killed and the shard redone",
+    )
     collect.set_defaults(func=cmd_collect)
 
     kind = bench.add_parser(
