@@ -894,7 +894,7 @@ def collect(
         cpus = ray.cluster_resources().get("CPU", 0)
         if cpus < min(options.workers, len(todo)):
             log(f"warning: the cluster has {cpus:g} CPUs for {options.workers} workers; some wait")
-        _run(plan, todo, kept, out, options, result)
+        _Driver(plan, todo, kept, out, options, result).run()
     finally:
         if started_ray:
             ray.shutdown()
@@ -916,23 +916,6 @@ def _init_ray(options: RunOptions) -> bool:
             object_store_memory=128 * 1024**2,
         )
     return True
-
-
-def _run(
-    plan: CollectionPlan,
-    todo: list[ShardPlan],
-    kept: dict[int, ShardEntry],
-    out: Path,
-    options: RunOptions,
-    result: CollectResult,
-) -> None:
-    driver = _Driver(plan, todo, kept, out, options, result)
-    try:
-        driver.start()
-        driver.loop()
-    finally:
-        driver.stop()
-    _check_complete(result.manifest, plan.config)
 
 
 class _Driver:
@@ -963,6 +946,15 @@ class _Driver:
             enabled=options.progress,
             initial_episodes=sum(len(entry.episode_ids) for entry in kept.values()),
         )
+
+    def run(self) -> None:
+        """Collect every shard in `todo`, then check that the manifest is complete."""
+        try:
+            self.start()
+            self.loop()
+        finally:
+            self.stop()
+        _check_complete(self.result.manifest, self.config)
 
     def new_actor(self) -> Any:
         options = self.options

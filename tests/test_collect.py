@@ -273,6 +273,13 @@ def test_labels_seeds_and_densities_in_the_shards_follow_the_plan(
     assert (policies.count("expert"), policies.count("random")) == (10, 2)  # round(0.8 * 12)
 
 
+def assert_same_as_reference(out: Path, reference: dict[str, str]) -> None:
+    """Every planned episode once, the same bytes as an uninterrupted run, and a valid dataset."""
+    assert episode_ids(out) == list(range(PLAN.episodes))
+    assert digests(out) == reference
+    assert validate_dataset(out).ok
+
+
 def test_actor_killed_mid_shard_is_restarted_and_its_shard_redone(
     reference: dict[str, str], tmp_path: Path
 ) -> None:
@@ -281,9 +288,7 @@ def test_actor_killed_mid_shard_is_restarted_and_its_shard_redone(
     result = collect(PLAN, out, RunOptions(workers=2, progress=False, fault=fault))
     assert marker.exists(), "the collector did not die"
     assert result.failures == []  # Ray restarted the actor and retried the task itself
-    assert episode_ids(out) == list(range(PLAN.episodes))
-    assert digests(out) == reference
-    assert validate_dataset(out).ok
+    assert_same_as_reference(out, reference)
 
 
 def test_actor_gone_for_good_is_replaced_by_the_driver(
@@ -295,9 +300,7 @@ def test_actor_gone_for_good_is_replaced_by_the_driver(
     result = collect(PLAN, out, options)
     assert marker.exists()
     assert len(result.failures) == 1 and "shard 0" in result.failures[0]
-    assert episode_ids(out) == list(range(PLAN.episodes))
-    assert digests(out) == reference
-    assert validate_dataset(out).ok
+    assert_same_as_reference(out, reference)
 
 
 def test_stuck_actor_is_killed_after_the_shard_timeout_and_its_shard_redone(
@@ -312,9 +315,7 @@ def test_stuck_actor_is_killed_after_the_shard_timeout_and_its_shard_redone(
     assert time.monotonic() - started < 120  # not the hour the stuck actor sleeps
     assert len(result.failures) == 1 and "shard 1" in result.failures[0]
     assert "still running after 20 s" in result.failures[0]
-    assert episode_ids(out) == list(range(PLAN.episodes))
-    assert digests(out) == reference
-    assert validate_dataset(out).ok
+    assert_same_as_reference(out, reference)
 
 
 def test_shard_timeout_must_be_positive() -> None:
