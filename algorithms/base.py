@@ -1,0 +1,223 @@
+"""What every algorithm shares: the problem spec, the minibatch, the protocol, numerical health.
+
+An algorithm is built from `(config, spec)` and sees raw observations: it owns an
+`ObservationNormalizer` (buffers in its state dict) so that `act(raw_obs)` works the same in
+training, evaluation and after a checkpoint round trip, and models that need physical units
+(RGSE's geometric gate in metres) can read the raw values.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+import torch
+from torch import nn
+
+from didrive.data.layout import layout_table
+
+
+@dataclass(frozen=True)
+class Spec:
+    """The problem an algorithm is built for: sizes, layout, normalisation statistics."""
+
+    obs_dim: int
+    act_dim: int
+    obs_mean: tuple[float, ...] | None = None
+    """Per-dimension mean of the training observations (None: no normalisation)."""
+    obs_std: tuple[float, ...] | None = None
+    layout: Mapping[str, tuple[int, int]] = field(default_factory=lambda: _default_layout())
+    """Observation blocks {name: (start, stop)}; the 307-dim driving layout by default."""
+    action_low: float = -1.0
+    action_high: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.obs_dim <= 0 or self.act_dim <= 0:
+            raise ValueError(f"spec: obs_dim and act_dim must be > 0, got {self.obs_dim}, "
+                             f"{self.act_dim}")
+        for name, stats in (("obs_mean", self.obs_mean), ("obs_std", self.obs_std)):
+            if stats is not None and len(stats) != self.obs_dim:
+                raise ValueError(
+                    f"spec: {name} has {len(stats)} entries, obs_dim is {self.obs_dim}"
+                )
+        if (self.obs_mean is None) != (self.obs_std is None):
+            raise ValueError("spec: give both obs_mean and obs_std, or neither")
+
+    @classmethod
+    def from_arrays(
+        cls, observations: np.ndarray, actions: np.ndarray, std_floor: float = 1e-3, **kwargs: Any
+    ) -> Spec:
+        """Spec with normalisation statistics of the given (training) arrays."""
+        mean = observations.mean(axis=0, dtype=np.float64)
+        std = np.maximum(observations.std(axis=0, dtype=np.float64), std_floor)
+        return cls(
+            obs_dim=observations.shape[1],
+            act_dim=actions.shape[1],
+            obs_mean=tuple(float(x) for x in mean),
+            obs_std=tuple(float(x) for x in std),
+            **kwargs,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+            "obs_mean": None if self.obs_mean is None else list(self.obs_mean),
+            "obs_std": None if self.obs_std is None else list(self.obs_std),
+            "layout": {name: list(span) for name, span in self.layout.items()},
+            "action_low": self.action_low,
+            "action_high": self.action_high,
+        }
+
+    @classmethod
+    def from_dict(cls, raw: Mapping[str, Any]) -> Spec:
+        return cls(
+            obs_dim=int(raw["obs_dim"]),
+            act_dim=int(raw["act_dim"]),
+            obs_mean=None if raw.get("obs_mean") is None else tuple(raw["obs_mean"]),
+            obs_std=None if raw.get("obs_std") is None else tuple(raw["obs_std"]),
+            layout={name: (int(a), int(b)) for name, (a, b) in raw["layout"].items()},
+            action_low=float(raw.get("action_low", -1.0)),
+            action_high=float(raw.get("action_high", 1.0)),
+        )
+
+
+def _default_layout() -> dict[str, tuple[int, int]]:
+    return {name: (start, stop) for name, (start, stop) in layout_table().items()}
+
+
+@dataclass(frozen=True)
+class Batch:
+    """One minibatch of transitions (raw observations; rewards already scaled by the loop)."""
+
+    observations: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor
+    """(B,) float32."""
+    next_observations: torch.Tensor
+    dones: torch.Tensor
+    """(B,) float32, 1 where the episode terminated (not on time-outs: those bootstrap)."""
+    initial_observations: torch.Tensor
+    """(B, obs_dim) states drawn from episode starts, for DICE's (1 - γ) E_{s0}[V(s0)] term."""
+
+    def __post_init__(self) -> None:
+        size = self.observations.shape[0]
+        for name in ("actions", "rewards", "next_observations", "dones"):
+            if getattr(self, name).shape[0] != size:
+                raise ValueError(f"batch: {name} has {getattr(self, name).shape[0]} rows, "
+                                 f"observations {size}")
+
+    @property
+    def size(self) -> int:
+        return int(self.observations.shape[0])
+
+
+@runtime_checkable
+class Algorithm(Protocol):
+    """The contract all seven algorithms meet (and the training loop relies on)."""
+
+    name: str
+    config: Any
+    spec: Spec
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        """One gradient step; returns scalar diagnostics (losses first)."""
+        ...
+
+    def act(self, observations: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
+        """(B, obs_dim) raw observations -> (B, act_dim) actions in [action_low, action_high]."""
+        ...
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None: ...
+
+
+class ObservationNormalizer(nn.Module):
+    """(obs - mean) / std with the statistics as buffers (saved and loaded with the weights)."""
+
+    def __init__(self, spec: Spec) -> None:
+        super().__init__()
+        mean = torch.zeros(spec.obs_dim) if spec.obs_mean is None else torch.tensor(spec.obs_mean)
+        std = torch.ones(spec.obs_dim) if spec.obs_std is None else torch.tensor(spec.obs_std)
+        self.register_buffer("mean", mean.float())
+        self.register_buffer("std", std.float())
+
+    def forward(self, observations: torch.Tensor) -> torch.Tensor:
+        return (observations - self.mean) / self.std
+
+
+class NonFiniteLossError(FloatingPointError):
+    """A loss became NaN or inf; training stops (the loop keeps the last good checkpoint)."""
+
+
+def check_finite(losses: Mapping[str, torch.Tensor | float], step: int) -> None:
+    """Raise NonFiniteLossError naming every non-finite loss, before any optimiser step."""
+    bad = [
+        f"{name}={float(value)}"
+        for name, value in losses.items()
+        if not math.isfinite(float(value))
+    ]
+    if bad:
+        raise NonFiniteLossError(f"non-finite loss at update {step}: {', '.join(bad)}")
+
+
+def seed_everything(seed: int) -> torch.Generator:
+    """Seed torch and numpy globally; returns a CPU generator for the algorithm's own sampling."""
+    torch.manual_seed(seed)
+    np.random.seed(seed % (2**32))
+    return torch.Generator().manual_seed(seed)
+
+
+def scalars(values: Mapping[str, torch.Tensor | float]) -> dict[str, float]:
+    """Detach a dict of 0-d tensors to Python floats (one sync point per update)."""
+    return {name: float(value) for name, value in values.items()}
+
+
+class AgentBase:
+    """State handling every algorithm shares (the one level of inheritance we allow).
+
+    Subclasses put every network (targets and EMA copies included) in `self.nets` and every
+    optimiser in `self.optimizers`; the state dict is then complete by construction, which is
+    what makes save -> load -> identical actions hold for all seven.
+    """
+
+    name: str = ""
+
+    def __init__(self, config: Any, spec: Spec, seed: int = 0) -> None:
+        self.config = config
+        self.spec = spec
+        self.seed = seed
+        self.generator = seed_everything(seed)
+        self.normalizer = ObservationNormalizer(spec)
+        self.nets = nn.ModuleDict({"normalizer": self.normalizer})
+        self.optimizers: dict[str, torch.optim.Optimizer] = {}
+        self.updates = 0
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "nets": self.nets.state_dict(),
+            "optimizers": {name: opt.state_dict() for name, opt in self.optimizers.items()},
+            "updates": self.updates,
+            "generator": self.generator.get_state(),
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        missing = {"nets", "optimizers", "updates", "generator"} - set(state)
+        if missing:
+            raise KeyError(f"state lacks {sorted(missing)}")
+        self.nets.load_state_dict(state["nets"])
+        if set(state["optimizers"]) != set(self.optimizers):
+            raise KeyError(
+                f"optimizers {sorted(state['optimizers'])} != expected {sorted(self.optimizers)}"
+            )
+        for name, optimizer in self.optimizers.items():
+            optimizer.load_state_dict(state["optimizers"][name])
+        self.updates = int(state["updates"])
+        self.generator.set_state(state["generator"])
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.nets.parameters() if p.requires_grad]

@@ -1,0 +1,251 @@
+"""The action diffusion model shared by DiDrive, QGPO and Diffusion-QL: schedule, loss, samplers.
+
+Built from plugs (as CleanDiffuser does): a *denoiser* predicts the noise ε(a_t, t, context), a
+state *context* is computed once per state by `denoiser.encode(obs)` and reused by every
+denoising step and candidate, and an optional *guidance* function g(a_t, t) adds
+scale · ∇_a g to the score (classifier guidance: ε̂ = ε − scale · sqrt(1 − ᾱ_t) · ∇_a g).
+
+Discrete VP schedule with K steps (Diffusion-QL's discretisation of the linear VP-SDE,
+β(t) from beta_min to beta_max). Samplers: DDPM ancestral over all K steps (the paper's K = 15),
+or DDIM (deterministic, η = 0) over a strided subset of the same steps, as a fast option.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from didrive.algorithms.nets import MLPConfig, SinusoidalEmbedding, mlp
+
+Guidance = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+"""g(a_t, t) -> (N,) guidance energy of noisy actions at step indices t (N,)."""
+
+
+@dataclass(frozen=True)
+class DiffusionConfig:
+    """Noise schedule and sampler."""
+
+    steps: int = 15
+    """K, the denoising steps (the paper's 15; QGPO and Diffusion-QL use the same K)."""
+    beta_min: float = 0.1
+    beta_max: float = 10.0
+    sampler: Literal["ddpm", "ddim"] = "ddpm"
+    """ddpm: ancestral sampling over all K steps; ddim: deterministic over `sample_steps`."""
+    sample_steps: int | None = None
+    """Steps the DDIM sampler takes (≤ K, strided); None means K."""
+    clip_denoised: bool = True
+    """Clip the predicted a_0 to the action box at every step (Diffusion-QL does)."""
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise ValueError(f"diffusion.steps must be >= 1, got {self.steps}")
+        if not 0 < self.beta_min < self.beta_max:
+            raise ValueError("diffusion: need 0 < beta_min < beta_max")
+        if self.sample_steps is not None and not 1 <= self.sample_steps <= self.steps:
+            raise ValueError(f"diffusion.sample_steps must be in [1, {self.steps}]")
+
+
+class Denoiser(Protocol):
+    """ε-prediction network with a per-state context computed once."""
+
+    def encode(self, observations: torch.Tensor) -> torch.Tensor:
+        """Raw observations (B, obs) -> context (B, ...) reused by every step."""
+        ...
+
+    def __call__(self, noisy: torch.Tensor, t: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """(N, act), (N,) step indices, (N, ...) context -> predicted noise (N, act)."""
+        ...
+
+
+class Diffusion(nn.Module):
+    """Schedule buffers plus the training loss and the samplers (no learnable weights)."""
+
+    def __init__(self, config: DiffusionConfig, act_dim: int) -> None:
+        super().__init__()
+        self.config = config
+        self.act_dim = act_dim
+        k = config.steps
+        t = torch.arange(1, k + 1, dtype=torch.float64)
+        alphas = torch.exp(
+            -config.beta_min / k - 0.5 * (config.beta_max - config.beta_min) * (2 * t - 1) / k**2
+        )
+        betas = 1.0 - alphas
+        alpha_bars = torch.cumprod(alphas, 0)
+        self.register_buffer("sqrt_alpha_bars", alpha_bars.sqrt().float())
+        self.register_buffer("sqrt_one_minus_alpha_bars", (1 - alpha_bars).sqrt().float())
+        # Python floats for the sampler: indexing buffers per step costs more than the maths.
+        self._alphas = alphas.tolist()
+        self._betas = betas.tolist()
+        self._alpha_bars = alpha_bars.tolist()
+
+    @property
+    def steps(self) -> int:
+        return self.config.steps
+
+    def perturb(
+        self, actions: torch.Tensor, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Forward process at uniform random steps: (a_t, t, ε) with a_t ~ q(a_t | a_0)."""
+        t = torch.randint(0, self.steps, (actions.shape[0],), generator=generator)
+        noise = torch.randn(actions.shape, generator=generator, dtype=actions.dtype)
+        noisy = (
+            self.sqrt_alpha_bars[t, None] * actions
+            + self.sqrt_one_minus_alpha_bars[t, None] * noise
+        )
+        return noisy, t, noise
+
+    def loss(
+        self,
+        denoiser: Denoiser,
+        actions: torch.Tensor,
+        context: torch.Tensor,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """The behaviour-cloning ε-matching loss, per sample (B,)."""
+        noisy, t, noise = self.perturb(actions, generator)
+        return F.mse_loss(denoiser(noisy, t, context), noise, reduction="none").mean(-1)
+
+    def sample(
+        self,
+        denoiser: Denoiser,
+        context: torch.Tensor,
+        *,
+        generator: torch.Generator | None = None,
+        guidance: Guidance | None = None,
+        guidance_scale: float = 0.0,
+    ) -> torch.Tensor:
+        """Actions (N, act) for contexts (N, ...); differentiable when called with grad enabled.
+
+        With guidance, ∇_a g is taken per step under `torch.enable_grad()` and detached, so
+        guided sampling also works inside `torch.no_grad()`.
+        """
+        n = context.shape[0]
+        x = torch.randn((n, self.act_dim), generator=generator, dtype=torch.float32)
+        if self.config.sampler == "ddim":
+            return self._ddim(denoiser, context, x, guidance, guidance_scale)
+        for step in reversed(range(self.steps)):
+            t = torch.full((n,), step, dtype=torch.long)
+            eps = self._guided_eps(denoiser, x, t, context, guidance, guidance_scale, step)
+            x0 = self._predict_x0(x, eps, step)
+            ab = self._alpha_bars[step]
+            ab_prev = self._alpha_bars[step - 1] if step > 0 else 1.0
+            beta = self._betas[step]
+            mean = (
+                beta * math.sqrt(ab_prev) / (1 - ab) * x0
+                + (1 - ab_prev) * math.sqrt(self._alphas[step]) / (1 - ab) * x
+            )
+            if step > 0:
+                std = math.sqrt(beta * (1 - ab_prev) / (1 - ab))
+                noise = torch.randn(x.shape, generator=generator, dtype=x.dtype)
+                x = mean + std * noise
+            else:
+                x = mean
+        return x.clamp(-1.0, 1.0)
+
+    def _ddim(
+        self,
+        denoiser: Denoiser,
+        context: torch.Tensor,
+        x: torch.Tensor,
+        guidance: Guidance | None,
+        guidance_scale: float,
+    ) -> torch.Tensor:
+        count = self.config.sample_steps or self.steps
+        schedule = torch.linspace(self.steps - 1, 0, count).round().long().tolist()
+        for i, step in enumerate(schedule):
+            t = torch.full((x.shape[0],), step, dtype=torch.long)
+            eps = self._guided_eps(denoiser, x, t, context, guidance, guidance_scale, step)
+            x0 = self._predict_x0(x, eps, step)
+            ab = self._alpha_bars[step]
+            eps = (x - math.sqrt(ab) * x0) / math.sqrt(1 - ab)
+            ab_prev = self._alpha_bars[schedule[i + 1]] if i + 1 < len(schedule) else 1.0
+            x = math.sqrt(ab_prev) * x0 + math.sqrt(1 - ab_prev) * eps
+        return x.clamp(-1.0, 1.0)
+
+    def _predict_x0(self, x: torch.Tensor, eps: torch.Tensor, step: int) -> torch.Tensor:
+        ab = self._alpha_bars[step]
+        x0 = (x - math.sqrt(1 - ab) * eps) / math.sqrt(ab)
+        return x0.clamp(-1.0, 1.0) if self.config.clip_denoised else x0
+
+    def _guided_eps(
+        self,
+        denoiser: Denoiser,
+        x: torch.Tensor,
+        t: torch.Tensor,
+        context: torch.Tensor,
+        guidance: Guidance | None,
+        scale: float,
+        step: int,
+    ) -> torch.Tensor:
+        eps = denoiser(x, t, context)
+        if guidance is None or scale == 0.0:
+            return eps
+        with torch.enable_grad():
+            probe = x.detach().requires_grad_(True)
+            (grad,) = torch.autograd.grad(guidance(probe, t).sum(), probe)
+        return eps - scale * math.sqrt(1 - self._alpha_bars[step]) * grad
+
+
+def repeat_rows(x: torch.Tensor, times: int) -> torch.Tensor:
+    """(B, ...) -> (B * times, ...) with each row repeated `times` times in a block."""
+    return x.repeat_interleave(times, dim=0)
+
+
+@dataclass(frozen=True)
+class MLPDenoiserConfig:
+    """Diffusion-QL's noise network: concat(a_t, time embedding, state) -> MLP."""
+
+    time_dim: int = 16
+    net: MLPConfig = field(
+        default_factory=lambda: MLPConfig(hidden=(256, 256, 256), activation="mish")
+    )
+
+
+class MLPDenoiser(nn.Module):
+    """ε(a_t, t, s) as one MLP; the context is the normalised state."""
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        config: MLPDenoiserConfig,
+        normalize: Callable[[torch.Tensor], torch.Tensor],
+    ) -> None:
+        super().__init__()
+        self.normalize = normalize
+        self.time = SinusoidalEmbedding(config.time_dim)
+        self.net = mlp(act_dim + config.time_dim + obs_dim, act_dim, config.net)
+
+    def encode(self, observations: torch.Tensor) -> torch.Tensor:
+        return self.normalize(observations)
+
+    def forward(self, noisy: torch.Tensor, t: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([noisy, self.time(t), context], dim=-1))
+
+
+@dataclass(frozen=True)
+class GuidanceNetConfig:
+    """g(s, a_t, t) (DiDrive's in-sample guidance, QGPO's energy): Diffusion-DICE's 4×256 SiLU."""
+
+    time_dim: int = 32
+    net: MLPConfig = field(
+        default_factory=lambda: MLPConfig(hidden=(256, 256, 256, 256), activation="silu")
+    )
+
+
+class GuidanceNet(nn.Module):
+    """Scalar energy of a noisy action: (N, obs) normalised states, (N, act), (N,) -> (N,)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, config: GuidanceNetConfig) -> None:
+        super().__init__()
+        self.time = SinusoidalEmbedding(config.time_dim)
+        self.net = mlp(obs_dim + act_dim + config.time_dim, 1, config.net)
+
+    def forward(self, states: torch.Tensor, noisy: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([states, noisy, self.time(t)], dim=-1)).squeeze(-1)

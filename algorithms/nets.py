@@ -1,0 +1,228 @@
+"""Networks shared by every algorithm: MLPs, batched critic ensembles, actors, EMA targets.
+
+The critic ensemble keeps its M members' weights stacked as (M, in, out) tensors and evaluates
+them with one `baddbmm` per layer, so 16 critics cost about one wide matmul rather than 16
+modules in a Python loop.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+Activation = Literal["relu", "mish", "silu", "gelu", "tanh"]
+_ACTIVATIONS: dict[str, type[nn.Module]] = {
+    "relu": nn.ReLU,
+    "mish": nn.Mish,
+    "silu": nn.SiLU,
+    "gelu": nn.GELU,
+    "tanh": nn.Tanh,
+}
+
+
+@dataclass(frozen=True)
+class MLPConfig:
+    """A plain MLP's shape (hidden widths, activation, optional LayerNorm after each linear)."""
+
+    hidden: tuple[int, ...] = (256, 256)
+    activation: Activation = "relu"
+    layer_norm: bool = False
+
+
+def mlp(in_dim: int, out_dim: int, config: MLPConfig | None = None) -> nn.Sequential:
+    """Linear -> [LayerNorm] -> activation for each hidden width, then a linear head."""
+    config = config or MLPConfig()
+    layers: list[nn.Module] = []
+    width = in_dim
+    for hidden in config.hidden:
+        layers.append(nn.Linear(width, hidden))
+        if config.layer_norm:
+            layers.append(nn.LayerNorm(hidden))
+        layers.append(_ACTIVATIONS[config.activation]())
+        width = hidden
+    layers.append(nn.Linear(width, out_dim))
+    return nn.Sequential(*layers)
+
+
+class EnsembleLinear(nn.Module):
+    """M independent linear layers applied at once: (M, B, in) -> (M, B, out)."""
+
+    def __init__(self, members: int, in_dim: int, out_dim: int) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(members, in_dim, out_dim))
+        self.bias = nn.Parameter(torch.empty(members, 1, out_dim))
+        bound = 1.0 / math.sqrt(in_dim)  # nn.Linear's default init, per member
+        nn.init.uniform_(self.weight, -bound, bound)
+        nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class EnsembleMLP(nn.Module):
+    """M MLPs of one shape with stacked weights; input (B, in) or (M, B, in), output (M, B, out)."""
+
+    def __init__(self, members: int, in_dim: int, out_dim: int, config: MLPConfig) -> None:
+        super().__init__()
+        self.members = members
+        widths = [in_dim, *config.hidden]
+        self.hidden = nn.ModuleList(
+            EnsembleLinear(members, a, b) for a, b in itertools.pairwise(widths)
+        )
+        self.norms = nn.ModuleList(
+            nn.LayerNorm(width) if config.layer_norm else nn.Identity() for width in config.hidden
+        )
+        self.activation = _ACTIVATIONS[config.activation]()
+        self.head = EnsembleLinear(members, widths[-1], out_dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() == 2:
+            x = x.unsqueeze(0).expand(self.members, -1, -1)
+        for linear, norm in zip(self.hidden, self.norms, strict=True):
+            x = self.activation(norm(linear(x)))
+        return self.head(x)
+
+
+class CriticEnsemble(nn.Module):
+    """Q_1..Q_M(s, a) from one batched network: forward returns (M, B)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, members: int, config: MLPConfig) -> None:
+        super().__init__()
+        self.members = members
+        self.net = EnsembleMLP(members, obs_dim + act_dim, 1, config)
+
+    def forward(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([observations, actions], dim=-1)).squeeze(-1)
+
+
+class ValueNet(nn.Module):
+    """V(s): (B, obs) -> (B,)."""
+
+    def __init__(self, obs_dim: int, config: MLPConfig) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim, 1, config)
+
+    def forward(self, observations: torch.Tensor) -> torch.Tensor:
+        return self.net(observations).squeeze(-1)
+
+
+class DeterministicActor(nn.Module):
+    """a = max_action * tanh(MLP(s)) (TD3-BC)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, config: MLPConfig) -> None:
+        super().__init__()
+        self.net = mlp(obs_dim, act_dim, config)
+
+    def forward(self, observations: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(observations))
+
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+class GaussianActor(nn.Module):
+    """Gaussian policy with a state-dependent std, optionally tanh-squashed (CQL/SAC style).
+
+    `squash=False` with `tanh_mean=True` is IQL's and OptiDICE's actor: N(tanh(μ), σ) whose
+    log-likelihood of dataset actions is well defined at the action bounds.
+    """
+
+    def __init__(
+        self, obs_dim: int, act_dim: int, config: MLPConfig, *, squash: bool, tanh_mean: bool
+    ) -> None:
+        super().__init__()
+        self.squash = squash
+        self.tanh_mean = tanh_mean
+        self.net = mlp(obs_dim, 2 * act_dim, config)
+
+    def distribution(self, observations: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.net(observations).chunk(2, dim=-1)
+        if self.tanh_mean:
+            mean = torch.tanh(mean)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def log_prob(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """log π(a|s) of given actions, (B,); squashed actors invert the tanh (clipped)."""
+        mean, log_std = self.distribution(observations)
+        if self.squash:
+            clipped = actions.clamp(-1 + 1e-6, 1 - 1e-6)
+            pre = torch.atanh(clipped)
+            return _normal_log_prob(pre, mean, log_std) - _tanh_log_det(pre)
+        return _normal_log_prob(actions, mean, log_std)
+
+    def sample(
+        self, observations: torch.Tensor, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reparameterised sample and its log-probability, (B, act), (B,)."""
+        mean, log_std = self.distribution(observations)
+        noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+        pre = mean + noise * log_std.exp()
+        log_prob = _normal_log_prob(pre, mean, log_std)
+        if not self.squash:
+            return pre.clamp(-1.0, 1.0), log_prob
+        return torch.tanh(pre), log_prob - _tanh_log_det(pre)
+
+    def mode(self, observations: torch.Tensor) -> torch.Tensor:
+        mean, _ = self.distribution(observations)
+        return torch.tanh(mean) if self.squash else mean.clamp(-1.0, 1.0)
+
+
+def _normal_log_prob(x: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    z = (x - mean) * torch.exp(-log_std)
+    return (-0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+def _tanh_log_det(pre: torch.Tensor) -> torch.Tensor:
+    """log |d tanh(u)/du| summed over action dims, in the numerically stable form."""
+    return (2.0 * (math.log(2.0) - pre - F.softplus(-2.0 * pre))).sum(-1)
+
+
+def frozen_copy(module: nn.Module) -> nn.Module:
+    """A copy for targets / EMA: same weights, no gradients."""
+    target = copy.deepcopy(module)
+    target.requires_grad_(False)
+    return target
+
+
+@torch.no_grad()
+def ema_update(target: nn.Module, online: nn.Module, decay: float) -> None:
+    """target <- decay * target + (1 - decay) * online, parameter by parameter (and buffers copied).
+
+    Polyak target updates with τ are `ema_update(target, online, 1 - τ)`.
+    """
+    target_params = list(target.parameters())
+    online_params = list(online.parameters())
+    torch._foreach_lerp_(target_params, online_params, 1.0 - decay)
+    for target_buffer, online_buffer in zip(target.buffers(), online.buffers(), strict=True):
+        target_buffer.copy_(online_buffer)
+
+
+class SinusoidalEmbedding(nn.Module):
+    """Diffusion time t (float, any shape (B,)) -> (B, dim) sin/cos features then a small MLP."""
+
+    def __init__(self, dim: int, max_period: float = 10000.0) -> None:
+        super().__init__()
+        half = dim // 2
+        freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32) / half)
+        self.register_buffer("freqs", freqs)
+        self.proj = nn.Sequential(nn.Linear(2 * half, 2 * dim), nn.Mish(), nn.Linear(2 * dim, dim))
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        angles = t.float().unsqueeze(-1) * self.freqs
+        return self.proj(torch.cat([angles.sin(), angles.cos()], dim=-1))
+
+
+def clip_grad(parameters: Sequence[nn.Parameter] | nn.Module, max_norm: float | None) -> float:
+    """Clip the gradient norm when max_norm is set; returns the norm before clipping (or 0)."""
+    params = list(parameters.parameters()) if isinstance(parameters, nn.Module) else parameters
+    if max_norm is None:
+        return 0.0
+    return float(torch.nn.utils.clip_grad_norm_(params, max_norm))

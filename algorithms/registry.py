@@ -1,0 +1,52 @@
+"""The seven algorithms by name: one module each, each exposing `Config` and `ALGORITHM`.
+
+Modules are imported on demand, so asking for one algorithm never imports the others.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Mapping
+from types import ModuleType
+from typing import Any
+
+from didrive.algorithms.base import Algorithm, Spec
+from didrive.algorithms.config import from_dict, with_overrides
+
+ALGORITHM_NAMES: tuple[str, ...] = (
+    "didrive",
+    "iql",
+    "cql",
+    "optidice",
+    "td3_bc",
+    "qgpo",
+    "diffusion_ql",
+)
+
+
+def algorithm_module(name: str) -> ModuleType:
+    """The module of one algorithm; ValueError listing the names for anything else."""
+    if name not in ALGORITHM_NAMES:
+        raise ValueError(f"unknown algorithm {name!r}; choose one of {', '.join(ALGORITHM_NAMES)}")
+    return importlib.import_module(f"didrive.algorithms.{name}")
+
+
+def config_class(name: str) -> type:
+    return algorithm_module(name).Config  # type: ignore[no-any-return]
+
+
+def make_config(
+    name: str,
+    raw: Mapping[str, Any] | None = None,
+    overrides: list[str] | Mapping[str, Any] | None = None,
+) -> Any:
+    """Defaults, then a nested mapping (a YAML file), then dotted overrides; validated."""
+    config = from_dict(config_class(name), dict(raw or {}))
+    return with_overrides(config, overrides) if overrides else config
+
+
+def make_algorithm(name: str, spec: Spec, config: Any | None = None, seed: int = 0) -> Algorithm:
+    """Build an algorithm from its (resolved) config; the default config when None."""
+    module = algorithm_module(name)
+    cls = module.ALGORITHM
+    return cls(config if config is not None else module.Config(), spec, seed=seed)  # type: ignore[no-any-return]
