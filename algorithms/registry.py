@@ -28,7 +28,13 @@ def algorithm_module(name: str) -> ModuleType:
     """The module of one algorithm; ValueError listing the names for anything else."""
     if name not in ALGORITHM_NAMES:
         raise ValueError(f"unknown algorithm {name!r}; choose one of {', '.join(ALGORITHM_NAMES)}")
-    return importlib.import_module(f"didrive.algorithms.{name}")
+    module = f"didrive.algorithms.{name}"
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as error:
+        if error.name != module:
+            raise
+        raise ValueError(f"algorithm {name!r} is not part of this build ({module} missing)") from None
 
 
 def config_class(name: str) -> type:

@@ -159,7 +159,7 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
 # -- parser --------------------------------------------------------------------------------------
 
 
-COMMAND_MODULES: tuple[str, ...] = ("collect", "data")
+COMMAND_MODULES: tuple[str, ...] = ("collect", "data", "train")
 """Modules of didrive.platform.commands whose register(commands, bench) adds subcommands."""
 
 

@@ -27,12 +27,10 @@ import dataclasses
 import json
 import math
 import os
-import subprocess
 import time
 import uuid
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +57,7 @@ from didrive.data.schema import (
     EpisodeRecord,
 )
 from didrive.data.shards import is_shard_name, shard_summary, stale_temporaries, write_shard
+from didrive.platform.provenance import git_revision, package_versions
 from didrive.platform.world.config import MAP_NAMES, WorldConfig
 from didrive.platform.world.env import DrivingEnv
 from didrive.platform.world.policies import (
@@ -669,42 +668,15 @@ class CollectResult:
         return self.steps / self.seconds if self.seconds else 0.0
 
 
-def package_versions() -> dict[str, str]:
-    versions = {}
-    for name in ("didrive", "numpy", "gymnasium", "highway-env", "h5py", "ray"):
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            versions[name] = "missing"
-    return versions
-
-
-def git_revision() -> str:
-    """HEAD of the source checkout ('+dirty' with local changes), or 'unknown'."""
-    root = Path(__file__).resolve().parents[1]
-    try:
-        head = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10
-        )
-        if head.returncode != 0:
-            return "unknown"
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=root,
-            capture_output=True,
-            text=True,
-            timeout=10,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+COLLECT_PACKAGES = ("didrive", "numpy", "gymnasium", "highway-env", "h5py", "ray")
+"""Versions stored with every shard (the simulator stack and the writer)."""
 
 
 def shard_attrs(config: CollectConfig) -> dict[str, Any]:
     world = manifest_config(config)["world"]
     return {
         "env_config": world,
-        "package_versions": package_versions(),
+        "package_versions": package_versions(COLLECT_PACKAGES),
         "git_revision": git_revision(),
         "dataset_seed": config.seed,
     }

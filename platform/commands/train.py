@@ -1,0 +1,104 @@
+"""`didrive train --algo A --data PATH --out DIR [--config FILE] [key=value ...]`.
+
+The algorithm's config is its defaults, then the YAML file (the algorithm's nested mapping, or a
+run's config.yaml whose `algorithm:` section is used), then dotted `key=value` overrides.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def register(commands: Any, bench: Any) -> None:
+    """Add `train` (no benchmarks)."""
+    del bench
+    from didrive.algorithms.registry import ALGORITHM_NAMES
+
+    train = commands.add_parser(
+        "train", help="train an offline RL algorithm on a dataset (checkpoints, metrics.jsonl)"
+    )
+    train.add_argument("--algo", required=True, choices=ALGORITHM_NAMES)
+    train.add_argument("--data", help="dataset directory (manifest.json) or one .h5 shard")
+    train.add_argument("--out", help="run directory (config.yaml, metrics.jsonl, checkpoints)")
+    train.add_argument("--config", help="YAML file with algorithm settings")
+    train.add_argument("--steps", type=int, default=100_000, help="gradient updates in total")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--reward-scale", type=float, default=0.05)
+    train.add_argument("--validation-fraction", type=float, default=0.1)
+    train.add_argument("--log-every", type=int, default=100)
+    train.add_argument("--checkpoint-every", type=int, default=10_000)
+    train.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest here)")
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    train.add_argument(
+        "--print-config", action="store_true", help="print the resolved algorithm config and exit"
+    )
+    train.add_argument("overrides", nargs="*", metavar="key=value", help="algorithm config fields")
+    train.set_defaults(func=cmd_train)
+
+
+def algorithm_config(args: argparse.Namespace) -> Any:
+    import yaml
+
+    from didrive.algorithms.registry import make_config
+
+    raw: dict[str, Any] = {}
+    if args.config:
+        path = Path(args.config)
+        try:
+            loaded = yaml.safe_load(path.read_text())
+        except OSError as error:
+            raise ValueError(f"--config {path}: {error.strerror or error}") from None
+        except yaml.YAMLError as error:
+            raise ValueError(f"--config {path}: not valid YAML ({error})") from None
+        if isinstance(loaded, dict) and isinstance(loaded.get("algorithm"), dict):
+            loaded = loaded["algorithm"]
+        if not isinstance(loaded, dict):
+            raise ValueError(f"--config {path}: expected a mapping of settings")
+        raw = loaded
+    return make_config(args.algo, raw, args.overrides)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import yaml
+
+    from didrive.algorithms.base import NonFiniteLossError
+    from didrive.algorithms.config import to_dict
+
+    config = algorithm_config(args)
+    if args.print_config:
+        print(yaml.safe_dump(to_dict(config), sort_keys=False), end="")
+        return 0
+    if not args.data or not args.out:
+        raise ValueError("train: --data and --out are required (unless --print-config)")
+    from didrive.platform.train import TrainConfig, train
+
+    run = TrainConfig(
+        algo=args.algo,
+        data=args.data,
+        out=args.out,
+        steps=args.steps,
+        seed=args.seed,
+        reward_scale=args.reward_scale,
+        validation_fraction=args.validation_fraction,
+        log_every=args.log_every,
+        checkpoint_every=args.checkpoint_every,
+        threads=args.threads,
+        progress=not args.no_progress,
+    )
+    try:
+        result = train(run, config)
+    except NonFiniteLossError as error:
+        print(
+            f"didrive: error: training stopped: {error}; checkpoints written so far are kept in "
+            f"{Path(args.out) / 'checkpoints'}",
+            file=sys.stderr,
+        )
+        return 1
+    final = ", ".join(f"{k}={v:.4g}" for k, v in list(result.final_metrics.items())[:6])
+    print(f"trained {args.algo} for {result.steps} updates in {result.seconds:.1f} s ({final})")
+    print(f"checkpoint {result.checkpoint}")
+    print(f"metrics {Path(args.out) / 'metrics.jsonl'}")
+    return 0

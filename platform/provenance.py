@@ -1,0 +1,59 @@
+"""Where a run came from: package versions, the git revision, the dataset's fingerprint.
+
+Collect, train and evaluate runs store these next to their outputs (shard attributes, checkpoint
+metadata, MLflow tags), so a result can always be traced to the code and data that made it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import subprocess
+from importlib import metadata
+from pathlib import Path
+
+from didrive.data.manifest import file_sha256, read_manifest
+
+PACKAGES: tuple[str, ...] = ("didrive", "numpy", "torch", "gymnasium", "highway-env", "h5py", "ray")
+
+
+def package_versions(names: tuple[str, ...] = PACKAGES) -> dict[str, str]:
+    versions = {}
+    for name in names:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "missing"
+    return versions
+
+
+def git_revision() -> str:
+    """HEAD of the source checkout ('+dirty' with local changes), or 'unknown'."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10
+        )
+        if head.returncode != 0:
+            return "unknown"
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
+def dataset_fingerprint(path: Path) -> str:
+    """16 hex digits: a hash of the shard checksums in the manifest (or of the one shard file)."""
+    path = Path(path)
+    digest = hashlib.sha256()
+    if path.is_dir():
+        for entry in sorted(read_manifest(path).shards, key=lambda entry: entry.name):
+            digest.update(f"{entry.name}:{entry.sha256}\n".encode())
+    else:
+        digest.update(file_sha256(path).encode())
+    return digest.hexdigest()[:16]

@@ -1,0 +1,218 @@
+"""The training loop: one plain function for all seven algorithms (the Tune trainable wraps it).
+
+`train(TrainConfig, algorithm_config)` loads a dataset into RAM, builds the algorithm on the
+training split's normalisation statistics, runs `update(batch)` for the requested number of
+gradient steps and writes, under `out/`:
+
+- `config.yaml`: the resolved training and algorithm configs, the seed, git revision, dataset
+  fingerprint and package versions;
+- `metrics.jsonl`: one JSON line per `log_every` updates (the window's mean of every scalar the
+  algorithm returns, plus `step` and `updates_per_s`);
+- `checkpoints/step_<N>.pt` every `checkpoint_every` updates and `checkpoint.pt` at the end.
+
+A NaN/inf loss stops training with `NonFiniteLossError`; the checkpoints already written (the
+last good state) are kept, nothing newer is written.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+
+from didrive.algorithms.base import Algorithm, NonFiniteLossError, Spec
+from didrive.algorithms.checkpoint import save_checkpoint
+from didrive.algorithms.config import to_dict
+from didrive.algorithms.registry import ALGORITHM_NAMES, make_algorithm
+from didrive.algorithms.replay import Transitions
+from didrive.data.layout import layout_table
+from didrive.data.loader import OfflineDataset, load_dataset
+from didrive.data.schema import EPISODE_START
+from didrive.platform.provenance import dataset_fingerprint, git_revision, package_versions
+
+CHECKPOINT_NAME = "checkpoint.pt"
+METRICS_NAME = "metrics.jsonl"
+CONFIG_NAME = "config.yaml"
+
+Hook = Callable[[int, Algorithm, dict[str, float]], dict[str, float] | None]
+"""Called after every `log_every` updates with (step, algorithm, window metrics); may return
+extra metrics (periodic evaluation, issue 6) that are logged in the same line."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run (the algorithm's own hyperparameters live in its `Config`)."""
+
+    algo: str
+    """One of didrive.algorithms.registry.ALGORITHM_NAMES."""
+    data: str
+    """Dataset directory (with manifest.json) or one shard file."""
+    out: str
+    """Run directory for config.yaml, metrics.jsonl and checkpoints."""
+    steps: int = 100_000
+    """Gradient updates in total (DiDrive: stage 1 and stage 2 together)."""
+    seed: int = 0
+    reward_scale: float = 0.05
+    """Rewards are multiplied by this before training: a clean step earns ≤ 0.25, a crash −5,
+    which keeps Q ≈ r / (1 − γ) ≈ 20 in the range the networks' defaults suit."""
+    validation_fraction: float = 0.1
+    """Episodes held out (by the loader's stratified episode split) from training."""
+    log_every: int = 100
+    checkpoint_every: int = 10_000
+    threads: int = 1
+    """torch intra-op threads; one is fastest for these network sizes on a shared CPU."""
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGORITHM_NAMES:
+            names = ", ".join(ALGORITHM_NAMES)
+            raise ValueError(f"--algo: unknown algorithm {self.algo!r}; choose one of {names}")
+        for name in ("steps", "log_every", "checkpoint_every", "threads"):
+            value = getattr(self, name)
+            if value < 1:
+                raise ValueError(f"{name.replace('_', '-')}: must be >= 1, got {value}")
+        if not self.reward_scale > 0:
+            raise ValueError(f"reward_scale: must be > 0, got {self.reward_scale}")
+
+
+@dataclass
+class TrainResult:
+    out: Path
+    steps: int
+    checkpoint: Path | None
+    final_metrics: dict[str, float] = field(default_factory=dict)
+    seconds: float = 0.0
+    error: str | None = None
+    """The NonFiniteLossError message when training stopped early."""
+
+
+def training_data(dataset: OfflineDataset, reward_scale: float) -> tuple[Transitions, Spec]:
+    """Transitions of the training split and the Spec with its normalisation statistics."""
+    rows = dataset.rows("train")
+    if len(rows) == 0:
+        raise ValueError(f"{dataset.source}: the training split is empty")
+    starts = dataset.episodes[EPISODE_START][dataset.train_mask[dataset.episodes[EPISODE_START]]]
+    initial_rows = np.searchsorted(rows, starts)
+    transitions = Transitions.from_arrays(
+        dataset.observations[rows],
+        dataset.actions[rows],
+        dataset.rewards[rows],
+        dataset.next_observations_at(rows),
+        dataset.terminals[rows].astype(np.float32),
+        initial_rows=initial_rows,
+        reward_scale=reward_scale,
+    )
+    norm = dataset.normalization
+    spec = Spec(
+        obs_dim=dataset.observations.shape[1],
+        act_dim=dataset.actions.shape[1],
+        obs_mean=tuple(float(x) for x in norm.obs_mean),
+        obs_std=tuple(float(x) for x in norm.obs_std),
+        layout={name: (start, stop) for name, (start, stop) in layout_table().items()},
+    )
+    return transitions, spec
+
+
+def run_facts(config: TrainConfig, algorithm_config: Any) -> dict[str, Any]:
+    """Everything config.yaml and the checkpoints record about a run."""
+    return {
+        "train": {**config.__dict__},
+        "algorithm": to_dict(algorithm_config),
+        "git_revision": git_revision(),
+        "dataset_fingerprint": dataset_fingerprint(Path(config.data)),
+        "package_versions": package_versions(),
+    }
+
+
+def train(
+    config: TrainConfig,
+    algorithm_config: Any,
+    *,
+    hooks: Sequence[Hook] = (),
+    dataset: OfflineDataset | None = None,
+) -> TrainResult:
+    """Train one algorithm; raises NonFiniteLossError (after keeping the checkpoints so far)."""
+    torch.set_num_threads(config.threads)
+    out = Path(config.out)
+    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+    if dataset is None:
+        dataset = load_dataset(
+            Path(config.data), config.validation_fraction, config.seed, next_observations=False
+        )
+    transitions, spec = training_data(dataset, config.reward_scale)
+    algorithm = make_algorithm(config.algo, spec, algorithm_config, seed=config.seed)
+    facts = run_facts(config, algorithm_config)
+    (out / CONFIG_NAME).write_text(yaml.safe_dump(facts, sort_keys=False))
+    batch_size = int(algorithm_config.batch_size)
+    sampler = torch.Generator().manual_seed(config.seed + 1)
+    result = TrainResult(out=out, steps=0, checkpoint=None)
+    started = time.perf_counter()
+    window: dict[str, float] = {}
+    window_start = started
+    progress = _progress(config)
+    with open(out / METRICS_NAME, "w") as metrics_file:
+        try:
+            for step in range(1, config.steps + 1):
+                metrics = algorithm.update(transitions.sample(batch_size, sampler))
+                for name, value in metrics.items():
+                    window[name] = window.get(name, 0.0) + value
+                if step % config.log_every == 0 or step == config.steps:
+                    count = (step - 1) % config.log_every + 1
+                    now = time.perf_counter()
+                    line = {name: total / count for name, total in window.items()}
+                    line["updates_per_s"] = count / max(now - window_start, 1e-9)
+                    for hook in hooks:
+                        line.update(hook(step, algorithm, line) or {})
+                    metrics_file.write(json.dumps({"step": step, **_finite(line)}) + "\n")
+                    metrics_file.flush()
+                    result.final_metrics = line
+                    window, window_start = {}, now
+                if step % config.checkpoint_every == 0 and step != config.steps:
+                    require_finite_weights(algorithm, step)
+                    save_checkpoint(
+                        out / "checkpoints" / f"step_{step}.pt", algorithm, step, facts
+                    )
+                result.steps = step
+                if progress is not None:
+                    progress.update(1)
+        except NonFiniteLossError as error:
+            result.error = str(error)
+            metrics_file.write(json.dumps({"step": result.steps + 1, "error": str(error)}) + "\n")
+            raise
+        finally:
+            if progress is not None:
+                progress.close()
+            result.seconds = time.perf_counter() - started
+    require_finite_weights(algorithm, result.steps)
+    result.checkpoint = save_checkpoint(out / CHECKPOINT_NAME, algorithm, result.steps, facts)
+    return result
+
+
+def require_finite_weights(algorithm: Algorithm, step: int) -> None:
+    """Refuse to checkpoint a state with NaN/inf weights (a bad gradient with a finite loss)."""
+    nets = algorithm.state_dict().get("nets", {})
+    bad = [name for name, tensor in nets.items() if tensor.is_floating_point()
+           and not bool(torch.isfinite(tensor).all())]
+    if bad:
+        raise NonFiniteLossError(f"non-finite weights after update {step}: {', '.join(bad[:5])}")
+
+
+def _finite(line: dict[str, float]) -> dict[str, float | None]:
+    """JSON has no NaN: non-finite diagnostics are written as null."""
+    return {name: (value if math.isfinite(value) else None) for name, value in line.items()}
+
+
+def _progress(config: TrainConfig) -> Any:
+    if not config.progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=config.steps, desc=f"train {config.algo}", unit="step", mininterval=1.0)

@@ -1,0 +1,112 @@
+"""`didrive train`: one loop for all algorithms, real dataset files, checkpoints, clear errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from didrive.algorithms.base import NonFiniteLossError
+from didrive.algorithms.checkpoint import load_checkpoint
+from didrive.algorithms.registry import make_config
+from didrive.data.layout import OBS_DIM
+from didrive.platform.cli import main
+from didrive.platform.train import TrainConfig, train
+
+FAST = "td3_bc"
+"""The quickest algorithm; the loop is the same code for all seven (the contract test covers
+each algorithm's update/act/state)."""
+
+
+def test_cli_trains_logs_and_checkpoints(driving_dataset: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "run"
+    code = main([
+        "train", "--algo", FAST, "--data", str(driving_dataset), "--out", str(out),
+        "--steps", "30", "--log-every", "10", "--checkpoint-every", "20", "--no-progress",
+        "batch_size=32",
+    ])
+    assert code == 0, capsys.readouterr().err
+    lines = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [line["step"] for line in lines] == [10, 20, 30]
+    assert all(line["updates_per_s"] > 0 for line in lines)
+    assert all(isinstance(v, float) for line in lines for k, v in line.items() if k != "step")
+    facts = yaml.safe_load((out / "config.yaml").read_text())
+    assert facts["algorithm"]["batch_size"] == 32
+    assert facts["train"]["steps"] == 30
+    assert len(facts["dataset_fingerprint"]) == 16
+    assert (out / "checkpoints" / "step_20.pt").is_file()
+    loaded = load_checkpoint(out / "checkpoint.pt", expect_algorithm=FAST)
+    assert loaded.step == 30
+    assert loaded.meta["dataset_fingerprint"] == facts["dataset_fingerprint"]
+    actions = loaded.algorithm.act(torch.zeros(4, OBS_DIM))
+    assert actions.shape == (4, 2)
+    assert "checkpoint" in capsys.readouterr().out
+
+
+def test_config_file_then_overrides(tmp_path: Path, capsys) -> None:
+    path = tmp_path / "algo.yaml"
+    path.write_text(yaml.safe_dump({"batch_size": 64, "alpha": 1.5}))
+    code = main(["train", "--algo", FAST, "--config", str(path), "alpha=3.0", "--print-config"])
+    assert code == 0
+    printed = yaml.safe_load(capsys.readouterr().out)
+    assert printed["batch_size"] == 64
+    assert printed["alpha"] == 3.0
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["batch_sise=32"], "unknown key"),
+        (["batch_size=many"], "batch_size: expected an integer"),
+        (["--steps", "0"], "steps: must be >= 1"),
+        (["--config", "/nonexistent/algo.yaml"], "--config /nonexistent/algo.yaml"),
+    ],
+)
+def test_bad_arguments_are_one_clear_line(
+    driving_dataset: Path, tmp_path: Path, capsys, args: list[str], message: str
+) -> None:
+    code = main(["train", "--algo", FAST, "--data", str(driving_dataset), "--out",
+                 str(tmp_path / "run"), "--no-progress", *args])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert message in err
+    assert len(err.strip().splitlines()) == 1
+    assert "Traceback" not in err
+
+
+def test_missing_dataset_is_named(tmp_path: Path, capsys) -> None:
+    code = main(["train", "--algo", FAST, "--data", str(tmp_path / "nope"), "--out",
+                 str(tmp_path / "run"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "nope" in err
+    assert "Traceback" not in err
+
+
+def test_non_finite_training_stops_and_keeps_the_last_good_checkpoint(
+    driving_dataset: Path, tmp_path: Path
+) -> None:
+    """Weights poisoned after update 30 (as a bad gradient would): the next update's loss is
+    non-finite, training stops, step_20.pt survives intact and nothing newer is written."""
+
+    def poison(step, algorithm, line):  # type: ignore[no-untyped-def]
+        if step == 30:
+            with torch.no_grad():
+                for parameter in algorithm.trainable_parameters():
+                    parameter.fill_(float("nan"))
+        return None
+
+    out = tmp_path / "run"
+    config = TrainConfig(algo=FAST, data=str(driving_dataset), out=str(out), steps=60,
+                         log_every=10, checkpoint_every=20, progress=False)
+    with pytest.raises(NonFiniteLossError, match="update 31"):
+        train(config, make_config(FAST, {"batch_size": 32}), hooks=[poison])
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["step_20.pt"]
+    assert not (out / "checkpoint.pt").exists()
+    good = load_checkpoint(out / "checkpoints" / "step_20.pt")
+    assert all(torch.isfinite(p).all() for p in good.algorithm.trainable_parameters())
+    last = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
+    assert "non-finite" in last["error"]
