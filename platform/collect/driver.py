@@ -1,4 +1,4 @@
-"""Offline dataset collection: a pure plan, an episode recorder, Ray collector actors, a driver.
+"""The collection driver: Ray collector actors kept busy, faults absorbed, manifest kept current.
 
 The plan fixes every episode before anything runs: episode `i` has the seed
 `episode_seed(dataset_seed, i)`, a density chosen round-robin by id, and a policy label drawn by a
@@ -21,27 +21,22 @@ Measured with Ray 2.61: a driver killed with SIGKILL after starting its own loca
 them by pid. A driver joined to a cluster with `address` leaves nothing: its actors die with it.
 """
 
+
 from __future__ import annotations
 
-import dataclasses
-import json
-import math
-import os
 import time
 import uuid
-from collections.abc import Callable, Iterable, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import ray
 from ray.exceptions import RayActorError, RayTaskError
 
 from didrive.data.errors import DatasetError
-from didrive.data.layout import OBS_DIM
-from didrive.data.manifest import MANIFEST_NAME as MANIFEST_NAME
 from didrive.data.manifest import (
+    MANIFEST_NAME,
     DatasetManifest,
     ShardEntry,
     file_sha256,
@@ -49,512 +44,22 @@ from didrive.data.manifest import (
     write_manifest,
 )
 from didrive.data.schema import (
-    ACTION_DIM,
-    INFO_ARRAYS,
-    POLICY_NAMES,
     SCHEMA_VERSION,
-    EpisodeMeta,
-    EpisodeRecord,
 )
-from didrive.data.shards import is_shard_name, shard_summary, stale_temporaries, write_shard
+from didrive.data.shards import is_shard_name, shard_summary, stale_temporaries
+from didrive.platform.collect.plan import (
+    CollectConfig,
+    CollectionPlan,
+    ShardPlan,
+    estimate,
+    format_seconds,
+    is_int,
+    jsonable,
+    make_plan,
+    manifest_config,
+)
+from didrive.platform.collect.recorder import FaultInjection, ShardCollector, ShardTask
 from didrive.platform.provenance import git_revision, package_versions
-from didrive.platform.world.config import MAP_NAMES, WorldConfig
-from didrive.platform.world.env import DrivingEnv
-from didrive.platform.world.policies import (
-    DrivingPolicy,
-    ExpertConfig,
-    ExplorationConfig,
-    make_policy,
-)
-
-SHARD_SUFFIX = ".h5"
-POLICY_STREAM = 1
-"""SeedSequence key separating a policy's random stream from the environment's."""
-MIX_STREAM = 2
-"""SeedSequence key of the permutation that assigns policy labels."""
-
-# -- the plan ------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class CollectConfig:
-    """What to collect. Together with the code it fixes every step of every episode."""
-
-    map: str = "town03"
-    """Road network of every episode (see MAP_NAMES)."""
-    densities: tuple[int, ...] = (20, 40, 60)
-    """Background-vehicle counts; episode i runs with densities[i % len(densities)]."""
-    episodes: int = 100
-    """Episodes in the dataset (ids 0 .. episodes-1)."""
-    seed: int = 0
-    """Dataset seed: episode seeds and policy labels are pure functions of it and the id."""
-    expert_fraction: float = 0.8
-    """Share of expert episodes; the rest use the exploration policy ('random')."""
-    shard_episodes: int = 50
-    """Episodes per shard file (the unit of work, retry and resume)."""
-    max_steps: int = 1000
-    """Truncation horizon in policy steps (WorldConfig.max_steps); truncation sets `timeouts`."""
-
-    def __post_init__(self) -> None:
-        validate_collect_config(self)
-
-    def to_dict(self) -> dict[str, Any]:
-        values = asdict(self)
-        values["densities"] = list(self.densities)
-        return values
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> CollectConfig:
-        unknown = set(values) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"CollectConfig: unknown field(s) {sorted(unknown)}")
-        values = dict(values)
-        if "densities" in values:
-            values["densities"] = tuple(values["densities"])
-        return cls(**values)
-
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, int | np.integer) and not isinstance(value, bool)
-
-
-def validate_collect_config(config: CollectConfig) -> None:
-    """ValueError naming the CLI flag of the first bad field."""
-    if config.map not in MAP_NAMES:
-        raise ValueError(f"--map: unknown map {config.map!r}; choose one of {list(MAP_NAMES)}")
-    if not config.densities or not all(_is_int(d) and 0 < d <= 120 for d in config.densities):
-        raise ValueError(
-            f"--vehicles: densities must be integers in 1..120, got {list(config.densities)}"
-        )
-    if len(set(config.densities)) != len(config.densities):
-        raise ValueError(f"--vehicles: densities repeat, got {list(config.densities)}")
-    if not _is_int(config.episodes) or config.episodes <= 0:
-        raise ValueError(f"--episodes: must be an integer > 0, got {config.episodes!r}")
-    if not _is_int(config.seed) or not 0 <= config.seed < 2**63:
-        raise ValueError(f"--seed: must be an integer in [0, 2^63), got {config.seed!r}")
-    fraction = config.expert_fraction
-    if not (isinstance(fraction, float | int) and math.isfinite(fraction) and 0 <= fraction <= 1):
-        raise ValueError(f"--expert-fraction: must be in [0, 1], got {fraction!r}")
-    if not _is_int(config.shard_episodes) or config.shard_episodes <= 0:
-        raise ValueError(f"--shard-episodes: must be an integer > 0, got {config.shard_episodes!r}")
-    if not _is_int(config.max_steps) or config.max_steps <= 0:
-        raise ValueError(f"--max-steps: must be an integer > 0, got {config.max_steps!r}")
-
-
-PRESETS: dict[str, CollectConfig] = {
-    "tiny": CollectConfig(
-        map="town03",
-        densities=(5, 10),
-        episodes=6,
-        shard_episodes=2,
-        max_steps=25,
-    ),
-    "paper": CollectConfig(
-        map="town03",
-        densities=(20, 40, 60),
-        episodes=7200,
-        shard_episodes=50,
-        max_steps=175,
-    ),
-}
-"""`--preset`: `tiny` for tests and CI (seconds); `paper` the paper's scale (> 7,000 episodes,
-> 1.1 M steps, the paper's ~157 steps per trajectory): 7,200 episodes of at most 175 steps
-(17.5 s at 10 Hz), ~1.26 M steps, ~40-50 min with 2 workers on 2 cores. Measured on 240 such
-episodes: every one ran to the horizon, so the dataset has no -100 collision/off-road steps;
-`--max-steps 1000` (7.2 M steps, ~5 h on 2 cores) gives 1 % expert and 31 % exploration
-failures (210 episodes measured)."""
-
-
-@dataclass(frozen=True)
-class EpisodePlan:
-    """One planned episode: everything a collector needs to produce it."""
-
-    episode_id: int
-    seed: int
-    """Environment seed (EpisodeMeta.seed); the policy gets policy_seed(seed)."""
-    policy: str
-    vehicles: int
-
-
-@dataclass(frozen=True)
-class ShardPlan:
-    """A fixed list of episode ids written to one file."""
-
-    index: int
-    name: str
-    episodes: tuple[EpisodePlan, ...]
-
-    @property
-    def episode_ids(self) -> tuple[int, ...]:
-        return tuple(e.episode_id for e in self.episodes)
-
-
-@dataclass(frozen=True)
-class CollectionPlan:
-    """The whole dataset, shard by shard."""
-
-    config: CollectConfig
-    shards: tuple[ShardPlan, ...]
-
-    @property
-    def episodes(self) -> tuple[EpisodePlan, ...]:
-        return tuple(e for shard in self.shards for e in shard.episodes)
-
-
-def episode_seed(dataset_seed: int, episode_id: int) -> int:
-    """The environment seed of an episode: a pure function of (dataset seed, episode id)."""
-    return int(np.random.SeedSequence([dataset_seed, episode_id]).generate_state(1)[0])
-
-
-def policy_seed(env_seed: int) -> int:
-    """The policy's seed, derived from the episode's env seed so the two streams differ."""
-    return int(np.random.SeedSequence([env_seed, POLICY_STREAM]).generate_state(1)[0])
-
-
-def shard_name(index: int) -> str:
-    return f"shard-{index:05d}{SHARD_SUFFIX}"
-
-
-def round_half_up(value: float) -> int:
-    return math.floor(value + 0.5)
-
-
-def expert_counts(per_density: Sequence[int], fraction: float) -> list[int]:
-    """Experts per density: exactly round(fraction * total) overall, each within 1 of its share.
-
-    Largest-remainder apportionment; ties go to the earlier density.
-    """
-    total = round_half_up(fraction * sum(per_density))
-    quotas = [fraction * n for n in per_density]
-    counts = [min(n, math.floor(q)) for n, q in zip(per_density, quotas, strict=True)]
-    order = sorted(range(len(quotas)), key=lambda i: (-(quotas[i] - counts[i]), i))
-    for i in order[: total - sum(counts)]:
-        counts[i] += 1
-    return counts
-
-
-def assign_policies(config: CollectConfig) -> list[str]:
-    """Policy label per episode id (see expert_counts); a seeded permutation picks which ids."""
-    n_density = len(config.densities)
-    ids_by_density = [
-        np.arange(d, config.episodes, n_density, dtype=np.int64) for d in range(n_density)
-    ]
-    counts = expert_counts([len(ids) for ids in ids_by_density], config.expert_fraction)
-    rng = np.random.default_rng(np.random.SeedSequence([config.seed, MIX_STREAM]))
-    labels = ["random"] * config.episodes
-    for ids, count in zip(ids_by_density, counts, strict=True):
-        for episode_id in rng.permutation(ids)[:count]:
-            labels[int(episode_id)] = "expert"
-    return labels
-
-
-def make_plan(config: CollectConfig) -> CollectionPlan:
-    """The deterministic plan of a dataset (no I/O, no randomness beyond the seeds)."""
-    labels = assign_policies(config)
-    episodes = [
-        EpisodePlan(
-            episode_id=i,
-            seed=episode_seed(config.seed, i),
-            policy=labels[i],
-            vehicles=config.densities[i % len(config.densities)],
-        )
-        for i in range(config.episodes)
-    ]
-    size = config.shard_episodes
-    shards = tuple(
-        ShardPlan(index=k, name=shard_name(k), episodes=tuple(episodes[start : start + size]))
-        for k, start in enumerate(range(0, config.episodes, size))
-    )
-    return CollectionPlan(config=config, shards=shards)
-
-
-def world_config(config: CollectConfig, vehicles: int) -> WorldConfig:
-    return WorldConfig(map=config.map, vehicles=vehicles, max_steps=config.max_steps)
-
-
-def manifest_config(config: CollectConfig) -> dict[str, Any]:
-    """What the manifest records as the plan; `resume` refuses a directory whose record differs.
-
-    Besides the collection settings it holds the world's and the policies' configurations, so a
-    change of reward constants or expert gains between two runs cannot mix into one dataset.
-    """
-    world = world_config(config, config.densities[0]).to_dict()
-    world["vehicles"] = list(config.densities)
-    return _jsonable(
-        {
-            **config.to_dict(),
-            "world": world,
-            "expert": asdict(ExpertConfig()),
-            "exploration": asdict(ExplorationConfig()),
-        }
-    )
-
-
-def _jsonable(value: Any) -> Any:
-    return json.loads(json.dumps(value))
-
-
-# -- time estimate -------------------------------------------------------------------------------
-
-STEP_RATES: dict[int, float] = {5: 900.0, 10: 750.0, 20: 500.0, 40: 300.0, 60: 180.0}
-"""Policy + env steps per second of one worker by density, measured on the 2-core development
-machine (town03, expert and exploration alike, `didrive bench sim` / `bench collect`); densities
-in between are interpolated linearly, beyond the table the nearest end is used."""
-SURVIVAL = 0.97
-"""Share of the horizon an average episode lasts (measured: 1.0 at 175 steps, 0.968 at 1000)."""
-SCALING = 0.9
-"""Per-worker efficiency assumed with several workers."""
-
-
-def step_rate(vehicles: int) -> float:
-    keys = sorted(STEP_RATES)
-    return float(np.interp(vehicles, keys, [STEP_RATES[k] for k in keys]))
-
-
-@dataclass(frozen=True)
-class Estimate:
-    steps: int
-    """Expected steps (SURVIVAL of the horizon)."""
-    max_steps: int
-    """Upper bound: every episode runs to the horizon."""
-    seconds: float
-
-
-def estimate(shards: Sequence[ShardPlan], horizon: int, workers: int) -> Estimate:
-    """Expected steps and wall time of `shards`, from the constant STEP_RATES table."""
-    episodes = [e for shard in shards for e in shard.episodes]
-    worker_seconds = sum(horizon * SURVIVAL / step_rate(e.vehicles) for e in episodes)
-    parallel = max(1, min(workers, len(shards)))
-    efficiency = 1.0 if parallel == 1 else SCALING
-    return Estimate(
-        steps=round(len(episodes) * horizon * SURVIVAL),
-        max_steps=len(episodes) * horizon,
-        seconds=worker_seconds / (parallel * efficiency),
-    )
-
-
-def format_seconds(seconds: float) -> str:
-    if seconds < 90:
-        return f"{seconds:.0f} s"
-    if seconds < 5400:
-        return f"{seconds / 60:.0f} min"
-    return f"{seconds / 3600:.1f} h"
-
-
-# -- recording one episode -----------------------------------------------------------------------
-
-
-class EpisodeBuffers:
-    """Preallocated arrays for one episode of at most `horizon` steps, reused episode after episode.
-
-    Observations live in one (horizon + 1, OBS_DIM) array: `observations` is rows [0, T) and
-    `next_observations` rows [1, T], both views. `record()` copies them out at the episode's end.
-    """
-
-    def __init__(self, horizon: int) -> None:
-        self.horizon = horizon
-        self.obs = np.zeros((horizon + 1, OBS_DIM), dtype=np.float32)
-        self.actions = np.zeros((horizon, ACTION_DIM), dtype=np.float32)
-        self.rewards = np.zeros(horizon, dtype=np.float32)
-        self.terminals = np.zeros(horizon, dtype=bool)
-        self.timeouts = np.zeros(horizon, dtype=bool)
-        self.infos = {
-            name: np.zeros((horizon, *shape), dtype=dtype)
-            for name, (dtype, shape) in INFO_ARRAYS.items()
-        }
-        self.info_items = list(self.infos.items())
-
-    def arrays(self, length: int) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-        """Copies of the first `length` steps (the buffers are reused)."""
-        obs = self.obs[: length + 1].copy()
-        arrays = {
-            "observations": obs[:length],
-            "actions": self.actions[:length].copy(),
-            "rewards": self.rewards[:length].copy(),
-            "terminals": self.terminals[:length].copy(),
-            "timeouts": self.timeouts[:length].copy(),
-            "next_observations": obs[1:],
-        }
-        infos = {name: buffer[:length].copy() for name, buffer in self.info_items}
-        return arrays, infos
-
-
-def record_episode(
-    env: DrivingEnv,
-    policy: DrivingPolicy,
-    episode: EpisodePlan,
-    buffers: EpisodeBuffers | None = None,
-) -> EpisodeRecord:
-    """Run one planned episode to termination or truncation and return it as an EpisodeRecord.
-
-    `terminals` marks a crash or an off-road exit, `timeouts` the truncation at the horizon
-    (env.world.max_steps); infos are the env's info values after each step.
-    """
-    horizon = env.world.max_steps
-    if buffers is None or buffers.horizon != horizon:
-        buffers = EpisodeBuffers(horizon)
-    obs_buf, actions, rewards = buffers.obs, buffers.actions, buffers.rewards
-    info_items = buffers.info_items
-    obs, info = env.reset(seed=episode.seed)
-    policy.reset(env, policy_seed(episode.seed))
-    obs_buf[0] = obs
-    total = 0.0
-    terminated = truncated = False
-    t = 0
-    while t < horizon:
-        action = np.clip(policy.act(obs, env), -1.0, 1.0)
-        obs, reward, terminated, truncated, info = env.step(action)
-        obs_buf[t + 1] = obs
-        actions[t] = action
-        rewards[t] = reward
-        total += reward
-        for name, buffer in info_items:
-            buffer[t] = info[name]
-        t += 1
-        if terminated or truncated:
-            break
-    buffers.terminals[:t] = False
-    buffers.timeouts[:t] = False
-    buffers.terminals[t - 1] = terminated
-    buffers.timeouts[t - 1] = not terminated
-    arrays, infos = buffers.arrays(t)
-    meta = EpisodeMeta(
-        episode_id=episode.episode_id,
-        seed=episode.seed,
-        policy=policy.name,
-        map=env.world.map,
-        vehicles=env.world.vehicles,
-        length=t,
-        episode_return=float(total),
-        success=bool(info["success"]),
-        collision=bool(info["crashed"]),
-        offroad=bool(info["offroad"]),
-        distance=float(info["progress"]),
-    )
-    return EpisodeRecord(meta=meta, arrays=arrays, infos=infos)
-
-
-# -- one shard, on whichever process runs it -----------------------------------------------------
-
-
-@dataclass(frozen=True)
-class FaultInjection:
-    """Tests only: the collector running shard `shard_index` fails once.
-
-    It fails after the first episode whose end brings the shard to >= `after_steps` steps, before
-    the shard is written, and only if `marker` does not exist yet (it creates it first), so the
-    retried task succeeds. `hang=False` calls os._exit(1) (a dead actor); `hang=True` sleeps
-    for an hour instead (a stuck actor, which only RunOptions.shard_timeout can detect).
-    """
-
-    shard_index: int
-    after_steps: int
-    marker: str
-    hang: bool = False
-
-
-@dataclass(frozen=True)
-class ShardTask:
-    """What a collector needs to produce and write one shard."""
-
-    shard: ShardPlan
-    config: CollectConfig
-    out_dir: str
-    attrs: dict[str, Any]
-    """Shard attributes besides shard_index (env_config, package_versions, git_revision,
-    dataset_seed)."""
-    fault: FaultInjection | None = None
-
-
-class ShardCollector:
-    """Runs shards; one environment per (map, density, horizon), built on first use.
-
-    Plain Python: `CollectorActor` is this class as a Ray actor, and tests or a single process can
-    use it directly.
-    """
-
-    def __init__(self, progress_board: str | None = None) -> None:
-        self._envs: dict[tuple[str, int, int], DrivingEnv] = {}
-        self._policies: dict[str, DrivingPolicy] = {
-            name: make_policy(name) for name in POLICY_NAMES
-        }
-        self._buffers: EpisodeBuffers | None = None
-        self._board_name = progress_board
-        self._board: Any = None
-
-    def ready(self, config: CollectConfig | None = None) -> int:
-        """Build the environments a plan needs (if given); returns this process's pid."""
-        if config is not None:
-            for vehicles in config.densities:
-                self._env(world_config(config, vehicles))
-        return os.getpid()
-
-    def _env(self, world: WorldConfig) -> DrivingEnv:
-        key = (world.map, world.vehicles, world.max_steps)
-        if key not in self._envs:
-            self._envs[key] = DrivingEnv(world)
-        return self._envs[key]
-
-    def run_shard(self, task: ShardTask) -> list[EpisodeRecord]:
-        """Every episode of the shard, in id order (nothing written)."""
-        records: list[EpisodeRecord] = []
-        steps = 0
-        for episode in task.shard.episodes:
-            env = self._env(world_config(task.config, episode.vehicles))
-            if self._buffers is None or self._buffers.horizon != env.world.max_steps:
-                self._buffers = EpisodeBuffers(env.world.max_steps)
-            record = record_episode(env, self._policies[episode.policy], episode, self._buffers)
-            records.append(record)
-            steps += record.meta.length
-            self._report(task.shard.index, len(records), steps)
-            _maybe_fail(task, steps)
-        return records
-
-    def collect_shard(self, task: ShardTask) -> dict[str, Any]:
-        """Run the shard and write it atomically; a summary for the driver's manifest."""
-        started, started_cpu = time.perf_counter(), time.process_time()
-        records = self.run_shard(task)
-        collected = time.perf_counter()
-        path = Path(task.out_dir) / task.shard.name
-        summary = write_shard(path, records, {**task.attrs, "shard_index": task.shard.index})
-        sha256 = file_sha256(path)
-        return {
-            "index": task.shard.index,
-            "name": task.shard.name,
-            "episode_ids": [int(i) for i in summary.episode_ids],
-            "steps": int(summary.steps),
-            "sha256": sha256,
-            "collect_seconds": collected - started,
-            "write_seconds": time.perf_counter() - collected,
-            "cpu_seconds": time.process_time() - started_cpu,
-            "pid": os.getpid(),
-        }
-
-    def _report(self, shard_index: int, episodes: int, steps: int) -> None:
-        """Tell the driver's ProgressBoard (a named actor, looked up once); never fails a shard."""
-        if self._board_name is None:
-            return
-        if self._board is None:
-            try:
-                self._board = ray.get_actor(self._board_name)
-            except ValueError:
-                self._board_name = None
-                return
-        self._board.report.remote(shard_index, episodes, steps)
-
-
-def _maybe_fail(task: ShardTask, steps: int) -> None:
-    fault = task.fault
-    if fault is None or fault.shard_index != task.shard.index or steps < fault.after_steps:
-        return
-    marker = Path(fault.marker)
-    if marker.exists():
-        return
-    marker.write_text(f"pid {os.getpid()} failed in shard {task.shard.index} after {steps} steps")
-    if fault.hang:
-        time.sleep(3600.0)
-    os._exit(1)
-
 
 DEFAULT_MAX_RESTARTS = 2
 DEFAULT_MAX_TASK_RETRIES = 2
@@ -632,7 +137,7 @@ class RunOptions:
     """Tests only; see FaultInjection."""
 
     def __post_init__(self) -> None:
-        if not _is_int(self.workers) or self.workers <= 0:
+        if not is_int(self.workers) or self.workers <= 0:
             raise ValueError(f"--workers: must be an integer > 0, got {self.workers!r}")
         if self.max_shard_attempts <= 0:
             raise ValueError("max_shard_attempts: must be > 0")
@@ -700,7 +205,7 @@ def check_plan(manifest: DatasetManifest, config: CollectConfig, out: Path) -> N
         differences.append(f"seed {manifest.dataset_seed} != {config.seed}")
     if manifest.requested_episodes != config.episodes:
         differences.append(f"episodes {manifest.requested_episodes} != {config.episodes}")
-    recorded = _jsonable(manifest.config)
+    recorded = jsonable(manifest.config)
     keys = sorted(set(recorded) | set(expected))
     differences += [
         f"{key} {recorded.get(key)!r} != {expected.get(key)!r}"

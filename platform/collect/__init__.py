@@ -1,0 +1,95 @@
+"""Offline dataset collection: a pure plan, an episode recorder, Ray collector actors, a driver.
+
+- `plan.py`: `CollectConfig`, presets, the deterministic plan of episodes and shards, the time
+  estimate (no Ray, no I/O).
+- `recorder.py`: `record_episode` and `ShardCollector`, which runs a shard's episodes and writes
+  the shard atomically (plain Python).
+- `driver.py`: `CollectorActor` (ShardCollector as a Ray actor), the fault-tolerant driver
+  `collect()` and the manifest and resume logic.
+
+The names below are the package's public API; import them from `didrive.platform.collect`.
+"""
+
+from didrive.data.manifest import MANIFEST_NAME
+from didrive.platform.collect.driver import (
+    COLLECT_PACKAGES,
+    DEFAULT_MAX_RESTARTS,
+    DEFAULT_MAX_TASK_RETRIES,
+    CollectError,
+    CollectorActor,
+    CollectResult,
+    PlanMismatchError,
+    ProgressBoard,
+    RunOptions,
+    ShardProgress,
+    ShardTimeoutError,
+    check_plan,
+    collect,
+    new_manifest,
+    prepare_output,
+    shard_attrs,
+)
+from didrive.platform.collect.plan import (
+    PRESETS,
+    CollectConfig,
+    CollectionPlan,
+    EpisodePlan,
+    Estimate,
+    ShardPlan,
+    assign_policies,
+    episode_seed,
+    estimate,
+    expert_counts,
+    format_seconds,
+    make_plan,
+    policy_seed,
+    shard_name,
+    world_config,
+)
+from didrive.platform.collect.recorder import (
+    EpisodeBuffers,
+    FaultInjection,
+    ShardCollector,
+    ShardTask,
+    record_episode,
+)
+
+__all__ = [
+    "COLLECT_PACKAGES",
+    "DEFAULT_MAX_RESTARTS",
+    "DEFAULT_MAX_TASK_RETRIES",
+    "MANIFEST_NAME",
+    "PRESETS",
+    "CollectConfig",
+    "CollectError",
+    "CollectResult",
+    "CollectionPlan",
+    "CollectorActor",
+    "EpisodeBuffers",
+    "EpisodePlan",
+    "Estimate",
+    "FaultInjection",
+    "PlanMismatchError",
+    "ProgressBoard",
+    "RunOptions",
+    "ShardCollector",
+    "ShardPlan",
+    "ShardProgress",
+    "ShardTask",
+    "ShardTimeoutError",
+    "assign_policies",
+    "check_plan",
+    "collect",
+    "episode_seed",
+    "estimate",
+    "expert_counts",
+    "format_seconds",
+    "make_plan",
+    "new_manifest",
+    "policy_seed",
+    "prepare_output",
+    "record_episode",
+    "shard_attrs",
+    "shard_name",
+    "world_config",
+]

@@ -1,0 +1,300 @@
+"""The collection plan: what to collect, fixed before anything runs (no Ray, no I/O).
+
+Episode `i` has the seed `episode_seed(dataset_seed, i)`, a density chosen round-robin by id, and
+a policy label drawn by a seeded apportionment so that exactly `round(expert_fraction * N)`
+episodes are expert (and every density within one of its own share). Shard `k` holds the fixed
+episode ids `[k * E, (k + 1) * E)`, so a shard's content depends on the plan alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from didrive.platform.world.config import MAP_NAMES, WorldConfig
+from didrive.platform.world.policies import (
+    ExpertConfig,
+    ExplorationConfig,
+)
+
+SHARD_SUFFIX = ".h5"
+POLICY_STREAM = 1
+"""SeedSequence key separating a policy's random stream from the environment's."""
+MIX_STREAM = 2
+"""SeedSequence key of the permutation that assigns policy labels."""
+
+# -- the plan ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """What to collect. Together with the code it fixes every step of every episode."""
+
+    map: str = "town03"
+    """Road network of every episode (see MAP_NAMES)."""
+    densities: tuple[int, ...] = (20, 40, 60)
+    """Background-vehicle counts; episode i runs with densities[i % len(densities)]."""
+    episodes: int = 100
+    """Episodes in the dataset (ids 0 .. episodes-1)."""
+    seed: int = 0
+    """Dataset seed: episode seeds and policy labels are pure functions of it and the id."""
+    expert_fraction: float = 0.8
+    """Share of expert episodes; the rest use the exploration policy ('random')."""
+    shard_episodes: int = 50
+    """Episodes per shard file (the unit of work, retry and resume)."""
+    max_steps: int = 1000
+    """Truncation horizon in policy steps (WorldConfig.max_steps); truncation sets `timeouts`."""
+
+    def __post_init__(self) -> None:
+        validate_collect_config(self)
+
+    def to_dict(self) -> dict[str, Any]:
+        values = asdict(self)
+        values["densities"] = list(self.densities)
+        return values
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> CollectConfig:
+        unknown = set(values) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"CollectConfig: unknown field(s) {sorted(unknown)}")
+        values = dict(values)
+        if "densities" in values:
+            values["densities"] = tuple(values["densities"])
+        return cls(**values)
+
+
+def is_int(value: Any) -> bool:
+    return isinstance(value, int | np.integer) and not isinstance(value, bool)
+
+
+def validate_collect_config(config: CollectConfig) -> None:
+    """ValueError naming the CLI flag of the first bad field."""
+    if config.map not in MAP_NAMES:
+        raise ValueError(f"--map: unknown map {config.map!r}; choose one of {list(MAP_NAMES)}")
+    if not config.densities or not all(is_int(d) and 0 < d <= 120 for d in config.densities):
+        raise ValueError(
+            f"--vehicles: densities must be integers in 1..120, got {list(config.densities)}"
+        )
+    if len(set(config.densities)) != len(config.densities):
+        raise ValueError(f"--vehicles: densities repeat, got {list(config.densities)}")
+    if not is_int(config.episodes) or config.episodes <= 0:
+        raise ValueError(f"--episodes: must be an integer > 0, got {config.episodes!r}")
+    if not is_int(config.seed) or not 0 <= config.seed < 2**63:
+        raise ValueError(f"--seed: must be an integer in [0, 2^63), got {config.seed!r}")
+    fraction = config.expert_fraction
+    if not (isinstance(fraction, float | int) and math.isfinite(fraction) and 0 <= fraction <= 1):
+        raise ValueError(f"--expert-fraction: must be in [0, 1], got {fraction!r}")
+    if not is_int(config.shard_episodes) or config.shard_episodes <= 0:
+        raise ValueError(f"--shard-episodes: must be an integer > 0, got {config.shard_episodes!r}")
+    if not is_int(config.max_steps) or config.max_steps <= 0:
+        raise ValueError(f"--max-steps: must be an integer > 0, got {config.max_steps!r}")
+
+
+PRESETS: dict[str, CollectConfig] = {
+    "tiny": CollectConfig(
+        map="town03",
+        densities=(5, 10),
+        episodes=6,
+        shard_episodes=2,
+        max_steps=25,
+    ),
+    "paper": CollectConfig(
+        map="town03",
+        densities=(20, 40, 60),
+        episodes=7200,
+        shard_episodes=50,
+        max_steps=175,
+    ),
+}
+"""`--preset`: `tiny` for tests and CI (seconds); `paper` the paper's scale (> 7,000 episodes,
+> 1.1 M steps, the paper's ~157 steps per trajectory): 7,200 episodes of at most 175 steps
+(17.5 s at 10 Hz), ~1.26 M steps, ~40-50 min with 2 workers on 2 cores. Measured on 240 such
+episodes: every one ran to the horizon, so the dataset has no -100 collision/off-road steps;
+`--max-steps 1000` (7.2 M steps, ~5 h on 2 cores) gives 1 % expert and 31 % exploration
+failures (210 episodes measured)."""
+
+
+@dataclass(frozen=True)
+class EpisodePlan:
+    """One planned episode: everything a collector needs to produce it."""
+
+    episode_id: int
+    seed: int
+    """Environment seed (EpisodeMeta.seed); the policy gets policy_seed(seed)."""
+    policy: str
+    vehicles: int
+
+
+@dataclass(frozen=True)
+class ShardPlan:
+    """A fixed list of episode ids written to one file."""
+
+    index: int
+    name: str
+    episodes: tuple[EpisodePlan, ...]
+
+    @property
+    def episode_ids(self) -> tuple[int, ...]:
+        return tuple(e.episode_id for e in self.episodes)
+
+
+@dataclass(frozen=True)
+class CollectionPlan:
+    """The whole dataset, shard by shard."""
+
+    config: CollectConfig
+    shards: tuple[ShardPlan, ...]
+
+    @property
+    def episodes(self) -> tuple[EpisodePlan, ...]:
+        return tuple(e for shard in self.shards for e in shard.episodes)
+
+
+def episode_seed(dataset_seed: int, episode_id: int) -> int:
+    """The environment seed of an episode: a pure function of (dataset seed, episode id)."""
+    return int(np.random.SeedSequence([dataset_seed, episode_id]).generate_state(1)[0])
+
+
+def policy_seed(env_seed: int) -> int:
+    """The policy's seed, derived from the episode's env seed so the two streams differ."""
+    return int(np.random.SeedSequence([env_seed, POLICY_STREAM]).generate_state(1)[0])
+
+
+def shard_name(index: int) -> str:
+    return f"shard-{index:05d}{SHARD_SUFFIX}"
+
+
+def round_half_up(value: float) -> int:
+    return math.floor(value + 0.5)
+
+
+def expert_counts(per_density: Sequence[int], fraction: float) -> list[int]:
+    """Experts per density: exactly round(fraction * total) overall, each within 1 of its share.
+
+    Largest-remainder apportionment; ties go to the earlier density.
+    """
+    total = round_half_up(fraction * sum(per_density))
+    quotas = [fraction * n for n in per_density]
+    counts = [min(n, math.floor(q)) for n, q in zip(per_density, quotas, strict=True)]
+    order = sorted(range(len(quotas)), key=lambda i: (-(quotas[i] - counts[i]), i))
+    for i in order[: total - sum(counts)]:
+        counts[i] += 1
+    return counts
+
+
+def assign_policies(config: CollectConfig) -> list[str]:
+    """Policy label per episode id (see expert_counts); a seeded permutation picks which ids."""
+    n_density = len(config.densities)
+    ids_by_density = [
+        np.arange(d, config.episodes, n_density, dtype=np.int64) for d in range(n_density)
+    ]
+    counts = expert_counts([len(ids) for ids in ids_by_density], config.expert_fraction)
+    rng = np.random.default_rng(np.random.SeedSequence([config.seed, MIX_STREAM]))
+    labels = ["random"] * config.episodes
+    for ids, count in zip(ids_by_density, counts, strict=True):
+        for episode_id in rng.permutation(ids)[:count]:
+            labels[int(episode_id)] = "expert"
+    return labels
+
+
+def make_plan(config: CollectConfig) -> CollectionPlan:
+    """The deterministic plan of a dataset (no I/O, no randomness beyond the seeds)."""
+    labels = assign_policies(config)
+    episodes = [
+        EpisodePlan(
+            episode_id=i,
+            seed=episode_seed(config.seed, i),
+            policy=labels[i],
+            vehicles=config.densities[i % len(config.densities)],
+        )
+        for i in range(config.episodes)
+    ]
+    size = config.shard_episodes
+    shards = tuple(
+        ShardPlan(index=k, name=shard_name(k), episodes=tuple(episodes[start : start + size]))
+        for k, start in enumerate(range(0, config.episodes, size))
+    )
+    return CollectionPlan(config=config, shards=shards)
+
+
+def world_config(config: CollectConfig, vehicles: int) -> WorldConfig:
+    return WorldConfig(map=config.map, vehicles=vehicles, max_steps=config.max_steps)
+
+
+def manifest_config(config: CollectConfig) -> dict[str, Any]:
+    """What the manifest records as the plan; `resume` refuses a directory whose record differs.
+
+    Besides the collection settings it holds the world's and the policies' configurations, so a
+    change of reward constants or expert gains between two runs cannot mix into one dataset.
+    """
+    world = world_config(config, config.densities[0]).to_dict()
+    world["vehicles"] = list(config.densities)
+    return jsonable(
+        {
+            **config.to_dict(),
+            "world": world,
+            "expert": asdict(ExpertConfig()),
+            "exploration": asdict(ExplorationConfig()),
+        }
+    )
+
+
+def jsonable(value: Any) -> Any:
+    return json.loads(json.dumps(value))
+
+
+# -- time estimate -------------------------------------------------------------------------------
+
+STEP_RATES: dict[int, float] = {5: 900.0, 10: 750.0, 20: 500.0, 40: 300.0, 60: 180.0}
+"""Policy + env steps per second of one worker by density, measured on the 2-core development
+machine (town03, expert and exploration alike, `didrive bench sim` / `bench collect`); densities
+in between are interpolated linearly, beyond the table the nearest end is used."""
+SURVIVAL = 0.97
+"""Share of the horizon an average episode lasts (measured: 1.0 at 175 steps, 0.968 at 1000)."""
+SCALING = 0.9
+"""Per-worker efficiency assumed with several workers."""
+
+
+def step_rate(vehicles: int) -> float:
+    keys = sorted(STEP_RATES)
+    return float(np.interp(vehicles, keys, [STEP_RATES[k] for k in keys]))
+
+
+@dataclass(frozen=True)
+class Estimate:
+    steps: int
+    """Expected steps (SURVIVAL of the horizon)."""
+    max_steps: int
+    """Upper bound: every episode runs to the horizon."""
+    seconds: float
+
+
+def estimate(shards: Sequence[ShardPlan], horizon: int, workers: int) -> Estimate:
+    """Expected steps and wall time of `shards`, from the constant STEP_RATES table."""
+    episodes = [e for shard in shards for e in shard.episodes]
+    worker_seconds = sum(horizon * SURVIVAL / step_rate(e.vehicles) for e in episodes)
+    parallel = max(1, min(workers, len(shards)))
+    efficiency = 1.0 if parallel == 1 else SCALING
+    return Estimate(
+        steps=round(len(episodes) * horizon * SURVIVAL),
+        max_steps=len(episodes) * horizon,
+        seconds=worker_seconds / (parallel * efficiency),
+    )
+
+
+def format_seconds(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+# -- recording one episode -----------------------------------------------------------------------
