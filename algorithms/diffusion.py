@@ -25,6 +25,8 @@ from didrive.algorithms.nets import MLPConfig, SinusoidalEmbedding, mlp
 
 Guidance = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 """g(a_t, t) -> (N,) guidance energy of noisy actions at step indices t (N,)."""
+GuidanceGrad = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+"""(a_t, t) -> (N, act) ∇_a g given directly (no autograd: works under torch.inference_mode)."""
 
 
 @dataclass(frozen=True)
@@ -119,12 +121,17 @@ class Diffusion(nn.Module):
         generator: torch.Generator | None = None,
         guidance: Guidance | None = None,
         guidance_scale: float = 0.0,
+        guidance_grad: GuidanceGrad | None = None,
     ) -> torch.Tensor:
         """Actions (N, act) for contexts (N, ...); differentiable when called with grad enabled.
 
         With guidance, ∇_a g is taken per step under `torch.enable_grad()` and detached, so
-        guided sampling also works inside `torch.no_grad()`.
+        guided sampling also works inside `torch.no_grad()`. `guidance_grad`, when given, is
+        used instead of autograd on `guidance` (an analytic gradient; also fine under
+        `torch.inference_mode()`).
         """
+        if guidance_grad is not None:
+            guidance = _GradientOnly(guidance_grad)
         n = context.shape[0]
         x = torch.randn((n, self.act_dim), generator=generator, dtype=torch.float32)
         if self.config.sampler == "ddim":
@@ -186,10 +193,19 @@ class Diffusion(nn.Module):
         eps = denoiser(x, t, context)
         if guidance is None or scale == 0.0:
             return eps
+        if isinstance(guidance, _GradientOnly):
+            return eps - scale * math.sqrt(1 - self._alpha_bars[step]) * guidance.grad(x, t)
         with torch.enable_grad():
             probe = x.detach().requires_grad_(True)
             (grad,) = torch.autograd.grad(guidance(probe, t).sum(), probe)
         return eps - scale * math.sqrt(1 - self._alpha_bars[step]) * grad
+
+
+@dataclass(frozen=True)
+class _GradientOnly:
+    """Wraps a GuidanceGrad so the samplers can tell it from an energy Guidance."""
+
+    grad: GuidanceGrad
 
 
 def repeat_rows(x: torch.Tensor, times: int) -> torch.Tensor:
