@@ -1,0 +1,436 @@
+"""DiDrive: the RHDif diffusion behaviour policy optimised with 3DICE (the paper's method).
+
+Paper section "3DICE" (Representation-Guidance-Optimization-Selection); notation as there.
+
+Stage 1 (`updates < pretrain_steps`): behaviour pretraining of RHDif, ε-matching loss
+    L_bc = E ‖ε − ε_θ(√ᾱ_t a + √(1−ᾱ_t) ε, t | s)‖²           (lr 3e-4, batch 1024).
+Stage 2 (3DICE), one step of each of:
+- critics Q_1..Q_M (M = 16, one batched ensemble): TD towards r + γ(1 − d) Ṽ(s'), with Ṽ the
+  PPI average of V; target ensemble Q̃ by Polyak EMA (τ);
+- value (eq. value_loss_smooth):
+    L_V = α E[clamp(f*((Q̃ − V)/α), 0, c_clip)] + (1 − γ) E[V(s)] + λ_v E[V(s)²],
+  f* the soft-χ² conjugate (y + y²/4 for y ≥ 0, eʸ − 1 below);
+- density ratio w = (f')⁻¹((Q̃ − Ṽ)/α) = y/2 + 1 (y ≥ 0), eʸ (y < 0): non-negative, clipped;
+- guidance g(s, a_t, t) by IGL (eqs. igl, dual_loss_smooth) on `guidance_copies` noised copies
+  of each dataset action:
+    L_g = E[w e^{−g} + g] + λ_var Var(g) + λ_mean |E g|,
+  with w e^{−g} evaluated as exp(log w − g) from the closed-form log w (no overflow of e^{−g},
+  no log 0) and linearised above exp(EXP_LINEAR_ABOVE);
+- PPI: Ṽ ← η Ṽ + (1 − η) V and g̃ ← η g̃ + (1 − η) g after every stage-2 update.
+Selection: guided reverse diffusion (ε̂ = ε − s · √(1 − ᾱ_t) ∇_a g̃, the paper's s = 1),
+K = 32 candidates per state, the action with the highest ensemble-mean Q.
+
+Where the paper is ambiguous the default is the paper as written and the alternative a field
+(`clamp_at_zero`, `value_states`, `guidance_scale`); docs/notes/didrive.md records what each
+did on the same data. `dice_enabled=False` is the ablation row A (behaviour diffusion only: no
+critics, value or guidance are built, and `act` returns one diffusion sample per state).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from didrive.algorithms.base import AgentBase, Batch, Spec, check_finite, scalars
+from didrive.algorithms.diffusion import (
+    Diffusion,
+    DiffusionConfig,
+    GuidanceNet,
+    GuidanceNetConfig,
+    repeat_rows,
+)
+from didrive.algorithms.nets import CriticEnsemble, MLPConfig, ValueNet, ema_update, frozen_copy
+from didrive.algorithms.rhdif import CMCMConfig, RGSEConfig, RHDif, RHDifConfig
+
+EXP_LINEAR_ABOVE = 20.0
+"""exp(z) is continued linearly above this exponent in the IGL loss (finite loss and gradient)."""
+LOG_W_MIN = math.log(1e-40)
+"""Lower clip of log w (Diffusion-DICE clamps w at 1e-40)."""
+
+
+@dataclass(frozen=True)
+class Config:
+    """DiDrive hyperparameters; the paper's values where it gives them, else named sources."""
+
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    """VP schedule, K = 15 steps (paper); sampler="ddim", sample_steps ≤ 5: the fast option."""
+    rhdif: RHDifConfig = field(default_factory=RHDifConfig)
+    rgse: RGSEConfig = field(default_factory=RGSEConfig)
+    cmcm: CMCMConfig = field(default_factory=CMCMConfig)
+    critic: MLPConfig = field(default_factory=lambda: MLPConfig(hidden=(256, 256)))
+    """Each ensemble member (Diffusion-DICE: 2×256 ReLU)."""
+    value: MLPConfig = field(default_factory=lambda: MLPConfig(hidden=(256, 256), layer_norm=True))
+    """V(s) (Diffusion-DICE: 2×256 with LayerNorm)."""
+    guidance: GuidanceNetConfig = field(
+        default_factory=lambda: GuidanceNetConfig(
+            time_dim=32, net=MLPConfig(hidden=(256, 256, 256), activation="silu")
+        )
+    )
+    """g(s, a_t, t): SiLU MLP (Diffusion-DICE 4×256; 3×256 here for the latency budget)."""
+    dice_enabled: bool = True
+    """False: ablation row A, behaviour diffusion only (no critics, value, guidance)."""
+    batch_size: int = 1024
+    """Paper: 1024 (both stages)."""
+    pretrain_steps: int = 50_000
+    """Stage-1 updates before 3DICE starts (not given in the paper; our choice)."""
+    behaviour_lr: float = 3e-4
+    """Paper: 3e-4 for RHDif pretraining."""
+    critic_lr: float = 3e-4
+    """Q ensemble (Diffusion-DICE: 3e-4)."""
+    value_lr: float = 4e-5
+    """Paper: 4e-5 for the value network."""
+    guidance_lr: float = 3e-4
+    """g (Diffusion-DICE: 3e-4)."""
+    gamma: float = 0.99
+    """Paper: γ = 0.99."""
+    critics: int = 16
+    """M, the ensemble size (paper: 16)."""
+    candidates: int = 32
+    """K candidates per state at decision time (paper's inference_sample: 32)."""
+    tau: float = 0.005
+    """Polyak rate of the target critics Q̃ (Diffusion-DICE: 0.005)."""
+    eta: float = 0.995
+    """PPI decay η of Ṽ and g̃ (paper: η ∈ [0, 1), value not given; our choice)."""
+    alpha: float = 0.5
+    """α, strength of the dual constraint (Diffusion-DICE's default 0.5; not in the paper)."""
+    c_clip: float = 10.0
+    """c_clip, upper clip of f* in the value loss (not given in the paper; our choice)."""
+    lambda_v: float = 1e-3
+    """λ_v, weight of E[V²] (not given in the paper; our choice)."""
+    lambda_var: float = 1e-3
+    """λ_var, weight of Var(g) (not given in the paper; our choice)."""
+    lambda_mean: float = 1e-3
+    """λ_mean, weight of |E g| (not given in the paper; our choice)."""
+    w_max: float = 100.0
+    """Upper clip of w (Diffusion-DICE: 100)."""
+    clamp_at_zero: bool = True
+    """Paper: clamp(f*, 0, c_clip), which zeroes the gradient of the y < 0 branch. False:
+    clamp only from above (Diffusion-DICE's loss, which has no clamp, plus the c_clip cap)."""
+    value_states: Literal["dataset", "initial"] = "dataset"
+    """States of the (1 − γ) E[V] term: "dataset" = E over d^D as the paper writes it;
+    "initial" = episode starts (Batch.initial_observations), as in DICE theory."""
+    guidance_scale: float = 1.0
+    """s in ε̂ = ε − s √(1 − ᾱ_t) ∇g (paper's score identity: 1; Diffusion-DICE tunes 1–4)."""
+    guidance_copies: int = 4
+    """Noised copies of each dataset action in the IGL loss (Diffusion-DICE uses several)."""
+    q_aggregate: Literal["mean", "min"] = "mean"
+    """How Q̃ combines the target ensemble in the value loss and w (the paper selects by the
+    mean; "min" is the pessimistic alternative)."""
+    stage2_behaviour: bool = False
+    """Keep training RHDif in stage 2 (False: frozen prior, as Diffusion-DICE)."""
+    grad_clip: float | None = None
+    """Gradient-norm clip for every optimiser (None: off)."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.eta < 1.0:
+            raise ValueError(f"eta must be in [0, 1), got {self.eta}")
+        if self.alpha <= 0 or self.c_clip <= 0 or self.w_max <= 0:
+            raise ValueError("alpha, c_clip and w_max must be > 0")
+        if self.candidates < 1 or self.critics < 1 or self.guidance_copies < 1:
+            raise ValueError("candidates, critics and guidance_copies must be >= 1")
+        if self.guidance.net.layer_norm or self.guidance.net.activation != "silu":
+            raise ValueError("guidance.net: the analytic sampling gradient needs SiLU and no "
+                             "LayerNorm")
+
+
+# -- pure loss functions -------------------------------------------------------------------------
+
+
+def soft_chi2_conjugate(y: torch.Tensor) -> torch.Tensor:
+    """f*(y) of Diffusion-DICE's soft-χ²: y + y²/4 for y ≥ 0, eʸ − 1 for y < 0."""
+    return torch.where(y >= 0, y + 0.25 * y * y, torch.expm1(y.clamp(max=0.0)))
+
+
+def log_density_ratio(y: torch.Tensor, w_max: float) -> torch.Tensor:
+    """log w with w = (f')⁻¹(y) = y/2 + 1 (y ≥ 0), eʸ (y < 0); clipped to [1e-40, w_max]."""
+    log_w = torch.where(y >= 0, torch.log1p(0.5 * y.clamp(min=0.0)), y)
+    return log_w.clamp(LOG_W_MIN, math.log(w_max))
+
+
+def critic_loss(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Σ_members mean_batch (Q_j(s, a) − y)² for q (M, B) and y (B,)."""
+    return (q - target).pow(2).mean(1).sum()
+
+
+def value_loss(
+    q_tilde: torch.Tensor,
+    v: torch.Tensor,
+    v_term: torch.Tensor,
+    *,
+    alpha: float,
+    gamma: float,
+    c_clip: float,
+    lambda_v: float,
+    clamp_at_zero: bool,
+) -> torch.Tensor:
+    """Paper eq. value_loss_smooth: α E[clamp(f*((Q̃−V)/α), 0, c)] + (1−γ)E[V] + λ_v E[V²].
+
+    `v` is V on the batch states (in f* and the V² term), `v_term` V on the states of the
+    (1 − γ) E[V] term (the same tensor, or V at episode starts).
+    """
+    conj = soft_chi2_conjugate((q_tilde - v) / alpha)
+    clipped = conj.clamp(0.0 if clamp_at_zero else None, c_clip)
+    return alpha * clipped.mean() + (1.0 - gamma) * v_term.mean() + lambda_v * v.pow(2).mean()
+
+
+def safe_exp(z: torch.Tensor) -> torch.Tensor:
+    """exp(z), continued linearly above EXP_LINEAR_ABOVE (finite value and gradient)."""
+    capped = z.clamp(max=EXP_LINEAR_ABOVE)
+    return torch.exp(capped) * (1.0 + (z - capped))
+
+
+def guidance_loss(
+    g: torch.Tensor, log_w: torch.Tensor, *, lambda_var: float, lambda_mean: float
+) -> torch.Tensor:
+    """Paper eq. dual_loss_smooth: E[w e^{−g} + g] + λ_var Var(g) + λ_mean |E g|, overflow-safe."""
+    igl = (safe_exp(log_w - g) + g).mean()
+    return igl + lambda_var * g.var() + lambda_mean * g.mean().abs()
+
+
+# -- fast inference pieces -----------------------------------------------------------------------
+
+
+class GuidanceGradient:
+    """∇_a g(s, a_t, t) of a GuidanceNet in closed form, the state side computed once.
+
+    g's first layer is W [s; a; emb(t)] + b: W_s s + b is computed once per state and
+    W_t emb(t) once per step index, so a denoising step costs the action-side matmul, the
+    hidden layers and their transposed products (SiLU' = σ(z)(1 + z(1 − σ(z)))).
+    """
+
+    def __init__(self, net: GuidanceNet, states: torch.Tensor, repeats: int, steps: int) -> None:
+        layers = [m for m in net.net if isinstance(m, nn.Linear)]
+        first, *hidden, head = layers
+        obs_dim = states.shape[1]
+        act_dim = first.in_features - obs_dim - net.time.proj[-1].out_features
+        weight = first.weight
+        self.state_part = repeat_rows(F.linear(states, weight[:, :obs_dim], first.bias), repeats)
+        self.action_weight = weight[:, obs_dim : obs_dim + act_dim]  # (H, act)
+        self.action_weight_t = self.action_weight.t().contiguous()
+        time_weight = weight[:, obs_dim + act_dim :]
+        self.time_part = F.linear(net.time(torch.arange(steps)), time_weight)
+        self.forward_weights = [(layer.weight.t().contiguous(), layer.bias) for layer in hidden]
+        self.backward_weights = [layer.weight for layer in hidden]
+        self.head = head.weight  # (1, H)
+
+    def __call__(self, noisy: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        z = torch.addmm(self.state_part + self.time_part[t], noisy, self.action_weight_t)
+        pre = [z]
+        h = F.silu(z)
+        for weight, bias in self.forward_weights:
+            z = torch.addmm(bias, h, weight)
+            pre.append(z)
+            h = F.silu(z)
+        delta = self.head.expand(noisy.shape[0], -1)
+        for index in range(len(pre) - 1, -1, -1):
+            z = pre[index]
+            sig = torch.sigmoid(z)
+            delta = delta * sig * (1.0 + z * (1.0 - sig))
+            weight = self.backward_weights[index - 1] if index else self.action_weight
+            delta = delta @ weight
+        return delta
+
+
+def select_by_ensemble_mean(
+    critic: CriticEnsemble, states: torch.Tensor, candidates: torch.Tensor, count: int
+) -> torch.Tensor:
+    """argmax over each state's `count` candidates of the M-critic mean Q (state side once).
+
+    states (B, obs) normalised, candidates (B·count, act) -> (B, act).
+    """
+    net = critic.net
+    first = net.hidden[0]
+    obs_dim = states.shape[1]
+    state_part = torch.baddbmm(first.bias, states.unsqueeze(0).expand(net.members, -1, -1),
+                               first.weight[:, :obs_dim])  # (M, B, H)
+    action_part = torch.matmul(candidates, first.weight[:, obs_dim:])  # (M, B·K, H)
+    x = action_part + repeat_rows(state_part.transpose(0, 1), count).transpose(0, 1)
+    x = net.activation(net.norms[0](x))
+    for linear, norm in zip(net.hidden[1:], net.norms[1:], strict=True):
+        x = net.activation(norm(linear(x)))
+    q = net.head(x).squeeze(-1).mean(0).view(-1, count)
+    best = q.argmax(1)
+    return candidates.view(-1, count, candidates.shape[1])[torch.arange(len(best)), best]
+
+
+# -- the agent -----------------------------------------------------------------------------------
+
+
+class DiDrive(AgentBase):
+    name = "didrive"
+
+    def __init__(self, config: Config, spec: Spec, seed: int = 0) -> None:
+        super().__init__(config, spec, seed)
+        self.diffusion = Diffusion(config.diffusion, spec.act_dim)
+        denoiser = RHDif(spec, self.normalizer, config.rhdif, config.rgse, config.cmcm)
+        self.nets["denoiser"] = denoiser
+        self.nets["diffusion"] = self.diffusion
+        self.optimizers["behaviour"] = torch.optim.Adam(denoiser.parameters(), config.behaviour_lr)
+        if config.dice_enabled:
+            critic = CriticEnsemble(spec.obs_dim, spec.act_dim, config.critics, config.critic)
+            value = ValueNet(spec.obs_dim, config.value)
+            guidance = GuidanceNet(spec.obs_dim, spec.act_dim, config.guidance)
+            self.nets.update({
+                "critic": critic, "critic_target": frozen_copy(critic),
+                "value": value, "value_ema": frozen_copy(value),
+                "guidance": guidance, "guidance_ema": frozen_copy(guidance),
+            })
+            self.optimizers["critic"] = torch.optim.Adam(critic.parameters(), config.critic_lr)
+            self.optimizers["value"] = torch.optim.Adam(value.parameters(), config.value_lr)
+            self.optimizers["guidance"] = torch.optim.Adam(guidance.parameters(),
+                                                           config.guidance_lr)
+
+    @property
+    def stage(self) -> int:
+        """1 while pretraining the behaviour model (always, without 3DICE), then 2."""
+        pretraining = self.updates < self.config.pretrain_steps or not self.config.dice_enabled
+        return 1 if pretraining else 2
+
+    # -- training ----------------------------------------------------------------------------
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        stats = self._behaviour_step(batch) if self.stage == 1 else self._dice_step(batch)
+        self.updates += 1
+        return scalars(stats)
+
+    def _behaviour_step(self, batch: Batch) -> dict[str, torch.Tensor]:
+        denoiser = self.nets["denoiser"]
+        context = denoiser.encode(batch.observations)
+        loss = self.diffusion.loss(denoiser, batch.actions, context, self.generator).mean()
+        check_finite({"behaviour_loss": loss.detach()}, self.updates)
+        self._step("behaviour", loss)
+        return {"behaviour_loss": loss.detach()}
+
+    def _dice_step(self, batch: Batch) -> dict[str, torch.Tensor]:
+        cfg = self.config
+        nets = self.nets
+        states = self.normalizer(batch.observations)
+        next_states = self.normalizer(batch.next_observations)
+        with torch.no_grad():
+            next_v = nets["value_ema"](next_states)
+            td_target = batch.rewards + cfg.gamma * (1.0 - batch.dones) * next_v
+            q_target = nets["critic_target"](states, batch.actions)
+            q_tilde = q_target.mean(0) if cfg.q_aggregate == "mean" else q_target.amin(0)
+            v_tilde = nets["value_ema"](states)
+            log_w = log_density_ratio((q_tilde - v_tilde) / cfg.alpha, cfg.w_max)
+        q = nets["critic"](states, batch.actions)
+        q_loss = critic_loss(q, td_target)
+
+        v = nets["value"](states)
+        term_states = (self.normalizer(batch.initial_observations)
+                       if cfg.value_states == "initial" else None)
+        v_term = v if term_states is None else nets["value"](term_states)
+        v_loss = value_loss(q_tilde, v, v_term, alpha=cfg.alpha, gamma=cfg.gamma,
+                            c_clip=cfg.c_clip, lambda_v=cfg.lambda_v,
+                            clamp_at_zero=cfg.clamp_at_zero)
+
+        copies = cfg.guidance_copies
+        noisy, t, _ = self.diffusion.perturb(repeat_rows(batch.actions, copies), self.generator)
+        g = nets["guidance"](repeat_rows(states, copies), noisy, t)
+        g_loss = guidance_loss(g, repeat_rows(log_w, copies), lambda_var=cfg.lambda_var,
+                               lambda_mean=cfg.lambda_mean)
+
+        losses = {"critic_loss": q_loss, "value_loss": v_loss, "guidance_loss": g_loss}
+        stats: dict[str, torch.Tensor] = {}
+        if cfg.stage2_behaviour:
+            stats |= self._behaviour_step(batch)
+        check_finite({name: loss.detach() for name, loss in losses.items()}, self.updates)
+        for name, loss in zip(("critic", "value", "guidance"), losses.values(), strict=True):
+            self._step(name, loss)
+        ema_update(nets["critic_target"], nets["critic"], 1.0 - cfg.tau)
+        ema_update(nets["value_ema"], nets["value"], cfg.eta)
+        ema_update(nets["guidance_ema"], nets["guidance"], cfg.eta)
+
+        w = log_w.exp()
+        with torch.no_grad():
+            probe = GuidanceGradient(nets["guidance_ema"], states[:64], 1, self.diffusion.steps)
+            grad_norm = probe(noisy[:64], t[:64]).norm(dim=-1).mean()
+        return {
+            **{name: loss.detach() for name, loss in losses.items()},
+            **stats,
+            "q_mean": q.detach().mean(), "q_std_members": q.detach().std(0).mean(),
+            "v_mean": v.detach().mean(), "v_std": v.detach().std(),
+            "advantage_mean": (q_tilde - v_tilde).mean(),
+            "w_mean": w.mean(), "w_std": w.std(), "w_max": w.max(), "w_min": w.min(),
+            "w_clipped_share": (log_w >= math.log(cfg.w_max) - 1e-6).float().mean(),
+            "g_mean": g.detach().mean(), "g_std": g.detach().std(),
+            "guidance_grad_norm": grad_norm,
+        }
+
+    def _step(self, name: str, loss: torch.Tensor) -> None:
+        optimizer = self.optimizers[name]
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.config.grad_clip is not None:
+            params = [p for group in optimizer.param_groups for p in group["params"]]
+            torch.nn.utils.clip_grad_norm_(params, self.config.grad_clip)
+        optimizer.step()
+
+    # -- acting ------------------------------------------------------------------------------
+
+    @torch.inference_mode()
+    def act(self, observations: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
+        """Guided reverse diffusion, `candidates` per state, argmax of the ensemble-mean Q.
+
+        `deterministic` is accepted for the protocol: the sampler's noise comes from the agent's
+        seeded generator, so a seed fixes the actions either way. Without 3DICE: one sample.
+        """
+        return self.sample_actions(observations, self.config.guidance_scale)
+
+    @torch.inference_mode()
+    def sample_actions(
+        self, observations: torch.Tensor, guidance_scale: float, select: bool = True
+    ) -> torch.Tensor:
+        """act() with an explicit guidance scale; select=False returns all candidates (B·K, act)."""
+        cfg = self.config
+        steps = self.diffusion.steps
+        dice = cfg.dice_enabled
+        count = cfg.candidates if dice else 1
+        denoiser = self.nets["denoiser"].sampler(steps)
+        context = repeat_rows(denoiser.encode(observations), count)
+        gradient = None
+        states = self.normalizer(observations)
+        if dice and guidance_scale != 0.0:
+            gradient = GuidanceGradient(self.nets["guidance_ema"], states, count, steps)
+        actions = self.diffusion.sample(denoiser, context, generator=self.generator,
+                                        guidance_grad=gradient, guidance_scale=guidance_scale)
+        if not (dice and select):
+            return actions
+        return select_by_ensemble_mean(self.nets["critic"], states, actions, count)
+
+    # -- diagnostics -------------------------------------------------------------------------
+
+    @torch.inference_mode()
+    def diagnose(self, observations: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Per-state risk diagnostics for the evaluation (paper section "Risk-Aware Module
+        Analysis"), from raw observations (B, obs):
+
+        - `risk_gate_activation` (B,): E_channels,modalities[risk_gate − 0.5] with
+          risk_gate = σ(MLP(r_risk)) + c_base. NaN without RGSE (no risk gate exists).
+        - `modality_risk_weights` (B, 5) in layout.MODALITIES order, summing to 1: the RGSE
+          activation per modality (mean over channels of risk_gate − 0.5) times CMCM's spatial
+          gate on that modality's token. Without CMCM: the RGSE factor alone; without RGSE:
+          the spatial gate alone; without both: uniform 1/5.
+        """
+        encoded = self.nets["denoiser"].encode_full(observations)
+        batch = observations.shape[0]
+        modalities = len(self.nets["denoiser"].tokens.blocks)
+        weights = torch.ones(batch, modalities)
+        if encoded.risk_gate is not None:
+            per_modality = (encoded.risk_gate - 0.5).mean(-1)
+            activation = per_modality.mean(-1)
+            weights = weights * per_modality
+        else:
+            activation = torch.full((batch,), float("nan"))
+        if encoded.spatial_gate is not None:
+            weights = weights * encoded.spatial_gate
+        weights = weights / weights.sum(-1, keepdim=True).clamp_min(1e-12)
+        return {"risk_gate_activation": activation, "modality_risk_weights": weights}
+
+
+ALGORITHM = DiDrive
