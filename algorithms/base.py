@@ -156,11 +156,11 @@ class NonFiniteLossError(FloatingPointError):
 
 def check_finite(losses: Mapping[str, torch.Tensor | float], step: int) -> None:
     """Raise NonFiniteLossError naming every non-finite loss, before any optimiser step."""
-    bad = [
-        f"{name}={float(value)}"
+    values = {
+        name: float(value.detach()) if isinstance(value, torch.Tensor) else float(value)
         for name, value in losses.items()
-        if not math.isfinite(float(value))
-    ]
+    }
+    bad = [f"{name}={value}" for name, value in values.items() if not math.isfinite(value)]
     if bad:
         raise NonFiniteLossError(f"non-finite loss at update {step}: {', '.join(bad)}")
 
@@ -174,7 +174,10 @@ def seed_everything(seed: int) -> torch.Generator:
 
 def scalars(values: Mapping[str, torch.Tensor | float]) -> dict[str, float]:
     """Detach a dict of 0-d tensors to Python floats (one sync point per update)."""
-    return {name: float(value) for name, value in values.items()}
+    return {
+        name: float(value.detach()) if isinstance(value, torch.Tensor) else float(value)
+        for name, value in values.items()
+    }
 
 
 class AgentBase:

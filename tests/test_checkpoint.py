@@ -77,7 +77,6 @@ def test_another_observation_layout_is_refused(checkpoint: Path) -> None:
 
 def test_weights_that_do_not_fit_the_config(checkpoint: Path) -> None:
     payload = torch.load(checkpoint, weights_only=True)
-    payload["config"]["actor"] = {**payload["config"].get("actor", {})}
     key = next(k for k in payload["state"]["nets"] if k.endswith("weight"))
     payload["state"]["nets"][key] = torch.zeros(3, 3)
     torch.save(payload, checkpoint)

@@ -1,0 +1,136 @@
+"""The contract all seven algorithms meet, checked the same way for each.
+
+Finite losses; every trainable parameter changes; `act` shape and range; save -> load gives
+identical actions; same seed => identical losses and actions (and another seed does not);
+poisoned weights stop `update` with NonFiniteLossError; the config round-trips through a dict.
+Small networks keep this fast; the algorithms' own tests show learning at realistic settings.
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+from toy_tasks import multimodal_bandit
+
+from didrive.algorithms.base import AgentBase, NonFiniteLossError
+from didrive.algorithms.checkpoint import load_checkpoint, save_checkpoint
+from didrive.algorithms.config import from_dict, to_dict
+from didrive.algorithms.registry import ALGORITHM_NAMES, make_algorithm, make_config
+
+SMALL: dict[str, dict[str, Any]] = {
+    "didrive": {},
+    "iql": {},
+    "cql": {},
+    "optidice": {},
+    "td3_bc": {},
+    "qgpo": {},
+    "diffusion_ql": {},
+}
+"""Per algorithm: dotted overrides that shrink networks and pass every stage within UPDATES."""
+UPDATES = 4
+"""Updates per check: enough for TD3-BC's delayed actor and DiDrive's second stage."""
+BATCH = 16
+
+
+def test_every_algorithm_is_covered() -> None:
+    assert set(SMALL) == set(ALGORITHM_NAMES)
+
+
+@pytest.fixture(scope="module")
+def task():  # type: ignore[no-untyped-def]
+    return multimodal_bandit(n=256, seed=0)
+
+
+def build(name: str, task, seed: int = 0) -> AgentBase:  # type: ignore[no-untyped-def]
+    config = make_config(name, {"batch_size": BATCH}, SMALL[name])
+    algorithm = make_algorithm(name, task.spec, config, seed=seed)
+    assert isinstance(algorithm, AgentBase)
+    return algorithm
+
+
+def run_updates(algorithm: AgentBase, task, seed: int = 0) -> list[dict[str, float]]:  # type: ignore[no-untyped-def]
+    generator = torch.Generator().manual_seed(seed)
+    return [algorithm.update(task.transitions.sample(BATCH, generator)) for _ in range(UPDATES)]
+
+
+def states(task, n: int = 8) -> torch.Tensor:  # type: ignore[no-untyped-def]
+    return torch.as_tensor(task.observations[:n])
+
+
+@pytest.mark.parametrize("name", ALGORITHM_NAMES)
+def test_finite_losses_and_every_parameter_changes(name: str, task) -> None:
+    algorithm = build(name, task)
+    named = algorithm.nets.named_parameters()
+    before = {n: p.detach().clone() for n, p in named if p.requires_grad}
+    logs = run_updates(algorithm, task)
+    assert all(logs), "update returns its diagnostics"
+    for log in logs:
+        for key, value in log.items():
+            assert isinstance(value, float), key
+            assert torch.isfinite(torch.tensor(value)), f"{key}={value}"
+    unchanged = [
+        n for n, p in algorithm.nets.named_parameters()
+        if p.requires_grad and torch.equal(p.detach(), before[n])
+    ]
+    assert not unchanged, f"parameters that never changed: {unchanged}"
+    assert algorithm.updates == UPDATES
+
+
+@pytest.mark.parametrize("name", ALGORITHM_NAMES)
+def test_act_shape_and_range(name: str, task) -> None:
+    algorithm = build(name, task)
+    run_updates(algorithm, task)
+    for deterministic in (True, False):
+        actions = algorithm.act(states(task, 5), deterministic=deterministic)
+        assert actions.shape == (5, 2)
+        assert actions.dtype == torch.float32
+        assert bool(((actions >= -1) & (actions <= 1)).all())
+        assert not actions.requires_grad
+
+
+@pytest.mark.parametrize("name", ALGORITHM_NAMES)
+def test_save_load_gives_identical_actions(name: str, task, tmp_path: Path) -> None:
+    algorithm = build(name, task)
+    run_updates(algorithm, task)
+    path = save_checkpoint(tmp_path / "c.pt", algorithm, step=UPDATES)
+    expected = algorithm.act(states(task), deterministic=False)
+    loaded = load_checkpoint(path, expect_algorithm=name)
+    assert loaded.step == UPDATES
+    torch.testing.assert_close(loaded.algorithm.act(states(task), deterministic=False), expected,
+                               rtol=0, atol=0)
+    # Training continues identically too (optimiser state and generator were restored).
+    generator = torch.Generator().manual_seed(5)
+    batch = task.transitions.sample(BATCH, generator)
+    assert loaded.algorithm.update(batch) == algorithm.update(batch)
+
+
+@pytest.mark.parametrize("name", ALGORITHM_NAMES)
+def test_same_seed_same_run_other_seed_other_run(name: str, task) -> None:
+    first, second, other = build(name, task, 1), build(name, task, 1), build(name, task, 2)
+    assert run_updates(first, task) == run_updates(second, task)
+    torch.testing.assert_close(first.act(states(task)), second.act(states(task)), rtol=0, atol=0)
+    run_updates(other, task)
+    assert not torch.equal(first.act(states(task)), other.act(states(task)))
+
+
+@pytest.mark.parametrize("name", ALGORITHM_NAMES)
+def test_poisoned_weights_stop_the_update(name: str, task) -> None:
+    algorithm = build(name, task)
+    run_updates(algorithm, task)
+    with torch.no_grad():
+        for parameter in algorithm.trainable_parameters():
+            parameter.fill_(float("nan"))
+    generator = torch.Generator().manual_seed(0)
+    with pytest.raises(NonFiniteLossError, match="non-finite loss"):
+        algorithm.update(task.transitions.sample(BATCH, generator))
+
+
+@pytest.mark.parametrize("name", ALGORITHM_NAMES)
+def test_config_round_trips(name: str) -> None:
+    config = make_config(name, {}, SMALL[name])
+    assert from_dict(type(config), copy.deepcopy(to_dict(config))) == config
+    assert config.batch_size > 0
