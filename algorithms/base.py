@@ -155,14 +155,18 @@ class NonFiniteLossError(FloatingPointError):
 
 
 def check_finite(losses: Mapping[str, torch.Tensor | float], step: int) -> None:
-    """Raise NonFiniteLossError naming every non-finite loss, before any optimiser step."""
+    """Raise NonFiniteLossError naming every non-finite loss, before any optimiser step.
+
+    `step` is the number of updates completed before this one (`self.updates`); the message
+    counts from 1 like the training loop's steps.
+    """
     values = {
         name: float(value.detach()) if isinstance(value, torch.Tensor) else float(value)
         for name, value in losses.items()
     }
     bad = [f"{name}={value}" for name, value in values.items() if not math.isfinite(value)]
     if bad:
-        raise NonFiniteLossError(f"non-finite loss at update {step}: {', '.join(bad)}")
+        raise NonFiniteLossError(f"non-finite loss at update {step + 1}: {', '.join(bad)}")
 
 
 def seed_everything(seed: int) -> torch.Generator:

@@ -59,7 +59,7 @@ def test_config_file_then_overrides(tmp_path: Path, capsys) -> None:
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["batch_sise=32"], "unknown key"),
+        (["batch_sise=32"], "no field 'batch_sise'"),
         (["batch_size=many"], "batch_size: expected an integer"),
         (["--steps", "0"], "steps: must be >= 1"),
         (["--config", "/nonexistent/algo.yaml"], "--config /nonexistent/algo.yaml"),
