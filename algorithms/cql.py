@@ -1,0 +1,324 @@
+"""CQL: Conservative Q-Learning (Kumar, Zhou, Tucker & Levine 2020), the CQL(H) SAC variant.
+
+Reference implementation followed: CORL's `algorithms/offline/cql.py` (a port of
+young-geng/CQL, the authors' JAX/PyTorch code); d3rlpy 2.8.1's `CQL` computes the same penalty.
+Per minibatch, all terms from the pre-update networks:
+
+    a', log π(a'|s') ~ π(·|s');  y = r + γ (1 - d) min_m Q̄_m(s', a')        (no entropy backup)
+    L_Q = Σ_m { E[(Q_m(s, a) - y)²] + α · E[ T·logsumexp_j(X_mj / T) - Q_m(s, a) ] }
+          with the 3N values X_m = [Q_m(s, u_j) - log(0.5^A), Q_m(s, a_j) - log π(a_j|s),
+          Q_m(s, a'_j) - log π(a'_j|s')], u_j ~ U[-1, 1]^A, a_j ~ π(·|s), a'_j ~ π(·|s')
+          (N = 10 each, importance-sampled, sampled actions detached)
+    L_π = E[ α_ent · log π(ã|s) - min_m Q_m(s, ã) ],  ã ~ π(·|s) reparameterised
+    L_ent = -E[ log α_ent · (log π(ã|s) + H_target) ],  H_target = -A     (automatic tuning)
+    Lagrange variant (flag): α ← α' · α with log α' trained to *maximise*
+    α'·α·(penalty - threshold).
+
+The actor is a tanh-squashed Gaussian with a state-dependent std (core `GaussianActor`).
+
+Speed without changing the maths: the 3N + 1 actions per state share the critic's first layer
+on s (W_s·s is computed once per state and the action part W_a·a added per action), the policy
+runs once per state with N samples drawn from that one distribution (the reference repeats the
+state N times through the network), and the actor term evaluates the critic through detached
+weights so it computes no critic weight gradients. One backward pass covers all losses; every
+parameter set takes one optimiser step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from didrive.algorithms.base import AgentBase, Batch, Spec, check_finite, scalars
+from didrive.algorithms.nets import (
+    CriticEnsemble,
+    GaussianActor,
+    MLPConfig,
+    _normal_log_prob,
+    _tanh_log_det,
+    ema_update,
+    frozen_copy,
+)
+
+DEEP = MLPConfig(hidden=(256, 256, 256))
+
+
+@dataclass(frozen=True)
+class Config:
+    """CQL hyperparameters; defaults are CORL `cql.py` (TrainConfig / ContinuousCQL)."""
+
+    batch_size: int = 256
+    """CORL batch_size."""
+    discount: float = 0.99
+    """γ."""
+    tau: float = 5e-3
+    """Polyak rate of the target critics (CORL soft_target_update_rate, every update)."""
+    actor_lr: float = 3e-5
+    """CORL policy_lr."""
+    critic_lr: float = 3e-4
+    """CORL qf_lr."""
+    entropy_lr: float = 3e-5
+    """Adam lr of log α_ent (CORL uses policy_lr)."""
+    automatic_entropy_tuning: bool = True
+    """CORL use_automatic_entropy_tuning; False keeps α_ent = initial_entropy_alpha."""
+    initial_entropy_alpha: float = 1.0
+    """α_ent at the start (CORL log_alpha = Scalar(0.0))."""
+    target_entropy: float | None = None
+    """H_target; None means -act_dim (CORL target_entropy = -prod(action_shape))."""
+    conservative_weight: float = 5.0
+    """α, the weight of the conservative penalty (CORL cql_alpha in ContinuousCQL; d3rlpy 5.0;
+    CORL's MuJoCo TrainConfig uses 10)."""
+    n_actions: int = 10
+    """N sampled actions per source (random, π(s), π(s')) (CORL cql_n_actions)."""
+    importance_sample: bool = True
+    """Subtract the sampling log-densities inside the logsumexp (CORL cql_importance_sample)."""
+    cql_temperature: float = 1.0
+    """T of the logsumexp (CORL cql_temp)."""
+    lagrange: bool = False
+    """Lagrangian CQL: tune α' so that the penalty stays near `lagrange_threshold`."""
+    lagrange_threshold: float = 10.0
+    """Target of the penalty in the Lagrange variant (d3rlpy alpha_threshold, CORL
+    cql_target_action_gap)."""
+    lagrange_lr: float = 3e-4
+    """Adam lr of log α' (CORL uses qf_lr)."""
+    critics: int = 2
+    """Twin critics."""
+    critic: MLPConfig = field(default_factory=lambda: DEEP)
+    """3×256 ReLU critics (CORL q_n_hidden_layers = 3)."""
+    actor: MLPConfig = field(default_factory=lambda: DEEP)
+    """3×256 ReLU actor (CORL TanhGaussianPolicy base network)."""
+
+
+def state_features(critic: CriticEnsemble, obs: torch.Tensor) -> torch.Tensor:
+    """The state columns of the critics' first layer plus its bias, W_s·s + b: (M, B, H)."""
+    first = critic.net.hidden[0]
+    obs_dim = obs.shape[-1]
+    return torch.baddbmm(
+        first.bias, obs.expand(critic.members, -1, -1), first.weight[:, :obs_dim]
+    )
+
+
+def q_many(
+    critic: CriticEnsemble, features: torch.Tensor, actions: torch.Tensor, *, detach: bool = False
+) -> torch.Tensor:
+    """Q_m(s_b, a_bk) for K actions per state, (M, B, K), from `state_features(critic, s)`.
+
+    Exactly the ensemble's forward on (s_b, a_bk) for every k: the first linear map splits into
+    its state columns (computed once per state) and its action columns. `detach=True` runs it
+    through detached weights (gradients reach the actions only).
+    """
+    net = critic.net
+    members, (batch, count, act_dim) = critic.members, actions.shape
+
+    def params(layer: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
+        return (layer.weight.detach(), layer.bias.detach()) if detach else (
+            layer.weight, layer.bias)
+
+    weight, _ = params(net.hidden[0])
+    action_part = torch.matmul(actions.reshape(1, batch * count, act_dim), weight[:, -act_dim:])
+    x = features.unsqueeze(2) + action_part.view(members, batch, count, -1)
+    x = net.activation(net.norms[0](x)).view(members, batch * count, -1)
+    for linear, norm in zip(net.hidden[1:], net.norms[1:], strict=True):
+        w, b = params(linear)
+        x = net.activation(norm(torch.baddbmm(b, x, w)))
+    w, b = params(net.head)
+    return torch.baddbmm(b, x, w).view(members, batch, count)
+
+
+def sample_many(
+    mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """K tanh-Gaussian samples per state from one (mean, log std): (B, K, A), (B, K)."""
+    pre = mean.unsqueeze(1) + noise * log_std.exp().unsqueeze(1)
+    log_prob = _normal_log_prob(pre, mean.unsqueeze(1), log_std.unsqueeze(1))
+    return torch.tanh(pre), log_prob - _tanh_log_det(pre)
+
+
+def conservative_penalty(
+    q_data: torch.Tensor,
+    q_random: torch.Tensor,
+    q_current: torch.Tensor,
+    log_pi_current: torch.Tensor,
+    q_next: torch.Tensor,
+    log_pi_next: torch.Tensor,
+    *,
+    act_dim: int,
+    temperature: float,
+    importance_sample: bool,
+) -> torch.Tensor:
+    """E_s[T·logsumexp(X/T) - Q(s, a)] per member, (M,); q_* are (M, B, N), q_data (M, B).
+
+    With importance sampling X subtracts the proposal log-densities (uniform on [-1, 1]^A:
+    A·log 0.5); without, X is the plain Q values with Q(s, a) among them (CORL's
+    cql_importance_sample=False).
+    """
+    if importance_sample:
+        random_density = act_dim * math.log(0.5)
+        values = [q_random - random_density, q_next - log_pi_next, q_current - log_pi_current]
+    else:
+        values = [q_random, q_data.unsqueeze(-1), q_next, q_current]
+    ood = torch.logsumexp(torch.cat(values, dim=-1) / temperature, dim=-1) * temperature
+    return (ood - q_data).mean(-1)
+
+
+def critic_loss(q_data: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Σ_m MSE(Q_m(s, a), y); q_data is (M, B)."""
+    return (q_data - targets).pow(2).mean(-1).sum()
+
+
+def actor_loss(
+    log_pi: torch.Tensor, q_pi: torch.Tensor, entropy_alpha: torch.Tensor
+) -> torch.Tensor:
+    """E[α_ent log π(ã|s) - min_m Q_m(s, ã)] with α_ent held fixed."""
+    return (entropy_alpha.detach() * log_pi - q_pi).mean()
+
+
+def entropy_loss(
+    log_alpha: torch.Tensor, log_pi: torch.Tensor, target_entropy: float
+) -> torch.Tensor:
+    """CORL's temperature loss: -E[log α · (log π + H_target)] (log π detached)."""
+    return -(log_alpha * (log_pi.detach() + target_entropy)).mean()
+
+
+
+
+def lagrange_loss(
+    log_alpha_prime: torch.Tensor, penalty: torch.Tensor, weight: float, threshold: float
+) -> torch.Tensor:
+    """CORL's α' loss: -½ Σ_m α'·α·(penalty_m - threshold), penalty held fixed (ascent on α')."""
+    alpha_prime = log_alpha_prime.exp().clamp(0.0, 1e6)
+    return -0.5 * (alpha_prime * weight * (penalty.detach() - threshold)).sum()
+
+
+class LogScalar(nn.Module):
+    """One learned log-coefficient (α_ent or α')."""
+
+    def __init__(self, initial: float) -> None:
+        super().__init__()
+        self.value = nn.Parameter(torch.tensor(math.log(initial)))
+
+
+class CQL(AgentBase):
+    name = "cql"
+
+    def __init__(self, config: Config, spec: Spec, seed: int = 0) -> None:
+        super().__init__(config, spec, seed)
+        self.critic = CriticEnsemble(spec.obs_dim, spec.act_dim, config.critics, config.critic)
+        self.critic_target = frozen_copy(self.critic)
+        self.actor = GaussianActor(
+            spec.obs_dim, spec.act_dim, config.actor, squash=True, tanh_mean=False
+        )
+        self.target_entropy = (
+            -float(spec.act_dim) if config.target_entropy is None else config.target_entropy
+        )
+        self.nets.update(
+            {"critic": self.critic, "critic_target": self.critic_target, "actor": self.actor}
+        )
+        self.optimizers = {
+            "critic": _adam(self.critic, config.critic_lr),
+            "actor": _adam(self.actor, config.actor_lr),
+        }
+        self.fixed_log_alpha = torch.tensor(math.log(config.initial_entropy_alpha))
+        if config.automatic_entropy_tuning:
+            self.nets["entropy"] = LogScalar(config.initial_entropy_alpha)
+            self.optimizers["entropy"] = _adam(self.nets["entropy"], config.entropy_lr)
+        if config.lagrange:
+            self.nets["lagrange"] = LogScalar(1.0)
+            self.optimizers["lagrange"] = _adam(self.nets["lagrange"], config.lagrange_lr)
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        config, n = self.config, self.config.n_actions
+        size, act_dim = batch.actions.shape
+        obs = self.normalizer(batch.observations)
+        next_obs = self.normalizer(batch.next_observations)
+        noise = torch.randn((size, n + 1, act_dim), generator=self.generator)
+        next_noise = torch.randn((size, n + 1, act_dim), generator=self.generator)
+        uniform = torch.rand((size, n, act_dim), generator=self.generator) * 2.0 - 1.0
+
+        mean, log_std = self.actor.distribution(obs)
+        pi_actions, log_pi = sample_many(mean, log_std, noise)
+        with torch.no_grad():
+            next_actions, next_log_pi = sample_many(*self.actor.distribution(next_obs), next_noise)
+            next_q = self.critic_target(next_obs, next_actions[:, 0]).min(0).values
+            targets = batch.rewards + config.discount * (1.0 - batch.dones) * next_q
+
+        features = state_features(self.critic, obs)
+        candidates = torch.cat(
+            [batch.actions.unsqueeze(1), uniform, pi_actions[:, 1:].detach(), next_actions[:, 1:]],
+            dim=1,
+        )
+        q_all = q_many(self.critic, features, candidates)
+        q_data = q_all[..., 0]
+        penalty = conservative_penalty(
+            q_data,
+            q_all[..., 1 : n + 1],
+            q_all[..., n + 1 : 2 * n + 1],
+            log_pi[:, 1:].detach(),
+            q_all[..., 2 * n + 1 :],
+            next_log_pi[:, 1:],
+            act_dim=act_dim,
+            temperature=config.cql_temperature,
+            importance_sample=config.importance_sample,
+        )
+        if config.lagrange:
+            log_alpha_prime = self.nets["lagrange"].value
+            weight = log_alpha_prime.exp().clamp(0.0, 1e6).detach() * config.conservative_weight
+            conservative = (weight * (penalty - config.lagrange_threshold)).sum()
+        else:
+            conservative = config.conservative_weight * penalty.sum()
+
+        log_alpha = (
+            self.nets["entropy"].value if config.automatic_entropy_tuning else self.fixed_log_alpha
+        )
+        q_pi = q_many(self.critic, features.detach(), pi_actions[:, :1], detach=True)
+        losses = {
+            "critic_loss": critic_loss(q_data, targets),
+            "conservative_loss": conservative,
+            "actor_loss": actor_loss(log_pi[:, 0], q_pi.min(0).values[:, 0], log_alpha.exp()),
+        }
+        if config.automatic_entropy_tuning:
+            losses["entropy_loss"] = entropy_loss(log_alpha, log_pi[:, 0], self.target_entropy)
+        if config.lagrange:
+            losses["lagrange_loss"] = lagrange_loss(
+                log_alpha_prime, penalty, config.conservative_weight, config.lagrange_threshold
+            )
+        check_finite(losses, self.updates)
+        for optimizer in self.optimizers.values():
+            optimizer.zero_grad(set_to_none=True)
+        sum(losses.values()).backward()  # type: ignore[union-attr]
+        for optimizer in self.optimizers.values():
+            optimizer.step()
+        ema_update(self.critic_target, self.critic, 1.0 - config.tau)
+        self.updates += 1
+        extra = {
+            "penalty": penalty.detach().mean(),
+            "entropy_alpha": log_alpha.detach().exp(),
+            "q_data_mean": q_data.detach().mean(),
+            "q_random_mean": q_all[..., 1 : n + 1].detach().mean(),
+            "log_pi_mean": log_pi[:, 0].detach().mean(),
+        }
+        if config.lagrange:
+            extra["lagrange_alpha"] = log_alpha_prime.detach().exp()
+        return scalars({**losses, **extra})
+
+    @torch.no_grad()
+    def act(self, observations: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
+        obs = self.normalizer(observations)
+        if deterministic:
+            return self.actor.mode(obs)
+        return self.actor.sample(obs, self.generator)[0]
+
+    @torch.no_grad()
+    def q_values(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """min_m Q_m(s, a) of raw observations, (B,) (for offline diagnostics)."""
+        return self.critic(self.normalizer(observations), actions).min(0).values
+
+
+def _adam(module: nn.Module, lr: float) -> torch.optim.Adam:
+    return torch.optim.Adam(module.parameters(), lr=lr, fused=True)
+
+
+ALGORITHM = CQL

@@ -1,0 +1,159 @@
+"""TD3-BC (Fujimoto & Gu 2021, "A Minimalist Approach to Offline Reinforcement Learning").
+
+Reference implementation followed: the authors' `TD3_BC.py` (github.com/sfujim/TD3_BC), which
+CORL's `td3_bc.py` and d3rlpy's `TD3PlusBC` reproduce. Per update:
+
+    ã  = clip(π̄(s') + clip(N(0, σ²), -c, c), -1, 1)                      (σ = 0.2, c = 0.5)
+    L_Q = Σ_m E[(Q_m(s, a) - r - γ (1 - d) min_m Q̄_m(s', ã))²]
+    every `policy_delay` (2) updates, with the critic just updated:
+    L_π = -λ E[Q_1(s, π(s))] + E[(π(s) - a)²],   λ = α / E|Q_1(s, π(s))| (detached, α = 2.5)
+    then Polyak averaging of the actor and critic targets (τ = 0.005).
+
+Observations are normalised by the Spec's statistics (the paper's state normalisation). The
+actor's Q_1 term runs through detached critic weights: its gradient reaches the actor only,
+which is what the reference gets by stepping only the actor's optimiser, without computing
+critic weight gradients that would be thrown away.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from didrive.algorithms.base import AgentBase, Batch, Spec, check_finite, scalars
+from didrive.algorithms.nets import (
+    CriticEnsemble,
+    DeterministicActor,
+    MLPConfig,
+    ema_update,
+    frozen_copy,
+)
+
+
+@dataclass(frozen=True)
+class Config:
+    """TD3-BC hyperparameters; defaults are the authors' TD3_BC.py / main.py (also CORL's)."""
+
+    batch_size: int = 256
+    """main.py batch_size."""
+    discount: float = 0.99
+    """γ."""
+    tau: float = 0.005
+    """Polyak rate of both targets."""
+    alpha: float = 2.5
+    """α in λ = α / mean|Q| (the BC trade-off)."""
+    policy_noise: float = 0.2
+    """σ of the target policy smoothing noise (times max_action = 1)."""
+    noise_clip: float = 0.5
+    """Clip of the smoothing noise."""
+    policy_delay: int = 2
+    """Actor and target updates every this many critic updates (policy_freq)."""
+    actor_lr: float = 3e-4
+    """Adam lr of the actor."""
+    critic_lr: float = 3e-4
+    """Adam lr of the twin critics."""
+    critics: int = 2
+    """Twin critics (clipped double Q)."""
+    critic: MLPConfig = field(default_factory=MLPConfig)
+    """2×256 ReLU critics (TD3_BC.py Critic)."""
+    actor: MLPConfig = field(default_factory=MLPConfig)
+    """2×256 ReLU actor with a tanh output (TD3_BC.py Actor)."""
+
+
+def target_actions(
+    next_actions: torch.Tensor, noise: torch.Tensor, sigma: float, clip: float
+) -> torch.Tensor:
+    """Target policy smoothing: clip(π̄(s') + clip(σ·ε, -c, c), -1, 1) for standard normal ε."""
+    return (next_actions + (sigma * noise).clamp(-clip, clip)).clamp(-1.0, 1.0)
+
+
+def critic_loss(q: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Σ_m MSE(Q_m, y) over the ensemble; q is (M, B)."""
+    return (q - targets).pow(2).mean(-1).sum()
+
+
+def actor_loss(
+    q_pi: torch.Tensor, policy_actions: torch.Tensor, actions: torch.Tensor, alpha: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """-λ E[Q] + E[(π(s) - a)²] with λ = α / E|Q| held constant; returns (loss, λ)."""
+    lmbda = alpha / q_pi.abs().mean().detach()
+    return -lmbda * q_pi.mean() + (policy_actions - actions).pow(2).mean(), lmbda
+
+
+def first_critic(critic: CriticEnsemble, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """Q_1(s, a), (B,), through detached weights of member 0: gradients flow to the inputs only."""
+    net = critic.net
+    x = torch.cat([obs, actions], dim=-1)
+    for linear, norm in zip(net.hidden, net.norms, strict=True):
+        x = net.activation(norm(torch.addmm(linear.bias[0].detach(), x, linear.weight[0].detach())))
+    return torch.addmm(net.head.bias[0].detach(), x, net.head.weight[0].detach()).squeeze(-1)
+
+
+class TD3BC(AgentBase):
+    name = "td3_bc"
+
+    def __init__(self, config: Config, spec: Spec, seed: int = 0) -> None:
+        super().__init__(config, spec, seed)
+        self.critic = CriticEnsemble(spec.obs_dim, spec.act_dim, config.critics, config.critic)
+        self.critic_target = frozen_copy(self.critic)
+        self.actor = DeterministicActor(spec.obs_dim, spec.act_dim, config.actor)
+        self.actor_target = frozen_copy(self.actor)
+        self.nets.update({
+            "critic": self.critic,
+            "critic_target": self.critic_target,
+            "actor": self.actor,
+            "actor_target": self.actor_target,
+        })
+        self.optimizers = {
+            "critic": torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, fused=True),
+            "actor": torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, fused=True),
+        }
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        config = self.config
+        obs = self.normalizer(batch.observations)
+        next_obs = self.normalizer(batch.next_observations)
+        noise = torch.randn(batch.actions.shape, generator=self.generator)
+        with torch.no_grad():
+            next_actions = target_actions(
+                self.actor_target(next_obs), noise, config.policy_noise, config.noise_clip
+            )
+            next_q = self.critic_target(next_obs, next_actions).min(0).values
+            targets = batch.rewards + config.discount * (1.0 - batch.dones) * next_q
+        q = self.critic(obs, batch.actions)
+        losses = {"critic_loss": critic_loss(q, targets)}
+        check_finite(losses, self.updates)
+        optimizer = self.optimizers["critic"]
+        optimizer.zero_grad(set_to_none=True)
+        losses["critic_loss"].backward()
+        optimizer.step()
+        extra = {"q_mean": q.detach().mean()}
+        if (self.updates + 1) % config.policy_delay == 0:
+            policy_actions = self.actor(obs)
+            q_pi = first_critic(self.critic, obs, policy_actions)
+            loss, lmbda = actor_loss(q_pi, policy_actions, batch.actions, config.alpha)
+            check_finite({"actor_loss": loss}, self.updates)
+            optimizer = self.optimizers["actor"]
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            ema_update(self.critic_target, self.critic, 1.0 - config.tau)
+            ema_update(self.actor_target, self.actor, 1.0 - config.tau)
+            losses["actor_loss"] = loss
+            extra["lambda"] = lmbda
+        self.updates += 1
+        return scalars({**losses, **extra})
+
+    @torch.no_grad()
+    def act(self, observations: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
+        """The deterministic policy π(s) (TD3-BC has no stochastic policy to sample)."""
+        return self.actor(self.normalizer(observations))
+
+    @torch.no_grad()
+    def q_values(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """min_m Q_m(s, a) of raw observations, (B,) (for offline diagnostics)."""
+        return self.critic(self.normalizer(observations), actions).min(0).values
+
+
+ALGORITHM = TD3BC

@@ -1,0 +1,189 @@
+"""IQL, CQL and TD3-BC: known answers on the toy tasks, exact pieces of the losses, determinism.
+
+Learning runs use small nets (64×64), γ = 0.9 and τ = 0.05 so that bootstrapping converges in a
+few hundred updates, and a Spec without normalisation statistics: the toy tasks pad their few
+informative entries with 0.1-scale noise in ~300 dimensions, which standardisation would blow
+up to unit variance and a 4k-transition task would then mostly teach memorisation.
+Margins measured at these settings (seed 0): see docs/notes/baselines-q.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+from toy_tasks import ToyTask, mode_centres, multimodal_bandit, nearest_mode, point_mass
+
+from didrive.algorithms import cql, iql, td3_bc
+from didrive.algorithms.registry import make_algorithm, make_config
+
+SMALL = {"critic.hidden": [64, 64], "actor.hidden": [64, 64], "batch_size": 128}
+FAST = {**SMALL, "discount": 0.9, "tau": 0.05}
+OVERRIDES = {
+    "iql": {**FAST, "value.hidden": [64, 64], "actor_lr_cosine_steps": 0, "actor_lr": 1e-3,
+            "critic_lr": 1e-3, "value_lr": 1e-3},
+    "td3_bc": {**FAST, "actor_lr": 1e-3, "critic_lr": 1e-3},
+    "cql": {**FAST, "n_actions": 4, "actor_lr": 1e-3, "critic_lr": 1e-3, "entropy_lr": 1e-3},
+}
+
+
+def unnormalised(task: ToyTask):
+    return dataclasses.replace(task.spec, obs_mean=None, obs_std=None)
+
+
+def train(name: str, task: ToyTask, steps: int, seed: int = 0, **extra):
+    config = make_config(name, overrides={**OVERRIDES[name], **extra})
+    algo = make_algorithm(name, unnormalised(task), config, seed=seed)
+    generator = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        out = algo.update(task.transitions.sample(config.batch_size, generator))
+    return algo, out
+
+
+# (algorithm, updates, required margin over the behaviour return); measured margins 5.7, 2.9, 4.1
+GAP_MARGIN = 0.1
+"""Measured: Q(data) - Q(uniform) 0.159 with α = 5 against -0.008 with α = 0 (150 updates)."""
+POINT_MASS = [("iql", 600, 3.0), ("td3_bc", 600, 1.5), ("cql", 400, 2.0)]
+
+
+@pytest.mark.parametrize(("name", "steps", "margin"), POINT_MASS)
+def test_point_mass_beats_behaviour(name: str, steps: int, margin: float) -> None:
+    task = point_mass()
+    algo, out = train(name, task, steps)
+    assert all(math.isfinite(v) for v in out.values())
+    score = task.evaluate(lambda obs: algo.act(obs))
+    assert score > task.behaviour_return + margin, (score, task.behaviour_return)
+
+
+def test_td3_bc_finds_the_best_mode_of_the_bandit() -> None:
+    """Q-maximisation picks the best of 8 modes (a random actor would pick it 1 time in 8)."""
+    task = multimodal_bandit()
+    algo, _ = train("td3_bc", task, 500)
+    chosen = algo.act(torch.as_tensor(task.observations[:256])).numpy()
+    assert (nearest_mode(chosen) == 4).mean() > 0.9
+
+
+def test_cql_penalty_pushes_out_of_data_q_below_data_q() -> None:
+    """Bandit data sit on a circle: the penalty lowers Q at uniform actions relative to data."""
+    task = multimodal_bandit()
+    obs = torch.as_tensor(task.observations[:512])
+    data = torch.as_tensor(task.actions[:512])
+    uniform = torch.rand(512, 2, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    gaps = {}
+    for weight in (0.0, 5.0):
+        algo, out = train("cql", task, 150, conservative_weight=weight)
+        gaps[weight] = float((algo.q_values(obs, data) - algo.q_values(obs, uniform)).mean())
+    assert out["q_data_mean"] > out["q_random_mean"]
+    assert gaps[5.0] > gaps[0.0] + GAP_MARGIN, gaps
+    # ... and the best mode's centre has the highest Q of the 8 centres
+    centres = torch.as_tensor(mode_centres(), dtype=torch.float32)
+    q = torch.stack([algo.q_values(obs[:64], c.expand(64, 2)).mean() for c in centres])
+    assert int(q.argmax()) == 4, q
+
+
+def test_iql_expectile_loss_by_hand() -> None:
+    diff = torch.tensor([1.0, -2.0, 0.5, -0.5])
+    expected = (0.7 * 1.0 + 0.3 * 4.0 + 0.7 * 0.25 + 0.3 * 0.25) / 4
+    assert iql.expectile_loss(diff, 0.7).item() == pytest.approx(expected)
+    # expectile 0.5 is half the mean squared error
+    assert iql.expectile_loss(diff, 0.5).item() == pytest.approx(0.5 * diff.pow(2).mean().item())
+
+
+def test_iql_value_is_an_upper_expectile_of_q() -> None:
+    """With τ = 0.9 V(s) sits above the mean of Q over the data's actions (bandit, Q = r)."""
+    task = multimodal_bandit()
+    _, out = train("iql", task, 300, expectile=0.9)
+    # measured: V 0.340 against mean reward 0.297 after 300 updates
+    assert out["v_mean"] > float(task.transitions.rewards.mean()) + 0.03
+
+
+def test_iql_advantage_weights_clamped() -> None:
+    adv = torch.tensor([-1.0, 0.0, 1.0, 10.0])
+    weights = iql.advantage_weights(adv, 3.0, 100.0)
+    torch.testing.assert_close(weights, torch.tensor([math.exp(-3), 1.0, math.exp(3), 100.0]))
+
+
+def test_iql_cosine_schedule_matches_torch() -> None:
+    param = torch.nn.Parameter(torch.zeros(1))
+    opt = torch.optim.SGD([param], lr=3e-4)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, 50)
+    for step in range(50):
+        assert iql.cosine_lr(3e-4, step, 50) == pytest.approx(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+
+
+def test_cql_q_many_equals_the_ensemble_forward() -> None:
+    torch.manual_seed(0)
+    critic = cql.CriticEnsemble(7, 2, members=2, config=cql.DEEP)
+    obs, actions = torch.randn(5, 7), torch.rand(5, 4, 2) * 2 - 1
+    fast = cql.q_many(critic, cql.state_features(critic, obs), actions)
+    slow = critic(obs.repeat_interleave(4, 0), actions.reshape(20, 2)).view(2, 5, 4)
+    torch.testing.assert_close(fast, slow)
+    torch.testing.assert_close(
+        cql.q_many(critic, cql.state_features(critic, obs), actions, detach=True), slow
+    )
+
+
+def test_cql_importance_sampled_penalty_by_hand() -> None:
+    q_data = torch.zeros(1, 1)
+    q = torch.zeros(1, 1, 1)
+    log_pi = torch.zeros(1, 1)
+    penalty = cql.conservative_penalty(
+        q_data, q, q, log_pi, q, log_pi, act_dim=2, temperature=1.0, importance_sample=True
+    )
+    # logsumexp([0 - 2 log 0.5, 0, 0]) - 0 = log(4 + 1 + 1)
+    assert penalty.item() == pytest.approx(math.log(6.0))
+
+
+def test_td3_bc_policy_delay_and_lambda() -> None:
+    task = point_mass()
+    config = make_config("td3_bc", overrides=SMALL)
+    algo = make_algorithm("td3_bc", task.spec, config)
+    generator = torch.Generator().manual_seed(0)
+    actor = [p.detach().clone() for p in algo.actor.parameters()]
+    target = [p.detach().clone() for p in algo.critic_target.parameters()]
+    first = algo.update(task.transitions.sample(128, generator))
+    assert "actor_loss" not in first
+    assert all(torch.equal(a, p) for a, p in zip(actor, algo.actor.parameters(), strict=True))
+    assert all(torch.equal(a, p) for a, p in zip(target, algo.critic_target.parameters(),
+                                                  strict=True))
+    second = algo.update(task.transitions.sample(128, generator))
+    assert "actor_loss" in second
+    assert not all(torch.equal(a, p) for a, p in zip(actor, algo.actor.parameters(), strict=True))
+    q = torch.tensor([1.0, -3.0])
+    _, lmbda = td3_bc.actor_loss(q, torch.zeros(2, 1), torch.zeros(2, 1), 2.5)
+    assert lmbda.item() == pytest.approx(2.5 / 2.0)
+
+
+@pytest.mark.parametrize("name", ["iql", "cql", "td3_bc"])
+def test_same_seed_same_losses_and_actions(name: str) -> None:
+    task = point_mass(episodes=20)
+    runs = []
+    for _ in range(2):
+        config = make_config(name, overrides=SMALL)
+        algo = make_algorithm(name, task.spec, config, seed=3)
+        generator = torch.Generator().manual_seed(3)
+        losses = [algo.update(task.transitions.sample(32, generator)) for _ in range(4)]
+        obs = torch.as_tensor(task.observations[:16])
+        runs.append((losses, algo.act(obs), algo.act(obs, deterministic=False)))
+    assert runs[0][0] == runs[1][0]
+    for a, b in zip(runs[0][1:], runs[1][1:], strict=True):
+        assert torch.equal(a, b)
+        assert a.shape == (16, 2) and a.abs().max() <= 1.0
+    assert np.isfinite([v for step in runs[0][0] for v in step.values()]).all()
+
+
+def test_cql_lagrange_variant_tunes_its_weight() -> None:
+    task = point_mass(episodes=20)
+    config = make_config("cql", overrides={**SMALL, "lagrange": True})
+    algo = make_algorithm("cql", task.spec, config)
+    generator = torch.Generator().manual_seed(0)
+    first = algo.update(task.transitions.sample(32, generator))
+    second = algo.update(task.transitions.sample(32, generator))
+    # the penalty is below the threshold (10), so α' is pushed down
+    assert first["penalty"] < config.lagrange_threshold
+    assert second["lagrange_alpha"] < first["lagrange_alpha"] <= 1.0
