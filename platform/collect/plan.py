@@ -115,10 +115,11 @@ PRESETS: dict[str, CollectConfig] = {
 }
 """`--preset`: `tiny` for tests and CI (seconds); `paper` the paper's scale (> 7,000 episodes,
 > 1.1 M steps, the paper's ~157 steps per trajectory): 7,200 episodes of at most 175 steps
-(17.5 s at 10 Hz), ~1.26 M steps, ~40-50 min with 2 workers on 2 cores. Measured on 240 such
-episodes: every one ran to the horizon, so the dataset has no -100 collision/off-road steps;
-`--max-steps 1000` (7.2 M steps, ~5 h on 2 cores) gives 1 % expert and 31 % exploration
-failures (210 episodes measured)."""
+(17.5 s at 10 Hz), ~1.24 M steps, ~40-60 min with 2 workers on 2 cores. Measured on the first 300
+episodes of the preset (`--preset paper --episodes 300`): 51,760 steps; expert 100 % success;
+exploration 13.3 % incidents (1.7 % collision, 11.7 % off-road), 8 −100 steps (share 1.6e-4).
+With a single exploration intensity, 240 such episodes had no incident at all; `--max-steps 1000`
+(7.2 M steps, ~5 h on 2 cores) gives 1 % expert and 31 % exploration failures."""
 
 
 @dataclass(frozen=True)

@@ -199,6 +199,12 @@ class ExplorationConfig:
     hands control to a random constant action held for a random time (a swerve, a hard brake,
     a burst of throttle) before the expert takes over again. Episodes then contain near-misses,
     collisions, off-road exits and recoveries while still covering useful distance.
+
+    Each episode draws an intensity k from `intensity_levels`: its manoeuvres start k times as
+    often and steer up to sqrt(k) times as hard. Mild episodes stay close to the expert, wild
+    ones leave the road early, so even short (175-step) episodes carry the −100 tail. Measured on
+    town03, 175-step episodes, 30 seeds each at 20 and 60 vehicles: off-road 13 % with levels
+    (1, 2, 4) against 3 % with a single level 1, distance 60-63 m against 70-72 m (expert 78 m).
     """
 
     noise_scale: float = 0.2
@@ -211,6 +217,8 @@ class ExplorationConfig:
     """Range of a manoeuvre's length in steps (0.3-1.5 s at 10 Hz)."""
     burst_steer_max: float = 0.35
     """Largest steering action of a manoeuvre (full lock for a second always leaves the road)."""
+    intensity_levels: tuple[float, ...] = (1.0, 2.0, 4.0)
+    """Per-episode intensities k, drawn uniformly: burst rate × k, steering bound × sqrt(k)."""
 
 
 class ExplorationPolicy:
@@ -227,23 +235,23 @@ class ExplorationPolicy:
         self._noise = np.zeros(2)
         self._burst_left = 0
         self._burst_action = np.zeros(2)
+        self._intensity = 1.0
 
     def reset(self, env: DrivingEnv, seed: int) -> None:
         self._rng = np.random.default_rng(seed)
         self._noise = np.zeros(2)
         self._burst_left = 0
+        self._intensity = float(self._rng.choice(self.config.intensity_levels))
         self.expert.reset(env, seed)
 
     def act(self, observation: np.ndarray, env: DrivingEnv) -> np.ndarray:
         config = self.config
         expert_action = self.expert.act(observation, env)
-        if self._burst_left == 0 and self._rng.random() < config.burst_rate:
+        if self._burst_left == 0 and self._rng.random() < config.burst_rate * self._intensity:
             self._burst_left = int(self._rng.integers(config.burst_steps[0], config.burst_steps[1]))
+            steer_max = min(1.0, config.burst_steer_max * float(np.sqrt(self._intensity)))
             self._burst_action = np.array(
-                [
-                    self._rng.uniform(-1.0, 1.0),
-                    self._rng.uniform(-config.burst_steer_max, config.burst_steer_max),
-                ]
+                [self._rng.uniform(-1.0, 1.0), self._rng.uniform(-steer_max, steer_max)]
             )
         if self._burst_left > 0:
             self._burst_left -= 1
