@@ -159,7 +159,7 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
 # -- parser --------------------------------------------------------------------------------------
 
 
-COMMAND_MODULES: tuple[str, ...] = ("collect", "data", "train")
+COMMAND_MODULES: tuple[str, ...] = ("collect", "data", "train", "evaluate", "bench_train")
 """Modules of didrive.platform.commands whose register(commands, bench) adds subcommands."""
 
 

@@ -1,0 +1,226 @@
+"""`didrive bench train`: our IQL, CQL and TD3-BC against d3rlpy 2.8.1's, and steps/s of all seven.
+
+On one dataset from our world (`--data`, else a small one collected in-process into a temporary
+directory) with rewards scaled by 0.05 (the training loop's default), both implementations get
+the same networks (CQL 3×256, the others 2×256), batch, learning rates, observation
+standardisation (d3rlpy's StandardObservationScaler given our mean/std, eps 0) and one CPU
+thread. Each trains `steps` updates, timed in interleaved chunks (ours, theirs, ours, ...) so
+that load from other processes hits both alike; each side's loop is what its own training loop
+does per step: sample a minibatch from its replay structure, one `update`. Then, on 2,048
+training rows, the agreement figures: mean Q(s, a) on dataset actions (ensemble mean) and the
+MSE of the deterministic action to the dataset action, for both.
+
+d3rlpy is imported only here (a benchmark-only dependency).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import os
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from didrive.algorithms.registry import ALGORITHM_NAMES, make_algorithm, make_config
+from didrive.algorithms.replay import Transitions
+from didrive.data.loader import load_dataset
+from didrive.platform.train import training_data
+
+REWARD_SCALE = 0.05
+CROSS_CHECKED = ("iql", "cql", "td3_bc")
+CHUNKS = 4
+AGREEMENT_ROWS = 2048
+
+
+@contextlib.contextmanager
+def dataset_path(data: Path | None) -> Iterator[Path]:
+    """`data`, or a small dataset collected in-process (no Ray) into a temporary directory."""
+    if data is not None:
+        yield Path(data)
+        return
+    from didrive.data.manifest import ShardEntry, write_manifest
+    from didrive.platform.collect import (
+        CollectConfig,
+        ShardCollector,
+        ShardTask,
+        make_plan,
+        new_manifest,
+        shard_attrs,
+    )
+
+    with tempfile.TemporaryDirectory(prefix="didrive-bench-train-") as tmp:
+        out = Path(tmp) / "ds"
+        out.mkdir()
+        config = CollectConfig(episodes=12, densities=(20,), shard_episodes=6, max_steps=200)
+        collector, entries = ShardCollector(), []
+        for shard in make_plan(config).shards:
+            s = collector.collect_shard(ShardTask(shard, config, str(out), shard_attrs(config)))
+            entries.append(ShardEntry(s["name"], s["episode_ids"], s["steps"], s["sha256"]))
+        write_manifest(out, new_manifest(config, entries))
+        yield out
+
+
+def d3rlpy_algorithm(name: str, batch_size: int, spec: Any) -> Any:
+    """d3rlpy 2.8.1's counterpart of our default config for `name`."""
+    import d3rlpy
+    from d3rlpy.models.encoders import VectorEncoderFactory
+    from d3rlpy.preprocessing import MultiplyRewardScaler, StandardObservationScaler
+
+    common = {
+        "batch_size": batch_size,
+        "gamma": 0.99,
+        "tau": 0.005,
+        "observation_scaler": StandardObservationScaler(
+            mean=np.asarray(spec.obs_mean, np.float32), std=np.asarray(spec.obs_std, np.float32),
+            eps=0.0,
+        ),
+        "reward_scaler": MultiplyRewardScaler(REWARD_SCALE),
+    }
+    if name == "iql":
+        config = d3rlpy.algos.IQLConfig(
+            actor_learning_rate=3e-4, critic_learning_rate=3e-4, expectile=0.7, weight_temp=3.0,
+            max_weight=100.0, n_critics=2, **common,
+        )
+    elif name == "td3_bc":
+        config = d3rlpy.algos.TD3PlusBCConfig(
+            actor_learning_rate=3e-4, critic_learning_rate=3e-4, alpha=2.5,
+            update_actor_interval=2, target_smoothing_sigma=0.2, target_smoothing_clip=0.5,
+            n_critics=2, **common,
+        )
+    else:
+        deep = VectorEncoderFactory(hidden_units=[256, 256, 256])
+        config = d3rlpy.algos.CQLConfig(
+            actor_learning_rate=3e-5, critic_learning_rate=3e-4, temp_learning_rate=3e-5,
+            alpha_learning_rate=0.0, conservative_weight=5.0, n_action_samples=10, n_critics=2,
+            actor_encoder_factory=deep, critic_encoder_factory=deep, **common,
+        )
+    return config.create(device="cpu:0")
+
+
+def timed_chunks(steps_of: dict[str, Callable[[], None]], steps: int) -> dict[str, float]:
+    """Seconds each side spends on `steps` steps, run in CHUNKS interleaved chunks."""
+    seconds = dict.fromkeys(steps_of, 0.0)
+    per_chunk = [steps // CHUNKS + (i < steps % CHUNKS) for i in range(CHUNKS)]
+    for count in per_chunk:
+        for side, step in steps_of.items():
+            started = time.perf_counter()
+            for _ in range(count):
+                step()
+            seconds[side] += time.perf_counter() - started
+    return seconds
+
+
+def cross_check(
+    name: str, transitions: Transitions, spec: Any, d3_dataset: Any, steps: int, batch_size: int,
+    seed: int,
+) -> dict[str, Any]:
+    config = make_config(name, overrides={"batch_size": batch_size})
+    ours = make_algorithm(name, spec, config, seed=seed)
+    generator = torch.Generator().manual_seed(seed)
+    theirs = d3rlpy_algorithm(name, batch_size, spec)
+    theirs.build_with_dataset(d3_dataset)
+    for _ in range(3):  # warm-up (allocator, first-call costs), not timed
+        ours.update(transitions.sample(batch_size, generator))
+        theirs.update(d3_dataset.sample_transition_batch(batch_size))
+    seconds = timed_chunks(
+        {
+            "ours": lambda: ours.update(transitions.sample(batch_size, generator)),
+            "d3rlpy": lambda: theirs.update(d3_dataset.sample_transition_batch(batch_size)),
+        },
+        steps,
+    )
+    rows = torch.randperm(transitions.size, generator=generator)[:AGREEMENT_ROWS]
+    obs, actions = transitions.observations[rows], transitions.actions[rows]
+    with torch.no_grad():
+        our_q = ours.critic(ours.normalizer(obs), actions).mean(0)
+        our_actions = ours.act(obs)
+    their_q = theirs.predict_value(obs.numpy(), actions.numpy())
+    their_actions = torch.as_tensor(theirs.predict(obs.numpy()))
+    ours_rate, theirs_rate = steps / seconds["ours"], steps / seconds["d3rlpy"]
+    return {
+        "steps_per_s": round(ours_rate, 2),
+        "d3rlpy_steps_per_s": round(theirs_rate, 2),
+        "ratio": round(ours_rate / theirs_rate, 3),
+        "mean_q_data": round(float(our_q.mean()), 4),
+        "d3rlpy_mean_q_data": round(float(np.mean(their_q)), 4),
+        "action_mse": round(float((our_actions - actions).pow(2).mean()), 4),
+        "d3rlpy_action_mse": round(float((their_actions - actions).pow(2).mean()), 4),
+    }
+
+
+def speed(name: str, transitions: Transitions, spec: Any, batch_size: int, steps: int) -> float:
+    algo = make_algorithm(name, spec, make_config(name, overrides={"batch_size": batch_size}))
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(2):
+        algo.update(transitions.sample(batch_size, generator))
+    started = time.perf_counter()
+    for _ in range(steps):
+        algo.update(transitions.sample(batch_size, generator))
+    return steps / (time.perf_counter() - started)
+
+
+def run_train_bench(
+    data: Path | None = None,
+    steps: int = 200,
+    batch_sizes: tuple[int, ...] = (256, 1024),
+    speed_steps: int = 10,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Lines for people and the figures for --json (see the module docstring)."""
+    from didrive.data.export import to_d3rlpy
+
+    torch.set_num_threads(1)
+    load = os.getloadavg()[0]
+    with dataset_path(data) as path:
+        dataset = load_dataset(path)
+        transitions, spec = training_data(dataset, REWARD_SCALE)
+        d3_dataset = to_d3rlpy(dataset, split="train")
+    lines = [
+        f"dataset {data or 'collected in-process (12 episodes)'}: {transitions.size:,} training "
+        f"transitions; rewards x{REWARD_SCALE}; 1 thread; load average before {load:.2f}",
+    ]
+    cross: dict[str, Any] = {}
+    for name in CROSS_CHECKED:
+        cross[name] = result = cross_check(
+            name, transitions, spec, d3_dataset, steps, batch_sizes[0], seed
+        )
+        lines.append(
+            f"{name:7s} batch {batch_sizes[0]}: ours {result['steps_per_s']:7.1f} steps/s, "
+            f"d3rlpy {result['d3rlpy_steps_per_s']:7.1f} -> x{result['ratio']:.2f}; after "
+            f"{steps} steps mean Q(s,a) {result['mean_q_data']:.3f} vs "
+            f"{result['d3rlpy_mean_q_data']:.3f}, action MSE {result['action_mse']:.4f} vs "
+            f"{result['d3rlpy_action_mse']:.4f}"
+        )
+    table: dict[str, Any] = {}
+    for name in ALGORITHM_NAMES:
+        try:
+            importlib.import_module(f"didrive.algorithms.{name}")
+        except ImportError as error:
+            table[name] = {"skipped": f"not importable: {error}"}
+            lines.append(f"{name:13s} skipped (not importable: {error})")
+            continue
+        rates = {
+            str(size): round(speed(name, transitions, spec, size, speed_steps), 2)
+            for size in batch_sizes
+        }
+        table[name] = rates
+        lines.append(
+            f"{name:13s} " + ", ".join(f"batch {k}: {v:7.2f} steps/s" for k, v in rates.items())
+        )
+    return {
+        "lines": lines,
+        "transitions": transitions.size,
+        "steps": steps,
+        "batch_size": batch_sizes[0],
+        "reward_scale": REWARD_SCALE,
+        "load_average_before": round(load, 2),
+        "cross_check": cross,
+        "ratio_vs_d3rlpy": {name: cross[name]["ratio"] for name in CROSS_CHECKED},
+        "steps_per_s": table,
+    }
