@@ -348,8 +348,10 @@ class DiDrive(AgentBase):
 
         w = log_w.exp()
         with torch.no_grad():
-            probe = GuidanceGradient(nets["guidance_ema"], states[:64], 1, self.diffusion.steps)
-            grad_norm = probe(noisy[:64], t[:64]).norm(dim=-1).mean()
+            # ‖∇_a g̃‖ on the first copy of up to 64 rows: cheap next to the batch's updates.
+            rows = min(64, batch.size)
+            probe = GuidanceGradient(nets["guidance_ema"], states[:rows], 1, self.diffusion.steps)
+            grad_norm = probe(noisy[::copies][:rows], t[::copies][:rows]).norm(dim=-1).mean()
         return {
             **{name: loss.detach() for name, loss in losses.items()},
             **stats,

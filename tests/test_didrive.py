@@ -1,0 +1,259 @@
+"""DiDrive: ablation rows build without the switched-off modules, fast paths equal the reference
+maths, both training stages give finite and reproducible losses, and learning with known answers
+(the 8-mode bandit; a few real driving steps).
+
+Reduced widths and step counts throughout (the paper-size networks are exercised by
+`didrive bench policy`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from toy_tasks import multimodal_bandit, nearest_mode
+
+from didrive.algorithms.base import NonFiniteLossError, Spec
+from didrive.algorithms.config import with_overrides
+from didrive.algorithms.didrive import (
+    Config,
+    DiDrive,
+    GuidanceGradient,
+    guidance_loss,
+    log_density_ratio,
+    select_by_ensemble_mean,
+    soft_chi2_conjugate,
+    value_loss,
+)
+from didrive.algorithms.diffusion import repeat_rows
+from didrive.algorithms.replay import Transitions
+from didrive.data.layout import MODALITIES
+
+SMALL = {
+    "rhdif.width": 32, "rhdif.hidden": 64, "rhdif.blocks": 1, "rhdif.time_dim": 16,
+    "rgse.risk_hidden": 16, "cmcm.heads": 2,
+    "critic.hidden": [64, 64], "value.hidden": [64, 64], "guidance.net.hidden": [64, 64],
+    "guidance.time_dim": 16, "critics": 4, "candidates": 8, "batch_size": 64,
+}
+ROWS = {  # paper Table "ablation": (3DICE, RGSE, CMCM)
+    "A": (False, True, True),
+    "B": (True, False, False),
+    "C": (True, True, False),
+    "D": (True, False, True),
+    "E": (True, True, True),
+}
+RGSE_ONLY = ("risk_mlp", "type_embedding", "vehicle_encoder")
+CMCM_ONLY = ("attention", "context_gate", "latent_gate", "w_self")
+
+
+def small_config(**overrides: object) -> Config:
+    return with_overrides(Config(), {**SMALL, **overrides})
+
+
+def toy_spec() -> Spec:
+    return multimodal_bandit(n=256).spec
+
+
+@pytest.mark.parametrize("row", sorted(ROWS))
+def test_ablation_rows_build_without_the_switched_off_modules(row: str) -> None:
+    dice, rgse, cmcm = ROWS[row]
+    config = small_config(dice_enabled=dice, **{"rgse.enabled": rgse, "cmcm.enabled": cmcm},
+                          pretrain_steps=1)
+    task = multimodal_bandit(n=256)
+    agent = DiDrive(config, task.spec)
+    names = [name for name, _ in agent.nets.named_parameters()]
+    assert any(part in name for name in names for part in RGSE_ONLY) == rgse
+    assert any(part in name for name in names for part in CMCM_ONLY) == cmcm
+    assert any(name.startswith(("critic", "value", "guidance")) for name in names) == dice
+    for _ in range(2):  # one update per stage
+        stats = agent.update(task.transitions.sample(32, agent.generator))
+        assert all(math.isfinite(v) for v in stats.values()), stats
+    obs = torch.as_tensor(task.observations[:5])
+    actions = agent.act(obs)
+    assert actions.shape == (5, 2) and actions.abs().max() <= 1.0
+    diag = agent.diagnose(obs)
+    assert diag["modality_risk_weights"].shape == (5, len(MODALITIES))
+    torch.testing.assert_close(diag["modality_risk_weights"].sum(-1), torch.ones(5))
+    activation = diag["risk_gate_activation"]
+    assert activation.shape == (5,)
+    if rgse:  # σ(·) in (0, 1)
+        assert bool(((activation > 0) & (activation < 1)).all())
+    else:
+        assert bool(activation.isnan().all())
+
+
+def test_fast_paths_equal_the_reference_maths() -> None:
+    torch.manual_seed(0)
+    agent = DiDrive(small_config(), toy_spec())
+    obs = 3 * torch.randn(3, 307)
+    states = agent.normalizer(obs)
+    denoiser = agent.nets["denoiser"]
+    noisy, t = torch.randn(12, 2), torch.randint(0, 15, (12,))
+    with torch.no_grad():
+        context = repeat_rows(denoiser.encode(obs), 4)
+        torch.testing.assert_close(denoiser.sampler(15)(noisy, t, context),
+                                   denoiser(noisy, t, context))
+    probe = noisy.clone().requires_grad_(True)
+    energy = agent.nets["guidance"](repeat_rows(states, 4), probe, t).sum()
+    (expected,) = torch.autograd.grad(energy, probe)
+    with torch.no_grad():
+        analytic = GuidanceGradient(agent.nets["guidance"], states, 4, 15)(noisy, t)
+        torch.testing.assert_close(analytic, expected)
+        candidates = torch.rand(12, 2) * 2 - 1
+        q = agent.nets["critic"](repeat_rows(states, 4), candidates).mean(0).view(3, 4)
+        best = candidates.view(3, 4, 2)[torch.arange(3), q.argmax(1)]
+        torch.testing.assert_close(select_by_ensemble_mean(agent.nets["critic"], states,
+                                                           candidates, 4), best)
+
+
+def test_loss_pieces() -> None:
+    y = torch.linspace(-50, 50, 101)
+    log_w = log_density_ratio(y, w_max=100.0)
+    w = torch.where(y >= 0, y / 2 + 1, torch.exp(y)).clamp(1e-40, 100.0)
+    torch.testing.assert_close(log_w.exp(), w)
+    assert bool((log_w.exp() >= 0).all())
+    torch.testing.assert_close(soft_chi2_conjugate(torch.tensor([-1.0, 2.0])),
+                               torch.tensor([math.exp(-1) - 1, 3.0]))
+    # the paper's clamp at 0 removes the gradient of the y < 0 branch (V above Q̃)
+    v = torch.tensor([2.0], requires_grad=True)
+    kwargs = {"alpha": 1.0, "gamma": 0.99, "c_clip": 10.0, "lambda_v": 0.0}
+    for clamp, expected in ((True, 0.01), (False, 0.01 - math.exp(-1.0))):
+        (grad,) = torch.autograd.grad(
+            value_loss(torch.tensor([1.0]), v, v, clamp_at_zero=clamp, **kwargs), v
+        )
+        assert grad.item() == pytest.approx(expected, abs=1e-6)
+    # IGL: the paper's value where e^{-g} is representable, finite where it is not
+    g = torch.tensor([-0.5, 0.0, 2.0])
+    lw = torch.tensor([0.3, -1.0, 1.0])
+    naive = (lw.exp() * torch.exp(-g) + g).mean() + 0.1 * g.var() + 0.2 * g.mean().abs()
+    torch.testing.assert_close(guidance_loss(g, lw, lambda_var=0.1, lambda_mean=0.2), naive)
+    extreme = torch.tensor([-1000.0, 0.0], requires_grad=True)
+    loss = guidance_loss(extreme, torch.tensor([4.0, 0.0]), lambda_var=0.0, lambda_mean=0.0)
+    (grad,) = torch.autograd.grad(loss, extreme)
+    assert math.isfinite(loss.item()) and bool(grad.isfinite().all())
+
+
+def _run(seed: int, steps: int = 4) -> tuple[list[dict[str, float]], torch.Tensor]:
+    task = multimodal_bandit(n=256)
+    agent = DiDrive(small_config(pretrain_steps=2), task.spec, seed=seed)
+    history = [agent.update(task.transitions.sample(32, agent.generator)) for _ in range(steps)]
+    return history, agent.act(torch.as_tensor(task.observations[:6]))
+
+
+def test_both_stages_finite_and_deterministic() -> None:
+    history, actions = _run(0)
+    assert set(history[0]) == {"behaviour_loss"}
+    assert {"critic_loss", "value_loss", "guidance_loss", "w_mean", "v_mean",
+            "guidance_grad_norm"} <= set(history[-1])
+    assert all(math.isfinite(v) for stats in history for v in stats.values())
+    again, actions_again = _run(0)
+    assert again == history
+    assert torch.equal(actions, actions_again)
+    other, _ = _run(1)
+    assert other != history
+
+
+def test_non_finite_reward_stops_training_with_a_clear_message() -> None:
+    task = multimodal_bandit(n=256)
+    agent = DiDrive(small_config(pretrain_steps=0), task.spec)
+    batch = task.transitions.sample(32, agent.generator)
+    poisoned = type(batch)(**{**batch.__dict__, "rewards": torch.full((32,), float("nan"))})
+    before = {k: v.clone() for k, v in agent.nets["critic"].state_dict().items()}
+    with pytest.raises(NonFiniteLossError, match="critic_loss=nan"):
+        agent.update(poisoned)
+    for name, value in agent.nets["critic"].state_dict().items():
+        assert torch.equal(value, before[name])  # no optimiser step was taken
+
+
+# -- learning with known answers -----------------------------------------------------------------
+
+BANDIT = {
+    **SMALL, "batch_size": 256, "candidates": 32, "critics": 16, "alpha": 0.1,
+    "behaviour_lr": 1e-3, "value_lr": 1e-3, "critic_lr": 1e-3, "guidance_lr": 1e-3,
+    "eta": 0.9, "tau": 0.05, "pretrain_steps": 800,
+}
+DICE_STEPS = 400
+
+
+@pytest.fixture(scope="module")
+def bandit() -> dict[str, object]:
+    """One agent: 800 behaviour updates (candidates recorded), then 400 3DICE updates."""
+    task = multimodal_bandit(n=16384)
+    config = with_overrides(Config(), BANDIT)
+    agent = DiDrive(config, task.spec)
+    for _ in range(config.pretrain_steps):
+        agent.update(task.transitions.sample(config.batch_size, agent.generator))
+    obs = torch.as_tensor(task.observations[:512])
+    behaviour = agent.sample_actions(obs, 0.0, select=False).numpy()
+    for _ in range(DICE_STEPS):
+        agent.update(task.transitions.sample(config.batch_size, agent.generator))
+    return {"task": task, "agent": agent, "obs": obs, "behaviour": behaviour}
+
+
+def test_behaviour_diffusion_reproduces_all_eight_modes(bandit: dict) -> None:
+    """Measured shares 0.09–0.15 per mode (1/8 = 0.125 in the data)."""
+    samples = bandit["behaviour"]
+    shares = np.bincount(nearest_mode(samples), minlength=8) / len(samples)
+    assert shares.min() > 0.06 and shares.max() < 0.2, shares
+
+
+def test_didrive_picks_the_best_mode(bandit: dict) -> None:
+    """Guided sampling moves candidates towards mode 4 and the Q argmax picks it.
+
+    Measured: mode-4 share of candidates 0.14 unguided -> 0.24 guided; chosen mode 4 in
+    0.90–0.92 of states; reward 0.46–0.49 against the behaviour data's 0.30.
+    """
+    agent, task, obs = bandit["agent"], bandit["task"], bandit["obs"]
+    guided = agent.sample_actions(obs, agent.config.guidance_scale, select=False).numpy()
+    unguided_share = float((nearest_mode(bandit["behaviour"]) == 4).mean())
+    assert float((nearest_mode(guided) == 4).mean()) > unguided_share + 0.05
+    chosen = agent.act(obs).numpy()
+    assert float((nearest_mode(chosen) == 4).mean()) >= 0.9
+    assert task.evaluate(agent.act) > task.behaviour_return + 0.1
+
+
+def _driving_transitions(steps: int = 160) -> Transitions:
+    from didrive.platform.world.config import WorldConfig
+    from didrive.platform.world.env import DrivingEnv
+    from didrive.platform.world.policies import make_policy
+
+    env = DrivingEnv(WorldConfig(map="town03", vehicles=20, max_steps=steps // 2))
+    rows: dict[str, list] = {k: [] for k in ("obs", "act", "rew", "next", "done")}
+    starts = []
+    for seed, name in ((0, "expert"), (1, "random")):
+        obs, _ = env.reset(seed=seed)
+        policy = make_policy(name)
+        policy.reset(env, seed)
+        starts.append(len(rows["obs"]))
+        done = False
+        while not done:
+            action = np.clip(policy.act(obs, env), -1.0, 1.0)
+            nxt, reward, terminated, truncated, _ = env.step(action)
+            for key, value in zip(rows, (obs, action, reward, nxt, float(terminated)),
+                                  strict=True):
+                rows[key].append(value)
+            obs, done = nxt, terminated or truncated
+    arrays = {k: np.asarray(v, dtype=np.float32) for k, v in rows.items()}
+    return Transitions.from_arrays(arrays["obs"], arrays["act"], arrays["rew"] / 10.0,
+                                   arrays["next"], arrays["done"], np.asarray(starts))
+
+
+def test_losses_fall_on_real_driving_steps() -> None:
+    """Two short Town03 episodes (expert + random): both stages' losses fall.
+
+    Measured: behaviour loss first-5 mean ~0.9 -> last-10 mean ~0.3; critic loss falls by
+    more than half over 60 updates.
+    """
+    data = _driving_transitions()
+    spec = Spec.from_arrays(data.observations.numpy(), data.actions.numpy())
+    agent = DiDrive(small_config(pretrain_steps=150, behaviour_lr=1e-3, critic_lr=1e-3,
+                                 value_lr=1e-3, guidance_lr=1e-3), spec)
+    history = [agent.update(data.sample(64, agent.generator)) for _ in range(210)]
+    bc = [h["behaviour_loss"] for h in history[:150]]
+    assert np.mean(bc[-10:]) < 0.6 * np.mean(bc[:5])
+    critic = [h["critic_loss"] for h in history[150:]]
+    assert np.mean(critic[-10:]) < 0.5 * np.mean(critic[:5])
+    diag = agent.diagnose(data.observations[:8])
+    assert bool(diag["risk_gate_activation"].isfinite().all())
