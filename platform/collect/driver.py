@@ -60,6 +60,7 @@ from didrive.platform.collect.plan import (
 )
 from didrive.platform.collect.recorder import FaultInjection, ShardCollector, ShardTask
 from didrive.platform.provenance import git_revision, package_versions
+from didrive.platform.raycluster import init_ray
 
 DEFAULT_MAX_RESTARTS = 2
 DEFAULT_MAX_TASK_RETRIES = 2
@@ -366,7 +367,7 @@ def collect(
     )
     if not todo:
         return result
-    started_ray = _init_ray(options)
+    started_ray = init_ray(options.address, options.workers)
     try:
         cpus = ray.cluster_resources().get("CPU", 0)
         if cpus < min(options.workers, len(todo)):
@@ -376,23 +377,6 @@ def collect(
         if started_ray:
             ray.shutdown()
     return result
-
-
-def _init_ray(options: RunOptions) -> bool:
-    if ray.is_initialized():
-        return False
-    runtime_env = {"env_vars": {"PYGAME_HIDE_SUPPORT_PROMPT": "1", "OMP_NUM_THREADS": "1"}}
-    if options.address:
-        ray.init(address=options.address, runtime_env=runtime_env, log_to_driver=True)
-    else:
-        ray.init(
-            address="local",
-            num_cpus=options.workers,
-            include_dashboard=False,
-            runtime_env=runtime_env,
-            object_store_memory=128 * 1024**2,
-        )
-    return True
 
 
 class _Driver:

@@ -1,0 +1,90 @@
+"""`didrive evaluate (--checkpoint C | --policy NAME) [--map M,…] [--vehicles …] --out DIR`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def register(commands: Any, bench: Any) -> None:
+    """Add `evaluate`."""
+    del bench
+    evaluate = commands.add_parser(
+        "evaluate", help="closed-loop evaluation on Ray evaluator actors (Parquet + summary)"
+    )
+    source = evaluate.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", help="a checkpoint written by `didrive train`")
+    source.add_argument("--policy", help="a world policy instead (expert, random, uniform)")
+    evaluate.add_argument("--label", help="method name in results (default: the algorithm)")
+    evaluate.add_argument("--map", default="town03,town05", help="comma-separated maps")
+    evaluate.add_argument("--vehicles", default="20,40,60", help="comma-separated densities")
+    evaluate.add_argument("--episodes", type=int, default=100, help="per map and density")
+    evaluate.add_argument("--workers", type=int, default=2)
+    evaluate.add_argument("--address", help="an existing Ray cluster (default: local Ray)")
+    evaluate.add_argument("--seed", type=int, default=0, help="evaluation seed (paired episodes)")
+    evaluate.add_argument("--max-steps", type=int, default=1000)
+    evaluate.add_argument("--out", required=True)
+    evaluate.add_argument("--no-progress", action="store_true")
+    evaluate.add_argument("--json", action="store_true", help="add a JSON line with the summary")
+    evaluate.set_defaults(func=cmd_evaluate)
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from didrive.platform.cli import emit, parse_densities
+    from didrive.platform.evaluate.driver import (
+        EvalConfig,
+        EvaluateError,
+        PolicySource,
+        evaluate,
+    )
+
+    maps = tuple(part.strip() for part in args.map.split(",") if part.strip())
+    config = EvalConfig(
+        maps=maps,
+        densities=tuple(parse_densities(args.vehicles)),
+        episodes=args.episodes,
+        seed=args.seed,
+        max_steps=args.max_steps,
+    )
+    if args.checkpoint:
+        source = PolicySource.from_checkpoint(Path(args.checkpoint), args.label)
+    else:
+        source = PolicySource.from_world_policy(args.policy)
+    bar = None if args.no_progress else _bar(len(maps) * len(config.densities) * args.episodes)
+    try:
+        result = evaluate(
+            source,
+            config,
+            workers=args.workers,
+            address=args.address,
+            out=Path(args.out),
+            progress=None if bar is None else lambda done, total: bar.update(done - bar.n),
+        )
+    except EvaluateError as error:
+        print(f"didrive: error: {error}", file=sys.stderr)
+        return 1
+    finally:
+        if bar is not None:
+            bar.close()
+    lines = [
+        f"{entry['method']} {entry['map']} {entry['vehicles']} vehicles: "
+        f"SR {entry['success']['mean']:.0%} "
+        f"[{entry['success']['ci_low']:.0%}, {entry['success']['ci_high']:.0%}], "
+        f"reward {entry['return']['mean']:.1f}, distance {entry['distance']['mean']:.0f} m, "
+        f"collision {entry['collision']['mean']:.0%}, off-road {entry['offroad']['mean']:.0%}"
+        for entry in result.summary
+    ]
+    lines.append(
+        f"{result.rows.height} episodes in {result.seconds:.1f} s "
+        f"({result.episodes_per_minute:.1f}/min); results in {args.out}"
+    )
+    emit(lines, {"summary": result.summary, "failures": result.failures}, args.json)
+    return 0
+
+
+def _bar(total: int) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="evaluate", unit="ep", mininterval=1.0)

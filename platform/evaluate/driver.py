@@ -1,0 +1,348 @@
+"""Closed-loop evaluation on Ray evaluator actors, with fault tolerance and paired seeds.
+
+Every evaluator actor receives the policy's weights once (one object in the Ray object store,
+built into an algorithm when the actor starts) and keeps one environment per (map, density).
+The driver keeps W actors busy with one episode per task. A task whose actor dies mid-episode
+is retried by Ray on the restarted actor (`max_restarts` / `max_task_retries`), and an actor
+that is gone for good is replaced and its episode resubmitted: the rerun uses the same seed and
+gives the same row, results are keyed by (map, density, episode id), and each key is stored
+once, so no episode is lost or counted twice.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import polars as pl
+import ray
+from ray.exceptions import RayActorError, RayTaskError
+
+from didrive.platform.evaluate.episode import (
+    EvalEpisode,
+    LearnedPolicy,
+    plan_episodes,
+    run_eval_episode,
+)
+from didrive.platform.evaluate.metrics import summarize
+from didrive.platform.provenance import git_revision, package_versions
+from didrive.platform.raycluster import init_ray
+from didrive.platform.world.config import MAP_NAMES, WorldConfig
+from didrive.platform.world.env import DrivingEnv
+from didrive.platform.world.policies import POLICIES, DrivingPolicy, make_policy
+
+EPISODES_NAME = "episodes.parquet"
+SUMMARY_NAME = "summary.json"
+MAX_RESTARTS = 2
+MAX_TASK_RETRIES = 2
+MAX_RESUBMITS = 3
+"""Replacement actors one episode may use before the evaluation gives up on it."""
+
+
+class EvaluateError(RuntimeError):
+    """An evaluation that cannot complete (an episode that raises, an actor that keeps dying)."""
+
+
+def _first_line(error: BaseException) -> str:
+    text = str(getattr(error, "cause", None) or error).strip().splitlines()
+    return text[-1] if text else type(error).__name__
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Which episodes to run: maps × densities × episode ids, all seeds fixed by `seed`."""
+
+    maps: tuple[str, ...] = ("town03",)
+    densities: tuple[int, ...] = (20, 40, 60)
+    episodes: int = 100
+    """Episodes per (map, density): the paper's 100."""
+    seed: int = 0
+    """Evaluation seed; the same for every method gives paired comparisons."""
+    max_steps: int = 1000
+    """Episode horizon; success = no collision or off-road within it (the paper's 1000)."""
+
+    def __post_init__(self) -> None:
+        unknown = [m for m in self.maps if m not in MAP_NAMES]
+        if not self.maps or unknown:
+            raise ValueError(f"--map: unknown map(s) {unknown}; choose from {list(MAP_NAMES)}")
+        if not self.densities or any(v <= 0 for v in self.densities):
+            raise ValueError(f"--vehicles: densities must be > 0, got {list(self.densities)}")
+        if self.episodes < 1:
+            raise ValueError(f"--episodes: must be >= 1, got {self.episodes}")
+        if self.max_steps < 1:
+            raise ValueError(f"--max-steps: must be >= 1, got {self.max_steps}")
+
+
+@dataclass(frozen=True)
+class PolicySource:
+    """A checkpoint's bytes (shipped once to every actor) or a world policy by name."""
+
+    label: str
+    """The method name used in results and reports (e.g. 'didrive', 'iql', 'expert')."""
+    checkpoint: bytes | None = None
+    world_policy: str | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_checkpoint(cls, path: Path, label: str | None = None) -> PolicySource:
+        from didrive.algorithms.checkpoint import read_checkpoint
+
+        payload = read_checkpoint(path)  # validates before anything is shipped anywhere
+        meta = {"checkpoint": str(path), "algorithm": payload["algorithm"],
+                "step": int(payload["step"]), **_train_facts(payload.get("meta", {}))}
+        return cls(label or payload["algorithm"], Path(path).read_bytes(), None, meta)
+
+    @classmethod
+    def from_world_policy(cls, name: str) -> PolicySource:
+        if name not in POLICIES:
+            raise ValueError(f"--policy: unknown policy {name!r}; choose one of {sorted(POLICIES)}")
+        return cls(name, None, name, {"policy": name})
+
+    def build(self) -> DrivingPolicy:
+        if self.world_policy is not None:
+            return make_policy(self.world_policy)
+        from didrive.algorithms.checkpoint import load_checkpoint
+
+        assert self.checkpoint is not None
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "checkpoint.pt"
+            path.write_bytes(self.checkpoint)
+            loaded = load_checkpoint(path)
+        return LearnedPolicy(loaded.algorithm, self.label)
+
+
+def _train_facts(meta: dict[str, Any]) -> dict[str, Any]:
+    train = meta.get("train", {}) if isinstance(meta, dict) else {}
+    return {
+        "train_seed": train.get("seed"),
+        "dataset_fingerprint": meta.get("dataset_fingerprint") if isinstance(meta, dict) else None,
+    }
+
+
+@dataclass(frozen=True)
+class EvalFault:
+    """Test hook: the actor running `episode_id` exits after `after_steps` decisions, once."""
+
+    episode_id: int
+    after_steps: int
+    marker: str
+
+
+class _FaultyPolicy:
+    def __init__(self, inner: DrivingPolicy, fault: EvalFault) -> None:
+        self.inner, self.fault, self.count = inner, fault, 0
+        self.name = inner.name
+
+    def reset(self, env: DrivingEnv, seed: int) -> None:
+        self.count = 0
+        self.inner.reset(env, seed)
+
+    def act(self, observation: Any, env: DrivingEnv) -> Any:
+        self.count += 1
+        marker = Path(self.fault.marker)
+        if self.count >= self.fault.after_steps and not marker.exists():
+            marker.write_text(f"pid {os.getpid()} died in episode {self.fault.episode_id}")
+            os._exit(1)
+        return self.inner.act(observation, env)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+
+class EvalWorker:
+    """Runs evaluation episodes in one process (the Ray actor class, usable without Ray)."""
+
+    def __init__(self, source: PolicySource, max_steps: int) -> None:
+        import torch
+
+        torch.set_num_threads(1)
+        self.source = source
+        self.max_steps = max_steps
+        self.policy = source.build()
+        self._envs: dict[tuple[str, int], DrivingEnv] = {}
+
+    def env(self, map_name: str, vehicles: int) -> DrivingEnv:
+        key = (map_name, vehicles)
+        if key not in self._envs:
+            world = WorldConfig(map=map_name, vehicles=vehicles, max_steps=self.max_steps)
+            self._envs[key] = DrivingEnv(world)
+        return self._envs[key]
+
+    def run(self, episode: EvalEpisode, fault: EvalFault | None = None) -> dict[str, Any]:
+        policy: Any = self.policy
+        if fault is not None and fault.episode_id == episode.episode_id:
+            policy = _FaultyPolicy(self.policy, fault)
+        row = run_eval_episode(self.env(episode.map, episode.vehicles), policy, episode,
+                               self.source.label)
+        row["pid"] = os.getpid()
+        return row
+
+    def pid(self) -> int:
+        return os.getpid()
+
+
+EvaluatorActor = ray.remote(
+    num_cpus=1, max_restarts=MAX_RESTARTS, max_task_retries=MAX_TASK_RETRIES
+)(EvalWorker)
+
+
+@dataclass
+class EvalResult:
+    rows: pl.DataFrame
+    summary: list[dict[str, Any]]
+    seconds: float
+    failures: list[str] = field(default_factory=list)
+    """Episodes resubmitted after their actor was gone for good."""
+    out: Path | None = None
+
+    @property
+    def episodes_per_minute(self) -> float:
+        return self.rows.height / self.seconds * 60 if self.seconds else 0.0
+
+
+Progress = Callable[[int, int], None]
+
+
+def evaluate(
+    source: PolicySource,
+    config: EvalConfig,
+    *,
+    workers: int = 2,
+    address: str | None = None,
+    out: Path | None = None,
+    fault: EvalFault | None = None,
+    progress: Progress | None = None,
+) -> EvalResult:
+    """Run every planned episode on `workers` Ray actors; write Parquet + summary if `out`."""
+    if workers < 1:
+        raise ValueError(f"--workers: must be >= 1, got {workers}")
+    episodes = plan_episodes(config.seed, config.maps, config.densities, config.episodes)
+    started_ray = init_ray(address, workers)
+    try:
+        started = time.perf_counter()
+        rows, failures = _run(source, config, episodes, workers, fault, progress)
+        seconds = time.perf_counter() - started
+    finally:
+        if started_ray:
+            ray.shutdown()
+    return finish(source, config, rows, seconds, failures, out)
+
+
+def evaluate_in_process(
+    source_policy: DrivingPolicy, label: str, config: EvalConfig
+) -> pl.DataFrame:
+    """The same episodes in this process (periodic evaluation during training, no Ray)."""
+    envs: dict[tuple[str, int], DrivingEnv] = {}
+    rows = []
+    for episode in plan_episodes(config.seed, config.maps, config.densities, config.episodes):
+        key = (episode.map, episode.vehicles)
+        if key not in envs:
+            envs[key] = DrivingEnv(WorldConfig(map=episode.map, vehicles=episode.vehicles,
+                                               max_steps=config.max_steps))
+        rows.append(run_eval_episode(envs[key], source_policy, episode, label))
+    return pl.DataFrame(rows)
+
+
+def _run(
+    source: PolicySource,
+    config: EvalConfig,
+    episodes: Sequence[EvalEpisode],
+    workers: int,
+    fault: EvalFault | None,
+    progress: Progress | None,
+) -> tuple[list[dict[str, Any]], list[str]]:
+    source_ref = ray.put(source)
+    actors = [EvaluatorActor.remote(source_ref, config.max_steps) for _ in range(workers)]
+    todo = list(reversed(episodes))
+    pending: dict[Any, tuple[Any, EvalEpisode]] = {}
+    results: dict[tuple[str, int, int], dict[str, Any]] = {}
+    failures: list[str] = []
+    idle = list(actors)
+    try:
+        while todo or pending:
+            while idle and todo:
+                actor, episode = idle.pop(), todo.pop()
+                pending[actor.run.remote(episode, fault)] = (actor, episode)
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            actor, episode = pending.pop(ready[0])
+            key = (episode.map, episode.vehicles, episode.episode_id)
+            try:
+                row = ray.get(ready[0])
+            except RayTaskError as error:  # the episode itself raised: rerunning cannot help
+                raise EvaluateError(f"episode {key} failed: {_first_line(error)}") from None
+            except RayActorError as error:
+                failures.append(f"{key}: {type(error).__name__}")
+                if sum(f.startswith(f"{key}:") for f in failures) > MAX_RESUBMITS:
+                    raise EvaluateError(f"episode {key}: its actor died {MAX_RESUBMITS + 1} "
+                                        "times; giving up") from None
+                ray.kill(actor, no_restart=True)
+                actors.remove(actor)
+                replacement = EvaluatorActor.remote(source_ref, config.max_steps)
+                actors.append(replacement)
+                idle.append(replacement)
+                todo.append(episode)
+                continue
+            if key in results:
+                raise RuntimeError(f"episode {key} returned twice")
+            results[key] = row
+            idle.append(actor)
+            if progress is not None:
+                progress(len(results), len(episodes))
+    finally:
+        for actor in actors:
+            ray.kill(actor, no_restart=True)
+    return [results[(e.map, e.vehicles, e.episode_id)] for e in episodes], failures
+
+
+def finish(
+    source: PolicySource,
+    config: EvalConfig,
+    rows: list[dict[str, Any]],
+    seconds: float,
+    failures: list[str],
+    out: Path | None,
+) -> EvalResult:
+    frame = pl.DataFrame(rows)
+    if source.meta.get("train_seed") is not None:
+        frame = frame.with_columns(pl.lit(source.meta["train_seed"]).alias("train_seed"))
+    summary = summarize(frame, seed=config.seed)
+    result = EvalResult(frame, summary, seconds, failures, out)
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        frame.write_parquet(out / EPISODES_NAME)
+        latency = frame["latency_ms_mean"].fill_nan(0.0) * frame["steps"]
+        policy_seconds = float(latency.sum()) / 1000
+        document = {
+            "method": source.label,
+            "source": source.meta,
+            "config": {**asdict(config), "maps": list(config.maps),
+                       "densities": list(config.densities)},
+            "episodes": frame.height,
+            "seconds": seconds,
+            "episodes_per_minute": result.episodes_per_minute,
+            "policy_time_share": policy_seconds / max(float(frame["episode_seconds"].sum()), 1e-9),
+            "failures": failures,
+            "git_revision": git_revision(),
+            "package_versions": package_versions(),
+            "summary": summary,
+        }
+        (out / SUMMARY_NAME).write_text(json.dumps(_json_safe(document), indent=2))
+    return result
+
+
+def _json_safe(value: Any) -> Any:
+    """NaN -> None (JSON has no NaN), recursively."""
+    if isinstance(value, float):
+        return value if value == value and abs(value) != float("inf") else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    return value

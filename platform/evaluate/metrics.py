@@ -1,0 +1,109 @@
+"""Aggregates of evaluation rows: means with 95 % bootstrap intervals, IQM, across seeds.
+
+One row per episode (see episode.py). Per group (method, map, vehicles) every metric gets its
+mean and a percentile bootstrap interval over episodes (seeded, so a report is reproducible).
+When rows carry several training seeds (`train_seed`), `across_seeds` summarises the per-seed
+means instead: the mean over seeds with a bootstrap interval over seeds, and the interquartile
+mean (rliable's IQM) of the episode returns pooled over seeds.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+METRICS: tuple[str, ...] = (
+    "success",
+    "return",
+    "distance",
+    "collision",
+    "offroad",
+    "mean_lateral_deviation",
+    "ttc_below_2_5_rate",
+    "high_risk_throttle_mean",
+    "risk_gate_activation",
+    "risk_attention_alignment",
+    "latency_ms_median",
+)
+"""Aggregated quantities; booleans become rates (success rate = mean of `success`)."""
+GROUP: tuple[str, ...] = ("method", "map", "vehicles")
+BOOTSTRAP_SAMPLES = 2000
+CONFIDENCE = 0.95
+
+
+def bootstrap_ci(
+    values: np.ndarray, seed: int = 0, samples: int = BOOTSTRAP_SAMPLES
+) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean; NaNs dropped; (nan, nan) when empty."""
+    values = np.asarray(values, dtype=np.float64)
+    values = values[np.isfinite(values)]
+    if len(values) == 0:
+        return math.nan, math.nan
+    if len(values) == 1:
+        return float(values[0]), float(values[0])
+    rng = np.random.default_rng(seed)
+    means = values[rng.integers(0, len(values), size=(samples, len(values)))].mean(axis=1)
+    tail = (1 - CONFIDENCE) / 2 * 100
+    low, high = np.percentile(means, [tail, 100 - tail])
+    return float(low), float(high)
+
+
+def iqm(values: np.ndarray) -> float:
+    """Interquartile mean: the mean of the middle 50 % (robust to a few outlier episodes)."""
+    values = np.sort(np.asarray(values, dtype=np.float64)[np.isfinite(values)])
+    if len(values) == 0:
+        return math.nan
+    cut = len(values) // 4
+    middle = values[cut : len(values) - cut] if len(values) - 2 * cut > 0 else values
+    return float(middle.mean())
+
+
+def _stats(values: np.ndarray, seed: int) -> dict[str, float]:
+    finite = values[np.isfinite(values)]
+    low, high = bootstrap_ci(values, seed)
+    return {
+        "mean": float(finite.mean()) if len(finite) else math.nan,
+        "ci_low": low,
+        "ci_high": high,
+        "n": len(finite),
+    }
+
+
+def summarize(rows: pl.DataFrame, by: Sequence[str] = GROUP, seed: int = 0) -> list[dict[str, Any]]:
+    """One summary per group: {group keys, episodes, <metric>: {mean, ci_low, ci_high, n}}."""
+    out = []
+    for keys, group in rows.sort(list(by)).group_by(list(by), maintain_order=True):
+        entry: dict[str, Any] = dict(zip(by, keys, strict=True))
+        entry["episodes"] = group.height
+        for metric in METRICS:
+            if metric in group.columns:
+                entry[metric] = _stats(group[metric].cast(pl.Float64).to_numpy(), seed)
+        entry["return_iqm"] = iqm(group["return"].to_numpy())
+        out.append(entry)
+    return out
+
+
+def across_seeds(rows: pl.DataFrame, seed: int = 0) -> list[dict[str, Any]]:
+    """Per (method, map, vehicles): the mean over training seeds of each seed's mean."""
+    if "train_seed" not in rows.columns:
+        raise ValueError("rows carry no train_seed column: evaluate several seeds first")
+    per_seed = rows.group_by([*GROUP, "train_seed"]).agg(
+        [pl.col(m).cast(pl.Float64).mean() for m in METRICS if m in rows.columns]
+    )
+    out = []
+    for keys, group in per_seed.sort(list(GROUP)).group_by(list(GROUP), maintain_order=True):
+        entry: dict[str, Any] = dict(zip(GROUP, keys, strict=True))
+        entry["seeds"] = group.height
+        for metric in METRICS:
+            if metric in group.columns:
+                entry[metric] = _stats(group[metric].to_numpy(), seed)
+        pooled = rows.filter(
+            pl.all_horizontal([pl.col(k) == v for k, v in zip(GROUP, keys, strict=True)])
+        )
+        entry["return_iqm"] = iqm(pooled["return"].to_numpy())
+        out.append(entry)
+    return out

@@ -1,0 +1,29 @@
+"""Starting or joining Ray, the same way for every Ray job (collect, evaluate, sweeps).
+
+Local by default: a private Ray with exactly `num_cpus` CPUs, no dashboard and a small object
+store. With an address, join that cluster. Workers run one BLAS/OpenMP thread each.
+"""
+
+from __future__ import annotations
+
+import ray
+
+WORKER_ENV = {"PYGAME_HIDE_SUPPORT_PROMPT": "1", "OMP_NUM_THREADS": "1"}
+
+
+def init_ray(address: str | None, num_cpus: int) -> bool:
+    """Start (or join) Ray unless it already runs; True when this call started it."""
+    if ray.is_initialized():
+        return False
+    runtime_env = {"env_vars": dict(WORKER_ENV)}
+    if address:
+        ray.init(address=address, runtime_env=runtime_env, log_to_driver=True)
+    else:
+        ray.init(
+            address="local",
+            num_cpus=num_cpus,
+            include_dashboard=False,
+            runtime_env=runtime_env,
+            object_store_memory=128 * 1024**2,
+        )
+    return True

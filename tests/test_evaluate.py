@@ -1,0 +1,128 @@
+"""Closed-loop evaluation: paired seeds, risk signals, aggregates, Ray actors and a fault."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+
+from didrive.algorithms.checkpoint import CheckpointError
+from didrive.data.layout import OBS_BLOCKS, OBS_DIM, ego_index
+from didrive.platform.cli import main
+from didrive.platform.evaluate.driver import (
+    EPISODES_NAME,
+    SUMMARY_NAME,
+    EvalConfig,
+    EvalFault,
+    PolicySource,
+    evaluate,
+    evaluate_in_process,
+)
+from didrive.platform.evaluate.episode import eval_episode_seed, plan_episodes
+from didrive.platform.evaluate.metrics import bootstrap_ci, iqm, summarize
+from didrive.platform.evaluate.risk import cosine, step_risk
+from didrive.platform.train import TrainConfig, train
+
+TIMING = ("latency_ms_mean", "latency_ms_median", "latency_ms_p95", "episode_seconds",
+          "sim_seconds", "pid")
+SMALL = EvalConfig(maps=("town03", "town05"), densities=(20,), episodes=2, seed=4, max_steps=40)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(driving_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from didrive.algorithms.registry import make_config
+
+    out = tmp_path_factory.mktemp("eval") / "run"
+    config = TrainConfig(algo="td3_bc", data=str(driving_dataset), out=str(out), steps=20,
+                         log_every=10, progress=False)
+    return train(config, make_config("td3_bc", {"batch_size": 32})).checkpoint  # type: ignore[return-value]
+
+
+def test_episode_seeds_are_paired_and_distinct() -> None:
+    first = plan_episodes(0, ("town03", "town05"), (20, 40), 3)
+    assert first == plan_episodes(0, ("town03", "town05"), (20, 40), 3)
+    assert len({e.seed for e in first}) == len(first) == 12
+    assert eval_episode_seed(0, "town03", 20, 1) != eval_episode_seed(1, "town03", 20, 1)
+
+
+def test_reference_risk_and_high_risk_rule() -> None:
+    obs = np.zeros(OBS_DIM, dtype=np.float32)
+    waypoints = OBS_BLOCKS["waypoints"].slice
+    obs[waypoints] = np.tile([5.0, 0.0], 18)  # straight ahead: no waypoint risk
+    calm = {"speed": 5.0, "accel_lat": 0.0, "lateral_deviation": 0.0, "min_lidar": 50.0,
+            "ttc": 100.0, "d_front": 100.0}
+    risk = step_risk(obs, calm, v_des=5.0)
+    assert not risk.high_risk and not risk.near_collision
+    # Only the 2.5/TTC floor (0.025) remains, all on the vehicle modality.
+    np.testing.assert_allclose(risk.r_true, [0, 0, 0, 1, 0], atol=1e-4)
+    obs[ego_index("accel_long")] = -3.0  # r_ego 0.5
+    close = {**calm, "ttc": 2.0, "d_front": 10.0, "lateral_deviation": 1.0}  # r_veh 1, r_lane .5
+    risk = step_risk(obs, close, v_des=5.0)
+    assert risk.near_collision and risk.high_risk
+    np.testing.assert_allclose(risk.r_true, np.array([0.5, 0.5, 0, 1, 0]) / 2.0, atol=1e-5)
+    lane_only = {**calm, "lateral_deviation": 1.5}  # composite 0.75 > 0.5 without TTC
+    assert step_risk(obs, lane_only, v_des=5.0).high_risk
+    assert cosine(np.array([1.0, 0, 0, 0, 0]), np.array([0.0, 1, 0, 0, 0])) == 0.0
+    assert math.isnan(cosine(np.zeros(5), np.ones(5)))
+
+
+def test_bootstrap_interval_and_iqm() -> None:
+    values = np.array([0.0] * 30 + [1.0] * 70)
+    low, high = bootstrap_ci(values, seed=0)
+    assert low < 0.7 < high
+    assert low > 0.55 and high < 0.85
+    assert bootstrap_ci(values, seed=0) == (low, high)
+    assert iqm(np.array([-1000.0, 1, 2, 3, 4, 5, 6, 1000.0])) == 3.5
+    rows = pl.DataFrame({"method": ["a"] * 4, "map": ["m"] * 4, "vehicles": [20] * 4,
+                         "success": [True, True, False, True], "return": [1.0, 2, 3, 4]})
+    (entry,) = summarize(rows)
+    assert entry["success"]["mean"] == 0.75 and entry["episodes"] == 4
+
+
+def test_in_process_rows_are_reproducible(checkpoint: Path) -> None:
+    source = PolicySource.from_checkpoint(checkpoint)
+    first = evaluate_in_process(source.build(), "td3_bc", SMALL)
+    second = evaluate_in_process(source.build(), "td3_bc", SMALL)
+    assert first.height == 4
+    assert first.drop(*TIMING[:-1]).equals(second.drop(*TIMING[:-1]))
+    assert (first["latency_ms_median"] > 0).all()
+    assert first["steps"].max() <= 40
+
+
+def test_ray_actors_match_in_process_and_survive_a_killed_actor(
+    checkpoint: Path, tmp_path: Path
+) -> None:
+    """An actor dies mid-episode (os._exit after 15 decisions of episode 1): the episode is
+    rerun with the same seed, every episode is counted exactly once, and the rows equal the
+    in-process ones (paired evaluation, whoever runs it)."""
+    source = PolicySource.from_checkpoint(checkpoint, label="td3_bc")
+    expected = evaluate_in_process(source.build(), "td3_bc", SMALL)
+    marker = tmp_path / "died"
+    result = evaluate(source, SMALL, workers=2, out=tmp_path / "ev",
+                      fault=EvalFault(episode_id=1, after_steps=15, marker=str(marker)))
+    assert marker.exists()
+    rows = pl.read_parquet(tmp_path / "ev" / EPISODES_NAME)
+    keys = rows.select("map", "vehicles", "episode_id").rows()
+    assert sorted(keys) == sorted(set(keys)) and len(keys) == 4
+    got = rows.drop(*TIMING, "train_seed").sort("map", "episode_id")
+    assert got.equals(expected.drop(*TIMING[:-1]).sort("map", "episode_id"))
+    summary = json.loads((tmp_path / "ev" / SUMMARY_NAME).read_text())
+    assert summary["episodes"] == 4 and summary["method"] == "td3_bc"
+    assert {(s["map"], s["vehicles"]) for s in summary["summary"]} == {("town03", 20),
+                                                                        ("town05", 20)}
+    assert 0 <= summary["policy_time_share"] < 1
+    assert result.rows.height == 4
+
+
+def test_cli_refuses_a_bad_checkpoint(tmp_path: Path, capsys) -> None:
+    bad = tmp_path / "c.pt"
+    bad.write_bytes(b"not a checkpoint")
+    code = main(["evaluate", "--checkpoint", str(bad), "--out", str(tmp_path / "ev")])
+    err = capsys.readouterr().err
+    assert code == 2 and "c.pt: not a readable checkpoint" in err and "Traceback" not in err
+    with pytest.raises(CheckpointError):
+        PolicySource.from_checkpoint(tmp_path / "missing.pt")
