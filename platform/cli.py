@@ -159,7 +159,14 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
 # -- parser --------------------------------------------------------------------------------------
 
 
-COMMAND_MODULES: tuple[str, ...] = ("collect", "data", "train", "evaluate", "bench_train")
+COMMAND_MODULES: tuple[str, ...] = (
+    "collect",
+    "data",
+    "train",
+    "evaluate",
+    "bench_train",
+    "bench_policy",
+)
 """Modules of didrive.platform.commands whose register(commands, bench) adds subcommands."""
 
 

@@ -70,6 +70,14 @@ class TrainConfig:
     threads: int = 1
     """torch intra-op threads; one is fastest for these network sizes on a shared CPU."""
     progress: bool = True
+    eval_every: int = 0
+    """Closed-loop evaluation every N updates (0: never); a multiple of log_every. Its
+    `eval/*` metrics go into the same metrics line: the learning curves of the paper's figures."""
+    eval_episodes: int = 2
+    eval_map: str = "town03"
+    eval_vehicles: int = 40
+    eval_max_steps: int = 1000
+    eval_seed: int = 0
 
     def __post_init__(self) -> None:
         if self.algo not in ALGORITHM_NAMES:
@@ -81,6 +89,11 @@ class TrainConfig:
                 raise ValueError(f"{name.replace('_', '-')}: must be >= 1, got {value}")
         if not self.reward_scale > 0:
             raise ValueError(f"reward_scale: must be > 0, got {self.reward_scale}")
+        if self.eval_every < 0 or self.eval_every % self.log_every:
+            raise ValueError(
+                f"eval-every: must be 0 or a multiple of log-every ({self.log_every}), "
+                f"got {self.eval_every}"
+            )
 
 
 @dataclass
@@ -158,6 +171,8 @@ def train(
     window: dict[str, float] = {}
     window_start = started
     progress = _progress(config)
+    if config.eval_every:
+        hooks = [*hooks, periodic_evaluation(config)]
     with open(out / METRICS_NAME, "w") as metrics_file:
         try:
             for step in range(1, config.steps + 1):
@@ -194,6 +209,51 @@ def train(
     require_finite_weights(algorithm, result.steps)
     result.checkpoint = save_checkpoint(out / CHECKPOINT_NAME, algorithm, result.steps, facts)
     return result
+
+
+EVAL_METRICS: dict[str, str] = {
+    "eval/return": "return",
+    "eval/success_rate": "success",
+    "eval/distance": "distance",
+    "eval/collision_rate": "collision",
+    "eval/offroad_rate": "offroad",
+    "eval/lateral_deviation": "mean_lateral_deviation",
+}
+"""Metric name in metrics.jsonl (and MLflow) -> column of the evaluation rows (episode mean)."""
+
+
+def periodic_evaluation(config: TrainConfig) -> Hook:
+    """A hook running `eval_episodes` closed-loop episodes in-process every `eval_every` steps.
+
+    The same seeds at every evaluation (paired over training time), so a curve's changes come
+    from the policy, not from the episodes drawn.
+    """
+    from didrive.platform.evaluate.episode import LearnedPolicy, evaluate_in_process
+    from didrive.platform.world.config import MAP_NAMES
+
+    if config.eval_map not in MAP_NAMES:
+        raise ValueError(f"eval-map: unknown map {config.eval_map!r}; choose one of {MAP_NAMES}")
+
+    @dataclass(frozen=True)
+    class _Plan:
+        maps: tuple[str, ...] = (config.eval_map,)
+        densities: tuple[int, ...] = (config.eval_vehicles,)
+        episodes: int = config.eval_episodes
+        seed: int = config.eval_seed
+        max_steps: int = config.eval_max_steps
+
+    def hook(step: int, algorithm: Algorithm, line: dict[str, float]) -> dict[str, float] | None:
+        del line
+        if step % config.eval_every:
+            return None
+        generator = getattr(algorithm, "generator", None)
+        saved = generator.get_state() if generator is not None else None
+        rows = evaluate_in_process(LearnedPolicy(algorithm), config.algo, _Plan())
+        if generator is not None:  # evaluation reseeds the sampler; training must not notice
+            generator.set_state(saved)
+        return {name: float(rows[col].cast(float).mean()) for name, col in EVAL_METRICS.items()}
+
+    return hook
 
 
 def require_finite_weights(algorithm: Algorithm, step: int) -> None:

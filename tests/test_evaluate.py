@@ -20,9 +20,12 @@ from didrive.platform.evaluate.driver import (
     EvalFault,
     PolicySource,
     evaluate,
-    evaluate_in_process,
 )
-from didrive.platform.evaluate.episode import eval_episode_seed, plan_episodes
+from didrive.platform.evaluate.episode import (
+    eval_episode_seed,
+    evaluate_in_process,
+    plan_episodes,
+)
 from didrive.platform.evaluate.metrics import bootstrap_ci, iqm, summarize
 from didrive.platform.evaluate.risk import cosine, step_risk
 from didrive.platform.train import TrainConfig, train

@@ -110,3 +110,25 @@ def test_non_finite_training_stops_and_keeps_the_last_good_checkpoint(
     assert all(torch.isfinite(p).all() for p in good.algorithm.trainable_parameters())
     last = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
     assert "non-finite" in last["error"]
+
+
+def test_periodic_evaluation_logs_curves_without_changing_training(
+    driving_dataset: Path, tmp_path: Path
+) -> None:
+    """eval/* metrics every 20 updates from closed-loop episodes; the losses are those of a run
+    without evaluation (evaluation reseeds the policy's sampler, then restores it)."""
+    algo = make_config(FAST, {"batch_size": 32})
+    base = dict(algo=FAST, data=str(driving_dataset), steps=40, log_every=10, progress=False)
+    train(TrainConfig(out=str(tmp_path / "plain"), **base), algo)
+    train(TrainConfig(out=str(tmp_path / "eval"), eval_every=20, eval_episodes=1,
+                      eval_vehicles=20, eval_max_steps=30, **base), algo)
+    plain = [json.loads(x) for x in (tmp_path / "plain" / "metrics.jsonl").read_text().split("\n")
+             if x]
+    evals = [json.loads(x) for x in (tmp_path / "eval" / "metrics.jsonl").read_text().split("\n")
+             if x]
+    assert [("eval/return" in line) for line in evals] == [False, True, False, True]
+    assert all(line["eval/distance"] > 0 for line in evals if "eval/return" in line)
+    for a, b in zip(plain, evals, strict=True):
+        assert a["critic_loss"] == b["critic_loss"]
+    with pytest.raises(ValueError, match="multiple of log-every"):
+        TrainConfig(out="x", eval_every=15, **base)

@@ -32,6 +32,12 @@ def register(commands: Any, bench: Any) -> None:
     train.add_argument("--checkpoint-every", type=int, default=10_000)
     train.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest here)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    train.add_argument("--eval-every", type=int, default=0,
+                       help="closed-loop evaluation every N updates (eval/* learning curves)")
+    train.add_argument("--eval-episodes", type=int, default=2)
+    train.add_argument("--eval-map", default="town03")
+    train.add_argument("--eval-vehicles", type=int, default=40)
+    train.add_argument("--eval-max-steps", type=int, default=1000)
     train.add_argument(
         "--print-config", action="store_true", help="print the resolved algorithm config and exit"
     )
@@ -87,6 +93,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         checkpoint_every=args.checkpoint_every,
         threads=args.threads,
         progress=not args.no_progress,
+        eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes,
+        eval_map=args.eval_map,
+        eval_vehicles=args.eval_vehicles,
+        eval_max_steps=args.eval_max_steps,
     )
     try:
         result = train(run, config)

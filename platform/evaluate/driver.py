@@ -234,21 +234,6 @@ def evaluate(
     return finish(source, config, rows, seconds, failures, out)
 
 
-def evaluate_in_process(
-    source_policy: DrivingPolicy, label: str, config: EvalConfig
-) -> pl.DataFrame:
-    """The same episodes in this process (periodic evaluation during training, no Ray)."""
-    envs: dict[tuple[str, int], DrivingEnv] = {}
-    rows = []
-    for episode in plan_episodes(config.seed, config.maps, config.densities, config.episodes):
-        key = (episode.map, episode.vehicles)
-        if key not in envs:
-            envs[key] = DrivingEnv(WorldConfig(map=episode.map, vehicles=episode.vehicles,
-                                               max_steps=config.max_steps))
-        rows.append(run_eval_episode(envs[key], source_policy, episode, label))
-    return pl.DataFrame(rows)
-
-
 def _run(
     source: PolicySource,
     config: EvalConfig,

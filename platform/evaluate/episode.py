@@ -12,14 +12,15 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
+import polars as pl
 import torch
 
 from didrive.algorithms.base import Algorithm
 from didrive.platform.evaluate.risk import cosine, step_risk
-from didrive.platform.world.config import MAP_NAMES
+from didrive.platform.world.config import MAP_NAMES, WorldConfig
 from didrive.platform.world.env import DrivingEnv
 from didrive.platform.world.policies import DrivingPolicy
 
@@ -49,6 +50,16 @@ def plan_episodes(
         for v in densities
         for i in range(episodes)
     ]
+
+
+class EvalPlan(Protocol):
+    """What the episode plan needs (EvalConfig in driver.py satisfies it)."""
+
+    maps: tuple[str, ...]
+    densities: tuple[int, ...]
+    episodes: int
+    seed: int
+    max_steps: int
 
 
 class LearnedPolicy:
@@ -157,3 +168,18 @@ def _mean(values: list[float]) -> float:
 def _nanmean(values: list[float]) -> float:
     finite = [v for v in values if math.isfinite(v)]
     return float(np.mean(finite)) if finite else math.nan
+
+
+def evaluate_in_process(
+    policy: DrivingPolicy, label: str, config: EvalPlan
+) -> pl.DataFrame:
+    """The same episodes in this process (periodic evaluation during training, no Ray)."""
+    envs: dict[tuple[str, int], DrivingEnv] = {}
+    rows = []
+    for episode in plan_episodes(config.seed, config.maps, config.densities, config.episodes):
+        key = (episode.map, episode.vehicles)
+        if key not in envs:
+            envs[key] = DrivingEnv(WorldConfig(map=episode.map, vehicles=episode.vehicles,
+                                               max_steps=config.max_steps))
+        rows.append(run_eval_episode(envs[key], policy, episode, label))
+    return pl.DataFrame(rows)
