@@ -1,0 +1,141 @@
+"""`didrive bench policy`: DiDrive decision latency and training throughput on one CPU thread.
+
+Latency: one state per decision with the paper's settings (K = 15 denoising steps, 32
+candidates, 16 critics) and the default (paper-size) networks of `didrive.algorithms.didrive`;
+median and p90 over `repeats` decisions after a warm-up, for
+
+- `guided` (the default `act`: guided DDPM, 32 candidates, 16-critic argmax) -> latency_ms_median,
+- `unguided` (guidance scale 0, selection kept),
+- `ddim` (guided DDIM over 5 of the 15 steps, the fast-sampler option),
+- `naive` (the straightforward implementation the fast path replaces: RHDif.forward with the
+  time embedding every step, autograd for ∇g, critics on the full (s, a) concatenation).
+
+Throughput: gradient steps per second at batch 1024 for stage 1 (RHDif behaviour loss) and
+stage 2 (3DICE: 16 critics, value, guidance with its noised copies). Random inputs in the
+driving layout; the numbers do not depend on values. The thread count is set to 1.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import time
+from typing import Any
+
+import torch
+
+from didrive.algorithms.base import Spec
+from didrive.algorithms.config import with_overrides
+from didrive.algorithms.didrive import Config, DiDrive
+from didrive.algorithms.diffusion import repeat_rows
+from didrive.algorithms.replay import Transitions
+from didrive.data.layout import OBS_DIM, RISK_INPUTS
+
+
+def _observations(count: int, generator: torch.Generator) -> torch.Tensor:
+    obs = torch.randn(count, OBS_DIM, generator=generator)
+    for _, index in RISK_INPUTS:
+        obs[:, index] = obs[:, index].abs() * 5.0
+    return obs
+
+
+def _naive_act(agent: DiDrive, obs: torch.Tensor) -> torch.Tensor:
+    """The reference decision: no tabulation, autograd guidance, plain critic calls."""
+    cfg = agent.config
+    count = cfg.candidates
+    denoiser = agent.nets["denoiser"]
+    states = repeat_rows(agent.normalizer(obs), count)
+    guidance = agent.nets["guidance_ema"]
+    with torch.no_grad():
+        context = repeat_rows(denoiser.encode(obs), count)
+        actions = agent.diffusion.sample(
+            denoiser, context, generator=agent.generator,
+            guidance=lambda a, t: guidance(states, a, t), guidance_scale=cfg.guidance_scale,
+        )
+        q = agent.nets["critic"](states, actions).mean(0).view(-1, count)
+        return actions.view(-1, count, actions.shape[1])[torch.arange(len(q)), q.argmax(1)]
+
+
+def _latency(fn: Any, obs: torch.Tensor, repeats: int) -> dict[str, float]:
+    for _ in range(max(3, repeats // 10)):
+        fn(obs)
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        fn(obs)
+        times.append((time.perf_counter() - started) * 1e3)
+    times.sort()
+    return {"median": statistics.median(times), "p90": times[int(0.9 * (len(times) - 1))],
+            "min": times[0]}
+
+
+def _throughput(agent: DiDrive, data: Transitions, steps: int) -> float:
+    batch_size = agent.config.batch_size
+    agent.update(data.sample(batch_size, agent.generator))  # warm-up
+    started = time.perf_counter()
+    for _ in range(steps):
+        agent.update(data.sample(batch_size, agent.generator))
+    return steps / (time.perf_counter() - started)
+
+
+def run_policy_bench(
+    repeats: int = 100, train_steps: int = 5, seed: int = 0
+) -> dict[str, Any]:
+    """Lines for people and the figures for --json (see the module docstring)."""
+    torch.set_num_threads(1)
+    generator = torch.Generator().manual_seed(seed)
+    spec = Spec(obs_dim=OBS_DIM, act_dim=2)
+    load = os.getloadavg()[0]
+    agent = DiDrive(with_overrides(Config(), {"pretrain_steps": 0}), spec, seed=seed)
+    ddim = DiDrive(with_overrides(Config(), {"diffusion.sampler": "ddim",
+                                             "diffusion.sample_steps": 5}), spec, seed=seed)
+    obs = _observations(1, generator)
+    variants = {
+        "guided": lambda o: agent.act(o),
+        "unguided": lambda o: agent.sample_actions(o, 0.0),
+        "ddim": lambda o: ddim.act(o),
+        "naive": lambda o: _naive_act(agent, o),
+    }
+    latency = {name: _latency(fn, obs, repeats if name != "naive" else max(10, repeats // 4))
+               for name, fn in variants.items()}
+    rows = 4 * agent.config.batch_size
+    data = Transitions.from_arrays(
+        _observations(rows, generator).numpy(),
+        (torch.rand(rows, 2, generator=generator) * 2 - 1).numpy(),
+        torch.randn(rows, generator=generator).numpy(),
+        _observations(rows, generator).numpy(),
+        (torch.rand(rows, generator=generator) < 0.01).float().numpy(),
+    )
+    stage1 = DiDrive(with_overrides(Config(), {"pretrain_steps": 10**9}), spec, seed=seed)
+    stage1_rate = _throughput(stage1, data, train_steps)
+    stage2_rate = _throughput(agent, data, train_steps)
+    params = {name: sum(p.numel() for p in agent.nets[name].parameters())
+              for name in ("denoiser", "critic", "value", "guidance")}
+    report: dict[str, Any] = {
+        "latency_ms_median": round(latency["guided"]["median"], 3),
+        "latency_ms_p90": round(latency["guided"]["p90"], 3),
+        "latency_ms_min": round(latency["guided"]["min"], 3),
+        **{f"latency_ms_median_{name}": round(v["median"], 3)
+           for name, v in latency.items() if name != "guided"},
+        "target_latency_ms": 10.0,
+        "steps": agent.config.diffusion.steps,
+        "candidates": agent.config.candidates,
+        "critics": agent.config.critics,
+        "train_steps_per_s_stage1": round(stage1_rate, 3),
+        "train_steps_per_s_stage2": round(stage2_rate, 3),
+        "batch_size": agent.config.batch_size,
+        "parameters": params,
+        "threads": torch.get_num_threads(),
+        "load_average_before": round(load, 2),
+    }
+    report["lines"] = [
+        f"decision latency, 1 state, {report['steps']} steps x {report['candidates']} "
+        f"candidates, {report['critics']} critics, 1 thread (load average {load:.2f}):",
+        *(f"  {name:9s} median {v['median']:7.2f} ms   p90 {v['p90']:7.2f} ms   "
+          f"min {v['min']:7.2f} ms" for name, v in latency.items()),
+        f"  target median <= 10 ms: {'met' if latency['guided']['median'] <= 10 else 'NOT met'}",
+        f"training at batch {report['batch_size']}: stage 1 {stage1_rate:.2f} steps/s, "
+        f"stage 2 {stage2_rate:.2f} steps/s",
+        "parameters: " + ", ".join(f"{k} {v:,}" for k, v in params.items()),
+    ]
+    return report

@@ -1,0 +1,32 @@
+"""`didrive bench policy`: DiDrive decision latency and training throughput (one CPU thread)."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+
+def cmd_bench_policy(args: argparse.Namespace) -> int:
+    from didrive.platform.bench.policy import run_policy_bench
+
+    report = run_policy_bench(repeats=args.repeats, train_steps=args.train_steps, seed=args.seed)
+    for line in report.pop("lines"):
+        print(line)
+    if args.json:
+        import json
+
+        print(json.dumps(report, sort_keys=True))
+    return 0
+
+
+def register(commands: Any, bench: Any) -> None:
+    """Add `policy` to `didrive bench`."""
+    kind = bench.add_parser(
+        "policy",
+        help="DiDrive decision latency (15 steps, 32 candidates, 16 critics) and train steps/s",
+    )
+    kind.add_argument("--repeats", type=int, default=100, help="timed decisions per variant")
+    kind.add_argument("--train-steps", type=int, default=5, help="timed updates per stage")
+    kind.add_argument("--seed", type=int, default=0)
+    kind.add_argument("--json", action="store_true")
+    kind.set_defaults(func=cmd_bench_policy)
