@@ -1,0 +1,227 @@
+"""QGPO: Q-guided policy optimisation with contrastive energy prediction (CEP).
+
+Lu, Chen, Chen, Zhu, Zhu, Ho (ICML 2023), following the official code
+(ChenDRAG/CEP-energy-guided-diffusion, `diffusion_SDE/model.py` `QGPO_Critic`, `train_critic.py`,
+`utils.get_args`).
+
+The optimal policy π*(a|s) ∝ μ(a|s) e^{β Q(s, a)} is sampled by guiding a behaviour diffusion
+model μ with an intermediate energy f(s, a_t, t) trained by contrastive energy prediction over K
+support actions a_1..a_K ~ μ(·|s) (one shared noise step t per state):
+
+    L_f = −E_s Σ_k softmax_k(β Q(s, a_k)) · log softmax_k f(s, a_k,t, t),
+
+whose optimum is f = log E_{μ(a_0|a_t)}[e^{β Q(s, a_0)}] up to a per-(s, t) constant, i.e. the
+exact guidance: ∇_{a_t} f + score of μ_t = score of π*_t. Twin Q-networks (3×256 ReLU) regress
+to the in-support soft target r + γ (1 − d) Σ_k softmax_k(β_Q Q'(s', a'_k)) Q'(s', a'_k) over
+support actions at s'; energy labels use the target Q (min of the twins).
+
+Support actions: the original pre-samples 16 per dataset state once, after the behaviour model
+is trained, and keeps them fixed. `update(batch)` sees minibatches without row identities, so here
+they are re-sampled on the fly from the behaviour model for each minibatch (fresh draws of the
+same distribution once the behaviour model is frozen); the price is 2·B·K extra rows per
+denoising step, the dominant cost of an update.
+
+Stages: the original trains the behaviour model first, then Q for the first half of critic
+training and the energy throughout. Here all parts train from update 0 by default (every
+parameter moves on every update, as the contract test expects); `behavior_updates`,
+`critic_start` and `q_updates` reproduce the staged schedule.
+
+Protocol: the paper runs the diffusion baselines with DiDrive's K = 15 steps and 32 candidates,
+so `act` samples `candidates` = 32 guided actions and keeps the one with the highest Q; the
+original QGPO draws a single guided sample (`candidates=1`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+
+from didrive.algorithms.base import AgentBase, Batch, Spec, check_finite, scalars
+from didrive.algorithms.diffusion import (
+    Diffusion,
+    DiffusionConfig,
+    GuidanceNet,
+    GuidanceNetConfig,
+    MLPDenoiser,
+    MLPDenoiserConfig,
+    repeat_rows,
+)
+from didrive.algorithms.nets import CriticEnsemble, MLPConfig, ema_update, frozen_copy
+
+
+@dataclass(frozen=True)
+class Config:
+    """QGPO hyperparameters; defaults from the official code (`utils.get_args`, `QGPO_Critic`)."""
+
+    batch_size: int = 256
+    """Minibatch size (official critic `DataLoader(batch_size=256)`)."""
+    behavior_lr: float = 1e-4
+    """Adam learning rate of the behaviour diffusion model (official `train_behavior.py` 1e-4)."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the twin Q (official `q_optimizer` 3e-4)."""
+    energy_lr: float = 3e-4
+    """Adam learning rate of the energy network f (official `qt_optimizer` 3e-4)."""
+    gamma: float = 0.99
+    """Discount (official `self.discount = 0.99`)."""
+    tau: float = 0.005
+    """Polyak rate of the target Q (official `update_target(..., 0.005)`)."""
+    beta: float = 3.0
+    """Inverse temperature β of π* ∝ μ e^{βQ} in the contrastive labels (official `--alpha 3.0`,
+    "beta parameter in the paper")."""
+    q_beta: float | None = None
+    """Temperature of the in-support soft Q target; None means `beta` (official `--q_alpha`)."""
+    support_actions: int = 16
+    """K support actions per state (official `M` = 16; 32 on antmaze)."""
+    guidance_scale: float = 1.0
+    """Scale s of ∇f added to the behaviour score (official default 1.0; evaluated on a grid
+    {0, 1, 2, 3, 5, 8, 10} for locomotion)."""
+    candidates: int = 32
+    """Guided samples per state in `act`, best by Q (DiDrive's protocol 32; original 1)."""
+    behavior_updates: int | None = None
+    """Updates that train the behaviour model (None: all). The original trains it first, alone."""
+    critic_start: int = 0
+    """Update at which Q and f start training (set = behavior_updates for the staged schedule)."""
+    q_updates: int | None = None
+    """Q-network updates from critic_start (None: all; the original: half of the critic stage)."""
+    diffusion: DiffusionConfig = field(default_factory=lambda: DiffusionConfig(steps=15))
+    """VP schedule; K = 15 steps (the paper's protocol and QGPO's own 15 DPM-Solver steps)."""
+    behavior: MLPDenoiserConfig = field(default_factory=MLPDenoiserConfig)
+    """Behaviour ε-network: the shared MLP denoiser (the original uses a residual U-Net MLP)."""
+    critic: MLPConfig = field(default_factory=lambda: MLPConfig(hidden=(256, 256, 256)))
+    """Twin Q: 3×256 ReLU (official `TwinQ`)."""
+    energy: GuidanceNetConfig = field(default_factory=GuidanceNetConfig)
+    """Energy f(s, a_t, t): 4×256 SiLU with a time embedding (official `GuidanceQt`)."""
+
+
+def support_value(q_support: torch.Tensor, q_beta: float) -> torch.Tensor:
+    """In-support soft value Σ_k softmax_k(β_Q q_k) q_k, (B, K) -> (B,)."""
+    return (F.softmax(q_beta * q_support, dim=1) * q_support).sum(1)
+
+
+def critic_loss(q_values: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Mean over the twins of MSE(Q_m(s, a), y), (M, B) and (B,) -> scalar."""
+    return F.mse_loss(q_values, targets.expand_as(q_values))
+
+
+def contrastive_energy_loss(
+    energies: torch.Tensor, q_support: torch.Tensor, beta: float
+) -> torch.Tensor:
+    """CEP: −E_s Σ_k softmax_k(β Q(s, a_k)) log softmax_k f(s, a_k,t, t); both (B, K)."""
+    labels = F.softmax(beta * q_support, dim=1)
+    return -(labels * F.log_softmax(energies, dim=1)).sum(1).mean()
+
+
+class QGPO(AgentBase):
+    name = "qgpo"
+
+    def __init__(self, config: Config, spec: Spec, seed: int = 0) -> None:
+        super().__init__(config, spec, seed)
+        self.diffusion = Diffusion(config.diffusion, spec.act_dim)
+        self.behavior = MLPDenoiser(spec.obs_dim, spec.act_dim, config.behavior, self.normalizer)
+        self.critic = CriticEnsemble(spec.obs_dim, spec.act_dim, members=2, config=config.critic)
+        self.critic_target = frozen_copy(self.critic)
+        self.energy = GuidanceNet(spec.obs_dim, spec.act_dim, config.energy)
+        self.nets.update({
+            "behavior": self.behavior, "critic": self.critic,
+            "critic_target": self.critic_target, "energy": self.energy,
+        })
+        self.optimizers = {
+            "behavior": torch.optim.Adam(self.behavior.parameters(), lr=config.behavior_lr),
+            "critic": torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr),
+            "energy": torch.optim.Adam(self.energy.parameters(), lr=config.energy_lr),
+        }
+
+    def _due(self) -> tuple[bool, bool, bool]:
+        cfg, step = self.config, self.updates
+        behavior = cfg.behavior_updates is None or step < cfg.behavior_updates
+        critics = step >= cfg.critic_start
+        q = critics and (cfg.q_updates is None or step < cfg.critic_start + cfg.q_updates)
+        return behavior, q, critics
+
+    @torch.no_grad()
+    def support(self, observations: torch.Tensor) -> torch.Tensor:
+        """K behaviour samples per state, (N, obs) raw -> (N·K, act), rows grouped by state."""
+        context = repeat_rows(self.behavior.encode(observations), self.config.support_actions)
+        return self.diffusion.sample(self.behavior, context, generator=self.generator)
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        cfg, k = self.config, self.config.support_actions
+        behavior_due, q_due, energy_due = self._due()
+        out: dict[str, torch.Tensor | float] = {}
+        if behavior_due:
+            context = self.behavior.encode(batch.observations)
+            loss_b = self.diffusion.loss(self.behavior, batch.actions, context, self.generator)
+            loss_b = loss_b.mean()
+            check_finite({"behavior_loss": loss_b.detach()}, self.updates)
+            self.optimizers["behavior"].zero_grad(set_to_none=True)
+            loss_b.backward()
+            self.optimizers["behavior"].step()
+            out["behavior_loss"] = loss_b.detach()
+        if q_due or energy_due:
+            size = batch.size
+            obs = self.normalizer(batch.observations)
+            support = self.support(torch.cat([batch.observations, batch.next_observations]))
+            support_s, support_next = support.split(size * k)
+            with torch.no_grad():
+                obs_rep = repeat_rows(obs, k)
+                q_support = self.critic_target(obs_rep, support_s).min(0).values.view(size, k)
+        if q_due:
+            with torch.no_grad():
+                next_rep = repeat_rows(self.normalizer(batch.next_observations), k)
+                q_next = self.critic_target(next_rep, support_next).min(0).values.view(size, k)
+                q_beta = cfg.beta if cfg.q_beta is None else cfg.q_beta
+                targets = batch.rewards + cfg.gamma * (1.0 - batch.dones) * support_value(
+                    q_next, q_beta
+                )
+            q_data = self.critic(obs, batch.actions)
+            loss_q = critic_loss(q_data, targets)
+            check_finite({"critic_loss": loss_q.detach()}, self.updates)
+            self.optimizers["critic"].zero_grad(set_to_none=True)
+            loss_q.backward()
+            self.optimizers["critic"].step()
+            ema_update(self.critic_target, self.critic, 1.0 - cfg.tau)
+            out.update(critic_loss=loss_q.detach(), q_mean=q_data.detach().mean())
+        if energy_due:
+            t = torch.randint(0, self.diffusion.steps, (size,), generator=self.generator)
+            t_rep = repeat_rows(t, k)
+            noise = torch.randn(support_s.shape, generator=self.generator)
+            noisy = (
+                self.diffusion.sqrt_alpha_bars[t_rep, None] * support_s
+                + self.diffusion.sqrt_one_minus_alpha_bars[t_rep, None] * noise
+            )
+            energies = self.energy(obs_rep, noisy, t_rep).view(size, k)
+            loss_f = contrastive_energy_loss(energies, q_support, cfg.beta)
+            check_finite({"energy_loss": loss_f.detach()}, self.updates)
+            self.optimizers["energy"].zero_grad(set_to_none=True)
+            loss_f.backward()
+            self.optimizers["energy"].step()
+            out.update(energy_loss=loss_f.detach(), support_q_std=q_support.std(1).mean())
+        self.updates += 1
+        return scalars(out)
+
+    @torch.no_grad()
+    def act(self, observations: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
+        """Energy-guided samples, `candidates` per state, the best by min-Q (one: no selection).
+
+        Sampling is stochastic in both modes (seeded by the agent's generator).
+        """
+        del deterministic
+        n, count = observations.shape[0], self.config.candidates
+        states = repeat_rows(self.normalizer(observations), count)
+
+        def guidance(noisy: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            return self.energy(states, noisy, t)
+
+        actions = self.diffusion.sample(
+            self.behavior, states, generator=self.generator,
+            guidance=guidance, guidance_scale=self.config.guidance_scale,
+        )
+        if count == 1:
+            return actions
+        q = self.critic(states, actions).min(0).values.view(n, count)
+        return actions.view(n, count, -1)[torch.arange(n), q.argmax(1)]
+
+
+ALGORITHM = QGPO
