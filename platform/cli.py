@@ -164,6 +164,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "data",
     "train",
     "evaluate",
+    "report",
     "bench_train",
     "bench_policy",
 )

@@ -111,7 +111,7 @@ def test_ray_actors_match_in_process_and_survive_a_killed_actor(
     rows = pl.read_parquet(tmp_path / "ev" / EPISODES_NAME)
     keys = rows.select("map", "vehicles", "episode_id").rows()
     assert sorted(keys) == sorted(set(keys)) and len(keys) == 4
-    got = rows.drop(*TIMING, "train_seed").sort("map", "episode_id")
+    got = rows.drop(*TIMING, "train_seed", "algorithm", "ablation_row").sort("map", "episode_id")
     assert got.equals(expected.drop(*TIMING[:-1]).sort("map", "episode_id"))
     summary = json.loads((tmp_path / "ev" / SUMMARY_NAME).read_text())
     assert summary["episodes"] == 4 and summary["method"] == "td3_bc"

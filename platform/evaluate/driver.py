@@ -92,10 +92,13 @@ class PolicySource:
     @classmethod
     def from_checkpoint(cls, path: Path, label: str | None = None) -> PolicySource:
         from didrive.algorithms.checkpoint import read_checkpoint
+        from didrive.platform.ablation import row_of
 
         payload = read_checkpoint(path)  # validates before anything is shipped anywhere
-        meta = {"checkpoint": str(path), "algorithm": payload["algorithm"],
-                "step": int(payload["step"]), **_train_facts(payload.get("meta", {}))}
+        name = payload["algorithm"]
+        meta = {"checkpoint": str(path), "algorithm": name, "step": int(payload["step"]),
+                "ablation_row": row_of(payload["config"]) if name == "didrive" else None,
+                **_train_facts(payload.get("meta", {}))}
         return cls(label or payload["algorithm"], Path(path).read_bytes(), None, meta)
 
     @classmethod
@@ -293,9 +296,11 @@ def finish(
     failures: list[str],
     out: Path | None,
 ) -> EvalResult:
-    frame = pl.DataFrame(rows)
-    if source.meta.get("train_seed") is not None:
-        frame = frame.with_columns(pl.lit(source.meta["train_seed"]).alias("train_seed"))
+    frame = pl.DataFrame(rows).with_columns(
+        pl.lit(source.meta.get("algorithm", source.label), dtype=pl.String).alias("algorithm"),
+        pl.lit(source.meta.get("ablation_row"), dtype=pl.String).alias("ablation_row"),
+        pl.lit(source.meta.get("train_seed"), dtype=pl.Int64).alias("train_seed"),
+    )
     summary = summarize(frame, seed=config.seed)
     result = EvalResult(frame, summary, seconds, failures, out)
     if out is not None:

@@ -1,0 +1,45 @@
+"""The paper's ablation rows (Table 3) as DiDrive config flags: an ablation is a flag, not a fork.
+
+| row | 3DICE | RGSE | CMCM |
+|-----|-------|------|------|
+| A   |       |  ✓   |  ✓   |
+| B   |  ✓    |      |      |
+| C   |  ✓    |  ✓   |      |
+| D   |  ✓    |      |  ✓   |
+| E   |  ✓    |  ✓   |  ✓   |  (the full model)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+ROWS: dict[str, dict[str, bool]] = {
+    "A": {"dice_enabled": False, "rgse.enabled": True, "cmcm.enabled": True},
+    "B": {"dice_enabled": True, "rgse.enabled": False, "cmcm.enabled": False},
+    "C": {"dice_enabled": True, "rgse.enabled": True, "cmcm.enabled": False},
+    "D": {"dice_enabled": True, "rgse.enabled": False, "cmcm.enabled": True},
+    "E": {"dice_enabled": True, "rgse.enabled": True, "cmcm.enabled": True},
+}
+"""Row -> dotted DiDrive config overrides."""
+FULL_MODEL = "E"
+
+
+def overrides(row: str) -> dict[str, bool]:
+    """The DiDrive config overrides of one row; ValueError naming the rows otherwise."""
+    if row not in ROWS:
+        raise ValueError(f"ablation row {row!r}: choose one of {', '.join(ROWS)}")
+    return dict(ROWS[row])
+
+
+def row_of(config: Mapping[str, Any]) -> str | None:
+    """The row a (nested) DiDrive config belongs to, or None for a combination not in Table 3."""
+    flags = {
+        "dice_enabled": bool(config.get("dice_enabled", True)),
+        "rgse.enabled": bool(config.get("rgse", {}).get("enabled", True)),
+        "cmcm.enabled": bool(config.get("cmcm", {}).get("enabled", True)),
+    }
+    for row, wanted in ROWS.items():
+        if flags == wanted:
+            return row
+    return None

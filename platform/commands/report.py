@@ -1,0 +1,55 @@
+"""`didrive report RESULTS... --out DIR [--runs RUN...] [--video CKPT_A CKPT_B]`."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+
+def register(commands: Any, bench: Any) -> None:
+    """Add `report`."""
+    del bench
+    report = commands.add_parser(
+        "report", help="paper tables (Markdown + LaTeX) and figures from stored evaluation results"
+    )
+    report.add_argument("results", nargs="+", help="evaluation directories (didrive evaluate)")
+    report.add_argument("--out", required=True)
+    report.add_argument("--runs", nargs="*", default=[], help="training run dirs (curves)")
+    report.add_argument("--panel-vehicles", type=int, default=60,
+                        help="density of the CMCM/RGSE diagnostic panels (paper: complex, 60)")
+    report.add_argument("--video", nargs=2, metavar=("CKPT_A", "CKPT_B"),
+                        help="side-by-side GIF of two checkpoints on the same episode seed")
+    report.add_argument("--video-map", default="town03")
+    report.add_argument("--video-vehicles", type=int, default=60)
+    report.add_argument("--video-seed", type=int, default=0)
+    report.add_argument("--video-steps", type=int, default=300)
+    report.set_defaults(func=cmd_report)
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from didrive.platform.report import write_report
+
+    out = Path(args.out)
+    written = write_report([Path(p) for p in args.results], out, [Path(p) for p in args.runs],
+                           args.panel_vehicles)
+    if args.video:
+        written.append(side_by_side(args, out))
+    for path in written:
+        print(f"wrote {path}")
+    return 0
+
+
+def side_by_side(args: argparse.Namespace, out: Path) -> Path:
+    from didrive.platform.evaluate.driver import PolicySource
+    from didrive.platform.world.config import WorldConfig
+    from didrive.platform.world.video import record_side_by_side
+
+    sources = [PolicySource.from_checkpoint(Path(p)) for p in args.video]
+    labels = [s.label if s.meta.get("ablation_row") in (None, "E")
+              else f"{s.label}[{s.meta['ablation_row']}]" for s in sources]
+    policies = [(label, source.build()) for label, source in zip(labels, sources, strict=True)]
+    world = WorldConfig(map=args.video_map, vehicles=args.video_vehicles)
+    path = out / f"side_by_side_{labels[0]}_vs_{labels[1]}.gif"
+    record_side_by_side(world, policies, args.video_seed, path, max_steps=args.video_steps)
+    return path

@@ -1,0 +1,78 @@
+"""`didrive report`: tables and figures from stored results only; missing cells say so."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from didrive.algorithms.registry import make_config
+from didrive.platform.cli import main
+from didrive.platform.evaluate.driver import EvalConfig, PolicySource, finish
+from didrive.platform.evaluate.episode import evaluate_in_process
+from didrive.platform.train import TrainConfig, train
+
+PLAN = EvalConfig(maps=("town03",), densities=(20,), episodes=2, seed=1, max_steps=30)
+
+
+@pytest.fixture(scope="module")
+def results(driving_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Two methods trained briefly and evaluated (in-process, then stored like `evaluate`)."""
+    root = tmp_path_factory.mktemp("report")
+    out = {}
+    for algo in ("td3_bc", "iql"):
+        run = TrainConfig(algo=algo, data=str(driving_dataset), out=str(root / f"run_{algo}"),
+                          steps=20, log_every=10, eval_every=10, eval_episodes=1,
+                          eval_vehicles=20, eval_max_steps=20, progress=False)
+        checkpoint = train(run, make_config(algo, {"batch_size": 32})).checkpoint
+        source = PolicySource.from_checkpoint(checkpoint)  # type: ignore[arg-type]
+        rows = evaluate_in_process(source.build(), source.label, PLAN).to_dicts()
+        finish(source, PLAN, rows, 1.0, [], root / f"eval_{algo}")
+        out[algo] = root / f"eval_{algo}"
+        out[f"run_{algo}"] = root / f"run_{algo}"
+        out[f"ckpt_{algo}"] = checkpoint  # type: ignore[assignment]
+    return out
+
+
+def test_tables_show_measured_cells_bold_best_and_dashes(results: dict[str, Path],
+                                                         tmp_path: Path, capsys) -> None:
+    code = main(["report", str(results["td3_bc"]), str(results["iql"]), "--out",
+                 str(tmp_path / "r"), "--runs", str(results["run_td3_bc"]),
+                 str(results["run_iql"]), "--panel-vehicles", "20"])
+    assert code == 0
+    tables = (tmp_path / "r" / "tables.md").read_text()
+    table1 = tables.split("**Table 2")[0]
+    td3_line = next(line for line in table1.splitlines() if line.startswith("| TD3-BC"))
+    iql_line = next(line for line in table1.splitlines() if line.startswith("| IQL"))
+    cql_line = next(line for line in table1.splitlines() if line.startswith("| CQL"))
+    # 20 vehicles measured, 40/60 not: 3 measured + 6 missing cells per measured method.
+    assert td3_line.count("—") == 6 and iql_line.count("—") == 6
+    assert cql_line.count("—") == 9
+    assert "**" in td3_line + iql_line  # the best of each measured column is bold
+    assert "not measured" in table1
+    assert "Cells measured over: 2 episodes / 1 seed(s)" in table1
+    table2 = tables.split("**Table 2")[1].split("**Table 3")[0]
+    assert sum(line.count("—") for line in table2.splitlines() if line.startswith("| ")) == 7 * 9
+    latex = (tmp_path / "r" / "table1_town03.tex").read_text()
+    assert r"\textbf" in latex and r"\begin{tabular}" in latex
+    for name in ("learning_curves.png", "cmcm_panel.png", "rgse_panel.png"):
+        assert (tmp_path / "r" / name).stat().st_size > 1000
+    assert "wrote" in capsys.readouterr().out
+
+
+def test_side_by_side_video_of_two_checkpoints(results: dict[str, Path], tmp_path: Path) -> None:
+    code = main(["report", str(results["td3_bc"]), "--out", str(tmp_path / "r"), "--video",
+                 str(results["ckpt_td3_bc"]), str(results["ckpt_iql"]), "--video-steps", "6",
+                 "--video-vehicles", "20"])
+    assert code == 0
+    from PIL import Image
+
+    (gif,) = (tmp_path / "r").glob("side_by_side_*.gif")
+    with Image.open(gif) as image:
+        assert image.n_frames >= 3
+        assert image.size[0] == 2 * image.size[1] or image.size[0] > image.size[1]
+
+
+def test_report_refuses_a_directory_that_is_not_results(tmp_path: Path, capsys) -> None:
+    assert main(["report", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
+    assert "not an evaluation directory" in capsys.readouterr().err
