@@ -11,6 +11,7 @@ import subprocess
 from importlib import metadata
 from pathlib import Path
 
+from didrive.data.errors import DatasetError
 from didrive.data.manifest import file_sha256, read_manifest
 
 PACKAGES: tuple[str, ...] = ("didrive", "numpy", "torch", "gymnasium", "highway-env", "h5py", "ray")
@@ -50,6 +51,8 @@ def git_revision() -> str:
 def dataset_fingerprint(path: Path) -> str:
     """16 hex digits: a hash of the shard checksums in the manifest (or of the one shard file)."""
     path = Path(path)
+    if not path.exists():
+        raise DatasetError(path, "no such dataset file or directory")
     digest = hashlib.sha256()
     if path.is_dir():
         for entry in sorted(read_manifest(path).shards, key=lambda entry: entry.name):

@@ -105,6 +105,8 @@ class TrainResult:
     seconds: float = 0.0
     error: str | None = None
     """The NonFiniteLossError message when training stopped early."""
+    run_id: str | None = None
+    """The MLflow run, when tracked."""
 
 
 def training_data(dataset: OfflineDataset, reward_scale: float) -> tuple[Transitions, Spec]:
@@ -263,6 +265,49 @@ def require_finite_weights(algorithm: Algorithm, step: int) -> None:
            and not bool(torch.isfinite(tensor).all())]
     if bad:
         raise NonFiniteLossError(f"non-finite weights after update {step}: {', '.join(bad[:5])}")
+
+
+def train_tracked(
+    config: TrainConfig,
+    algorithm_config: Any,
+    tracking: Any | None,
+    *,
+    hooks: Sequence[Hook] = (),
+    tags: dict[str, Any] | None = None,
+) -> TrainResult:
+    """`train` as an MLflow run (params, per-step metrics, config/metrics/checkpoint artifacts).
+
+    `tracking` is a `didrive.platform.tracking.TrackingConfig` (None or disabled: untracked).
+    The artifacts written so far are uploaded even when training fails; the run is then FAILED.
+    """
+    if tracking is None or not tracking.enabled:
+        return train(config, algorithm_config, hooks=hooks)
+    from didrive.platform.ablation import row_of
+    from didrive.platform.tracking import metrics_hook, tracked_run, train_params
+
+    facts = run_facts(config, algorithm_config)
+    raw = to_dict(algorithm_config)
+    run_tags = {
+        "algorithm": config.algo,
+        "ablation_row": row_of(raw) if config.algo == "didrive" else None,
+        "seed": config.seed,
+        "dataset": config.data,
+        "dataset_fingerprint": facts["dataset_fingerprint"],
+        "run_dir": config.out,
+        **(tags or {}),
+    }
+    name = f"train-{config.algo}-seed{config.seed}"
+    out = Path(config.out)
+    with tracked_run(tracking, "train", name, train_params(facts), run_tags) as run:
+        try:
+            result = train(config, algorithm_config, hooks=[*hooks, metrics_hook(run)])
+            result.run_id = run.run_id
+        finally:
+            run.log_artifact(out / CONFIG_NAME)
+            run.log_artifact(out / METRICS_NAME)
+            run.log_artifact(out / CHECKPOINT_NAME, "checkpoints")
+            run.log_artifacts(out / "checkpoints", "checkpoints")
+    return result
 
 
 def _finite(line: dict[str, float]) -> dict[str, float | None]:

@@ -15,6 +15,14 @@ os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 import pytest  # noqa: E402  (after the thread settings above, on purpose)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def mlflow_store(tmp_path_factory: pytest.TempPathFactory) -> str:
+    """Every tracked command in the tests logs to a throwaway SQLite store, never ./mlflow.db."""
+    uri = f"sqlite:///{tmp_path_factory.mktemp('mlflow') / 'mlflow.db'}"
+    os.environ["MLFLOW_TRACKING_URI"] = uri
+    return uri
+
+
 @pytest.fixture(scope="session")
 def driving_dataset(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
     """A real dataset from the driving world (10 episodes of ≤ 80 steps, 2 shards, town03 at 20

@@ -60,9 +60,27 @@ def cmd_collect(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         shard_timeout=args.shard_timeout,
     )
+    from didrive.algorithms.config import flatten
+    from didrive.platform.tracking import maybe_tracked_run, tracking_from_args
+
     out = Path(args.out)
+    params = flatten({"collect": config.to_dict(), "run": {"workers": workers,
+                                                           "resume": args.resume}})
+    tags = {"map": config.map, "density": ",".join(map(str, config.densities)),
+            "seed": config.seed, "dataset": str(out)}
     try:
-        result = collect(config, out, options)
+        with maybe_tracked_run(tracking_from_args(args), "collect", f"collect-{out.name}",
+                               params, tags) as run:
+            result = collect(config, out, options)
+            if run is not None:
+                from didrive.platform.provenance import dataset_fingerprint
+
+                run.set_tags({"dataset_fingerprint": dataset_fingerprint(out)})
+                run.log_metrics({"episodes": result.manifest.total_episodes,
+                                 "steps": result.manifest.total_steps,
+                                 "steps_per_s": result.steps_per_s,
+                                 "failed_attempts": len(result.failures)}, step=0)
+                run.log_artifact(out / "manifest.json")
     except CollectError as error:
         print(f"didrive: error: {error}", file=sys.stderr)
         return 1
@@ -131,6 +149,9 @@ def register(commands: Any, bench: Any) -> None:
         default=None,
         help="seconds before a shard's actor is presumed stuck, killed and the shard redone",
     )
+    from didrive.platform.tracking import add_tracking_arguments
+
+    add_tracking_arguments(collect)
     collect.set_defaults(func=cmd_collect)
 
     kind = bench.add_parser(

@@ -10,6 +10,8 @@ from typing import Any
 
 def register(commands: Any, bench: Any) -> None:
     """Add `evaluate`."""
+    from didrive.platform.tracking import add_tracking_arguments
+
     del bench
     evaluate = commands.add_parser(
         "evaluate", help="closed-loop evaluation on Ray evaluator actors (Parquet + summary)"
@@ -28,6 +30,7 @@ def register(commands: Any, bench: Any) -> None:
     evaluate.add_argument("--out", required=True)
     evaluate.add_argument("--no-progress", action="store_true")
     evaluate.add_argument("--json", action="store_true", help="add a JSON line with the summary")
+    add_tracking_arguments(evaluate)
     evaluate.set_defaults(func=cmd_evaluate)
 
 
@@ -53,15 +56,34 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     else:
         source = PolicySource.from_world_policy(args.policy)
     bar = None if args.no_progress else _bar(len(maps) * len(config.densities) * args.episodes)
+    from didrive.platform.tracking import (
+        maybe_tracked_run,
+        summary_metrics,
+        tracking_from_args,
+    )
+
+    out = Path(args.out)
+    params = {"eval.maps": ",".join(maps), "eval.densities": args.vehicles,
+              "eval.episodes": args.episodes, "eval.seed": args.seed,
+              "eval.max_steps": args.max_steps, "eval.workers": args.workers}
+    tags = {"method": source.label, "map": ",".join(maps), "density": args.vehicles,
+            **{k: v for k, v in source.meta.items() if k != "checkpoint"},
+            "checkpoint": source.meta.get("checkpoint")}
     try:
-        result = evaluate(
-            source,
-            config,
-            workers=args.workers,
-            address=args.address,
-            out=Path(args.out),
-            progress=None if bar is None else lambda done, total: bar.update(done - bar.n),
-        )
+        with maybe_tracked_run(tracking_from_args(args), "evaluate", f"evaluate-{source.label}",
+                               params, tags) as run:
+            result = evaluate(
+                source,
+                config,
+                workers=args.workers,
+                address=args.address,
+                out=out,
+                progress=None if bar is None else lambda done, total: bar.update(done - bar.n),
+            )
+            if run is not None:
+                run.log_metrics(summary_metrics(result.summary), step=0)
+                run.log_metrics({"episodes_per_minute": result.episodes_per_minute}, step=0)
+                run.log_artifacts(out, "evaluation")
     except EvaluateError as error:
         print(f"didrive: error: {error}", file=sys.stderr)
         return 1

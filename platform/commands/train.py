@@ -16,6 +16,7 @@ def register(commands: Any, bench: Any) -> None:
     """Add `train` (no benchmarks)."""
     del bench
     from didrive.algorithms.registry import ALGORITHM_NAMES
+    from didrive.platform.tracking import add_tracking_arguments
 
     train = commands.add_parser(
         "train", help="train an offline RL algorithm on a dataset (checkpoints, metrics.jsonl)"
@@ -41,6 +42,7 @@ def register(commands: Any, bench: Any) -> None:
     train.add_argument(
         "--print-config", action="store_true", help="print the resolved algorithm config and exit"
     )
+    add_tracking_arguments(train)
     train.add_argument("overrides", nargs="*", metavar="key=value", help="algorithm config fields")
     train.set_defaults(func=cmd_train)
 
@@ -79,7 +81,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         return 0
     if not args.data or not args.out:
         raise ValueError("train: --data and --out are required (unless --print-config)")
-    from didrive.platform.train import TrainConfig, train
+    from didrive.platform.tracking import tracking_from_args
+    from didrive.platform.train import TrainConfig, train_tracked
 
     run = TrainConfig(
         algo=args.algo,
@@ -100,7 +103,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         eval_max_steps=args.eval_max_steps,
     )
     try:
-        result = train(run, config)
+        tracking = tracking_from_args(args)
+        result = train_tracked(run, config, tracking)
     except NonFiniteLossError as error:
         print(
             f"didrive: error: training stopped: {error}; checkpoints written so far are kept in "
@@ -112,4 +116,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"trained {args.algo} for {result.steps} updates in {result.seconds:.1f} s ({final})")
     print(f"checkpoint {result.checkpoint}")
     print(f"metrics {Path(args.out) / 'metrics.jsonl'}")
+    if result.run_id:
+        print(f"mlflow run {result.run_id} in {tracking.resolved_uri()} "
+              f"(experiment {args.experiment!r}; `mlflow ui --backend-store-uri "
+              f"{tracking.resolved_uri()}`)")
     return 0

@@ -1,0 +1,210 @@
+"""MLflow tracking of every collect, train, evaluate and sweep run.
+
+The store is `sqlite:///mlflow.db` in the working directory unless `--tracking-uri` or the
+standard `MLFLOW_TRACKING_URI` says otherwise (a server on a cluster's head node). Runs are
+created through `MlflowClient` (no global "active run"), so one process can hold a sweep's
+parent run while trial runs come and go, and every run ends FINISHED or FAILED: the context
+manager marks it FAILED on any exception, Ctrl-C included, and re-raises.
+
+Layout for the dashboard's compare view: params are the flattened resolved configs
+(`algorithm.alpha`, `train.steps`, …), tags carry the facts to filter by (kind, algorithm,
+ablation_row, map, density, seed, dataset_fingerprint, git_revision, versions), and a quantity
+has one metric name in every run (`critic_loss`, `eval/return`, `town03/40/success_rate`).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from didrive.algorithms.config import flatten
+
+DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
+DEFAULT_EXPERIMENT = "didrive"
+PARAM_VALUE_LIMIT = 6000
+"""MLflow's longest param value; longer values are cut (and say so)."""
+BATCH = 100
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """Where runs go. `uri=None`: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db in the cwd."""
+
+    uri: str | None = None
+    experiment: str = DEFAULT_EXPERIMENT
+    parent_run_id: str | None = None
+    enabled: bool = True
+
+    def resolved_uri(self) -> str:
+        return resolve_tracking_uri(self.uri)
+
+
+def resolve_tracking_uri(cli_value: str | None = None) -> str:
+    """--tracking-uri, then $MLFLOW_TRACKING_URI, then an absolute sqlite path in the cwd."""
+    if cli_value:
+        return cli_value
+    if os.environ.get("MLFLOW_TRACKING_URI"):
+        return os.environ["MLFLOW_TRACKING_URI"]
+    return f"sqlite:///{Path.cwd() / 'mlflow.db'}"
+
+
+class TrackedRun:
+    """One open MLflow run: metrics, params and artifacts go through the client."""
+
+    def __init__(self, client: Any, run_id: str, experiment_id: str) -> None:
+        self.client = client
+        self.run_id = run_id
+        self.experiment_id = experiment_id
+
+    def log_params(self, params: Mapping[str, Any]) -> None:
+        from mlflow.entities import Param
+
+        items = [Param(key, _param_value(value)) for key, value in params.items()]
+        for start in range(0, len(items), BATCH):
+            self.client.log_batch(self.run_id, params=items[start : start + BATCH])
+
+    def log_metrics(self, metrics: Mapping[str, float], step: int) -> None:
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        items = [
+            Metric(_metric_name(key), float(value), now, int(step))
+            for key, value in metrics.items()
+            if isinstance(value, int | float) and math.isfinite(float(value))
+        ]
+        for start in range(0, len(items), BATCH):
+            self.client.log_batch(self.run_id, metrics=items[start : start + BATCH])
+
+    def set_tags(self, tags: Mapping[str, Any]) -> None:
+        from mlflow.entities import RunTag
+
+        items = [RunTag(key, str(value)) for key, value in tags.items() if value is not None]
+        for start in range(0, len(items), BATCH):
+            self.client.log_batch(self.run_id, tags=items[start : start + BATCH])
+
+    def log_artifact(self, path: Path, artifact_path: str | None = None) -> None:
+        if Path(path).is_file():
+            self.client.log_artifact(self.run_id, str(path), artifact_path)
+
+    def log_artifacts(self, directory: Path, artifact_path: str | None = None) -> None:
+        if Path(directory).is_dir():
+            self.client.log_artifacts(self.run_id, str(directory), artifact_path)
+
+
+def _param_value(value: Any) -> str:
+    text = str(list(value) if isinstance(value, tuple) else value)
+    if len(text) > PARAM_VALUE_LIMIT:
+        return text[: PARAM_VALUE_LIMIT - 20] + " …(truncated)"
+    return text
+
+
+def _metric_name(name: str) -> str:
+    """MLflow allows letters, digits, _ - . / and spaces; anything else becomes '_'."""
+    return "".join(c if c.isalnum() or c in "_-./ " else "_" for c in name)
+
+
+@contextmanager
+def tracked_run(
+    tracking: TrackingConfig,
+    kind: str,
+    run_name: str,
+    params: Mapping[str, Any] | None = None,
+    tags: Mapping[str, Any] | None = None,
+) -> Iterator[TrackedRun]:
+    """Open a run (a child when `tracking.parent_run_id`), end it FINISHED or FAILED."""
+    from mlflow import MlflowClient
+
+    from didrive.platform.provenance import git_revision, package_versions
+
+    client = MlflowClient(tracking_uri=tracking.resolved_uri())
+    experiment = client.get_experiment_by_name(tracking.experiment)
+    experiment_id = (
+        experiment.experiment_id
+        if experiment is not None
+        else client.create_experiment(tracking.experiment)
+    )
+    all_tags: dict[str, Any] = {
+        "kind": kind,
+        "git_revision": git_revision(),
+        **{f"version.{name}": version for name, version in package_versions().items()},
+        **(tags or {}),
+    }
+    if tracking.parent_run_id:
+        all_tags["mlflow.parentRunId"] = tracking.parent_run_id
+    run = client.create_run(
+        experiment_id, tags={k: str(v) for k, v in all_tags.items() if v is not None},
+        run_name=run_name,
+    )
+    handle = TrackedRun(client, run.info.run_id, experiment_id)
+    status = "FAILED"
+    try:
+        if params:
+            handle.log_params(params)
+        yield handle
+        status = "FINISHED"
+    finally:
+        client.set_terminated(handle.run_id, status=status)
+
+
+def train_params(facts: Mapping[str, Any]) -> dict[str, Any]:
+    """Flattened `train.*` and `algorithm.*` params from a run's config.yaml facts."""
+    return flatten({"train": facts["train"], "algorithm": facts["algorithm"]})
+
+
+def metrics_hook(run: TrackedRun) -> Any:
+    """A training-loop hook that logs every metrics line (losses, eval/*) at its step."""
+
+    def hook(step: int, algorithm: Any, line: dict[str, float]) -> None:
+        del algorithm
+        run.log_metrics(line, step)
+
+    return hook
+
+
+def summary_metrics(summary: list[dict[str, Any]]) -> dict[str, float]:
+    """Evaluation summary -> `<map>/<vehicles>/<quantity>` metrics (means)."""
+    names = {"success": "success_rate", "return": "avg_reward", "distance": "avg_distance",
+             "collision": "collision_rate", "offroad": "offroad_rate"}
+    out: dict[str, float] = {}
+    for entry in summary:
+        prefix = f"{entry['map']}/{entry['vehicles']}"
+        for key, value in entry.items():
+            if isinstance(value, dict) and "mean" in value and value["mean"] is not None:
+                out[f"{prefix}/{names.get(key, key)}"] = float(value["mean"])
+    return out
+
+
+@contextmanager
+def maybe_tracked_run(
+    tracking: TrackingConfig | None,
+    kind: str,
+    run_name: str,
+    params: Mapping[str, Any] | None = None,
+    tags: Mapping[str, Any] | None = None,
+) -> Iterator[TrackedRun | None]:
+    """`tracked_run`, or None (untracked) when tracking is off."""
+    if tracking is None or not tracking.enabled:
+        yield None
+        return
+    with tracked_run(tracking, kind, run_name, params, tags) as run:
+        yield run
+
+
+def add_tracking_arguments(parser: Any) -> None:
+    """--tracking-uri / --experiment / --no-tracking, the same on every tracked command."""
+    parser.add_argument(
+        "--tracking-uri",
+        help="MLflow store (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db here)",
+    )
+    parser.add_argument("--experiment", default=DEFAULT_EXPERIMENT, help="MLflow experiment")
+    parser.add_argument("--no-tracking", action="store_true", help="do not log to MLflow")
+
+
+def tracking_from_args(args: Any) -> TrackingConfig:
+    return TrackingConfig(args.tracking_uri, args.experiment, enabled=not args.no_tracking)

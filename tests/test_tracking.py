@@ -1,0 +1,89 @@
+"""MLflow tracking, read back from the real store through MlflowClient."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from mlflow import MlflowClient
+
+from didrive.algorithms.base import NonFiniteLossError
+from didrive.algorithms.registry import make_config
+from didrive.platform.cli import main
+from didrive.platform.tracking import TrackingConfig, resolve_tracking_uri, tracked_run
+from didrive.platform.train import TrainConfig, train_tracked
+
+
+def _runs(uri: str, experiment: str) -> list:  # type: ignore[type-arg]
+    client = MlflowClient(tracking_uri=uri)
+    found = client.get_experiment_by_name(experiment)
+    assert found is not None
+    return client.search_runs([found.experiment_id], order_by=["attribute.start_time ASC"])
+
+
+def test_uri_resolution(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    assert resolve_tracking_uri("http://127.0.0.1:5000") == "http://127.0.0.1:5000"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "sqlite:///elsewhere.db")
+    assert resolve_tracking_uri() == "sqlite:///elsewhere.db"
+    monkeypatch.delenv("MLFLOW_TRACKING_URI")
+    monkeypatch.chdir(tmp_path)
+    assert resolve_tracking_uri() == f"sqlite:///{tmp_path / 'mlflow.db'}"
+
+
+def test_train_run_params_metrics_tags_and_checkpoint(
+    driving_dataset: Path, tmp_path: Path, mlflow_store: str
+) -> None:
+    out = tmp_path / "run"
+    code = main(["train", "--algo", "td3_bc", "--data", str(driving_dataset), "--out", str(out),
+                 "--steps", "30", "--log-every", "10", "--no-progress", "--experiment",
+                 "t-train", "batch_size=32", "alpha=3.0"])
+    assert code == 0
+    (run,) = _runs(mlflow_store, "t-train")
+    assert run.info.status == "FINISHED"
+    assert run.data.params["algorithm.alpha"] == "3.0"
+    assert run.data.params["algorithm.batch_size"] == "32"
+    assert run.data.params["train.steps"] == "30"
+    assert run.data.tags["kind"] == "train" and run.data.tags["algorithm"] == "td3_bc"
+    assert len(run.data.tags["dataset_fingerprint"]) == 16
+    assert run.data.tags["git_revision"]
+    client = MlflowClient(tracking_uri=mlflow_store)
+    history = client.get_metric_history(run.info.run_id, "critic_loss")
+    assert [point.step for point in history] == [10, 20, 30]
+    local = client.download_artifacts(run.info.run_id, "checkpoints/checkpoint.pt", str(tmp_path))
+    payload = torch.load(local, weights_only=True)
+    assert payload["algorithm"] == "td3_bc" and payload["step"] == 30
+
+
+def test_failed_training_is_a_failed_run(
+    driving_dataset: Path, tmp_path: Path, mlflow_store: str
+) -> None:
+    def poison(step, algorithm, line):  # type: ignore[no-untyped-def]
+        if step == 10:
+            with torch.no_grad():
+                for parameter in algorithm.trainable_parameters():
+                    parameter.fill_(float("nan"))
+
+    config = TrainConfig(algo="td3_bc", data=str(driving_dataset), out=str(tmp_path / "run"),
+                         steps=30, log_every=10, progress=False)
+    tracking = TrackingConfig(mlflow_store, "t-failed")
+    with pytest.raises(NonFiniteLossError):
+        train_tracked(config, make_config("td3_bc", {"batch_size": 32}), tracking, hooks=[poison])
+    (run,) = _runs(mlflow_store, "t-failed")
+    assert run.info.status == "FAILED"
+
+
+def test_parent_and_child_runs(mlflow_store: str) -> None:
+    parent_config = TrackingConfig(mlflow_store, "t-sweep")
+    with tracked_run(parent_config, "sweep", "sweep") as parent:
+        child = TrackingConfig(mlflow_store, "t-sweep", parent_run_id=parent.run_id)
+        with tracked_run(child, "train", "trial-0", {"eta": 0.9}) as trial:
+            trial.log_metrics({"eval/return": 1.0}, step=1)
+        with pytest.raises(KeyboardInterrupt), tracked_run(child, "train", "trial-1"):
+            raise KeyboardInterrupt
+    runs = {r.info.run_name: r for r in _runs(mlflow_store, "t-sweep")}
+    assert runs["sweep"].info.status == "FINISHED"
+    assert runs["trial-0"].info.status == "FINISHED"
+    assert runs["trial-1"].info.status == "FAILED"
+    for name in ("trial-0", "trial-1"):
+        assert runs[name].data.tags["mlflow.parentRunId"] == parent.run_id
