@@ -34,9 +34,8 @@ def algorithm_module(name: str) -> ModuleType:
     except ModuleNotFoundError as error:
         if error.name != module:
             raise
-        raise ValueError(f"algorithm {name!r} is not part of this build ({module} missing)") from (
-            None
-        )
+        missing = f"algorithm {name!r} is not part of this build ({module} missing)"
+        raise ValueError(missing) from None
 
 
 def config_class(name: str) -> type:
