@@ -60,21 +60,30 @@ def nearest_mode(actions: np.ndarray) -> np.ndarray:
     return dist.argmin(-1)
 
 
-def _noise_states(rng: np.random.Generator, n: int) -> np.ndarray:
-    return (0.1 * rng.standard_normal((n, OBS_DIM))).astype(np.float32)
+OBS_NOISE = 0.1
+"""Default std of the filler entries; `obs_noise=0.0` gives one constant filler (no noise)."""
 
 
-def multimodal_bandit(n: int = 4096, seed: int = 0, action_noise: float = 0.05) -> ToyTask:
+def _noise_states(rng: np.random.Generator, n: int, noise: float = OBS_NOISE) -> np.ndarray:
+    return (noise * rng.standard_normal((n, OBS_DIM))).astype(np.float32)
+
+
+def multimodal_bandit(
+    n: int = 4096, seed: int = 0, action_noise: float = 0.05, obs_noise: float = OBS_NOISE
+) -> ToyTask:
+    """`obs_noise` > 0 fills the 307 dims with noise that a network can memorise per state;
+    0 makes every state the same (a pure one-state bandit)."""
     rng = np.random.default_rng(seed)
     modes = rng.integers(0, 8, size=n)
     actions = mode_centres()[modes] + action_noise * rng.standard_normal((n, 2))
     actions = np.clip(actions, -1.0, 1.0).astype(np.float32)
-    observations = _noise_states(rng, n)
+    observations = _noise_states(rng, n, obs_noise)
     rewards = bandit_reward(actions).astype(np.float32)
     transitions = Transitions.from_arrays(
-        observations, actions, rewards, _noise_states(rng, n), np.ones(n, dtype=np.float32)
+        observations, actions, rewards, _noise_states(rng, n, obs_noise),
+        np.ones(n, dtype=np.float32),
     )
-    eval_states = torch.as_tensor(_noise_states(np.random.default_rng(seed + 1), 256))
+    eval_states = torch.as_tensor(_noise_states(np.random.default_rng(seed + 1), 256, obs_noise))
 
     def evaluate(policy: Policy) -> float:
         with torch.no_grad():
@@ -92,8 +101,8 @@ HORIZON = 20
 STEP = 0.1
 
 
-def _point_obs(positions: np.ndarray, t: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    obs = _noise_states(rng, len(positions))
+def _point_obs(positions: np.ndarray, t: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    obs = noise.copy()
     obs[:, 0:2] = positions
     obs[:, 2] = t / HORIZON
     return obs
@@ -103,42 +112,46 @@ def _point_reward(positions: np.ndarray) -> np.ndarray:
     return -np.linalg.norm(positions - GOAL, axis=-1)
 
 
-def point_mass(episodes: int = 200, seed: int = 0, greedy_share: float = 0.2) -> ToyTask:
-    """Start in [-1, 0]², move by 0.1·a per step, reward −|x − goal| after each step."""
+def point_mass(
+    episodes: int = 200, seed: int = 0, greedy_share: float = 0.2, obs_noise: float = OBS_NOISE
+) -> ToyTask:
+    """Start in [-1, 0]², move by 0.1·a per step, reward −|x − goal| after each step.
+
+    Each transition's next observation is the following row's observation (the same filler
+    noise), and the last step of an episode is terminal (time is part of the state).
+    """
     rng = np.random.default_rng(seed)
     obs, acts, rews, nxt, dones = [], [], [], [], []
     returns = []
     for _ in range(episodes):
-        x = rng.uniform(-1.0, 0.0, size=2)
-        total = 0.0
-        ep_obs, ep_act, ep_rew, ep_next = [], [], [], []
+        positions = np.empty((HORIZON + 1, 2))
+        positions[0] = rng.uniform(-1.0, 0.0, size=2)
+        actions = np.empty((HORIZON, 2))
         for t in range(HORIZON):
+            x = positions[t]
             if rng.random() < greedy_share:
                 direction = GOAL - x
                 a = direction / max(np.linalg.norm(direction), 1e-6)
             else:
                 a = rng.uniform(-1.0, 1.0, size=2)
-            a = np.clip(a + 0.1 * rng.standard_normal(2), -1.0, 1.0)
-            x_next = np.clip(x + STEP * a, -1.5, 1.5)
-            r = float(_point_reward(x_next[None])[0])
-            ep_obs.append(_point_obs(x[None], np.array([t]), rng)[0])
-            ep_act.append(a)
-            ep_rew.append(r)
-            ep_next.append(_point_obs(x_next[None], np.array([t + 1]), rng)[0])
-            total += r
-            x = x_next
-        obs.append(np.array(ep_obs))
-        acts.append(np.array(ep_act))
-        rews.append(np.array(ep_rew))
-        nxt.append(np.array(ep_next))
+            actions[t] = np.clip(a + 0.1 * rng.standard_normal(2), -1.0, 1.0)
+            positions[t + 1] = np.clip(x + STEP * actions[t], -1.5, 1.5)
+        states = _point_obs(positions, np.arange(HORIZON + 1), _noise_states(rng, HORIZON + 1,
+                                                                             obs_noise))
+        rewards = _point_reward(positions[1:])
+        obs.append(states[:-1])
+        nxt.append(states[1:])
+        acts.append(actions)
+        rews.append(rewards)
         done = np.zeros(HORIZON)
-        dones.append(done)  # time-outs bootstrap: no terminal flag
-        returns.append(total)
+        done[-1] = 1.0
+        dones.append(done)
+        returns.append(float(rewards.sum()))
     observations = np.concatenate(obs).astype(np.float32)
-    actions = np.concatenate(acts).astype(np.float32)
+    actions_all = np.concatenate(acts).astype(np.float32)
     transitions = Transitions.from_arrays(
         observations,
-        actions,
+        actions_all,
         np.concatenate(rews),
         np.concatenate(nxt),
         np.concatenate(dones),
@@ -151,7 +164,8 @@ def point_mass(episodes: int = 200, seed: int = 0, greedy_share: float = 0.2) ->
         x = eval_starts.copy()
         total = np.zeros(len(x))
         for t in range(HORIZON):
-            state = torch.as_tensor(_point_obs(x, np.full(len(x), t), noise_rng))
+            noise = _noise_states(noise_rng, len(x), obs_noise)
+            state = torch.as_tensor(_point_obs(x, np.full(len(x), t), noise))
             with torch.no_grad():
                 a = policy(state).numpy()
             x = np.clip(x + STEP * np.clip(a, -1.0, 1.0), -1.5, 1.5)
@@ -159,6 +173,6 @@ def point_mass(episodes: int = 200, seed: int = 0, greedy_share: float = 0.2) ->
         return float(total.mean())
 
     return ToyTask(
-        transitions, Spec.from_arrays(observations, actions), float(np.mean(returns)), evaluate,
-        observations, actions,
+        transitions, Spec.from_arrays(observations, actions_all), float(np.mean(returns)),
+        evaluate, observations, actions_all,
     )
