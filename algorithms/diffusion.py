@@ -90,6 +90,16 @@ class Diffusion(nn.Module):
     def steps(self) -> int:
         return self.config.steps
 
+    @property
+    def schedule(self) -> tuple[list[float], list[float], list[float]]:
+        """(α_k, β_k, ᾱ_k) for k = 0..K−1: the Python floats the samplers use (for fused loops)."""
+        return self._alphas, self._betas, self._alpha_bars
+
+    def ddim_steps(self) -> list[int]:
+        """The step indices the DDIM sampler visits, K−1 down to 0 (`sample_steps` of them)."""
+        count = self.config.sample_steps or self.steps
+        return torch.linspace(self.steps - 1, 0, count).round().long().tolist()
+
     def perturb(
         self, actions: torch.Tensor, generator: torch.Generator | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -163,8 +173,7 @@ class Diffusion(nn.Module):
         guidance: Guidance | None,
         guidance_scale: float,
     ) -> torch.Tensor:
-        count = self.config.sample_steps or self.steps
-        schedule = torch.linspace(self.steps - 1, 0, count).round().long().tolist()
+        schedule = self.ddim_steps()
         for i, step in enumerate(schedule):
             t = torch.full((x.shape[0],), step, dtype=torch.long)
             eps = self._guided_eps(denoiser, x, t, context, guidance, guidance_scale, step)
