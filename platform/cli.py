@@ -167,6 +167,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "report",
     "bench_train",
     "bench_policy",
+    "bench_eval",
 )
 """Modules of didrive.platform.commands whose register(commands, bench) adds subcommands."""
 

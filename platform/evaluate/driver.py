@@ -189,6 +189,13 @@ class EvalWorker:
     def pid(self) -> int:
         return os.getpid()
 
+    def warm_up(self, maps: Sequence[str], densities: Sequence[int]) -> int:
+        """Build every environment this actor may need (so timing starts with ready actors)."""
+        for map_name in maps:
+            for vehicles in densities:
+                self.env(map_name, vehicles)
+        return os.getpid()
+
 
 EvaluatorActor = ray.remote(
     num_cpus=1, max_restarts=MAX_RESTARTS, max_task_retries=MAX_TASK_RETRIES
@@ -228,9 +235,7 @@ def evaluate(
     episodes = plan_episodes(config.seed, config.maps, config.densities, config.episodes)
     started_ray = init_ray(address, workers)
     try:
-        started = time.perf_counter()
-        rows, failures = _run(source, config, episodes, workers, fault, progress)
-        seconds = time.perf_counter() - started
+        rows, failures, seconds = _run(source, config, episodes, workers, fault, progress)
     finally:
         if started_ray:
             ray.shutdown()
@@ -244,9 +249,12 @@ def _run(
     workers: int,
     fault: EvalFault | None,
     progress: Progress | None,
-) -> tuple[list[dict[str, Any]], list[str]]:
+) -> tuple[list[dict[str, Any]], list[str], float]:
+    """Rows in plan order, failures, and seconds from all actors ready to the last result."""
     source_ref = ray.put(source)
     actors = [EvaluatorActor.remote(source_ref, config.max_steps) for _ in range(workers)]
+    ray.get([actor.warm_up.remote(config.maps, config.densities) for actor in actors])
+    started = time.perf_counter()
     todo = list(reversed(episodes))
     pending: dict[Any, tuple[Any, EvalEpisode]] = {}
     results: dict[tuple[str, int, int], dict[str, Any]] = {}
@@ -285,7 +293,8 @@ def _run(
     finally:
         for actor in actors:
             ray.kill(actor, no_restart=True)
-    return [results[(e.map, e.vehicles, e.episode_id)] for e in episodes], failures
+    seconds = time.perf_counter() - started
+    return [results[(e.map, e.vehicles, e.episode_id)] for e in episodes], failures, seconds
 
 
 def finish(

@@ -1,0 +1,38 @@
+"""`didrive bench eval [--checkpoint C] [--json]`: evaluation scaling and the policy's share."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+
+def cmd_bench_eval(args: argparse.Namespace) -> int:
+    from didrive.platform.bench.eval import run_eval_bench
+
+    report = run_eval_bench(
+        checkpoint=Path(args.checkpoint) if args.checkpoint else None,
+        episodes=args.episodes,
+        max_steps=args.max_steps,
+        vehicles=args.vehicles,
+        seed=args.seed,
+    )
+    for line in report.pop("lines"):
+        print(line)
+    if args.json:
+        print(json.dumps(report, sort_keys=True))
+    return 0
+
+
+def register(commands: Any, bench: Any) -> None:
+    """Add `eval` to `didrive bench`."""
+    del commands
+    kind = bench.add_parser("eval", help="evaluation episodes/min with 1 vs 2 workers")
+    kind.add_argument("--checkpoint", help="policy to time (default: untrained paper-size DiDrive)")
+    kind.add_argument("--episodes", type=int, default=4)
+    kind.add_argument("--max-steps", type=int, default=200)
+    kind.add_argument("--vehicles", type=int, default=40)
+    kind.add_argument("--seed", type=int, default=0)
+    kind.add_argument("--json", action="store_true")
+    kind.set_defaults(func=cmd_bench_eval)
