@@ -196,41 +196,59 @@ def guidance_loss(
 
 
 class GuidanceGradient:
-    """∇_a g(s, a_t, t) of a GuidanceNet in closed form, the state side computed once.
+    """∇_a g(s, a_t, t) of a GuidanceNet in closed form, no autograd (works in inference_mode).
 
-    g's first layer is W [s; a; emb(t)] + b: W_s s + b is computed once per state and
-    W_t emb(t) once per step index, so a denoising step costs the action-side matmul, the
-    hidden layers and their transposed products (SiLU' = σ(z)(1 + z(1 − σ(z)))).
+    g's first layer is W [s; a; emb(t)] + b: `state_rows` computes W_s s + b once per decision,
+    the W_t emb(t) rows of all K steps are tabulated once per set of weights, and the head's
+    weight is folded into the last hidden layer's transposed product. A step then costs the
+    action-side matmul, the hidden layers and their transposed products, with
+    SiLU(z) = z σ(z) and SiLU'(z) = σ(z) + SiLU(z)(1 − σ(z)) from one sigmoid per layer.
     """
 
-    def __init__(self, net: GuidanceNet, states: torch.Tensor, repeats: int, steps: int) -> None:
+    def __init__(self, net: GuidanceNet, obs_dim: int, steps: int) -> None:
         layers = [m for m in net.net if isinstance(m, nn.Linear)]
         first, *hidden, head = layers
-        obs_dim = states.shape[1]
-        act_dim = first.in_features - obs_dim - net.time.proj[-1].out_features
+        time_dim = net.time.proj[-1].out_features
+        obs, act = obs_dim, first.in_features - time_dim - obs_dim
         weight = first.weight
-        self.state_part = repeat_rows(F.linear(states, weight[:, :obs_dim], first.bias), repeats)
-        self.action_weight = weight[:, obs_dim : obs_dim + act_dim]  # (H, act)
+        self.state_weight = weight[:, :obs].t()
+        self.first_bias = first.bias
+        self.action_weight = weight[:, obs : obs + act]  # (H, act), for the last product
         self.action_weight_t = self.action_weight.t().contiguous()
-        time_weight = weight[:, obs_dim + act_dim :]
-        self.time_part = F.linear(net.time(torch.arange(steps)), time_weight)
-        self.forward_weights = [(layer.weight.t().contiguous(), layer.bias) for layer in hidden]
-        self.backward_weights = [layer.weight for layer in hidden]
-        self.head = head.weight  # (1, H)
+        self.time_part = F.linear(net.time(torch.arange(steps)), weight[:, obs + act :])
+        self.forward_weights = [(layer.bias, layer.weight.t().contiguous()) for layer in hidden]
+        backward = [layer.weight for layer in hidden]
+        self.head: torch.Tensor | None = head.weight  # (1, H)
+        if backward:  # fold the head into the last product: (d ⊙ w) W = d (diag(w) W)
+            backward[-1] = head.weight.t() * backward[-1]
+            self.head = None
+        self.backward_weights = backward
 
-    def __call__(self, noisy: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        z = torch.addmm(self.state_part + self.time_part[t], noisy, self.action_weight_t)
-        pre = [z]
-        h = F.silu(z)
-        for weight, bias in self.forward_weights:
-            z = torch.addmm(bias, h, weight)
-            pre.append(z)
-            h = F.silu(z)
-        delta = self.head.expand(noisy.shape[0], -1)
-        for index in range(len(pre) - 1, -1, -1):
-            z = pre[index]
+    def state_rows(self, states: torch.Tensor, repeats: int) -> torch.Tensor:
+        """W_s s + b for normalised states (B, obs), each repeated `repeats` times: (B·r, H)."""
+        return repeat_rows(torch.addmm(self.first_bias, states, self.state_weight), repeats)
+
+    def __call__(
+        self, noisy: torch.Tensor, t: int | torch.Tensor, state_rows: torch.Tensor
+    ) -> torch.Tensor:
+        """∇_a g for a_t (N, act) at step t (an int, or (N,) indices), state rows (N, H)."""
+        z = torch.addmm(state_rows + self.time_part[t], noisy, self.action_weight_t)
+        saved = []
+        for bias, weight in self.forward_weights:
             sig = torch.sigmoid(z)
-            delta = delta * sig * (1.0 + z * (1.0 - sig))
+            h = z.mul_(sig)  # SiLU(z), in place: z is not needed again
+            saved.append((sig, h))
+            z = torch.addmm(bias, h, weight)
+        sig = torch.sigmoid(z)
+        saved.append((sig, z.mul_(sig)))
+        delta = None
+        for index in range(len(saved) - 1, -1, -1):
+            sig, h = saved[index]
+            derivative = torch.addcmul(sig + h, h, sig, value=-1.0)  # SiLU'(z)
+            if delta is None:
+                delta = derivative if self.head is None else derivative * self.head
+            else:
+                delta = delta.mul_(derivative)
             weight = self.backward_weights[index - 1] if index else self.action_weight
             delta = delta @ weight
         return delta
@@ -241,21 +259,92 @@ def select_by_ensemble_mean(
 ) -> torch.Tensor:
     """argmax over each state's `count` candidates of the M-critic mean Q (state side once).
 
-    states (B, obs) normalised, candidates (B·count, act) -> (B, act).
+    states (B, obs) normalised, candidates (B·count, act) -> (B, act). Layer 1 is split into
+    W_s s (once per state) + W_a a; the activations run in place.
     """
     net = critic.net
     first = net.hidden[0]
     obs_dim = states.shape[1]
-    state_part = torch.baddbmm(first.bias, states.unsqueeze(0).expand(net.members, -1, -1),
+    members = net.members
+    state_part = torch.baddbmm(first.bias, states.unsqueeze(0).expand(members, -1, -1),
                                first.weight[:, :obs_dim])  # (M, B, H)
-    action_part = torch.matmul(candidates, first.weight[:, obs_dim:])  # (M, B·K, H)
-    x = action_part + repeat_rows(state_part.transpose(0, 1), count).transpose(0, 1)
-    x = net.activation(net.norms[0](x))
-    for linear, norm in zip(net.hidden[1:], net.norms[1:], strict=True):
-        x = net.activation(norm(linear(x)))
+    if states.shape[0] > 1:
+        state_part = state_part.repeat_interleave(count, dim=1)
+    x = torch.baddbmm(state_part, candidates.unsqueeze(0).expand(members, -1, -1),
+                      first.weight[:, obs_dim:])  # (M, B·K, H)
+    relu = isinstance(net.activation, nn.ReLU)
+    for index, norm in enumerate(net.norms):
+        if index:
+            x = net.hidden[index](x)
+        x = norm(x)
+        x = torch.relu_(x) if relu else net.activation(x)
     q = net.head(x).squeeze(-1).mean(0).view(-1, count)
     best = q.argmax(1)
     return candidates.view(-1, count, candidates.shape[1])[torch.arange(len(best)), best]
+
+
+class FastPolicy:
+    """Everything `act` needs that depends only on the weights, built once per set of weights.
+
+    The reverse-diffusion loop is fused: per step one call of the tabulated denoiser, one of
+    the closed-form guidance gradient and the DDPM (or DDIM) update with precomputed
+    coefficients. Same noise draws from the same generator, in the same order, as
+    `Diffusion.sample`; `DiDrive.act_reference` is the unfused path it must equal (tested).
+    """
+
+    def __init__(self, agent: DiDrive) -> None:
+        cfg = agent.config
+        self.diffusion = agent.diffusion
+        self.normalizer = agent.normalizer
+        steps = agent.diffusion.steps
+        self.denoiser = agent.nets["denoiser"].sampler(steps)
+        self.dice = cfg.dice_enabled
+        self.count = cfg.candidates if self.dice else 1
+        self.guidance = (GuidanceGradient(agent.nets["guidance_ema"], agent.spec.obs_dim, steps)
+                         if self.dice else None)
+        self.critic = agent.nets["critic"] if self.dice else None
+
+    def __call__(
+        self, observations: torch.Tensor, guidance_scale: float, generator: torch.Generator,
+        select: bool,
+    ) -> torch.Tensor:
+        count = self.count
+        states = self.normalizer(observations)
+        rows = self.denoiser.rows(self.denoiser.encode(observations), count)
+        guidance = self.guidance if guidance_scale != 0.0 else None
+        state_rows = guidance.state_rows(states, count) if guidance is not None else None
+        n = rows.shape[0]
+        x = torch.randn((n, self.diffusion.act_dim), generator=generator, dtype=torch.float32)
+        alphas, betas, alpha_bars = self.diffusion.schedule
+        clip = self.diffusion.config.clip_denoised
+        ddim = self.diffusion.config.sampler == "ddim"
+        visits = self.diffusion.ddim_steps() if ddim else range(self.diffusion.steps - 1, -1, -1)
+        for i, step in enumerate(visits):
+            ab = alpha_bars[step]
+            sigma = math.sqrt(1.0 - ab)
+            eps = self.denoiser.step(x, step, rows)
+            if guidance is not None:
+                eps = eps.sub_(guidance(x, step, state_rows), alpha=guidance_scale * sigma)
+            x0 = torch.sub(x, eps, alpha=sigma).mul_(1.0 / math.sqrt(ab))
+            if clip:
+                x0 = x0.clamp_(-1.0, 1.0)
+            if ddim:
+                ab_prev = alpha_bars[visits[i + 1]] if i + 1 < len(visits) else 1.0
+                eps = torch.sub(x, x0, alpha=math.sqrt(ab)).mul_(1.0 / sigma)
+                x = x0.mul_(math.sqrt(ab_prev)).add_(eps, alpha=math.sqrt(1.0 - ab_prev))
+                continue
+            ab_prev = alpha_bars[step - 1] if step > 0 else 1.0
+            beta = betas[step]
+            mean = x0.mul_(beta * math.sqrt(ab_prev) / (1 - ab)).add_(
+                x, alpha=(1 - ab_prev) * math.sqrt(alphas[step]) / (1 - ab))
+            if step > 0:
+                noise = torch.randn(x.shape, generator=generator, dtype=x.dtype)
+                mean = mean.add_(noise, alpha=math.sqrt(beta * (1 - ab_prev) / (1 - ab)))
+            x = mean
+        actions = x.clamp_(-1.0, 1.0)
+        if self.critic is None or not select:
+            return actions
+        return select_by_ensemble_mean(self.critic, states, actions, count)
 
 
 # -- the agent -----------------------------------------------------------------------------------
@@ -271,6 +360,7 @@ class DiDrive(AgentBase):
         self.nets["denoiser"] = denoiser
         self.nets["diffusion"] = self.diffusion
         self.optimizers["behaviour"] = torch.optim.Adam(denoiser.parameters(), config.behaviour_lr)
+        self._inference: tuple[tuple[int, ...], FastPolicy] | None = None
         if config.dice_enabled:
             critic = CriticEnsemble(spec.obs_dim, spec.act_dim, config.critics, config.critic)
             value = ValueNet(spec.obs_dim, config.value)
@@ -350,8 +440,9 @@ class DiDrive(AgentBase):
         with torch.no_grad():
             # ‖∇_a g̃‖ on the first copy of up to 64 rows: cheap next to the batch's updates.
             rows = min(64, batch.size)
-            probe = GuidanceGradient(nets["guidance_ema"], states[:rows], 1, self.diffusion.steps)
-            grad_norm = probe(noisy[::copies][:rows], t[::copies][:rows]).norm(dim=-1).mean()
+            probe = GuidanceGradient(nets["guidance_ema"], self.spec.obs_dim, self.diffusion.steps)
+            grad_norm = probe(noisy[::copies][:rows], t[::copies][:rows],
+                              probe.state_rows(states[:rows], 1)).norm(dim=-1).mean()
         return {
             **{name: loss.detach() for name, loss in losses.items()},
             **stats,
@@ -388,22 +479,50 @@ class DiDrive(AgentBase):
     def sample_actions(
         self, observations: torch.Tensor, guidance_scale: float, select: bool = True
     ) -> torch.Tensor:
-        """act() with an explicit guidance scale; select=False returns all candidates (B·K, act)."""
+        """act() with an explicit guidance scale; select=False returns all candidates (B·K, act).
+
+        Runs the fused `FastPolicy`, rebuilt only when a weight or buffer it reads has changed
+        (every in-place write bumps a tensor's version counter: optimiser steps, EMA updates,
+        load_state_dict).
+        """
+        key = self._inference_key()
+        if self._inference is None or self._inference[0] != key:
+            self._inference = (key, FastPolicy(self))
+        return self._inference[1](observations, guidance_scale, self.generator, select)
+
+    def _inference_key(self) -> tuple[int, ...]:
+        modules = [self.normalizer, self.nets["denoiser"]]
+        if self.config.dice_enabled:
+            modules += [self.nets["guidance_ema"], self.nets["critic"]]
+        key = [id(module) for module in modules]
+        for module in modules:
+            key += [t._version for t in module.parameters()]
+            key += [t._version for t in module.buffers()]
+        return tuple(key)
+
+    @torch.no_grad()
+    def act_reference(
+        self, observations: torch.Tensor, guidance_scale: float | None = None, select: bool = True
+    ) -> torch.Tensor:
+        """The unfused decision `act` must equal: RHDif.forward with the time embedding every
+        step, `Diffusion.sample` with autograd for ∇g, the critics on the full (s, a) input."""
         cfg = self.config
-        steps = self.diffusion.steps
-        dice = cfg.dice_enabled
-        count = cfg.candidates if dice else 1
-        denoiser = self.nets["denoiser"].sampler(steps)
+        scale = cfg.guidance_scale if guidance_scale is None else guidance_scale
+        count = cfg.candidates if cfg.dice_enabled else 1
+        denoiser = self.nets["denoiser"]
         context = repeat_rows(denoiser.encode(observations), count)
-        gradient = None
-        states = self.normalizer(observations)
-        if dice and guidance_scale != 0.0:
-            gradient = GuidanceGradient(self.nets["guidance_ema"], states, count, steps)
-        actions = self.diffusion.sample(denoiser, context, generator=self.generator,
-                                        guidance_grad=gradient, guidance_scale=guidance_scale)
-        if not (dice and select):
+        if not cfg.dice_enabled:
+            return self.diffusion.sample(denoiser, context, generator=self.generator)
+        states = repeat_rows(self.normalizer(observations), count)
+        guidance = self.nets["guidance_ema"]
+        actions = self.diffusion.sample(
+            denoiser, context, generator=self.generator,
+            guidance=lambda a, t: guidance(states, a, t), guidance_scale=scale,
+        )
+        if not select:
             return actions
-        return select_by_ensemble_mean(self.nets["critic"], states, actions, count)
+        q = self.nets["critic"](states, actions).mean(0).view(-1, count)
+        return actions.view(-1, count, actions.shape[1])[torch.arange(len(q)), q.argmax(1)]
 
     # -- diagnostics -------------------------------------------------------------------------
 

@@ -99,13 +99,42 @@ def test_fast_paths_equal_the_reference_maths() -> None:
     energy = agent.nets["guidance"](repeat_rows(states, 4), probe, t).sum()
     (expected,) = torch.autograd.grad(energy, probe)
     with torch.no_grad():
-        analytic = GuidanceGradient(agent.nets["guidance"], states, 4, 15)(noisy, t)
+        gradient = GuidanceGradient(agent.nets["guidance"], 307, 15)
+        analytic = gradient(noisy, t, gradient.state_rows(states, 4))
         torch.testing.assert_close(analytic, expected)
         candidates = torch.rand(12, 2) * 2 - 1
         q = agent.nets["critic"](repeat_rows(states, 4), candidates).mean(0).view(3, 4)
         best = candidates.view(3, 4, 2)[torch.arange(3), q.argmax(1)]
         torch.testing.assert_close(select_by_ensemble_mean(agent.nets["critic"], states,
                                                            candidates, 4), best)
+
+
+@pytest.mark.parametrize("overrides", [
+    {}, {"diffusion.sampler": "ddim", "diffusion.sample_steps": 5},
+    {"cmcm.enabled": False, "rgse.enabled": False}, {"dice_enabled": False},
+    {"guidance.net.hidden": [64]},
+], ids=["ddpm", "ddim5", "plain", "row_a", "one_hidden"])
+def test_fused_act_equals_the_reference_decision(overrides: dict) -> None:
+    """act (fused loop, tables, closed-form ∇g, cached per weights) vs act_reference (modules,
+    Diffusion.sample with autograd ∇g), same generator state: measured max |Δ| ≤ 5e-6."""
+    torch.manual_seed(1)
+    agent = DiDrive(small_config(**overrides), toy_spec())
+    obs = 3 * torch.randn(4, 307)
+    state = agent.generator.get_state()
+    outputs = []
+    for fn in (lambda: agent.sample_actions(obs, 2.0, select=False),
+               lambda: agent.act_reference(obs, 2.0, select=False), lambda: agent.act(obs),
+               lambda: agent.act_reference(obs)):
+        agent.generator.set_state(state)
+        outputs.append(fn())
+    torch.testing.assert_close(outputs[0], outputs[1], atol=2e-5, rtol=0)
+    torch.testing.assert_close(outputs[2], outputs[3], atol=2e-5, rtol=0)
+    # the per-weights cache is rebuilt after an update
+    agent.update(multimodal_bandit(n=256).transitions.sample(32, agent.generator))
+    state = agent.generator.get_state()
+    fused = agent.act(obs)
+    agent.generator.set_state(state)
+    torch.testing.assert_close(fused, agent.act_reference(obs), atol=2e-5, rtol=0)
 
 
 def test_loss_pieces() -> None:

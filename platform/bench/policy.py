@@ -7,8 +7,12 @@ median and p90 over `repeats` decisions after a warm-up, for
 - `guided` (the default `act`: guided DDPM, 32 candidates, 16-critic argmax) -> latency_ms_median,
 - `unguided` (guidance scale 0, selection kept),
 - `ddim` (guided DDIM over 5 of the 15 steps, the fast-sampler option),
-- `naive` (the straightforward implementation the fast path replaces: RHDif.forward with the
-  time embedding every step, autograd for ∇g, critics on the full (s, a) concatenation).
+- `naive` (`DiDrive.act_reference`, the unfused decision the fast path must equal: RHDif.forward
+  with the time embedding every step, `Diffusion.sample` with autograd for ∇g, the critics on
+  the full (s, a) concatenation).
+
+The variants are timed interleaved (one call of each per round), so the min / median / p90 of
+each come from the same stretch of machine load; the load average before and after is reported.
 
 Throughput: gradient steps per second at batch 1024 for stage 1 (RHDif behaviour loss) and
 stage 2 (3DICE: 16 critics, value, guidance with its noised copies). Random inputs in the
@@ -27,7 +31,6 @@ import torch
 from didrive.algorithms.base import Spec
 from didrive.algorithms.config import with_overrides
 from didrive.algorithms.didrive import Config, DiDrive
-from didrive.algorithms.diffusion import repeat_rows
 from didrive.algorithms.replay import Transitions
 from didrive.data.layout import OBS_DIM, RISK_INPUTS
 
@@ -39,34 +42,24 @@ def _observations(count: int, generator: torch.Generator) -> torch.Tensor:
     return obs
 
 
-def _naive_act(agent: DiDrive, obs: torch.Tensor) -> torch.Tensor:
-    """The reference decision: no tabulation, autograd guidance, plain critic calls."""
-    cfg = agent.config
-    count = cfg.candidates
-    denoiser = agent.nets["denoiser"]
-    states = repeat_rows(agent.normalizer(obs), count)
-    guidance = agent.nets["guidance_ema"]
-    with torch.no_grad():
-        context = repeat_rows(denoiser.encode(obs), count)
-        actions = agent.diffusion.sample(
-            denoiser, context, generator=agent.generator,
-            guidance=lambda a, t: guidance(states, a, t), guidance_scale=cfg.guidance_scale,
-        )
-        q = agent.nets["critic"](states, actions).mean(0).view(-1, count)
-        return actions.view(-1, count, actions.shape[1])[torch.arange(len(q)), q.argmax(1)]
-
-
-def _latency(fn: Any, obs: torch.Tensor, repeats: int) -> dict[str, float]:
-    for _ in range(max(3, repeats // 10)):
-        fn(obs)
-    times = []
+def _latency(variants: dict[str, Any], obs: torch.Tensor, repeats: int) -> dict[str, dict]:
+    """Interleaved timing: every round times each variant once, so a change of machine load
+    hits all of them alike (the machine is shared); min, median and p90 per variant."""
+    for fn in variants.values():
+        for _ in range(max(3, repeats // 20)):
+            fn(obs)
+    times: dict[str, list[float]] = {name: [] for name in variants}
     for _ in range(repeats):
-        started = time.perf_counter()
-        fn(obs)
-        times.append((time.perf_counter() - started) * 1e3)
-    times.sort()
-    return {"median": statistics.median(times), "p90": times[int(0.9 * (len(times) - 1))],
-            "min": times[0]}
+        for name, fn in variants.items():
+            started = time.perf_counter()
+            fn(obs)
+            times[name].append((time.perf_counter() - started) * 1e3)
+    out = {}
+    for name, values in times.items():
+        values.sort()
+        out[name] = {"median": statistics.median(values),
+                     "p90": values[int(0.9 * (len(values) - 1))], "min": values[0]}
+    return out
 
 
 def _throughput(agent: DiDrive, data: Transitions, steps: int) -> float:
@@ -94,10 +87,10 @@ def run_policy_bench(
         "guided": lambda o: agent.act(o),
         "unguided": lambda o: agent.sample_actions(o, 0.0),
         "ddim": lambda o: ddim.act(o),
-        "naive": lambda o: _naive_act(agent, o),
+        "naive": lambda o: agent.act_reference(o),
     }
-    latency = {name: _latency(fn, obs, repeats if name != "naive" else max(10, repeats // 4))
-               for name, fn in variants.items()}
+    latency = _latency(variants, obs, repeats)
+    load_after = os.getloadavg()[0]
     rows = 4 * agent.config.batch_size
     data = Transitions.from_arrays(
         _observations(rows, generator).numpy(),
@@ -127,10 +120,12 @@ def run_policy_bench(
         "parameters": params,
         "threads": torch.get_num_threads(),
         "load_average_before": round(load, 2),
+        "load_average_after_latency": round(load_after, 2),
     }
     report["lines"] = [
         f"decision latency, 1 state, {report['steps']} steps x {report['candidates']} "
-        f"candidates, {report['critics']} critics, 1 thread (load average {load:.2f}):",
+        f"candidates, {report['critics']} critics, 1 thread, interleaved (load average "
+        f"{load:.2f} before, {load_after:.2f} after):",
         *(f"  {name:9s} median {v['median']:7.2f} ms   p90 {v['p90']:7.2f} ms   "
           f"min {v['min']:7.2f} ms" for name, v in latency.items()),
         f"  target median <= 10 ms: {'met' if latency['guided']['median'] <= 10 else 'NOT met'}",
