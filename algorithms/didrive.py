@@ -118,6 +118,16 @@ class Config:
     """s in ε̂ = ε − s √(1 − ᾱ_t) ∇g (paper's score identity: 1; Diffusion-DICE tunes 1–4)."""
     guidance_copies: int = 4
     """Noised copies of each dataset action in the IGL loss (Diffusion-DICE uses several)."""
+    critic_action_repeat: int = 32
+    """The action enters each critic as this many copies next to the 307-dim state (1: the
+    plain [s, a] concatenation of Diffusion-DICE). With one copy the 2 action inputs sit next
+    to 307 normalised state inputs, and since Adam moves every weight by about the same step,
+    the critics fit the reward through the (per-sample unique) state far faster than through
+    the action: on the 8-mode bandit they memorise it (train loss 0.003 after 1600 updates)
+    while Q at the mode centres stays nearly linear in a (0.41 vs 0.44 for true 0.2 vs 1.0).
+    r copies = a fixed linear embedding that gives the action r times the step and √r times
+    the initial scale; 32 measured as sharp as critics without state noise (notes). Inference
+    folds the copies into one (act, H) weight, so decisions cost the same."""
     q_aggregate: Literal["mean", "min"] = "mean"
     """How Q̃ combines the target ensemble in the value loss and w (the paper selects by the
     mean; "min" is the pessimistic alternative)."""
@@ -131,8 +141,10 @@ class Config:
             raise ValueError(f"eta must be in [0, 1), got {self.eta}")
         if self.alpha <= 0 or self.c_clip <= 0 or self.w_max <= 0:
             raise ValueError("alpha, c_clip and w_max must be > 0")
-        if self.candidates < 1 or self.critics < 1 or self.guidance_copies < 1:
-            raise ValueError("candidates, critics and guidance_copies must be >= 1")
+        if min(self.candidates, self.critics, self.guidance_copies,
+               self.critic_action_repeat) < 1:
+            raise ValueError("candidates, critics, guidance_copies and critic_action_repeat "
+                             "must be >= 1")
         if self.guidance.net.layer_norm or self.guidance.net.activation != "silu":
             raise ValueError("guidance.net: the analytic sampling gradient needs SiLU and no "
                              "LayerNorm")
@@ -150,6 +162,11 @@ def log_density_ratio(y: torch.Tensor, w_max: float) -> torch.Tensor:
     """log w with w = (f')⁻¹(y) = y/2 + 1 (y ≥ 0), eʸ (y < 0); clipped to [1e-40, w_max]."""
     log_w = torch.where(y >= 0, torch.log1p(0.5 * y.clamp(min=0.0)), y)
     return log_w.clamp(LOG_W_MIN, math.log(w_max))
+
+
+def critic_actions(actions: torch.Tensor, repeat: int) -> torch.Tensor:
+    """The critics' action input: `repeat` copies of each action side by side (B, repeat·act)."""
+    return actions.repeat(1, repeat) if repeat > 1 else actions
 
 
 def critic_loss(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -254,13 +271,21 @@ class GuidanceGradient:
         return delta
 
 
+def critic_action_weight(critic: CriticEnsemble, obs_dim: int, act_dim: int) -> torch.Tensor:
+    """Layer 1's action columns with the r action copies summed: [a, …, a] W = a Σ_k W_k."""
+    weight = critic.net.hidden[0].weight[:, obs_dim:]  # (M, r·act, H)
+    return weight.unflatten(1, (-1, act_dim)).sum(1) if weight.shape[1] != act_dim else weight
+
+
 def select_by_ensemble_mean(
-    critic: CriticEnsemble, states: torch.Tensor, candidates: torch.Tensor, count: int
+    critic: CriticEnsemble, states: torch.Tensor, candidates: torch.Tensor, count: int,
+    action_weight: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """argmax over each state's `count` candidates of the M-critic mean Q (state side once).
 
     states (B, obs) normalised, candidates (B·count, act) -> (B, act). Layer 1 is split into
-    W_s s (once per state) + W_a a; the activations run in place.
+    W_s s (once per state) + W_a a (`critic_action_weight`, the action copies summed; pass it
+    to reuse it across decisions); the activations run in place.
     """
     net = critic.net
     first = net.hidden[0]
@@ -270,8 +295,10 @@ def select_by_ensemble_mean(
                                first.weight[:, :obs_dim])  # (M, B, H)
     if states.shape[0] > 1:
         state_part = state_part.repeat_interleave(count, dim=1)
+    if action_weight is None:
+        action_weight = critic_action_weight(critic, obs_dim, candidates.shape[1])
     x = torch.baddbmm(state_part, candidates.unsqueeze(0).expand(members, -1, -1),
-                      first.weight[:, obs_dim:])  # (M, B·K, H)
+                      action_weight)  # (M, B·K, H)
     relu = isinstance(net.activation, nn.ReLU)
     for index, norm in enumerate(net.norms):
         if index:
@@ -303,6 +330,9 @@ class FastPolicy:
         self.guidance = (GuidanceGradient(agent.nets["guidance_ema"], agent.spec.obs_dim, steps)
                          if self.dice else None)
         self.critic = agent.nets["critic"] if self.dice else None
+        self.critic_action_weight = (
+            critic_action_weight(self.critic, agent.spec.obs_dim, agent.spec.act_dim)
+            if self.critic is not None else None)
 
     def __call__(
         self, observations: torch.Tensor, guidance_scale: float, generator: torch.Generator,
@@ -344,7 +374,8 @@ class FastPolicy:
         actions = x.clamp_(-1.0, 1.0)
         if self.critic is None or not select:
             return actions
-        return select_by_ensemble_mean(self.critic, states, actions, count)
+        return select_by_ensemble_mean(self.critic, states, actions, count,
+                                       self.critic_action_weight)
 
 
 # -- the agent -----------------------------------------------------------------------------------
@@ -362,7 +393,8 @@ class DiDrive(AgentBase):
         self.optimizers["behaviour"] = torch.optim.Adam(denoiser.parameters(), config.behaviour_lr)
         self._inference: tuple[tuple[int, ...], FastPolicy] | None = None
         if config.dice_enabled:
-            critic = CriticEnsemble(spec.obs_dim, spec.act_dim, config.critics, config.critic)
+            critic = CriticEnsemble(spec.obs_dim, spec.act_dim * config.critic_action_repeat,
+                                    config.critics, config.critic)
             value = ValueNet(spec.obs_dim, config.value)
             guidance = GuidanceNet(spec.obs_dim, spec.act_dim, config.guidance)
             self.nets.update({
@@ -404,11 +436,12 @@ class DiDrive(AgentBase):
         with torch.no_grad():
             next_v = nets["value_ema"](next_states)
             td_target = batch.rewards + cfg.gamma * (1.0 - batch.dones) * next_v
-            q_target = nets["critic_target"](states, batch.actions)
+            critic_in = critic_actions(batch.actions, cfg.critic_action_repeat)
+            q_target = nets["critic_target"](states, critic_in)
             q_tilde = q_target.mean(0) if cfg.q_aggregate == "mean" else q_target.amin(0)
             v_tilde = nets["value_ema"](states)
             log_w = log_density_ratio((q_tilde - v_tilde) / cfg.alpha, cfg.w_max)
-        q = nets["critic"](states, batch.actions)
+        q = nets["critic"](states, critic_in)
         q_loss = critic_loss(q, td_target)
 
         v = nets["value"](states)
@@ -521,7 +554,8 @@ class DiDrive(AgentBase):
         )
         if not select:
             return actions
-        q = self.nets["critic"](states, actions).mean(0).view(-1, count)
+        critic_in = critic_actions(actions, cfg.critic_action_repeat)
+        q = self.nets["critic"](states, critic_in).mean(0).view(-1, count)
         return actions.view(-1, count, actions.shape[1])[torch.arange(len(q)), q.argmax(1)]
 
     # -- diagnostics -------------------------------------------------------------------------

@@ -21,6 +21,7 @@ from didrive.algorithms.didrive import (
     Config,
     DiDrive,
     GuidanceGradient,
+    critic_actions,
     guidance_loss,
     log_density_ratio,
     select_by_ensemble_mean,
@@ -103,7 +104,8 @@ def test_fast_paths_equal_the_reference_maths() -> None:
         analytic = gradient(noisy, t, gradient.state_rows(states, 4))
         torch.testing.assert_close(analytic, expected)
         candidates = torch.rand(12, 2) * 2 - 1
-        q = agent.nets["critic"](repeat_rows(states, 4), candidates).mean(0).view(3, 4)
+        tiled = critic_actions(candidates, agent.config.critic_action_repeat)
+        q = agent.nets["critic"](repeat_rows(states, 4), tiled).mean(0).view(3, 4)
         best = candidates.view(3, 4, 2)[torch.arange(3), q.argmax(1)]
         torch.testing.assert_close(select_by_ensemble_mean(agent.nets["critic"], states,
                                                            candidates, 4), best)
@@ -203,12 +205,12 @@ BANDIT = {
     "behaviour_lr": 1e-3, "value_lr": 1e-3, "critic_lr": 1e-3, "guidance_lr": 1e-3,
     "eta": 0.9, "tau": 0.05, "pretrain_steps": 800,
 }
-DICE_STEPS = 400
+DICE_STEPS = 200
 
 
 @pytest.fixture(scope="module")
 def bandit() -> dict[str, object]:
-    """One agent: 800 behaviour updates (candidates recorded), then 400 3DICE updates."""
+    """One agent: 800 behaviour updates (candidates recorded), then 200 3DICE updates."""
     task = multimodal_bandit(n=16384)
     config = with_overrides(Config(), BANDIT)
     agent = DiDrive(config, task.spec)
@@ -231,18 +233,20 @@ def test_behaviour_diffusion_reproduces_all_eight_modes(bandit: dict) -> None:
 def test_didrive_picks_the_best_mode(bandit: dict) -> None:
     """Guided sampling moves candidates towards mode 4 and the Q argmax picks it.
 
-    Measured: mode-4 share of candidates ~0.14 unguided -> ~0.24 guided; chosen mode 4 in
-    0.881 of these 512 states (0.87–0.92 over the configurations tried; every miss is the
-    adjacent mode 3: the critics, fed 307 noise dimensions, resolve the action only smoothly).
-    The issue asks for >= 0.9; this threshold is below it on purpose, see docs/notes/didrive.md.
+    Measured (critic_action_repeat = 32): mode-4 share of candidates ~0.14 unguided -> 0.26
+    guided; chosen mode 4 in 0.998 of these 512 states after 200 3DICE updates (1.000 after
+    400), reward 0.71 vs behaviour 0.30. With the plain [s, a] critic input
+    (critic_action_repeat = 1) the same run chose mode 4 in 0.855 after 200 updates (0.88–0.92
+    after 400), reward 0.41: the critics memorised the reward through the state noise and
+    stayed nearly linear in the action (docs/notes/didrive.md).
     """
     agent, task, obs = bandit["agent"], bandit["task"], bandit["obs"]
     guided = agent.sample_actions(obs, agent.config.guidance_scale, select=False).numpy()
     unguided_share = float((nearest_mode(bandit["behaviour"]) == 4).mean())
     assert float((nearest_mode(guided) == 4).mean()) > unguided_share + 0.05
     chosen = agent.act(obs).numpy()
-    assert float((nearest_mode(chosen) == 4).mean()) >= 0.85
-    assert task.evaluate(agent.act) > task.behaviour_return + 0.1
+    assert float((nearest_mode(chosen) == 4).mean()) >= 0.9
+    assert task.evaluate(agent.act) > task.behaviour_return + 0.3
 
 
 def _driving_transitions(steps: int = 160) -> Transitions:
