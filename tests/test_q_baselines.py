@@ -128,6 +128,39 @@ def test_cql_q_many_equals_the_ensemble_forward() -> None:
     )
 
 
+@pytest.mark.parametrize("layer_norm", [False, True])
+def test_cql_q_many_chunked_gradients_equal_autograd(
+    monkeypatch: pytest.MonkeyPatch, layer_norm: bool
+) -> None:
+    """The hand-written ReLU backward (and the autograd path with LayerNorm), several chunks."""
+    monkeypatch.setattr(cql, "CHUNK_ROWS", 10)  # 5 states -> 2 actions per chunk, 5 chunks
+    torch.manual_seed(0)
+    config = dataclasses.replace(cql.DEEP, layer_norm=layer_norm)
+    critic = cql.CriticEnsemble(7, 2, members=2, config=config).double()
+    obs = torch.randn(5, 7, dtype=torch.double)
+    actions = (torch.rand(5, 9, 2, dtype=torch.double) * 2 - 1).requires_grad_()
+
+    def grads(q_fn):
+        critic.zero_grad()
+        actions.grad = None
+        q = q_fn()
+        q.logsumexp(-1).pow(2).sum().backward()
+        return [q.detach(), actions.grad.clone()] + [p.grad.clone() for p in critic.parameters()]
+
+    fast = grads(lambda: cql.q_many(critic, cql.state_features(critic, obs), actions))
+    slow = grads(
+        lambda: critic(obs.repeat_interleave(9, 0), actions.reshape(45, 2)).view(2, 5, 9)
+    )
+    for a, b in zip(fast, slow, strict=True):
+        torch.testing.assert_close(a, b)
+    critic.zero_grad(set_to_none=True)
+    actions.grad = None
+    detached = cql.q_many(critic, cql.state_features(critic, obs).detach(), actions, detach=True)
+    detached.logsumexp(-1).pow(2).sum().backward()
+    torch.testing.assert_close(actions.grad, slow[1])
+    assert all(p.grad is None for p in critic.parameters())
+
+
 def test_cql_importance_sampled_penalty_by_hand() -> None:
     q_data = torch.zeros(1, 1)
     q = torch.zeros(1, 1, 1)
