@@ -4,9 +4,13 @@ On one dataset from our world (`--data`, else a small one collected in-process i
 directory) with rewards scaled by 0.05 (the training loop's default), both implementations get
 the same networks (CQL 3×256, the others 2×256), batch, learning rates, observation
 standardisation (d3rlpy's StandardObservationScaler given our mean/std, eps 0) and one CPU
-thread. Each trains `steps` updates, timed in interleaved chunks (ours, theirs, ours, ...) so
-that load from other processes hits both alike; each side's loop is what its own training loop
-does per step: sample a minibatch from its replay structure, one `update`. Then, on 2,048
+thread. Each trains `steps` updates, timed in interleaved chunks of CHUNK_STEPS updates (ours,
+theirs, ours, ...) so that load from other processes hits both alike; each side's loop is what
+its own training loop does per step: sample a minibatch from its replay structure, one
+`update`. Both wall-clock and this thread's CPU time are summed per side: `ratio` (what
+`ratio_vs_d3rlpy` reports) is the wall-clock one, `cpu_ratio` the CPU-time one, which time
+the process spends descheduled by other jobs does not enter. The 1-minute load average is
+recorded before and after each cross-check. Then, on 2,048
 training rows, the agreement figures: mean Q(s, a) on dataset actions (ensemble mean) and the
 MSE of the deterministic action to the dataset action, for both.
 
@@ -34,7 +38,8 @@ from didrive.platform.train import training_data
 
 REWARD_SCALE = 0.05
 CROSS_CHECKED = ("iql", "cql", "td3_bc")
-CHUNKS = 4
+CHUNK_STEPS = 10
+"""Updates per interleaved timing chunk (fewer when `steps` is small: at least 4 chunks)."""
 AGREEMENT_ROWS = 2048
 
 
@@ -103,17 +108,22 @@ def d3rlpy_algorithm(name: str, batch_size: int, spec: Any) -> Any:
     return config.create(device="cpu:0")
 
 
-def timed_chunks(steps_of: dict[str, Callable[[], None]], steps: int) -> dict[str, float]:
-    """Seconds each side spends on `steps` steps, run in CHUNKS interleaved chunks."""
-    seconds = dict.fromkeys(steps_of, 0.0)
-    per_chunk = [steps // CHUNKS + (i < steps % CHUNKS) for i in range(CHUNKS)]
+def timed_chunks(
+    steps_of: dict[str, Callable[[], None]], steps: int
+) -> tuple[dict[str, float], dict[str, float]]:
+    """(wall seconds, thread CPU seconds) each side spends on `steps` steps, interleaved."""
+    chunks = max(4, -(-steps // CHUNK_STEPS)) if steps >= 4 else 1
+    per_chunk = [steps // chunks + (i < steps % chunks) for i in range(chunks)]
+    wall = dict.fromkeys(steps_of, 0.0)
+    cpu = dict.fromkeys(steps_of, 0.0)
     for count in per_chunk:
         for side, step in steps_of.items():
-            started = time.perf_counter()
+            started, started_cpu = time.perf_counter(), time.thread_time()
             for _ in range(count):
                 step()
-            seconds[side] += time.perf_counter() - started
-    return seconds
+            cpu[side] += time.thread_time() - started_cpu
+            wall[side] += time.perf_counter() - started
+    return wall, cpu
 
 
 def cross_check(
@@ -128,7 +138,8 @@ def cross_check(
     for _ in range(3):  # warm-up (allocator, first-call costs), not timed
         ours.update(transitions.sample(batch_size, generator))
         theirs.update(d3_dataset.sample_transition_batch(batch_size))
-    seconds = timed_chunks(
+    load_before = os.getloadavg()[0]
+    seconds, cpu_seconds = timed_chunks(
         {
             "ours": lambda: ours.update(transitions.sample(batch_size, generator)),
             "d3rlpy": lambda: theirs.update(d3_dataset.sample_transition_batch(batch_size)),
@@ -142,11 +153,14 @@ def cross_check(
         our_actions = ours.act(obs)
     their_q = theirs.predict_value(obs.numpy(), actions.numpy())
     their_actions = torch.as_tensor(theirs.predict(obs.numpy()))
+    load_after = os.getloadavg()[0]
     ours_rate, theirs_rate = steps / seconds["ours"], steps / seconds["d3rlpy"]
     return {
         "steps_per_s": round(ours_rate, 2),
         "d3rlpy_steps_per_s": round(theirs_rate, 2),
         "ratio": round(ours_rate / theirs_rate, 3),
+        "cpu_ratio": round(cpu_seconds["d3rlpy"] / cpu_seconds["ours"], 3),
+        "load_average": [round(load_before, 2), round(load_after, 2)],
         "mean_q_data": round(float(our_q.mean()), 4),
         "d3rlpy_mean_q_data": round(float(np.mean(their_q)), 4),
         "action_mse": round(float((our_actions - actions).pow(2).mean()), 4),
@@ -192,13 +206,15 @@ def run_train_bench(
         )
         lines.append(
             f"{name:7s} batch {batch_sizes[0]}: ours {result['steps_per_s']:7.1f} steps/s, "
-            f"d3rlpy {result['d3rlpy_steps_per_s']:7.1f} -> x{result['ratio']:.2f}; after "
+            f"d3rlpy {result['d3rlpy_steps_per_s']:7.1f} -> x{result['ratio']:.2f} (CPU time "
+            f"x{result['cpu_ratio']:.2f}; load {result['load_average'][0]:.1f} -> "
+            f"{result['load_average'][1]:.1f}); after "
             f"{steps} steps mean Q(s,a) {result['mean_q_data']:.3f} vs "
             f"{result['d3rlpy_mean_q_data']:.3f}, action MSE {result['action_mse']:.4f} vs "
             f"{result['d3rlpy_action_mse']:.4f}"
         )
     table: dict[str, Any] = {}
-    for name in ALGORITHM_NAMES:
+    for name in ALGORITHM_NAMES if speed_steps > 0 else ():
         try:
             importlib.import_module(f"didrive.algorithms.{name}")
         except ImportError as error:
@@ -222,5 +238,6 @@ def run_train_bench(
         "load_average_before": round(load, 2),
         "cross_check": cross,
         "ratio_vs_d3rlpy": {name: cross[name]["ratio"] for name in CROSS_CHECKED},
+        "cpu_ratio_vs_d3rlpy": {name: cross[name]["cpu_ratio"] for name in CROSS_CHECKED},
         "steps_per_s": table,
     }

@@ -51,7 +51,10 @@ def register(commands: Any, bench: Any) -> None:
     kind.add_argument("--data", help="dataset directory (default: collect a small one)")
     kind.add_argument("--steps", type=int, default=200, help="updates per cross-checked run")
     kind.add_argument("--batch-sizes", default="256,1024", help="first one is the cross-check's")
-    kind.add_argument("--speed-steps", type=int, default=10, help="timed updates per cell")
+    kind.add_argument(
+        "--speed-steps", type=int, default=10,
+        help="timed updates per cell of the all-algorithm table (0: skip the table)",
+    )
     kind.add_argument("--seed", type=int, default=0)
     kind.add_argument("--json", action="store_true")
     kind.set_defaults(func=cmd_bench_train)
