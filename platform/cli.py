@@ -165,6 +165,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "train",
     "evaluate",
     "report",
+    "pipeline",
     "bench_train",
     "bench_policy",
     "bench_eval",

@@ -54,6 +54,16 @@ def resolve_tracking_uri(cli_value: str | None = None) -> str:
     return f"sqlite:///{Path.cwd() / 'mlflow.db'}"
 
 
+def artifact_location(uri: str) -> str | None:
+    """Artifacts of a SQLite store live beside the database file (absolute), not in a
+    `./mlruns` relative to whichever process's working directory (Ray workers have their own).
+    A server decides for itself (None)."""
+    if uri.startswith("sqlite:///"):
+        database = Path(uri.removeprefix("sqlite:///"))
+        return (database.parent.resolve() / "mlartifacts").as_uri()
+    return None
+
+
 class TrackedRun:
     """One open MLflow run: metrics, params and artifacts go through the client."""
 
@@ -127,7 +137,9 @@ def tracked_run(
     experiment_id = (
         experiment.experiment_id
         if experiment is not None
-        else client.create_experiment(tracking.experiment)
+        else client.create_experiment(
+            tracking.experiment, artifact_location=artifact_location(tracking.resolved_uri())
+        )
     )
     all_tags: dict[str, Any] = {
         "kind": kind,

@@ -1,0 +1,307 @@
+"""The main job: collect → train (DiDrive and baselines) → evaluate on both maps → report.
+
+Every stage is an MLflow run, a child of one `pipeline` parent run, and every stage writes its
+files under `out/`: `dataset/`, `train/<method>/`, `eval/<method>/`, `report/`. Training jobs
+run as Ray tasks (one CPU each) so that a cluster trains methods in parallel; evaluation uses
+the evaluator actors. A stage whose output is already complete is kept, so rerunning the same
+command after an interruption continues where it stopped (`collect --resume` semantics for
+the dataset, finished checkpoints and evaluations are not redone).
+
+Presets: `small` finishes in about 15 minutes on 2 cores (a few thousand updates per method, a
+few evaluation episodes per cell: enough for every table and figure to hold measured numbers,
+not for paper-quality policies); `paper` is the full study (the paper's dataset, default
+training lengths, 100 evaluation episodes per cell, 3 densities, 2 maps, 7 methods and the
+ablation rows), meant for a cluster (`--address`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from didrive.platform.ablation import ROWS
+from didrive.platform.ablation import overrides as ablation_overrides
+from didrive.platform.tracking import TrackingConfig, tracked_run
+
+
+@dataclass(frozen=True)
+class Method:
+    """One trained policy of the study: a label, an algorithm and its config overrides."""
+
+    label: str
+    algo: str
+    overrides: dict[str, Any] = field(default_factory=dict)
+    steps: int = 2_000
+
+
+@dataclass(frozen=True)
+class PipelinePreset:
+    name: str
+    collect: Any
+    """A didrive.platform.collect.CollectConfig."""
+    methods: tuple[Method, ...]
+    eval_maps: tuple[str, ...] = ("town03", "town05")
+    eval_densities: tuple[int, ...] = (20, 40, 60)
+    eval_episodes: int = 2
+    eval_max_steps: int = 300
+    log_every: int = 100
+    eval_every: int = 0
+    seed: int = 0
+
+
+def _small() -> PipelinePreset:
+    from didrive.platform.collect import CollectConfig
+
+    small_didrive = {
+        "batch_size": 256,
+        "pretrain_steps": 1_000,
+        "critics": 16,
+        "candidates": 32,
+    }
+    return PipelinePreset(
+        name="small",
+        collect=CollectConfig(map="town03", densities=(20, 40, 60), episodes=60,
+                              shard_episodes=10, max_steps=200, seed=0),
+        methods=(
+            Method("didrive", "didrive", small_didrive, steps=2_000),
+            Method("td3_bc", "td3_bc", {}, steps=3_000),
+            Method("iql", "iql", {}, steps=3_000),
+        ),
+        eval_episodes=2,
+        eval_max_steps=300,
+        log_every=100,
+        eval_every=1_000,
+    )
+
+
+def _paper() -> PipelinePreset:
+    from didrive.platform.collect import PRESETS
+
+    baselines = tuple(Method(a, a, {}, steps=1_000_000) for a in
+                      ("iql", "cql", "optidice", "td3_bc", "qgpo", "diffusion_ql"))
+    ablations = tuple(
+        Method(f"didrive-{row}", "didrive", ablation_overrides(row), steps=1_000_000)
+        for row in ROWS if row != "E"
+    )
+    return PipelinePreset(
+        name="paper",
+        collect=PRESETS["paper"],
+        methods=(Method("didrive", "didrive", {}, steps=1_000_000), *baselines, *ablations),
+        eval_episodes=100,
+        eval_max_steps=1000,
+        log_every=1_000,
+        eval_every=50_000,
+    )
+
+
+def _smoke() -> PipelinePreset:
+    """Seconds, for tests: every stage runs for real on a handful of steps."""
+    from didrive.platform.collect import CollectConfig
+
+    return PipelinePreset(
+        name="smoke",
+        collect=CollectConfig(map="town03", densities=(20,), episodes=6, shard_episodes=3,
+                              max_steps=40, seed=0),
+        methods=(
+            Method("didrive", "didrive", {"batch_size": 32, "pretrain_steps": 10}, steps=20),
+            Method("td3_bc", "td3_bc", {"batch_size": 32}, steps=20),
+        ),
+        eval_densities=(20,),
+        eval_episodes=1,
+        eval_max_steps=25,
+        log_every=10,
+        eval_every=0,
+    )
+
+
+PRESETS: dict[str, Callable[[], PipelinePreset]] = {
+    "smoke": _smoke,
+    "small": _small,
+    "paper": _paper,
+}
+
+
+def preset(name: str) -> PipelinePreset:
+    if name not in PRESETS:
+        raise ValueError(f"--preset: unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    return PRESETS[name]()
+
+
+@dataclass
+class PipelineResult:
+    out: Path
+    tables: Path
+    run_id: str
+    seconds: float
+    stage_seconds: dict[str, float] = field(default_factory=dict)
+
+
+Say = Callable[[str], None]
+
+
+def run_pipeline(
+    config: PipelinePreset,
+    out: Path,
+    tracking: TrackingConfig,
+    *,
+    workers: int = 2,
+    address: str | None = None,
+    say: Say = print,
+) -> PipelineResult:
+    """Run (or continue) the whole study; returns where the tables are."""
+    import ray
+
+    from didrive.platform.raycluster import init_ray
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    stages: dict[str, float] = {}
+    params = {"preset": config.name, "methods": ",".join(m.label for m in config.methods),
+              "eval.episodes": config.eval_episodes, "collect.episodes": config.collect.episodes}
+    with tracked_run(tracking, "pipeline", f"pipeline-{config.name}", params,
+                     {"out": str(out)}) as parent:
+        child = replace(tracking, parent_run_id=parent.run_id)
+        started_ray = init_ray(address, workers)
+        try:
+            t0 = time.perf_counter()
+            dataset = _collect(config, out / "dataset", child, workers, address, say)
+            stages["collect"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            checkpoints = _train_all(config, dataset, out / "train", child, say)
+            stages["train"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            evaluations = _evaluate_all(config, checkpoints, out / "eval", child, workers,
+                                        address, say)
+            stages["evaluate"] = time.perf_counter() - t0
+        finally:
+            if started_ray:
+                ray.shutdown()
+        t0 = time.perf_counter()
+        tables = _report(evaluations, [out / "train" / m.label for m in config.methods],
+                         out / "report", child, say)
+        stages["report"] = time.perf_counter() - t0
+        parent.log_metrics({f"seconds/{k}": v for k, v in stages.items()}, step=0)
+        parent.log_artifact(tables)
+    return PipelineResult(out, tables, parent.run_id, time.perf_counter() - started, stages)
+
+
+def _collect(
+    config: PipelinePreset, out: Path, tracking: TrackingConfig, workers: int,
+    address: str | None, say: Say,
+) -> Path:
+    from didrive.algorithms.config import flatten
+    from didrive.platform.collect import RunOptions, collect
+    from didrive.platform.provenance import dataset_fingerprint
+
+    resume = (out / "manifest.json").exists()
+    say(f"[1/4] collect {config.collect.episodes} episodes into {out}"
+        + (" (resuming)" if resume else ""))
+    options = RunOptions(workers=workers, address=address, resume=resume, progress=False)
+    with tracked_run(tracking, "collect", "collect", flatten({"collect": config.collect.to_dict()}),
+                     {"map": config.collect.map, "dataset": str(out)}) as run:
+        result = collect(config.collect, out, options)
+        run.set_tags({"dataset_fingerprint": dataset_fingerprint(out)})
+        run.log_metrics({"episodes": result.manifest.total_episodes,
+                         "steps": result.manifest.total_steps}, step=0)
+        run.log_artifact(out / "manifest.json")
+    return out
+
+
+def _train_one(
+    method: Method, dataset: str, out: str, seed: int, log_every: int, eval_every: int,
+    tracking: TrackingConfig,
+) -> str:
+    """One training job (a Ray task): returns the final checkpoint's path."""
+    from didrive.algorithms.registry import make_config
+    from didrive.platform.train import TrainConfig, train_tracked
+
+    eval_every = eval_every if eval_every and eval_every <= method.steps else 0
+    train_config = TrainConfig(
+        algo=method.algo, data=dataset, out=out, steps=method.steps, seed=seed,
+        log_every=log_every, checkpoint_every=max(method.steps // 2, 1), progress=False,
+        eval_every=eval_every, eval_episodes=1, eval_vehicles=40, eval_max_steps=200,
+    )
+    algorithm = make_config(method.algo, {}, method.overrides)
+    result = train_tracked(train_config, algorithm, tracking, tags={"method": method.label})
+    assert result.checkpoint is not None
+    return str(result.checkpoint)
+
+
+def _train_all(
+    config: PipelinePreset, dataset: Path, out: Path, tracking: TrackingConfig, say: Say
+) -> dict[str, Path]:
+    import ray
+
+    from didrive.platform.train import CHECKPOINT_NAME
+
+    task = ray.remote(num_cpus=1, max_retries=1)(_train_one)
+    done: dict[str, Path] = {}
+    pending = {}
+    for method in config.methods:
+        final = out / method.label / CHECKPOINT_NAME
+        if final.is_file():
+            say(f"[2/4] train {method.label}: kept {final}")
+            done[method.label] = final
+            continue
+        say(f"[2/4] train {method.label} ({method.algo}, {method.steps} updates)")
+        ref = task.remote(method, str(dataset), str(out / method.label), config.seed,
+                          config.log_every, config.eval_every, tracking)
+        pending[ref] = method.label
+    while pending:
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        label = pending.pop(ready[0])
+        done[label] = Path(ray.get(ready[0]))
+        say(f"[2/4] trained {label}: {done[label]}")
+    return done
+
+
+def _evaluate_all(
+    config: PipelinePreset, checkpoints: dict[str, Path], out: Path, tracking: TrackingConfig,
+    workers: int, address: str | None, say: Say,
+) -> list[Path]:
+    from didrive.platform.evaluate.driver import (
+        SUMMARY_NAME,
+        EvalConfig,
+        PolicySource,
+        evaluate,
+    )
+    from didrive.platform.tracking import summary_metrics
+
+    plan = EvalConfig(maps=config.eval_maps, densities=config.eval_densities,
+                      episodes=config.eval_episodes, seed=config.seed,
+                      max_steps=config.eval_max_steps)
+    directories = []
+    for label, checkpoint in checkpoints.items():
+        target = out / label
+        directories.append(target)
+        if (target / SUMMARY_NAME).is_file():
+            say(f"[3/4] evaluate {label}: kept {target}")
+            continue
+        cells = len(plan.maps) * len(plan.densities)
+        say(f"[3/4] evaluate {label}: {cells} cells x {plan.episodes} episodes")
+        source = PolicySource.from_checkpoint(checkpoint, label)
+        tags = {"method": label, **{k: v for k, v in source.meta.items() if k != "checkpoint"}}
+        with tracked_run(tracking, "evaluate", f"evaluate-{label}",
+                         {"eval.episodes": plan.episodes, "eval.max_steps": plan.max_steps},
+                         tags) as run:
+            result = evaluate(source, plan, workers=workers, address=address, out=target)
+            run.log_metrics(summary_metrics(result.summary), step=0)
+            run.log_artifacts(target, "evaluation")
+    return directories
+
+
+def _report(
+    evaluations: list[Path], runs: list[Path], out: Path, tracking: TrackingConfig, say: Say
+) -> Path:
+    from didrive.platform.report import write_report
+
+    say(f"[4/4] report into {out}")
+    with tracked_run(tracking, "report", "report") as run:
+        written = write_report(evaluations, out, runs)
+        for path in written:
+            run.log_artifact(path, "report")
+    return out / "tables.md"

@@ -1,0 +1,48 @@
+"""The main job end to end (smoke preset): real Ray, real MLflow store, real files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from mlflow import MlflowClient
+
+from didrive.platform.cli import main
+
+
+def test_pipeline_smoke_runs_every_stage_tracked_and_continues(
+    tmp_path: Path, capsys
+) -> None:
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    out = tmp_path / "pipe"
+    args = ["pipeline", "--preset", "smoke", "--out", str(out), "--tracking-uri", uri,
+            "--experiment", "pipe"]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "Table 1: training map (town03)" in printed
+    assert "mlflow ui --backend-store-uri" in printed
+    tables = (out / "report" / "tables.md").read_text()
+    didrive = next(line for line in tables.splitlines() if line.startswith("| DiDrive"))
+    assert didrive.count("—") == 6  # 20 vehicles measured, 40/60 not in the smoke preset
+    for name in ("table1_town03.tex", "table2_town05.tex", "table3_ablation.tex",
+                 "cmcm_panel.png", "rgse_panel.png"):
+        assert (out / "report" / name).is_file()
+
+    client = MlflowClient(tracking_uri=uri)
+    experiment = client.get_experiment_by_name("pipe")
+    runs = client.search_runs([experiment.experiment_id])
+    parents = [r for r in runs if r.data.tags["kind"] == "pipeline"]
+    assert len(parents) == 1 and parents[0].info.status == "FINISHED"
+    children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parents[0].info.run_id]
+    kinds = sorted(r.data.tags["kind"] for r in children)
+    assert kinds == ["collect", "evaluate", "evaluate", "report", "train", "train"]
+    assert all(r.info.status == "FINISHED" for r in runs)
+    train_run = next(r for r in children
+                     if r.data.tags["kind"] == "train" and r.data.tags["algorithm"] == "didrive")
+    assert train_run.data.tags["ablation_row"] == "E"
+    artifacts = [a.path for a in client.list_artifacts(train_run.info.run_id, "checkpoints")]
+    assert "checkpoints/checkpoint.pt" in artifacts
+
+    # The same command again keeps every finished stage.
+    assert main(args) == 0
+    again = capsys.readouterr().out
+    assert "train didrive: kept" in again and "evaluate td3_bc: kept" in again
