@@ -22,7 +22,21 @@ from didrive.algorithms.config import from_dict, to_dict
 from didrive.algorithms.registry import ALGORITHM_NAMES, make_algorithm, make_config
 
 SMALL: dict[str, dict[str, Any]] = {
-    "didrive": {},
+    "didrive": {
+        "pretrain_steps": 2,
+        "rhdif.width": 16,
+        "rhdif.hidden": 32,
+        "rhdif.blocks": 1,
+        "rhdif.time_dim": 8,
+        "rgse.risk_hidden": 8,
+        "cmcm.heads": 2,
+        "critic.hidden": [32, 32],
+        "value.hidden": [32, 32],
+        "guidance.net.hidden": [32, 32],
+        "guidance.time_dim": 8,
+        "critics": 2,
+        "candidates": 4,
+    },
     "iql": {},
     "cql": {},
     "optidice": {},
