@@ -18,8 +18,9 @@ support actions at s'; energy labels use the target Q (min of the twins).
 Support actions: the original pre-samples 16 per dataset state once, after the behaviour model
 is trained, and keeps them fixed. `update(batch)` sees minibatches without row identities, so here
 they are re-sampled on the fly from the behaviour model for each minibatch (fresh draws of the
-same distribution once the behaviour model is frozen); the price is 2·B·K extra rows per
-denoising step, the dominant cost of an update.
+same distribution once the behaviour model is frozen); the price is up to 2·B·K extra rows per
+denoising step, the dominant cost of an update (support at s' is drawn only while Q trains and
+only for non-terminal rows, the only ones whose targets use it).
 
 Stages: the original trains the behaviour model first, then Q for the first half of critic
 training and the energy throughout. Here all parts train from update 0 by default (every
@@ -162,19 +163,22 @@ class QGPO(AgentBase):
         if q_due or energy_due:
             size = batch.size
             obs = self.normalizer(batch.observations)
-            support = self.support(torch.cat([batch.observations, batch.next_observations]))
-            support_s, support_next = support.split(size * k)
+            # s' support only where it is used: for Q targets, and of non-terminal rows.
+            live = (batch.dones < 1.0).nonzero().squeeze(1) if q_due else batch.dones[:0].long()
+            next_obs = batch.next_observations[live]
+            support = self.support(torch.cat([batch.observations, next_obs]))
+            support_s, support_next = support.split([size * k, live.numel() * k])
             with torch.no_grad():
                 obs_rep = repeat_rows(obs, k)
                 q_support = self.critic_target(obs_rep, support_s).min(0).values.view(size, k)
         if q_due:
             with torch.no_grad():
-                next_rep = repeat_rows(self.normalizer(batch.next_observations), k)
-                q_next = self.critic_target(next_rep, support_next).min(0).values.view(size, k)
+                next_rep = repeat_rows(self.normalizer(next_obs), k)
+                q_next = self.critic_target(next_rep, support_next).min(0).values.view(-1, k)
                 q_beta = cfg.beta if cfg.q_beta is None else cfg.q_beta
-                targets = batch.rewards + cfg.gamma * (1.0 - batch.dones) * support_value(
-                    q_next, q_beta
-                )
+                next_value = torch.zeros_like(batch.rewards)
+                next_value[live] = support_value(q_next, q_beta)
+                targets = batch.rewards + cfg.gamma * (1.0 - batch.dones) * next_value
             q_data = self.critic(obs, batch.actions)
             loss_q = critic_loss(q_data, targets)
             check_finite({"critic_loss": loss_q.detach()}, self.updates)
