@@ -4,11 +4,15 @@ determinism, and learning on the multimodal bandit (see docs/notes/baselines-dif
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
+import numpy as np
+import pytest
 import torch
-from toy_tasks import multimodal_bandit
+from toy_tasks import mode_centres, multimodal_bandit
 
 from didrive.algorithms.config import with_overrides
+from didrive.algorithms.nets import GaussianActor, MLPConfig
 from didrive.algorithms.qgpo import QGPO, Config, contrastive_energy_loss, support_value
 
 TINY = {
@@ -65,3 +69,110 @@ def test_same_seed_same_losses_and_actions() -> None:
     assert runs[0][0] == runs[1][0]
     torch.testing.assert_close(runs[0][1], runs[1][1], rtol=0, atol=0)
     assert runs[0][1].shape == (8, 2) and runs[0][1].abs().max() <= 1.0
+
+
+# --- learning on the one-state multimodal bandit ----------------------------------------------
+# Test-sized config (measured, see docs/notes/baselines-diffusion-dice.md): K = 15 as the
+# protocol, 2×256 ReLU networks (smooth Mish/SiLU MLPs with the 307-wide input fit the 8 sharp
+# modes far more slowly), larger learning rates, τ = 0.05 so the target Q that labels the
+# support actions catches up within the short critic stage, 8 support actions.
+BEHAVIOUR_UPDATES, CRITIC_UPDATES = 1000, 300
+LEARN = {
+    "diffusion.steps": 15, "behavior.net.hidden": [256, 256], "behavior.net.activation": "relu",
+    "behavior_lr": 3e-3, "critic.hidden": [256, 256], "critic_lr": 1e-3, "tau": 0.05,
+    "energy.net.hidden": [256, 256], "energy_lr": 1e-3, "support_actions": 8,
+    "behavior_updates": BEHAVIOUR_UPDATES, "critic_start": BEHAVIOUR_UPDATES,
+}
+
+
+def near_mode_share(actions: np.ndarray, radius: float = 0.15) -> tuple[float, np.ndarray]:
+    """Share of actions within `radius` of a mode centre, and the count per mode of those."""
+    dist = np.linalg.norm(actions[:, None] - mode_centres()[None], axis=-1)
+    near = dist.min(1) < radius
+    return float(near.mean()), np.bincount(dist.argmin(1)[near], minlength=8)
+
+
+@pytest.fixture(scope="module")
+def bandit() -> tuple[object, QGPO, GaussianActor]:
+    """QGPO trained staged on the one-state bandit, and a Gaussian BC actor on the same data."""
+    task = multimodal_bandit(n=4096, obs_noise=0.0)
+    agent = QGPO(with_overrides(Config(), LEARN), task.spec, seed=0)
+    for _ in range(BEHAVIOUR_UPDATES):
+        agent.update(task.transitions.sample(512, agent.generator))
+    for _ in range(CRITIC_UPDATES):
+        out = agent.update(task.transitions.sample(32, agent.generator))
+    assert set(out) == {"critic_loss", "q_mean", "energy_loss", "support_q_std"}
+    torch.manual_seed(0)
+    gaussian = GaussianActor(task.spec.obs_dim, 2, MLPConfig(hidden=(64, 64)), squash=False,
+                             tanh_mean=True)
+    optimizer = torch.optim.Adam(gaussian.parameters(), lr=1e-3)
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(300):
+        batch = task.transitions.sample(256, generator)
+        loss = -gaussian.log_prob(agent.normalizer(batch.observations), batch.actions).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    return task, agent, gaussian
+
+
+@pytest.mark.slow
+def test_behaviour_diffusion_captures_every_mode(bandit) -> None:
+    """Measured: 38 % of 1024 behaviour samples within 0.15 of a centre, the rarest mode 28.
+
+    The ceiling at K = 15 is 74 % even with the exact score (test_diffusion_ql); a Gaussian fit
+    to the same data puts 15 % there.
+    """
+    task, agent, _ = bandit
+    samples = agent.support(torch.as_tensor(task.observations[:128])).numpy()  # 128 × 8
+    share, per_mode = near_mode_share(samples)
+    print("qgpo behaviour", share, per_mode.tolist())
+    assert share >= 0.30, share
+    assert per_mode.min() >= 16, per_mode
+
+
+@pytest.mark.slow
+def test_policy_beats_behaviour_and_picks_the_best_mode(bandit) -> None:
+    """Measured: return 0.595 against the data's 0.297; 194 of 256 actions at mode 4 (reward 1),
+    none at another mode (the rest off the modes)."""
+    task, agent, _ = bandit
+    actions = agent.act(torch.as_tensor(task.observations[:256])).numpy()
+    value = task.evaluate(agent.act)
+    print("qgpo act", value, near_mode_share(actions)[1].tolist())
+    assert value > task.behaviour_return + 0.2, value
+    _, per_mode = near_mode_share(actions)
+    assert per_mode.argmax() == 4 and per_mode[4] >= 0.6 * len(actions), per_mode
+
+
+@pytest.mark.slow
+def test_energy_guidance_moves_samples_towards_the_best_mode(bandit) -> None:
+    """One guided sample per state (the original QGPO): measured mode 4's share 6.1 % unguided,
+    12.8 % with guidance scale 3."""
+    task, agent, _ = bandit
+    states = torch.as_tensor(np.repeat(task.observations[:1], 1024, axis=0))
+    shares = []
+    for scale in (0.0, 3.0):
+        agent.config = replace(agent.config, candidates=1, guidance_scale=scale)
+        _, per_mode = near_mode_share(agent.act(states).numpy())
+        shares.append(per_mode[4] / 1024)
+    agent.config = replace(agent.config, candidates=32, guidance_scale=1.0)
+    print("qgpo guided mode-4 share", shares)
+    assert shares[1] > 1.5 * shares[0], shares
+
+
+@pytest.mark.slow
+def test_a_gaussian_actor_averages_the_modes(bandit) -> None:
+    """The contrast: BC with a Gaussian puts its mean between the modes (measured (−0.01, 0.00))
+    and earns 0; its samples fall near a mode centre about as often as chance (15 %)."""
+    task, agent, gaussian = bandit
+
+    def gaussian_policy(observations: torch.Tensor) -> torch.Tensor:
+        return gaussian.mode(agent.normalizer(observations))
+
+    mean_action = gaussian_policy(torch.as_tensor(task.observations[:1]))
+    print("gaussian", mean_action, task.evaluate(gaussian_policy))
+    assert mean_action.norm() < 0.15
+    assert task.evaluate(gaussian_policy) < 0.05 < task.behaviour_return
+    samples, _ = gaussian.sample(agent.normalizer(torch.as_tensor(task.observations)[:1024]),
+                                 torch.Generator().manual_seed(1))
+    assert near_mode_share(samples.detach().numpy())[0] < 0.25
