@@ -1,12 +1,10 @@
 """OptiDICE: closed forms of the soft-χ² dual, the normaliser, learning on point_mass.
 
-point_mass is adapted for a DICE objective (see docs/notes/baselines-diffusion-dice.md):
-- next_observations are the following row's observation (the toy task draws fresh noise for
-  s', so every s' would be a state seen only as a next state, whose V the flow constraint pushes
-  to −∞ through the noise dimensions);
-- the last step is terminal and γ = 0.8: on H-step episodes the discounted flow puts mass
-  1 − γ^H on the data, so E_D[w] = 1 is only reachable when γ^H ≈ 0 (γ = 0.99 on the
-  ~1000-step driving episodes; 0.8^20 ≈ 0.01 here).
+point_mass (toy_tasks) links each s' to the following row's s and ends episodes terminal, as a
+DICE objective needs (a state seen only as a next state has a V the flow constraint pushes to
+−∞). γ = 0.8: on H-step episodes the discounted flow puts mass 1 − γ^H on the data, so
+E_D[w] = 1 is only reachable when γ^H ≈ 0 (γ = 0.99 on the ~1000-step driving episodes;
+0.8^20 ≈ 0.01 here). See docs/notes/baselines-diffusion-dice.md.
 """
 
 from __future__ import annotations
@@ -15,7 +13,7 @@ import dataclasses
 
 import pytest
 import torch
-from toy_tasks import HORIZON, ToyTask, point_mass
+from toy_tasks import ToyTask, point_mass
 
 from didrive.algorithms.nets import MLPConfig
 from didrive.algorithms.optidice import (
@@ -29,18 +27,6 @@ from didrive.algorithms.optidice import (
 STEPS = 2000
 
 
-def _dice_point_mass() -> ToyTask:
-    task = point_mass()
-    tr = task.transitions
-    episodes = tr.size // HORIZON
-    nxt = tr.next_observations.clone().view(episodes, HORIZON, -1)
-    nxt[:, :-1] = tr.observations.view(episodes, HORIZON, -1)[:, 1:]
-    dones = torch.zeros(episodes, HORIZON)
-    dones[:, -1] = 1.0
-    tr = dataclasses.replace(tr, next_observations=nxt.view(tr.size, -1), dones=dones.view(-1))
-    return dataclasses.replace(task, transitions=tr)
-
-
 def _config(**overrides: object) -> Config:
     base = Config(batch_size=256, lr=1e-3, gamma=0.8, alpha=0.03, net=MLPConfig(hidden=(64, 64)))
     return dataclasses.replace(base, **overrides)
@@ -49,7 +35,7 @@ def _config(**overrides: object) -> Config:
 @pytest.fixture(scope="module")
 def trained() -> tuple[ToyTask, OptiDICE]:
     torch.set_num_threads(1)
-    task = _dice_point_mass()
+    task = point_mass()
     agent = OptiDICE(_config(), task.spec, seed=0)
     for _ in range(STEPS):
         agent.update(task.transitions.sample(agent.config.batch_size, agent.generator))
@@ -115,7 +101,7 @@ def test_normaliser_gradient_is_one_minus_mean_weight() -> None:
 
 
 def test_same_seed_same_losses_and_actions() -> None:
-    task = _dice_point_mass()
+    task = point_mass()
     runs = []
     for _ in range(2):
         agent = OptiDICE(_config(), task.spec, seed=3)
