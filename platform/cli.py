@@ -166,6 +166,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "evaluate",
     "report",
     "pipeline",
+    "sweep",
     "bench_train",
     "bench_policy",
     "bench_eval",

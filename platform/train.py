@@ -173,8 +173,8 @@ def train(
     window: dict[str, float] = {}
     window_start = started
     progress = _progress(config)
-    if config.eval_every:
-        hooks = [*hooks, periodic_evaluation(config)]
+    if config.eval_every:  # first, so that later hooks (MLflow, Tune) see the eval/* metrics
+        hooks = [periodic_evaluation(config), *hooks]
     with open(out / METRICS_NAME, "w") as metrics_file:
         try:
             for step in range(1, config.steps + 1):

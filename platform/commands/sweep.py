@@ -1,0 +1,68 @@
+"""`didrive sweep FILE [--size smoke] [--address A] [--resume] [--max-concurrent N]` and
+`didrive rerun RUN_ID | --sweep FILE --only key=value,...`."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+
+def register(commands: Any, bench: Any) -> None:
+    """Add `sweep` and `rerun`."""
+    from didrive.platform.tracking import add_tracking_arguments
+
+    del bench
+    sweep = commands.add_parser("sweep", help="a Ray Tune sweep from a YAML file (sweeps/*.yaml)")
+    sweep.add_argument("file", help="sweep file, e.g. sweeps/ablation.yaml")
+    sweep.add_argument("--size", default="full", help="a size named in the file (e.g. smoke)")
+    sweep.add_argument("--out", default="runs/sweeps", help="results root (<out>/<sweep name>)")
+    sweep.add_argument("--address", help="an existing Ray cluster (default: local Ray)")
+    sweep.add_argument("--resume", action="store_true", help="continue an interrupted sweep")
+    sweep.add_argument("--max-concurrent", type=int, help="trials at once (default: all CPUs)")
+    add_tracking_arguments(sweep)
+    sweep.set_defaults(func=cmd_sweep)
+
+    rerun = commands.add_parser("rerun", help="re-execute a logged run, or a slice of a sweep")
+    rerun.add_argument("run_id", nargs="?", help="an MLflow training run id")
+    rerun.add_argument("--sweep", help="a sweep file whose grid slice to rerun")
+    rerun.add_argument("--only", help="grid slice, e.g. row=C,seed=1")
+    rerun.add_argument("--size", default="full")
+    rerun.add_argument("--out", default="runs/reruns")
+    rerun.add_argument("--address")
+    add_tracking_arguments(rerun)
+    rerun.set_defaults(func=cmd_rerun)
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from didrive.platform.sweep import load_sweep, run_sweep
+    from didrive.platform.tracking import tracking_from_args
+
+    sweep = load_sweep(Path(args.file), args.size)
+    result = run_sweep(sweep, Path(args.out), tracking_from_args(args), address=args.address,
+                       resume=args.resume, max_concurrent=args.max_concurrent)
+    print(f"sweep {result.name}: {result.finished}/{result.trials} trials finished; "
+          f"results {result.out / 'results.json'}; MLflow parent run {result.parent_run_id}")
+    if result.best:
+        print(f"best {sweep.metric} = {result.best['metric']:.4g} with {result.best['config']}")
+    return 0 if result.finished == result.trials else 1
+
+
+def cmd_rerun(args: argparse.Namespace) -> int:
+    from didrive.platform.rerun import rerun_run, rerun_slice
+    from didrive.platform.tracking import tracking_from_args
+
+    tracking = tracking_from_args(args)
+    if args.sweep:
+        if args.run_id:
+            raise ValueError("rerun: give a RUN_ID or --sweep, not both")
+        result = rerun_slice(Path(args.sweep), args.only or "", args.size, Path(args.out),
+                             tracking, args.address)
+        print(f"rerun of {args.sweep} [{args.only}]: {result.finished}/{result.trials} trials; "
+              f"MLflow parent run {result.parent_run_id}")
+        return 0 if result.finished == result.trials else 1
+    if not args.run_id:
+        raise ValueError("rerun: give a RUN_ID or --sweep FILE --only ...")
+    new_run, out = rerun_run(args.run_id, Path(args.out), tracking)
+    print(f"reran {args.run_id} as MLflow run {new_run} in {out}")
+    return 0

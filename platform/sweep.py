@@ -1,0 +1,433 @@
+"""Ray Tune sweeps from YAML files: grids (ablation rows, baselines) and 3DICE searches.
+
+A sweep file names the data, the training settings, per-algorithm config overrides, a grid
+and/or a search space, the metric, and named sizes (`smoke` for tests) that override any of
+it. Each trial is one `train_tracked` run: an MLflow child of the sweep's parent run, tagged
+with the sweep, the trial, its grid values and the Ray node it ran on. The Tune metric is the
+periodic closed-loop evaluation (`eval/return` by default), reported at every evaluation, so
+ASHA can stop poor 3DICE settings early.
+
+Fault tolerance: a failed trial is retried (`FailureConfig(max_failures)`); a driver killed
+mid-sweep is continued with `resume=True` (Tune's experiment state: finished trials are not
+redone; trial runs the killed driver left RUNNING in MLflow are marked FAILED).
+
+Grid keys with a meaning of their own: `algo`, `row` (ablation row, see platform/ablation.py),
+`seed`, `map` and `vehicles` (where the periodic evaluation drives). Any other key is a dotted
+algorithm config field (`eta`, `rgse.enabled`, ...).
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import json
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from didrive.platform.tracking import TrackingConfig
+
+SPECIAL_KEYS = ("algo", "row", "seed", "map", "vehicles")
+TRAIN_FIELDS = ("steps", "log_every", "checkpoint_every", "reward_scale", "validation_fraction",
+                "eval_every", "eval_episodes", "eval_max_steps", "eval_seed")
+SWEEP_STATE = "sweep.json"
+
+
+class SweepError(ValueError):
+    """A sweep file that cannot run, with the file and the problem named."""
+
+
+@dataclass(frozen=True)
+class Sweep:
+    name: str
+    path: Path
+    metric: str
+    mode: str
+    algo: str
+    data: dict[str, Any]
+    train: dict[str, Any]
+    overrides: dict[str, dict[str, Any]]
+    grid: dict[str, list[Any]]
+    search: dict[str, dict[str, list[Any]]]
+    num_samples: int
+    searcher: str
+    scheduler: dict[str, Any] | None
+    max_failures: int
+    raw: dict[str, Any] = field(repr=False, default_factory=dict)
+
+    def trials(self) -> list[dict[str, Any]]:
+        """Grid points (each a dict of grid values), in grid order (search: one empty point)."""
+        keys = list(self.grid)
+        return [dict(zip(keys, values, strict=True))
+                for values in itertools.product(*(self.grid[k] for k in keys))]
+
+
+def _merge(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for key, value in extra.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), dict) and key != "grid":
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def load_sweep(path: Path, size: str | None = None) -> Sweep:
+    """Read and validate a sweep file (with a named size applied)."""
+    path = Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except OSError as error:
+        raise SweepError(f"{path}: {error.strerror or error}") from None
+    except yaml.YAMLError as error:
+        raise SweepError(f"{path}: not valid YAML ({error})") from None
+    if not isinstance(raw, dict):
+        raise SweepError(f"{path}: expected a mapping")
+    sizes = raw.pop("sizes", {}) or {}
+    if size is not None and size != "full":
+        if size not in sizes:
+            raise SweepError(f"{path}: no size {size!r}; sizes: full, {', '.join(sizes)}")
+        raw = _merge(raw, sizes[size])
+    known = {"name", "description", "metric", "mode", "algo", "data", "train", "overrides",
+             "grid", "search", "num_samples", "searcher", "scheduler", "max_failures"}
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise SweepError(f"{path}: unknown key(s) {', '.join(unknown)}")
+    sweep = Sweep(
+        name=str(raw.get("name") or path.stem),
+        path=path,
+        metric=str(raw.get("metric", "eval/return")),
+        mode=str(raw.get("mode", "max")),
+        algo=str(raw.get("algo", "didrive")),
+        data=dict(raw.get("data") or {}),
+        train=dict(raw.get("train") or {}),
+        overrides={k: dict(v or {}) for k, v in (raw.get("overrides") or {}).items()},
+        grid={k: list(v) if isinstance(v, list) else [v]
+              for k, v in (raw.get("grid") or {}).items()},
+        search=dict(raw.get("search") or {}),
+        num_samples=int(raw.get("num_samples", 1)),
+        searcher=str(raw.get("searcher", "random")),
+        scheduler=raw.get("scheduler"),
+        max_failures=int(raw.get("max_failures", 1)),
+        raw=raw,
+    )
+    _validate(sweep)
+    return sweep
+
+
+def _validate(sweep: Sweep) -> None:
+    from didrive.algorithms.registry import ALGORITHM_NAMES
+    from didrive.platform.ablation import ROWS
+
+    where = str(sweep.path)
+    if sweep.mode not in ("max", "min"):
+        raise SweepError(f"{where}: mode must be max or min, got {sweep.mode!r}")
+    if sweep.searcher not in ("random", "optuna"):
+        raise SweepError(f"{where}: searcher must be random or optuna, got {sweep.searcher!r}")
+    if not sweep.train.get("eval_every"):
+        raise SweepError(f"{where}: train.eval_every must be set: trials report the metric "
+                         f"{sweep.metric!r} from periodic evaluation")
+    unknown = sorted(set(sweep.train) - set(TRAIN_FIELDS))
+    if unknown:
+        raise SweepError(f"{where}: train: unknown field(s) {', '.join(unknown)}")
+    if "path" not in sweep.data and "collect" not in sweep.data:
+        raise SweepError(f"{where}: data needs `path:` (a dataset) or `collect:` (settings)")
+    if sweep.searcher == "optuna" and any(len(v) > 1 for v in sweep.grid.values()):
+        raise SweepError(f"{where}: Optuna cannot search a grid; use searcher: random for grids")
+    for key, spec in sweep.search.items():
+        if not (isinstance(spec, dict) and len(spec) == 1
+                and next(iter(spec)) in ("uniform", "loguniform", "choice")):
+            raise SweepError(f"{where}: search.{key}: expected {{uniform|loguniform|choice: "
+                             "[...]}}")
+    for algo in {sweep.algo, *sweep.grid.get("algo", [])}:
+        if algo not in ALGORITHM_NAMES:
+            raise SweepError(f"{where}: unknown algorithm {algo!r}")
+    for row in sweep.grid.get("row", []):
+        if row not in ROWS:
+            raise SweepError(f"{where}: grid.row: unknown ablation row {row!r}")
+    for point in sweep.trials():  # every grid point must give a valid algorithm config
+        try:
+            algorithm_config(sweep, point, {key: _example(spec)
+                                            for key, spec in sweep.search.items()})
+        except ValueError as error:
+            raise SweepError(f"{where}: trial {point}: {error}") from None
+
+
+def _example(spec: dict[str, list[Any]]) -> Any:
+    ((_kind, values),) = spec.items()
+    return values[0]
+
+
+def algorithm_config(sweep: Sweep, point: Mapping[str, Any], sampled: Mapping[str, Any]) -> Any:
+    """The resolved algorithm config of one trial: overrides, ablation row, grid, search."""
+    from didrive.algorithms.registry import make_config
+    from didrive.platform.ablation import overrides as ablation_overrides
+
+    algo = str(point.get("algo", sweep.algo))
+    dotted: dict[str, Any] = dict(sweep.overrides.get(algo, {}))
+    if "row" in point:
+        dotted.update(ablation_overrides(str(point["row"])))
+    dotted.update({k: v for k, v in point.items() if k not in SPECIAL_KEYS})
+    dotted.update(sampled)
+    return make_config(algo, {}, dotted)
+
+
+def _tune_space(sweep: Sweep) -> dict[str, Any]:
+    from ray import tune
+
+    space: dict[str, Any] = {key: tune.grid_search(values) if len(values) > 1 else values[0]
+                             for key, values in sweep.grid.items()}
+    for key, spec in sweep.search.items():
+        (kind, values), = spec.items()
+        space[key] = {"uniform": lambda v: tune.uniform(*v),
+                      "loguniform": lambda v: tune.loguniform(*v),
+                      "choice": lambda v: tune.choice(v)}[kind](values)
+    return space
+
+
+def run_trial(params: dict[str, Any], sweep: Sweep, dataset: str, root: str,
+              tracking: TrackingConfig) -> None:
+    """One Tune trial: a tracked training run reporting the metric at each evaluation."""
+    import ray
+    from ray import tune
+
+    from didrive.platform.train import TrainConfig, train_tracked
+
+    point = {k: params[k] for k in sweep.grid if k in params}
+    sampled = {k: params[k] for k in sweep.search if k in params}
+    context = tune.get_context()
+    trial = context.get_trial_name()
+    out = Path(root) / "trials" / trial
+    train = TrainConfig(
+        algo=str(point.get("algo", sweep.algo)), data=dataset, out=str(out),
+        seed=int(point.get("seed", 0)), progress=False,
+        eval_map=str(point.get("map", "town03")), eval_vehicles=int(point.get("vehicles", 40)),
+        **sweep.train,
+    )
+
+    def report(step: int, algorithm: Any, line: dict[str, float]) -> None:
+        del algorithm
+        if sweep.metric in line:
+            tune.report({**line, "step": step})
+
+    tags = {"sweep": sweep.name, "trial": trial,
+            "ray_node_id": ray.get_runtime_context().get_node_id(),
+            **{f"grid.{k}": v for k, v in point.items()}}
+    if "row" in point:
+        tags["ablation_row"] = point["row"]
+    # The metric hook runs after train_tracked's MLflow hook (the line is logged first).
+    train_tracked(train, algorithm_config(sweep, point, sampled), tracking, hooks=[report],
+                  tags=tags)
+
+
+@dataclass
+class SweepResult:
+    name: str
+    trials: int
+    finished: int
+    best: dict[str, Any]
+    parent_run_id: str
+    out: Path
+
+
+def run_sweep(
+    sweep: Sweep,
+    out: Path,
+    tracking: TrackingConfig,
+    *,
+    address: str | None = None,
+    resume: bool = False,
+    max_concurrent: int | None = None,
+) -> SweepResult:
+    """Run (or with `resume`, continue) a sweep; results under out/<name>/."""
+    import ray
+    from ray import tune
+
+    from didrive.platform.raycluster import init_ray
+    from didrive.platform.tracking import tracked_run
+
+    root = (Path(out) / sweep.name).resolve()
+    root.mkdir(parents=True, exist_ok=True)
+    state_path = root / SWEEP_STATE
+    state = json.loads(state_path.read_text()) if state_path.is_file() else {}
+    if resume and not state:
+        raise SweepError(f"--resume: {root} holds no sweep to continue")
+    if not resume and state:
+        raise SweepError(f"{root} already holds sweep {sweep.name!r}; use --resume to continue "
+                         f"it or another --out")
+    # Tune saves its experiment state on a timer ("auto": rarely, for cheap trials); a driver
+    # killed between saves would redo trials that had finished. Save at most every 2 s.
+    os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", "2")
+    started_ray = init_ray(address, os.cpu_count() or 1)
+    try:
+        dataset = _dataset(sweep, root)
+        parent_tracking = TrackingConfig(tracking.uri, tracking.experiment)
+        with _parent_run(parent_tracking, sweep, state, state_path, tracked_run) as parent:
+            child = TrackingConfig(tracking.uri, tracking.experiment, parent.run_id)
+            if resume:
+                _fail_stale_children(child, parent.run_id)
+            trainable = tune.with_resources(
+                tune.with_parameters(run_trial, sweep=sweep, dataset=str(dataset),
+                                     root=str(root), tracking=child),
+                {"cpu": 1},
+            )
+            experiment = root / "tune"
+            if resume and tune.Tuner.can_restore(str(experiment)):
+                tuner = tune.Tuner.restore(str(experiment), trainable, resume_errored=True)
+            else:
+                tuner = tune.Tuner(
+                    trainable,
+                    param_space=_tune_space(sweep),
+                    tune_config=tune.TuneConfig(
+                        metric=sweep.metric, mode=sweep.mode, num_samples=sweep.num_samples,
+                        search_alg=_searcher(sweep), scheduler=_scheduler(sweep),
+                        max_concurrent_trials=max_concurrent,
+                    ),
+                    run_config=tune.RunConfig(
+                        name="tune", storage_path=str(root),
+                        failure_config=tune.FailureConfig(max_failures=sweep.max_failures),
+                        verbose=0,
+                    ),
+                )
+            grid = tuner.fit()
+            _close_stopped_children(child, parent.run_id)
+            finished = [r for r in grid if r.error is None and r.metrics]
+            best = _best(grid, sweep)
+            parent.log_metrics({"trials": len(grid), "finished_trials": len(finished),
+                                **({f"best/{sweep.metric}": best["metric"]} if best else {})},
+                               step=0)
+            results = root / "results.json"
+            results.write_text(json.dumps({"best": best, "trials": [
+                {"config": r.config, "metric": (r.metrics or {}).get(sweep.metric),
+                 "error": str(r.error) if r.error else None} for r in grid]}, indent=2,
+                default=str))
+            parent.log_artifact(results)
+            if best:
+                parent.set_tags({"best_config": json.dumps(best["config"], default=str)})
+    finally:
+        if started_ray:
+            ray.shutdown()
+    return SweepResult(sweep.name, len(grid), len(finished), best, parent.run_id, root)
+
+
+def _best(grid: Any, sweep: Sweep) -> dict[str, Any]:
+    try:
+        result = grid.get_best_result(metric=sweep.metric, mode=sweep.mode)
+    except (RuntimeError, ValueError):
+        return {}
+    if result.metrics is None or sweep.metric not in result.metrics:
+        return {}
+    return {"config": result.config, "metric": float(result.metrics[sweep.metric])}
+
+
+def _searcher(sweep: Sweep) -> Any:
+    if sweep.searcher == "optuna":
+        from ray.tune.search.optuna import OptunaSearch
+
+        return OptunaSearch()
+    return None
+
+
+def _scheduler(sweep: Sweep) -> Any:
+    if not sweep.scheduler:
+        return None
+    if set(sweep.scheduler) != {"asha"}:
+        raise SweepError(f"{sweep.path}: scheduler: only `asha:` is supported")
+    from ray.tune.schedulers import ASHAScheduler
+
+    options = dict(sweep.scheduler["asha"] or {})
+    return ASHAScheduler(time_attr="training_iteration", **options)
+
+
+def _dataset(sweep: Sweep, root: Path) -> Path:
+    if "path" in sweep.data:
+        path = Path(sweep.data["path"])
+        if not path.exists():
+            raise SweepError(f"{sweep.path}: data.path {path} does not exist")
+        return path
+    from didrive.platform.collect import CollectConfig, RunOptions, collect
+
+    target = root / "dataset"
+    config = CollectConfig.from_dict(dict(sweep.data["collect"]))
+    resume = (target / "manifest.json").exists()
+    collect(config, target, RunOptions(workers=min(2, os.cpu_count() or 1), resume=resume,
+                                       progress=False))
+    return target
+
+
+class _parent_run:  # noqa: N801  (a context manager used like a function)
+    """Open the sweep's parent run, or on resume re-open the one recorded in sweep.json."""
+
+    def __init__(self, tracking: TrackingConfig, sweep: Sweep, state: dict[str, Any],
+                 state_path: Path, tracked_run: Any) -> None:
+        self.tracking, self.sweep, self.state = tracking, sweep, state
+        self.state_path, self.tracked_run = state_path, tracked_run
+
+    def __enter__(self) -> Any:
+        from mlflow import MlflowClient
+
+        from didrive.platform.tracking import TrackedRun
+
+        if self.state.get("parent_run_id"):
+            client = MlflowClient(tracking_uri=self.tracking.resolved_uri())
+            run = client.get_run(self.state["parent_run_id"])
+            client.update_run(run.info.run_id, status="RUNNING")
+            self._client = client
+            self._handle = TrackedRun(client, run.info.run_id, run.info.experiment_id)
+            return self._handle
+        from didrive.algorithms.config import flatten
+
+        params = flatten({"sweep": {k: v for k, v in self.sweep.raw.items()
+                                    if k not in ("description",)}})
+        self._context = self.tracked_run(self.tracking, "sweep", f"sweep-{self.sweep.name}",
+                                         params, {"sweep": self.sweep.name,
+                                                  "sweep_file": str(self.sweep.path)})
+        self._handle = self._context.__enter__()
+        self.state_path.write_text(json.dumps({"parent_run_id": self._handle.run_id,
+                                               "sweep": self.sweep.name}))
+        return self._handle
+
+    def __exit__(self, *exc: Any) -> None:
+        if hasattr(self, "_context"):
+            self._context.__exit__(*exc)
+        else:
+            self._client.set_terminated(self._handle.run_id,
+                                        status="FAILED" if exc[0] else "FINISHED")
+
+
+def _close_stopped_children(tracking: TrackingConfig, parent_run_id: str) -> int:
+    """Trials the scheduler stopped early were killed mid-run: end their runs FINISHED, tagged."""
+    from mlflow import MlflowClient
+
+    client = MlflowClient(tracking_uri=tracking.resolved_uri())
+    parent = client.get_run(parent_run_id)
+    stopped = client.search_runs(
+        [parent.info.experiment_id],
+        filter_string=f"tags.mlflow.parentRunId = '{parent_run_id}' and "
+                      "attributes.status = 'RUNNING'",
+    )
+    for run in stopped:
+        client.set_tag(run.info.run_id, "stopped_early", "true")
+        client.set_terminated(run.info.run_id, status="FINISHED")
+    return len(stopped)
+
+
+def _fail_stale_children(tracking: TrackingConfig, parent_run_id: str) -> int:
+    """Trial runs left RUNNING by a killed driver become FAILED (they never finished)."""
+    from mlflow import MlflowClient
+
+    client = MlflowClient(tracking_uri=tracking.resolved_uri())
+    parent = client.get_run(parent_run_id)
+    stale = client.search_runs(
+        [parent.info.experiment_id],
+        filter_string=f"tags.mlflow.parentRunId = '{parent_run_id}' and "
+                      "attributes.status = 'RUNNING'",
+    )
+    for run in stale:
+        client.set_tag(run.info.run_id, "interrupted", "driver killed; trial rerun on resume")
+        client.set_terminated(run.info.run_id, status="FAILED")
+    return len(stale)
