@@ -42,6 +42,12 @@ def test_pipeline_smoke_runs_every_stage_tracked_and_continues(
     artifacts = [a.path for a in client.list_artifacts(train_run.info.run_id, "checkpoints")]
     assert "checkpoints/checkpoint.pt" in artifacts
 
+    # The paper's tables straight from the MLflow runs give the same Table 1.
+    assert main(["report", "--experiment", "pipe", "--tracking-uri", uri, "--out",
+                 str(tmp_path / "from-mlflow")]) == 0
+    from_mlflow = (tmp_path / "from-mlflow" / "tables.md").read_text()
+    assert from_mlflow.split("**Table 2")[0] == tables.split("**Table 2")[0]
+
     # The same command again keeps every finished stage.
     assert main(args) == 0
     again = capsys.readouterr().out

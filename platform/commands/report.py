@@ -13,7 +13,10 @@ def register(commands: Any, bench: Any) -> None:
     report = commands.add_parser(
         "report", help="paper tables (Markdown + LaTeX) and figures from stored evaluation results"
     )
-    report.add_argument("results", nargs="+", help="evaluation directories (didrive evaluate)")
+    report.add_argument("results", nargs="*", help="evaluation directories (didrive evaluate)")
+    report.add_argument("--experiment", help="build from the evaluate runs of this MLflow "
+                        "experiment instead (their logged evaluation artifacts)")
+    report.add_argument("--tracking-uri", help="MLflow store for --experiment")
     report.add_argument("--out", required=True)
     report.add_argument("--runs", nargs="*", default=[], help="training run dirs (curves)")
     report.add_argument("--panel-vehicles", type=int, default=60,
@@ -31,13 +34,43 @@ def cmd_report(args: argparse.Namespace) -> int:
     from didrive.platform.report import write_report
 
     out = Path(args.out)
-    written = write_report([Path(p) for p in args.results], out, [Path(p) for p in args.runs],
-                           args.panel_vehicles)
+    results = [Path(p) for p in args.results]
+    if args.experiment:
+        from didrive.platform.tracking import resolve_tracking_uri
+
+        results += download_evaluations(resolve_tracking_uri(args.tracking_uri),
+                                        args.experiment, out / "mlflow-results")
+    if not results:
+        raise ValueError("report: give evaluation directories or --experiment NAME")
+    written = write_report(results, out, [Path(p) for p in args.runs], args.panel_vehicles)
     if args.video:
         written.append(side_by_side(args, out))
     for path in written:
         print(f"wrote {path}")
     return 0
+
+
+def download_evaluations(uri: str, experiment: str, target: Path) -> list[Path]:
+    """Every FINISHED evaluate run's `evaluation/` artifacts, one directory per run."""
+    from mlflow import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    found = client.get_experiment_by_name(experiment)
+    if found is None:
+        raise ValueError(f"--experiment: no experiment {experiment!r} in {uri}")
+    runs = client.search_runs(
+        [found.experiment_id],
+        filter_string="tags.kind = 'evaluate' and attributes.status = 'FINISHED'",
+    )
+    if not runs:
+        raise ValueError(f"--experiment {experiment!r}: no finished evaluate runs")
+    out = []
+    for run in runs:
+        local = target / run.info.run_id
+        local.mkdir(parents=True, exist_ok=True)
+        client.download_artifacts(run.info.run_id, "evaluation", str(local))
+        out.append(local / "evaluation")
+    return out
 
 
 def side_by_side(args: argparse.Namespace, out: Path) -> Path:
