@@ -81,6 +81,9 @@ class Config:
     """Subtract the sampling log-densities inside the logsumexp (CORL cql_importance_sample)."""
     cql_temperature: float = 1.0
     """T of the logsumexp (CORL cql_temp)."""
+    deterministic_backup: bool = False
+    """Back up Q̄(s', tanh(μ(s'))) instead of Q̄(s', a'), a' ~ π(·|s'). False is CORL's sampled
+    backup; True is what d3rlpy 2.8.1's CQL does (`squashed_mu`), for cross-checks with it."""
     lagrange: bool = False
     """Lagrangian CQL: tune α' so that the penalty stays near `lagrange_threshold`."""
     lagrange_threshold: float = 10.0
@@ -340,8 +343,10 @@ class CQL(AgentBase):
         mean, log_std = self.actor.distribution(obs)
         pi_actions, log_pi = sample_many(mean, log_std, noise)
         with torch.no_grad():
-            next_actions, next_log_pi = sample_many(*self.actor.distribution(next_obs), next_noise)
-            next_q = self.critic_target(next_obs, next_actions[:, 0]).min(0).values
+            next_mean, next_log_std = self.actor.distribution(next_obs)
+            next_actions, next_log_pi = sample_many(next_mean, next_log_std, next_noise)
+            backup = torch.tanh(next_mean) if config.deterministic_backup else next_actions[:, 0]
+            next_q = self.critic_target(next_obs, backup).min(0).values
             targets = batch.rewards + config.discount * (1.0 - batch.dones) * next_q
 
         features = state_features(self.critic, obs)

@@ -161,6 +161,18 @@ def test_cql_q_many_chunked_gradients_equal_autograd(
     assert all(p.grad is None for p in critic.parameters())
 
 
+def test_cql_deterministic_backup_changes_only_the_td_target() -> None:
+    """d3rlpy's backup (tanh μ(s')) vs CORL's sampled a': same penalty, different TD loss."""
+    task = point_mass()
+    batch = task.transitions.sample(64, torch.Generator().manual_seed(0))
+    outs = []
+    for flag in (False, True):
+        config = make_config("cql", overrides={**OVERRIDES["cql"], "deterministic_backup": flag})
+        outs.append(make_algorithm("cql", unnormalised(task), config, seed=0).update(batch))
+    assert outs[0]["conservative_loss"] == outs[1]["conservative_loss"]
+    assert outs[0]["critic_loss"] != outs[1]["critic_loss"]
+
+
 def test_cql_importance_sampled_penalty_by_hand() -> None:
     q_data = torch.zeros(1, 1)
     q = torch.zeros(1, 1, 1)
