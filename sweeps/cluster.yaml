@@ -1,0 +1,135 @@
+# Ray cluster launcher template for DiDrive on AWS (docs/cluster.md walks through it).
+#
+#   python -m build --wheel                 # dist/didrive-0.1.0-py3-none-any.whl (shipped below)
+#   ray up sweeps/cluster.yaml              # head + workers; ships ~/.ray/auth_token to them
+#   ray submit sweeps/cluster.yaml sweeps/submit.py -- sweep sweeps/ablation.yaml
+#   ray dashboard sweeps/cluster.yaml       # port-forwards the dashboard to localhost:8265
+#   ray down sweeps/cluster.yaml
+#
+# Replace every REPLACE_ME (the EFS file system that is the shared storage) before `ray up`.
+# tests/test_cluster.py validates this file with Ray's own cluster config validation.
+#
+# Security: the Ray dashboard (which also serves the Jobs API) and the MLflow server bind to
+# 127.0.0.1 on the head; reach them through SSH tunnels (`ray dashboard`, `ray attach -p`), never
+# by opening ports in the security group. Ray 2.61 also asks for its auth token (auth_mode).
+
+cluster_name: didrive
+
+# Worker nodes on top of the head; the autoscaler adds them for pending trials.
+max_workers: 4
+upscaling_speed: 1.0
+idle_timeout_minutes: 10
+
+# Token authentication between nodes and for the dashboard / Jobs API (Ray's default).
+auth_mode: token
+
+provider:
+  type: aws
+  region: us-west-2
+  availability_zone: us-west-2a
+  cache_stopped_nodes: false
+  # Nodes talk over private addresses; the head keeps its public one for SSH only.
+  use_internal_ips: false
+
+auth:
+  ssh_user: ubuntu
+
+# Ray's CPU image: Python 3.11 and ray[default]==2.61.0 already there, the same on every node.
+docker:
+  image: rayproject/ray:2.61.0-py311-cpu
+  container_name: ray_container
+  pull_before_run: true
+  run_options:
+    - --ulimit nofile=65536:65536
+    # The shared storage, mounted on the host by initialization_commands, seen by the container.
+    - -v /mnt/didrive:/mnt/didrive
+
+available_node_types:
+  head:
+    # CPU 0: the head runs the sweep driver, the Jobs API and MLflow, never trials or actors.
+    resources: {"CPU": 0}
+    node_config:
+      InstanceType: m6i.xlarge
+      BlockDeviceMappings:
+        - DeviceName: /dev/sda1
+          Ebs: {VolumeSize: 100}
+  cpu_worker:
+    min_workers: 1
+    max_workers: 4
+    # 16 vCPUs = 16 one-CPU trials (or collector/evaluator actors); `worker_node` is a custom
+    # resource a job can ask for to pin work to these machines.
+    resources: {"CPU": 16, "worker_node": 1}
+    node_config:
+      InstanceType: c6i.4xlarge
+      InstanceMarketOptions:
+        MarketType: spot
+      BlockDeviceMappings:
+        - DeviceName: /dev/sda1
+          Ebs: {VolumeSize: 100}
+
+head_node_type: head
+
+# REMOTE: LOCAL, copied to every node before setup_commands. The wheel carries the code and the
+# packaged sweep files; build it first with `python -m build --wheel`.
+file_mounts:
+  "~/didrive-dist": "./dist"
+
+rsync_exclude:
+  - "**/__pycache__"
+
+# Run on the host, before Docker: mount the shared storage (an EFS file system reachable from the
+# cluster's security group) at /mnt/didrive on every node.
+initialization_commands:
+  - sudo apt-get -qq update && sudo apt-get -qq install -y nfs-common
+  - sudo mkdir -p /mnt/didrive
+  - >-
+    mountpoint -q /mnt/didrive ||
+    sudo mount -t nfs4 -o nfsvers=4.1,rsize=1048576,wsize=1048576,hard,timeo=600,retrans=2
+    REPLACE_ME_fs-id.efs.us-west-2.amazonaws.com:/ /mnt/didrive
+  - sudo chmod 1777 /mnt/didrive
+
+# Every node (inside the container): the CPU torch wheel first, pinned as scripts/setup does
+# (a bare `torch` would pull a multi-GB CUDA build), then the package with its dependencies.
+setup_commands:
+  - pip install -q --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
+  - pip install -q ~/didrive-dist/didrive-*.whl
+  # For every process started on the node (Ray, and so every job, trial and actor): the shared
+  # storage (Tune's storage_path: sweeps/submit.py's default --out), the MLflow server, one
+  # BLAS thread per worker process.
+  - >-
+    grep -q DIDRIVE_STORAGE ~/.bashrc ||
+    printf '%s\n'
+    'export DIDRIVE_STORAGE=/mnt/didrive/runs'
+    'export MLFLOW_TRACKING_URI=http://127.0.0.1:5000'
+    'export OMP_NUM_THREADS=1 RAY_USAGE_STATS_ENABLED=0'
+    >> ~/.bashrc
+
+# The head only: the MLflow tracking server, bound to 127.0.0.1, its store and artifacts on the
+# shared storage so that the runs outlive the cluster.
+#
+# Loopback means that only processes on the head can log. Sweep trials run on the workers and log
+# their own training runs, so a multi-node sweep needs the server on the head's private address
+# (reachable only inside the cluster's security group, like Ray's own GCS): replace
+# `--host 127.0.0.1` by `--host $(hostname -I | cut -d' ' -f1)` and, in setup_commands, point
+# MLFLOW_TRACKING_URI at http://<head private IP>:5000. docs/cluster.md has the details.
+head_setup_commands:
+  - mkdir -p /mnt/didrive/mlflow/artifacts /mnt/didrive/runs
+  - >-
+    pgrep -f "mlflow server" >/dev/null ||
+    nohup mlflow server --host 127.0.0.1 --port 5000
+    --backend-store-uri sqlite:////mnt/didrive/mlflow/mlflow.db
+    --artifacts-destination /mnt/didrive/mlflow/artifacts
+    > /tmp/mlflow-server.log 2>&1 &
+
+head_start_ray_commands:
+  - ray stop
+  - >-
+    ulimit -n 65536; ray start --head --port=6379 --object-manager-port=8076
+    --autoscaling-config=~/ray_bootstrap_config.yaml
+    --dashboard-host=127.0.0.1 --dashboard-port=8265 --disable-usage-stats
+
+worker_start_ray_commands:
+  - ray stop
+  - >-
+    ulimit -n 65536; ray start --address=$RAY_HEAD_IP:6379 --object-manager-port=8076
+    --disable-usage-stats
