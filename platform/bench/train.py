@@ -4,9 +4,10 @@ On one dataset from our world (`--data`, else a small one collected in-process i
 directory) with rewards scaled by 0.05 (the training loop's default), both implementations get
 the same networks (CQL 3×256, the others 2×256), batch, learning rates, observation
 standardisation (d3rlpy's StandardObservationScaler given our mean/std, eps 0) and one CPU
-thread. Each trains `steps` updates, timed in interleaved chunks of CHUNK_STEPS updates (ours,
-theirs, ours, ...) so that load from other processes hits both alike; each side's loop is what
-its own training loop does per step: sample a minibatch from its replay structure, one
+thread; where our default follows another reference, the cross-check uses d3rlpy's choice
+(LIKE_D3RLPY). Each trains `steps` updates, timed in interleaved chunks of CHUNK_STEPS updates
+(ours, theirs, ours, ...) so that load from other processes hits both alike; each side's loop is
+what its own training loop does per step: sample a minibatch from its replay structure, one
 `update`. Both wall-clock and this thread's CPU time are summed per side: `ratio` (what
 `ratio_vs_d3rlpy` reports) is the wall-clock one, `cpu_ratio` the CPU-time one, which time
 the process spends descheduled by other jobs does not enter. The 1-minute load average is
@@ -38,6 +39,11 @@ from didrive.platform.train import training_data
 
 REWARD_SCALE = 0.05
 CROSS_CHECKED = ("iql", "cql", "td3_bc")
+LIKE_D3RLPY = {"cql": {"deterministic_backup": True}}
+"""Where our default follows another reference than d3rlpy, the cross-check takes d3rlpy's
+choice: CQL's TD target at tanh(μ(s')) (d3rlpy) rather than a sampled a' (CORL). With CORL's
+backup, 1,000 updates end at mean Q(s, a) -5.43 (ours) vs -0.54 (d3rlpy); with d3rlpy's,
+-0.72 vs -0.54. The speed is the same either way (one target-critic pass on B rows)."""
 CHUNK_STEPS = 10
 """Updates per interleaved timing chunk (fewer when `steps` is small: at least 4 chunks)."""
 AGREEMENT_ROWS = 2048
@@ -130,7 +136,7 @@ def cross_check(
     name: str, transitions: Transitions, spec: Any, d3_dataset: Any, steps: int, batch_size: int,
     seed: int,
 ) -> dict[str, Any]:
-    config = make_config(name, overrides={"batch_size": batch_size})
+    config = make_config(name, overrides={"batch_size": batch_size, **LIKE_D3RLPY.get(name, {})})
     ours = make_algorithm(name, spec, config, seed=seed)
     generator = torch.Generator().manual_seed(seed)
     theirs = d3rlpy_algorithm(name, batch_size, spec)
