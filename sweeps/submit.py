@@ -50,11 +50,11 @@ def cluster_argv(argv: Sequence[str], environ: Mapping[str, str] | None = None) 
     if not args or args[0] not in CLUSTER_COMMANDS:
         return args
     command = args[0]
-    if command == "sweep" and len(args) > 1 and not args[1].startswith("-"):
-        if not Path(args[1]).is_file():
-            packaged = _packaged_sweep(args[1])
-            if packaged is not None:
-                args[1] = packaged
+    sweep_file = args[1] if command == "sweep" and len(args) > 1 else "-"
+    if not sweep_file.startswith("-") and not Path(sweep_file).is_file():
+        packaged = _packaged_sweep(sweep_file)
+        if packaged is not None:
+            args[1] = packaged
     if not _has_option(args, "--address"):
         args += ["--address", "auto"]
     storage = environ.get(STORAGE_ENV)
