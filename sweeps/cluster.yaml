@@ -31,8 +31,11 @@ provider:
   # Nodes talk over private addresses; the head keeps its public one for SSH only.
   use_internal_ips: false
 
+# Your own EC2 key pair (KeyName below): the launcher SSHes in with it, and the workers use it to
+# tunnel to the head's loopback-only MLflow server (worker_setup_commands).
 auth:
   ssh_user: ubuntu
+  ssh_private_key: ~/.ssh/didrive-cluster.pem
 
 # Ray's CPU image: Python 3.11 and ray[default]==2.61.0 already there, the same on every node.
 docker:
@@ -50,6 +53,7 @@ available_node_types:
     resources: {"CPU": 0}
     node_config:
       InstanceType: m6i.xlarge
+      KeyName: didrive-cluster
       BlockDeviceMappings:
         - DeviceName: /dev/sda1
           Ebs: {VolumeSize: 100}
@@ -61,6 +65,7 @@ available_node_types:
     resources: {"CPU": 16, "worker_node": 1}
     node_config:
       InstanceType: c6i.4xlarge
+      KeyName: didrive-cluster
       InstanceMarketOptions:
         MarketType: spot
       BlockDeviceMappings:
@@ -73,6 +78,7 @@ head_node_type: head
 # packaged sweep files; build it first with `python -m build --wheel`.
 file_mounts:
   "~/didrive-dist": "./dist"
+  "~/.ssh/didrive-cluster.pem": "~/.ssh/didrive-cluster.pem"
 
 rsync_exclude:
   - "**/__pycache__"
@@ -106,12 +112,6 @@ setup_commands:
 
 # The head only: the MLflow tracking server, bound to 127.0.0.1, its store and artifacts on the
 # shared storage so that the runs outlive the cluster.
-#
-# Loopback means that only processes on the head can log. Sweep trials run on the workers and log
-# their own training runs, so a multi-node sweep needs the server on the head's private address
-# (reachable only inside the cluster's security group, like Ray's own GCS): replace
-# `--host 127.0.0.1` by `--host $(hostname -I | cut -d' ' -f1)` and, in setup_commands, point
-# MLFLOW_TRACKING_URI at http://<head private IP>:5000. docs/cluster.md has the details.
 head_setup_commands:
   - mkdir -p /mnt/didrive/mlflow/artifacts /mnt/didrive/runs
   - >-
@@ -120,6 +120,17 @@ head_setup_commands:
     --backend-store-uri sqlite:////mnt/didrive/mlflow/mlflow.db
     --artifacts-destination /mnt/didrive/mlflow/artifacts
     > /tmp/mlflow-server.log 2>&1 &
+
+# Workers: sweep trials log their own training runs, so every worker needs the server too. An SSH
+# tunnel makes the worker's 127.0.0.1:5000 the head's 127.0.0.1:5000 (the server stays off the
+# network). The launcher sets RAY_HEAD_IP for worker setup commands.
+worker_setup_commands:
+  - chmod 600 ~/.ssh/didrive-cluster.pem
+  - >-
+    pgrep -f "127.0.0.1:5000:127.0.0.1:5000" >/dev/null ||
+    ssh -i ~/.ssh/didrive-cluster.pem -o StrictHostKeyChecking=accept-new
+    -o ServerAliveInterval=30 -o ExitOnForwardFailure=yes
+    -f -N -L 127.0.0.1:5000:127.0.0.1:5000 ubuntu@$RAY_HEAD_IP
 
 head_start_ray_commands:
   - ray stop

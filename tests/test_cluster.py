@@ -39,7 +39,7 @@ BIN = Path(sys.executable).parent
 
 START_TIMEOUT_S = 90
 JOB_TIMEOUT_S = 240
-STOP_GRACE_S = 10
+STOP_GRACE_S = 3
 
 
 # -- sweeps/cluster.yaml -------------------------------------------------------------------------
@@ -79,6 +79,11 @@ def test_cluster_yaml_passes_ray_validation_and_binds_to_loopback() -> None:
     head_setup = " ".join(prepared["head_setup_commands"])
     assert "mlflow server --host 127.0.0.1" in head_setup
     assert "--artifacts-destination /mnt/didrive/" in head_setup
+    # Every node logs to http://127.0.0.1:5000: the head's server, or on a worker an SSH tunnel
+    # to the head's loopback.
+    assert "MLFLOW_TRACKING_URI=http://127.0.0.1:5000" in setup
+    worker_setup = " ".join(prepared["worker_setup_commands"])
+    assert "-L 127.0.0.1:5000:127.0.0.1:5000 ubuntu@$RAY_HEAD_IP" in worker_setup
     start = " ".join(prepared["head_start_ray_commands"])
     assert "--dashboard-host=127.0.0.1" in start
     # Nothing in the file binds to every interface.
