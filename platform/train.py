@@ -243,6 +243,7 @@ def periodic_evaluation(config: TrainConfig) -> Hook:
         episodes: int = config.eval_episodes
         seed: int = config.eval_seed
         max_steps: int = config.eval_max_steps
+        lockstep: int = 4
 
     def hook(step: int, algorithm: Algorithm, line: dict[str, float]) -> dict[str, float] | None:
         del line

@@ -31,7 +31,7 @@ from didrive.platform.evaluate.risk import cosine, step_risk
 from didrive.platform.train import TrainConfig, train
 
 TIMING = ("latency_ms_mean", "latency_ms_median", "latency_ms_p95", "episode_seconds",
-          "sim_seconds", "pid")
+          "sim_seconds", "policy_seconds", "pid")
 SMALL = EvalConfig(maps=("town03", "town05"), densities=(20,), episodes=2, seed=4, max_steps=40)
 
 

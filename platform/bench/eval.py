@@ -29,9 +29,9 @@ def default_checkpoint(directory: Path) -> Path:
 
 
 def policy_share(rows: pl.DataFrame) -> float:
-    """Share of episode wall time spent in the policy's decisions."""
-    policy = float((rows["latency_ms_mean"].fill_nan(0.0) * rows["steps"]).sum()) / 1000.0
-    return policy / max(float(rows["episode_seconds"].sum()), 1e-9)
+    """Share of (policy + simulator) time spent in the policy's decisions."""
+    policy = float(rows["policy_seconds"].sum())
+    return policy / max(policy + float(rows["sim_seconds"].sum()), 1e-9)
 
 
 def run_eval_bench(
@@ -40,9 +40,10 @@ def run_eval_bench(
     max_steps: int = 200,
     vehicles: int = 40,
     seed: int = 0,
+    lockstep: int = 4,
 ) -> dict[str, Any]:
     config = EvalConfig(maps=("town03",), densities=(vehicles,), episodes=episodes, seed=seed,
-                        max_steps=max_steps)
+                        max_steps=max_steps, lockstep=lockstep)
     with tempfile.TemporaryDirectory() as tmp:
         path = checkpoint or default_checkpoint(Path(tmp))
         source = PolicySource.from_checkpoint(Path(path))
@@ -56,7 +57,8 @@ def run_eval_bench(
     latency = float(pl.concat([one.rows, two.rows])["latency_ms_median"].median())
     lines = [
         f"policy {source.label} ({'given checkpoint' if checkpoint else 'untrained, paper size'})"
-        f", {episodes} episodes x {max_steps} steps, town03 at {vehicles} vehicles",
+        f", {episodes} episodes x {max_steps} steps, town03 at {vehicles} vehicles, "
+        f"lockstep groups of {lockstep}",
         f"1 worker : {one.episodes_per_minute:.2f} episodes/min ({one.seconds:.1f} s)",
         f"2 workers: {two.episodes_per_minute:.2f} episodes/min ({two.seconds:.1f} s)",
         f"scaling {scaling:.2f}x (target >= 1.7 on 2 cores); same rows in both runs: {paired}"
@@ -74,4 +76,5 @@ def run_eval_bench(
         "paired_return_gap": return_gap,
         "episodes": episodes,
         "max_steps": max_steps,
+        "lockstep": lockstep,
     }

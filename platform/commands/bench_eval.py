@@ -17,6 +17,7 @@ def cmd_bench_eval(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         vehicles=args.vehicles,
         seed=args.seed,
+        lockstep=args.lockstep,
     )
     for line in report.pop("lines"):
         print(line)
@@ -34,5 +35,6 @@ def register(commands: Any, bench: Any) -> None:
     kind.add_argument("--max-steps", type=int, default=200)
     kind.add_argument("--vehicles", type=int, default=40)
     kind.add_argument("--seed", type=int, default=0)
+    kind.add_argument("--lockstep", type=int, default=4, help="episodes per batched group")
     kind.add_argument("--json", action="store_true")
     kind.set_defaults(func=cmd_bench_eval)

@@ -27,6 +27,8 @@ def register(commands: Any, bench: Any) -> None:
     evaluate.add_argument("--address", help="an existing Ray cluster (default: local Ray)")
     evaluate.add_argument("--seed", type=int, default=0, help="evaluation seed (paired episodes)")
     evaluate.add_argument("--max-steps", type=int, default=1000)
+    evaluate.add_argument("--lockstep", type=int, default=4,
+                          help="episodes a learned policy drives side by side, batched")
     evaluate.add_argument("--out", required=True)
     evaluate.add_argument("--no-progress", action="store_true")
     evaluate.add_argument("--json", action="store_true", help="add a JSON line with the summary")
@@ -50,6 +52,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         episodes=args.episodes,
         seed=args.seed,
         max_steps=args.max_steps,
+        lockstep=args.lockstep,
     )
     if args.checkpoint:
         source = PolicySource.from_checkpoint(Path(args.checkpoint), args.label)
@@ -65,7 +68,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     out = Path(args.out)
     params = {"eval.maps": ",".join(maps), "eval.densities": args.vehicles,
               "eval.episodes": args.episodes, "eval.seed": args.seed,
-              "eval.max_steps": args.max_steps, "eval.workers": args.workers}
+              "eval.max_steps": args.max_steps, "eval.workers": args.workers,
+              "eval.lockstep": args.lockstep}
     tags = {"method": source.label, "map": ",".join(maps), "density": args.vehicles,
             **{k: v for k, v in source.meta.items() if k != "checkpoint"},
             "checkpoint": source.meta.get("checkpoint")}

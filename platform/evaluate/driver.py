@@ -25,15 +25,17 @@ import ray
 from ray.exceptions import RayActorError, RayTaskError
 
 from didrive.platform.evaluate.episode import (
+    EnvPool,
     EvalEpisode,
     LearnedPolicy,
+    episode_groups,
     plan_episodes,
-    run_eval_episode,
+    run_group,
 )
 from didrive.platform.evaluate.metrics import summarize
 from didrive.platform.provenance import git_revision, package_versions
 from didrive.platform.raycluster import init_ray
-from didrive.platform.world.config import MAP_NAMES, WorldConfig
+from didrive.platform.world.config import MAP_NAMES
 from didrive.platform.world.env import DrivingEnv
 from didrive.platform.world.policies import POLICIES, DrivingPolicy, make_policy
 
@@ -66,6 +68,9 @@ class EvalConfig:
     """Evaluation seed; the same for every method gives paired comparisons."""
     max_steps: int = 1000
     """Episode horizon; success = no collision or off-road within it (the paper's 1000)."""
+    lockstep: int = 4
+    """Episodes a learned policy drives side by side with batched decisions (1: one by one).
+    Rows depend on the grouping, so it is part of the evaluation config like the seed."""
 
     def __post_init__(self) -> None:
         unknown = [m for m in self.maps if m not in MAP_NAMES]
@@ -77,6 +82,8 @@ class EvalConfig:
             raise ValueError(f"--episodes: must be >= 1, got {self.episodes}")
         if self.max_steps < 1:
             raise ValueError(f"--max-steps: must be >= 1, got {self.max_steps}")
+        if self.lockstep < 1:
+            raise ValueError(f"--lockstep: must be >= 1, got {self.lockstep}")
 
 
 @dataclass(frozen=True)
@@ -146,54 +153,55 @@ class _FaultyPolicy:
         self.count = 0
         self.inner.reset(env, seed)
 
-    def act(self, observation: Any, env: DrivingEnv) -> Any:
+    def _tick(self) -> None:
         self.count += 1
         marker = Path(self.fault.marker)
         if self.count >= self.fault.after_steps and not marker.exists():
             marker.write_text(f"pid {os.getpid()} died in episode {self.fault.episode_id}")
             os._exit(1)
+
+    def act(self, observation: Any, env: DrivingEnv) -> Any:
+        self._tick()
         return self.inner.act(observation, env)
+
+    def act_many(self, observations: Any) -> Any:
+        self._tick()
+        return self.inner.act_many(observations)  # type: ignore[attr-defined]
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.inner, name)
 
 
 class EvalWorker:
-    """Runs evaluation episodes in one process (the Ray actor class, usable without Ray)."""
+    """Runs evaluation episode groups in one process (the Ray actor class, usable without Ray)."""
 
     def __init__(self, source: PolicySource, max_steps: int) -> None:
         import torch
 
         torch.set_num_threads(1)
         self.source = source
-        self.max_steps = max_steps
         self.policy = source.build()
-        self._envs: dict[tuple[str, int], DrivingEnv] = {}
+        self.pool = EnvPool(max_steps)
 
-    def env(self, map_name: str, vehicles: int) -> DrivingEnv:
-        key = (map_name, vehicles)
-        if key not in self._envs:
-            world = WorldConfig(map=map_name, vehicles=vehicles, max_steps=self.max_steps)
-            self._envs[key] = DrivingEnv(world)
-        return self._envs[key]
-
-    def run(self, episode: EvalEpisode, fault: EvalFault | None = None) -> dict[str, Any]:
+    def run(self, group: Sequence[EvalEpisode], fault: EvalFault | None = None
+            ) -> list[dict[str, Any]]:
         policy: Any = self.policy
-        if fault is not None and fault.episode_id == episode.episode_id:
+        if fault is not None and any(e.episode_id == fault.episode_id for e in group):
             policy = _FaultyPolicy(self.policy, fault)
-        row = run_eval_episode(self.env(episode.map, episode.vehicles), policy, episode,
-                               self.source.label)
-        row["pid"] = os.getpid()
-        return row
+        rows = run_group(self.pool, policy, group, self.source.label)
+        for row in rows:
+            row["pid"] = os.getpid()
+        return rows
 
     def pid(self) -> int:
         return os.getpid()
 
-    def warm_up(self, maps: Sequence[str], densities: Sequence[int]) -> int:
+    def warm_up(self, maps: Sequence[str], densities: Sequence[int], slots: int) -> int:
         """Build every environment this actor may need (so timing starts with ready actors)."""
         for map_name in maps:
             for vehicles in densities:
-                self.env(map_name, vehicles)
+                for slot in range(slots):
+                    self.pool.get(map_name, vehicles, slot)
         return os.getpid()
 
 
@@ -253,40 +261,43 @@ def _run(
     """Rows in plan order, failures, and seconds from all actors ready to the last result."""
     source_ref = ray.put(source)
     actors = [EvaluatorActor.remote(source_ref, config.max_steps) for _ in range(workers)]
-    ray.get([actor.warm_up.remote(config.maps, config.densities) for actor in actors])
+    slots = min(config.lockstep, config.episodes)
+    ray.get([actor.warm_up.remote(config.maps, config.densities, slots) for actor in actors])
     started = time.perf_counter()
-    todo = list(reversed(episodes))
-    pending: dict[Any, tuple[Any, EvalEpisode]] = {}
+    todo = list(reversed(episode_groups(episodes, config.lockstep)))
+    pending: dict[Any, tuple[Any, tuple[EvalEpisode, ...]]] = {}
     results: dict[tuple[str, int, int], dict[str, Any]] = {}
     failures: list[str] = []
     idle = list(actors)
     try:
         while todo or pending:
             while idle and todo:
-                actor, episode = idle.pop(), todo.pop()
-                pending[actor.run.remote(episode, fault)] = (actor, episode)
+                actor, group = idle.pop(), todo.pop()
+                pending[actor.run.remote(group, fault)] = (actor, group)
             ready, _ = ray.wait(list(pending), num_returns=1)
-            actor, episode = pending.pop(ready[0])
-            key = (episode.map, episode.vehicles, episode.episode_id)
+            actor, group = pending.pop(ready[0])
+            key = (group[0].map, group[0].vehicles, tuple(e.episode_id for e in group))
             try:
-                row = ray.get(ready[0])
+                rows = ray.get(ready[0])
             except RayTaskError as error:  # the episode itself raised: rerunning cannot help
-                raise EvaluateError(f"episode {key} failed: {_first_line(error)}") from None
+                raise EvaluateError(f"episodes {key} failed: {_first_line(error)}") from None
             except RayActorError as error:
                 failures.append(f"{key}: {type(error).__name__}")
                 if sum(f.startswith(f"{key}:") for f in failures) > MAX_RESUBMITS:
-                    raise EvaluateError(f"episode {key}: its actor died {MAX_RESUBMITS + 1} "
+                    raise EvaluateError(f"episodes {key}: their actor died {MAX_RESUBMITS + 1} "
                                         "times; giving up") from None
                 ray.kill(actor, no_restart=True)
                 actors.remove(actor)
                 replacement = EvaluatorActor.remote(source_ref, config.max_steps)
                 actors.append(replacement)
                 idle.append(replacement)
-                todo.append(episode)
+                todo.append(group)
                 continue
-            if key in results:
-                raise RuntimeError(f"episode {key} returned twice")
-            results[key] = row
+            for row in rows:
+                row_key = (row["map"], row["vehicles"], row["episode_id"])
+                if row_key in results:
+                    raise RuntimeError(f"episode {row_key} returned twice")
+                results[row_key] = row
             idle.append(actor)
             if progress is not None:
                 progress(len(results), len(episodes))
@@ -316,8 +327,7 @@ def finish(
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         frame.write_parquet(out / EPISODES_NAME)
-        latency = frame["latency_ms_mean"].fill_nan(0.0) * frame["steps"]
-        policy_seconds = float(latency.sum()) / 1000
+        policy_seconds = float(frame["policy_seconds"].sum())
         document = {
             "method": source.label,
             "source": source.meta,

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
@@ -60,6 +61,7 @@ class EvalPlan(Protocol):
     episodes: int
     seed: int
     max_steps: int
+    lockstep: int
 
 
 class LearnedPolicy:
@@ -89,76 +91,162 @@ class LearnedPolicy:
 
     def diagnose(self, observation: np.ndarray) -> dict[str, np.ndarray] | None:
         """Risk gate activation and per-modality weights for one state (DiDrive only)."""
+        many = self.diagnose_many(np.asarray(observation)[None])
+        return None if many is None else {name: value[0] for name, value in many.items()}
+
+    def diagnose_many(self, observations: np.ndarray) -> dict[str, np.ndarray] | None:
         if self._diagnose is None:
             return None
-        state = torch.as_tensor(np.asarray(observation, dtype=np.float32)).unsqueeze(0)
+        states = torch.as_tensor(np.asarray(observations, dtype=np.float32))
         with torch.inference_mode():
-            out = self._diagnose(state)
-        return {name: value[0].numpy() for name, value in out.items()}
+            out = self._diagnose(states)
+        return {name: value.numpy() for name, value in out.items()}
+
+    def act_many(self, observations: np.ndarray) -> np.ndarray:
+        """(B, obs) -> (B, act): one batched decision (timed by the caller)."""
+        states = torch.as_tensor(np.asarray(observations, dtype=np.float32))
+        with torch.inference_mode():
+            return self.algorithm.act(states, deterministic=True).numpy().astype(np.float64)
+
+
+@dataclass
+class _EpisodeStats:
+    """Running sums of one episode's metrics (shared by the sequential and lockstep runners)."""
+
+    episode: EvalEpisode
+    v_des: float
+    total: float = 0.0
+    steps: int = 0
+    lateral: float = 0.0
+    near_steps: int = 0
+    sim_seconds: float = 0.0
+    policy_seconds: float = 0.0
+    high_risk_throttle: list[float] = field(default_factory=list)
+    gate_values: list[float] = field(default_factory=list)
+    alignments: list[float] = field(default_factory=list)
+    latencies: list[float] = field(default_factory=list)
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def add(self, observation: np.ndarray, reward: float, info: dict[str, Any],
+            diagnostics: dict[str, np.ndarray] | None) -> None:
+        risk = step_risk(observation, info, self.v_des)
+        self.total += reward
+        self.steps += 1
+        self.lateral += float(info["lateral_deviation"])
+        self.near_steps += int(risk.near_collision)
+        if risk.high_risk:
+            self.high_risk_throttle.append(float(info["throttle"]))
+        if diagnostics is not None:
+            self.gate_values.append(float(diagnostics["risk_gate_activation"]))
+            self.alignments.append(cosine(diagnostics["modality_risk_weights"], risk.r_true))
+        self.info = info
+
+    def row(self, method: str, policy: str, seconds: float, group: int) -> dict[str, Any]:
+        latencies = np.asarray(self.latencies or [math.nan]) * 1000.0
+        info, steps = self.info, max(self.steps, 1)
+        return {
+            "method": method,
+            "policy": policy,
+            "map": self.episode.map,
+            "vehicles": self.episode.vehicles,
+            "episode_id": self.episode.episode_id,
+            "seed": self.episode.seed,
+            "steps": self.steps,
+            "return": float(self.total),
+            "distance": float(info["progress"]),
+            "success": bool(info["success"]),
+            "collision": bool(info["crashed"]),
+            "offroad": bool(info["offroad"]),
+            "mean_lateral_deviation": self.lateral / steps,
+            "ttc_below_2_5_rate": self.near_steps / steps,
+            "high_risk_steps": len(self.high_risk_throttle),
+            "high_risk_throttle_mean": _mean(self.high_risk_throttle),
+            "risk_gate_activation": _mean(self.gate_values),
+            "risk_attention_alignment": _nanmean(self.alignments),
+            "latency_ms_mean": float(np.mean(latencies)),
+            "latency_ms_median": float(np.median(latencies)),
+            "latency_ms_p95": float(np.percentile(latencies, 95)),
+            "policy_seconds": self.policy_seconds,
+            "episode_seconds": seconds,
+            "sim_seconds": self.sim_seconds,
+            "lockstep_group": group,
+        }
+
+
+def _check_env(env: DrivingEnv, episode: EvalEpisode) -> None:
+    if (env.world.map, env.world.vehicles) != (episode.map, episode.vehicles):
+        raise ValueError(f"env is {env.world.map}/{env.world.vehicles}, episode wants "
+                         f"{episode.map}/{episode.vehicles}")
 
 
 def run_eval_episode(
     env: DrivingEnv, policy: DrivingPolicy, episode: EvalEpisode, method: str
 ) -> dict[str, Any]:
     """Drive one episode to its end; returns the metrics row (plain values, Parquet-ready)."""
-    if (env.world.map, env.world.vehicles) != (episode.map, episode.vehicles):
-        raise ValueError(f"env is {env.world.map}/{env.world.vehicles}, episode wants "
-                         f"{episode.map}/{episode.vehicles}")
-    v_des = env.world.reward.v_des
+    _check_env(env, episode)
+    stats = _EpisodeStats(episode, env.world.reward.v_des)
     observation, info = env.reset(seed=episode.seed)
     policy.reset(env, episode.seed)
     diagnose = getattr(policy, "diagnose", None)
-    total, steps = 0.0, 0
-    lateral, near_steps = 0.0, 0
-    high_risk_throttle: list[float] = []
-    gate_values: list[float] = []
-    alignments: list[float] = []
-    sim_seconds = 0.0
     terminated = truncated = False
     started = time.perf_counter()
     while not (terminated or truncated):
         diagnostics = diagnose(observation) if diagnose is not None else None
+        decided = time.perf_counter()
         action = policy.act(observation, env)
         step_started = time.perf_counter()
+        stats.policy_seconds += step_started - decided
         next_observation, reward, terminated, truncated, info = env.step(action)
-        sim_seconds += time.perf_counter() - step_started
-        risk = step_risk(observation, info, v_des)
-        total += reward
-        steps += 1
-        lateral += float(info["lateral_deviation"])
-        near_steps += int(risk.near_collision)
-        if risk.high_risk:
-            high_risk_throttle.append(float(info["throttle"]))
-        if diagnostics is not None:
-            gate_values.append(float(diagnostics["risk_gate_activation"]))
-            alignments.append(cosine(diagnostics["modality_risk_weights"], risk.r_true))
+        stats.sim_seconds += time.perf_counter() - step_started
+        stats.add(observation, reward, info, diagnostics)
         observation = next_observation
-    latencies = np.asarray(getattr(policy, "latencies", []) or [math.nan]) * 1000.0
-    return {
-        "method": method,
-        "policy": policy.name,
-        "map": episode.map,
-        "vehicles": episode.vehicles,
-        "episode_id": episode.episode_id,
-        "seed": episode.seed,
-        "steps": steps,
-        "return": float(total),
-        "distance": float(info["progress"]),
-        "success": bool(info["success"]),
-        "collision": bool(info["crashed"]),
-        "offroad": bool(info["offroad"]),
-        "mean_lateral_deviation": lateral / max(steps, 1),
-        "ttc_below_2_5_rate": near_steps / max(steps, 1),
-        "high_risk_steps": len(high_risk_throttle),
-        "high_risk_throttle_mean": _mean(high_risk_throttle),
-        "risk_gate_activation": _mean(gate_values),
-        "risk_attention_alignment": _nanmean(alignments),
-        "latency_ms_mean": float(np.mean(latencies)),
-        "latency_ms_median": float(np.median(latencies)),
-        "latency_ms_p95": float(np.percentile(latencies, 95)),
-        "episode_seconds": time.perf_counter() - started,
-        "sim_seconds": sim_seconds,
-    }
+    stats.latencies = list(getattr(policy, "latencies", []))
+    return stats.row(method, policy.name, time.perf_counter() - started, 1)
+
+
+def run_eval_lockstep(
+    envs: Sequence[DrivingEnv], policy: Any, episodes: Sequence[EvalEpisode],
+    method: str,
+) -> list[dict[str, Any]]:
+    """Several episodes side by side, one batched decision per step for all still running.
+
+    One forward pass for B states costs far less than B passes (the denoising loop's work is
+    mostly per call), so this is how evaluation keeps diffusion inference from dominating the
+    simulator. The policy's generator is reseeded once, from the first episode's seed: a row
+    depends on its group (`EvalConfig.lockstep`), which is part of the evaluation's config.
+    Latencies are per state (the batch's time divided by its size).
+    """
+    for env, episode in zip(envs, episodes, strict=True):
+        _check_env(env, episode)
+    stats = [_EpisodeStats(e, env.world.reward.v_des) for env, e in zip(envs, episodes,
+                                                                        strict=True)]
+    observations = [env.reset(seed=e.seed)[0] for env, e in zip(envs, episodes, strict=True)]
+    policy.reset(envs[0], episodes[0].seed)
+    running = list(range(len(envs)))
+    started = time.perf_counter()
+    finished_at = [0.0] * len(envs)
+    while running:
+        batch = np.stack([observations[i] for i in running])
+        diagnostics = policy.diagnose_many(batch)
+        decided = time.perf_counter()
+        actions = policy.act_many(batch)
+        share = (time.perf_counter() - decided) / len(running)
+        still = []
+        for k, i in enumerate(running):
+            stats[i].latencies.append(share)
+            stats[i].policy_seconds += share
+            step_started = time.perf_counter()
+            next_observation, reward, terminated, truncated, info = envs[i].step(actions[k])
+            stats[i].sim_seconds += time.perf_counter() - step_started
+            diag = None if diagnostics is None else {n: v[k] for n, v in diagnostics.items()}
+            stats[i].add(observations[i], reward, info, diag)
+            observations[i] = next_observation
+            if terminated or truncated:
+                finished_at[i] = time.perf_counter() - started
+            else:
+                still.append(i)
+        running = still
+    return [s.row(method, policy.name, finished_at[i], len(envs)) for i, s in enumerate(stats)]
 
 
 def _mean(values: list[float]) -> float:
@@ -170,16 +258,54 @@ def _nanmean(values: list[float]) -> float:
     return float(np.mean(finite)) if finite else math.nan
 
 
+def episode_groups(
+    episodes: Sequence[EvalEpisode], size: int
+) -> list[tuple[EvalEpisode, ...]]:
+    """Consecutive episodes of the same (map, density), at most `size` per group, plan order."""
+    groups: list[tuple[EvalEpisode, ...]] = []
+    current: list[EvalEpisode] = []
+    for episode in episodes:
+        if current and (len(current) == size or (current[0].map, current[0].vehicles)
+                        != (episode.map, episode.vehicles)):
+            groups.append(tuple(current))
+            current = []
+        current.append(episode)
+    if current:
+        groups.append(tuple(current))
+    return groups
+
+
+class EnvPool:
+    """Environments by (map, density, slot), built on first use and reused."""
+
+    def __init__(self, max_steps: int) -> None:
+        self.max_steps = max_steps
+        self._envs: dict[tuple[str, int, int], DrivingEnv] = {}
+
+    def get(self, map_name: str, vehicles: int, slot: int = 0) -> DrivingEnv:
+        key = (map_name, vehicles, slot)
+        if key not in self._envs:
+            world = WorldConfig(map=map_name, vehicles=vehicles, max_steps=self.max_steps)
+            self._envs[key] = DrivingEnv(world)
+        return self._envs[key]
+
+
+def run_group(
+    pool: EnvPool, policy: DrivingPolicy, group: Sequence[EvalEpisode], method: str
+) -> list[dict[str, Any]]:
+    """A learned policy drives a group in lockstep; other policies run it episode by episode."""
+    if callable(getattr(policy, "act_many", None)) and len(group) > 1:
+        envs = [pool.get(e.map, e.vehicles, slot) for slot, e in enumerate(group)]
+        return run_eval_lockstep(envs, policy, group, method)
+    return [run_eval_episode(pool.get(e.map, e.vehicles), policy, e, method) for e in group]
+
+
 def evaluate_in_process(
     policy: DrivingPolicy, label: str, config: EvalPlan
 ) -> pl.DataFrame:
-    """The same episodes in this process (periodic evaluation during training, no Ray)."""
-    envs: dict[tuple[str, int], DrivingEnv] = {}
-    rows = []
-    for episode in plan_episodes(config.seed, config.maps, config.densities, config.episodes):
-        key = (episode.map, episode.vehicles)
-        if key not in envs:
-            envs[key] = DrivingEnv(WorldConfig(map=episode.map, vehicles=episode.vehicles,
-                                               max_steps=config.max_steps))
-        rows.append(run_eval_episode(envs[key], policy, episode, label))
+    """The same episodes and groups as the Ray evaluation, in this process (no Ray)."""
+    pool = EnvPool(config.max_steps)
+    episodes = plan_episodes(config.seed, config.maps, config.densities, config.episodes)
+    rows = [row for group in episode_groups(episodes, config.lockstep)
+            for row in run_group(pool, policy, group, label)]
     return pl.DataFrame(rows)
