@@ -269,7 +269,8 @@ def run_sweep(
         with _parent_run(parent_tracking, sweep, state, state_path, tracked_run) as parent:
             child = TrackingConfig(tracking.uri, tracking.experiment, parent.run_id)
             if resume:
-                _fail_stale_children(child, parent.run_id)
+                _end_running_children(child, parent.run_id, "FAILED", "interrupted",
+                                      "driver killed; trial rerun on resume")
             trainable = tune.with_resources(
                 tune.with_parameters(run_trial, sweep=sweep, dataset=str(dataset),
                                      root=str(root), tracking=child),
@@ -294,7 +295,7 @@ def run_sweep(
                     ),
                 )
             grid = tuner.fit()
-            _close_stopped_children(child, parent.run_id)
+            _end_running_children(child, parent.run_id, "FINISHED", "stopped_early", "true")
             finished = [r for r in grid if r.error is None and r.metrics]
             best = _best(grid, sweep)
             parent.log_metrics({"trials": len(grid), "finished_trials": len(finished),
@@ -399,35 +400,24 @@ class _parent_run:  # noqa: N801  (a context manager used like a function)
                                         status="FAILED" if exc[0] else "FINISHED")
 
 
-def _close_stopped_children(tracking: TrackingConfig, parent_run_id: str) -> int:
-    """Trials the scheduler stopped early were killed mid-run: end their runs FINISHED, tagged."""
+def _end_running_children(
+    tracking: TrackingConfig, parent_run_id: str, status: str, tag: str, note: str
+) -> int:
+    """End every child run of the sweep still RUNNING with `status`, tagged `tag=note`.
+
+    After `fit`: trials the scheduler stopped early were killed mid-run (FINISHED,
+    stopped_early). On resume: trials the killed driver left behind (FAILED, interrupted).
+    """
     from mlflow import MlflowClient
 
     client = MlflowClient(tracking_uri=tracking.resolved_uri())
     parent = client.get_run(parent_run_id)
-    stopped = client.search_runs(
+    running = client.search_runs(
         [parent.info.experiment_id],
         filter_string=f"tags.mlflow.parentRunId = '{parent_run_id}' and "
                       "attributes.status = 'RUNNING'",
     )
-    for run in stopped:
-        client.set_tag(run.info.run_id, "stopped_early", "true")
-        client.set_terminated(run.info.run_id, status="FINISHED")
-    return len(stopped)
-
-
-def _fail_stale_children(tracking: TrackingConfig, parent_run_id: str) -> int:
-    """Trial runs left RUNNING by a killed driver become FAILED (they never finished)."""
-    from mlflow import MlflowClient
-
-    client = MlflowClient(tracking_uri=tracking.resolved_uri())
-    parent = client.get_run(parent_run_id)
-    stale = client.search_runs(
-        [parent.info.experiment_id],
-        filter_string=f"tags.mlflow.parentRunId = '{parent_run_id}' and "
-                      "attributes.status = 'RUNNING'",
-    )
-    for run in stale:
-        client.set_tag(run.info.run_id, "interrupted", "driver killed; trial rerun on resume")
-        client.set_terminated(run.info.run_id, status="FAILED")
-    return len(stale)
+    for run in running:
+        client.set_tag(run.info.run_id, tag, note)
+        client.set_terminated(run.info.run_id, status=status)
+    return len(running)

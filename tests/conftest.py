@@ -27,25 +27,7 @@ def mlflow_store(tmp_path_factory: pytest.TempPathFactory) -> str:
 def driving_dataset(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
     """A real dataset from the driving world (10 episodes of ≤ 80 steps, 2 shards, town03 at 20
     vehicles, 8 expert / 2 random), written in-process by the collector class (no Ray)."""
-    from didrive.data.manifest import ShardEntry, write_manifest
-    from didrive.platform.collect import (
-        CollectConfig,
-        ShardCollector,
-        ShardTask,
-        make_plan,
-        new_manifest,
-        shard_attrs,
-    )
+    from didrive.platform.collect import CollectConfig, collect_in_process
 
-    out = tmp_path_factory.mktemp("driving") / "ds"
-    out.mkdir()
     config = CollectConfig(episodes=10, densities=(20,), shard_episodes=5, max_steps=80, seed=3)
-    collector = ShardCollector()
-    entries = []
-    for shard in make_plan(config).shards:
-        summary = collector.collect_shard(ShardTask(shard, config, str(out), shard_attrs(config)))
-        entries.append(
-            ShardEntry(summary["name"], summary["episode_ids"], summary["steps"], summary["sha256"])
-        )
-    write_manifest(out, new_manifest(config, entries))
-    return out
+    return collect_in_process(config, tmp_path_factory.mktemp("driving") / "ds")

@@ -51,6 +51,7 @@ from didrive.platform.collect.recorder import (
     FaultInjection,
     ShardCollector,
     ShardTask,
+    collect_in_process,
     record_episode,
 )
 
@@ -80,6 +81,7 @@ __all__ = [
     "assign_policies",
     "check_plan",
     "collect",
+    "collect_in_process",
     "episode_seed",
     "estimate",
     "expert_counts",

@@ -253,3 +253,24 @@ def _maybe_fail(task: ShardTask, steps: int) -> None:
     if fault.hang:
         time.sleep(3600.0)
     os._exit(1)
+
+
+def collect_in_process(config: CollectConfig, out: Path) -> Path:
+    """A whole (small) dataset in this process, no Ray: shards, then the manifest.
+
+    For tests and benchmarks that need a real dataset quickly; `collect()` is the real thing.
+    """
+    from didrive.data.manifest import ShardEntry, write_manifest
+    from didrive.platform.collect.driver import new_manifest, shard_attrs
+    from didrive.platform.collect.plan import make_plan
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    collector, entries = ShardCollector(), []
+    for shard in make_plan(config).shards:
+        task = ShardTask(shard, config, str(out), shard_attrs(config))
+        summary = collector.collect_shard(task)
+        entries.append(ShardEntry(summary["name"], summary["episode_ids"], summary["steps"],
+                                  summary["sha256"]))
+    write_manifest(out, new_manifest(config, entries))
+    return out

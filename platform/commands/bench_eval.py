@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
@@ -19,10 +18,9 @@ def cmd_bench_eval(args: argparse.Namespace) -> int:
         seed=args.seed,
         lockstep=args.lockstep,
     )
-    for line in report.pop("lines"):
-        print(line)
-    if args.json:
-        print(json.dumps(report, sort_keys=True))
+    from didrive.platform.cli import emit
+
+    emit(report.pop("lines"), report, args.json)
     return 0
 
 
