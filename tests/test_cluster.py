@@ -355,7 +355,9 @@ def test_evaluation_job_spreads_actors_over_both_nodes(
     out = tmp_path / "eval"
     job = _submit_and_wait(cluster, [
         "evaluate", "--policy", "expert", "--map", "town03", "--vehicles", "20",
-        "--episodes", "2", "--max-steps", "20", "--workers", "2", "--address", "auto",
+        # Two groups of one episode for two actors: the driver hands one to each at once.
+        "--episodes", "2", "--lockstep", "1", "--max-steps", "20", "--workers", "2",
+        "--address", "auto",
         "--no-progress", "--out", str(out), "--tracking-uri", uri, "--experiment", "cluster",
     ], _job_dir(tmp_path))
 
@@ -365,6 +367,8 @@ def test_evaluation_job_spreads_actors_over_both_nodes(
     actors = cluster.api(f"/api/v0/actors?limit=1000&filter_keys=job_id&filter_predicates=%3D"
                          f"&filter_values={job['job_id']}")["data"]["result"]["result"]
     node_of_pid = {actor["pid"]: actor["node_id"] for actor in actors if actor.get("pid")}
+    # The job's only actors are its two evaluators, one per node (a CPU each, a CPU per node).
+    assert len(actors) == 2 and {actor["node_id"] for actor in actors} == nodes
     rows = pl.read_parquet(next(out.rglob("*.parquet")))
     assert rows.height == 2
     assert {node_of_pid[pid] for pid in rows["pid"].to_list()} == nodes
