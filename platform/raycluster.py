@@ -17,7 +17,10 @@ def init_ray(address: str | None, num_cpus: int) -> bool:
         return False
     runtime_env = {"env_vars": dict(WORKER_ENV)}
     if address:
-        ray.init(address=address, runtime_env=runtime_env, log_to_driver=True)
+        # A Ray Job may set OMP_NUM_THREADS in its own runtime_env, and Ray refuses to merge two
+        # values of one key; Ray already gives each 1-CPU worker OMP_NUM_THREADS=1 by default.
+        env = {k: v for k, v in WORKER_ENV.items() if k != "OMP_NUM_THREADS"}
+        ray.init(address=address, runtime_env={"env_vars": env}, log_to_driver=True)
     else:
         ray.init(
             address="local",

@@ -160,6 +160,13 @@ def tracked_run(
             handle.log_params(params)
         yield handle
         status = "FINISHED"
+    except SystemExit as exit_:
+        # A clean exit mid-run: Ray Tune stops a trial (ASHA) by raising SystemExit(0) from
+        # tune.report. The run did what it was asked to; it just ended early.
+        if exit_.code in (0, None):
+            status = "FINISHED"
+            handle.set_tags({"stopped_early": "true"})
+        raise
     finally:
         client.set_terminated(handle.run_id, status=status)
 
