@@ -92,7 +92,7 @@ def run_collect_bench(
     max_steps: int = 100,
     densities: tuple[int, ...] = (40,),
     seed: int = 0,
-    shard_episodes: int = 1,
+    shard_episodes: int = 6,
     repeats: int = 2,
 ) -> dict[str, Any]:
     """Lines for people and the figures for --json (see the module docstring)."""

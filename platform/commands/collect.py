@@ -160,7 +160,8 @@ def register(commands: Any, bench: Any) -> None:
     kind.add_argument("--episodes", type=int, default=12, help="episodes per run")
     kind.add_argument("--max-steps", type=int, default=200, help="episode horizon")
     kind.add_argument("--vehicles", default="40", help="densities, comma-separated")
-    kind.add_argument("--shard-episodes", type=int, default=1, help="episodes per shard")
+    kind.add_argument("--shard-episodes", type=int, default=6,
+                      help="episodes per shard (6: two shards of 12 episodes, one per worker)")
     kind.add_argument("--repeats", type=int, default=2, help="best of this many runs each")
     kind.add_argument("--seed", type=int, default=0)
     kind.add_argument("--json", action="store_true")
