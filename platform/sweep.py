@@ -22,14 +22,15 @@ import copy
 import itertools
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-from didrive.platform.tracking import TrackingConfig
+from didrive.platform.tracking import TrackedRun, TrackingConfig, tracked_run
 
 SPECIAL_KEYS = ("algo", "row", "seed", "map", "vehicles")
 TRAIN_FIELDS = ("steps", "log_every", "checkpoint_every", "reward_scale", "validation_fraction",
@@ -248,7 +249,6 @@ def run_sweep(
     from ray import tune
 
     from didrive.platform.raycluster import init_ray
-    from didrive.platform.tracking import tracked_run
 
     root = (Path(out) / sweep.name).resolve()
     root.mkdir(parents=True, exist_ok=True)
@@ -266,7 +266,7 @@ def run_sweep(
     try:
         dataset = _dataset(sweep, root)
         parent_tracking = TrackingConfig(tracking.uri, tracking.experiment)
-        with _parent_run(parent_tracking, sweep, state, state_path, tracked_run) as parent:
+        with sweep_parent_run(parent_tracking, sweep, state, state_path) as parent:
             child = TrackingConfig(tracking.uri, tracking.experiment, parent.run_id)
             if resume:
                 _end_running_children(child, parent.run_id, "FAILED", "interrupted",
@@ -360,44 +360,33 @@ def _dataset(sweep: Sweep, root: Path) -> Path:
     return target
 
 
-class _parent_run:  # noqa: N801  (a context manager used like a function)
-    """Open the sweep's parent run, or on resume re-open the one recorded in sweep.json."""
+@contextmanager
+def sweep_parent_run(
+    tracking: TrackingConfig, sweep: Sweep, state: dict[str, Any], state_path: Path
+) -> Iterator[TrackedRun]:
+    """The sweep's parent run: a new one (recorded in sweep.json), or on resume the recorded one
+    re-opened. Either way it ends FINISHED, or FAILED if the sweep raises."""
+    from mlflow import MlflowClient
 
-    def __init__(self, tracking: TrackingConfig, sweep: Sweep, state: dict[str, Any],
-                 state_path: Path, tracked_run: Any) -> None:
-        self.tracking, self.sweep, self.state = tracking, sweep, state
-        self.state_path, self.tracked_run = state_path, tracked_run
+    from didrive.algorithms.config import flatten
 
-    def __enter__(self) -> Any:
-        from mlflow import MlflowClient
-
-        from didrive.platform.tracking import TrackedRun
-
-        if self.state.get("parent_run_id"):
-            client = MlflowClient(tracking_uri=self.tracking.resolved_uri())
-            run = client.get_run(self.state["parent_run_id"])
-            client.update_run(run.info.run_id, status="RUNNING")
-            self._client = client
-            self._handle = TrackedRun(client, run.info.run_id, run.info.experiment_id)
-            return self._handle
-        from didrive.algorithms.config import flatten
-
-        params = flatten({"sweep": {k: v for k, v in self.sweep.raw.items()
-                                    if k not in ("description",)}})
-        self._context = self.tracked_run(self.tracking, "sweep", f"sweep-{self.sweep.name}",
-                                         params, {"sweep": self.sweep.name,
-                                                  "sweep_file": str(self.sweep.path)})
-        self._handle = self._context.__enter__()
-        self.state_path.write_text(json.dumps({"parent_run_id": self._handle.run_id,
-                                               "sweep": self.sweep.name}))
-        return self._handle
-
-    def __exit__(self, *exc: Any) -> None:
-        if hasattr(self, "_context"):
-            self._context.__exit__(*exc)
-        else:
-            self._client.set_terminated(self._handle.run_id,
-                                        status="FAILED" if exc[0] else "FINISHED")
+    if not state.get("parent_run_id"):
+        params = flatten({"sweep": {k: v for k, v in sweep.raw.items() if k != "description"}})
+        tags = {"sweep": sweep.name, "sweep_file": str(sweep.path)}
+        with tracked_run(tracking, "sweep", f"sweep-{sweep.name}", params, tags) as run:
+            state_path.write_text(json.dumps({"parent_run_id": run.run_id,
+                                              "sweep": sweep.name}))
+            yield run
+        return
+    client = MlflowClient(tracking_uri=tracking.resolved_uri())
+    recorded = client.get_run(state["parent_run_id"])
+    client.update_run(recorded.info.run_id, status="RUNNING")
+    status = "FAILED"
+    try:
+        yield TrackedRun(client, recorded.info.run_id, recorded.info.experiment_id)
+        status = "FINISHED"
+    finally:
+        client.set_terminated(recorded.info.run_id, status=status)
 
 
 def _end_running_children(
