@@ -191,7 +191,7 @@ def train(
                     metrics_file.write(json.dumps({"step": step, **_finite(line)}) + "\n")
                     metrics_file.flush()
                     result.final_metrics = line
-                    window, window_start = {}, now
+                    window, window_start = {}, time.perf_counter()  # evaluation time excluded
                 if step % config.checkpoint_every == 0 and step != config.steps:
                     require_finite_weights(algorithm, step)
                     save_checkpoint(
