@@ -177,6 +177,24 @@ def paper_tables(rows: pl.DataFrame, densities: Sequence[int] = (20, 40, 60)) ->
     }
 
 
+def write_aggregates(rows: pl.DataFrame, out: Path) -> Path:
+    """Every cell's metrics with 95 % bootstrap intervals: over episodes, and over training
+    seeds where a method was evaluated with more than one (`aggregates.json`)."""
+    from didrive.platform.evaluate.driver import json_safe
+    from didrive.platform.evaluate.metrics import across_seeds, summarize
+
+    keyed = rows.with_columns(pl.col("table_key").alias("method"))
+    document: dict[str, object] = {"over_episodes": summarize(keyed)}
+    seeded = keyed.filter(pl.col("train_seed").is_not_null())
+    several = seeded.group_by("method").agg(pl.col("train_seed").n_unique().alias("seeds"))
+    methods = several.filter(pl.col("seeds") > 1)["method"].to_list()
+    if methods:
+        document["over_seeds"] = across_seeds(seeded.filter(pl.col("method").is_in(methods)))
+    path = out / "aggregates.json"
+    path.write_text(json.dumps(json_safe(document), indent=2))
+    return path
+
+
 def learning_curves(run_dirs: Sequence[Path], out: Path) -> Path | None:
     """Total reward and lane deviation of periodic evaluation over training updates."""
     import matplotlib
@@ -266,6 +284,7 @@ def write_report(
         markdown.append(table.markdown())
     (out / "tables.md").write_text("\n".join(markdown))
     written.append(out / "tables.md")
+    written.append(write_aggregates(rows, out))
     curve = learning_curves(runs, out)
     if curve is not None:
         written.append(curve)

@@ -86,6 +86,24 @@ def test_bootstrap_interval_and_iqm() -> None:
     assert entry["success"]["mean"] == 0.75 and entry["episodes"] == 4
 
 
+def test_across_seeds_summarises_seed_means() -> None:
+    from didrive.platform.evaluate.metrics import across_seeds
+
+    rows = pl.DataFrame({
+        "method": ["a"] * 6, "map": ["m"] * 6, "vehicles": [20] * 6,
+        "train_seed": [0, 0, 1, 1, 2, 2],
+        "success": [True, True, False, False, True, False],
+        "return": [10.0, 20.0, 0.0, 10.0, 30.0, 40.0],
+    })
+    (entry,) = across_seeds(rows)
+    assert entry["seeds"] == 3
+    assert entry["return"]["mean"] == pytest.approx((15 + 5 + 35) / 3)
+    assert entry["success"]["mean"] == pytest.approx((1 + 0 + 0.5) / 3)
+    assert entry["return"]["ci_low"] <= entry["return"]["mean"] <= entry["return"]["ci_high"]
+    with pytest.raises(ValueError, match="train_seed"):
+        across_seeds(rows.drop("train_seed"))
+
+
 def test_in_process_rows_are_reproducible(checkpoint: Path) -> None:
     source = PolicySource.from_checkpoint(checkpoint)
     first = evaluate_in_process(source.build(), "td3_bc", SMALL)

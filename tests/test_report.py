@@ -55,6 +55,11 @@ def test_tables_show_measured_cells_bold_best_and_dashes(results: dict[str, Path
     assert sum(line.count("—") for line in table2.splitlines() if line.startswith("| ")) == 7 * 9
     latex = (tmp_path / "r" / "table1_town03.tex").read_text()
     assert r"\textbf" in latex and r"\begin{tabular}" in latex
+    import json
+
+    aggregates = json.loads((tmp_path / "r" / "aggregates.json").read_text())
+    assert {a["method"] for a in aggregates["over_episodes"]} == {"td3_bc", "iql"}
+    assert "over_seeds" not in aggregates  # one training seed each
     for name in ("learning_curves.png", "cmcm_panel.png", "rgse_panel.png"):
         assert (tmp_path / "r" / name).stat().st_size > 1000
     assert "wrote" in capsys.readouterr().out

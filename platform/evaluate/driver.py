@@ -342,16 +342,16 @@ def finish(
             "package_versions": package_versions(),
             "summary": summary,
         }
-        (out / SUMMARY_NAME).write_text(json.dumps(_json_safe(document), indent=2))
+        (out / SUMMARY_NAME).write_text(json.dumps(json_safe(document), indent=2))
     return result
 
 
-def _json_safe(value: Any) -> Any:
+def json_safe(value: Any) -> Any:
     """NaN -> None (JSON has no NaN), recursively."""
     if isinstance(value, float):
         return value if value == value and abs(value) != float("inf") else None
     if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
+        return {k: json_safe(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
+        return [json_safe(v) for v in value]
     return value
