@@ -33,6 +33,12 @@ def emit(lines: Sequence[str], payload: dict[str, Any], as_json: bool) -> None:
         print(json.dumps(payload, sort_keys=True))
 
 
+def emit_report(report: dict[str, Any], as_json: bool) -> None:
+    """A bench report {"lines": [...], **payload}: its lines, then (with --json) the payload."""
+    payload = dict(report)
+    emit(payload.pop("lines"), payload, as_json)
+
+
 # -- subcommands ---------------------------------------------------------------------------------
 
 

@@ -18,9 +18,9 @@ def cmd_bench_eval(args: argparse.Namespace) -> int:
         seed=args.seed,
         lockstep=args.lockstep,
     )
-    from didrive.platform.cli import emit
+    from didrive.platform.cli import emit_report
 
-    emit(report.pop("lines"), report, args.json)
+    emit_report(report, args.json)
     return 0
 
 

@@ -10,12 +10,9 @@ def cmd_bench_policy(args: argparse.Namespace) -> int:
     from didrive.platform.bench.policy import run_policy_bench
 
     report = run_policy_bench(repeats=args.repeats, train_steps=args.train_steps, seed=args.seed)
-    for line in report.pop("lines"):
-        print(line)
-    if args.json:
-        import json
+    from didrive.platform.cli import emit_report
 
-        print(json.dumps(report, sort_keys=True))
+    emit_report(report, args.json)
     return 0
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
@@ -33,10 +32,9 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
         speed_steps=args.speed_steps,
         seed=args.seed,
     )
-    for line in report.pop("lines"):
-        print(line)
-    if args.json:
-        print(json.dumps(report, sort_keys=True))
+    from didrive.platform.cli import emit_report
+
+    emit_report(report, args.json)
     return 0
 
 

@@ -112,12 +112,9 @@ def cmd_bench_collect(args: argparse.Namespace) -> int:
         shard_episodes=args.shard_episodes,
         repeats=args.repeats,
     )
-    for line in report.pop("lines"):
-        print(line)
-    if args.json:
-        import json
+    from didrive.platform.cli import emit_report
 
-        print(json.dumps(report, sort_keys=True))
+    emit_report(report, args.json)
     return 0
 
 
