@@ -102,11 +102,14 @@ class Batch:
     """(B,) float32, 1 where the episode terminated (not on time-outs: those bootstrap)."""
     initial_observations: torch.Tensor
     """(B, obs_dim) states drawn from episode starts, for DICE's (1 - γ) E_{s0}[V(s0)] term."""
+    rows: torch.Tensor | None = None
+    """(B,) int64 row of each transition in the arrays it was drawn from (`Transitions.sample`),
+    for per-row caches such as QGPO's support actions; None when a batch has no source rows."""
 
     def __post_init__(self) -> None:
         size = self.observations.shape[0]
-        for name in ("actions", "rewards", "next_observations", "dones"):
-            if getattr(self, name).shape[0] != size:
+        for name in ("actions", "rewards", "next_observations", "dones", "rows"):
+            if getattr(self, name) is not None and getattr(self, name).shape[0] != size:
                 raise ValueError(f"batch: {name} has {getattr(self, name).shape[0]} rows, "
                                  f"observations {size}")
 

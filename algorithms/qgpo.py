@@ -15,12 +15,15 @@ exact guidance: ∇_{a_t} f + score of μ_t = score of π*_t. Twin Q-networks (3
 to the in-support soft target r + γ (1 − d) Σ_k softmax_k(β_Q Q'(s', a'_k)) Q'(s', a'_k) over
 support actions at s'; energy labels use the target Q (min of the twins).
 
-Support actions: the original pre-samples 16 per dataset state once, after the behaviour model
-is trained, and keeps them fixed. `update(batch)` sees minibatches without row identities, so here
-they are re-sampled on the fly from the behaviour model for each minibatch (fresh draws of the
-same distribution once the behaviour model is frozen); the price is up to 2·B·K extra rows per
-denoising step, the dominant cost of an update (support at s' is drawn only while Q trains and
-only for non-terminal rows, the only ones whose targets use it).
+Support actions: the original pre-samples 16 per dataset state (and per next state) once, after
+the behaviour model is trained, and keeps them fixed. Here, once the behaviour model has stopped
+training (`behavior_updates`), each dataset row's K actions at s and at s' are drawn the first
+time a minibatch holds that row and reused from then on (`SupportCache`, keyed by `Batch.rows`):
+the same fixed set, filled as the rows come up instead of in one pass over the dataset. While
+the behaviour model still trains (the default schedule), or for batches without rows, they are
+re-sampled for every minibatch: up to 2·B·K extra rows per denoising step, the dominant cost of
+an update (support at s' is then drawn only while Q trains and only for non-terminal rows, the
+only ones whose targets use it).
 
 Stages: the original trains the behaviour model first, then Q for the first half of critic
 training and the energy throughout. Here all parts train from update 0 by default (every
@@ -34,7 +37,9 @@ original QGPO draws a single guided sample (`candidates=1`).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -86,6 +91,9 @@ class Config:
     """Update at which Q and f start training (set = behavior_updates for the staged schedule)."""
     q_updates: int | None = None
     """Q-network updates from critic_start (None: all; the original: half of the critic stage)."""
+    cache_support: bool = True
+    """Once the behaviour model is frozen, draw each dataset row's support actions once and reuse
+    them (the original's fixed pre-sampled set); False re-samples them for every minibatch."""
     diffusion: DiffusionConfig = field(default_factory=lambda: DiffusionConfig(steps=15))
     """VP schedule; K = 15 steps (the paper's protocol and QGPO's own 15 DPM-Solver steps)."""
     behavior: MLPDenoiserConfig = field(default_factory=MLPDenoiserConfig)
@@ -114,6 +122,54 @@ def contrastive_energy_loss(
     return -(labels * F.log_softmax(energies, dim=1)).sum(1).mean()
 
 
+class SupportCache:
+    """K behaviour actions at s and at s' per dataset row, drawn once: (rows, 2, K, act).
+
+    Grows to the largest row index seen. Rows index the arrays of one `Transitions`, so an agent
+    trains from one dataset while the cache lives (the training loop does); `clear()` forgets
+    everything (the agent calls it when its weights are replaced).
+    """
+
+    def __init__(self, support_actions: int, act_dim: int) -> None:
+        self.shape = (2, support_actions, act_dim)
+        self.clear()
+
+    def clear(self) -> None:
+        self.actions = torch.empty((0, *self.shape))
+        self.filled = torch.zeros(0, dtype=torch.bool)
+
+    def __len__(self) -> int:
+        """Rows cached so far."""
+        return int(self.filled.sum())
+
+    def missing(self, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The rows not cached yet, each once (sorted), and a batch position holding each."""
+        size = int(rows.max()) + 1
+        if size > len(self.filled):
+            grown = max(size, 2 * len(self.filled))
+            actions = torch.empty((grown, *self.shape))
+            actions[: len(self.filled)] = self.actions
+            filled = torch.zeros(grown, dtype=torch.bool)
+            filled[: len(self.filled)] = self.filled
+            self.actions, self.filled = actions, filled
+        positions = (~self.filled[rows]).nonzero().squeeze(1)
+        unique, inverse = torch.unique(rows[positions], return_inverse=True)
+        first = torch.full((len(unique),), len(rows), dtype=torch.long)
+        first = first.scatter_reduce_(0, inverse, positions, reduce="amin")
+        return unique, first
+
+    def store(self, rows: torch.Tensor, support: torch.Tensor, next_support: torch.Tensor) -> None:
+        """support, next_support: (len(rows)·K, act), grouped by row."""
+        k, act = self.shape[1], self.shape[2]
+        self.actions[rows, 0] = support.view(-1, k, act)
+        self.actions[rows, 1] = next_support.view(-1, k, act)
+        self.filled[rows] = True
+
+    def lookup(self, rows: torch.Tensor, which: int) -> torch.Tensor:
+        """(len(rows)·K, act) cached actions at s (which=0) or s' (which=1)."""
+        return self.actions[rows, which].reshape(-1, self.shape[2])
+
+
 class QGPO(AgentBase):
     name = "qgpo"
 
@@ -133,6 +189,11 @@ class QGPO(AgentBase):
             "critic": torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr),
             "energy": torch.optim.Adam(self.energy.parameters(), lr=config.energy_lr),
         }
+        self.support_cache = SupportCache(config.support_actions, spec.act_dim)
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.support_cache.clear()  # drawn from the replaced behaviour model
 
     def _due(self) -> tuple[bool, bool, bool]:
         cfg, step = self.config, self.updates
@@ -146,6 +207,25 @@ class QGPO(AgentBase):
         """K behaviour samples per state, (N, obs) raw -> (N·K, act), rows grouped by state."""
         context = repeat_rows(self.behavior.encode(observations), self.config.support_actions)
         return self.diffusion.sample(self.behavior, context, generator=self.generator)
+
+    def _caching(self, batch: Batch) -> bool:
+        """Support comes from the cache once the behaviour model is frozen (and rows are known)."""
+        cfg = self.config
+        frozen = cfg.behavior_updates is not None and self.updates >= cfg.behavior_updates
+        return cfg.cache_support and frozen and batch.rows is not None
+
+    def _cached_support(
+        self, batch: Batch, live: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Support at s for every row and at s' for the `live` rows, drawing uncached rows."""
+        assert batch.rows is not None
+        cache = self.support_cache
+        new_rows, positions = cache.missing(batch.rows)
+        if len(new_rows):
+            drawn = self.support(torch.cat([batch.observations[positions],
+                                            batch.next_observations[positions]]))
+            cache.store(new_rows, *drawn.chunk(2))
+        return cache.lookup(batch.rows, 0), cache.lookup(batch.rows[live], 1)
 
     def update(self, batch: Batch) -> dict[str, float]:
         cfg, k = self.config, self.config.support_actions
@@ -166,8 +246,11 @@ class QGPO(AgentBase):
             # s' support only where it is used: for Q targets, and of non-terminal rows.
             live = (batch.dones < 1.0).nonzero().squeeze(1) if q_due else batch.dones[:0].long()
             next_obs = batch.next_observations[live]
-            support = self.support(torch.cat([batch.observations, next_obs]))
-            support_s, support_next = support.split([size * k, live.numel() * k])
+            if self._caching(batch):
+                support_s, support_next = self._cached_support(batch, live)
+            else:
+                support = self.support(torch.cat([batch.observations, next_obs]))
+                support_s, support_next = support.split([size * k, live.numel() * k])
             with torch.no_grad():
                 obs_rep = repeat_rows(obs, k)
                 q_support = self.critic_target(obs_rep, support_s).min(0).values.view(size, k)

@@ -13,7 +13,13 @@ from toy_tasks import mode_centres, multimodal_bandit
 
 from didrive.algorithms.config import with_overrides
 from didrive.algorithms.nets import GaussianActor, MLPConfig
-from didrive.algorithms.qgpo import QGPO, Config, contrastive_energy_loss, support_value
+from didrive.algorithms.qgpo import (
+    QGPO,
+    Config,
+    SupportCache,
+    contrastive_energy_loss,
+    support_value,
+)
 
 TINY = {
     "diffusion.steps": 5, "behavior.net.hidden": [32, 32], "critic.hidden": [32, 32],
@@ -71,6 +77,71 @@ def test_same_seed_same_losses_and_actions() -> None:
     assert runs[0][1].shape == (8, 2) and runs[0][1].abs().max() <= 1.0
 
 
+def test_support_cache_returns_each_rows_own_actions() -> None:
+    """Rows repeat within a batch and arrive out of order; the cache grows past its first size."""
+    cache = SupportCache(support_actions=3, act_dim=2)
+    rows = torch.tensor([5, 2, 5, 0])
+    new, positions = cache.missing(rows)
+    assert new.tolist() == [0, 2, 5] and rows[positions].tolist() == [0, 2, 5]
+
+    def actions_of(r: torch.Tensor, which: float) -> torch.Tensor:
+        return (r.float()[:, None, None] + which).expand(-1, 3, 2).reshape(-1, 2)
+
+    cache.store(new, actions_of(new, 0.0), actions_of(new, 0.5))
+    rows = torch.tensor([9, 5, 2, 9])
+    new, positions = cache.missing(rows)
+    assert new.tolist() == [9] and rows[positions].tolist() == [9] and len(cache) == 3
+    cache.store(new, actions_of(new, 0.0), actions_of(new, 0.5))
+    torch.testing.assert_close(cache.lookup(rows, 0), actions_of(rows, 0.0))
+    torch.testing.assert_close(cache.lookup(rows[1:3], 1), actions_of(rows[1:3], 0.5))
+    assert len(cache) == 4 and cache.missing(rows)[0].numel() == 0
+
+
+def _counting_support(agent: QGPO) -> list[int]:
+    """Wrap `agent.support` to record how many states each call draws for."""
+    calls: list[int] = []
+    draw = agent.support
+
+    def counted(observations: torch.Tensor) -> torch.Tensor:
+        calls.append(len(observations))
+        return draw(observations)
+
+    agent.support = counted  # type: ignore[method-assign]
+    return calls
+
+
+def test_frozen_behaviour_draws_each_rows_support_once() -> None:
+    """After the behaviour stage every dataset row's actions are drawn once, then only reused."""
+    task = multimodal_bandit(n=48)
+    config = with_overrides(Config(), {**TINY, "behavior_updates": 1, "critic_start": 1})
+    agent = QGPO(config, task.spec, seed=0)
+    calls = _counting_support(agent)
+    agent.update(task.transitions.sample(32, agent.generator))  # behaviour only
+    agent.update(task.transitions.sample(32, agent.generator))
+    snapshot = agent.support_cache.actions.clone(), agent.support_cache.filled.clone()
+    for _ in range(30):
+        agent.update(task.transitions.sample(32, agent.generator))
+    assert len(agent.support_cache) == 48
+    assert sum(calls) == 2 * 48  # each row's s and s' exactly once
+    kept = snapshot[1]
+    torch.testing.assert_close(agent.support_cache.actions[: len(kept)][kept], snapshot[0][kept])
+    calls.clear()
+    agent.update(task.transitions.sample(32, agent.generator))
+    assert calls == []
+    agent.load_state_dict(agent.state_dict())
+    assert len(agent.support_cache) == 0
+
+
+def test_support_is_redrawn_while_the_behaviour_model_trains() -> None:
+    """The default schedule trains the behaviour model throughout: no cache, fresh draws."""
+    task = multimodal_bandit(n=48)
+    agent = QGPO(with_overrides(Config(), TINY), task.spec, seed=0)
+    calls = _counting_support(agent)
+    for _ in range(3):
+        agent.update(task.transitions.sample(32, agent.generator))
+    assert len(agent.support_cache) == 0 and len(calls) == 3 and min(calls) >= 32
+
+
 # --- learning on the one-state multimodal bandit ----------------------------------------------
 # Test-sized config (measured, see docs/notes/baselines-diffusion-dice.md): K = 15 as the
 # protocol, 2×256 ReLU networks (smooth Mish/SiLU MLPs with the 307-wide input fit the 8 sharp
@@ -118,7 +189,7 @@ def bandit() -> tuple[object, QGPO, GaussianActor]:
 
 @pytest.mark.slow
 def test_behaviour_diffusion_captures_every_mode(bandit) -> None:
-    """Measured: 38 % of 1024 behaviour samples within 0.15 of a centre, the rarest mode 28.
+    """Measured: 41 % of 1024 behaviour samples within 0.15 of a centre, the rarest mode 39.
 
     The ceiling at K = 15 is 74 % even with the exact score (test_diffusion_ql); a Gaussian fit
     to the same data puts 15 % there.
@@ -133,7 +204,7 @@ def test_behaviour_diffusion_captures_every_mode(bandit) -> None:
 
 @pytest.mark.slow
 def test_policy_beats_behaviour_and_picks_the_best_mode(bandit) -> None:
-    """Measured: return 0.595 against the data's 0.297; 194 of 256 actions at mode 4 (reward 1),
+    """Measured: return 0.612 against the data's 0.297; 206 of 256 actions at mode 4 (reward 1),
     none at another mode (the rest off the modes)."""
     task, agent, _ = bandit
     actions = agent.act(torch.as_tensor(task.observations[:256])).numpy()
@@ -146,8 +217,8 @@ def test_policy_beats_behaviour_and_picks_the_best_mode(bandit) -> None:
 
 @pytest.mark.slow
 def test_energy_guidance_moves_samples_towards_the_best_mode(bandit) -> None:
-    """One guided sample per state (the original QGPO): measured mode 4's share 6.1 % unguided,
-    12.8 % with guidance scale 3."""
+    """One guided sample per state (the original QGPO): measured mode 4's share 5.2 % unguided,
+    10.3 % with guidance scale 3."""
     task, agent, _ = bandit
     states = torch.as_tensor(np.repeat(task.observations[:1], 1024, axis=0))
     shares = []
