@@ -102,6 +102,27 @@ class CriticEnsemble(nn.Module):
     def forward(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([observations, actions], dim=-1)).squeeze(-1)
 
+    def forward_repeated(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Q of r actions per state: (B, obs) and (B·r, act) grouped by state -> (M, B·r).
+
+        Equals `forward(repeat_rows(observations, r), actions)`, but layer 1's state part
+        W_s s + b is computed once per state and the action part added per action, so the
+        widest matmul costs B instead of B·r rows.
+        """
+        net = self.net
+        first = net.hidden[0]
+        obs_dim = observations.shape[1]
+        repeats = actions.shape[0] // max(observations.shape[0], 1)
+        members = net.members
+        state_part = torch.baddbmm(first.bias, observations.unsqueeze(0).expand(members, -1, -1),
+                                   first.weight[:, :obs_dim])
+        x = torch.baddbmm(state_part.repeat_interleave(repeats, dim=1),
+                          actions.unsqueeze(0).expand(members, -1, -1), first.weight[:, obs_dim:])
+        x = net.activation(net.norms[0](x))
+        for linear, norm in zip(net.hidden[1:], net.norms[1:], strict=True):
+            x = net.activation(norm(linear(x)))
+        return net.head(x).squeeze(-1)
+
 
 class ValueNet(nn.Module):
     """V(s): (B, obs) -> (B,)."""

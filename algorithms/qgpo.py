@@ -253,11 +253,13 @@ class QGPO(AgentBase):
                 support_s, support_next = support.split([size * k, live.numel() * k])
             with torch.no_grad():
                 obs_rep = repeat_rows(obs, k)
-                q_support = self.critic_target(obs_rep, support_s).min(0).values.view(size, k)
+                q_support = self.critic_target.forward_repeated(obs, support_s)
+                q_support = q_support.min(0).values.view(size, k)
         if q_due:
             with torch.no_grad():
-                next_rep = repeat_rows(self.normalizer(next_obs), k)
-                q_next = self.critic_target(next_rep, support_next).min(0).values.view(-1, k)
+                q_next = self.critic_target.forward_repeated(self.normalizer(next_obs),
+                                                             support_next)
+                q_next = q_next.min(0).values.view(-1, k)
                 q_beta = cfg.beta if cfg.q_beta is None else cfg.q_beta
                 next_value = torch.zeros_like(batch.rewards)
                 next_value[live] = support_value(q_next, q_beta)

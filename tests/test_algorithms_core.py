@@ -72,6 +72,23 @@ def test_ensemble_equals_its_members_one_by_one() -> None:
         torch.testing.assert_close(batched[m], expected)
 
 
+@pytest.mark.parametrize("layer_norm", [False, True])
+def test_ensemble_on_repeated_actions_equals_the_repeated_states(layer_norm: bool) -> None:
+    """forward_repeated shares layer 1's state part across a state's actions: same values and
+    the same gradients as the full input."""
+    torch.manual_seed(0)
+    ensemble = CriticEnsemble(5, 2, members=3,
+                              config=MLPConfig(hidden=(16, 16, 16), layer_norm=layer_norm))
+    obs, act = torch.randn(4, 5), torch.randn(4 * 6, 2)
+    shared = ensemble.forward_repeated(obs, act)
+    full = ensemble(obs.repeat_interleave(6, dim=0), act)
+    torch.testing.assert_close(shared, full)
+    grads = [torch.autograd.grad(q.square().sum(), list(ensemble.parameters()))
+             for q in (shared, full)]
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b)
+
+
 def test_ema_update_moves_target_by_one_minus_decay() -> None:
     online, target = torch.nn.Linear(3, 3), torch.nn.Linear(3, 3)
     before = target.weight.detach().clone()
