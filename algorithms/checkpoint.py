@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 import pickle
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,7 +18,7 @@ from typing import Any
 import torch
 
 from didrive.algorithms.base import Algorithm, Spec
-from didrive.algorithms.config import ConfigError, to_dict
+from didrive.algorithms.config import ConfigError, to_dict, with_overrides
 from didrive.algorithms.registry import ALGORITHM_NAMES, make_algorithm, make_config
 
 FORMAT = "didrive-checkpoint"
@@ -99,8 +99,15 @@ def load_checkpoint(
     *,
     expect_algorithm: str | None = None,
     expect_layout: Mapping[str, tuple[int, int]] | None = None,
+    overrides: Sequence[str] = (),
 ) -> Checkpoint:
-    """Rebuild the algorithm from a checkpoint, refusing one that does not fit what is expected."""
+    """Rebuild the algorithm from a checkpoint, refusing one that does not fit what is expected.
+
+    `overrides` (dotted key=value) change the stored config before the weights are loaded: for
+    settings that leave the weights' shapes alone, such as the sampler, its steps, the guidance
+    scale or the number of candidates. A bad key or value raises ConfigError naming it; one
+    that changes a shape is refused with a CheckpointError that says so.
+    """
     payload = read_checkpoint(path)
     name = payload["algorithm"]
     if expect_algorithm is not None and name != expect_algorithm:
@@ -112,6 +119,8 @@ def load_checkpoint(
         raise CheckpointError(
             path, f"stored config or spec does not fit this code: {error}"
         ) from None
+    if overrides:
+        config = with_overrides(config, list(overrides))
     if expect_layout is not None:
         wanted = {key: tuple(span) for key, span in expect_layout.items()}
         if dict(spec.layout) != wanted:
@@ -123,6 +132,11 @@ def load_checkpoint(
         algorithm.load_state_dict(payload["state"])
     except (RuntimeError, KeyError, ValueError, TypeError) as error:
         first = str(error).strip().splitlines()[0]
+        if overrides:
+            raise CheckpointError(
+                path, f"the overrides {' '.join(overrides)} change the shape of {name!r}'s "
+                f"weights ({first}); only settings that keep the weights can be overridden"
+            ) from None
         raise CheckpointError(
             path, f"weights do not fit {name!r} with the stored config: {first}"
         ) from None

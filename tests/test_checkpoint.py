@@ -90,3 +90,32 @@ def test_unknown_config_key_in_checkpoint(checkpoint: Path) -> None:
     torch.save(payload, checkpoint)
     with pytest.raises(CheckpointError, match="from_the_future"):
         load_checkpoint(checkpoint)
+
+
+@pytest.fixture
+def didrive_checkpoint(tmp_path: Path) -> Path:
+    small = {"critics": 2, "candidates": 4, "rhdif.hidden": 32, "rhdif.width": 16,
+             "guidance.net.hidden": [16], "critic.hidden": [16], "value.hidden": [16]}
+    algorithm = make_algorithm("didrive", Spec(OBS_DIM, 2), make_config("didrive", {}, small))
+    return save_checkpoint(tmp_path / "d.pt", algorithm, step=1)
+
+
+def test_acting_overrides_keep_the_weights(didrive_checkpoint: Path) -> None:
+    """The sampler and the guidance scale change; the weights are the stored ones."""
+    stored = load_checkpoint(didrive_checkpoint).algorithm
+    fast = load_checkpoint(didrive_checkpoint, overrides=[
+        "diffusion.sampler=ddim", "diffusion.sample_steps=5", "guidance_scale=2.0"]).algorithm
+    assert fast.config.diffusion.sampler == "ddim" and fast.config.guidance_scale == 2.0
+    assert stored.config.diffusion.sampler == "ddpm"
+    for (name, a), (_, b) in zip(stored.nets.state_dict().items(),
+                                 fast.nets.state_dict().items(), strict=True):
+        torch.testing.assert_close(a, b, msg=name)
+    obs = torch.randn(3, OBS_DIM)
+    assert fast.act(obs).shape == (3, 2)
+
+
+def test_overrides_that_change_the_weights_are_refused(didrive_checkpoint: Path) -> None:
+    with pytest.raises(CheckpointError, match=r"overrides critics=3 change the shape"):
+        load_checkpoint(didrive_checkpoint, overrides=["critics=3"])
+    with pytest.raises(ValueError, match="no_such_field"):
+        load_checkpoint(didrive_checkpoint, overrides=["no_such_field=1"])

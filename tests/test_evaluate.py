@@ -147,3 +147,23 @@ def test_cli_refuses_a_bad_checkpoint(tmp_path: Path, capsys) -> None:
     assert code == 2 and "c.pt: not a readable checkpoint" in err and "Traceback" not in err
     with pytest.raises(CheckpointError):
         PolicySource.from_checkpoint(tmp_path / "missing.pt")
+
+
+def test_cli_overrides_reach_the_policy_or_are_refused(checkpoint: Path, tmp_path: Path,
+                                                        capsys) -> None:
+    """A bad override, one that changes a weight's shape, and one given to a world policy each
+    stop with one line naming it, before any episode runs."""
+    out = str(tmp_path / "ev")
+    cases = [
+        (["--checkpoint", str(checkpoint), "no_such_field=1"], "no_such_field"),
+        (["--checkpoint", str(checkpoint), "critics=3"], "change the shape"),
+        (["--policy", "expert", "alpha=1"], "apply to a --checkpoint"),
+    ]
+    for extra, message in cases:
+        code = main(["evaluate", *extra, "--out", out, "--no-tracking", "--no-progress"])
+        err = capsys.readouterr().err
+        assert code == 2 and message in err and "Traceback" not in err, err
+    assert not (tmp_path / "ev").exists()
+    source = PolicySource.from_checkpoint(checkpoint, overrides=["alpha=5.0"])
+    assert source.build().algorithm.config.alpha == 5.0
+    assert source.meta["overrides"] == "alpha=5.0"

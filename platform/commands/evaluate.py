@@ -1,4 +1,6 @@
-"""`didrive evaluate (--checkpoint C | --policy NAME) [--map M,…] [--vehicles …] --out DIR`."""
+"""`didrive evaluate (--checkpoint C | --policy NAME) [--map M,…] [--vehicles …] --out DIR
+[key=value …]`: the overrides change the checkpoint's config for acting only (settings that keep
+the weights, e.g. `diffusion.sampler=ddim diffusion.sample_steps=5`, `guidance_scale=2`)."""
 
 from __future__ import annotations
 
@@ -32,6 +34,8 @@ def register(commands: Any, bench: Any) -> None:
     evaluate.add_argument("--out", required=True)
     evaluate.add_argument("--no-progress", action="store_true")
     evaluate.add_argument("--json", action="store_true", help="add a JSON line with the summary")
+    evaluate.add_argument("overrides", nargs="*", metavar="key=value",
+                          help="checkpoint config changes for acting (e.g. diffusion.sampler=ddim)")
     add_tracking_arguments(evaluate)
     evaluate.set_defaults(func=cmd_evaluate)
 
@@ -55,7 +59,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         lockstep=args.lockstep,
     )
     if args.checkpoint:
-        source = PolicySource.from_checkpoint(Path(args.checkpoint), args.label)
+        source = PolicySource.from_checkpoint(Path(args.checkpoint), args.label, args.overrides)
+    elif args.overrides:
+        raise ValueError(f"overrides {' '.join(args.overrides)} apply to a --checkpoint, "
+                         f"not to --policy {args.policy}")
     else:
         source = PolicySource.from_world_policy(args.policy)
     bar = None if args.no_progress else _bar(len(maps) * len(config.densities) * args.episodes)

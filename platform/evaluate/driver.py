@@ -95,18 +95,28 @@ class PolicySource:
     checkpoint: bytes | None = None
     world_policy: str | None = None
     meta: dict[str, Any] = field(default_factory=dict)
+    overrides: tuple[str, ...] = ()
+    """Dotted key=value changes of the checkpoint's config for acting (e.g. the sampler)."""
 
     @classmethod
-    def from_checkpoint(cls, path: Path, label: str | None = None) -> PolicySource:
-        from didrive.algorithms.checkpoint import read_checkpoint
+    def from_checkpoint(
+        cls, path: Path, label: str | None = None, overrides: Sequence[str] = ()
+    ) -> PolicySource:
+        """Validates the file (and the overrides, by loading it once) before anything is
+        shipped anywhere."""
+        from didrive.algorithms.checkpoint import load_checkpoint, read_checkpoint
         from didrive.platform.ablation import row_of
 
-        payload = read_checkpoint(path)  # validates before anything is shipped anywhere
+        payload = read_checkpoint(path)
         name = payload["algorithm"]
+        if overrides:
+            load_checkpoint(path, overrides=overrides)
         meta = {"checkpoint": str(path), "algorithm": name, "step": int(payload["step"]),
                 "ablation_row": row_of(payload["config"]) if name == "didrive" else None,
-                **_train_facts(payload.get("meta", {}))}
-        return cls(label or payload["algorithm"], Path(path).read_bytes(), None, meta)
+                **_train_facts(payload.get("meta", {})),
+                "overrides": " ".join(overrides) or None}
+        return cls(label or payload["algorithm"], Path(path).read_bytes(), None, meta,
+                   tuple(overrides))
 
     @classmethod
     def from_world_policy(cls, name: str) -> PolicySource:
@@ -123,7 +133,7 @@ class PolicySource:
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / "checkpoint.pt"
             path.write_bytes(self.checkpoint)
-            loaded = load_checkpoint(path)
+            loaded = load_checkpoint(path, overrides=self.overrides)
         return LearnedPolicy(loaded.algorithm, self.label)
 
 
