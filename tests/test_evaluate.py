@@ -167,3 +167,15 @@ def test_cli_overrides_reach_the_policy_or_are_refused(checkpoint: Path, tmp_pat
     source = PolicySource.from_checkpoint(checkpoint, overrides=["alpha=5.0"])
     assert source.build().algorithm.config.alpha == 5.0
     assert source.meta["overrides"] == "alpha=5.0"
+
+
+def test_bench_eval_pairs_its_two_runs(checkpoint: Path, capsys) -> None:
+    """`didrive bench eval` on a tiny policy: both runs drive the same episodes; a plan of one
+    lockstep group (one worker's task) is refused, since 2 workers could not both work."""
+    args = ["bench", "eval", "--checkpoint", str(checkpoint), "--max-steps", "10"]
+    assert main([*args, "--episodes", "4", "--lockstep", "2", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["paired_rows_identical"] and report["scaling"] > 0
+    assert 0 < report["policy_time_share"] < 1
+    assert main([*args, "--episodes", "4", "--lockstep", "4"]) == 2
+    assert "one group" in capsys.readouterr().err

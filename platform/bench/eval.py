@@ -36,7 +36,7 @@ def policy_share(rows: pl.DataFrame) -> float:
 
 def run_eval_bench(
     checkpoint: Path | None = None,
-    episodes: int = 4,
+    episodes: int = 16,
     max_steps: int = 200,
     vehicles: int = 40,
     seed: int = 0,
@@ -44,6 +44,11 @@ def run_eval_bench(
 ) -> dict[str, Any]:
     config = EvalConfig(maps=("town03",), densities=(vehicles,), episodes=episodes, seed=seed,
                         max_steps=max_steps, lockstep=lockstep)
+    groups = -(-episodes // lockstep)
+    if groups < 2:
+        raise ValueError(f"--episodes {episodes} with --lockstep {lockstep} is one group, one "
+                         "worker's task: 2 workers cannot both work; give at least "
+                         f"{2 * lockstep} episodes")
     with tempfile.TemporaryDirectory() as tmp:
         path = checkpoint or default_checkpoint(Path(tmp))
         source = PolicySource.from_checkpoint(Path(path))
@@ -58,7 +63,7 @@ def run_eval_bench(
     lines = [
         f"policy {source.label} ({'given checkpoint' if checkpoint else 'untrained, paper size'})"
         f", {episodes} episodes x {max_steps} steps, town03 at {vehicles} vehicles, "
-        f"lockstep groups of {lockstep}",
+        f"{groups} lockstep groups of up to {lockstep}",
         f"1 worker : {one.episodes_per_minute:.2f} episodes/min ({one.seconds:.1f} s)",
         f"2 workers: {two.episodes_per_minute:.2f} episodes/min ({two.seconds:.1f} s)",
         f"scaling {scaling:.2f}x (target >= 1.7 on 2 cores); same rows in both runs: {paired}"

@@ -29,7 +29,8 @@ def register(commands: Any, bench: Any) -> None:
     del commands
     kind = bench.add_parser("eval", help="evaluation episodes/min with 1 vs 2 workers")
     kind.add_argument("--checkpoint", help="policy to time (default: untrained paper-size DiDrive)")
-    kind.add_argument("--episodes", type=int, default=4)
+    kind.add_argument("--episodes", type=int, default=16,
+                      help="at least 2 lockstep groups per worker, or 2 workers cannot both work")
     kind.add_argument("--max-steps", type=int, default=200)
     kind.add_argument("--vehicles", type=int, default=40)
     kind.add_argument("--seed", type=int, default=0)
