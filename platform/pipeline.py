@@ -55,9 +55,11 @@ class PipelinePreset:
 def _small() -> PipelinePreset:
     from didrive.platform.collect import CollectConfig
 
+    # 4,000 behaviour updates before 3DICE: with 1,000 the behaviour model left the road in
+    # half the episodes (docs/notes/didrive.md, "Closed-loop").
     small_didrive = {
         "batch_size": 256,
-        "pretrain_steps": 1_000,
+        "pretrain_steps": 4_000,
         "critics": 16,
         "candidates": 32,
     }
@@ -66,7 +68,7 @@ def _small() -> PipelinePreset:
         collect=CollectConfig(map="town03", densities=(20, 40, 60), episodes=60,
                               shard_episodes=10, max_steps=200, seed=0),
         methods=(
-            Method("didrive", "didrive", small_didrive, steps=2_000),
+            Method("didrive", "didrive", small_didrive, steps=5_000),
             Method("td3_bc", "td3_bc", {}, steps=3_000),
             Method("iql", "iql", {}, steps=3_000),
         ),
