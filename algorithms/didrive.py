@@ -28,6 +28,7 @@ critics, value or guidance are built, and `act` returns one diffusion sample per
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 from typing import Literal
@@ -44,7 +45,14 @@ from didrive.algorithms.diffusion import (
     GuidanceNetConfig,
     repeat_rows,
 )
-from didrive.algorithms.nets import CriticEnsemble, MLPConfig, ValueNet, ema_update, frozen_copy
+from didrive.algorithms.nets import (
+    CriticEnsemble,
+    MLPConfig,
+    ValueNet,
+    cast_tensors,
+    ema_update,
+    frozen_copy,
+)
 from didrive.algorithms.rhdif import CMCMConfig, RGSEConfig, RHDif, RHDifConfig
 
 EXP_LINEAR_ABOVE = 20.0
@@ -116,6 +124,12 @@ class Config:
     "initial" = episode starts (Batch.initial_observations), as in DICE theory."""
     guidance_scale: float = 1.0
     """s in ε̂ = ε − s √(1 − ᾱ_t) ∇g (paper's score identity: 1; Diffusion-DICE tunes 1–4)."""
+    inference_dtype: Literal["float32", "bfloat16"] = "float32"
+    """dtype of the networks inside `act` (the fused sampler's weights are cast once per set of
+    weights; noise, the DDPM update and the returned actions stay float32). bfloat16 pays off
+    for batched decisions (lockstep evaluation) on CPUs with AMX: measured 2.2x per state at 16
+    states, slower for one state (docs/notes/didrive.md). An acting setting, not a training one:
+    `didrive evaluate ... inference_dtype=bfloat16`."""
     guidance_copies: int = 4
     """Noised copies of each dataset action in the IGL loss (Diffusion-DICE uses several)."""
     critic_action_repeat: int = 32
@@ -241,6 +255,10 @@ class GuidanceGradient:
             self.head = None
         self.backward_weights = backward
 
+    def to(self, dtype: torch.dtype) -> GuidanceGradient:
+        """A copy whose tensors are `dtype` (inputs must then be `dtype` too)."""
+        return cast_tensors(self, dtype)
+
     def state_rows(self, states: torch.Tensor, repeats: int) -> torch.Tensor:
         """W_s s + b for normalised states (B, obs), each repeated `repeats` times: (B·r, H)."""
         return repeat_rows(torch.addmm(self.first_bias, states, self.state_weight), repeats)
@@ -291,6 +309,8 @@ def select_by_ensemble_mean(
     first = net.hidden[0]
     obs_dim = states.shape[1]
     members = net.members
+    chosen_from = candidates
+    states, candidates = states.to(first.weight.dtype), candidates.to(first.weight.dtype)
     state_part = torch.baddbmm(first.bias, states.unsqueeze(0).expand(members, -1, -1),
                                first.weight[:, :obs_dim])  # (M, B, H)
     if states.shape[0] > 1:
@@ -305,9 +325,9 @@ def select_by_ensemble_mean(
             x = net.hidden[index](x)
         x = norm(x)
         x = torch.relu_(x) if relu else net.activation(x)
-    q = net.head(x).squeeze(-1).mean(0).view(-1, count)
+    q = net.head(x).squeeze(-1).float().mean(0).view(-1, count)
     best = q.argmax(1)
-    return candidates.view(-1, count, candidates.shape[1])[torch.arange(len(best)), best]
+    return chosen_from.view(-1, count, chosen_from.shape[1])[torch.arange(len(best)), best]
 
 
 class FastPolicy:
@@ -333,16 +353,24 @@ class FastPolicy:
         self.critic_action_weight = (
             critic_action_weight(self.critic, agent.spec.obs_dim, agent.spec.act_dim)
             if self.critic is not None else None)
+        self.dtype = getattr(torch, cfg.inference_dtype)
+        if self.dtype != torch.float32:  # encode stays float32: once per state, not per step
+            self.denoiser = self.denoiser.to(self.dtype)
+            self.guidance = self.guidance.to(self.dtype) if self.guidance is not None else None
+            if self.critic is not None:
+                self.critic = copy.deepcopy(self.critic).to(self.dtype)
+                self.critic_action_weight = self.critic_action_weight.to(self.dtype)
 
     def __call__(
         self, observations: torch.Tensor, guidance_scale: float, generator: torch.Generator,
         select: bool,
     ) -> torch.Tensor:
-        count = self.count
+        count, dtype = self.count, self.dtype
         states = self.normalizer(observations)
-        rows = self.denoiser.rows(self.denoiser.encode(observations), count)
+        rows = self.denoiser.rows(self.denoiser.encode(observations).to(dtype), count)
         guidance = self.guidance if guidance_scale != 0.0 else None
-        state_rows = guidance.state_rows(states, count) if guidance is not None else None
+        state_rows = (guidance.state_rows(states.to(dtype), count)
+                      if guidance is not None else None)
         n = rows.shape[0]
         x = torch.randn((n, self.diffusion.act_dim), generator=generator, dtype=torch.float32)
         alphas, betas, alpha_bars = self.diffusion.schedule
@@ -352,9 +380,11 @@ class FastPolicy:
         for i, step in enumerate(visits):
             ab = alpha_bars[step]
             sigma = math.sqrt(1.0 - ab)
-            eps = self.denoiser.step(x, step, rows)
+            x_in = x.to(dtype)  # x itself when float32
+            eps = self.denoiser.step(x_in, step, rows).float()
             if guidance is not None:
-                eps = eps.sub_(guidance(x, step, state_rows), alpha=guidance_scale * sigma)
+                eps = eps.sub_(guidance(x_in, step, state_rows).float(),
+                               alpha=guidance_scale * sigma)
             x0 = torch.sub(x, eps, alpha=sigma).mul_(1.0 / math.sqrt(ab))
             if clip:
                 x0 = x0.clamp_(-1.0, 1.0)
@@ -527,7 +557,7 @@ class DiDrive(AgentBase):
         modules = [self.normalizer, self.nets["denoiser"]]
         if self.config.dice_enabled:
             modules += [self.nets["guidance_ema"], self.nets["critic"]]
-        key = [id(module) for module in modules]
+        key = [id(self.config), *(id(module) for module in modules)]
         for module in modules:
             key += [t._version for t in module.parameters()]
             key += [t._version for t in module.buffers()]

@@ -40,6 +40,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from didrive.algorithms.base import Spec
+from didrive.algorithms.nets import cast_tensors
 from didrive.data.layout import MODALITIES, RISK_INPUTS
 
 Normalize = Callable[[torch.Tensor], torch.Tensor]
@@ -420,6 +421,10 @@ class FastDenoiser:
 
     def encode(self, observations: torch.Tensor) -> torch.Tensor:
         return self.model.encode(observations)
+
+    def to(self, dtype: torch.dtype) -> FastDenoiser:
+        """A copy with its gathered weights in `dtype` (`encode` keeps the float32 model)."""
+        return cast_tensors(self, dtype, keep=("model",))
 
     @staticmethod
     def rows(context: torch.Tensor, count: int) -> torch.Tensor:

@@ -8,7 +8,9 @@ Reduced widths and step counts throughout (the paper-size networks are exercised
 
 from __future__ import annotations
 
+import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -137,6 +139,34 @@ def test_fused_act_equals_the_reference_decision(overrides: dict) -> None:
     fused = agent.act(obs)
     agent.generator.set_state(state)
     torch.testing.assert_close(fused, agent.act_reference(obs), atol=2e-5, rtol=0)
+
+
+@pytest.mark.parametrize("overrides", [{}, {"cmcm.enabled": False, "rgse.enabled": False}],
+                         ids=["full", "plain"])
+def test_bfloat16_inference_follows_the_float32_decision(overrides: dict) -> None:
+    """inference_dtype=bfloat16 casts the sampler's networks only: the same noise, candidates
+    within bf16 rounding of the float32 ones (measured max |Δ| ≈ 0.02 at the paper's sizes),
+    float32 actions; a changed config rebuilds the cached sampler."""
+    torch.manual_seed(1)
+    agent = DiDrive(small_config(**overrides), toy_spec())
+    obs = 3 * torch.randn(4, 307)
+    state = agent.generator.get_state()
+    exact = agent.sample_actions(obs, 2.0, select=False)
+    agent.config = replace(agent.config, inference_dtype="bfloat16")
+    agent.generator.set_state(state)
+    half = agent.sample_actions(obs, 2.0, select=False)
+    assert half.dtype == torch.float32 and half.shape == exact.shape
+    gap = (half - exact).abs()
+    assert 0 < gap.max() < 0.1 and gap.mean() < 0.01, (gap.max(), gap.mean())
+    agent.generator.set_state(state)
+    chosen = agent.act(obs)
+    agent.generator.set_state(state)
+    candidates = agent.sample_actions(obs, agent.config.guidance_scale, select=False)
+    assert chosen.dtype == torch.float32 and chosen.shape == (4, 2)
+    for row, action in zip(candidates.view(4, -1, 2), chosen, strict=True):
+        assert (row == action).all(1).any()  # one of its own float32 candidates
+    with pytest.raises(ValueError, match="inference_dtype"):
+        with_overrides(agent.config, {"inference_dtype": "float16"})
 
 
 def test_loss_pieces() -> None:
@@ -292,3 +322,19 @@ def test_losses_fall_on_real_driving_steps() -> None:
     assert np.mean(critic[-10:]) < 0.5 * np.mean(critic[:5])
     diag = agent.diagnose(data.observations[:8])
     assert bool(diag["risk_gate_activation"].isfinite().all())
+
+
+@pytest.mark.slow
+def test_bench_policy_reports_every_figure(capsys) -> None:
+    """`didrive bench policy --json` at the paper's sizes, with few repeats: the latency keys,
+    the batched float32 / bfloat16 per-state times and both training stages."""
+    from didrive.platform.cli import main
+
+    assert main(["bench", "policy", "--repeats", "4", "--train-steps", "1", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["steps"] == 15 and report["candidates"] == 32 and report["critics"] == 16
+    for key in ("latency_ms_median", "latency_ms_median_unguided", "latency_ms_median_naive",
+                "train_steps_per_s_stage1", "train_steps_per_s_stage2"):
+        assert report[key] > 0, key
+    assert set(report["batched_ms_per_state"]) == {"float32", "bfloat16"}
+    assert min(report["batched_ms_per_state"].values()) > 0

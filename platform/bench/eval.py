@@ -41,7 +41,9 @@ def run_eval_bench(
     vehicles: int = 40,
     seed: int = 0,
     lockstep: int = 4,
+    overrides: tuple[str, ...] = (),
 ) -> dict[str, Any]:
+    """`overrides`: acting changes of the policy's config (e.g. inference_dtype=bfloat16)."""
     config = EvalConfig(maps=("town03",), densities=(vehicles,), episodes=episodes, seed=seed,
                         max_steps=max_steps, lockstep=lockstep)
     groups = -(-episodes // lockstep)
@@ -51,7 +53,7 @@ def run_eval_bench(
                          f"{2 * lockstep} episodes")
     with tempfile.TemporaryDirectory() as tmp:
         path = checkpoint or default_checkpoint(Path(tmp))
-        source = PolicySource.from_checkpoint(Path(path))
+        source = PolicySource.from_checkpoint(Path(path), overrides=overrides)
         one = evaluate(source, config, workers=1)
         two = evaluate(source, config, workers=2)
     keys = ["map", "vehicles", "episode_id", "steps", "return"]
@@ -63,7 +65,8 @@ def run_eval_bench(
     lines = [
         f"policy {source.label} ({'given checkpoint' if checkpoint else 'untrained, paper size'})"
         f", {episodes} episodes x {max_steps} steps, town03 at {vehicles} vehicles, "
-        f"{groups} lockstep groups of up to {lockstep}",
+        f"{groups} lockstep groups of up to {lockstep}"
+        + (f", overrides {' '.join(overrides)}" if overrides else ""),
         f"1 worker : {one.episodes_per_minute:.2f} episodes/min ({one.seconds:.1f} s)",
         f"2 workers: {two.episodes_per_minute:.2f} episodes/min ({two.seconds:.1f} s)",
         f"scaling {scaling:.2f}x (target >= 1.7 on 2 cores); same rows in both runs: {paired}"
@@ -82,4 +85,5 @@ def run_eval_bench(
         "episodes": episodes,
         "max_steps": max_steps,
         "lockstep": lockstep,
+        "overrides": list(overrides),
     }

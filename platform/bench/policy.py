@@ -14,6 +14,9 @@ median and p90 over `repeats` decisions after a warm-up, for
 The variants are timed interleaved (one call of each per round), so the min / median / p90 of
 each come from the same stretch of machine load; the load average before and after is reported.
 
+Batched: per-state time of one `act` call on BATCHED_STATES states, float32 against
+`inference_dtype=bfloat16` (interleaved).
+
 Throughput: gradient steps per second at batch 1024 for stage 1 (RHDif behaviour loss) and
 stage 2 (3DICE: 16 critics, value, guidance with its noised copies). Random inputs in the
 driving layout; the numbers do not depend on values. The thread count is set to 1.
@@ -33,6 +36,9 @@ from didrive.algorithms.config import with_overrides
 from didrive.algorithms.didrive import Config, DiDrive
 from didrive.algorithms.replay import Transitions
 from didrive.data.layout import OBS_DIM, RISK_INPUTS
+
+BATCHED_STATES = 16
+"""States per call of the batched measurement (a lockstep evaluation group)."""
 
 
 def _observations(count: int, generator: torch.Generator) -> torch.Tensor:
@@ -91,6 +97,15 @@ def run_policy_bench(
     }
     latency = _latency(variants, obs, repeats)
     load_after = os.getloadavg()[0]
+    half = DiDrive(with_overrides(Config(), {"pretrain_steps": 0,
+                                             "inference_dtype": "bfloat16"}), spec, seed=seed)
+    many = _observations(BATCHED_STATES, generator)
+    batched = {
+        name: value["median"] / BATCHED_STATES
+        for name, value in _latency({"float32": lambda o: agent.act(o),
+                                     "bfloat16": lambda o: half.act(o)},
+                                    many, max(5, repeats // 10)).items()
+    }
     rows = 4 * agent.config.batch_size
     data = Transitions.from_arrays(
         _observations(rows, generator).numpy(),
@@ -111,6 +126,8 @@ def run_policy_bench(
         **{f"latency_ms_median_{name}": round(v["median"], 3)
            for name, v in latency.items() if name != "guided"},
         "target_latency_ms": 10.0,
+        "batched_states": BATCHED_STATES,
+        "batched_ms_per_state": {k: round(v, 3) for k, v in batched.items()},
         "steps": agent.config.diffusion.steps,
         "candidates": agent.config.candidates,
         "critics": agent.config.critics,
@@ -129,6 +146,9 @@ def run_policy_bench(
         *(f"  {name:9s} median {v['median']:7.2f} ms   p90 {v['p90']:7.2f} ms   "
           f"min {v['min']:7.2f} ms" for name, v in latency.items()),
         f"  target median <= 10 ms: {'met' if latency['guided']['median'] <= 10 else 'NOT met'}",
+        f"batched, {BATCHED_STATES} states per call (lockstep evaluation), per state: "
+        + ", ".join(f"{name} {v:.2f} ms" for name, v in batched.items())
+        + " (inference_dtype)",
         f"training at batch {report['batch_size']}: stage 1 {stage1_rate:.2f} steps/s, "
         f"stage 2 {stage2_rate:.2f} steps/s",
         "parameters: " + ", ".join(f"{k} {v:,}" for k, v in params.items()),

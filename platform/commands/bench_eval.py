@@ -17,6 +17,7 @@ def cmd_bench_eval(args: argparse.Namespace) -> int:
         vehicles=args.vehicles,
         seed=args.seed,
         lockstep=args.lockstep,
+        overrides=tuple(args.overrides),
     )
     from didrive.platform.cli import emit_report
 
@@ -36,4 +37,6 @@ def register(commands: Any, bench: Any) -> None:
     kind.add_argument("--seed", type=int, default=0)
     kind.add_argument("--lockstep", type=int, default=4, help="episodes per batched group")
     kind.add_argument("--json", action="store_true")
+    kind.add_argument("overrides", nargs="*", metavar="key=value",
+                      help="acting changes of the policy's config (e.g. inference_dtype=bfloat16)")
     kind.set_defaults(func=cmd_bench_eval)
