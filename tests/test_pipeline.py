@@ -4,9 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from mlflow import MlflowClient
 
+from didrive.algorithms.registry import ALGORITHM_NAMES, make_config
 from didrive.platform.cli import main
+from didrive.platform.pipeline import PRESETS, preset
 
 
 def test_pipeline_smoke_runs_every_stage_tracked_and_continues(
@@ -52,3 +55,23 @@ def test_pipeline_smoke_runs_every_stage_tracked_and_continues(
     assert main(args) == 0
     again = capsys.readouterr().out
     assert "train didrive: kept" in again and "evaluate td3_bc: kept" in again
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_every_preset_method_resolves_to_a_valid_config(name: str) -> None:
+    """Each method's overrides are real config fields with valid values (the paper preset is
+    never run in CI, so a typo there would only surface on a cluster)."""
+    config = preset(name)
+    labels = [method.label for method in config.methods]
+    assert len(labels) == len(set(labels)) and "didrive" in labels
+    for method in config.methods:
+        make_config(method.algo, {}, method.overrides)
+        assert method.steps > 0
+    if name == "paper":
+        algos = {method.algo for method in config.methods}
+        assert algos == set(ALGORITHM_NAMES) and len(labels) == 7 + 4  # + ablation rows A-D
+        staged = next(m for m in config.methods if m.algo == "qgpo").overrides
+        qgpo = make_config("qgpo", {}, staged)
+        assert qgpo.behavior_updates == qgpo.critic_start and qgpo.cache_support
+        assert config.eval_episodes == 100 and len(config.eval_maps) == 2
+        assert config.eval_densities == (20, 40, 60)
