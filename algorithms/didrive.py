@@ -229,11 +229,11 @@ def guidance_loss(
 class GuidanceGradient:
     """∇_a g(s, a_t, t) of a GuidanceNet in closed form, no autograd (works in inference_mode).
 
-    g's first layer is W [s; a; emb(t)] + b: `state_rows` computes W_s s + b once per decision,
-    the W_t emb(t) rows of all K steps are tabulated once per set of weights, and the head's
-    weight is folded into the last hidden layer's transposed product. A step then costs the
-    action-side matmul, the hidden layers and their transposed products, with
-    SiLU(z) = z σ(z) and SiLU'(z) = σ(z) + SiLU(z)(1 − σ(z)) from one sigmoid per layer.
+    g's first layer is W [s; a; emb(t)] + b: `state_rows` computes W_s s + b once per decision
+    and the W_t emb(t) rows of all K steps are tabulated once per set of weights. A step then
+    costs the action-side matmul, the hidden layers and their transposed products: the forward
+    keeps each layer's pre-activation z, and the backward applies δ ⊙ SiLU'(z) with
+    `aten.silu_backward` (the kernel autograd uses), one op per layer.
     """
 
     def __init__(self, net: GuidanceNet, obs_dim: int, steps: int) -> None:
@@ -248,12 +248,8 @@ class GuidanceGradient:
         self.action_weight_t = self.action_weight.t().contiguous()
         self.time_part = F.linear(net.time(torch.arange(steps)), weight[:, obs + act :])
         self.forward_weights = [(layer.bias, layer.weight.t().contiguous()) for layer in hidden]
-        backward = [layer.weight for layer in hidden]
-        self.head: torch.Tensor | None = head.weight  # (1, H)
-        if backward:  # fold the head into the last product: (d ⊙ w) W = d (diag(w) W)
-            backward[-1] = head.weight.t() * backward[-1]
-            self.head = None
-        self.backward_weights = backward
+        self.backward_weights = [layer.weight for layer in hidden]
+        self.head = head.weight  # (1, H) = ∂g / ∂(last hidden activation)
 
     def to(self, dtype: torch.dtype) -> GuidanceGradient:
         """A copy whose tensors are `dtype` (inputs must then be `dtype` too)."""
@@ -268,22 +264,13 @@ class GuidanceGradient:
     ) -> torch.Tensor:
         """∇_a g for a_t (N, act) at step t (an int, or (N,) indices), state rows (N, H)."""
         z = torch.addmm(state_rows + self.time_part[t], noisy, self.action_weight_t)
-        saved = []
+        pre_activations = [z]
         for bias, weight in self.forward_weights:
-            sig = torch.sigmoid(z)
-            h = z.mul_(sig)  # SiLU(z), in place: z is not needed again
-            saved.append((sig, h))
-            z = torch.addmm(bias, h, weight)
-        sig = torch.sigmoid(z)
-        saved.append((sig, z.mul_(sig)))
-        delta = None
-        for index in range(len(saved) - 1, -1, -1):
-            sig, h = saved[index]
-            derivative = torch.addcmul(sig + h, h, sig, value=-1.0)  # SiLU'(z)
-            if delta is None:
-                delta = derivative if self.head is None else derivative * self.head
-            else:
-                delta = delta.mul_(derivative)
+            z = torch.addmm(bias, F.silu(z), weight)
+            pre_activations.append(z)
+        delta = self.head.expand_as(z)
+        for index in range(len(pre_activations) - 1, -1, -1):
+            delta = torch.ops.aten.silu_backward(delta, pre_activations[index])
             weight = self.backward_weights[index - 1] if index else self.action_weight
             delta = delta @ weight
         return delta
