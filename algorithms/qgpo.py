@@ -55,6 +55,7 @@ from didrive.algorithms.diffusion import (
     repeat_rows,
 )
 from didrive.algorithms.nets import CriticEnsemble, MLPConfig, ema_update, frozen_copy
+from didrive.algorithms.replay import Transitions
 
 
 @dataclass(frozen=True)
@@ -222,10 +223,31 @@ class QGPO(AgentBase):
         cache = self.support_cache
         new_rows, positions = cache.missing(batch.rows)
         if len(new_rows):
-            drawn = self.support(torch.cat([batch.observations[positions],
-                                            batch.next_observations[positions]]))
-            cache.store(new_rows, *drawn.chunk(2))
+            self._draw_support(new_rows, batch.observations[positions],
+                               batch.next_observations[positions])
         return cache.lookup(batch.rows, 0), cache.lookup(batch.rows[live], 1)
+
+    def _draw_support(
+        self, rows: torch.Tensor, observations: torch.Tensor, next_observations: torch.Tensor
+    ) -> None:
+        drawn = self.support(torch.cat([observations, next_observations]))
+        self.support_cache.store(rows, *drawn.chunk(2))
+
+    @torch.no_grad()
+    def prefill_support(self, transitions: Transitions, chunk: int = 512) -> int:
+        """Draw the support of every row of `transitions` not cached yet, in one pass over the
+        dataset (how the original pre-samples after behaviour training) instead of as
+        minibatches bring the rows up. Call it once the behaviour model is final; returns the
+        number of rows drawn."""
+        drawn = 0
+        for start in range(0, transitions.size, chunk):
+            rows = torch.arange(start, min(start + chunk, transitions.size))
+            new_rows, _ = self.support_cache.missing(rows)
+            if len(new_rows):
+                self._draw_support(new_rows, transitions.observations[new_rows],
+                                   transitions.next_observations[new_rows])
+                drawn += len(new_rows)
+        return drawn
 
     def update(self, batch: Batch) -> dict[str, float]:
         cfg, k = self.config, self.config.support_actions

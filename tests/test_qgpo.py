@@ -132,6 +132,20 @@ def test_frozen_behaviour_draws_each_rows_support_once() -> None:
     assert len(agent.support_cache) == 0
 
 
+def test_prefill_draws_every_row_in_one_pass() -> None:
+    """After `prefill_support` no minibatch draws support any more."""
+    task = multimodal_bandit(n=40)
+    config = with_overrides(Config(), {**TINY, "behavior_updates": 1, "critic_start": 1})
+    agent = QGPO(config, task.spec, seed=0)
+    agent.update(task.transitions.sample(32, agent.generator))
+    assert agent.prefill_support(task.transitions, chunk=16) == 40
+    assert len(agent.support_cache) == 40 and agent.prefill_support(task.transitions) == 0
+    calls = _counting_support(agent)
+    for _ in range(3):
+        agent.update(task.transitions.sample(32, agent.generator))
+    assert calls == []
+
+
 def test_support_is_redrawn_while_the_behaviour_model_trains() -> None:
     """The default schedule trains the behaviour model throughout: no cache, fresh draws."""
     task = multimodal_bandit(n=48)
@@ -247,3 +261,12 @@ def test_a_gaussian_actor_averages_the_modes(bandit) -> None:
     samples, _ = gaussian.sample(agent.normalizer(torch.as_tensor(task.observations)[:1024]),
                                  torch.Generator().manual_seed(1))
     assert near_mode_share(samples.detach().numpy())[0] < 0.25
+
+
+def test_bench_speed_row_of_staged_qgpo_runs() -> None:
+    """`didrive bench train`'s qgpo_staged row (frozen behaviour model, prefilled support)
+    runs on paper-size networks; its number is for the bench, not asserted here."""
+    from didrive.platform.bench.train import QGPO_STAGED, speed
+
+    task = multimodal_bandit(n=64)
+    assert speed("qgpo", task.transitions, task.spec, 16, 1, QGPO_STAGED) > 0

@@ -174,8 +174,21 @@ def cross_check(
     }
 
 
-def speed(name: str, transitions: Transitions, spec: Any, batch_size: int, steps: int) -> float:
-    algo = make_algorithm(name, spec, make_config(name, overrides={"batch_size": batch_size}))
+QGPO_STAGED = {"behavior_updates": 0, "critic_start": 0}
+"""The `qgpo_staged` row: QGPO's critic stage with a frozen behaviour model and every row's
+support drawn beforehand (`prefill_support`), the schedule of the paper preset. Default QGPO
+trains its behaviour model throughout and so re-samples support for every minibatch."""
+
+
+def speed(
+    name: str, transitions: Transitions, spec: Any, batch_size: int, steps: int,
+    overrides: dict[str, Any] | None = None,
+) -> float:
+    algo = make_algorithm(name, spec, make_config(
+        name, overrides={"batch_size": batch_size, **(overrides or {})}))
+    prefill = getattr(algo, "prefill_support", None)
+    if overrides and prefill is not None:
+        prefill(transitions)
     generator = torch.Generator().manual_seed(0)
     for _ in range(2):
         algo.update(transitions.sample(batch_size, generator))
@@ -235,6 +248,16 @@ def run_train_bench(
         lines.append(
             f"{name:13s} " + ", ".join(f"batch {k}: {v:7.2f} steps/s" for k, v in rates.items())
         )
+        if name == "qgpo":
+            staged = {
+                str(size): round(speed(name, transitions, spec, size, speed_steps,
+                                       QGPO_STAGED), 2)
+                for size in batch_sizes
+            }
+            table["qgpo_staged"] = staged
+            lines.append("qgpo_staged   " + ", ".join(
+                f"batch {k}: {v:7.2f} steps/s" for k, v in staged.items())
+                + " (behaviour frozen, support cached)")
     return {
         "lines": lines,
         "transitions": transitions.size,
