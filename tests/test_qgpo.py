@@ -269,4 +269,4 @@ def test_bench_speed_row_of_staged_qgpo_runs() -> None:
     from didrive.platform.bench.train import QGPO_STAGED, speed
 
     task = multimodal_bandit(n=64)
-    assert speed("qgpo", task.transitions, task.spec, 16, 1, QGPO_STAGED) > 0
+    assert speed("qgpo", task.transitions, task.spec, 16, 1, QGPO_STAGED, prefill_support=True) > 0

@@ -182,13 +182,14 @@ trains its behaviour model throughout and so re-samples support for every miniba
 
 def speed(
     name: str, transitions: Transitions, spec: Any, batch_size: int, steps: int,
-    overrides: dict[str, Any] | None = None,
+    overrides: dict[str, Any] | None = None, prefill_support: bool = False,
 ) -> float:
+    """Updates per second after two warm-up updates; `prefill_support` first draws QGPO's
+    support for every row (its cached critic stage)."""
     algo = make_algorithm(name, spec, make_config(
         name, overrides={"batch_size": batch_size, **(overrides or {})}))
-    prefill = getattr(algo, "prefill_support", None)
-    if overrides and prefill is not None:
-        prefill(transitions)
+    if prefill_support:
+        algo.prefill_support(transitions)  # type: ignore[attr-defined]
     generator = torch.Generator().manual_seed(0)
     for _ in range(2):
         algo.update(transitions.sample(batch_size, generator))
@@ -251,7 +252,7 @@ def run_train_bench(
         if name == "qgpo":
             staged = {
                 str(size): round(speed(name, transitions, spec, size, speed_steps,
-                                       QGPO_STAGED), 2)
+                                       QGPO_STAGED, prefill_support=True), 2)
                 for size in batch_sizes
             }
             table["qgpo_staged"] = staged
