@@ -127,7 +127,7 @@ class Config:
     inference_dtype: Literal["float32", "bfloat16"] = "float32"
     """dtype of the networks inside `act` (the fused sampler's weights are cast once per set of
     weights; noise, the DDPM update and the returned actions stay float32). bfloat16 pays off
-    for batched decisions (lockstep evaluation) on CPUs with AMX: measured 2.2x per state at 16
+    for batched decisions (lockstep evaluation) on CPUs with AMX: 1.8-2.2x per state at 16
     states, slower for one state (docs/notes/didrive.md). An acting setting, not a training one:
     `didrive evaluate ... inference_dtype=bfloat16`."""
     guidance_copies: int = 4
