@@ -288,33 +288,17 @@ def select_by_ensemble_mean(
 ) -> torch.Tensor:
     """argmax over each state's `count` candidates of the M-critic mean Q (state side once).
 
-    states (B, obs) normalised, candidates (B·count, act) -> (B, act). Layer 1 is split into
-    W_s s (once per state) + W_a a (`critic_action_weight`, the action copies summed; pass it
-    to reuse it across decisions); the activations run in place.
+    states (B, obs) normalised, candidates (B·count, act) -> (B, act), through
+    `CriticEnsemble.forward_repeated` with layer 1's action weight `critic_action_weight` (the
+    action copies summed; pass it to reuse it across decisions). Runs in the critic's dtype
+    and returns the given candidates.
     """
-    net = critic.net
-    first = net.hidden[0]
-    obs_dim = states.shape[1]
-    members = net.members
-    chosen_from = candidates
-    states, candidates = states.to(first.weight.dtype), candidates.to(first.weight.dtype)
-    state_part = torch.baddbmm(first.bias, states.unsqueeze(0).expand(members, -1, -1),
-                               first.weight[:, :obs_dim])  # (M, B, H)
-    if states.shape[0] > 1:
-        state_part = state_part.repeat_interleave(count, dim=1)
+    dtype = critic.net.hidden[0].weight.dtype
     if action_weight is None:
-        action_weight = critic_action_weight(critic, obs_dim, candidates.shape[1])
-    x = torch.baddbmm(state_part, candidates.unsqueeze(0).expand(members, -1, -1),
-                      action_weight)  # (M, B·K, H)
-    relu = isinstance(net.activation, nn.ReLU)
-    for index, norm in enumerate(net.norms):
-        if index:
-            x = net.hidden[index](x)
-        x = norm(x)
-        x = torch.relu_(x) if relu else net.activation(x)
-    q = net.head(x).squeeze(-1).float().mean(0).view(-1, count)
-    best = q.argmax(1)
-    return chosen_from.view(-1, count, chosen_from.shape[1])[torch.arange(len(best)), best]
+        action_weight = critic_action_weight(critic, states.shape[1], candidates.shape[1])
+    q = critic.forward_repeated(states.to(dtype), candidates.to(dtype), action_weight)
+    best = q.float().mean(0).view(-1, count).argmax(1)
+    return candidates.view(-1, count, candidates.shape[1])[torch.arange(len(best)), best]
 
 
 class FastPolicy:

@@ -102,12 +102,17 @@ class CriticEnsemble(nn.Module):
     def forward(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([observations, actions], dim=-1)).squeeze(-1)
 
-    def forward_repeated(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def forward_repeated(
+        self, observations: torch.Tensor, actions: torch.Tensor,
+        action_weight: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Q of r actions per state: (B, obs) and (B·r, act) grouped by state -> (M, B·r).
 
         Equals `forward(repeat_rows(observations, r), actions)`, but layer 1's state part
         W_s s + b is computed once per state and the action part added per action, so the
-        widest matmul costs B instead of B·r rows.
+        widest matmul costs B instead of B·r rows. `action_weight` (M, act, H) replaces layer
+        1's action columns (DiDrive passes its action copies summed into one); ReLU runs in
+        place (its backward needs only its output).
         """
         net = self.net
         first = net.hidden[0]
@@ -115,12 +120,17 @@ class CriticEnsemble(nn.Module):
         repeats = actions.shape[0] // max(observations.shape[0], 1)
         members = net.members
         state_part = torch.baddbmm(first.bias, observations.unsqueeze(0).expand(members, -1, -1),
-                                   first.weight[:, :obs_dim])
-        x = torch.baddbmm(state_part.repeat_interleave(repeats, dim=1),
-                          actions.unsqueeze(0).expand(members, -1, -1), first.weight[:, obs_dim:])
-        x = net.activation(net.norms[0](x))
-        for linear, norm in zip(net.hidden[1:], net.norms[1:], strict=True):
-            x = net.activation(norm(linear(x)))
+                                   first.weight[:, :obs_dim])  # (M, B, H)
+        if observations.shape[0] != 1:  # one state broadcasts over its actions
+            state_part = state_part.repeat_interleave(repeats, dim=1)
+        weight = first.weight[:, obs_dim:] if action_weight is None else action_weight
+        x = torch.baddbmm(state_part, actions.unsqueeze(0).expand(members, -1, -1), weight)
+        relu = isinstance(net.activation, nn.ReLU)
+        for index, norm in enumerate(net.norms):
+            if index:
+                x = net.hidden[index](x)
+            x = norm(x)
+            x = torch.relu_(x) if relu else net.activation(x)
         return net.head(x).squeeze(-1)
 
 

@@ -274,7 +274,6 @@ class QGPO(AgentBase):
                 support = self.support(torch.cat([batch.observations, next_obs]))
                 support_s, support_next = support.split([size * k, live.numel() * k])
             with torch.no_grad():
-                obs_rep = repeat_rows(obs, k)
                 q_support = self.critic_target.forward_repeated(obs, support_s)
                 q_support = q_support.min(0).values.view(size, k)
         if q_due:
@@ -302,7 +301,7 @@ class QGPO(AgentBase):
                 self.diffusion.sqrt_alpha_bars[t_rep, None] * support_s
                 + self.diffusion.sqrt_one_minus_alpha_bars[t_rep, None] * noise
             )
-            energies = self.energy(obs_rep, noisy, t_rep).view(size, k)
+            energies = self.energy(repeat_rows(obs, k), noisy, t_rep).view(size, k)
             loss_f = contrastive_energy_loss(energies, q_support, cfg.beta)
             check_finite({"energy_loss": loss_f.detach()}, self.updates)
             self.optimizers["energy"].zero_grad(set_to_none=True)
