@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -89,6 +89,17 @@ def _default_layout() -> dict[str, tuple[int, int]]:
     return {name: (start, stop) for name, (start, stop) in layout_table().items()}
 
 
+Precision = Literal["float32", "bfloat16"]
+PRECISIONS: tuple[str, ...] = ("float32", "bfloat16")
+"""Training arithmetic: "float32", or "bfloat16" mixed precision (`AgentBase.autocast`)."""
+
+
+def check_precision(precision: str) -> Precision:
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision: must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    return precision  # type: ignore[return-value]
+
+
 @dataclass(frozen=True)
 class Batch:
     """One minibatch of transitions (raw observations; rewards already scaled by the loop)."""
@@ -137,6 +148,10 @@ class Algorithm(Protocol):
     def state_dict(self) -> dict[str, Any]: ...
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None: ...
+
+    def set_precision(self, precision: str) -> None:
+        """"float32" or "bfloat16" mixed-precision training (`AgentBase.autocast`)."""
+        ...
 
 
 class ObservationNormalizer(nn.Module):
@@ -206,6 +221,23 @@ class AgentBase:
         self.nets = nn.ModuleDict({"normalizer": self.normalizer})
         self.optimizers: dict[str, torch.optim.Optimizer] = {}
         self.updates = 0
+        self.precision: Precision = "float32"
+
+    def set_precision(self, precision: str) -> None:
+        """Train in "float32" or "bfloat16" mixed precision from the next update on."""
+        self.precision = check_precision(precision)
+
+    def autocast(self) -> torch.autocast:
+        """The context of an update's forward passes and losses (never its backward or steps).
+
+        Under "bfloat16", torch.autocast runs the matmuls (linear, bmm, baddbmm, attention) in
+        bf16 with float32 accumulation, on bf16 copies of the weights made once per context.
+        The weights, their gradients and the optimiser state stay float32, and every network
+        casts its output back to float32, so losses and targets are float32 arithmetic.
+        Backward ops run in their forward op's dtype without the context (autocast's rule);
+        acting never uses it. Under "float32" the context is disabled and changes nothing.
+        """
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bfloat16")
 
     def state_dict(self) -> dict[str, Any]:
         return {

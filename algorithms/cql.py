@@ -146,7 +146,8 @@ def q_many(
         else:
             q = _chunk_autograd(net, features, part, action_weight, weights[1:], detach)
         out.append(q)
-    return out[0] if len(out) == 1 else torch.cat(out, dim=-1)
+    q = out[0] if len(out) == 1 else torch.cat(out, dim=-1)
+    return q.float()  # float32 also when the chunks ran in bf16 (AgentBase.autocast)
 
 
 def _chunk_autograd(
@@ -186,6 +187,7 @@ class _ReluChunk(torch.autograd.Function):
     """
 
     @staticmethod
+    @torch.amp.custom_fwd(device_type="cpu")  # backward under the forward's autocast state
     def forward(ctx, features, actions, action_weight, *rest):  # type: ignore[no-untyped-def]
         members, (batch, k, act_dim) = features.shape[0], actions.shape
         x = torch.matmul(actions.reshape(1, batch * k, act_dim), action_weight)
@@ -201,6 +203,7 @@ class _ReluChunk(torch.autograd.Function):
         return q.view(members, batch, k)
 
     @staticmethod
+    @torch.amp.custom_bwd(device_type="cpu")
     def backward(ctx, grad_q):  # type: ignore[no-untyped-def]
         saved = ctx.saved_tensors
         actions, action_weight = saved[0], saved[1]
@@ -334,61 +337,63 @@ class CQL(AgentBase):
     def update(self, batch: Batch) -> dict[str, float]:
         config, n = self.config, self.config.n_actions
         size, act_dim = batch.actions.shape
-        obs = self.normalizer(batch.observations)
-        next_obs = self.normalizer(batch.next_observations)
-        noise = torch.randn((size, n + 1, act_dim), generator=self.generator)
-        next_noise = torch.randn((size, n + 1, act_dim), generator=self.generator)
-        uniform = torch.rand((size, n, act_dim), generator=self.generator) * 2.0 - 1.0
+        with self.autocast():
+            obs = self.normalizer(batch.observations)
+            next_obs = self.normalizer(batch.next_observations)
+            noise = torch.randn((size, n + 1, act_dim), generator=self.generator)
+            next_noise = torch.randn((size, n + 1, act_dim), generator=self.generator)
+            uniform = torch.rand((size, n, act_dim), generator=self.generator) * 2.0 - 1.0
 
-        mean, log_std = self.actor.distribution(obs)
-        pi_actions, log_pi = sample_many(mean, log_std, noise)
-        with torch.no_grad():
-            next_mean, next_log_std = self.actor.distribution(next_obs)
-            next_actions, next_log_pi = sample_many(next_mean, next_log_std, next_noise)
-            backup = torch.tanh(next_mean) if config.deterministic_backup else next_actions[:, 0]
-            next_q = self.critic_target(next_obs, backup).min(0).values
-            targets = batch.rewards + config.discount * (1.0 - batch.dones) * next_q
+            mean, log_std = self.actor.distribution(obs)
+            pi_actions, log_pi = sample_many(mean, log_std, noise)
+            with torch.no_grad():
+                next_mean, next_log_std = self.actor.distribution(next_obs)
+                next_actions, next_log_pi = sample_many(next_mean, next_log_std, next_noise)
+                backup = (torch.tanh(next_mean) if config.deterministic_backup
+                          else next_actions[:, 0])
+                next_q = self.critic_target(next_obs, backup).min(0).values
+                targets = batch.rewards + config.discount * (1.0 - batch.dones) * next_q
 
-        features = state_features(self.critic, obs)
-        candidates = torch.cat(
-            [batch.actions.unsqueeze(1), uniform, pi_actions[:, 1:].detach(), next_actions[:, 1:]],
-            dim=1,
-        )
-        q_all = q_many(self.critic, features, candidates)
-        q_data = q_all[..., 0]
-        penalty = conservative_penalty(
-            q_data,
-            q_all[..., 1 : n + 1],
-            q_all[..., n + 1 : 2 * n + 1],
-            log_pi[:, 1:].detach(),
-            q_all[..., 2 * n + 1 :],
-            next_log_pi[:, 1:],
-            act_dim=act_dim,
-            temperature=config.cql_temperature,
-            importance_sample=config.importance_sample,
-        )
-        if config.lagrange:
-            log_alpha_prime = self.nets["lagrange"].value
-            weight = log_alpha_prime.exp().clamp(0.0, 1e6).detach() * config.conservative_weight
-            conservative = (weight * (penalty - config.lagrange_threshold)).sum()
-        else:
-            conservative = config.conservative_weight * penalty.sum()
-
-        log_alpha = (
-            self.nets["entropy"].value if config.automatic_entropy_tuning else self.fixed_log_alpha
-        )
-        q_pi = q_many(self.critic, features.detach(), pi_actions[:, :1], detach=True)
-        losses = {
-            "critic_loss": critic_loss(q_data, targets),
-            "conservative_loss": conservative,
-            "actor_loss": actor_loss(log_pi[:, 0], q_pi.min(0).values[:, 0], log_alpha.exp()),
-        }
-        if config.automatic_entropy_tuning:
-            losses["entropy_loss"] = entropy_loss(log_alpha, log_pi[:, 0], self.target_entropy)
-        if config.lagrange:
-            losses["lagrange_loss"] = lagrange_loss(
-                log_alpha_prime, penalty, config.conservative_weight, config.lagrange_threshold
+            features = state_features(self.critic, obs)
+            candidates = torch.cat(
+                [batch.actions.unsqueeze(1), uniform, pi_actions[:, 1:].detach(),
+                 next_actions[:, 1:]],
+                dim=1,
             )
+            q_all = q_many(self.critic, features, candidates)
+            q_data = q_all[..., 0]
+            penalty = conservative_penalty(
+                q_data,
+                q_all[..., 1 : n + 1],
+                q_all[..., n + 1 : 2 * n + 1],
+                log_pi[:, 1:].detach(),
+                q_all[..., 2 * n + 1 :],
+                next_log_pi[:, 1:],
+                act_dim=act_dim,
+                temperature=config.cql_temperature,
+                importance_sample=config.importance_sample,
+            )
+            if config.lagrange:
+                log_alpha_prime = self.nets["lagrange"].value
+                weight = log_alpha_prime.exp().clamp(0.0, 1e6).detach() * config.conservative_weight
+                conservative = (weight * (penalty - config.lagrange_threshold)).sum()
+            else:
+                conservative = config.conservative_weight * penalty.sum()
+
+            log_alpha = (self.nets["entropy"].value if config.automatic_entropy_tuning
+                         else self.fixed_log_alpha)
+            q_pi = q_many(self.critic, features.detach(), pi_actions[:, :1], detach=True)
+            losses = {
+                "critic_loss": critic_loss(q_data, targets),
+                "conservative_loss": conservative,
+                "actor_loss": actor_loss(log_pi[:, 0], q_pi.min(0).values[:, 0], log_alpha.exp()),
+            }
+            if config.automatic_entropy_tuning:
+                losses["entropy_loss"] = entropy_loss(log_alpha, log_pi[:, 0], self.target_entropy)
+            if config.lagrange:
+                losses["lagrange_loss"] = lagrange_loss(
+                    log_alpha_prime, penalty, config.conservative_weight, config.lagrange_threshold
+                )
         check_finite(losses, self.updates)
         for optimizer in self.optimizers.values():
             optimizer.zero_grad(set_to_none=True)

@@ -423,8 +423,9 @@ class DiDrive(AgentBase):
 
     def _behaviour_step(self, batch: Batch) -> dict[str, torch.Tensor]:
         denoiser = self.nets["denoiser"]
-        context = denoiser.encode(batch.observations)
-        loss = self.diffusion.loss(denoiser, batch.actions, context, self.generator).mean()
+        with self.autocast():
+            context = denoiser.encode(batch.observations)
+            loss = self.diffusion.loss(denoiser, batch.actions, context, self.generator).mean()
         check_finite({"behaviour_loss": loss.detach()}, self.updates)
         self._step("behaviour", loss)
         return {"behaviour_loss": loss.detach()}
@@ -432,32 +433,33 @@ class DiDrive(AgentBase):
     def _dice_step(self, batch: Batch) -> dict[str, torch.Tensor]:
         cfg = self.config
         nets = self.nets
-        states = self.normalizer(batch.observations)
-        next_states = self.normalizer(batch.next_observations)
-        with torch.no_grad():
-            next_v = nets["value_ema"](next_states)
-            td_target = batch.rewards + cfg.gamma * (1.0 - batch.dones) * next_v
-            critic_in = critic_actions(batch.actions, cfg.critic_action_repeat)
-            q_target = nets["critic_target"](states, critic_in)
-            q_tilde = q_target.mean(0) if cfg.q_aggregate == "mean" else q_target.amin(0)
-            v_tilde = nets["value_ema"](states)
-            log_w = log_density_ratio((q_tilde - v_tilde) / cfg.alpha, cfg.w_max)
-        q = nets["critic"](states, critic_in)
-        q_loss = critic_loss(q, td_target)
+        with self.autocast():
+            states = self.normalizer(batch.observations)
+            next_states = self.normalizer(batch.next_observations)
+            with torch.no_grad():
+                next_v = nets["value_ema"](next_states)
+                td_target = batch.rewards + cfg.gamma * (1.0 - batch.dones) * next_v
+                critic_in = critic_actions(batch.actions, cfg.critic_action_repeat)
+                q_target = nets["critic_target"](states, critic_in)
+                q_tilde = q_target.mean(0) if cfg.q_aggregate == "mean" else q_target.amin(0)
+                v_tilde = nets["value_ema"](states)
+                log_w = log_density_ratio((q_tilde - v_tilde) / cfg.alpha, cfg.w_max)
+            q = nets["critic"](states, critic_in)
+            q_loss = critic_loss(q, td_target)
 
-        v = nets["value"](states)
-        term_states = (self.normalizer(batch.initial_observations)
-                       if cfg.value_states == "initial" else None)
-        v_term = v if term_states is None else nets["value"](term_states)
-        v_loss = value_loss(q_tilde, v, v_term, alpha=cfg.alpha, gamma=cfg.gamma,
-                            c_clip=cfg.c_clip, lambda_v=cfg.lambda_v,
-                            clamp_at_zero=cfg.clamp_at_zero)
+            v = nets["value"](states)
+            term_states = (self.normalizer(batch.initial_observations)
+                           if cfg.value_states == "initial" else None)
+            v_term = v if term_states is None else nets["value"](term_states)
+            v_loss = value_loss(q_tilde, v, v_term, alpha=cfg.alpha, gamma=cfg.gamma,
+                                c_clip=cfg.c_clip, lambda_v=cfg.lambda_v,
+                                clamp_at_zero=cfg.clamp_at_zero)
 
-        copies = cfg.guidance_copies
-        noisy, t, _ = self.diffusion.perturb(repeat_rows(batch.actions, copies), self.generator)
-        g = nets["guidance"](repeat_rows(states, copies), noisy, t)
-        g_loss = guidance_loss(g, repeat_rows(log_w, copies), lambda_var=cfg.lambda_var,
-                               lambda_mean=cfg.lambda_mean)
+            copies = cfg.guidance_copies
+            noisy, t, _ = self.diffusion.perturb(repeat_rows(batch.actions, copies), self.generator)
+            g = nets["guidance"](repeat_rows(states, copies), noisy, t)
+            g_loss = guidance_loss(g, repeat_rows(log_w, copies), lambda_var=cfg.lambda_var,
+                                   lambda_mean=cfg.lambda_mean)
 
         losses = {"critic_loss": q_loss, "value_loss": v_loss, "guidance_loss": g_loss}
         stats: dict[str, torch.Tensor] = {}

@@ -251,7 +251,7 @@ class MLPDenoiser(nn.Module):
         return self.normalize(observations)
 
     def forward(self, noisy: torch.Tensor, t: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([noisy, self.time(t), context], dim=-1))
+        return self.net(torch.cat([noisy, self.time(t), context], dim=-1)).float()
 
 
 @dataclass(frozen=True)
@@ -273,4 +273,4 @@ class GuidanceNet(nn.Module):
         self.net = mlp(obs_dim + act_dim + config.time_dim, 1, config.net)
 
     def forward(self, states: torch.Tensor, noisy: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([states, noisy, self.time(t)], dim=-1)).squeeze(-1)
+        return self.net(torch.cat([states, noisy, self.time(t)], dim=-1)).float().squeeze(-1)

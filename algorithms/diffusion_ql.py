@@ -118,26 +118,29 @@ class DiffusionQL(AgentBase):
 
     def update(self, batch: Batch) -> dict[str, float]:
         cfg = self.config
-        obs = self.normalizer(batch.observations)
-        next_obs = self.normalizer(batch.next_observations)
+        with self.autocast():
+            obs = self.normalizer(batch.observations)
+            next_obs = self.normalizer(batch.next_observations)
 
-        with torch.no_grad():
-            next_actions = self.diffusion.sample(self.actor_ema, next_obs, generator=self.generator)
-            next_q = self.critic_target(next_obs, next_actions).min(0).values
-            targets = batch.rewards + cfg.gamma * (1.0 - batch.dones) * next_q
-        q_data = self.critic(obs, batch.actions)
-        loss_critic = critic_loss(q_data, targets)
+            with torch.no_grad():
+                next_actions = self.diffusion.sample(self.actor_ema, next_obs,
+                                                     generator=self.generator)
+                next_q = self.critic_target(next_obs, next_actions).min(0).values
+                targets = batch.rewards + cfg.gamma * (1.0 - batch.dones) * next_q
+            q_data = self.critic(obs, batch.actions)
+            loss_critic = critic_loss(q_data, targets)
         check_finite({"critic_loss": loss_critic.detach()}, self.updates)
         self.optimizers["critic"].zero_grad(set_to_none=True)
         loss_critic.backward()
         critic_norm = clip_grad(self.critic, cfg.grad_norm)
         self.optimizers["critic"].step()
 
-        bc = self.diffusion.loss(self.actor, batch.actions, obs, self.generator).mean()
-        new_actions = self.diffusion.sample(self.actor, obs, generator=self.generator)
-        first = int(torch.randint(0, 2, (), generator=self.generator))
-        ql = q_term(self.critic(obs, new_actions), first)
-        loss_actor = actor_loss(bc, ql, cfg.eta)
+        with self.autocast():
+            bc = self.diffusion.loss(self.actor, batch.actions, obs, self.generator).mean()
+            new_actions = self.diffusion.sample(self.actor, obs, generator=self.generator)
+            first = int(torch.randint(0, 2, (), generator=self.generator))
+            ql = q_term(self.critic(obs, new_actions), first)
+            loss_actor = actor_loss(bc, ql, cfg.eta)
         check_finite({"actor_loss": loss_actor.detach()}, self.updates)
         self.optimizers["actor"].zero_grad(set_to_none=True)
         loss_actor.backward()

@@ -85,7 +85,8 @@ class IQLActor(nn.Module):
         self.log_std = nn.Parameter(torch.zeros(act_dim))
 
     def forward(self, observations: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return torch.tanh(self.net(observations)), self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+        mean = torch.tanh(self.net(observations).float())
+        return mean, self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def log_prob(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         mean, log_std = self(observations)
@@ -146,22 +147,23 @@ class IQL(AgentBase):
 
     def update(self, batch: Batch) -> dict[str, float]:
         config = self.config
-        obs = self.normalizer(batch.observations)
-        next_obs = self.normalizer(batch.next_observations)
-        with torch.no_grad():
-            target_q = self.critic_target(obs, batch.actions).min(0).values
-            next_v = self.value(next_obs)
-            targets = batch.rewards + config.discount * (1.0 - batch.dones) * next_v
-        v = self.value(obs)
-        advantage = target_q - v
-        losses = {
-            "value_loss": expectile_loss(advantage, config.expectile),
-            "critic_loss": critic_loss(self.critic(obs, batch.actions), targets),
-            "actor_loss": actor_loss(
-                self.actor.log_prob(obs, batch.actions),
-                advantage_weights(advantage.detach(), config.temperature, config.max_weight),
-            ),
-        }
+        with self.autocast():
+            obs = self.normalizer(batch.observations)
+            next_obs = self.normalizer(batch.next_observations)
+            with torch.no_grad():
+                target_q = self.critic_target(obs, batch.actions).min(0).values
+                next_v = self.value(next_obs)
+                targets = batch.rewards + config.discount * (1.0 - batch.dones) * next_v
+            v = self.value(obs)
+            advantage = target_q - v
+            losses = {
+                "value_loss": expectile_loss(advantage, config.expectile),
+                "critic_loss": critic_loss(self.critic(obs, batch.actions), targets),
+                "actor_loss": actor_loss(
+                    self.actor.log_prob(obs, batch.actions),
+                    advantage_weights(advantage.detach(), config.temperature, config.max_weight),
+                ),
+            }
         check_finite(losses, self.updates)
         for optimizer in self.optimizers.values():
             optimizer.zero_grad(set_to_none=True)

@@ -1,5 +1,8 @@
 """Networks shared by every algorithm: MLPs, batched critic ensembles, actors, EMA targets.
 
+Every network returns float32, also when its matmuls ran in bf16 under mixed-precision
+training (`AgentBase.autocast`): `.float()` of a float32 tensor is the tensor itself.
+
 The critic ensemble keeps its M members' weights stacked as (M, in, out) tensors and evaluates
 them with one `baddbmm` per layer, so 16 critics cost about one wide matmul rather than 16
 modules in a Python loop.
@@ -88,7 +91,7 @@ class EnsembleMLP(nn.Module):
             x = x.unsqueeze(0).expand(self.members, -1, -1)
         for linear, norm in zip(self.hidden, self.norms, strict=True):
             x = self.activation(norm(linear(x)))
-        return self.head(x)
+        return self.head(x).float()  # float32 even under autocast (AgentBase.autocast)
 
 
 class CriticEnsemble(nn.Module):
@@ -131,7 +134,7 @@ class CriticEnsemble(nn.Module):
                 x = net.hidden[index](x)
             x = norm(x)
             x = torch.relu_(x) if relu else net.activation(x)
-        return net.head(x).squeeze(-1)
+        return net.head(x).float().squeeze(-1)
 
 
 class ValueNet(nn.Module):
@@ -142,7 +145,7 @@ class ValueNet(nn.Module):
         self.net = mlp(obs_dim, 1, config)
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
-        return self.net(observations).squeeze(-1)
+        return self.net(observations).float().squeeze(-1)
 
 
 class DeterministicActor(nn.Module):
@@ -153,7 +156,7 @@ class DeterministicActor(nn.Module):
         self.net = mlp(obs_dim, act_dim, config)
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.net(observations))
+        return torch.tanh(self.net(observations).float())
 
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
@@ -175,7 +178,7 @@ class GaussianActor(nn.Module):
         self.net = mlp(obs_dim, 2 * act_dim, config)
 
     def distribution(self, observations: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, log_std = self.net(observations).chunk(2, dim=-1)
+        mean, log_std = self.net(observations).float().chunk(2, dim=-1)
         if self.tanh_mean:
             mean = torch.tanh(mean)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)

@@ -191,36 +191,37 @@ class OptiDICE(AgentBase):
 
     def update(self, batch: Batch) -> dict[str, float]:
         cfg, mult = self.config, self.multipliers
-        obs = self.normalizer(batch.observations)
-        next_obs = self.normalizer(batch.next_observations)
-        init_obs = self.normalizer(batch.initial_observations)
+        with self.autocast():
+            obs = self.normalizer(batch.observations)
+            next_obs = self.normalizer(batch.next_observations)
+            init_obs = self.normalizer(batch.initial_observations)
 
-        # One V pass over [s0; s; s'].
-        values = self.value(torch.cat([init_obs, obs, next_obs]))
-        v0, v, v_next = values.split([init_obs.shape[0], obs.shape[0], next_obs.shape[0]])
-        e_v = batch.rewards + cfg.gamma * (1.0 - batch.dones) * v_next - v
-        loss_v, w_v = value_loss(v0, e_v, mult.lamb_v, cfg.gamma, cfg.alpha, cfg.f)
+            # One V pass over [s0; s; s'].
+            values = self.value(torch.cat([init_obs, obs, next_obs]))
+            v0, v, v_next = values.split([init_obs.shape[0], obs.shape[0], next_obs.shape[0]])
+            e_v = batch.rewards + cfg.gamma * (1.0 - batch.dones) * v_next - v
+            loss_v, w_v = value_loss(v0, e_v, mult.lamb_v, cfg.gamma, cfg.alpha, cfg.f)
 
-        e_values = self.e_net(obs, batch.actions)
-        e_v_fixed = e_v.detach()
-        loss_e, w_e = e_loss(e_values, e_v_fixed, mult.lamb_e.detach(), cfg.alpha, cfg.f)
-        # λ_e minimises the DICE objective at the e-network's weights (e held fixed).
-        loss_lamb_e = lamb_e_loss(e_values.detach(), e_v_fixed, mult.lamb_e, cfg.alpha, cfg.f)
+            e_values = self.e_net(obs, batch.actions)
+            e_v_fixed = e_v.detach()
+            loss_e, w_e = e_loss(e_values, e_v_fixed, mult.lamb_e.detach(), cfg.alpha, cfg.f)
+            # λ_e minimises the DICE objective at the e-network's weights (e held fixed).
+            loss_lamb_e = lamb_e_loss(e_values.detach(), e_v_fixed, mult.lamb_e, cfg.alpha, cfg.f)
 
-        log_prob_data = self.actor.log_prob(obs, batch.actions)
-        _, log_prob_sampled = self.actor.sample(obs, self.generator)
-        coeff = mult.log_entropy_coeff.exp()
-        loss_pi = policy_loss(
-            log_prob_data,
-            w_e.detach(),
-            log_prob_sampled,
-            coeff.detach() if cfg.entropy_constraint else torch.zeros(()),
-        )
-        loss_coeff = entropy_coeff_loss(
-            mult.log_entropy_coeff, log_prob_sampled.detach(), self.target_entropy
-        )
-        losses = {"value_loss": loss_v, "e_loss": loss_e, "lamb_e_loss": loss_lamb_e,
-                  "policy_loss": loss_pi, "entropy_coeff_loss": loss_coeff}
+            log_prob_data = self.actor.log_prob(obs, batch.actions)
+            _, log_prob_sampled = self.actor.sample(obs, self.generator)
+            coeff = mult.log_entropy_coeff.exp()
+            loss_pi = policy_loss(
+                log_prob_data,
+                w_e.detach(),
+                log_prob_sampled,
+                coeff.detach() if cfg.entropy_constraint else torch.zeros(()),
+            )
+            loss_coeff = entropy_coeff_loss(
+                mult.log_entropy_coeff, log_prob_sampled.detach(), self.target_entropy
+            )
+            losses = {"value_loss": loss_v, "e_loss": loss_e, "lamb_e_loss": loss_lamb_e,
+                      "policy_loss": loss_pi, "entropy_coeff_loss": loss_coeff}
         check_finite({name: loss.detach() for name, loss in losses.items()}, self.updates)
 
         # Every parameter gets its gradient from its own loss only, so one backward suffices.

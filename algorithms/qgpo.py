@@ -254,39 +254,42 @@ class QGPO(AgentBase):
         behavior_due, q_due, energy_due = self._due()
         out: dict[str, torch.Tensor | float] = {}
         if behavior_due:
-            context = self.behavior.encode(batch.observations)
-            loss_b = self.diffusion.loss(self.behavior, batch.actions, context, self.generator)
-            loss_b = loss_b.mean()
+            with self.autocast():
+                context = self.behavior.encode(batch.observations)
+                loss_b = self.diffusion.loss(self.behavior, batch.actions, context, self.generator)
+                loss_b = loss_b.mean()
             check_finite({"behavior_loss": loss_b.detach()}, self.updates)
             self.optimizers["behavior"].zero_grad(set_to_none=True)
             loss_b.backward()
             self.optimizers["behavior"].step()
             out["behavior_loss"] = loss_b.detach()
         if q_due or energy_due:
-            size = batch.size
-            obs = self.normalizer(batch.observations)
-            # s' support only where it is used: for Q targets, and of non-terminal rows.
-            live = (batch.dones < 1.0).nonzero().squeeze(1) if q_due else batch.dones[:0].long()
-            next_obs = batch.next_observations[live]
-            if self._caching(batch):
-                support_s, support_next = self._cached_support(batch, live)
-            else:
-                support = self.support(torch.cat([batch.observations, next_obs]))
-                support_s, support_next = support.split([size * k, live.numel() * k])
-            with torch.no_grad():
-                q_support = self.critic_target.forward_repeated(obs, support_s)
-                q_support = q_support.min(0).values.view(size, k)
+            with self.autocast():
+                size = batch.size
+                obs = self.normalizer(batch.observations)
+                # s' support only where it is used: for Q targets, and of non-terminal rows.
+                live = (batch.dones < 1.0).nonzero().squeeze(1) if q_due else batch.dones[:0].long()
+                next_obs = batch.next_observations[live]
+                if self._caching(batch):
+                    support_s, support_next = self._cached_support(batch, live)
+                else:
+                    support = self.support(torch.cat([batch.observations, next_obs]))
+                    support_s, support_next = support.split([size * k, live.numel() * k])
+                with torch.no_grad():
+                    q_support = self.critic_target.forward_repeated(obs, support_s)
+                    q_support = q_support.min(0).values.view(size, k)
         if q_due:
-            with torch.no_grad():
-                q_next = self.critic_target.forward_repeated(self.normalizer(next_obs),
-                                                             support_next)
-                q_next = q_next.min(0).values.view(-1, k)
-                q_beta = cfg.beta if cfg.q_beta is None else cfg.q_beta
-                next_value = torch.zeros_like(batch.rewards)
-                next_value[live] = support_value(q_next, q_beta)
-                targets = batch.rewards + cfg.gamma * (1.0 - batch.dones) * next_value
-            q_data = self.critic(obs, batch.actions)
-            loss_q = critic_loss(q_data, targets)
+            with self.autocast():
+                with torch.no_grad():
+                    q_next = self.critic_target.forward_repeated(self.normalizer(next_obs),
+                                                                 support_next)
+                    q_next = q_next.min(0).values.view(-1, k)
+                    q_beta = cfg.beta if cfg.q_beta is None else cfg.q_beta
+                    next_value = torch.zeros_like(batch.rewards)
+                    next_value[live] = support_value(q_next, q_beta)
+                    targets = batch.rewards + cfg.gamma * (1.0 - batch.dones) * next_value
+                q_data = self.critic(obs, batch.actions)
+                loss_q = critic_loss(q_data, targets)
             check_finite({"critic_loss": loss_q.detach()}, self.updates)
             self.optimizers["critic"].zero_grad(set_to_none=True)
             loss_q.backward()
@@ -294,15 +297,16 @@ class QGPO(AgentBase):
             ema_update(self.critic_target, self.critic, 1.0 - cfg.tau)
             out.update(critic_loss=loss_q.detach(), q_mean=q_data.detach().mean())
         if energy_due:
-            t = torch.randint(0, self.diffusion.steps, (size,), generator=self.generator)
-            t_rep = repeat_rows(t, k)
-            noise = torch.randn(support_s.shape, generator=self.generator)
-            noisy = (
-                self.diffusion.sqrt_alpha_bars[t_rep, None] * support_s
-                + self.diffusion.sqrt_one_minus_alpha_bars[t_rep, None] * noise
-            )
-            energies = self.energy(repeat_rows(obs, k), noisy, t_rep).view(size, k)
-            loss_f = contrastive_energy_loss(energies, q_support, cfg.beta)
+            with self.autocast():
+                t = torch.randint(0, self.diffusion.steps, (size,), generator=self.generator)
+                t_rep = repeat_rows(t, k)
+                noise = torch.randn(support_s.shape, generator=self.generator)
+                noisy = (
+                    self.diffusion.sqrt_alpha_bars[t_rep, None] * support_s
+                    + self.diffusion.sqrt_one_minus_alpha_bars[t_rep, None] * noise
+                )
+                energies = self.energy(repeat_rows(obs, k), noisy, t_rep).view(size, k)
+                loss_f = contrastive_energy_loss(energies, q_support, cfg.beta)
             check_finite({"energy_loss": loss_f.detach()}, self.updates)
             self.optimizers["energy"].zero_grad(set_to_none=True)
             loss_f.backward()

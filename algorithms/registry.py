@@ -52,8 +52,13 @@ def make_config(
     return with_overrides(config, overrides) if overrides else config
 
 
-def make_algorithm(name: str, spec: Spec, config: Any | None = None, seed: int = 0) -> Algorithm:
-    """Build an algorithm from its (resolved) config; the default config when None."""
+def make_algorithm(
+    name: str, spec: Spec, config: Any | None = None, seed: int = 0, precision: str = "float32"
+) -> Algorithm:
+    """Build an algorithm from its (resolved) config (the default config when None), training
+    in `precision` ("float32", or "bfloat16" mixed precision: `AgentBase.autocast`)."""
     module = algorithm_module(name)
     cls = module.ALGORITHM
-    return cls(config if config is not None else module.Config(), spec, seed=seed)  # type: ignore[no-any-return]
+    algorithm = cls(config if config is not None else module.Config(), spec, seed=seed)
+    algorithm.set_precision(precision)
+    return algorithm  # type: ignore[no-any-return]

@@ -361,7 +361,7 @@ class RHDif(nn.Module):
 
     def _backbone(self, latent: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
         h = self.trunk(self.trunk_in(self.fusion.fuse(latent, context)))
-        return self.head(F.silu(self.head_norm(h)))
+        return self.head(F.silu(self.head_norm(h))).float()
 
     def forward(self, noisy: torch.Tensor, t: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
         """(N, act), (N,) step indices, (N, D) context -> predicted noise (N, act)."""

@@ -87,7 +87,8 @@ def first_critic(critic: CriticEnsemble, obs: torch.Tensor, actions: torch.Tenso
     x = torch.cat([obs, actions], dim=-1)
     for linear, norm in zip(net.hidden, net.norms, strict=True):
         x = net.activation(norm(torch.addmm(linear.bias[0].detach(), x, linear.weight[0].detach())))
-    return torch.addmm(net.head.bias[0].detach(), x, net.head.weight[0].detach()).squeeze(-1)
+    head = torch.addmm(net.head.bias[0].detach(), x, net.head.weight[0].detach())
+    return head.float().squeeze(-1)
 
 
 class TD3BC(AgentBase):
@@ -112,17 +113,18 @@ class TD3BC(AgentBase):
 
     def update(self, batch: Batch) -> dict[str, float]:
         config = self.config
-        obs = self.normalizer(batch.observations)
-        next_obs = self.normalizer(batch.next_observations)
-        noise = torch.randn(batch.actions.shape, generator=self.generator)
-        with torch.no_grad():
-            next_actions = target_actions(
-                self.actor_target(next_obs), noise, config.policy_noise, config.noise_clip
-            )
-            next_q = self.critic_target(next_obs, next_actions).min(0).values
-            targets = batch.rewards + config.discount * (1.0 - batch.dones) * next_q
-        q = self.critic(obs, batch.actions)
-        losses = {"critic_loss": critic_loss(q, targets)}
+        with self.autocast():
+            obs = self.normalizer(batch.observations)
+            next_obs = self.normalizer(batch.next_observations)
+            noise = torch.randn(batch.actions.shape, generator=self.generator)
+            with torch.no_grad():
+                next_actions = target_actions(
+                    self.actor_target(next_obs), noise, config.policy_noise, config.noise_clip
+                )
+                next_q = self.critic_target(next_obs, next_actions).min(0).values
+                targets = batch.rewards + config.discount * (1.0 - batch.dones) * next_q
+            q = self.critic(obs, batch.actions)
+            losses = {"critic_loss": critic_loss(q, targets)}
         check_finite(losses, self.updates)
         optimizer = self.optimizers["critic"]
         optimizer.zero_grad(set_to_none=True)
@@ -130,9 +132,10 @@ class TD3BC(AgentBase):
         optimizer.step()
         extra = {"q_mean": q.detach().mean()}
         if (self.updates + 1) % config.policy_delay == 0:
-            policy_actions = self.actor(obs)
-            q_pi = first_critic(self.critic, obs, policy_actions)
-            loss, lmbda = actor_loss(q_pi, policy_actions, batch.actions, config.alpha)
+            with self.autocast():
+                policy_actions = self.actor(obs)
+                q_pi = first_critic(self.critic, obs, policy_actions)
+                loss, lmbda = actor_loss(q_pi, policy_actions, batch.actions, config.alpha)
             check_finite({"actor_loss": loss}, self.updates)
             optimizer = self.optimizers["actor"]
             optimizer.zero_grad(set_to_none=True)

@@ -50,6 +50,8 @@ class PipelinePreset:
     log_every: int = 100
     eval_every: int = 0
     seed: int = 0
+    precision: str = "float32"
+    """Training arithmetic of every method (TrainConfig.precision)."""
 
 
 def _small() -> PipelinePreset:
@@ -173,7 +175,8 @@ def run_pipeline(
     started = time.perf_counter()
     stages: dict[str, float] = {}
     params = {"preset": config.name, "methods": ",".join(m.label for m in config.methods),
-              "eval.episodes": config.eval_episodes, "collect.episodes": config.collect.episodes}
+              "eval.episodes": config.eval_episodes, "collect.episodes": config.collect.episodes,
+              "train.precision": config.precision}
     with tracked_run(tracking, "pipeline", f"pipeline-{config.name}", params,
                      {"out": str(out)}) as parent:
         child = replace(tracking, parent_run_id=parent.run_id)
@@ -225,7 +228,7 @@ def _collect(
 
 def _train_one(
     method: Method, dataset: str, out: str, seed: int, log_every: int, eval_every: int,
-    tracking: TrackingConfig,
+    precision: str, tracking: TrackingConfig,
 ) -> str:
     """One training job (a Ray task): returns the final checkpoint's path."""
     from didrive.algorithms.registry import make_config
@@ -236,6 +239,7 @@ def _train_one(
         algo=method.algo, data=dataset, out=out, steps=method.steps, seed=seed,
         log_every=log_every, checkpoint_every=max(method.steps // 2, 1), progress=False,
         eval_every=eval_every, eval_episodes=1, eval_vehicles=40, eval_max_steps=200,
+        precision=precision,
     )
     algorithm = make_config(method.algo, {}, method.overrides)
     result = train_tracked(train_config, algorithm, tracking, tags={"method": method.label})
@@ -261,7 +265,7 @@ def _train_all(
             continue
         say(f"[2/4] train {method.label} ({method.algo}, {method.steps} updates)")
         ref = task.remote(method, str(dataset), str(out / method.label), config.seed,
-                          config.log_every, config.eval_every, tracking)
+                          config.log_every, config.eval_every, config.precision, tracking)
         pending[ref] = method.label
     while pending:
         ready, _ = ray.wait(list(pending), num_returns=1)

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 import yaml
 
-from didrive.algorithms.base import Algorithm, NonFiniteLossError, Spec
+from didrive.algorithms.base import Algorithm, NonFiniteLossError, Spec, check_precision
 from didrive.algorithms.checkpoint import save_checkpoint
 from didrive.algorithms.config import to_dict
 from didrive.algorithms.registry import ALGORITHM_NAMES, make_algorithm
@@ -69,6 +69,11 @@ class TrainConfig:
     checkpoint_every: int = 10_000
     threads: int = 1
     """torch intra-op threads; one is fastest for these network sizes on a shared CPU."""
+    precision: str = "float32"
+    """"float32", or "bfloat16" mixed precision (`AgentBase.autocast`: matmuls in bf16, weights,
+    optimiser state and losses float32). On a CPU with bf16 matrix units (AMX) it trains
+    1.2–2× faster (`didrive bench train`, `bench policy`), at the cost of bf16 rounding in
+    every forward pass; without them it can be slower."""
     progress: bool = True
     eval_every: int = 0
     """Closed-loop evaluation every N updates (0: never); a multiple of log_every. Its
@@ -87,6 +92,7 @@ class TrainConfig:
             value = getattr(self, name)
             if value < 1:
                 raise ValueError(f"{name.replace('_', '-')}: must be >= 1, got {value}")
+        check_precision(self.precision)
         if not self.reward_scale > 0:
             raise ValueError(f"reward_scale: must be > 0, got {self.reward_scale}")
         if self.eval_every < 0 or self.eval_every % self.log_every:
@@ -163,7 +169,8 @@ def train(
             Path(config.data), config.validation_fraction, config.seed, next_observations=False
         )
     transitions, spec = training_data(dataset, config.reward_scale)
-    algorithm = make_algorithm(config.algo, spec, algorithm_config, seed=config.seed)
+    algorithm = make_algorithm(config.algo, spec, algorithm_config, seed=config.seed,
+                               precision=config.precision)
     facts = run_facts(config, algorithm_config)
     (out / CONFIG_NAME).write_text(yaml.safe_dump(facts, sort_keys=False))
     batch_size = int(algorithm_config.batch_size)

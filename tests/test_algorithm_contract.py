@@ -3,6 +3,8 @@
 Finite losses; every trainable parameter changes; `act` shape and range; save -> load gives
 identical actions; same seed => identical losses and actions (and another seed does not);
 poisoned weights stop `update` with NonFiniteLossError; the config round-trips through a dict.
+bf16 mixed-precision training keeps every weight, gradient and optimiser state float32, replays
+a seed, and stays near the float32 run.
 Small networks keep this fast; the algorithms' own tests show learning at realistic settings.
 """
 
@@ -59,9 +61,9 @@ def task():  # type: ignore[no-untyped-def]
     return multimodal_bandit(n=256, seed=0)
 
 
-def build(name: str, task, seed: int = 0) -> AgentBase:  # type: ignore[no-untyped-def]
+def build(name: str, task, seed: int = 0, precision: str = "float32") -> AgentBase:  # type: ignore[no-untyped-def]
     config = make_config(name, {"batch_size": BATCH}, SMALL[name])
-    algorithm = make_algorithm(name, task.spec, config, seed=seed)
+    algorithm = make_algorithm(name, task.spec, config, seed=seed, precision=precision)
     assert isinstance(algorithm, AgentBase)
     return algorithm
 
@@ -148,3 +150,45 @@ def test_config_round_trips(name: str) -> None:
     config = make_config(name, {}, SMALL[name])
     assert from_dict(type(config), copy.deepcopy(to_dict(config))) == config
     assert config.batch_size > 0
+
+
+def _float_tensors(value: Any) -> list[torch.Tensor]:
+    if isinstance(value, torch.Tensor):
+        return [value] if value.is_floating_point() else []
+    if isinstance(value, dict):
+        return [t for item in value.values() for t in _float_tensors(item)]
+    if isinstance(value, list | tuple):
+        return [t for item in value for t in _float_tensors(item)]
+    return []
+
+
+@pytest.mark.parametrize("name", ALGORITHM_NAMES)
+def test_bfloat16_mixed_precision_contract(name: str, task) -> None:
+    """Every stage runs under autocast: finite float losses, float32 weights, gradients and
+    optimiser state, every parameter changes, a seed replays; the first update's losses are
+    those of float32 to bf16 accuracy but not identical (autocast really ran)."""
+    mixed, exact = build(name, task, precision="bfloat16"), build(name, task)
+    before = {n: p.detach().clone() for n, p in mixed.nets.named_parameters() if p.requires_grad}
+    logs = run_updates(mixed, task)
+    exact_logs = run_updates(exact, task)
+    for log in logs:
+        assert all(isinstance(v, float) and torch.isfinite(torch.tensor(v)) for v in log.values())
+    first, exact_first = logs[0], exact_logs[0]
+    losses = [key for key in first if key.endswith("_loss")]
+    assert losses and any(first[key] != exact_first[key] for key in losses)
+    for key in losses:
+        assert abs(first[key] - exact_first[key]) <= 0.05 * abs(exact_first[key]) + 0.02, key
+    unchanged = [n for n, p in mixed.nets.named_parameters()
+                 if p.requires_grad and torch.equal(p.detach(), before[n])]
+    assert not unchanged, f"parameters that never changed: {unchanged}"
+    tensors = [*mixed.nets.parameters(), *mixed.nets.buffers(),
+               *(p.grad for p in mixed.nets.parameters() if p.grad is not None),
+               *_float_tensors([opt.state_dict()["state"] for opt in mixed.optimizers.values()])]
+    assert {t.dtype for t in tensors} == {torch.float32}
+    assert run_updates(build(name, task, precision="bfloat16"), task) == logs
+    assert mixed.act(states(task)).dtype == torch.float32
+
+
+def test_unknown_precision_is_refused(task) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(ValueError, match="precision: must be one of float32, bfloat16"):
+        build("td3_bc", task, precision="float16")

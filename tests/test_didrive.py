@@ -327,7 +327,7 @@ def test_losses_fall_on_real_driving_steps() -> None:
 @pytest.mark.slow
 def test_bench_policy_reports_every_figure(capsys) -> None:
     """`didrive bench policy --json` at the paper's sizes, with few repeats: the latency keys,
-    the batched float32 / bfloat16 per-state times and both training stages."""
+    the batched float32 / bfloat16 per-state times and both training stages (also in bf16)."""
     from didrive.platform.cli import main
 
     assert main(["bench", "policy", "--repeats", "4", "--train-steps", "1", "--json"]) == 0
@@ -338,3 +338,5 @@ def test_bench_policy_reports_every_figure(capsys) -> None:
         assert report[key] > 0, key
     assert set(report["batched_ms_per_state"]) == {"float32", "bfloat16"}
     assert min(report["batched_ms_per_state"].values()) > 0
+    assert set(report["train_steps_per_s_bf16"]) == {"stage1", "stage2"}
+    assert min(report["train_steps_per_s_bf16"].values()) > 0

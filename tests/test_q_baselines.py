@@ -34,9 +34,10 @@ def unnormalised(task: ToyTask):
     return dataclasses.replace(task.spec, obs_mean=None, obs_std=None)
 
 
-def train(name: str, task: ToyTask, steps: int, seed: int = 0, **extra):
+def train(name: str, task: ToyTask, steps: int, seed: int = 0, precision: str = "float32",
+          **extra):
     config = make_config(name, overrides={**OVERRIDES[name], **extra})
-    algo = make_algorithm(name, unnormalised(task), config, seed=seed)
+    algo = make_algorithm(name, unnormalised(task), config, seed=seed, precision=precision)
     generator = torch.Generator().manual_seed(seed)
     for _ in range(steps):
         out = algo.update(task.transitions.sample(config.batch_size, generator))
@@ -49,10 +50,12 @@ GAP_MARGIN = 0.1
 POINT_MASS = [("iql", 600, 3.0), ("td3_bc", 600, 1.5), ("cql", 400, 2.0)]
 
 
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
 @pytest.mark.parametrize(("name", "steps", "margin"), POINT_MASS)
-def test_point_mass_beats_behaviour(name: str, steps: int, margin: float) -> None:
+def test_point_mass_beats_behaviour(name: str, steps: int, margin: float, precision: str) -> None:
+    """Also in bf16 mixed precision, with the same margin (measured: docs/notes/baselines-q.md)."""
     task = point_mass()
-    algo, out = train(name, task, steps)
+    algo, out = train(name, task, steps, precision=precision)
     assert all(math.isfinite(v) for v in out.values())
     score = task.evaluate(lambda obs: algo.act(obs))
     assert score > task.behaviour_return + margin, (score, task.behaviour_return)
@@ -161,6 +164,38 @@ def test_cql_q_many_chunked_gradients_equal_autograd(
     assert all(p.grad is None for p in critic.parameters())
 
 
+def test_cql_q_many_backward_under_bf16_autocast() -> None:
+    """Mixed precision through the hand-written backward (custom_fwd/custom_bwd): float32
+    gradients of the float32 weights and actions, as close to the float32 ones as autograd's
+    own bf16 gradients are (measured: action gradients 8–9 % off, weights 0.2–2.4 %)."""
+    torch.manual_seed(0)
+    critic = cql.CriticEnsemble(7, 2, members=2, config=cql.DEEP)
+    obs = torch.randn(16, 7)
+    actions = (torch.rand(16, 9, 2) * 2 - 1).requires_grad_()
+
+    def grads(mixed: bool, fast: bool) -> list[torch.Tensor]:
+        critic.zero_grad(set_to_none=True)
+        actions.grad = None
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=mixed):
+            if fast:
+                q = cql.q_many(critic, cql.state_features(critic, obs), actions)
+            else:
+                q = critic(obs.repeat_interleave(9, 0), actions.reshape(-1, 2)).view(2, 16, 9)
+            loss = q.logsumexp(-1).pow(2).sum()
+        assert q.dtype == torch.float32
+        loss.backward()
+        return [actions.grad.clone()] + [p.grad.clone() for p in critic.parameters()]
+
+    exact = grads(False, False)
+    for reference, fast, autograd in zip(exact, grads(True, True), grads(True, False),
+                                         strict=True):
+        assert fast.dtype == torch.float32
+        assert not torch.equal(reference, fast), "autocast changed nothing"
+        error = float((fast - reference).norm() / reference.norm())
+        autograd_error = float((autograd - reference).norm() / reference.norm())
+        assert error < 1.5 * autograd_error + 0.01, (error, autograd_error)
+
+
 def test_cql_deterministic_backup_changes_only_the_td_target() -> None:
     """d3rlpy's backup (tanh μ(s')) vs CORL's sampled a': same penalty, different TD loss."""
     task = point_mass()
@@ -232,3 +267,22 @@ def test_cql_lagrange_variant_tunes_its_weight() -> None:
     # the penalty is below the threshold (10), so α' is pushed down
     assert first["penalty"] < config.lagrange_threshold
     assert second["lagrange_alpha"] < first["lagrange_alpha"] <= 1.0
+
+
+@pytest.mark.slow
+def test_bench_train_cross_check_reports_both_precisions(driving_dataset) -> None:
+    """`didrive bench train --json` on a real dataset file against the real d3rlpy 2.8.1: the
+    like-for-like float32 ratio and, beside it, the bf16 mixed-precision one, each with its
+    agreement figures; both of ours saw the same minibatches, so they stay close."""
+    from didrive.platform.bench.train import CROSS_CHECKED, run_train_bench
+
+    report = run_train_bench(data=driving_dataset, steps=8, batch_sizes=(32,), speed_steps=0)
+    assert set(report["ratio_vs_d3rlpy"]) == set(report["ratio_vs_d3rlpy_bf16"]) == set(
+        CROSS_CHECKED)
+    for name in CROSS_CHECKED:
+        result = report["cross_check"][name]
+        assert min(result["ratio"], result["ratio_bf16"], result["d3rlpy_steps_per_s"]) > 0
+        for key in ("mean_q_data", "action_mse"):
+            assert math.isfinite(result[key]) and math.isfinite(result[f"{key}_bf16"])
+        assert abs(result["action_mse"] - result["action_mse_bf16"]) < 0.05, result
+    assert len(report["lines"]) == 1 + len(CROSS_CHECKED)

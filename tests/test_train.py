@@ -46,6 +46,24 @@ def test_cli_trains_logs_and_checkpoints(driving_dataset: Path, tmp_path: Path, 
     assert "checkpoint" in capsys.readouterr().out
 
 
+def test_bfloat16_training_is_recorded_and_its_checkpoint_acts_in_float32(
+    driving_dataset: Path, tmp_path: Path, capsys
+) -> None:
+    out = tmp_path / "run"
+    code = main(["train", "--algo", FAST, "--data", str(driving_dataset), "--out", str(out),
+                 "--steps", "20", "--log-every", "10", "--no-progress", "--precision",
+                 "bfloat16", "batch_size=32"])
+    assert code == 0, capsys.readouterr().err
+    facts = yaml.safe_load((out / "config.yaml").read_text())
+    assert facts["train"]["precision"] == "bfloat16"
+    loaded = load_checkpoint(out / "checkpoint.pt", expect_algorithm=FAST)
+    assert loaded.meta["train"]["precision"] == "bfloat16"
+    assert all(p.dtype == torch.float32 for p in loaded.algorithm.nets.parameters())
+    assert loaded.algorithm.act(torch.zeros(3, OBS_DIM)).dtype == torch.float32
+    with pytest.raises(ValueError, match="precision: must be one of float32, bfloat16"):
+        TrainConfig(algo=FAST, data="d", out="o", precision="float16")
+
+
 def test_config_file_then_overrides(tmp_path: Path, capsys) -> None:
     path = tmp_path / "algo.yaml"
     path.write_text(yaml.safe_dump({"batch_size": 64, "alpha": 1.5}))

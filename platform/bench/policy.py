@@ -18,8 +18,9 @@ Batched: per-state time of one `act` call on BATCHED_STATES states, float32 agai
 `inference_dtype=bfloat16` (interleaved).
 
 Throughput: gradient steps per second at batch 1024 for stage 1 (RHDif behaviour loss) and
-stage 2 (3DICE: 16 critics, value, guidance with its noised copies). Random inputs in the
-driving layout; the numbers do not depend on values. The thread count is set to 1.
+stage 2 (3DICE: 16 critics, value, guidance with its noised copies), in float32 and in bf16
+mixed precision (`train_steps_per_s_bf16`, `AgentBase.autocast`). Random inputs in the driving
+layout; the numbers do not depend on values. The thread count is set to 1.
 """
 
 from __future__ import annotations
@@ -117,6 +118,11 @@ def run_policy_bench(
     stage1 = DiDrive(with_overrides(Config(), {"pretrain_steps": 10**9}), spec, seed=seed)
     stage1_rate = _throughput(stage1, data, train_steps)
     stage2_rate = _throughput(agent, data, train_steps)
+    mixed = {}
+    for stage, pretrain in (("stage1", 10**9), ("stage2", 0)):
+        twin = DiDrive(with_overrides(Config(), {"pretrain_steps": pretrain}), spec, seed=seed)
+        twin.set_precision("bfloat16")
+        mixed[stage] = round(_throughput(twin, data, train_steps), 3)
     params = {name: sum(p.numel() for p in agent.nets[name].parameters())
               for name in ("denoiser", "critic", "value", "guidance")}
     report: dict[str, Any] = {
@@ -133,6 +139,7 @@ def run_policy_bench(
         "critics": agent.config.critics,
         "train_steps_per_s_stage1": round(stage1_rate, 3),
         "train_steps_per_s_stage2": round(stage2_rate, 3),
+        "train_steps_per_s_bf16": mixed,
         "batch_size": agent.config.batch_size,
         "parameters": params,
         "threads": torch.get_num_threads(),
@@ -150,7 +157,8 @@ def run_policy_bench(
         + ", ".join(f"{name} {v:.2f} ms" for name, v in batched.items())
         + " (inference_dtype)",
         f"training at batch {report['batch_size']}: stage 1 {stage1_rate:.2f} steps/s, "
-        f"stage 2 {stage2_rate:.2f} steps/s",
+        f"stage 2 {stage2_rate:.2f} steps/s; bf16 mixed precision: stage 1 "
+        f"{mixed['stage1']:.2f}, stage 2 {mixed['stage2']:.2f} steps/s",
         "parameters: " + ", ".join(f"{k} {v:,}" for k, v in params.items()),
     ]
     return report

@@ -15,6 +15,11 @@ recorded before and after each cross-check. Then, on 2,048
 training rows, the agreement figures: mean Q(s, a) on dataset actions (ensemble mean) and the
 MSE of the deterministic action to the dataset action, for both.
 
+Ours also runs a third interleaved side in bf16 mixed precision (`AgentBase.autocast`) on the
+same minibatches: `ratio_vs_d3rlpy_bf16` and the `_bf16` agreement figures. That is not a
+like-for-like comparison (d3rlpy trains in float32) and is reported beside `ratio_vs_d3rlpy`,
+never in its place; the all-algorithm table likewise has a `steps_per_s_bf16` twin.
+
 d3rlpy is imported only here (a benchmark-only dependency).
 """
 
@@ -32,6 +37,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from didrive.algorithms.base import PRECISIONS
 from didrive.algorithms.registry import ALGORITHM_NAMES, make_algorithm, make_config
 from didrive.algorithms.replay import Transitions
 from didrive.data.loader import load_dataset
@@ -136,40 +142,56 @@ def cross_check(
     name: str, transitions: Transitions, spec: Any, d3_dataset: Any, steps: int, batch_size: int,
     seed: int,
 ) -> dict[str, Any]:
+    """Ours in float32 and in bf16 mixed precision against d3rlpy (float32), interleaved; both of
+    ours draw the same minibatches (two generators of one seed)."""
     config = make_config(name, overrides={"batch_size": batch_size, **LIKE_D3RLPY.get(name, {})})
-    ours = make_algorithm(name, spec, config, seed=seed)
-    generator = torch.Generator().manual_seed(seed)
+    ours = {precision: make_algorithm(name, spec, config, seed=seed, precision=precision)
+            for precision in PRECISIONS}
+    generators = {precision: torch.Generator().manual_seed(seed) for precision in PRECISIONS}
     theirs = d3rlpy_algorithm(name, batch_size, spec)
     theirs.build_with_dataset(d3_dataset)
+
+    def our_step(precision: str) -> Callable[[], None]:
+        algo, generator = ours[precision], generators[precision]
+
+        def step() -> None:
+            algo.update(transitions.sample(batch_size, generator))
+
+        return step
+
+    steps_of = {precision: our_step(precision) for precision in PRECISIONS}
+    steps_of["d3rlpy"] = lambda: theirs.update(d3_dataset.sample_transition_batch(batch_size))
     for _ in range(3):  # warm-up (allocator, first-call costs), not timed
-        ours.update(transitions.sample(batch_size, generator))
-        theirs.update(d3_dataset.sample_transition_batch(batch_size))
+        for step in steps_of.values():
+            step()
     load_before = os.getloadavg()[0]
-    seconds, cpu_seconds = timed_chunks(
-        {
-            "ours": lambda: ours.update(transitions.sample(batch_size, generator)),
-            "d3rlpy": lambda: theirs.update(d3_dataset.sample_transition_batch(batch_size)),
-        },
-        steps,
-    )
-    rows = torch.randperm(transitions.size, generator=generator)[:AGREEMENT_ROWS]
+    seconds, cpu_seconds = timed_chunks(steps_of, steps)
+    rows = torch.randperm(transitions.size, generator=torch.Generator().manual_seed(seed))
+    rows = rows[:AGREEMENT_ROWS]
     obs, actions = transitions.observations[rows], transitions.actions[rows]
-    with torch.no_grad():
-        our_q = ours.critic(ours.normalizer(obs), actions).mean(0)
-        our_actions = ours.act(obs)
+    load_after = os.getloadavg()[0]
+    theirs_rate = steps / seconds["d3rlpy"]
+    result: dict[str, Any] = {}
+    for precision, suffix in zip(PRECISIONS, ("", "_bf16"), strict=True):
+        algo = ours[precision]
+        with torch.no_grad():
+            our_q = algo.critic(algo.normalizer(obs), actions).mean(0)  # type: ignore[attr-defined]
+            our_actions = algo.act(obs)
+        rate = steps / seconds[precision]
+        result |= {
+            f"steps_per_s{suffix}": round(rate, 2),
+            f"ratio{suffix}": round(rate / theirs_rate, 3),
+            f"cpu_ratio{suffix}": round(cpu_seconds["d3rlpy"] / cpu_seconds[precision], 3),
+            f"mean_q_data{suffix}": round(float(our_q.mean()), 4),
+            f"action_mse{suffix}": round(float((our_actions - actions).pow(2).mean()), 4),
+        }
     their_q = theirs.predict_value(obs.numpy(), actions.numpy())
     their_actions = torch.as_tensor(theirs.predict(obs.numpy()))
-    load_after = os.getloadavg()[0]
-    ours_rate, theirs_rate = steps / seconds["ours"], steps / seconds["d3rlpy"]
     return {
-        "steps_per_s": round(ours_rate, 2),
+        **result,
         "d3rlpy_steps_per_s": round(theirs_rate, 2),
-        "ratio": round(ours_rate / theirs_rate, 3),
-        "cpu_ratio": round(cpu_seconds["d3rlpy"] / cpu_seconds["ours"], 3),
         "load_average": [round(load_before, 2), round(load_after, 2)],
-        "mean_q_data": round(float(our_q.mean()), 4),
         "d3rlpy_mean_q_data": round(float(np.mean(their_q)), 4),
-        "action_mse": round(float((our_actions - actions).pow(2).mean()), 4),
         "d3rlpy_action_mse": round(float((their_actions - actions).pow(2).mean()), 4),
     }
 
@@ -183,11 +205,12 @@ trains its behaviour model throughout and so re-samples support for every miniba
 def speed(
     name: str, transitions: Transitions, spec: Any, batch_size: int, steps: int,
     overrides: dict[str, Any] | None = None, prefill_support: bool = False,
+    precision: str = "float32",
 ) -> float:
     """Updates per second after two warm-up updates; `prefill_support` first draws QGPO's
     support for every row (its cached critic stage)."""
     algo = make_algorithm(name, spec, make_config(
-        name, overrides={"batch_size": batch_size, **(overrides or {})}))
+        name, overrides={"batch_size": batch_size, **(overrides or {})}), precision=precision)
     if prefill_support:
         algo.prefill_support(transitions)  # type: ignore[attr-defined]
     generator = torch.Generator().manual_seed(0)
@@ -225,15 +248,18 @@ def run_train_bench(
             name, transitions, spec, d3_dataset, steps, batch_sizes[0], seed
         )
         lines.append(
-            f"{name:7s} batch {batch_sizes[0]}: ours {result['steps_per_s']:7.1f} steps/s, "
-            f"d3rlpy {result['d3rlpy_steps_per_s']:7.1f} -> x{result['ratio']:.2f} (CPU time "
-            f"x{result['cpu_ratio']:.2f}; load {result['load_average'][0]:.1f} -> "
-            f"{result['load_average'][1]:.1f}); after "
-            f"{steps} steps mean Q(s,a) {result['mean_q_data']:.3f} vs "
-            f"{result['d3rlpy_mean_q_data']:.3f}, action MSE {result['action_mse']:.4f} vs "
+            f"{name:7s} batch {batch_sizes[0]}: ours {result['steps_per_s']:7.1f} steps/s "
+            f"(bf16 mixed {result['steps_per_s_bf16']:7.1f}), d3rlpy "
+            f"{result['d3rlpy_steps_per_s']:7.1f} -> x{result['ratio']:.2f} (bf16 "
+            f"x{result['ratio_bf16']:.2f}; CPU time x{result['cpu_ratio']:.2f}; load "
+            f"{result['load_average'][0]:.1f} -> {result['load_average'][1]:.1f}); after "
+            f"{steps} steps mean Q(s,a) {result['mean_q_data']:.3f} (bf16 "
+            f"{result['mean_q_data_bf16']:.3f}) vs {result['d3rlpy_mean_q_data']:.3f}, action "
+            f"MSE {result['action_mse']:.4f} ({result['action_mse_bf16']:.4f}) vs "
             f"{result['d3rlpy_action_mse']:.4f}"
         )
     table: dict[str, Any] = {}
+    table_bf16: dict[str, Any] = {}
     for name in ALGORITHM_NAMES if speed_steps > 0 else ():
         try:
             importlib.import_module(f"didrive.algorithms.{name}")
@@ -245,10 +271,14 @@ def run_train_bench(
             str(size): round(speed(name, transitions, spec, size, speed_steps), 2)
             for size in batch_sizes
         }
-        table[name] = rates
-        lines.append(
-            f"{name:13s} " + ", ".join(f"batch {k}: {v:7.2f} steps/s" for k, v in rates.items())
-        )
+        mixed = {
+            str(size): round(speed(name, transitions, spec, size, speed_steps,
+                                   precision="bfloat16"), 2)
+            for size in batch_sizes
+        }
+        table[name], table_bf16[name] = rates, mixed
+        lines.append(f"{name:13s} " + ", ".join(
+            f"batch {k}: {v:7.2f} steps/s (bf16 {mixed[k]:7.2f})" for k, v in rates.items()))
         if name == "qgpo":
             staged = {
                 str(size): round(speed(name, transitions, spec, size, speed_steps,
@@ -269,5 +299,7 @@ def run_train_bench(
         "cross_check": cross,
         "ratio_vs_d3rlpy": {name: cross[name]["ratio"] for name in CROSS_CHECKED},
         "cpu_ratio_vs_d3rlpy": {name: cross[name]["cpu_ratio"] for name in CROSS_CHECKED},
+        "ratio_vs_d3rlpy_bf16": {name: cross[name]["ratio_bf16"] for name in CROSS_CHECKED},
         "steps_per_s": table,
+        "steps_per_s_bf16": table_bf16,
     }

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 from typing import Any
 
 
 def register(commands: Any, bench: Any) -> None:
     """Add `pipeline`."""
+    from didrive.algorithms.base import PRECISIONS
     from didrive.platform.tracking import add_tracking_arguments
 
     del bench
@@ -21,6 +23,9 @@ def register(commands: Any, bench: Any) -> None:
     pipeline.add_argument("--out", default="runs/pipeline")
     pipeline.add_argument("--workers", type=int, default=2)
     pipeline.add_argument("--address", help="an existing Ray cluster (default: local Ray)")
+    pipeline.add_argument("--precision", choices=PRECISIONS,
+                          help="training arithmetic of every method (default: the preset's, "
+                          "float32); bfloat16 is mixed precision")
     add_tracking_arguments(pipeline)
     pipeline.set_defaults(func=cmd_pipeline)
 
@@ -33,6 +38,8 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
     if not tracking.enabled:
         raise ValueError("pipeline: tracking is part of the main job; drop --no-tracking")
     config = preset(args.preset)
+    if args.precision:
+        config = dataclasses.replace(config, precision=args.precision)
     result = run_pipeline(config, Path(args.out), tracking, workers=args.workers,
                           address=args.address)
     print()

@@ -15,6 +15,7 @@ from typing import Any
 def register(commands: Any, bench: Any) -> None:
     """Add `train` (no benchmarks)."""
     del bench
+    from didrive.algorithms.base import PRECISIONS
     from didrive.algorithms.registry import ALGORITHM_NAMES
     from didrive.platform.tracking import add_tracking_arguments
 
@@ -32,6 +33,8 @@ def register(commands: Any, bench: Any) -> None:
     train.add_argument("--log-every", type=int, default=100)
     train.add_argument("--checkpoint-every", type=int, default=10_000)
     train.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest here)")
+    train.add_argument("--precision", choices=PRECISIONS, default="float32",
+                       help="bfloat16: mixed-precision training (bf16 matmuls, float32 weights)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.add_argument("--eval-every", type=int, default=0,
                        help="closed-loop evaluation every N updates (eval/* learning curves)")
@@ -95,6 +98,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         log_every=args.log_every,
         checkpoint_every=args.checkpoint_every,
         threads=args.threads,
+        precision=args.precision,
         progress=not args.no_progress,
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
