@@ -34,7 +34,7 @@ from didrive.platform.tracking import TrackedRun, TrackingConfig, tracked_run
 
 SPECIAL_KEYS = ("algo", "row", "seed", "map", "vehicles")
 TRAIN_FIELDS = ("steps", "log_every", "checkpoint_every", "reward_scale", "validation_fraction",
-                "eval_every", "eval_episodes", "eval_max_steps", "eval_seed")
+                "eval_every", "eval_episodes", "eval_max_steps", "eval_seed", "precision")
 SWEEP_STATE = "sweep.json"
 
 
@@ -121,6 +121,7 @@ def load_sweep(path: Path, size: str | None = None) -> Sweep:
 
 
 def _validate(sweep: Sweep) -> None:
+    from didrive.algorithms.base import check_precision
     from didrive.algorithms.registry import ALGORITHM_NAMES
     from didrive.platform.ablation import ROWS
 
@@ -135,6 +136,11 @@ def _validate(sweep: Sweep) -> None:
     unknown = sorted(set(sweep.train) - set(TRAIN_FIELDS))
     if unknown:
         raise SweepError(f"{where}: train: unknown field(s) {', '.join(unknown)}")
+    if "precision" in sweep.train:
+        try:
+            check_precision(sweep.train["precision"])
+        except ValueError as error:
+            raise SweepError(f"{where}: train.{error}") from None
     if "path" not in sweep.data and "collect" not in sweep.data:
         raise SweepError(f"{where}: data needs `path:` (a dataset) or `collect:` (settings)")
     if sweep.searcher == "optuna" and any(len(v) > 1 for v in sweep.grid.values()):

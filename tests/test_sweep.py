@@ -58,6 +58,13 @@ def test_bad_sweep_files_are_refused(tmp_path: Path) -> None:
         load_sweep(bad)
     with pytest.raises(SweepError, match="no size 'huge'"):
         load_sweep(SWEEPS / "ablation.yaml", "huge")
+    bad.write_text("name: x\ndata: {path: /nope}\n"
+                   "train: {steps: 10, eval_every: 5, precision: float16}\n")
+    with pytest.raises(SweepError, match=r"train\.precision: must be one of float32, bfloat16"):
+        load_sweep(bad)
+    bad.write_text("name: x\ndata: {path: /nope}\n"
+                   "train: {steps: 10, eval_every: 5, precision: bfloat16}\n")
+    assert load_sweep(bad).train["precision"] == "bfloat16"
 
 
 def test_smoke_ablation_sweep_logs_children_and_reruns(tmp_path: Path, capsys) -> None:
