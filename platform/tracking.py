@@ -46,12 +46,33 @@ class TrackingConfig:
 
 
 def resolve_tracking_uri(cli_value: str | None = None) -> str:
-    """--tracking-uri, then $MLFLOW_TRACKING_URI, then an absolute sqlite path in the cwd."""
+    """--tracking-uri, then $MLFLOW_TRACKING_URI, then an absolute sqlite path in the cwd.
+
+    A plain directory (or file:) URI is refused here in one line: it selects MLflow's file
+    store, which MLflow 3 refuses from deep inside its client unless MLFLOW_ALLOW_FILE_STORE
+    is set.
+    """
     if cli_value:
-        return cli_value
+        return _check_store(cli_value, "--tracking-uri")
     if os.environ.get("MLFLOW_TRACKING_URI"):
-        return os.environ["MLFLOW_TRACKING_URI"]
+        return _check_store(os.environ["MLFLOW_TRACKING_URI"], "MLFLOW_TRACKING_URI")
     return f"sqlite:///{Path.cwd() / 'mlflow.db'}"
+
+
+BARE_SCHEMES = ("databricks", "databricks-uc", "uc")
+"""MLflow tracking URIs that name a backend without `scheme://`."""
+
+
+def _check_store(uri: str, source: str) -> str:
+    file_store = uri.startswith("file:") or ("://" not in uri and uri not in BARE_SCHEMES)
+    allowed = os.environ.get("MLFLOW_ALLOW_FILE_STORE", "").lower() in ("1", "true")
+    if file_store and not allowed:
+        path = Path(uri.removeprefix("file://").removeprefix("file:")).expanduser().resolve()
+        raise ValueError(
+            f"{source} {uri!r} is a directory (MLflow's file store, which MLflow 3 refuses); "
+            f"use a database such as sqlite:///{path / 'mlflow.db'} or a server http://host:port"
+        )
+    return uri
 
 
 def artifact_location(uri: str) -> str | None:

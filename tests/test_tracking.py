@@ -31,6 +31,29 @@ def test_uri_resolution(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None
     assert resolve_tracking_uri() == f"sqlite:///{tmp_path / 'mlflow.db'}"
 
 
+@pytest.mark.parametrize("uri", ["/tmp/mlruns", "mlruns", "file:///tmp/mlruns"])
+def test_a_file_store_uri_is_one_clear_line(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys, uri: str
+) -> None:
+    """A directory as tracking URI (MLflow's file store, refused by MLflow 3 from deep in its
+    client) is refused at the boundary, from the flag and from the environment alike."""
+    from didrive.platform.cli import main
+
+    monkeypatch.delenv("MLFLOW_ALLOW_FILE_STORE", raising=False)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    with pytest.raises(ValueError, match=r"MLFLOW_TRACKING_URI .* is a directory"):
+        resolve_tracking_uri()
+    code = main(["pipeline", "--preset", "smoke", "--out", str(tmp_path / "p"),
+                 "--tracking-uri", uri])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "--tracking-uri" in err and "sqlite:///" in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    monkeypatch.setenv("MLFLOW_ALLOW_FILE_STORE", "true")  # MLflow's own opt-out is honoured
+    assert resolve_tracking_uri() == uri
+    assert resolve_tracking_uri("databricks") == "databricks"
+
+
 def test_train_run_params_metrics_tags_and_checkpoint(
     driving_dataset: Path, tmp_path: Path, mlflow_store: str
 ) -> None:
