@@ -297,7 +297,7 @@ def select_by_ensemble_mean(
     if action_weight is None:
         action_weight = critic_action_weight(critic, states.shape[1], candidates.shape[1])
     q = critic.forward_repeated(states.to(dtype), candidates.to(dtype), action_weight)
-    best = q.float().mean(0).view(-1, count).argmax(1)
+    best = q.mean(0).view(-1, count).argmax(1)  # q is float32 (forward_repeated)
     return candidates.view(-1, count, candidates.shape[1])[torch.arange(len(best)), best]
 
 

@@ -227,19 +227,19 @@ def _collect(
 
 
 def _train_one(
-    method: Method, dataset: str, out: str, seed: int, log_every: int, eval_every: int,
-    precision: str, tracking: TrackingConfig,
+    method: Method, dataset: str, out: str, preset: PipelinePreset, tracking: TrackingConfig,
 ) -> str:
-    """One training job (a Ray task): returns the final checkpoint's path."""
+    """One training job (a Ray task) with the preset's seed, logging, evaluation and precision:
+    returns the final checkpoint's path."""
     from didrive.algorithms.registry import make_config
     from didrive.platform.train import TrainConfig, train_tracked
 
-    eval_every = eval_every if eval_every and eval_every <= method.steps else 0
+    eval_every = preset.eval_every if preset.eval_every <= method.steps else 0
     train_config = TrainConfig(
-        algo=method.algo, data=dataset, out=out, steps=method.steps, seed=seed,
-        log_every=log_every, checkpoint_every=max(method.steps // 2, 1), progress=False,
+        algo=method.algo, data=dataset, out=out, steps=method.steps, seed=preset.seed,
+        log_every=preset.log_every, checkpoint_every=max(method.steps // 2, 1), progress=False,
         eval_every=eval_every, eval_episodes=1, eval_vehicles=40, eval_max_steps=200,
-        precision=precision,
+        precision=preset.precision,
     )
     algorithm = make_config(method.algo, {}, method.overrides)
     result = train_tracked(train_config, algorithm, tracking, tags={"method": method.label})
@@ -264,8 +264,7 @@ def _train_all(
             done[method.label] = final
             continue
         say(f"[2/4] train {method.label} ({method.algo}, {method.steps} updates)")
-        ref = task.remote(method, str(dataset), str(out / method.label), config.seed,
-                          config.log_every, config.eval_every, config.precision, tracking)
+        ref = task.remote(method, str(dataset), str(out / method.label), config, tracking)
         pending[ref] = method.label
     while pending:
         ready, _ = ray.wait(list(pending), num_returns=1)

@@ -53,6 +53,8 @@ backup, 1,000 updates end at mean Q(s, a) -5.43 (ours) vs -0.54 (d3rlpy); with d
 CHUNK_STEPS = 10
 """Updates per interleaved timing chunk (fewer when `steps` is small: at least 4 chunks)."""
 AGREEMENT_ROWS = 2048
+KEY_SUFFIX = {"float32": "", "bfloat16": "_bf16"}
+"""Report keys per precision of ours: `ratio` (float32, the like-for-like one), `ratio_bf16`."""
 
 
 @contextlib.contextmanager
@@ -172,8 +174,8 @@ def cross_check(
     load_after = os.getloadavg()[0]
     theirs_rate = steps / seconds["d3rlpy"]
     result: dict[str, Any] = {}
-    for precision, suffix in zip(PRECISIONS, ("", "_bf16"), strict=True):
-        algo = ours[precision]
+    for precision in PRECISIONS:
+        algo, suffix = ours[precision], KEY_SUFFIX[precision]
         with torch.no_grad():
             our_q = algo.critic(algo.normalizer(obs), actions).mean(0)  # type: ignore[attr-defined]
             our_actions = algo.act(obs)
