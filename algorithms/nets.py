@@ -11,9 +11,10 @@ modules in a Python loop.
 from __future__ import annotations
 
 import copy
+import functools
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, TypeVar
 
@@ -22,8 +23,10 @@ import torch.nn.functional as F
 from torch import nn
 
 Activation = Literal["relu", "mish", "silu", "gelu", "tanh"]
-_ACTIVATIONS: dict[str, type[nn.Module]] = {
-    "relu": nn.ReLU,
+_ACTIVATIONS: dict[str, Callable[[], nn.Module]] = {
+    # In place: ReLU's backward needs only its output, and what it overwrites (a linear's or a
+    # LayerNorm's fresh output) is needed by no backward, so no extra activation is allocated.
+    "relu": functools.partial(nn.ReLU, inplace=True),
     "mish": nn.Mish,
     "silu": nn.SiLU,
     "gelu": nn.GELU,
@@ -124,10 +127,10 @@ class CriticEnsemble(nn.Module):
         members = net.members
         state_part = torch.baddbmm(first.bias, observations.unsqueeze(0).expand(members, -1, -1),
                                    first.weight[:, :obs_dim])  # (M, B, H)
-        if observations.shape[0] != 1:  # one state broadcasts over its actions
-            state_part = state_part.repeat_interleave(repeats, dim=1)
         weight = first.weight[:, obs_dim:] if action_weight is None else action_weight
-        x = torch.baddbmm(state_part, actions.unsqueeze(0).expand(members, -1, -1), weight)
+        x = torch.bmm(actions.unsqueeze(0).expand(members, -1, -1), weight)  # (M, B·r, H)
+        # Each state's part added to its r rows by broadcasting (no repeated copy of it).
+        x.view(members, observations.shape[0], repeats, x.shape[-1]).add_(state_part.unsqueeze(2))
         relu = isinstance(net.activation, nn.ReLU)
         for index, norm in enumerate(net.norms):
             if index:

@@ -6,9 +6,14 @@ store. With an address, join that cluster. Workers run one BLAS/OpenMP thread ea
 
 from __future__ import annotations
 
+import os
+
 import ray
 
-WORKER_ENV = {"PYGAME_HIDE_SUPPORT_PROMPT": "1", "OMP_NUM_THREADS": "1"}
+from didrive.platform.allocator import MALLOC_ENV
+
+WORKER_ENV = {"PYGAME_HIDE_SUPPORT_PROMPT": "1", "OMP_NUM_THREADS": "1", **MALLOC_ENV}
+"""Every worker's environment; MALLOC_ENV keeps freed tensor memory mapped (allocator.py)."""
 
 
 def init_ray(address: str | None, num_cpus: int) -> bool:
@@ -17,9 +22,11 @@ def init_ray(address: str | None, num_cpus: int) -> bool:
         return False
     runtime_env = {"env_vars": dict(WORKER_ENV)}
     if address:
-        # A Ray Job may set OMP_NUM_THREADS in its own runtime_env, and Ray refuses to merge two
-        # values of one key; Ray already gives each 1-CPU worker OMP_NUM_THREADS=1 by default.
-        env = {k: v for k, v in WORKER_ENV.items() if k != "OMP_NUM_THREADS"}
+        # A Ray Job may set OMP_NUM_THREADS (or any of these) in its own runtime_env, which its
+        # driver then sees in its environment, and Ray refuses to merge two values of one key;
+        # Ray already gives each 1-CPU worker OMP_NUM_THREADS=1 by default.
+        env = {k: v for k, v in WORKER_ENV.items()
+               if k != "OMP_NUM_THREADS" and k not in os.environ}
         ray.init(address=address, runtime_env={"env_vars": env}, log_to_driver=True)
     else:
         ray.init(

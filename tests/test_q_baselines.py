@@ -285,4 +285,10 @@ def test_bench_train_cross_check_reports_both_precisions(driving_dataset) -> Non
         for key in ("mean_q_data", "action_mse"):
             assert math.isfinite(result[key]) and math.isfinite(result[f"{key}_bf16"])
         assert abs(result["action_mse"] - result["action_mse_bf16"]) < 0.05, result
-    assert len(report["lines"]) == 1 + len(CROSS_CHECKED)
+        assert min(result["gflop_per_update"], result["d3rlpy_gflop_per_update"]) > 0
+        assert 0 < result["ceiling_ratio"] < math.inf
+    # Our CQL computes its critics' state part once per state instead of once per action row.
+    cql = report["cross_check"]["cql"]
+    assert cql["gflop_per_update"] < 0.8 * cql["d3rlpy_gflop_per_update"], cql
+    assert report["matmul_ceiling_gflop_per_s"] > 0
+    assert len(report["lines"]) == 2 + 2 * len(CROSS_CHECKED)

@@ -15,6 +15,11 @@ recorded before and after each cross-check. Then, on 2,048
 training rows, the agreement figures: mean Q(s, a) on dataset actions (ensemble mean) and the
 MSE of the deterministic action to the dataset action, for both.
 
+What float32 allows at all: each side's matmul FLOPs per update (`matmul_flops`, counted by
+torch over two updates) and the GFLOP/s it reaches, against the rate of the dominant matmul
+shape on this thread (`gemm_rate`, the ceiling). `ceiling_ratio` is the ratio ours would reach
+if all its matmul FLOPs ran at that rate and nothing else took time.
+
 Ours also runs a third interleaved side in bf16 mixed precision (`AgentBase.autocast`) on the
 same minibatches: `ratio_vs_d3rlpy_bf16` and the `_bf16` agreement figures. That is not a
 like-for-like comparison (d3rlpy trains in float32) and is reported beside `ratio_vs_d3rlpy`,
@@ -27,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib
+import math
 import os
 import tempfile
 import time
@@ -166,6 +172,9 @@ def cross_check(
     for _ in range(3):  # warm-up (allocator, first-call costs), not timed
         for step in steps_of.values():
             step()
+    flops = {side: matmul_flops(steps_of[side]) for side in ("float32", "d3rlpy")}
+    steps_of["bfloat16"]()  # the bf16 side's minibatch generator stays in step with float32's
+    steps_of["bfloat16"]()
     load_before = os.getloadavg()[0]
     seconds, cpu_seconds = timed_chunks(steps_of, steps)
     rows = torch.randperm(transitions.size, generator=torch.Generator().manual_seed(seed))
@@ -189,13 +198,49 @@ def cross_check(
         }
     their_q = theirs.predict_value(obs.numpy(), actions.numpy())
     their_actions = torch.as_tensor(theirs.predict(obs.numpy()))
+    our_rate = steps / seconds["float32"]
     return {
         **result,
+        "gflop_per_update": round(flops["float32"] / 1e9, 4),
+        "d3rlpy_gflop_per_update": round(flops["d3rlpy"] / 1e9, 4),
+        "gflop_per_s": round(flops["float32"] * our_rate / 1e9, 1),
+        "d3rlpy_gflop_per_s": round(flops["d3rlpy"] * theirs_rate / 1e9, 1),
         "d3rlpy_steps_per_s": round(theirs_rate, 2),
         "load_average": [round(load_before, 2), round(load_after, 2)],
         "d3rlpy_mean_q_data": round(float(np.mean(their_q)), 4),
         "d3rlpy_action_mse": round(float((their_actions - actions).pow(2).mean()), 4),
     }
+
+
+def matmul_flops(step: Callable[[], None], calls: int = 2) -> float:
+    """Matmul FLOPs per call of `step`, forward and backward, averaged over `calls` calls (TD3-BC
+    updates its actor every second step): torch's FlopCounterMode counts mm/addmm/bmm/baddbmm,
+    2 per multiply-add; elementwise work and optimiser steps are not counted."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter:
+        for _ in range(calls):
+            step()
+    return counter.get_total_flops() / calls
+
+
+def gemm_rate(rows: int, width: int = 256, calls: int = 200, rounds: int = 5) -> float:
+    """GFLOP/s of the dominant matmul shape, (rows, width) @ (width, width) + bias, on this
+    thread: the best of `rounds` runs of `calls` (the ceiling any implementation's matmuls meet
+    here, whatever its overhead)."""
+    generator = torch.Generator().manual_seed(0)
+    x, w, b = (torch.randn(shape, generator=generator)
+               for shape in ((rows, width), (width, width), (width,)))
+    for _ in range(10):
+        torch.addmm(b, x, w)
+    best = math.inf
+    for _ in range(rounds):
+        started = time.perf_counter()
+        for _ in range(calls):
+            torch.addmm(b, x, w)
+        best = min(best, time.perf_counter() - started)
+    return 2.0 * rows * width * width * calls / best / 1e9
 
 
 QGPO_STAGED = {"behavior_updates": 0, "critic_start": 0}
@@ -245,10 +290,18 @@ def run_train_bench(
         f"transitions; rewards x{REWARD_SCALE}; 1 thread; load average before {load:.2f}",
     ]
     cross: dict[str, Any] = {}
+    ceiling = round(gemm_rate(batch_sizes[0]), 1)
+    lines.append(f"matmul ceiling: ({batch_sizes[0]}, 256) @ (256, 256) runs at {ceiling:.0f} "
+                 "GFLOP/s on this thread (best of 5)")
     for name in CROSS_CHECKED:
         cross[name] = result = cross_check(
             name, transitions, spec, d3_dataset, steps, batch_sizes[0], seed
         )
+        # The ratio ours would reach if every matmul FLOP it does ran at the ceiling and
+        # nothing else took any time: what float32 on this CPU allows at all.
+        result["ceiling_ratio"] = round(
+            ceiling / result["d3rlpy_gflop_per_s"]
+            * result["d3rlpy_gflop_per_update"] / result["gflop_per_update"], 2)
         lines.append(
             f"{name:7s} batch {batch_sizes[0]}: ours {result['steps_per_s']:7.1f} steps/s "
             f"(bf16 mixed {result['steps_per_s_bf16']:7.1f}), d3rlpy "
@@ -259,6 +312,12 @@ def run_train_bench(
             f"{result['mean_q_data_bf16']:.3f}) vs {result['d3rlpy_mean_q_data']:.3f}, action "
             f"MSE {result['action_mse']:.4f} ({result['action_mse_bf16']:.4f}) vs "
             f"{result['d3rlpy_action_mse']:.4f}"
+        )
+        lines.append(
+            f"{'':7s} matmul GFLOP per update {result['gflop_per_update']:.3f} vs "
+            f"{result['d3rlpy_gflop_per_update']:.3f}, GFLOP/s {result['gflop_per_s']:.0f} vs "
+            f"{result['d3rlpy_gflop_per_s']:.0f}: at most x{result['ceiling_ratio']:.2f} in "
+            "float32 here"
         )
     table: dict[str, Any] = {}
     table_bf16: dict[str, Any] = {}
@@ -301,6 +360,8 @@ def run_train_bench(
         "cross_check": cross,
         "ratio_vs_d3rlpy": {name: cross[name]["ratio"] for name in CROSS_CHECKED},
         "cpu_ratio_vs_d3rlpy": {name: cross[name]["cpu_ratio"] for name in CROSS_CHECKED},
+        "matmul_ceiling_gflop_per_s": ceiling,
+        "ceiling_ratio_vs_d3rlpy": {name: cross[name]["ceiling_ratio"] for name in CROSS_CHECKED},
         "ratio_vs_d3rlpy_bf16": {name: cross[name]["ratio_bf16"] for name in CROSS_CHECKED},
         "steps_per_s": table,
         "steps_per_s_bf16": table_bf16,

@@ -1,0 +1,62 @@
+"""glibc malloc thresholds that keep freed tensor memory mapped (torch on CPU).
+
+PyTorch's CPU allocator is plain malloc. glibc serves a block above its mmap threshold with
+fresh mmap'd pages and hands the top of its heap back to the kernel above its trim threshold.
+Both thresholds start low (128 KiB) and the mmap one only rises as big blocks are freed, so
+training steps and batched decisions, whose temporaries are a few hundred KiB to a few MiB
+(one 256-row float32 activation of width 256 is 256 KiB), map and zero fresh pages over and
+over: thousands of page faults per step. Fixed thresholds keep those pages in the heap, so
+the next step reuses them.
+
+Page faults per step on this project's machine (`ru_minflt`, float32, one thread), glibc's
+defaults -> these thresholds: DiDrive at batch 1024 stage 1 4,808 -> ~0 and stage 2 (16
+critics) 22,573 -> 0 per update; CQL 4,467 -> 95 and IQL 163 -> 0 per update at batch 256; a
+32-state lockstep decision 8,160 -> 0 per call (docs/notes/baselines-q.md, "Round 3").
+
+`MALLOC_ENV` sets the same thresholds for processes started later (Ray workers: glibc reads
+it at start-up, see `raycluster.WORKER_ENV`); `keep_freed_memory` sets them in the running
+process (the `didrive` command). Other C libraries ignore both.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import functools
+import os
+
+MMAP_THRESHOLD = 256 * 1024**2
+"""Blocks at least this big still get their own mapping (datasets, not per-step temporaries)."""
+TRIM_THRESHOLD = 1024**3
+"""Free memory at the heap's top kept before glibc returns it to the kernel."""
+MALLOC_ENV = {
+    "MALLOC_MMAP_THRESHOLD_": str(MMAP_THRESHOLD),
+    "MALLOC_TRIM_THRESHOLD_": str(TRIM_THRESHOLD),
+}
+_M_TRIM_THRESHOLD = -1  # glibc <malloc.h>
+_M_MMAP_THRESHOLD = -3
+
+
+@functools.cache
+def keep_freed_memory() -> bool:
+    """Fix both thresholds in this process; True when the C library is glibc and took them.
+
+    Thresholds the environment already sets (MALLOC_ENV's names) are the user's: left alone.
+    """
+    if any(key in os.environ for key in MALLOC_ENV):
+        return False
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        gnu_libc_version = libc.gnu_get_libc_version  # glibc only (musl has a no-op mallopt)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    del gnu_libc_version
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    mallopt.restype = ctypes.c_int
+    took_mmap = mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD) == 1
+    took_trim = mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD) == 1
+    return took_mmap and took_trim
