@@ -9,7 +9,7 @@ training, evaluation and after a checkpoint round trip, and models that need phy
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol, runtime_checkable
 
@@ -192,6 +192,13 @@ def seed_everything(seed: int) -> torch.Generator:
     torch.manual_seed(seed)
     np.random.seed(seed % (2**32))
     return torch.Generator().manual_seed(seed)
+
+
+def adam(parameters: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
+    """The optimiser of every algorithm: Adam with torch's fused kernel, one call per step for
+    all tensors instead of a Python loop over them (DiDrive's update 11 % faster at batch 256,
+    same losses; docs/notes/didrive.md)."""
+    return torch.optim.Adam(parameters, lr=lr, fused=True)
 
 
 def scalars(values: Mapping[str, torch.Tensor | float]) -> dict[str, float]:

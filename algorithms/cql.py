@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from didrive.algorithms.base import AgentBase, Batch, Spec, check_finite, scalars
+from didrive.algorithms.base import AgentBase, Batch, Spec, adam, check_finite, scalars
 from didrive.algorithms.nets import (
     CriticEnsemble,
     GaussianActor,
@@ -323,16 +323,17 @@ class CQL(AgentBase):
             {"critic": self.critic, "critic_target": self.critic_target, "actor": self.actor}
         )
         self.optimizers = {
-            "critic": _adam(self.critic, config.critic_lr),
-            "actor": _adam(self.actor, config.actor_lr),
+            "critic": adam(self.critic.parameters(), config.critic_lr),
+            "actor": adam(self.actor.parameters(), config.actor_lr),
         }
         self.fixed_log_alpha = torch.tensor(math.log(config.initial_entropy_alpha))
         if config.automatic_entropy_tuning:
             self.nets["entropy"] = LogScalar(config.initial_entropy_alpha)
-            self.optimizers["entropy"] = _adam(self.nets["entropy"], config.entropy_lr)
+            self.optimizers["entropy"] = adam(self.nets["entropy"].parameters(), config.entropy_lr)
         if config.lagrange:
             self.nets["lagrange"] = LogScalar(1.0)
-            self.optimizers["lagrange"] = _adam(self.nets["lagrange"], config.lagrange_lr)
+            self.optimizers["lagrange"] = adam(self.nets["lagrange"].parameters(),
+                                              config.lagrange_lr)
 
     def update(self, batch: Batch) -> dict[str, float]:
         config, n = self.config, self.config.n_actions
@@ -424,10 +425,6 @@ class CQL(AgentBase):
     def q_values(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """min_m Q_m(s, a) of raw observations, (B,) (for offline diagnostics)."""
         return self.critic(self.normalizer(observations), actions).min(0).values
-
-
-def _adam(module: nn.Module, lr: float) -> torch.optim.Adam:
-    return torch.optim.Adam(module.parameters(), lr=lr, fused=True)
 
 
 ALGORITHM = CQL

@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from didrive.algorithms.base import AgentBase, Batch, Spec, check_finite, scalars
+from didrive.algorithms.base import AgentBase, Batch, Spec, adam, check_finite, scalars
 from didrive.algorithms.diffusion import (
     Diffusion,
     DiffusionConfig,
@@ -391,7 +391,7 @@ class DiDrive(AgentBase):
         denoiser = RHDif(spec, self.normalizer, config.rhdif, config.rgse, config.cmcm)
         self.nets["denoiser"] = denoiser
         self.nets["diffusion"] = self.diffusion
-        self.optimizers["behaviour"] = torch.optim.Adam(denoiser.parameters(), config.behaviour_lr)
+        self.optimizers["behaviour"] = adam(denoiser.parameters(), config.behaviour_lr)
         self._inference: tuple[tuple[int, ...], FastPolicy] | None = None
         if config.dice_enabled:
             critic = CriticEnsemble(spec.obs_dim, spec.act_dim * config.critic_action_repeat,
@@ -403,10 +403,9 @@ class DiDrive(AgentBase):
                 "value": value, "value_ema": frozen_copy(value),
                 "guidance": guidance, "guidance_ema": frozen_copy(guidance),
             })
-            self.optimizers["critic"] = torch.optim.Adam(critic.parameters(), config.critic_lr)
-            self.optimizers["value"] = torch.optim.Adam(value.parameters(), config.value_lr)
-            self.optimizers["guidance"] = torch.optim.Adam(guidance.parameters(),
-                                                           config.guidance_lr)
+            self.optimizers["critic"] = adam(critic.parameters(), config.critic_lr)
+            self.optimizers["value"] = adam(value.parameters(), config.value_lr)
+            self.optimizers["guidance"] = adam(guidance.parameters(), config.guidance_lr)
 
     @property
     def stage(self) -> int:
@@ -517,9 +516,10 @@ class DiDrive(AgentBase):
     ) -> torch.Tensor:
         """act() with an explicit guidance scale; select=False returns all candidates (B·K, act).
 
-        Runs the fused `FastPolicy`, rebuilt only when a weight or buffer it reads has changed
-        (every in-place write bumps a tensor's version counter: optimiser steps, EMA updates,
-        load_state_dict).
+        Runs the fused `FastPolicy`, rebuilt only when a weight or buffer it reads may have
+        changed: after any update (the fused Adam kernel writes the weights without bumping
+        their version counters), and after any other in-place write (EMA, load_state_dict,
+        direct writes), which bumps a tensor's version counter.
         """
         key = self._inference_key()
         if self._inference is None or self._inference[0] != key:
@@ -530,7 +530,7 @@ class DiDrive(AgentBase):
         modules = [self.normalizer, self.nets["denoiser"]]
         if self.config.dice_enabled:
             modules += [self.nets["guidance_ema"], self.nets["critic"]]
-        key = [id(self.config), *(id(module) for module in modules)]
+        key = [self.updates, id(self.config), *(id(module) for module in modules)]
         for module in modules:
             key += [t._version for t in module.parameters()]
             key += [t._version for t in module.buffers()]

@@ -26,7 +26,7 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 
-from didrive.algorithms.base import AgentBase, Batch, Spec, check_finite, scalars
+from didrive.algorithms.base import AgentBase, Batch, Spec, adam, check_finite, scalars
 from didrive.algorithms.diffusion import (
     Diffusion,
     DiffusionConfig,
@@ -109,8 +109,8 @@ class DiffusionQL(AgentBase):
             "critic": self.critic, "critic_target": self.critic_target,
         })
         self.optimizers = {
-            "actor": torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr),
-            "critic": torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr),
+            "actor": adam(self.actor.parameters(), config.actor_lr),
+            "critic": adam(self.critic.parameters(), config.critic_lr),
         }
 
     def _actor_parameters(self) -> list[torch.nn.Parameter]:

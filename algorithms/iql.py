@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from didrive.algorithms.base import AgentBase, Batch, Spec, check_finite, scalars
+from didrive.algorithms.base import AgentBase, Batch, Spec, adam, check_finite, scalars
 from didrive.algorithms.nets import (
     CriticEnsemble,
     MLPConfig,
@@ -140,9 +140,9 @@ class IQL(AgentBase):
             "actor": self.actor,
         })
         self.optimizers = {
-            "critic": _adam(self.critic, config.critic_lr),
-            "value": _adam(self.value, config.value_lr),
-            "actor": _adam(self.actor, config.actor_lr),
+            "critic": adam(self.critic.parameters(), config.critic_lr),
+            "value": adam(self.value.parameters(), config.value_lr),
+            "actor": adam(self.actor.parameters(), config.actor_lr),
         }
 
     def update(self, batch: Batch) -> dict[str, float]:
@@ -189,11 +189,6 @@ class IQL(AgentBase):
     def q_values(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """min_m Q_m(s, a) of raw observations, (B,) (for offline diagnostics)."""
         return self.critic(self.normalizer(observations), actions).min(0).values
-
-
-def _adam(module: nn.Module, lr: float) -> torch.optim.Adam:
-    """Adam with the fused CPU/GPU kernel: one kernel per step instead of a loop over tensors."""
-    return torch.optim.Adam(module.parameters(), lr=lr, fused=True)
 
 
 ALGORITHM = IQL

@@ -29,7 +29,7 @@ from typing import Literal
 import torch
 from torch import nn
 
-from didrive.algorithms.base import AgentBase, Batch, Spec, check_finite, scalars
+from didrive.algorithms.base import AgentBase, Batch, Spec, adam, check_finite, scalars
 from didrive.algorithms.nets import GaussianActor, MLPConfig, ValueNet
 
 Divergence = Literal["soft_chi2", "chi2", "kl"]
@@ -181,11 +181,9 @@ class OptiDICE(AgentBase):
         )
         mult = self.multipliers
         self.optimizers = {
-            "value": torch.optim.Adam([*self.value.parameters(), mult.lamb_v], lr=config.lr),
-            "e": torch.optim.Adam([*self.e_net.parameters(), mult.lamb_e], lr=config.lr),
-            "actor": torch.optim.Adam(
-                [*self.actor.parameters(), mult.log_entropy_coeff], lr=config.lr
-            ),
+            "value": adam([*self.value.parameters(), mult.lamb_v], config.lr),
+            "e": adam([*self.e_net.parameters(), mult.lamb_e], config.lr),
+            "actor": adam([*self.actor.parameters(), mult.log_entropy_coeff], config.lr),
         }
         self.target_entropy = -float(spec.act_dim)
 

@@ -44,7 +44,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from didrive.algorithms.base import AgentBase, Batch, Spec, check_finite, scalars
+from didrive.algorithms.base import AgentBase, Batch, Spec, adam, check_finite, scalars
 from didrive.algorithms.diffusion import (
     Diffusion,
     DiffusionConfig,
@@ -186,9 +186,9 @@ class QGPO(AgentBase):
             "critic_target": self.critic_target, "energy": self.energy,
         })
         self.optimizers = {
-            "behavior": torch.optim.Adam(self.behavior.parameters(), lr=config.behavior_lr),
-            "critic": torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr),
-            "energy": torch.optim.Adam(self.energy.parameters(), lr=config.energy_lr),
+            "behavior": adam(self.behavior.parameters(), config.behavior_lr),
+            "critic": adam(self.critic.parameters(), config.critic_lr),
+            "energy": adam(self.energy.parameters(), config.energy_lr),
         }
         self.support_cache = SupportCache(config.support_actions, spec.act_dim)
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from didrive.algorithms.base import AgentBase, Batch, Spec, check_finite, scalars
+from didrive.algorithms.base import AgentBase, Batch, Spec, adam, check_finite, scalars
 from didrive.algorithms.nets import (
     CriticEnsemble,
     DeterministicActor,
@@ -107,8 +107,8 @@ class TD3BC(AgentBase):
             "actor_target": self.actor_target,
         })
         self.optimizers = {
-            "critic": torch.optim.Adam(self.critic.parameters(), lr=config.critic_lr, fused=True),
-            "actor": torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, fused=True),
+            "critic": adam(self.critic.parameters(), config.critic_lr),
+            "actor": adam(self.actor.parameters(), config.actor_lr),
         }
 
     def update(self, batch: Batch) -> dict[str, float]:
