@@ -238,14 +238,16 @@ class QGPO(AgentBase):
         """Draw the support of every row of `transitions` not cached yet, in one pass over the
         dataset (how the original pre-samples after behaviour training) instead of as
         minibatches bring the rows up. Call it once the behaviour model is final; returns the
-        number of rows drawn."""
+        number of rows drawn. Draws under the training precision, as the lazy fill in `update`
+        does, so a row's support does not depend on which of the two drew it."""
         drawn = 0
         for start in range(0, transitions.size, chunk):
             rows = torch.arange(start, min(start + chunk, transitions.size))
             new_rows, _ = self.support_cache.missing(rows)
             if len(new_rows):
-                self._draw_support(new_rows, transitions.observations[new_rows],
-                                   transitions.next_observations[new_rows])
+                with self.autocast():
+                    self._draw_support(new_rows, transitions.observations[new_rows],
+                                       transitions.next_observations[new_rows])
                 drawn += len(new_rows)
         return drawn
 
