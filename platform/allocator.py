@@ -21,7 +21,6 @@ process (the `didrive` command). Other C libraries ignore both.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import functools
 import os
 
@@ -45,16 +44,12 @@ def keep_freed_memory() -> bool:
     """
     if any(key in os.environ for key in MALLOC_ENV):
         return False
-    name = ctypes.util.find_library("c")
-    if name is None:
-        return False
     try:
-        libc = ctypes.CDLL(name)
-        gnu_libc_version = libc.gnu_get_libc_version  # glibc only (musl has a no-op mallopt)
+        libc = ctypes.CDLL(None)  # the symbols the interpreter is linked with: its C library
+        libc.gnu_get_libc_version  # noqa: B018 (glibc only; musl's mallopt does nothing)
         mallopt = libc.mallopt
     except (OSError, AttributeError):
         return False
-    del gnu_libc_version
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int
     took_mmap = mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD) == 1
