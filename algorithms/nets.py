@@ -243,14 +243,21 @@ def ema_update(target: nn.Module, online: nn.Module, decay: float) -> None:
 
 
 class SinusoidalEmbedding(nn.Module):
-    """Diffusion time t (float, any shape (B,)) -> (B, dim) sin/cos features then a small MLP."""
+    """Diffusion time t (float, any shape (B,)) -> (B, dim) sin/cos features then a small MLP:
+    linear -> activation -> linear through `hidden` units (2·dim and Mish by default, the
+    baselines' choice; RHDif uses dim, SiLU and its (in, out) `Dense` layers)."""
 
-    def __init__(self, dim: int, max_period: float = 10000.0) -> None:
+    def __init__(
+        self, dim: int, max_period: float = 10000.0, *, hidden: int | None = None,
+        activation: Callable[[], nn.Module] = nn.Mish,
+        linear: Callable[[int, int], nn.Module] = nn.Linear,
+    ) -> None:
         super().__init__()
         half = dim // 2
+        hidden = 2 * dim if hidden is None else hidden
         freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32) / half)
         self.register_buffer("freqs", freqs)
-        self.proj = nn.Sequential(nn.Linear(2 * half, 2 * dim), nn.Mish(), nn.Linear(2 * dim, dim))
+        self.proj = nn.Sequential(linear(2 * half, hidden), activation(), linear(hidden, dim))
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
         angles = t.float().unsqueeze(-1) * self.freqs

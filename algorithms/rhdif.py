@@ -40,7 +40,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from didrive.algorithms.base import Spec
-from didrive.algorithms.nets import cast_tensors
+from didrive.algorithms.nets import SinusoidalEmbedding, cast_tensors
 from didrive.data.layout import MODALITIES, RISK_INPUTS
 
 Normalize = Callable[[torch.Tensor], torch.Tensor]
@@ -288,23 +288,6 @@ class PlainFusion(nn.Module):
         return context + latent
 
 
-class TimeEmbedding(nn.Module):
-    """Sinusoidal features of the step index t, then Linear -> SiLU -> Linear."""
-
-    def __init__(self, dim: int, max_period: float = 10000.0) -> None:
-        super().__init__()
-        half = dim // 2
-        freqs = torch.exp(
-            -torch.log(torch.tensor(max_period)) * torch.arange(half, dtype=torch.float32) / half
-        )
-        self.register_buffer("freqs", freqs)
-        self.proj = nn.Sequential(Dense(2 * half, dim), nn.SiLU(), Dense(dim, dim))
-
-    def forward(self, t: torch.Tensor) -> torch.Tensor:
-        angles = t.float().unsqueeze(-1) * self.freqs
-        return self.proj(torch.cat([angles.sin(), angles.cos()], -1))
-
-
 class ResidualBlock(nn.Module):
     def __init__(self, width: int) -> None:
         super().__init__()
@@ -337,7 +320,8 @@ class RHDif(nn.Module):
             RGSE(spec, width, rgse) if rgse.enabled else PlainTokens(spec, width)
         )
         self.fusion: CMCM | PlainFusion = CMCM(width, cmcm) if cmcm.enabled else PlainFusion(width)
-        self.time = TimeEmbedding(config.time_dim)
+        self.time = SinusoidalEmbedding(config.time_dim, hidden=config.time_dim,
+                                        activation=nn.SiLU, linear=Dense)
         self.latent_in = Dense(spec.act_dim + config.time_dim, width)
         self.trunk_in = Dense(width, config.hidden)
         self.trunk = nn.Sequential(*(ResidualBlock(config.hidden) for _ in range(config.blocks)))
