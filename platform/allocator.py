@@ -8,10 +8,11 @@ training steps and batched decisions, whose temporaries are a few hundred KiB to
 over: thousands of page faults per step. Fixed thresholds keep those pages in the heap, so
 the next step reuses them.
 
-Page faults per step on this project's machine (`ru_minflt`, float32, one thread), glibc's
-defaults -> these thresholds: DiDrive at batch 1024 stage 1 4,808 -> ~0 and stage 2 (16
-critics) 22,573 -> 0 per update; CQL 4,467 -> 95 and IQL 163 -> 0 per update at batch 256; a
-32-state lockstep decision 8,160 -> 0 per call (docs/notes/baselines-q.md, "Round 3").
+Page faults per update on this project's machine (`ru_minflt`, float32, one thread, after 10
+warm-up updates), glibc's defaults -> these thresholds: DiDrive at batch 1024 stage 1 4,557 ->
+32, stage 2 (16 critics) 2,893 -> 0; CQL 4,467 -> 94 and IQL 163 -> 8 at batch 256. glibc's
+own threshold adapts only as big blocks are freed, so early steps fault most: after 3 warm-up
+updates, stage 2 faulted 22,573 times per update (docs/notes/baselines-q.md, "Round 3").
 
 `MALLOC_ENV` sets the same thresholds for processes started later (Ray workers: glibc reads
 it at start-up, see `raycluster.WORKER_ENV`); `keep_freed_memory` sets them in the running
