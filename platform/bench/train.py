@@ -298,7 +298,8 @@ def run_train_bench(
             name, transitions, spec, d3_dataset, steps, batch_sizes[0], seed
         )
         # The ratio ours would reach if every matmul FLOP it does ran at the ceiling and
-        # nothing else took any time: what float32 on this CPU allows at all.
+        # nothing else took any time (a bound for the 256-row shapes; CQL's 2,048-row chunks
+        # may run faster than this shape does).
         result["ceiling_ratio"] = round(
             ceiling / result["d3rlpy_gflop_per_s"]
             * result["d3rlpy_gflop_per_update"] / result["gflop_per_update"], 2)
@@ -316,8 +317,8 @@ def run_train_bench(
         lines.append(
             f"{'':7s} matmul GFLOP per update {result['gflop_per_update']:.3f} vs "
             f"{result['d3rlpy_gflop_per_update']:.3f}, GFLOP/s {result['gflop_per_s']:.0f} vs "
-            f"{result['d3rlpy_gflop_per_s']:.0f}: at most x{result['ceiling_ratio']:.2f} in "
-            "float32 here"
+            f"{result['d3rlpy_gflop_per_s']:.0f}; x{result['ceiling_ratio']:.2f} if all of ours "
+            "ran at the ceiling"
         )
     table: dict[str, Any] = {}
     table_bf16: dict[str, Any] = {}
