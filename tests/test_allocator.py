@@ -80,4 +80,7 @@ def test_ray_workers_start_with_the_thresholds() -> None:
     finally:
         ray.shutdown()
     assert env == MALLOC_ENV
-    assert faults < 2, f"{faults} page faults per step in a Ray worker"
+    # Relative, not near zero: the worker's own threads (gRPC, the core worker) fault too.
+    untuned = _faults_in_fresh_process(False)
+    assert faults < 0.1 * untuned, f"{faults} page faults per step in a Ray worker ({untuned} " \
+        "without the thresholds)"
