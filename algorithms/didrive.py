@@ -30,6 +30,9 @@ from __future__ import annotations
 
 import copy
 import math
+import os
+import shutil
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -130,6 +133,13 @@ class Config:
     for batched decisions (lockstep evaluation) on CPUs with AMX: 1.8-2.2x per state at 16
     states, slower for one state (docs/notes/didrive.md). An acting setting, not a training one:
     `didrive evaluate ... inference_dtype=bfloat16`."""
+    inference_compile: bool = False
+    """Run each decision (encode, the K-step loop, the selection) as one torch.compile
+    (Inductor) graph: the same noise draws and, to float rounding, the same actions as the eager
+    fused loop; one state 11.4 -> 8.8 ms, 32 states in bf16 3.6 -> 2.9 ms per state on one CPU
+    thread (docs/notes/didrive.md). The first decision of a batch size compiles it (about 30 s,
+    5 s with a warm Inductor cache); needs a C++ compiler. An acting setting, like
+    inference_dtype."""
     guidance_copies: int = 4
     """Noised copies of each dataset action in the IGL loss (Diffusion-DICE uses several)."""
     critic_action_repeat: int = 32
@@ -306,8 +316,10 @@ class FastPolicy:
 
     The reverse-diffusion loop is fused: per step one call of the tabulated denoiser, one of
     the closed-form guidance gradient and the DDPM (or DDIM) update with precomputed
-    coefficients. Same noise draws from the same generator, in the same order, as
-    `Diffusion.sample`; `DiDrive.act_reference` is the unfused path it must equal (tested).
+    coefficients. The noise is drawn first (`draw_noise`): the same draws from the same
+    generator, in the same order, as `Diffusion.sample`; `DiDrive.act_reference` is the unfused
+    path it must equal (tested). `decide`, a function of the observations and that noise only,
+    is what `inference_compile` hands to torch.compile.
     """
 
     def __init__(self, agent: DiDrive) -> None:
@@ -331,19 +343,35 @@ class FastPolicy:
             if self.critic is not None:
                 self.critic = copy.deepcopy(self.critic).to(self.dtype)
                 self.critic_action_weight = self.critic_action_weight.to(self.dtype)
+        self.run = compiled(self.decide) if cfg.inference_compile else self.decide
 
     def __call__(
         self, observations: torch.Tensor, guidance_scale: float, generator: torch.Generator,
         select: bool,
     ) -> torch.Tensor:
+        noise = self.draw_noise(observations.shape[0] * self.count, generator)
+        return self.run(observations, noise, guidance_scale, select)
+
+    def draw_noise(self, rows: int, generator: torch.Generator) -> list[torch.Tensor]:
+        """x_K, then (DDPM) the noise of each step above 0: Diffusion.sample's draws, in order."""
+        ddpm = self.diffusion.config.sampler != "ddim"
+        draws = self.diffusion.steps if ddpm else 1
+        return [torch.randn((rows, self.diffusion.act_dim), generator=generator)
+                for _ in range(draws)]
+
+    def decide(
+        self, observations: torch.Tensor, noise: list[torch.Tensor], guidance_scale: float,
+        select: bool,
+    ) -> torch.Tensor:
+        """Raw observations (B, obs) and `draw_noise`'s tensors -> actions (B, act), or all
+        B·count candidates without `select`."""
         count, dtype = self.count, self.dtype
         states = self.normalizer(observations)
         rows = self.denoiser.rows(self.denoiser.encode(observations).to(dtype), count)
         guidance = self.guidance if guidance_scale != 0.0 else None
         state_rows = (guidance.state_rows(states.to(dtype), count)
                       if guidance is not None else None)
-        n = rows.shape[0]
-        x = torch.randn((n, self.diffusion.act_dim), generator=generator, dtype=torch.float32)
+        x = noise[0]
         alphas, betas, alpha_bars = self.diffusion.schedule
         clip = self.diffusion.config.clip_denoised
         ddim = self.diffusion.config.sampler == "ddim"
@@ -369,14 +397,24 @@ class FastPolicy:
             mean = x0.mul_(beta * math.sqrt(ab_prev) / (1 - ab)).add_(
                 x, alpha=(1 - ab_prev) * math.sqrt(alphas[step]) / (1 - ab))
             if step > 0:
-                noise = torch.randn(x.shape, generator=generator, dtype=x.dtype)
-                mean = mean.add_(noise, alpha=math.sqrt(beta * (1 - ab_prev) / (1 - ab)))
+                mean = mean.add_(noise[len(visits) - step],
+                                 alpha=math.sqrt(beta * (1 - ab_prev) / (1 - ab)))
             x = mean
-        actions = x.clamp_(-1.0, 1.0)
+        actions = x.clamp_(-1.0, 1.0)  # x is the loop's own tensor, not noise[0]
         if self.critic is None or not select:
             return actions
         return select_by_ensemble_mean(self.critic, states, actions, count,
                                        self.critic_action_weight)
+
+
+def compiled(decide: Callable[..., torch.Tensor]) -> Callable[..., torch.Tensor]:
+    """torch.compile (Inductor) of a whole decision, after checking for the C++ compiler that
+    Inductor's CPU kernels need (a clear error here instead of one from inside the compiler)."""
+    if not (os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")):
+        raise RuntimeError("inference_compile=true needs a C++ compiler (g++ or $CXX) for "
+                           "torch.compile's CPU kernels; install one or set "
+                           "inference_compile=false")
+    return torch.compile(decide, fullgraph=True)
 
 
 # -- the agent -----------------------------------------------------------------------------------
@@ -393,6 +431,7 @@ class DiDrive(AgentBase):
         self.nets["diffusion"] = self.diffusion
         self.optimizers["behaviour"] = adam(denoiser.parameters(), config.behaviour_lr)
         self._inference: tuple[tuple[int, ...], FastPolicy] | None = None
+        self._submodules: tuple[tuple[int, ...], list[nn.Module]] | None = None
         if config.dice_enabled:
             critic = CriticEnsemble(spec.obs_dim, spec.act_dim * config.critic_action_repeat,
                                     config.critics, config.critic)
@@ -527,13 +566,20 @@ class DiDrive(AgentBase):
         return self._inference[1](observations, guidance_scale, self.generator, select)
 
     def _inference_key(self) -> tuple[int, ...]:
+        """What `FastPolicy` depends on: the update count, the config, the modules and the
+        identity and version counter of each of their tensors. The submodule list is cached
+        per set of top-level modules (walking `parameters()` cost ~0.2 ms per decision)."""
         modules = [self.normalizer, self.nets["denoiser"]]
         if self.config.dice_enabled:
             modules += [self.nets["guidance_ema"], self.nets["critic"]]
-        key = [self.updates, id(self.config), *(id(module) for module in modules)]
-        for module in modules:
-            key += [t._version for t in module.parameters()]
-            key += [t._version for t in module.buffers()]
+        ids = tuple(id(module) for module in modules)
+        if self._submodules is None or self._submodules[0] != ids:
+            self._submodules = (ids, [sub for module in modules for sub in module.modules()])
+        key = [self.updates, id(self.config), *ids]
+        for sub in self._submodules[1]:
+            for tensor in (*sub._parameters.values(), *sub._buffers.values()):
+                if tensor is not None:
+                    key += (id(tensor), tensor._version)
         return tuple(key)
 
     @torch.no_grad()

@@ -389,7 +389,8 @@ class FastDenoiser:
                 [first.weight, spatial_w[:1].expand(width, 1) / width], 1)
             self.gate_bias = torch.cat([first.bias, spatial_b])
             self.hidden_gate = first.weight.shape[1]
-            self.spatial_max = float(spatial_w[1, 0])
+            self.spatial_max = spatial_w[1]  # (1,): a tensor, so torch.compile need not
+            # specialise on its value (a float from the weights would recompile per agent)
             self.channel = (second.bias, second.weight)
             self.self_weight = (fusion.w_self.bias, fusion.w_self.weight)
         self.trunk_in = (model.trunk_in.bias, model.trunk_in.weight)
@@ -421,7 +422,7 @@ class FastDenoiser:
         if self.gated:
             first = torch.addmm(self.gate_bias, latent, self.gate_weight)
             hidden, spatial = first[:, : self.hidden_gate], first[:, self.hidden_gate :]
-            spatial = spatial.add_(latent.amax(-1, keepdim=True), alpha=self.spatial_max)
+            spatial = spatial.addcmul_(latent.amax(-1, keepdim=True), self.spatial_max)
             channel = torch.addmm(self.channel[0], F.silu(hidden, inplace=True), self.channel[1])
             gated = torch.mul(latent, channel.sigmoid_()).mul_(spatial.sigmoid_())
             z = torch.addmm(self.self_weight[0], gated, self.self_weight[1])

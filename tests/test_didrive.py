@@ -169,6 +169,37 @@ def test_bfloat16_inference_follows_the_float32_decision(overrides: dict) -> Non
         with_overrides(agent.config, {"inference_dtype": "float16"})
 
 
+@pytest.mark.slow
+def test_compiled_decision_follows_the_eager_one_and_is_shared_by_agents() -> None:
+    """inference_compile=true: the whole decision as one torch.compile graph draws the same
+    noise, so its candidates equal the eager loop's to float rounding and it picks the same
+    action; another agent (other weights) reuses the compiled code: the graph depends on the
+    weights' shapes, not their values."""
+    torch.manual_seed(1)
+    agent = DiDrive(small_config(), toy_spec())
+    obs = 3 * torch.randn(4, 307)
+    state = agent.generator.get_state()
+    eager = [agent.sample_actions(obs, 2.0, select=False), agent.act(obs)]
+    twin = DiDrive(small_config(inference_compile=True), toy_spec())
+    twin.load_state_dict(agent.state_dict())
+    twin.generator.set_state(state)
+    compiled = [twin.sample_actions(obs, 2.0, select=False), twin.act(obs)]
+    torch.testing.assert_close(compiled[0], eager[0], atol=2e-5, rtol=0)
+    torch.testing.assert_close(compiled[1], eager[1], atol=2e-5, rtol=0)
+    graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+    other = DiDrive(small_config(inference_compile=True), toy_spec(), seed=7)
+    assert not torch.equal(other.act(obs), compiled[1])
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs
+
+
+def test_compiled_decision_without_a_compiler_is_refused(monkeypatch) -> None:
+    monkeypatch.delenv("CXX", raising=False)
+    monkeypatch.setattr("shutil.which", lambda name: None)
+    agent = DiDrive(small_config(inference_compile=True), toy_spec())
+    with pytest.raises(RuntimeError, match="C\\+\\+ compiler"):
+        agent.act(torch.randn(2, 307))
+
+
 def test_loss_pieces() -> None:
     y = torch.linspace(-50, 50, 101)
     log_w = log_density_ratio(y, w_max=100.0)
@@ -326,14 +357,16 @@ def test_losses_fall_on_real_driving_steps() -> None:
 
 @pytest.mark.slow
 def test_bench_policy_reports_every_figure(capsys) -> None:
-    """`didrive bench policy --json` at the paper's sizes, with few repeats: the latency keys,
-    the batched float32 / bfloat16 per-state times and both training stages (also in bf16)."""
+    """`didrive bench policy --json` at the paper's sizes, with few repeats: the latency keys
+    (compiled and eager), the batched float32 / bfloat16 per-state times and both training
+    stages (also in bf16)."""
     from didrive.platform.cli import main
 
     assert main(["bench", "policy", "--repeats", "4", "--train-steps", "1", "--json"]) == 0
     report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert report["steps"] == 15 and report["candidates"] == 32 and report["critics"] == 16
-    for key in ("latency_ms_median", "latency_ms_median_unguided", "latency_ms_median_naive",
+    for key in ("latency_ms_median", "latency_ms_median_eager", "latency_ms_median_unguided",
+                "latency_ms_median_naive", "compile_s",
                 "train_steps_per_s_stage1", "train_steps_per_s_stage2"):
         assert report[key] > 0, key
     assert set(report["batched_ms_per_state"]) == {"float32", "bfloat16"}

@@ -4,9 +4,12 @@ Latency: one state per decision with the paper's settings (K = 15 denoising step
 candidates, 16 critics) and the default (paper-size) networks of `didrive.algorithms.didrive`;
 median and p90 over `repeats` decisions after a warm-up, for
 
-- `guided` (the default `act`: guided DDPM, 32 candidates, 16-critic argmax) -> latency_ms_median,
-- `unguided` (guidance scale 0, selection kept),
-- `ddim` (guided DDIM over 5 of the 15 steps, the fast-sampler option),
+- `guided` (guided DDPM, 32 candidates, 16-critic argmax, `inference_compile=true`: the
+  whole decision as one torch.compile graph, compiled before timing) -> latency_ms_median,
+- `eager` (the same decision with the default `inference_compile=false`, the fused eager
+  loop),
+- `unguided` (eager, guidance scale 0, selection kept),
+- `ddim` (eager guided DDIM over 5 of the 15 steps, the fast-sampler option),
 - `naive` (`DiDrive.act_reference`, the unfused decision the fast path must equal: RHDif.forward
   with the time embedding every step, `Diffusion.sample` with autograd for ∇g, the critics on
   the full (s, a) concatenation).
@@ -89,9 +92,16 @@ def run_policy_bench(
     agent = DiDrive(with_overrides(Config(), {"pretrain_steps": 0}), spec, seed=seed)
     ddim = DiDrive(with_overrides(Config(), {"diffusion.sampler": "ddim",
                                              "diffusion.sample_steps": 5}), spec, seed=seed)
+    compiled = DiDrive(with_overrides(Config(), {"pretrain_steps": 0,
+                                                 "inference_compile": True}), spec, seed=seed)
+    compiled.load_state_dict(agent.state_dict())  # the same weights as the eager variants
     obs = _observations(1, generator)
+    started = time.perf_counter()
+    compiled.act(obs)
+    compile_s = time.perf_counter() - started
     variants = {
-        "guided": lambda o: agent.act(o),
+        "guided": lambda o: compiled.act(o),
+        "eager": lambda o: agent.act(o),
         "unguided": lambda o: agent.sample_actions(o, 0.0),
         "ddim": lambda o: ddim.act(o),
         "naive": lambda o: agent.act_reference(o),
@@ -132,6 +142,7 @@ def run_policy_bench(
         **{f"latency_ms_median_{name}": round(v["median"], 3)
            for name, v in latency.items() if name != "guided"},
         "target_latency_ms": 10.0,
+        "compile_s": round(compile_s, 1),
         "batched_states": BATCHED_STATES,
         "batched_ms_per_state": {k: round(v, 3) for k, v in batched.items()},
         "steps": agent.config.diffusion.steps,
@@ -152,6 +163,8 @@ def run_policy_bench(
         f"{load:.2f} before, {load_after:.2f} after):",
         *(f"  {name:9s} median {v['median']:7.2f} ms   p90 {v['p90']:7.2f} ms   "
           f"min {v['min']:7.2f} ms" for name, v in latency.items()),
+        f"  (guided = inference_compile=true, compiled in {compile_s:.1f} s before timing; "
+        "the others run eagerly)",
         f"  target median <= 10 ms: {'met' if latency['guided']['median'] <= 10 else 'NOT met'}",
         f"batched, {BATCHED_STATES} states per call (lockstep evaluation), per state: "
         + ", ".join(f"{name} {v:.2f} ms" for name, v in batched.items())
