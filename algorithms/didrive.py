@@ -137,8 +137,9 @@ class Config:
     """Run each decision (encode, the K-step loop, the selection) as one torch.compile
     (Inductor) graph: the same noise draws and, to float rounding, the same actions as the eager
     fused loop; one state 11.4 -> 8.8 ms, 32 states in bf16 3.6 -> 2.9 ms per state on one CPU
-    thread (docs/notes/didrive.md). The first decision of a batch size compiles it (about 30 s,
-    5 s with a warm Inductor cache); needs a C++ compiler. An acting setting, like
+    thread (docs/notes/didrive.md). Batches are padded to a power of two, one static graph
+    each, compiled by its first decision (about 30 s, 5-10 s with a warm Inductor cache;
+    evaluation compiles before the clock starts); needs a C++ compiler. An acting setting, like
     inference_dtype."""
     guidance_copies: int = 4
     """Noised copies of each dataset action in the IGL loss (Diffusion-DICE uses several)."""
@@ -319,7 +320,8 @@ class FastPolicy:
     coefficients. The noise is drawn first (`draw_noise`): the same draws from the same
     generator, in the same order, as `Diffusion.sample`; `DiDrive.act_reference` is the unfused
     path it must equal (tested). `decide`, a function of the observations and that noise only,
-    is what `inference_compile` hands to torch.compile.
+    is what `inference_compile` hands to torch.compile (static shapes: a dynamic-shape graph
+    measured 15.6 instead of 9 ms for one state).
     """
 
     def __init__(self, agent: DiDrive) -> None:
@@ -343,14 +345,27 @@ class FastPolicy:
             if self.critic is not None:
                 self.critic = copy.deepcopy(self.critic).to(self.dtype)
                 self.critic_action_weight = self.critic_action_weight.to(self.dtype)
-        self.run = compiled(self.decide) if cfg.inference_compile else self.decide
+        self.compiled = compiled(self.decide) if cfg.inference_compile else None
 
     def __call__(
         self, observations: torch.Tensor, guidance_scale: float, generator: torch.Generator,
         select: bool,
     ) -> torch.Tensor:
-        noise = self.draw_noise(observations.shape[0] * self.count, generator)
-        return self.run(observations, noise, guidance_scale, select)
+        states = observations.shape[0]
+        noise = self.draw_noise(states * self.count, generator)
+        if self.compiled is None:
+            return self.decide(observations, noise, guidance_scale, select)
+        # One static graph per power-of-two batch: a shrinking lockstep group reuses a few
+        # graphs instead of recompiling for every size. The padding rows (copies of the last
+        # state, zero noise) are decided independently of the real ones and dropped.
+        padded = 1 << max(states - 1, 0).bit_length()
+        if padded != states:
+            observations = torch.cat([observations,
+                                      observations[-1:].expand(padded - states, -1)])
+            noise = [torch.cat([z, z.new_zeros(((padded - states) * self.count, z.shape[1]))])
+                     for z in noise]
+        actions = self.compiled(observations, noise, guidance_scale, select)
+        return actions[: states * (1 if select and self.critic is not None else self.count)]
 
     def draw_noise(self, rows: int, generator: torch.Generator) -> list[torch.Tensor]:
         """x_K, then (DDPM) the noise of each step above 0: Diffusion.sample's draws, in order."""
@@ -414,7 +429,7 @@ def compiled(decide: Callable[..., torch.Tensor]) -> Callable[..., torch.Tensor]
         raise RuntimeError("inference_compile=true needs a C++ compiler (g++ or $CXX) for "
                            "torch.compile's CPU kernels; install one or set "
                            "inference_compile=false")
-    return torch.compile(decide, fullgraph=True)
+    return torch.compile(decide, fullgraph=True, dynamic=False)
 
 
 # -- the agent -----------------------------------------------------------------------------------

@@ -173,11 +173,11 @@ def test_bfloat16_inference_follows_the_float32_decision(overrides: dict) -> Non
 def test_compiled_decision_follows_the_eager_one_and_is_shared_by_agents() -> None:
     """inference_compile=true: the whole decision as one torch.compile graph draws the same
     noise, so its candidates equal the eager loop's to float rounding and it picks the same
-    action; another agent (other weights) reuses the compiled code: the graph depends on the
-    weights' shapes, not their values."""
+    action; 3 states run padded to the 4-state graph; another agent (other weights) reuses the
+    compiled code: the graph depends on the weights' shapes, not their values."""
     torch.manual_seed(1)
     agent = DiDrive(small_config(), toy_spec())
-    obs = 3 * torch.randn(4, 307)
+    obs = 3 * torch.randn(3, 307)
     state = agent.generator.get_state()
     eager = [agent.sample_actions(obs, 2.0, select=False), agent.act(obs)]
     twin = DiDrive(small_config(inference_compile=True), toy_spec())
@@ -186,9 +186,31 @@ def test_compiled_decision_follows_the_eager_one_and_is_shared_by_agents() -> No
     compiled = [twin.sample_actions(obs, 2.0, select=False), twin.act(obs)]
     torch.testing.assert_close(compiled[0], eager[0], atol=2e-5, rtol=0)
     torch.testing.assert_close(compiled[1], eager[1], atol=2e-5, rtol=0)
+    assert compiled[0].shape == (3 * 8, 2) and compiled[1].shape == (3, 2)
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
     other = DiDrive(small_config(inference_compile=True), toy_spec(), seed=7)
     assert not torch.equal(other.act(obs), compiled[1])
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs
+
+
+@pytest.mark.slow
+def test_evaluation_compiles_before_the_clock_without_changing_the_episode() -> None:
+    """LearnedPolicy.warm_up (run by each evaluator actor before timing starts) compiles the
+    group's graph; the decisions that follow need no new graph, and since `reset` reseeds the
+    generator they equal those of a policy that was not warmed up."""
+    from didrive.platform.evaluate.episode import LearnedPolicy
+
+    torch.manual_seed(2)
+    agent = DiDrive(small_config(inference_compile=True), toy_spec())
+    twin = DiDrive(small_config(inference_compile=True), toy_spec())
+    twin.load_state_dict(agent.state_dict())
+    warmed, cold = LearnedPolicy(agent), LearnedPolicy(twin)
+    warmed.warm_up(3)
+    graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+    obs = (3 * torch.randn(3, 307)).numpy()
+    for policy in (warmed, cold):
+        policy.reset(None, seed=11)  # type: ignore[arg-type]
+    np.testing.assert_array_equal(warmed.act_many(obs), cold.act_many(obs))
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs
 
 

@@ -207,11 +207,15 @@ class EvalWorker:
         return os.getpid()
 
     def warm_up(self, maps: Sequence[str], densities: Sequence[int], slots: int) -> int:
-        """Build every environment this actor may need (so timing starts with ready actors)."""
+        """Build every environment this actor may need and compile a compiled policy for
+        groups of `slots` (so timing starts with ready actors)."""
         for map_name in maps:
             for vehicles in densities:
                 for slot in range(slots):
                     self.pool.get(map_name, vehicles, slot)
+        warm_policy = getattr(self.policy, "warm_up", None)
+        if callable(warm_policy):
+            warm_policy(slots)
         return os.getpid()
 
 

@@ -72,6 +72,7 @@ class LearnedPolicy:
         self.name = name or algorithm.name
         self.latencies: list[float] = []
         self._diagnose = getattr(algorithm, "diagnose", None)
+        self._warm: set[int] = set()
 
     def reset(self, env: DrivingEnv, seed: int) -> None:
         del env
@@ -79,6 +80,17 @@ class LearnedPolicy:
         if isinstance(generator, torch.Generator):
             generator.manual_seed(seed)
         self.latencies = []
+
+    def warm_up(self, states: int) -> None:
+        """Compile a compiled policy (DiDrive's `inference_compile`) for batches of `states`
+        before the clock starts: one decision on zero observations, once per batch size. The
+        generator is reseeded by `reset` afterwards, so episodes are unchanged."""
+        config = getattr(self.algorithm, "config", None)
+        if not getattr(config, "inference_compile", False) or states in self._warm:
+            return
+        with torch.inference_mode():
+            self.algorithm.act(torch.zeros(states, self.algorithm.spec.obs_dim))
+        self._warm.add(states)
 
     def act(self, observation: np.ndarray, env: DrivingEnv) -> np.ndarray:
         del env
@@ -294,7 +306,11 @@ def run_group(
     pool: EnvPool, policy: DrivingPolicy, group: Sequence[EvalEpisode], method: str
 ) -> list[dict[str, Any]]:
     """A learned policy drives a group in lockstep; other policies run it episode by episode."""
-    if callable(getattr(policy, "act_many", None)) and len(group) > 1:
+    lockstep = callable(getattr(policy, "act_many", None)) and len(group) > 1
+    warm_up = getattr(policy, "warm_up", None)
+    if callable(warm_up):
+        warm_up(len(group) if lockstep else 1)
+    if lockstep:
         envs = [pool.get(e.map, e.vehicles, slot) for slot, e in enumerate(group)]
         return run_eval_lockstep(envs, policy, group, method)
     return [run_eval_episode(pool.get(e.map, e.vehicles), policy, e, method) for e in group]
