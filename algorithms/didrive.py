@@ -429,7 +429,9 @@ def compiled(decide: Callable[..., torch.Tensor]) -> Callable[..., torch.Tensor]
         raise RuntimeError("inference_compile=true needs a C++ compiler (g++ or $CXX) for "
                            "torch.compile's CPU kernels; install one or set "
                            "inference_compile=false")
-    return torch.compile(decide, fullgraph=True, dynamic=False)
+    # cpp_wrapper: the graph's ~270 kernel calls are made from C++, not Python (one state:
+    # 8.85 vs 9.66 ms interleaved in one process; docs/notes/didrive.md).
+    return torch.compile(decide, fullgraph=True, dynamic=False, options={"cpp_wrapper": True})
 
 
 # -- the agent -----------------------------------------------------------------------------------

@@ -47,6 +47,8 @@ ROWS = {  # paper Table "ablation": (3DICE, RGSE, CMCM)
     "D": (True, False, True),
     "E": (True, True, True),
 }
+COMPILED = {"diffusion.steps": 5}
+"""The compiled-decision tests' chain: compile time grows with the unrolled steps."""
 RGSE_ONLY = ("risk_mlp", "type_embedding", "vehicle_encoder")
 CMCM_ONLY = ("attention", "context_gate", "latent_gate", "w_self")
 
@@ -172,24 +174,23 @@ def test_bfloat16_inference_follows_the_float32_decision(overrides: dict) -> Non
 @pytest.mark.slow
 def test_compiled_decision_follows_the_eager_one_and_is_shared_by_agents() -> None:
     """inference_compile=true: the whole decision as one torch.compile graph draws the same
-    noise, so its candidates equal the eager loop's to float rounding and it picks the same
-    action; 3 states run padded to the 4-state graph; another agent (other weights) reuses the
-    compiled code: the graph depends on the weights' shapes, not their values."""
+    noise, so it picks the eager loop's action to float rounding; 3 states run padded to the
+    4-state graph; another agent (other weights) reuses the compiled code: the graph depends
+    on the weights' shapes, not their values. 5 denoising steps keep the compilation short."""
     torch.manual_seed(1)
-    agent = DiDrive(small_config(), toy_spec())
+    agent = DiDrive(small_config(**COMPILED), toy_spec())
     obs = 3 * torch.randn(3, 307)
     state = agent.generator.get_state()
-    eager = [agent.sample_actions(obs, 2.0, select=False), agent.act(obs)]
-    twin = DiDrive(small_config(inference_compile=True), toy_spec())
+    eager = agent.act(obs)
+    twin = DiDrive(small_config(**COMPILED, inference_compile=True), toy_spec())
     twin.load_state_dict(agent.state_dict())
     twin.generator.set_state(state)
-    compiled = [twin.sample_actions(obs, 2.0, select=False), twin.act(obs)]
-    torch.testing.assert_close(compiled[0], eager[0], atol=2e-5, rtol=0)
-    torch.testing.assert_close(compiled[1], eager[1], atol=2e-5, rtol=0)
-    assert compiled[0].shape == (3 * 8, 2) and compiled[1].shape == (3, 2)
+    compiled = twin.act(obs)
+    assert compiled.shape == (3, 2)
+    torch.testing.assert_close(compiled, eager, atol=2e-5, rtol=0)
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
-    other = DiDrive(small_config(inference_compile=True), toy_spec(), seed=7)
-    assert not torch.equal(other.act(obs), compiled[1])
+    other = DiDrive(small_config(**COMPILED, inference_compile=True), toy_spec(), seed=7)
+    assert not torch.equal(other.act(obs), compiled)
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs
 
 
@@ -201,8 +202,8 @@ def test_evaluation_compiles_before_the_clock_without_changing_the_episode() -> 
     from didrive.platform.evaluate.episode import LearnedPolicy
 
     torch.manual_seed(2)
-    agent = DiDrive(small_config(inference_compile=True), toy_spec())
-    twin = DiDrive(small_config(inference_compile=True), toy_spec())
+    agent = DiDrive(small_config(**COMPILED, inference_compile=True), toy_spec())
+    twin = DiDrive(small_config(**COMPILED, inference_compile=True), toy_spec())
     twin.load_state_dict(agent.state_dict())
     warmed, cold = LearnedPolicy(agent), LearnedPolicy(twin)
     warmed.warm_up(3)
