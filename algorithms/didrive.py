@@ -137,10 +137,10 @@ class Config:
     """Run each decision (encode, the K-step loop, the selection) as one torch.compile
     (Inductor) graph: the same noise draws and, to float rounding, the same actions as the eager
     fused loop; one state 11.4 -> 8.8 ms, 32 states in bf16 3.6 -> 2.9 ms per state on one CPU
-    thread (docs/notes/didrive.md). Batches are padded to a power of two, one static graph
-    each, compiled by its first decision (about 30 s, 5-10 s with a warm Inductor cache;
-    evaluation compiles before the clock starts); needs a C++ compiler. An acting setting, like
-    inference_dtype."""
+    thread (docs/notes/didrive.md). Batches are padded to a power of two (`compiled_batch`),
+    one static graph each, compiled by its first decision (25-55 s, 2-7 s with a warm Inductor
+    cache; evaluation compiles outside its timed decisions). Needs a C++ compiler. An acting
+    setting, like inference_dtype."""
     guidance_copies: int = 4
     """Noised copies of each dataset action in the IGL loss (Diffusion-DICE uses several)."""
     critic_action_repeat: int = 32
@@ -355,10 +355,12 @@ class FastPolicy:
         noise = self.draw_noise(states * self.count, generator)
         if self.compiled is None:
             return self.decide(observations, noise, guidance_scale, select)
-        # One static graph per power-of-two batch: a shrinking lockstep group reuses a few
-        # graphs instead of recompiling for every size. The padding rows (copies of the last
-        # state, zero noise) are decided independently of the real ones and dropped.
-        padded = 1 << max(states - 1, 0).bit_length()
+        # The padding rows (copies of the last state, zero noise) are decided independently of
+        # the real ones and dropped. An inference tensor either way (`act` runs in
+        # inference_mode): the graph's guards check the dispatch keys.
+        padded = compiled_batch(states)
+        if not observations.is_inference():
+            observations = observations.clone()
         if padded != states:
             observations = torch.cat([observations,
                                       observations[-1:].expand(padded - states, -1)])
@@ -420,6 +422,12 @@ class FastPolicy:
             return actions
         return select_by_ensemble_mean(self.critic, states, actions, count,
                                        self.critic_action_weight)
+
+
+def compiled_batch(states: int) -> int:
+    """The batch a compiled decision of `states` states runs at: the next power of two, one
+    static graph each, so a shrinking lockstep group needs a few graphs, not one per size."""
+    return 1 << max(states - 1, 0).bit_length()
 
 
 def compiled(decide: Callable[..., torch.Tensor]) -> Callable[..., torch.Tensor]:

@@ -198,7 +198,8 @@ def test_compiled_decision_follows_the_eager_one_and_is_shared_by_agents() -> No
 def test_evaluation_compiles_before_the_clock_without_changing_the_episode() -> None:
     """LearnedPolicy.warm_up (run by each evaluator actor before timing starts) compiles the
     group's graph; the decisions that follow need no new graph, and since `reset` reseeds the
-    generator they equal those of a policy that was not warmed up."""
+    generator they equal those of a policy that was not warmed up. A shrunk group's new graph
+    is compiled the same way, mid-episode, with the generator left where it was."""
     from didrive.platform.evaluate.episode import LearnedPolicy
 
     torch.manual_seed(2)
@@ -212,6 +213,13 @@ def test_evaluation_compiles_before_the_clock_without_changing_the_episode() -> 
     for policy in (warmed, cold):
         policy.reset(None, seed=11)  # type: ignore[arg-type]
     np.testing.assert_array_equal(warmed.act_many(obs), cold.act_many(obs))
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs
+    # a group shrunk to one state: its graph is compiled without touching the generator
+    generator = agent.generator.get_state()
+    warmed.warm_up(1)
+    assert torch.equal(agent.generator.get_state(), generator)
+    graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+    assert warmed.act_many(obs[:1]).shape == (1, 2)
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs
 
 

@@ -83,14 +83,24 @@ class LearnedPolicy:
 
     def warm_up(self, states: int) -> None:
         """Compile a compiled policy (DiDrive's `inference_compile`) for batches of `states`
-        before the clock starts: one decision on zero observations, once per batch size. The
-        generator is reseeded by `reset` afterwards, so episodes are unchanged."""
+        outside the timed decisions: one decision on zero observations the first time a batch
+        needs a new graph (`compiled_batch`), with the generator's state restored after it, so
+        the episode's noise is unchanged. A no-op for every other policy."""
         config = getattr(self.algorithm, "config", None)
-        if not getattr(config, "inference_compile", False) or states in self._warm:
+        if not getattr(config, "inference_compile", False):
             return
+        from didrive.algorithms.didrive import compiled_batch
+
+        batch = compiled_batch(states)
+        if batch in self._warm:
+            return
+        generator = getattr(self.algorithm, "generator", None)
+        saved = generator.get_state() if isinstance(generator, torch.Generator) else None
         with torch.inference_mode():
-            self.algorithm.act(torch.zeros(states, self.algorithm.spec.obs_dim))
-        self._warm.add(states)
+            self.algorithm.act(torch.zeros(batch, self.algorithm.spec.obs_dim))
+        if saved is not None:
+            generator.set_state(saved)
+        self._warm.add(batch)
 
     def act(self, observation: np.ndarray, env: DrivingEnv) -> np.ndarray:
         del env
@@ -237,9 +247,12 @@ def run_eval_lockstep(
     running = list(range(len(envs)))
     started = time.perf_counter()
     finished_at = [0.0] * len(envs)
+    warm_up = getattr(policy, "warm_up", None)
     while running:
         batch = np.stack([observations[i] for i in running])
         diagnostics = policy.diagnose_many(batch)
+        if callable(warm_up):
+            warm_up(len(running))  # a compiled policy's new graph is compiled off the clock
         decided = time.perf_counter()
         actions = policy.act_many(batch)
         share = (time.perf_counter() - decided) / len(running)
