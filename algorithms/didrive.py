@@ -457,6 +457,7 @@ class DiDrive(AgentBase):
         self.optimizers["behaviour"] = adam(denoiser.parameters(), config.behaviour_lr)
         self._inference: tuple[tuple[int, ...], FastPolicy] | None = None
         self._submodules: tuple[tuple[int, ...], list[nn.Module]] | None = None
+        self._warm: set[tuple[int, int]] = set()  # (config, batch) pairs `warm_up` compiled
         if config.dice_enabled:
             critic = CriticEnsemble(spec.obs_dim, spec.act_dim * config.critic_action_repeat,
                                     config.critics, config.critic)
@@ -589,6 +590,21 @@ class DiDrive(AgentBase):
         if self._inference is None or self._inference[0] != key:
             self._inference = (key, FastPolicy(self))
         return self._inference[1](observations, guidance_scale, self.generator, select)
+
+    def warm_up(self, states: int) -> None:
+        """With `inference_compile`, compile the graph a batch of `states` runs in (one
+        decision on zero observations) and leave the generator as it was, so that the decisions
+        that follow are unchanged. Evaluation calls it outside its timed decisions. A no-op
+        without compilation or when that graph is compiled already."""
+        if not self.config.inference_compile:
+            return
+        batch = compiled_batch(states)
+        if (id(self.config), batch) in self._warm:
+            return
+        saved = self.generator.get_state()
+        self.act(torch.zeros(batch, self.spec.obs_dim))
+        self.generator.set_state(saved)
+        self._warm.add((id(self.config), batch))
 
     def _inference_key(self) -> tuple[int, ...]:
         """What `FastPolicy` depends on: the update count, the config, the modules and the

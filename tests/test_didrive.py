@@ -196,10 +196,11 @@ def test_compiled_decision_follows_the_eager_one_and_is_shared_by_agents() -> No
 
 @pytest.mark.slow
 def test_evaluation_compiles_before_the_clock_without_changing_the_episode() -> None:
-    """LearnedPolicy.warm_up (run by each evaluator actor before timing starts) compiles the
-    group's graph; the decisions that follow need no new graph, and since `reset` reseeds the
-    generator they equal those of a policy that was not warmed up. A shrunk group's new graph
-    is compiled the same way, mid-episode, with the generator left where it was."""
+    """LearnedPolicy.warm_up -> DiDrive.warm_up (run by each evaluator actor before timing
+    starts) compiles the group's graph; the decisions that follow need no new graph, and since
+    `reset` reseeds the generator they equal those of a policy that was not warmed up. A
+    shrunk group's new graph is compiled the same way, mid-episode, with the generator left
+    where it was."""
     from didrive.platform.evaluate.episode import LearnedPolicy
 
     torch.manual_seed(2)

@@ -72,7 +72,6 @@ class LearnedPolicy:
         self.name = name or algorithm.name
         self.latencies: list[float] = []
         self._diagnose = getattr(algorithm, "diagnose", None)
-        self._warm: set[int] = set()
 
     def reset(self, env: DrivingEnv, seed: int) -> None:
         del env
@@ -82,25 +81,11 @@ class LearnedPolicy:
         self.latencies = []
 
     def warm_up(self, states: int) -> None:
-        """Compile a compiled policy (DiDrive's `inference_compile`) for batches of `states`
-        outside the timed decisions: one decision on zero observations the first time a batch
-        needs a new graph (`compiled_batch`), with the generator's state restored after it, so
-        the episode's noise is unchanged. A no-op for every other policy."""
-        config = getattr(self.algorithm, "config", None)
-        if not getattr(config, "inference_compile", False):
-            return
-        from didrive.algorithms.didrive import compiled_batch
-
-        batch = compiled_batch(states)
-        if batch in self._warm:
-            return
-        generator = getattr(self.algorithm, "generator", None)
-        saved = generator.get_state() if isinstance(generator, torch.Generator) else None
-        with torch.inference_mode():
-            self.algorithm.act(torch.zeros(batch, self.algorithm.spec.obs_dim))
-        if saved is not None:
-            generator.set_state(saved)
-        self._warm.add(batch)
+        """Let the algorithm prepare for batches of `states` outside the timed decisions (DiDrive
+        with `inference_compile` compiles its graph there); a no-op for the others."""
+        warm_up = getattr(self.algorithm, "warm_up", None)
+        if callable(warm_up):
+            warm_up(states)
 
     def act(self, observation: np.ndarray, env: DrivingEnv) -> np.ndarray:
         del env
