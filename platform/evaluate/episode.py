@@ -304,13 +304,12 @@ def run_group(
     pool: EnvPool, policy: DrivingPolicy, group: Sequence[EvalEpisode], method: str
 ) -> list[dict[str, Any]]:
     """A learned policy drives a group in lockstep; other policies run it episode by episode."""
-    lockstep = callable(getattr(policy, "act_many", None)) and len(group) > 1
+    if callable(getattr(policy, "act_many", None)) and len(group) > 1:
+        envs = [pool.get(e.map, e.vehicles, slot) for slot, e in enumerate(group)]
+        return run_eval_lockstep(envs, policy, group, method)  # warms up per batch size
     warm_up = getattr(policy, "warm_up", None)
     if callable(warm_up):
-        warm_up(len(group) if lockstep else 1)
-    if lockstep:
-        envs = [pool.get(e.map, e.vehicles, slot) for slot, e in enumerate(group)]
-        return run_eval_lockstep(envs, policy, group, method)
+        warm_up(1)  # before the timed decisions of one state at a time
     return [run_eval_episode(pool.get(e.map, e.vehicles), policy, e, method) for e in group]
 
 
