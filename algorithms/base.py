@@ -9,7 +9,9 @@ training, evaluation and after a checkpoint round trip, and models that need phy
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+import os
+import shutil
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol, runtime_checkable
 
@@ -17,6 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from didrive.algorithms.step import CompiledStep, Losses, Targets, eager_step
 from didrive.data.layout import layout_table
 
 
@@ -201,6 +204,20 @@ def adam(parameters: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(parameters, lr=lr, fused=True)
 
 
+def compile_graph(function: Callable[..., Any], setting: str) -> Callable[..., Any]:
+    """torch.compile (Inductor) of `function` as one static-shape graph, after checking for the
+    C++ compiler that Inductor's CPU kernels need: a one-line error naming `setting` here
+    instead of one from inside the compiler.
+
+    cpp_wrapper: the graph's kernels are called from C++, not Python (DiDrive's decision 8.85
+    vs 9.66 ms, docs/notes/didrive.md).
+    """
+    if not (os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")):
+        raise RuntimeError(f"{setting} needs a C++ compiler (g++ or $CXX) for torch.compile's "
+                           "CPU kernels; install one or turn the setting off")
+    return torch.compile(function, fullgraph=True, dynamic=False, options={"cpp_wrapper": True})
+
+
 def scalars(values: Mapping[str, torch.Tensor | float]) -> dict[str, float]:
     """Detach a dict of 0-d tensors to Python floats (one sync point per update)."""
     return {
@@ -218,6 +235,9 @@ class AgentBase:
     """
 
     name: str = ""
+    compilable: bool = False
+    """Whether `update` trains through `self.optimise`, so that `set_compile(True)` can make
+    each of its steps one compiled graph."""
 
     def __init__(self, config: Any, spec: Spec, seed: int = 0) -> None:
         self.config = config
@@ -229,6 +249,51 @@ class AgentBase:
         self.optimizers: dict[str, torch.optim.Optimizer] = {}
         self.updates = 0
         self.precision: Precision = "float32"
+        self.compile = False
+        self._steps: dict[str, CompiledStep] = {}
+
+    def set_compile(self, enabled: bool) -> None:
+        """Run each training step as one compiled graph (`didrive.algorithms.step`) from the
+        next update on: the same losses, gradients and Adam update as eager, fused, with no
+        per-step Python between the kernels. The first step of each kind compiles it (seconds
+        to a minute; cached by Inductor across processes)."""
+        if enabled and not self.compilable:
+            raise ValueError(f"compile: {self.name}'s update has no compiled form; "
+                             "train it with compile off")
+        if enabled and not self.compile:
+            compile_graph(lambda: None, "compile=true")  # the compiler check, before any update
+        self._steps.clear()
+        self.compile = enabled
+
+    def optimise(
+        self,
+        loss_function: Callable[..., Losses],
+        inputs: Sequence[torch.Tensor],
+        optimizers: Sequence[str],
+        targets: Targets = (),
+        tau: float = 0.0,
+    ) -> Losses:
+        """One training step: `loss_function(*inputs)` (a pure function of tensors: random
+        draws happen before), one backward pass of the losses' sum, one step of each named
+        optimiser, then target <- target + τ (online - target) for each (target, online) pair.
+
+        Raises NonFiniteLossError, with nothing changed, when a loss is not finite. Eager by
+        default; with `set_compile(True)` all of it is one compiled graph per loss function.
+        """
+        chosen = [self.optimizers[name] for name in optimizers]
+        if not self.compile:
+            return eager_step(loss_function, inputs, chosen, targets, tau,
+                              lambda losses: check_finite(losses, self.updates))
+        key = loss_function.__name__
+        if key not in self._steps:
+            self._steps[key] = CompiledStep(
+                self.nets, loss_function, chosen, targets, tau,
+                lambda step: compile_graph(step, "compile=true"),
+            )
+        (losses, extra), finite = self._steps[key].run(*inputs)
+        if not bool(finite):
+            check_finite(losses, self.updates)
+        return losses, extra
 
     def set_precision(self, precision: str) -> None:
         """Train in "float32" or "bfloat16" mixed precision from the next update on."""

@@ -36,14 +36,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from didrive.algorithms.base import AgentBase, Batch, Spec, adam, check_finite, scalars
+from didrive.algorithms.base import AgentBase, Batch, Spec, adam, scalars
 from didrive.algorithms.nets import (
     CriticEnsemble,
     GaussianActor,
     MLPConfig,
     _normal_log_prob,
     _tanh_log_det,
-    ema_update,
     frozen_copy,
 )
 
@@ -116,7 +115,12 @@ per update), and each ReLU reads what the matmul before it has just written to c
 
 
 def q_many(
-    critic: CriticEnsemble, features: torch.Tensor, actions: torch.Tensor, *, detach: bool = False
+    critic: CriticEnsemble,
+    features: torch.Tensor,
+    actions: torch.Tensor,
+    *,
+    detach: bool = False,
+    hand_backward: bool = True,
 ) -> torch.Tensor:
     """Q_m(s_b, a_bk) for K actions per state, (M, B, K), from `state_features(critic, s)`.
 
@@ -125,7 +129,9 @@ def q_many(
     in chunks of about CHUNK_ROWS rows (rows are independent, so this only changes the order in
     which the weight gradients are summed). `detach=True` runs it through detached weights
     (gradients reach the actions only). ReLU critics without LayerNorm use `_ReluChunk`, a
-    hand-written backward with the same maths as autograd's and no per-layer temporaries.
+    hand-written backward with the same maths as autograd's and no per-layer temporaries,
+    unless `hand_backward=False`: the compiled step (`torch.func.grad` under torch.compile)
+    derives its own backward from the plain ops.
     """
     net = critic.net
     batch, count, act_dim = actions.shape
@@ -134,7 +140,7 @@ def q_many(
                for m in layers]
     action_weight = weights[0][0][:, -act_dim:]
     rest = [t for pair in weights[1:] for t in pair]
-    fused = isinstance(net.activation, nn.ReLU) and all(
+    fused = hand_backward and isinstance(net.activation, nn.ReLU) and all(
         isinstance(norm, nn.Identity) for norm in net.norms
     )
     per_chunk = max(1, CHUNK_ROWS // batch)
@@ -308,6 +314,7 @@ class LogScalar(nn.Module):
 
 class CQL(AgentBase):
     name = "cql"
+    compilable = True
 
     def __init__(self, config: Config, spec: Spec, seed: int = 0) -> None:
         super().__init__(config, spec, seed)
@@ -335,16 +342,24 @@ class CQL(AgentBase):
             self.optimizers["lagrange"] = adam(self.nets["lagrange"].parameters(),
                                               config.lagrange_lr)
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def losses(
+        self,
+        observations: torch.Tensor,
+        actions: torch.Tensor,
+        rewards: torch.Tensor,
+        next_observations: torch.Tensor,
+        dones: torch.Tensor,
+        noise: torch.Tensor,
+        next_noise: torch.Tensor,
+        uniform: torch.Tensor,
+    ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """The losses of one minibatch and diagnostics, given its noise (`update` draws it; a
+        pure function of tensors, for `self.optimise`)."""
         config, n = self.config, self.config.n_actions
-        size, act_dim = batch.actions.shape
+        act_dim = actions.shape[-1]
         with self.autocast():
-            obs = self.normalizer(batch.observations)
-            next_obs = self.normalizer(batch.next_observations)
-            noise = torch.randn((size, n + 1, act_dim), generator=self.generator)
-            next_noise = torch.randn((size, n + 1, act_dim), generator=self.generator)
-            uniform = torch.rand((size, n, act_dim), generator=self.generator) * 2.0 - 1.0
-
+            obs = self.normalizer(observations)
+            next_obs = self.normalizer(next_observations)
             mean, log_std = self.actor.distribution(obs)
             pi_actions, log_pi = sample_many(mean, log_std, noise)
             with torch.no_grad():
@@ -353,15 +368,15 @@ class CQL(AgentBase):
                 backup = (torch.tanh(next_mean) if config.deterministic_backup
                           else next_actions[:, 0])
                 next_q = self.critic_target(next_obs, backup).min(0).values
-                targets = batch.rewards + config.discount * (1.0 - batch.dones) * next_q
+                targets = rewards + config.discount * (1.0 - dones) * next_q
 
             features = state_features(self.critic, obs)
             candidates = torch.cat(
-                [batch.actions.unsqueeze(1), uniform, pi_actions[:, 1:].detach(),
+                [actions.unsqueeze(1), uniform, pi_actions[:, 1:].detach(),
                  next_actions[:, 1:]],
                 dim=1,
             )
-            q_all = q_many(self.critic, features, candidates)
+            q_all = q_many(self.critic, features, candidates, hand_backward=not self.compile)
             q_data = q_all[..., 0]
             penalty = conservative_penalty(
                 q_data,
@@ -383,7 +398,8 @@ class CQL(AgentBase):
 
             log_alpha = (self.nets["entropy"].value if config.automatic_entropy_tuning
                          else self.fixed_log_alpha)
-            q_pi = q_many(self.critic, features.detach(), pi_actions[:, :1], detach=True)
+            q_pi = q_many(self.critic, features.detach(), pi_actions[:, :1], detach=True,
+                          hand_backward=not self.compile)
             losses = {
                 "critic_loss": critic_loss(q_data, targets),
                 "conservative_loss": conservative,
@@ -395,14 +411,6 @@ class CQL(AgentBase):
                 losses["lagrange_loss"] = lagrange_loss(
                     log_alpha_prime, penalty, config.conservative_weight, config.lagrange_threshold
                 )
-        check_finite(losses, self.updates)
-        for optimizer in self.optimizers.values():
-            optimizer.zero_grad(set_to_none=True)
-        sum(losses.values()).backward()  # type: ignore[union-attr]
-        for optimizer in self.optimizers.values():
-            optimizer.step()
-        ema_update(self.critic_target, self.critic, 1.0 - config.tau)
-        self.updates += 1
         extra = {
             "penalty": penalty.detach().mean(),
             "entropy_alpha": log_alpha.detach().exp(),
@@ -412,6 +420,22 @@ class CQL(AgentBase):
         }
         if config.lagrange:
             extra["lagrange_alpha"] = log_alpha_prime.detach().exp()
+        return losses, extra
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        n, (size, act_dim) = self.config.n_actions, batch.actions.shape
+        noise = torch.randn((size, n + 1, act_dim), generator=self.generator)
+        next_noise = torch.randn((size, n + 1, act_dim), generator=self.generator)
+        uniform = torch.rand((size, n, act_dim), generator=self.generator) * 2.0 - 1.0
+        losses, extra = self.optimise(
+            self.losses,
+            (batch.observations, batch.actions, batch.rewards, batch.next_observations,
+             batch.dones, noise, next_noise, uniform),
+            tuple(self.optimizers),
+            targets=[(self.critic_target, self.critic)],
+            tau=self.config.tau,
+        )
+        self.updates += 1
         return scalars({**losses, **extra})
 
     @torch.no_grad()

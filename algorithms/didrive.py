@@ -30,8 +30,6 @@ from __future__ import annotations
 
 import copy
 import math
-import os
-import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
@@ -40,7 +38,15 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from didrive.algorithms.base import AgentBase, Batch, Spec, adam, check_finite, scalars
+from didrive.algorithms.base import (
+    AgentBase,
+    Batch,
+    Spec,
+    adam,
+    check_finite,
+    compile_graph,
+    scalars,
+)
 from didrive.algorithms.diffusion import (
     Diffusion,
     DiffusionConfig,
@@ -431,15 +437,8 @@ def compiled_batch(states: int) -> int:
 
 
 def compiled(decide: Callable[..., torch.Tensor]) -> Callable[..., torch.Tensor]:
-    """torch.compile (Inductor) of a whole decision, after checking for the C++ compiler that
-    Inductor's CPU kernels need (a clear error here instead of one from inside the compiler)."""
-    if not (os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")):
-        raise RuntimeError("inference_compile=true needs a C++ compiler (g++ or $CXX) for "
-                           "torch.compile's CPU kernels; install one or set "
-                           "inference_compile=false")
-    # cpp_wrapper: the graph's ~270 kernel calls are made from C++, not Python (one state:
-    # 8.85 vs 9.66 ms interleaved in one process; docs/notes/didrive.md).
-    return torch.compile(decide, fullgraph=True, dynamic=False, options={"cpp_wrapper": True})
+    """torch.compile (Inductor) of a whole decision (`compile_graph`)."""
+    return compile_graph(decide, "inference_compile=true")
 
 
 # -- the agent -----------------------------------------------------------------------------------

@@ -24,12 +24,11 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from didrive.algorithms.base import AgentBase, Batch, Spec, adam, check_finite, scalars
+from didrive.algorithms.base import AgentBase, Batch, Spec, adam, scalars
 from didrive.algorithms.nets import (
     CriticEnsemble,
     MLPConfig,
     ValueNet,
-    ema_update,
     frozen_copy,
     mlp,
 )
@@ -125,6 +124,7 @@ def cosine_lr(base: float, step: int, total: int) -> float:
 
 class IQL(AgentBase):
     name = "iql"
+    compilable = True
 
     def __init__(self, config: Config, spec: Spec, seed: int = 0) -> None:
         super().__init__(config, spec, seed)
@@ -145,37 +145,51 @@ class IQL(AgentBase):
             "actor": adam(self.actor.parameters(), config.actor_lr),
         }
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def losses(
+        self,
+        observations: torch.Tensor,
+        actions: torch.Tensor,
+        rewards: torch.Tensor,
+        next_observations: torch.Tensor,
+        dones: torch.Tensor,
+    ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """The three losses of one minibatch and two diagnostics (a pure function of the
+        minibatch's tensors, for `self.optimise`)."""
         config = self.config
         with self.autocast():
-            obs = self.normalizer(batch.observations)
-            next_obs = self.normalizer(batch.next_observations)
+            obs = self.normalizer(observations)
+            next_obs = self.normalizer(next_observations)
             with torch.no_grad():
-                target_q = self.critic_target(obs, batch.actions).min(0).values
+                target_q = self.critic_target(obs, actions).min(0).values
                 next_v = self.value(next_obs)
-                targets = batch.rewards + config.discount * (1.0 - batch.dones) * next_v
+                targets = rewards + config.discount * (1.0 - dones) * next_v
             v = self.value(obs)
             advantage = target_q - v
             losses = {
                 "value_loss": expectile_loss(advantage, config.expectile),
-                "critic_loss": critic_loss(self.critic(obs, batch.actions), targets),
+                "critic_loss": critic_loss(self.critic(obs, actions), targets),
                 "actor_loss": actor_loss(
-                    self.actor.log_prob(obs, batch.actions),
+                    self.actor.log_prob(obs, actions),
                     advantage_weights(advantage.detach(), config.temperature, config.max_weight),
                 ),
             }
-        check_finite(losses, self.updates)
-        for optimizer in self.optimizers.values():
-            optimizer.zero_grad(set_to_none=True)
-        sum(losses.values()).backward()  # type: ignore[union-attr]
+        return losses, {"v_mean": v.detach().mean(), "target_q_mean": target_q.mean()}
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        config = self.config
         self.optimizers["actor"].param_groups[0]["lr"] = cosine_lr(
             config.actor_lr, self.updates, config.actor_lr_cosine_steps
         )
-        for optimizer in self.optimizers.values():
-            optimizer.step()
-        ema_update(self.critic_target, self.critic, 1.0 - config.tau)
+        losses, extra = self.optimise(
+            self.losses,
+            (batch.observations, batch.actions, batch.rewards, batch.next_observations,
+             batch.dones),
+            ("critic", "value", "actor"),
+            targets=[(self.critic_target, self.critic)],
+            tau=config.tau,
+        )
         self.updates += 1
-        return scalars({**losses, "v_mean": v.detach().mean(), "target_q_mean": target_q.mean()})
+        return scalars({**losses, **extra})
 
     @torch.no_grad()
     def act(self, observations: torch.Tensor, deterministic: bool = True) -> torch.Tensor:

@@ -53,12 +53,20 @@ def make_config(
 
 
 def make_algorithm(
-    name: str, spec: Spec, config: Any | None = None, seed: int = 0, precision: str = "float32"
+    name: str,
+    spec: Spec,
+    config: Any | None = None,
+    seed: int = 0,
+    precision: str = "float32",
+    compile: bool = False,  # noqa: A002 (the setting's name everywhere: TrainConfig.compile)
 ) -> Algorithm:
     """Build an algorithm from its (resolved) config (the default config when None), training
-    in `precision` ("float32", or "bfloat16" mixed precision: `AgentBase.autocast`)."""
+    in `precision` ("float32", or "bfloat16" mixed precision: `AgentBase.autocast`), its loss
+    functions compiled when `compile` (`AgentBase.set_compile`; iql, cql and td3_bc)."""
     module = algorithm_module(name)
     cls = module.ALGORITHM
     algorithm = cls(config if config is not None else module.Config(), spec, seed=seed)
     algorithm.set_precision(precision)
+    if compile:
+        algorithm.set_compile(True)
     return algorithm  # type: ignore[no-any-return]

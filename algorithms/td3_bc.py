@@ -21,12 +21,11 @@ from dataclasses import dataclass, field
 
 import torch
 
-from didrive.algorithms.base import AgentBase, Batch, Spec, adam, check_finite, scalars
+from didrive.algorithms.base import AgentBase, Batch, Spec, adam, scalars
 from didrive.algorithms.nets import (
     CriticEnsemble,
     DeterministicActor,
     MLPConfig,
-    ema_update,
     frozen_copy,
 )
 
@@ -93,6 +92,7 @@ def first_critic(critic: CriticEnsemble, obs: torch.Tensor, actions: torch.Tenso
 
 class TD3BC(AgentBase):
     name = "td3_bc"
+    compilable = True
 
     def __init__(self, config: Config, spec: Spec, seed: int = 0) -> None:
         super().__init__(config, spec, seed)
@@ -111,40 +111,62 @@ class TD3BC(AgentBase):
             "actor": adam(self.actor.parameters(), config.actor_lr),
         }
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def critic_losses(
+        self,
+        observations: torch.Tensor,
+        actions: torch.Tensor,
+        rewards: torch.Tensor,
+        next_observations: torch.Tensor,
+        dones: torch.Tensor,
+        noise: torch.Tensor,
+    ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """The critic loss of one minibatch given the smoothing noise ε (a pure function of
+        tensors, for `self.optimise`); its diagnostics carry the normalised observations
+        ("obs") on to the actor step."""
         config = self.config
         with self.autocast():
-            obs = self.normalizer(batch.observations)
-            next_obs = self.normalizer(batch.next_observations)
-            noise = torch.randn(batch.actions.shape, generator=self.generator)
+            obs = self.normalizer(observations)
+            next_obs = self.normalizer(next_observations)
             with torch.no_grad():
                 next_actions = target_actions(
                     self.actor_target(next_obs), noise, config.policy_noise, config.noise_clip
                 )
                 next_q = self.critic_target(next_obs, next_actions).min(0).values
-                targets = batch.rewards + config.discount * (1.0 - batch.dones) * next_q
-            q = self.critic(obs, batch.actions)
+                targets = rewards + config.discount * (1.0 - dones) * next_q
+            q = self.critic(obs, actions)
             losses = {"critic_loss": critic_loss(q, targets)}
-        check_finite(losses, self.updates)
-        optimizer = self.optimizers["critic"]
-        optimizer.zero_grad(set_to_none=True)
-        losses["critic_loss"].backward()
-        optimizer.step()
-        extra = {"q_mean": q.detach().mean()}
+        return losses, {"q_mean": q.detach().mean(), "obs": obs}
+
+    def actor_losses(
+        self, obs: torch.Tensor, actions: torch.Tensor
+    ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """The actor loss against the current critic, and λ (normalised observations)."""
+        with self.autocast():
+            policy_actions = self.actor(obs)
+            q_pi = first_critic(self.critic, obs, policy_actions)
+            loss, lmbda = actor_loss(q_pi, policy_actions, actions, self.config.alpha)
+        return {"actor_loss": loss}, {"lambda": lmbda}
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        config = self.config
+        noise = torch.randn(batch.actions.shape, generator=self.generator)
+        losses, extra = self.optimise(
+            self.critic_losses,
+            (batch.observations, batch.actions, batch.rewards, batch.next_observations,
+             batch.dones, noise),
+            ("critic",),
+        )
         if (self.updates + 1) % config.policy_delay == 0:
-            with self.autocast():
-                policy_actions = self.actor(obs)
-                q_pi = first_critic(self.critic, obs, policy_actions)
-                loss, lmbda = actor_loss(q_pi, policy_actions, batch.actions, config.alpha)
-            check_finite({"actor_loss": loss}, self.updates)
-            optimizer = self.optimizers["actor"]
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            ema_update(self.critic_target, self.critic, 1.0 - config.tau)
-            ema_update(self.actor_target, self.actor, 1.0 - config.tau)
-            losses["actor_loss"] = loss
-            extra["lambda"] = lmbda
+            actor, actor_extra = self.optimise(
+                self.actor_losses,
+                (extra.pop("obs"), batch.actions),
+                ("actor",),
+                targets=[(self.critic_target, self.critic), (self.actor_target, self.actor)],
+                tau=config.tau,
+            )
+            losses |= actor
+            extra |= actor_extra
+        extra.pop("obs", None)
         self.updates += 1
         return scalars({**losses, **extra})
 

@@ -34,7 +34,8 @@ from didrive.platform.tracking import TrackedRun, TrackingConfig, tracked_run
 
 SPECIAL_KEYS = ("algo", "row", "seed", "map", "vehicles")
 TRAIN_FIELDS = ("steps", "log_every", "checkpoint_every", "reward_scale", "validation_fraction",
-                "eval_every", "eval_episodes", "eval_max_steps", "eval_seed", "precision")
+                "eval_every", "eval_episodes", "eval_max_steps", "eval_seed", "precision",
+                "compile")
 SWEEP_STATE = "sweep.json"
 
 
@@ -141,6 +142,9 @@ def _validate(sweep: Sweep) -> None:
             check_precision(sweep.train["precision"])
         except ValueError as error:
             raise SweepError(f"{where}: train.{error}") from None
+    if not isinstance(sweep.train.get("compile", False), bool):
+        raise SweepError(f"{where}: train.compile must be true or false, "
+                         f"got {sweep.train['compile']!r}")
     if "path" not in sweep.data and "collect" not in sweep.data:
         raise SweepError(f"{where}: data needs `path:` (a dataset) or `collect:` (settings)")
     if sweep.searcher == "optuna" and any(len(v) > 1 for v in sweep.grid.values()):

@@ -31,7 +31,7 @@ import yaml
 from didrive.algorithms.base import Algorithm, NonFiniteLossError, Spec, check_precision
 from didrive.algorithms.checkpoint import save_checkpoint
 from didrive.algorithms.config import to_dict
-from didrive.algorithms.registry import ALGORITHM_NAMES, make_algorithm
+from didrive.algorithms.registry import ALGORITHM_NAMES, algorithm_module, make_algorithm
 from didrive.algorithms.replay import Transitions
 from didrive.data.layout import layout_table
 from didrive.data.loader import OfflineDataset, load_dataset
@@ -74,6 +74,11 @@ class TrainConfig:
     optimiser state and losses float32). On a CPU with bf16 matrix units (AMX) it trains
     1.2–2× faster (`didrive bench train`, `bench policy`), at the cost of bf16 rounding in
     every forward pass; without them it can be slower."""
+    compile: bool = False
+    """Run each training step as one torch.compile graph (`AgentBase.set_compile`; iql, cql
+    and td3_bc): the same losses, gradients and Adam update, 12–20 % faster per update at
+    batch 256 (`didrive bench train`), after seconds to a minute of compiling at the first
+    update. Needs a C++ compiler."""
     progress: bool = True
     eval_every: int = 0
     """Closed-loop evaluation every N updates (0: never); a multiple of log_every. Its
@@ -93,6 +98,9 @@ class TrainConfig:
             if value < 1:
                 raise ValueError(f"{name.replace('_', '-')}: must be >= 1, got {value}")
         check_precision(self.precision)
+        if self.compile and not algorithm_module(self.algo).ALGORITHM.compilable:
+            raise ValueError(f"compile: {self.algo}'s update has no compiled form (iql, cql and "
+                             "td3_bc have one); train it without --compile")
         if not self.reward_scale > 0:
             raise ValueError(f"reward_scale: must be > 0, got {self.reward_scale}")
         if self.eval_every < 0 or self.eval_every % self.log_every:
@@ -170,7 +178,7 @@ def train(
         )
     transitions, spec = training_data(dataset, config.reward_scale)
     algorithm = make_algorithm(config.algo, spec, algorithm_config, seed=config.seed,
-                               precision=config.precision)
+                               precision=config.precision, compile=config.compile)
     facts = run_facts(config, algorithm_config)
     (out / CONFIG_NAME).write_text(yaml.safe_dump(facts, sort_keys=False))
     batch_size = int(algorithm_config.batch_size)

@@ -9,6 +9,7 @@ Margins measured at these settings (seed 0): see docs/notes/baselines-q.md.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 
@@ -18,6 +19,7 @@ import torch
 from toy_tasks import ToyTask, mode_centres, multimodal_bandit, nearest_mode, point_mass
 
 from didrive.algorithms import cql, iql, td3_bc
+from didrive.algorithms.base import NonFiniteLossError
 from didrive.algorithms.registry import make_algorithm, make_config
 
 SMALL = {"critic.hidden": [64, 64], "actor.hidden": [64, 64], "batch_size": 128}
@@ -257,6 +259,83 @@ def test_same_seed_same_losses_and_actions(name: str) -> None:
     assert np.isfinite([v for step in runs[0][0] for v in step.values()]).all()
 
 
+@pytest.mark.parametrize(("name", "precision"), [
+    ("iql", "float32"), ("cql", "float32"), ("td3_bc", "float32"), ("iql", "bfloat16"),
+])
+def test_compiled_update_is_the_eager_update(name: str, precision: str) -> None:
+    """compile=true runs each loss function as one torch.compile graph (forward and backward)
+    and must change nothing but speed: from one seed, the same losses and weights as eager
+    over four updates (TD3-BC's actor graph runs on the 2nd and 4th), the same generator; a
+    compiled agent that loads a checkpoint continues exactly like the eager one. In bf16 the
+    two round the bf16 gradients differently, and Adam's first steps (±lr where a gradient is
+    near 0) then move single weights apart by up to 2·lr (measured 2e-3), so there only the
+    losses are compared, to 1e-3."""
+    tolerance = {"rel": 1e-4, "abs": 1e-5} if precision == "float32" else {"rel": 1e-3, "abs": 1e-5}
+    task = point_mass()
+    config = make_config(name, overrides=OVERRIDES[name])
+    spec = unnormalised(task)
+    eager, compiled = (make_algorithm(name, spec, config, precision=precision, compile=flag)
+                       for flag in (False, True))
+    generator = torch.Generator().manual_seed(3)
+    for _ in range(4):
+        batch = task.transitions.sample(config.batch_size, generator)
+        expected, got = eager.update(batch), compiled.update(batch)
+        assert expected.keys() == got.keys()
+        for key, value in expected.items():
+            assert got[key] == pytest.approx(value, **tolerance), key
+    for (key, want), have in zip(eager.nets.state_dict().items(),
+                                 compiled.nets.state_dict().values(), strict=True):
+        if precision == "float32":
+            torch.testing.assert_close(have, want, rtol=1e-4, atol=1e-5, msg=key)
+    assert torch.equal(eager.generator.get_state(), compiled.generator.get_state())
+    # A second compiled agent shares the first one's graph but must train its own weights
+    # (the second of its updates shows whether the first one stepped the right tensors).
+    resumed = make_algorithm(name, spec, config, precision=precision, compile=True)
+    resumed.load_state_dict(copy.deepcopy(eager.state_dict()))  # as from a checkpoint file
+    for _ in range(2):
+        batch = task.transitions.sample(config.batch_size, generator)
+        expected, got = eager.update(batch), resumed.update(batch)
+        for key, value in expected.items():
+            assert got[key] == pytest.approx(value, **tolerance), key
+
+
+@pytest.mark.parametrize("name", ["iql", "td3_bc"])
+def test_compiled_step_with_a_non_finite_loss_changes_nothing(name: str) -> None:
+    """The compiled step applies its update only where every loss is finite, so a NaN reward
+    raises NonFiniteLossError with the weights, Adam moments and step counters untouched,
+    as eager raises before stepping (the training loop then keeps its last checkpoint)."""
+    task = point_mass()
+    config = make_config(name, overrides=OVERRIDES[name])
+    algo = make_algorithm(name, unnormalised(task), config, compile=True)
+    generator = torch.Generator().manual_seed(0)
+    algo.update(task.transitions.sample(config.batch_size, generator))
+    before = copy.deepcopy(algo.state_dict())
+    batch = task.transitions.sample(config.batch_size, generator)
+    poisoned = dataclasses.replace(batch, rewards=batch.rewards.clone().fill_(float("nan")))
+    with pytest.raises(NonFiniteLossError, match="critic_loss=nan"):
+        algo.update(poisoned)
+    after = algo.state_dict()
+    for key, value in before["nets"].items():
+        assert torch.equal(after["nets"][key], value), key
+    for name_, optimizer in before["optimizers"].items():
+        for index, state in optimizer["state"].items():
+            for field_, value in state.items():
+                assert torch.equal(after["optimizers"][name_]["state"][index][field_], value)
+
+
+def test_compile_is_refused_where_it_cannot_run(monkeypatch) -> None:
+    """An update without a compiled form, or no C++ compiler for Inductor: a one-line error
+    when the algorithm is built, before any training."""
+    spec = unnormalised(point_mass())
+    with pytest.raises(ValueError, match="optidice's update has no compiled form"):
+        make_algorithm("optidice", spec, compile=True)
+    monkeypatch.delenv("CXX", raising=False)
+    monkeypatch.setattr("shutil.which", lambda name: None)
+    with pytest.raises(RuntimeError, match="compile=true needs a C\\+\\+ compiler"):
+        make_algorithm("iql", spec, compile=True)
+    assert make_algorithm("iql", spec).compile is False  # eager needs no compiler
+
+
 def test_cql_lagrange_variant_tunes_its_weight() -> None:
     task = point_mass(episodes=20)
     config = make_config("cql", overrides={**SMALL, "lagrange": True})
@@ -270,25 +349,30 @@ def test_cql_lagrange_variant_tunes_its_weight() -> None:
 
 
 @pytest.mark.slow
-def test_bench_train_cross_check_reports_both_precisions(driving_dataset) -> None:
+def test_bench_train_cross_check_reports_every_variant(driving_dataset) -> None:
     """`didrive bench train --json` on a real dataset file against the real d3rlpy 2.8.1: the
-    like-for-like float32 ratio and, beside it, the bf16 mixed-precision one, each with its
-    agreement figures; both of ours saw the same minibatches, so they stay close."""
+    like-for-like float32 ratio (compiled step) and, beside it, float32 eager and bf16 mixed
+    precision, each with its agreement figures; all of ours saw the same minibatches, so they
+    stay close."""
     from didrive.platform.bench.train import CROSS_CHECKED, run_train_bench
 
     report = run_train_bench(data=driving_dataset, steps=8, batch_sizes=(32,), speed_steps=0)
-    assert set(report["ratio_vs_d3rlpy"]) == set(report["ratio_vs_d3rlpy_bf16"]) == set(
-        CROSS_CHECKED)
+    for key in ("ratio_vs_d3rlpy", "ratio_vs_d3rlpy_eager", "ratio_vs_d3rlpy_bf16"):
+        assert set(report[key]) == set(CROSS_CHECKED), key
     for name in CROSS_CHECKED:
         result = report["cross_check"][name]
-        assert min(result["ratio"], result["ratio_bf16"], result["d3rlpy_steps_per_s"]) > 0
+        assert min(result["ratio"], result["ratio_eager"], result["ratio_bf16"],
+                   result["d3rlpy_steps_per_s"]) > 0
         for key in ("mean_q_data", "action_mse"):
-            assert math.isfinite(result[key]) and math.isfinite(result[f"{key}_bf16"])
+            for suffix in ("", "_eager", "_bf16"):
+                assert math.isfinite(result[key + suffix]), (key, suffix)
+        assert abs(result["action_mse"] - result["action_mse_eager"]) < 1e-3, result
         assert abs(result["action_mse"] - result["action_mse_bf16"]) < 0.05, result
         assert min(result["gflop_per_update"], result["d3rlpy_gflop_per_update"]) > 0
         assert 0 < result["ceiling_ratio"] < math.inf
+        assert result["compile_s"] >= 0
     # Our CQL computes its critics' state part once per state instead of once per action row.
     cql = report["cross_check"]["cql"]
     assert cql["gflop_per_update"] < 0.8 * cql["d3rlpy_gflop_per_update"], cql
     assert report["matmul_ceiling_gflop_per_s"] > 0
-    assert len(report["lines"]) == 2 + 2 * len(CROSS_CHECKED)
+    assert len(report["lines"]) == 2 + 3 * len(CROSS_CHECKED)

@@ -64,6 +64,23 @@ def test_bfloat16_training_is_recorded_and_its_checkpoint_acts_in_float32(
         TrainConfig(algo=FAST, data="d", out="o", precision="float16")
 
 
+def test_compiled_training_is_recorded(driving_dataset: Path, tmp_path: Path, capsys) -> None:
+    """--compile trains through the compiled loss graphs (paper-size networks) and says so in
+    config.yaml and the checkpoint; the checkpoint acts like any other (tests/test_q_baselines.py
+    shows compiled updates equal eager ones)."""
+    out = tmp_path / "run"
+    code = main(["train", "--algo", FAST, "--data", str(driving_dataset), "--out", str(out),
+                 "--steps", "20", "--log-every", "10", "--no-progress", "--compile",
+                 "batch_size=32"])
+    assert code == 0, capsys.readouterr().err
+    lines = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [line["step"] for line in lines] == [10, 20]
+    assert yaml.safe_load((out / "config.yaml").read_text())["train"]["compile"] is True
+    loaded = load_checkpoint(out / "checkpoint.pt", expect_algorithm=FAST)
+    assert loaded.meta["train"]["compile"] is True
+    assert loaded.algorithm.act(torch.zeros(3, OBS_DIM)).shape == (3, 2)
+
+
 def test_config_file_then_overrides(tmp_path: Path, capsys) -> None:
     path = tmp_path / "algo.yaml"
     path.write_text(yaml.safe_dump({"batch_size": 64, "alpha": 1.5}))
@@ -81,6 +98,7 @@ def test_config_file_then_overrides(tmp_path: Path, capsys) -> None:
         (["batch_size=many"], "batch_size: expected an integer"),
         (["--steps", "0"], "steps: must be >= 1"),
         (["--config", "/nonexistent/algo.yaml"], "--config /nonexistent/algo.yaml"),
+        (["--algo", "optidice", "--compile"], "compile: optidice's update has no compiled form"),
     ],
 )
 def test_bad_arguments_are_one_clear_line(

@@ -20,10 +20,14 @@ torch over two updates) and the GFLOP/s it reaches, against the rate of the domi
 shape on this thread (`gemm_rate`, the ceiling). `ceiling_ratio` is the ratio ours would reach
 if all its matmul FLOPs ran at that rate and nothing else took time.
 
-Ours also runs a third interleaved side in bf16 mixed precision (`AgentBase.autocast`) on the
-same minibatches: `ratio_vs_d3rlpy_bf16` and the `_bf16` agreement figures. That is not a
-like-for-like comparison (d3rlpy trains in float32) and is reported beside `ratio_vs_d3rlpy`,
-never in its place; the all-algorithm table likewise has a `steps_per_s_bf16` twin.
+Ours runs three interleaved sides on the same minibatches (VARIANTS): float32 with the loss
+functions compiled (`AgentBase.set_compile`; the headline `ratio_vs_d3rlpy`, same arithmetic as
+d3rlpy's, compile time reported as `compile_s` and kept off the clock), float32 eager (the
+default training loop: `ratio_vs_d3rlpy_eager`), and bf16 mixed precision
+(`AgentBase.autocast`: `ratio_vs_d3rlpy_bf16`, not like-for-like since d3rlpy trains in
+float32, so reported beside the headline, never in its place). The all-algorithm table has
+`steps_per_s_bf16` and, for the algorithms with a compiled update, `steps_per_s_compiled`
+twins.
 
 d3rlpy is imported only here (a benchmark-only dependency).
 """
@@ -43,8 +47,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from didrive.algorithms.base import PRECISIONS
-from didrive.algorithms.registry import ALGORITHM_NAMES, make_algorithm, make_config
+from didrive.algorithms.registry import (
+    ALGORITHM_NAMES,
+    algorithm_module,
+    make_algorithm,
+    make_config,
+)
 from didrive.algorithms.replay import Transitions
 from didrive.data.loader import load_dataset
 from didrive.platform.train import training_data
@@ -59,8 +67,17 @@ backup, 1,000 updates end at mean Q(s, a) -5.43 (ours) vs -0.54 (d3rlpy); with d
 CHUNK_STEPS = 10
 """Updates per interleaved timing chunk (fewer when `steps` is small: at least 4 chunks)."""
 AGREEMENT_ROWS = 2048
-KEY_SUFFIX = {"float32": "", "bfloat16": "_bf16"}
-"""Report keys per precision of ours: `ratio` (float32, the like-for-like one), `ratio_bf16`."""
+VARIANTS: dict[str, tuple[str, bool]] = {
+    "compiled": ("float32", True),
+    "eager": ("float32", False),
+    "bf16": ("bfloat16", False),
+}
+"""Our sides of the cross-check, (precision, compile) each. `compiled` is float32 with the loss
+functions compiled (`AgentBase.set_compile`): d3rlpy's arithmetic, fused into fewer kernels, so
+its ratio is the like-for-like headline (`ratio_vs_d3rlpy`). `eager` is the default training
+loop's float32, `bf16` mixed precision (not like-for-like: reported beside, never instead)."""
+KEY_SUFFIX = {"compiled": "", "eager": "_eager", "bf16": "_bf16"}
+"""Report keys per variant of ours: `ratio` (compiled float32), `ratio_eager`, `ratio_bf16`."""
 
 
 @contextlib.contextmanager
@@ -150,31 +167,38 @@ def cross_check(
     name: str, transitions: Transitions, spec: Any, d3_dataset: Any, steps: int, batch_size: int,
     seed: int,
 ) -> dict[str, Any]:
-    """Ours in float32 and in bf16 mixed precision against d3rlpy (float32), interleaved; both of
-    ours draw the same minibatches (two generators of one seed)."""
+    """Our VARIANTS against d3rlpy (float32), interleaved; all of ours draw the same
+    minibatches (one generator of the same seed each)."""
     config = make_config(name, overrides={"batch_size": batch_size, **LIKE_D3RLPY.get(name, {})})
-    ours = {precision: make_algorithm(name, spec, config, seed=seed, precision=precision)
-            for precision in PRECISIONS}
-    generators = {precision: torch.Generator().manual_seed(seed) for precision in PRECISIONS}
+    ours = {variant: make_algorithm(name, spec, config, seed=seed, precision=precision,
+                                    compile=compile_losses)
+            for variant, (precision, compile_losses) in VARIANTS.items()}
+    generators = {variant: torch.Generator().manual_seed(seed) for variant in VARIANTS}
     theirs = d3rlpy_algorithm(name, batch_size, spec)
     theirs.build_with_dataset(d3_dataset)
 
-    def our_step(precision: str) -> Callable[[], None]:
-        algo, generator = ours[precision], generators[precision]
+    def our_step(variant: str) -> Callable[[], None]:
+        algo, generator = ours[variant], generators[variant]
 
         def step() -> None:
             algo.update(transitions.sample(batch_size, generator))
 
         return step
 
-    steps_of = {precision: our_step(precision) for precision in PRECISIONS}
+    steps_of = {variant: our_step(variant) for variant in VARIANTS}
     steps_of["d3rlpy"] = lambda: theirs.update(d3_dataset.sample_transition_batch(batch_size))
-    for _ in range(3):  # warm-up (allocator, first-call costs), not timed
-        for step in steps_of.values():
-            step()
-    flops = {side: matmul_flops(steps_of[side]) for side in ("float32", "d3rlpy")}
-    steps_of["bfloat16"]()  # the bf16 side's minibatch generator stays in step with float32's
-    steps_of["bfloat16"]()
+    started = time.perf_counter()
+    steps_of["compiled"]()  # compiles the loss graphs (TD3-BC's actor graph on its 2nd update)
+    steps_of["compiled"]()
+    compile_seconds = time.perf_counter() - started
+    for step in steps_of.values():  # warm-up (allocator, first-call costs), not timed
+        step()
+    # The matmuls are counted on the eager side (the compiled graphs do the same ones, but
+    # torch's counter does not see inside them); the eager side then takes the two extra
+    # updates the compiled one took, so that all of ours stay on the same minibatches.
+    flops = {side: matmul_flops(steps_of[side]) for side in ("eager", "d3rlpy")}
+    for _ in range(2):
+        steps_of["bf16"]()
     load_before = os.getloadavg()[0]
     seconds, cpu_seconds = timed_chunks(steps_of, steps)
     rows = torch.randperm(transitions.size, generator=torch.Generator().manual_seed(seed))
@@ -183,27 +207,28 @@ def cross_check(
     load_after = os.getloadavg()[0]
     theirs_rate = steps / seconds["d3rlpy"]
     result: dict[str, Any] = {}
-    for precision in PRECISIONS:
-        algo, suffix = ours[precision], KEY_SUFFIX[precision]
+    for variant, algo in ours.items():
+        suffix = KEY_SUFFIX[variant]
         with torch.no_grad():
             our_q = algo.critic(algo.normalizer(obs), actions).mean(0)  # type: ignore[attr-defined]
             our_actions = algo.act(obs)
-        rate = steps / seconds[precision]
+        rate = steps / seconds[variant]
         result |= {
             f"steps_per_s{suffix}": round(rate, 2),
             f"ratio{suffix}": round(rate / theirs_rate, 3),
-            f"cpu_ratio{suffix}": round(cpu_seconds["d3rlpy"] / cpu_seconds[precision], 3),
+            f"cpu_ratio{suffix}": round(cpu_seconds["d3rlpy"] / cpu_seconds[variant], 3),
             f"mean_q_data{suffix}": round(float(our_q.mean()), 4),
             f"action_mse{suffix}": round(float((our_actions - actions).pow(2).mean()), 4),
         }
     their_q = theirs.predict_value(obs.numpy(), actions.numpy())
     their_actions = torch.as_tensor(theirs.predict(obs.numpy()))
-    our_rate = steps / seconds["float32"]
+    our_rate = steps / seconds["compiled"]
     return {
         **result,
-        "gflop_per_update": round(flops["float32"] / 1e9, 4),
+        "compile_s": round(compile_seconds, 1),
+        "gflop_per_update": round(flops["eager"] / 1e9, 4),
         "d3rlpy_gflop_per_update": round(flops["d3rlpy"] / 1e9, 4),
-        "gflop_per_s": round(flops["float32"] * our_rate / 1e9, 1),
+        "gflop_per_s": round(flops["eager"] * our_rate / 1e9, 1),
         "d3rlpy_gflop_per_s": round(flops["d3rlpy"] * theirs_rate / 1e9, 1),
         "d3rlpy_steps_per_s": round(theirs_rate, 2),
         "load_average": [round(load_before, 2), round(load_after, 2)],
@@ -252,12 +277,13 @@ trains its behaviour model throughout and so re-samples support for every miniba
 def speed(
     name: str, transitions: Transitions, spec: Any, batch_size: int, steps: int,
     overrides: dict[str, Any] | None = None, prefill_support: bool = False,
-    precision: str = "float32",
+    precision: str = "float32", compile_losses: bool = False,
 ) -> float:
-    """Updates per second after two warm-up updates; `prefill_support` first draws QGPO's
-    support for every row (its cached critic stage)."""
+    """Updates per second after two warm-up updates (which compile, with `compile_losses`);
+    `prefill_support` first draws QGPO's support for every row (its cached critic stage)."""
     algo = make_algorithm(name, spec, make_config(
-        name, overrides={"batch_size": batch_size, **(overrides or {})}), precision=precision)
+        name, overrides={"batch_size": batch_size, **(overrides or {})}), precision=precision,
+        compile=compile_losses)
     if prefill_support:
         algo.prefill_support(transitions)  # type: ignore[attr-defined]
     generator = torch.Generator().manual_seed(0)
@@ -305,13 +331,18 @@ def run_train_bench(
             * result["d3rlpy_gflop_per_update"] / result["gflop_per_update"], 2)
         lines.append(
             f"{name:7s} batch {batch_sizes[0]}: ours {result['steps_per_s']:7.1f} steps/s "
-            f"(bf16 mixed {result['steps_per_s_bf16']:7.1f}), d3rlpy "
-            f"{result['d3rlpy_steps_per_s']:7.1f} -> x{result['ratio']:.2f} (bf16 "
-            f"x{result['ratio_bf16']:.2f}; CPU time x{result['cpu_ratio']:.2f}; load "
-            f"{result['load_average'][0]:.1f} -> {result['load_average'][1]:.1f}); after "
-            f"{steps} steps mean Q(s,a) {result['mean_q_data']:.3f} (bf16 "
-            f"{result['mean_q_data_bf16']:.3f}) vs {result['d3rlpy_mean_q_data']:.3f}, action "
-            f"MSE {result['action_mse']:.4f} ({result['action_mse_bf16']:.4f}) vs "
+            f"compiled ({result['steps_per_s_eager']:7.1f} eager, "
+            f"{result['steps_per_s_bf16']:7.1f} bf16 mixed), d3rlpy "
+            f"{result['d3rlpy_steps_per_s']:7.1f} -> x{result['ratio']:.2f} (eager "
+            f"x{result['ratio_eager']:.2f}, bf16 x{result['ratio_bf16']:.2f}; CPU time "
+            f"x{result['cpu_ratio']:.2f}; compile {result['compile_s']:.0f} s; load "
+            f"{result['load_average'][0]:.1f} -> {result['load_average'][1]:.1f})"
+        )
+        lines.append(
+            f"{'':7s} after {steps} steps mean Q(s,a) {result['mean_q_data']:.3f} (eager "
+            f"{result['mean_q_data_eager']:.3f}, bf16 {result['mean_q_data_bf16']:.3f}) vs "
+            f"{result['d3rlpy_mean_q_data']:.3f}, action MSE {result['action_mse']:.4f} "
+            f"({result['action_mse_eager']:.4f}, {result['action_mse_bf16']:.4f}) vs "
             f"{result['d3rlpy_action_mse']:.4f}"
         )
         lines.append(
@@ -322,6 +353,7 @@ def run_train_bench(
         )
     table: dict[str, Any] = {}
     table_bf16: dict[str, Any] = {}
+    table_compiled: dict[str, Any] = {}
     for name in ALGORITHM_NAMES if speed_steps > 0 else ():
         try:
             importlib.import_module(f"didrive.algorithms.{name}")
@@ -341,6 +373,14 @@ def run_train_bench(
         table[name], table_bf16[name] = rates, mixed
         lines.append(f"{name:13s} " + ", ".join(
             f"batch {k}: {v:7.2f} steps/s (bf16 {mixed[k]:7.2f})" for k, v in rates.items()))
+        if algorithm_module(name).ALGORITHM.compilable:
+            table_compiled[name] = fused = {
+                str(size): round(speed(name, transitions, spec, size, speed_steps,
+                                       compile_losses=True), 2)
+                for size in batch_sizes
+            }
+            lines.append(f"{name + ' compiled':13s} " + ", ".join(
+                f"batch {k}: {v:7.2f} steps/s" for k, v in fused.items()))
         if name == "qgpo":
             staged = {
                 str(size): round(speed(name, transitions, spec, size, speed_steps,
@@ -360,10 +400,12 @@ def run_train_bench(
         "load_average_before": round(load, 2),
         "cross_check": cross,
         "ratio_vs_d3rlpy": {name: cross[name]["ratio"] for name in CROSS_CHECKED},
+        "ratio_vs_d3rlpy_eager": {name: cross[name]["ratio_eager"] for name in CROSS_CHECKED},
         "cpu_ratio_vs_d3rlpy": {name: cross[name]["cpu_ratio"] for name in CROSS_CHECKED},
         "matmul_ceiling_gflop_per_s": ceiling,
         "ceiling_ratio_vs_d3rlpy": {name: cross[name]["ceiling_ratio"] for name in CROSS_CHECKED},
         "ratio_vs_d3rlpy_bf16": {name: cross[name]["ratio_bf16"] for name in CROSS_CHECKED},
         "steps_per_s": table,
         "steps_per_s_bf16": table_bf16,
+        "steps_per_s_compiled": table_compiled,
     }

@@ -35,6 +35,9 @@ def register(commands: Any, bench: Any) -> None:
     train.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest here)")
     train.add_argument("--precision", choices=PRECISIONS, default="float32",
                        help="bfloat16: mixed-precision training (bf16 matmuls, float32 weights)")
+    train.add_argument("--compile", action="store_true",
+                       help="torch.compile the loss functions (iql, cql, td3_bc; same maths, "
+                       "faster updates after a first-update compile)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.add_argument("--eval-every", type=int, default=0,
                        help="closed-loop evaluation every N updates (eval/* learning curves)")
@@ -99,6 +102,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         checkpoint_every=args.checkpoint_every,
         threads=args.threads,
         precision=args.precision,
+        compile=args.compile,
         progress=not args.no_progress,
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
