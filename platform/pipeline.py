@@ -52,6 +52,9 @@ class PipelinePreset:
     seed: int = 0
     precision: str = "float32"
     """Training arithmetic of every method (TrainConfig.precision)."""
+    compile: bool = False
+    """Compiled training steps (TrainConfig.compile) for the methods that have them (iql, cql,
+    td3_bc); the others train eager. Worth its compile time on long runs (the paper preset)."""
 
 
 def _small() -> PipelinePreset:
@@ -108,6 +111,7 @@ def _paper() -> PipelinePreset:
         eval_max_steps=1000,
         log_every=1_000,
         eval_every=50_000,
+        compile=True,
     )
 
 
@@ -176,7 +180,7 @@ def run_pipeline(
     stages: dict[str, float] = {}
     params = {"preset": config.name, "methods": ",".join(m.label for m in config.methods),
               "eval.episodes": config.eval_episodes, "collect.episodes": config.collect.episodes,
-              "train.precision": config.precision}
+              "train.precision": config.precision, "train.compile": config.compile}
     with tracked_run(tracking, "pipeline", f"pipeline-{config.name}", params,
                      {"out": str(out)}) as parent:
         child = replace(tracking, parent_run_id=parent.run_id)
@@ -226,21 +230,30 @@ def _collect(
     return out
 
 
-def _train_one(
-    method: Method, dataset: str, out: str, preset: PipelinePreset, tracking: TrackingConfig,
-) -> str:
-    """One training job (a Ray task) with the preset's seed, logging, evaluation and precision:
-    returns the final checkpoint's path."""
-    from didrive.algorithms.registry import make_config
-    from didrive.platform.train import TrainConfig, train_tracked
+def method_train_config(method: Method, dataset: str, out: str, preset: PipelinePreset) -> Any:
+    """The TrainConfig of one method's job: the preset's seed, logging, evaluation, precision,
+    and compiled steps where the method has them."""
+    from didrive.algorithms.registry import algorithm_module
+    from didrive.platform.train import TrainConfig
 
     eval_every = preset.eval_every if preset.eval_every <= method.steps else 0
-    train_config = TrainConfig(
+    return TrainConfig(
         algo=method.algo, data=dataset, out=out, steps=method.steps, seed=preset.seed,
         log_every=preset.log_every, checkpoint_every=max(method.steps // 2, 1), progress=False,
         eval_every=eval_every, eval_episodes=1, eval_vehicles=40, eval_max_steps=200,
         precision=preset.precision,
+        compile=preset.compile and algorithm_module(method.algo).ALGORITHM.compilable,
     )
+
+
+def _train_one(
+    method: Method, dataset: str, out: str, preset: PipelinePreset, tracking: TrackingConfig,
+) -> str:
+    """One training job (a Ray task): returns the final checkpoint's path."""
+    from didrive.algorithms.registry import make_config
+    from didrive.platform.train import train_tracked
+
+    train_config = method_train_config(method, dataset, out, preset)
     algorithm = make_config(method.algo, {}, method.overrides)
     result = train_tracked(train_config, algorithm, tracking, tags={"method": method.label})
     assert result.checkpoint is not None

@@ -9,7 +9,7 @@ from mlflow import MlflowClient
 
 from didrive.algorithms.registry import ALGORITHM_NAMES, make_config
 from didrive.platform.cli import main
-from didrive.platform.pipeline import PRESETS, preset
+from didrive.platform.pipeline import PRESETS, method_train_config, preset
 
 
 def test_pipeline_smoke_runs_every_stage_tracked_and_continues(
@@ -75,3 +75,7 @@ def test_every_preset_method_resolves_to_a_valid_config(name: str) -> None:
         assert qgpo.behavior_updates == qgpo.critic_start and qgpo.cache_support
         assert config.eval_episodes == 100 and len(config.eval_maps) == 2
         assert config.eval_densities == (20, 40, 60)
+        # compiled steps on the long runs, for exactly the methods that have them
+        compiled = {method.label for method in config.methods
+                    if method_train_config(method, "d", "o", config).compile}
+        assert compiled == {"iql", "cql", "td3_bc"}

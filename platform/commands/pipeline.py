@@ -26,6 +26,9 @@ def register(commands: Any, bench: Any) -> None:
     pipeline.add_argument("--precision", choices=PRECISIONS,
                           help="training arithmetic of every method (default: the preset's, "
                           "float32); bfloat16 is mixed precision")
+    pipeline.add_argument("--compile", action=argparse.BooleanOptionalAction,
+                          help="compiled training steps for iql, cql and td3_bc (default: the "
+                          "preset's; on for paper)")
     add_tracking_arguments(pipeline)
     pipeline.set_defaults(func=cmd_pipeline)
 
@@ -40,6 +43,8 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
     config = preset(args.preset)
     if args.precision:
         config = dataclasses.replace(config, precision=args.precision)
+    if args.compile is not None:
+        config = dataclasses.replace(config, compile=args.compile)
     result = run_pipeline(config, Path(args.out), tracking, workers=args.workers,
                           address=args.address)
     print()
