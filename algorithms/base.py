@@ -156,6 +156,11 @@ class Algorithm(Protocol):
         """"float32" or "bfloat16" mixed-precision training (`AgentBase.autocast`)."""
         ...
 
+    def set_compile(self, enabled: bool) -> None:
+        """Training steps as compiled graphs (`AgentBase.optimise`); ValueError where an
+        algorithm's update has no compiled form."""
+        ...
+
 
 class ObservationNormalizer(nn.Module):
     """(obs - mean) / std with the statistics as buffers (saved and loaded with the weights)."""

@@ -6,15 +6,16 @@ averaging of the target networks. Eager, that is autograd, `torch.optim.Adam` an
 Compiled (`AgentBase.set_compile`), the whole of it is one torch.compile graph: the gradients
 come from `torch.func.grad_and_value` over the optimised parameters, the Adam update and the
 averaging are written out in torch ops, so Inductor fuses them into a few loops, with no
-autograd engine, optimiser `step` or per-tensor Python in between (IQL at batch 256: 12.2
-against 16.6 ms per update eager, interleaved in one process; docs/notes/baselines-q.md).
+autograd engine, optimiser `step` or per-tensor Python in between (batch 256, interleaved in
+one process: IQL 11.6 against 14.3 ms per update eager, TD3-BC 10.7 against 13.2, CQL 145
+against 164; docs/notes/baselines-q.md, "Round 4").
 
 The compiled step keeps its Adam state in the `torch.optim.Adam` objects' own state tensors
 (`exp_avg`, `exp_avg_sq`, `step`), updated in place: checkpoints have one format whichever way
 an agent trained, and a compiled agent resumes an eager one's checkpoint and vice versa. Its
-update is torch's Adam formula (tested against `torch.optim.Adam`). A step whose losses are not
-all finite changes nothing (no weight, moment or counter) and the caller raises, as eager does
-before stepping.
+update is torch's Adam formula (tested: the same weights and moments as `torch.optim.Adam`).
+A step whose losses are not all finite changes nothing (no weight, moment or counter) and the
+caller raises, as eager does before stepping.
 """
 
 from __future__ import annotations
