@@ -263,13 +263,13 @@ def test_same_seed_same_losses_and_actions(name: str) -> None:
     ("iql", "float32"), ("cql", "float32"), ("td3_bc", "float32"), ("iql", "bfloat16"),
 ])
 def test_compiled_update_is_the_eager_update(name: str, precision: str) -> None:
-    """compile=true runs each loss function as one torch.compile graph (forward and backward)
-    and must change nothing but speed: from one seed, the same losses and weights as eager
-    over four updates (TD3-BC's actor graph runs on the 2nd and 4th), the same generator; a
-    compiled agent that loads a checkpoint continues exactly like the eager one. In bf16 the
-    two round the bf16 gradients differently, and Adam's first steps (±lr where a gradient is
-    near 0) then move single weights apart by up to 2·lr (measured 2e-3), so there only the
-    losses are compared, to 1e-3."""
+    """compile=true runs each training step as one torch.compile graph (gradients, Adam,
+    target averaging) and must change nothing but speed: from one seed, the same losses and
+    weights as eager over four updates (TD3-BC's actor step runs on the 2nd and 4th), the same
+    generator; a compiled agent that loads a checkpoint continues exactly like the eager one.
+    In bf16 the two round the bf16 gradients differently, and Adam's first steps (±lr where a
+    gradient is near 0) then move single weights apart by up to 2·lr (measured 2e-3), so there
+    only the losses are compared, to 1e-3."""
     tolerance = {"rel": 1e-4, "abs": 1e-5} if precision == "float32" else {"rel": 1e-3, "abs": 1e-5}
     task = point_mass()
     config = make_config(name, overrides=OVERRIDES[name])

@@ -65,7 +65,7 @@ def test_bfloat16_training_is_recorded_and_its_checkpoint_acts_in_float32(
 
 
 def test_compiled_training_is_recorded(driving_dataset: Path, tmp_path: Path, capsys) -> None:
-    """--compile trains through the compiled loss graphs (paper-size networks) and says so in
+    """--compile trains through compiled step graphs (paper-size networks) and says so in
     config.yaml and the checkpoint; the checkpoint acts like any other (tests/test_q_baselines.py
     shows compiled updates equal eager ones)."""
     out = tmp_path / "run"

@@ -20,10 +20,10 @@ torch over two updates) and the GFLOP/s it reaches, against the rate of the domi
 shape on this thread (`gemm_rate`, the ceiling). `ceiling_ratio` is the ratio ours would reach
 if all its matmul FLOPs ran at that rate and nothing else took time.
 
-Ours runs three interleaved sides on the same minibatches (VARIANTS): float32 with the loss
-functions compiled (`AgentBase.set_compile`; the headline `ratio_vs_d3rlpy`, same arithmetic as
-d3rlpy's, compile time reported as `compile_s` and kept off the clock), float32 eager (the
-default training loop: `ratio_vs_d3rlpy_eager`), and bf16 mixed precision
+Ours runs three interleaved sides on the same minibatches (VARIANTS): float32 with each
+training step one compiled graph (`AgentBase.set_compile`; the headline `ratio_vs_d3rlpy`, same
+arithmetic as d3rlpy's, compile time reported as `compile_s` and kept off the clock), float32
+eager (the default training loop: `ratio_vs_d3rlpy_eager`), and bf16 mixed precision
 (`AgentBase.autocast`: `ratio_vs_d3rlpy_bf16`, not like-for-like since d3rlpy trains in
 float32, so reported beside the headline, never in its place). The all-algorithm table has
 `steps_per_s_bf16` and, for the algorithms with a compiled update, `steps_per_s_compiled`
@@ -72,10 +72,11 @@ VARIANTS: dict[str, tuple[str, bool]] = {
     "eager": ("float32", False),
     "bf16": ("bfloat16", False),
 }
-"""Our sides of the cross-check, (precision, compile) each. `compiled` is float32 with the loss
-functions compiled (`AgentBase.set_compile`): d3rlpy's arithmetic, fused into fewer kernels, so
-its ratio is the like-for-like headline (`ratio_vs_d3rlpy`). `eager` is the default training
-loop's float32, `bf16` mixed precision (not like-for-like: reported beside, never instead)."""
+"""Our sides of the cross-check, (precision, compile) each. `compiled` is float32 with each
+training step one compiled graph (`AgentBase.set_compile`): d3rlpy's arithmetic with no
+per-step Python, so its ratio is the like-for-like headline (`ratio_vs_d3rlpy`). `eager` is
+the default training loop's float32, `bf16` mixed precision (not like-for-like: reported
+beside, never instead)."""
 KEY_SUFFIX = {"compiled": "", "eager": "_eager", "bf16": "_bf16"}
 """Report keys per variant of ours: `ratio` (compiled float32), `ratio_eager`, `ratio_bf16`."""
 
@@ -171,8 +172,8 @@ def cross_check(
     minibatches (one generator of the same seed each)."""
     config = make_config(name, overrides={"batch_size": batch_size, **LIKE_D3RLPY.get(name, {})})
     ours = {variant: make_algorithm(name, spec, config, seed=seed, precision=precision,
-                                    compile=compile_losses)
-            for variant, (precision, compile_losses) in VARIANTS.items()}
+                                    compile=compile_steps)
+            for variant, (precision, compile_steps) in VARIANTS.items()}
     generators = {variant: torch.Generator().manual_seed(seed) for variant in VARIANTS}
     theirs = d3rlpy_algorithm(name, batch_size, spec)
     theirs.build_with_dataset(d3_dataset)
@@ -188,7 +189,7 @@ def cross_check(
     steps_of = {variant: our_step(variant) for variant in VARIANTS}
     steps_of["d3rlpy"] = lambda: theirs.update(d3_dataset.sample_transition_batch(batch_size))
     started = time.perf_counter()
-    steps_of["compiled"]()  # compiles the loss graphs (TD3-BC's actor graph on its 2nd update)
+    steps_of["compiled"]()  # compiles the step graphs (TD3-BC's actor step on its 2nd update)
     steps_of["compiled"]()
     compile_seconds = time.perf_counter() - started
     for step in steps_of.values():  # warm-up (allocator, first-call costs), not timed
@@ -277,13 +278,13 @@ trains its behaviour model throughout and so re-samples support for every miniba
 def speed(
     name: str, transitions: Transitions, spec: Any, batch_size: int, steps: int,
     overrides: dict[str, Any] | None = None, prefill_support: bool = False,
-    precision: str = "float32", compile_losses: bool = False,
+    precision: str = "float32", compile_steps: bool = False,
 ) -> float:
-    """Updates per second after two warm-up updates (which compile, with `compile_losses`);
+    """Updates per second after two warm-up updates (which compile, with `compile_steps`);
     `prefill_support` first draws QGPO's support for every row (its cached critic stage)."""
     algo = make_algorithm(name, spec, make_config(
         name, overrides={"batch_size": batch_size, **(overrides or {})}), precision=precision,
-        compile=compile_losses)
+        compile=compile_steps)
     if prefill_support:
         algo.prefill_support(transitions)  # type: ignore[attr-defined]
     generator = torch.Generator().manual_seed(0)
@@ -376,7 +377,7 @@ def run_train_bench(
         if algorithm_module(name).ALGORITHM.compilable:
             table_compiled[name] = fused = {
                 str(size): round(speed(name, transitions, spec, size, speed_steps,
-                                       compile_losses=True), 2)
+                                       compile_steps=True), 2)
                 for size in batch_sizes
             }
             lines.append(f"{name + ' compiled':13s} " + ", ".join(

@@ -36,8 +36,8 @@ def register(commands: Any, bench: Any) -> None:
     train.add_argument("--precision", choices=PRECISIONS, default="float32",
                        help="bfloat16: mixed-precision training (bf16 matmuls, float32 weights)")
     train.add_argument("--compile", action="store_true",
-                       help="torch.compile the loss functions (iql, cql, td3_bc; same maths, "
-                       "faster updates after a first-update compile)")
+                       help="each training step one torch.compile graph (iql, cql, td3_bc; "
+                       "same maths, faster updates after a first-update compile)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.add_argument("--eval-every", type=int, default=0,
                        help="closed-loop evaluation every N updates (eval/* learning curves)")
