@@ -209,17 +209,22 @@ def adam(parameters: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(parameters, lr=lr, fused=True)
 
 
+def check_compiler(setting: str) -> None:
+    """The C++ compiler that Inductor's CPU kernels need: a one-line error naming `setting`
+    when there is none, instead of one from inside torch.compile."""
+    if not (os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")):
+        raise RuntimeError(f"{setting} needs a C++ compiler (g++ or $CXX) for torch.compile's "
+                           "CPU kernels; install one or turn the setting off")
+
+
 def compile_graph(function: Callable[..., Any], setting: str) -> Callable[..., Any]:
-    """torch.compile (Inductor) of `function` as one static-shape graph, after checking for the
-    C++ compiler that Inductor's CPU kernels need: a one-line error naming `setting` here
-    instead of one from inside the compiler.
+    """torch.compile (Inductor) of `function` as one static-shape graph (`check_compiler`
+    first).
 
     cpp_wrapper: the graph's kernels are called from C++, not Python (DiDrive's decision 8.85
     vs 9.66 ms, docs/notes/didrive.md).
     """
-    if not (os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")):
-        raise RuntimeError(f"{setting} needs a C++ compiler (g++ or $CXX) for torch.compile's "
-                           "CPU kernels; install one or turn the setting off")
+    check_compiler(setting)
     return torch.compile(function, fullgraph=True, dynamic=False, options={"cpp_wrapper": True})
 
 
@@ -265,8 +270,8 @@ class AgentBase:
         if enabled and not self.compilable:
             raise ValueError(f"compile: {self.name}'s update has no compiled form; "
                              "train it with compile off")
-        if enabled and not self.compile:
-            compile_graph(lambda: None, "compile=true")  # the compiler check, before any update
+        if enabled:
+            check_compiler("compile=true")  # before any update, not at the first one
         self._steps.clear()
         self.compile = enabled
 

@@ -61,8 +61,9 @@ def make_algorithm(
     compile: bool = False,  # noqa: A002 (the setting's name everywhere: TrainConfig.compile)
 ) -> Algorithm:
     """Build an algorithm from its (resolved) config (the default config when None), training
-    in `precision` ("float32", or "bfloat16" mixed precision: `AgentBase.autocast`), its loss
-    functions compiled when `compile` (`AgentBase.set_compile`; iql, cql and td3_bc)."""
+    in `precision` ("float32", or "bfloat16" mixed precision: `AgentBase.autocast`), each
+    training step one compiled graph when `compile` (`AgentBase.set_compile`; iql, cql and
+    td3_bc)."""
     module = algorithm_module(name)
     cls = module.ALGORITHM
     algorithm = cls(config if config is not None else module.Config(), spec, seed=seed)
