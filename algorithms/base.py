@@ -278,14 +278,15 @@ class AgentBase:
     def optimise(
         self,
         loss_function: Callable[..., Losses],
-        inputs: Sequence[torch.Tensor],
+        inputs: Sequence[Any],
         optimizers: Sequence[str],
         targets: Targets = (),
         tau: float = 0.0,
     ) -> Losses:
-        """One training step: `loss_function(*inputs)` (a pure function of tensors: random
-        draws happen before), one backward pass of the losses' sum, one step of each named
-        optimiser, then target <- target + τ (online - target) for each (target, online) pair.
+        """One training step: `loss_function(*inputs)` (a pure function of its minibatch and
+        tensors: random draws happen before), one backward pass of the losses' sum, one step of
+        each named optimiser, then target <- target + τ (online - target) for each (target,
+        online) pair.
 
         Raises NonFiniteLossError, with nothing changed, when a loss is not finite. Eager by
         default; with `set_compile(True)` all of it is one compiled graph per loss function.

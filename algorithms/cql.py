@@ -343,23 +343,15 @@ class CQL(AgentBase):
                                               config.lagrange_lr)
 
     def losses(
-        self,
-        observations: torch.Tensor,
-        actions: torch.Tensor,
-        rewards: torch.Tensor,
-        next_observations: torch.Tensor,
-        dones: torch.Tensor,
-        noise: torch.Tensor,
-        next_noise: torch.Tensor,
-        uniform: torch.Tensor,
+        self, batch: Batch, noise: torch.Tensor, next_noise: torch.Tensor, uniform: torch.Tensor
     ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """The losses of one minibatch and diagnostics, given its noise (`update` draws it; a
         pure function of tensors, for `self.optimise`)."""
         config, n = self.config, self.config.n_actions
-        act_dim = actions.shape[-1]
+        act_dim = batch.actions.shape[-1]
         with self.autocast():
-            obs = self.normalizer(observations)
-            next_obs = self.normalizer(next_observations)
+            obs = self.normalizer(batch.observations)
+            next_obs = self.normalizer(batch.next_observations)
             mean, log_std = self.actor.distribution(obs)
             pi_actions, log_pi = sample_many(mean, log_std, noise)
             with torch.no_grad():
@@ -368,11 +360,11 @@ class CQL(AgentBase):
                 backup = (torch.tanh(next_mean) if config.deterministic_backup
                           else next_actions[:, 0])
                 next_q = self.critic_target(next_obs, backup).min(0).values
-                targets = rewards + config.discount * (1.0 - dones) * next_q
+                targets = batch.rewards + config.discount * (1.0 - batch.dones) * next_q
 
             features = state_features(self.critic, obs)
             candidates = torch.cat(
-                [actions.unsqueeze(1), uniform, pi_actions[:, 1:].detach(),
+                [batch.actions.unsqueeze(1), uniform, pi_actions[:, 1:].detach(),
                  next_actions[:, 1:]],
                 dim=1,
             )
@@ -429,8 +421,7 @@ class CQL(AgentBase):
         uniform = torch.rand((size, n, act_dim), generator=self.generator) * 2.0 - 1.0
         losses, extra = self.optimise(
             self.losses,
-            (batch.observations, batch.actions, batch.rewards, batch.next_observations,
-             batch.dones, noise, next_noise, uniform),
+            (batch, noise, next_noise, uniform),
             tuple(self.optimizers),
             targets=[(self.critic_target, self.critic)],
             tau=self.config.tau,

@@ -145,20 +145,14 @@ class IQL(AgentBase):
             "actor": adam(self.actor.parameters(), config.actor_lr),
         }
 
-    def losses(
-        self,
-        observations: torch.Tensor,
-        actions: torch.Tensor,
-        rewards: torch.Tensor,
-        next_observations: torch.Tensor,
-        dones: torch.Tensor,
-    ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    def losses(self, batch: Batch) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """The three losses of one minibatch and two diagnostics (a pure function of the
         minibatch's tensors, for `self.optimise`)."""
         config = self.config
+        actions, rewards, dones = batch.actions, batch.rewards, batch.dones
         with self.autocast():
-            obs = self.normalizer(observations)
-            next_obs = self.normalizer(next_observations)
+            obs = self.normalizer(batch.observations)
+            next_obs = self.normalizer(batch.next_observations)
             with torch.no_grad():
                 target_q = self.critic_target(obs, actions).min(0).values
                 next_v = self.value(next_obs)
@@ -182,8 +176,7 @@ class IQL(AgentBase):
         )
         losses, extra = self.optimise(
             self.losses,
-            (batch.observations, batch.actions, batch.rewards, batch.next_observations,
-             batch.dones),
+            (batch,),
             ("critic", "value", "actor"),
             targets=[(self.critic_target, self.critic)],
             tau=config.tau,

@@ -36,7 +36,7 @@ Targets = Sequence[tuple[nn.Module, nn.Module]]
 
 def eager_step(
     loss_function: Callable[..., Losses],
-    inputs: Sequence[torch.Tensor],
+    inputs: Sequence[Any],
     optimizers: Sequence[torch.optim.Optimizer],
     targets: Targets,
     tau: float,
@@ -64,7 +64,7 @@ class _Call(nn.Module):
         self.nets = nets
         self.function = function
 
-    def forward(self, *inputs: torch.Tensor) -> Losses:
+    def forward(self, *inputs: Any) -> Losses:
         return self.function(*inputs)
 
 
@@ -146,7 +146,7 @@ class CompiledStep:
         self.tau = tau
         self.graph = _shared_graph(compile_graph)
 
-    def run(self, *inputs: torch.Tensor) -> tuple[Losses, torch.Tensor]:
+    def run(self, *inputs: Any) -> tuple[Losses, torch.Tensor]:
         """(losses, diagnostics) and whether all losses were finite (nothing changed if not);
         the learning rates are read from the optimisers' `param_groups` (schedules)."""
         params = [list(opt.param_groups[0]["params"]) for opt in self.optimizers]
@@ -184,7 +184,7 @@ def _step(
     lrs: torch.Tensor,
     targets: list[tuple[nn.Module, nn.Module]],
     tau: float,
-    inputs: tuple[torch.Tensor, ...],
+    inputs: tuple[Any, ...],
 ) -> Any:
     """The traced step: gradients of the losses' sum w.r.t. the optimised parameters, Adam per
     parameter where all losses are finite, then the targets' averaging."""

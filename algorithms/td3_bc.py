@@ -112,28 +112,22 @@ class TD3BC(AgentBase):
         }
 
     def critic_losses(
-        self,
-        observations: torch.Tensor,
-        actions: torch.Tensor,
-        rewards: torch.Tensor,
-        next_observations: torch.Tensor,
-        dones: torch.Tensor,
-        noise: torch.Tensor,
+        self, batch: Batch, noise: torch.Tensor
     ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """The critic loss of one minibatch given the smoothing noise ε (a pure function of
         tensors, for `self.optimise`); its diagnostics carry the normalised observations
         ("obs") on to the actor step."""
         config = self.config
         with self.autocast():
-            obs = self.normalizer(observations)
-            next_obs = self.normalizer(next_observations)
+            obs = self.normalizer(batch.observations)
+            next_obs = self.normalizer(batch.next_observations)
             with torch.no_grad():
                 next_actions = target_actions(
                     self.actor_target(next_obs), noise, config.policy_noise, config.noise_clip
                 )
                 next_q = self.critic_target(next_obs, next_actions).min(0).values
-                targets = rewards + config.discount * (1.0 - dones) * next_q
-            q = self.critic(obs, actions)
+                targets = batch.rewards + config.discount * (1.0 - batch.dones) * next_q
+            q = self.critic(obs, batch.actions)
             losses = {"critic_loss": critic_loss(q, targets)}
         return losses, {"q_mean": q.detach().mean(), "obs": obs}
 
@@ -150,12 +144,7 @@ class TD3BC(AgentBase):
     def update(self, batch: Batch) -> dict[str, float]:
         config = self.config
         noise = torch.randn(batch.actions.shape, generator=self.generator)
-        losses, extra = self.optimise(
-            self.critic_losses,
-            (batch.observations, batch.actions, batch.rewards, batch.next_observations,
-             batch.dones, noise),
-            ("critic",),
-        )
+        losses, extra = self.optimise(self.critic_losses, (batch, noise), ("critic",))
         if (self.updates + 1) % config.policy_delay == 0:
             actor, actor_extra = self.optimise(
                 self.actor_losses,
