@@ -9,8 +9,6 @@ training, evaluation and after a checkpoint round trip, and models that need phy
 from __future__ import annotations
 
 import math
-import os
-import shutil
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol, runtime_checkable
@@ -19,6 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from didrive.algorithms.compiling import check_compiler
 from didrive.algorithms.step import CompiledStep, Losses, Targets, eager_step
 from didrive.data.layout import layout_table
 
@@ -209,25 +208,6 @@ def adam(parameters: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(parameters, lr=lr, fused=True)
 
 
-def check_compiler(setting: str) -> None:
-    """The C++ compiler that Inductor's CPU kernels need: a one-line error naming `setting`
-    when there is none, instead of one from inside torch.compile."""
-    if not (os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")):
-        raise RuntimeError(f"{setting} needs a C++ compiler (g++ or $CXX) for torch.compile's "
-                           "CPU kernels; install one or turn the setting off")
-
-
-def compile_graph(function: Callable[..., Any], setting: str) -> Callable[..., Any]:
-    """torch.compile (Inductor) of `function` as one static-shape graph (`check_compiler`
-    first).
-
-    cpp_wrapper: the graph's kernels are called from C++, not Python (DiDrive's decision 8.85
-    vs 9.66 ms, docs/notes/didrive.md).
-    """
-    check_compiler(setting)
-    return torch.compile(function, fullgraph=True, dynamic=False, options={"cpp_wrapper": True})
-
-
 def scalars(values: Mapping[str, torch.Tensor | float]) -> dict[str, float]:
     """Detach a dict of 0-d tensors to Python floats (one sync point per update)."""
     return {
@@ -297,10 +277,7 @@ class AgentBase:
                               lambda losses: check_finite(losses, self.updates))
         key = loss_function.__name__
         if key not in self._steps:
-            self._steps[key] = CompiledStep(
-                self.nets, loss_function, chosen, targets, tau,
-                lambda step: compile_graph(step, "compile=true"),
-            )
+            self._steps[key] = CompiledStep(self.nets, loss_function, chosen, targets, tau)
         (losses, extra), finite = self._steps[key].run(*inputs)
         if not bool(finite):
             check_finite(losses, self.updates)

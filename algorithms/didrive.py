@@ -44,9 +44,9 @@ from didrive.algorithms.base import (
     Spec,
     adam,
     check_finite,
-    compile_graph,
     scalars,
 )
+from didrive.algorithms.compiling import compile_graph
 from didrive.algorithms.diffusion import (
     Diffusion,
     DiffusionConfig,

@@ -20,12 +20,14 @@ caller raises, as eager does before stepping.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import torch
 from torch import nn
 
+from didrive.algorithms.compiling import compile_graph
 from didrive.algorithms.nets import ema_update
 
 Losses = tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]
@@ -134,7 +136,6 @@ class CompiledStep:
         optimizers: Sequence[torch.optim.Optimizer],
         targets: Targets,
         tau: float,
-        compile_graph: Callable[[Callable[..., Any]], Callable[..., Any]],
     ) -> None:
         self.module = _Call(nets, loss_function)
         names = {param: name for name, param in self.module.named_parameters()}
@@ -142,9 +143,9 @@ class CompiledStep:
         self.names = [[names[param] for param in opt.param_groups[0]["params"]]
                       for opt in self.optimizers]
         self.hyper = [adam_hyperparameters(opt) for opt in self.optimizers]
-        self.targets = [(target, online) for target, online in targets]
+        self.targets = list(targets)
         self.tau = tau
-        self.graph = _shared_graph(compile_graph)
+        self.graph = _shared_graph()
 
     def run(self, *inputs: Any) -> tuple[Losses, torch.Tensor]:
         """(losses, diagnostics) and whether all losses were finite (nothing changed if not);
@@ -159,20 +160,16 @@ class CompiledStep:
         return (losses, extra), finite
 
 
-_GRAPH: list[Callable[..., Any]] = []
 GRAPHS = 64
 """Graphs torch.compile may keep of `_step`: one per algorithm, loss function, configuration,
 batch size and precision met in one process (the bench meets a dozen; dynamo's default limit
 of 8 is meant for accidental recompiles)."""
 
 
-def _shared_graph(
-    compile_graph: Callable[[Callable[..., Any]], Callable[..., Any]],
-) -> Callable[..., Any]:
+@functools.cache
+def _shared_graph() -> Callable[..., Any]:
     """The one compiled `_step` (torch.compile keeps one graph per configuration of it)."""
-    if not _GRAPH:
-        _GRAPH.append(compile_graph(_step))
-    return _GRAPH[0]
+    return compile_graph(_step, "compile=true")
 
 
 def _step(

@@ -31,6 +31,7 @@ from didrive.platform.evaluate.episode import (
     episode_groups,
     plan_episodes,
     run_group,
+    warm_up,
 )
 from didrive.platform.evaluate.metrics import summarize
 from didrive.platform.provenance import git_revision, package_versions
@@ -213,9 +214,7 @@ class EvalWorker:
             for vehicles in densities:
                 for slot in range(slots):
                     self.pool.get(map_name, vehicles, slot)
-        warm_policy = getattr(self.policy, "warm_up", None)
-        if callable(warm_policy):
-            warm_policy(slots)
+        warm_up(self.policy, slots)
         return os.getpid()
 
 

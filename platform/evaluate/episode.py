@@ -64,6 +64,14 @@ class EvalPlan(Protocol):
     lockstep: int
 
 
+def warm_up(subject: object, states: int) -> None:
+    """`subject.warm_up(states)` where it has one (a compiled policy compiles its graph for
+    batches of `states` there, outside the timed decisions); nothing for anything else."""
+    method = getattr(subject, "warm_up", None)
+    if callable(method):
+        method(states)
+
+
 class LearnedPolicy:
     """A trained algorithm as a DrivingPolicy, with per-decision latency and diagnostics."""
 
@@ -83,9 +91,7 @@ class LearnedPolicy:
     def warm_up(self, states: int) -> None:
         """Let the algorithm prepare for batches of `states` outside the timed decisions (DiDrive
         with `inference_compile` compiles its graph there); a no-op for the others."""
-        warm_up = getattr(self.algorithm, "warm_up", None)
-        if callable(warm_up):
-            warm_up(states)
+        warm_up(self.algorithm, states)
 
     def act(self, observation: np.ndarray, env: DrivingEnv) -> np.ndarray:
         del env
@@ -232,12 +238,10 @@ def run_eval_lockstep(
     running = list(range(len(envs)))
     started = time.perf_counter()
     finished_at = [0.0] * len(envs)
-    warm_up = getattr(policy, "warm_up", None)
     while running:
         batch = np.stack([observations[i] for i in running])
         diagnostics = policy.diagnose_many(batch)
-        if callable(warm_up):
-            warm_up(len(running))  # a compiled policy's new graph is compiled off the clock
+        warm_up(policy, len(running))  # a compiled policy's new graph is compiled off the clock
         decided = time.perf_counter()
         actions = policy.act_many(batch)
         share = (time.perf_counter() - decided) / len(running)
@@ -307,9 +311,7 @@ def run_group(
     if callable(getattr(policy, "act_many", None)) and len(group) > 1:
         envs = [pool.get(e.map, e.vehicles, slot) for slot, e in enumerate(group)]
         return run_eval_lockstep(envs, policy, group, method)  # warms up per batch size
-    warm_up = getattr(policy, "warm_up", None)
-    if callable(warm_up):
-        warm_up(1)  # before the timed decisions of one state at a time
+    warm_up(policy, 1)  # before the timed decisions of one state at a time
     return [run_eval_episode(pool.get(e.map, e.vehicles), policy, e, method) for e in group]
 
 
