@@ -21,6 +21,7 @@ caller raises, as eager does before stepping.
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -107,17 +108,32 @@ def adam_update(
     apply: torch.Tensor,
 ) -> None:
     """torch's Adam step for one parameter, in place, where `apply` (a 0-d bool) is true:
-    m ← β1 m + (1-β1) g, v ← β2 v + (1-β2) g², p ← p - lr/(1-β1^t) · m / (√v/√(1-β2^t) + ε)."""
+    m ← β1 m + (1-β1) g, v ← β2 v + (1-β2) g², p ← p - lr/(1-β1^t) · m / (√v/√(1-β2^t) + ε).
+
+    The bias corrections are computed as torch.optim.Adam computes them, in float64, as
+    exp(t·log β): Inductor inlines 0-d work into the loop over the parameter's elements, where
+    `β ** t` with a tensor t is a scalar libm `powf` per element and per correction, while the
+    float64 scalars are computed once and exp is vectorised anyway (IQL's update 11.2 -> 10.4
+    ms, TD3-BC's 8.8 -> 8.2, interleaved; docs/notes/baselines-q.md, "Round 5").
+    """
     beta1, beta2, eps = hyper
     step = state["step"] + 1.0
     exp_avg = torch.lerp(state["exp_avg"], grad, 1.0 - beta1)
     exp_avg_sq = state["exp_avg_sq"] * beta2 + (1.0 - beta2) * grad * grad
-    denom = exp_avg_sq.sqrt() / torch.sqrt(1.0 - beta2**step) + eps
-    updated = param - (lr / (1.0 - beta1**step)) * exp_avg / denom
+    steps = step.double()
+    step_size = (lr / bias_correction(beta1, steps)).float()
+    correction_sqrt = bias_correction(beta2, steps).sqrt().float()
+    updated = param - step_size * (exp_avg / (exp_avg_sq.sqrt() / correction_sqrt + eps))
     param.copy_(torch.where(apply, updated, param))
     state["exp_avg"].copy_(torch.where(apply, exp_avg, state["exp_avg"]))
     state["exp_avg_sq"].copy_(torch.where(apply, exp_avg_sq, state["exp_avg_sq"]))
     state["step"].copy_(torch.where(apply, step, state["step"]))
+
+
+def bias_correction(beta: float, steps: torch.Tensor) -> torch.Tensor:
+    """1 - β^t for a float64 step count t, as exp(t·log β) (β = 0 gives 1, as 0^t does)."""
+    log_beta = math.log(beta) if beta > 0.0 else -math.inf
+    return 1.0 - torch.exp(steps * log_beta)
 
 
 class CompiledStep:
@@ -211,5 +227,7 @@ def _step(
 
 
 def learning_rates(optimizers: Sequence[torch.optim.Optimizer]) -> torch.Tensor:
-    """The optimisers' current learning rates as one tensor (schedules set `param_groups`)."""
-    return torch.tensor([float(opt.param_groups[0]["lr"]) for opt in optimizers])
+    """The optimisers' current learning rates as one float64 tensor, as exact as the Python
+    floats torch.optim uses (schedules set `param_groups`)."""
+    return torch.tensor([float(opt.param_groups[0]["lr"]) for opt in optimizers],
+                        dtype=torch.float64)
