@@ -9,7 +9,7 @@ training, evaluation and after a checkpoint round trip, and models that need phy
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol, runtime_checkable
 
@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from didrive.algorithms.compiling import check_compiler
-from didrive.algorithms.step import CompiledStep, Losses, Targets, eager_step
+from didrive.algorithms.step import CompiledStep, Losses, Stage, eager_step
 from didrive.data.layout import layout_table
 
 
@@ -255,30 +255,24 @@ class AgentBase:
         self._steps.clear()
         self.compile = enabled
 
-    def optimise(
-        self,
-        loss_function: Callable[..., Losses],
-        inputs: Sequence[Any],
-        optimizers: Sequence[str],
-        targets: Targets = (),
-        tau: float = 0.0,
-    ) -> Losses:
-        """One training step: `loss_function(*inputs)` (a pure function of its minibatch and
-        tensors: random draws happen before), one backward pass of the losses' sum, one step of
-        each named optimiser, then target <- target + τ (online - target) for each (target,
-        online) pair.
+    def optimise(self, *stages: Stage) -> Losses:
+        """One training step, its stages in order. A stage: `loss_function(*inputs)` (a pure
+        function of its minibatch and tensors: random draws happen before), one backward pass
+        of the losses' sum, one step of each of its optimisers, then target <- target +
+        τ (online - target) for each of its (target, online) pairs. Returns all stages'
+        losses and diagnostics.
 
-        Raises NonFiniteLossError, with nothing changed, when a loss is not finite. Eager by
-        default; with `set_compile(True)` all of it is one compiled graph per loss function.
+        Raises NonFiniteLossError when a loss is not finite, with nothing changed by that stage
+        or any after it. Eager by default; with `set_compile(True)` all the stages are one
+        compiled graph per sequence of loss functions.
         """
-        chosen = [self.optimizers[name] for name in optimizers]
         if not self.compile:
-            return eager_step(loss_function, inputs, chosen, targets, tau,
+            return eager_step(stages, self.optimizers,
                               lambda losses: check_finite(losses, self.updates))
-        key = loss_function.__name__
+        key = "+".join(stage.loss_function.__name__ for stage in stages)
         if key not in self._steps:
-            self._steps[key] = CompiledStep(self.nets, loss_function, chosen, targets, tau)
-        (losses, extra), finite = self._steps[key].run(*inputs)
+            self._steps[key] = CompiledStep(self.nets, stages, self.optimizers)
+        (losses, extra), finite = self._steps[key].run(stages)
         if not bool(finite):
             check_finite(losses, self.updates)
         return losses, extra

@@ -45,6 +45,7 @@ from didrive.algorithms.nets import (
     _tanh_log_det,
     frozen_copy,
 )
+from didrive.algorithms.step import Stage
 
 DEEP = MLPConfig(hidden=(256, 256, 256))
 
@@ -419,13 +420,13 @@ class CQL(AgentBase):
         noise = torch.randn((size, n + 1, act_dim), generator=self.generator)
         next_noise = torch.randn((size, n + 1, act_dim), generator=self.generator)
         uniform = torch.rand((size, n, act_dim), generator=self.generator) * 2.0 - 1.0
-        losses, extra = self.optimise(
+        losses, extra = self.optimise(Stage(
             self.losses,
             (batch, noise, next_noise, uniform),
             tuple(self.optimizers),
             targets=[(self.critic_target, self.critic)],
             tau=self.config.tau,
-        )
+        ))
         self.updates += 1
         return scalars({**losses, **extra})
 

@@ -32,6 +32,7 @@ from didrive.algorithms.nets import (
     frozen_copy,
     mlp,
 )
+from didrive.algorithms.step import Stage
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 """CORL iql.py's clamp of the actor's log std."""
@@ -174,13 +175,13 @@ class IQL(AgentBase):
         self.optimizers["actor"].param_groups[0]["lr"] = cosine_lr(
             config.actor_lr, self.updates, config.actor_lr_cosine_steps
         )
-        losses, extra = self.optimise(
+        losses, extra = self.optimise(Stage(
             self.losses,
             (batch,),
             ("critic", "value", "actor"),
             targets=[(self.critic_target, self.critic)],
             tau=config.tau,
-        )
+        ))
         self.updates += 1
         return scalars({**losses, **extra})
 

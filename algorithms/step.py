@@ -1,8 +1,11 @@
 """One training step of an agent, eager or as one compiled graph.
 
-A step is: the losses of one minibatch (a pure function of tensors: the noise it needs is drawn
-before), one backward pass of their sum, one Adam step of each named optimiser, then the Polyak
-averaging of the target networks. Eager, that is autograd, `torch.optim.Adam` and `ema_update`.
+A step is one or more stages (`Stage`), run in order. A stage is: the losses of one minibatch
+(a pure function of tensors: the noise it needs is drawn before), one backward pass of their
+sum, one Adam step of each of its optimisers, then the Polyak averaging of its target networks;
+a later stage sees the parameters the earlier ones stepped (TD3-BC's actor stage reads the
+critic its critic stage has just updated). Eager, that is autograd, `torch.optim.Adam` and
+`ema_update`.
 Compiled (`AgentBase.set_compile`), the whole of it is one torch.compile graph: the gradients
 come from `torch.func.grad_and_value` over the optimised parameters, the Adam update and the
 averaging are written out in torch ops, so Inductor fuses them into a few loops, with no
@@ -14,8 +17,8 @@ The compiled step keeps its Adam state in the `torch.optim.Adam` objects' own st
 (`exp_avg`, `exp_avg_sq`, `step`), updated in place: checkpoints have one format whichever way
 an agent trained, and a compiled agent resumes an eager one's checkpoint and vice versa. Its
 update is torch's Adam formula (tested: the same weights and moments as `torch.optim.Adam`).
-A step whose losses are not all finite changes nothing (no weight, moment or counter) and the
-caller raises, as eager does before stepping.
+A stage whose losses (or an earlier stage's) are not all finite changes nothing (no weight,
+moment or counter) and the caller raises, as eager does before stepping that stage.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -37,38 +41,55 @@ Targets = Sequence[tuple[nn.Module, nn.Module]]
 """(target, online) pairs averaged after the step: target <- target + τ (online - target)."""
 
 
+@dataclass(frozen=True)
+class Stage:
+    """One stage of a training step: minimise the sum of `loss_function(*inputs)` (losses,
+    diagnostics; every stage of a step names its own) with the named optimisers, then average
+    each (target, online) pair with rate `tau`."""
+
+    loss_function: Callable[..., Losses]
+    inputs: tuple[Any, ...]
+    optimizers: tuple[str, ...]
+    targets: Targets = ()
+    tau: float = 0.0
+
+
 def eager_step(
-    loss_function: Callable[..., Losses],
-    inputs: Sequence[Any],
-    optimizers: Sequence[torch.optim.Optimizer],
-    targets: Targets,
-    tau: float,
+    stages: Sequence[Stage],
+    optimizers: Mapping[str, torch.optim.Optimizer],
     check: Callable[[Mapping[str, torch.Tensor]], None],
 ) -> Losses:
-    """The step through autograd and torch.optim; `check` raises before any optimiser step."""
-    losses, extra = loss_function(*inputs)
-    check(losses)
-    for optimizer in optimizers:
-        optimizer.zero_grad(set_to_none=True)
-    sum(losses.values()).backward()  # type: ignore[union-attr]
-    for optimizer in optimizers:
-        optimizer.step()
-    for target, online in targets:
-        ema_update(target, online, 1.0 - tau)
+    """The stages through autograd and torch.optim; `check` raises before a stage steps."""
+    losses: dict[str, torch.Tensor] = {}
+    extra: dict[str, torch.Tensor] = {}
+    for stage in stages:
+        stage_losses, stage_extra = stage.loss_function(*stage.inputs)
+        check(stage_losses)
+        chosen = [optimizers[name] for name in stage.optimizers]
+        for optimizer in chosen:
+            optimizer.zero_grad(set_to_none=True)
+        sum(stage_losses.values()).backward()  # type: ignore[union-attr]
+        for optimizer in chosen:
+            optimizer.step()
+        for target, online in stage.targets:
+            ema_update(target, online, 1.0 - stage.tau)
+        losses |= stage_losses
+        extra |= stage_extra
     return losses, extra
 
 
 class _Call(nn.Module):
-    """`nets` as a module whose forward is `function`, for `torch.func.functional_call`, which
-    swaps the given parameters into `nets` (the networks the loss function reads) for one call."""
+    """`nets` as a module whose forward is the `index`-th loss function, for
+    `torch.func.functional_call`, which swaps the given parameters into `nets` (the networks the
+    loss functions read) for one call."""
 
-    def __init__(self, nets: nn.Module, function: Callable[..., Losses]) -> None:
+    def __init__(self, nets: nn.Module, functions: Sequence[Callable[..., Losses]]) -> None:
         super().__init__()
         self.nets = nets
-        self.function = function
+        self.functions = tuple(functions)
 
-    def forward(self, *inputs: Any) -> Losses:
-        return self.function(*inputs)
+    def forward(self, index: int, *inputs: Any) -> Losses:
+        return self.functions[index](*inputs)
 
 
 def adam_hyperparameters(optimizer: torch.optim.Optimizer) -> tuple[float, float, float]:
@@ -137,7 +158,7 @@ def bias_correction(beta: float, steps: torch.Tensor) -> torch.Tensor:
 
 
 class CompiledStep:
-    """The step of one loss function over named optimisers as a compiled graph (`run`).
+    """The stages of one kind of step as a compiled graph (`run`).
 
     Everything the graph reads or writes is passed to it on every call (the networks as a
     module, the parameters, the optimisers' current state tensors): nothing is captured, so
@@ -148,31 +169,33 @@ class CompiledStep:
     def __init__(
         self,
         nets: nn.Module,
-        loss_function: Callable[..., Losses],
-        optimizers: Sequence[torch.optim.Optimizer],
-        targets: Targets,
-        tau: float,
+        stages: Sequence[Stage],
+        optimizers: Mapping[str, torch.optim.Optimizer],
     ) -> None:
-        self.module = _Call(nets, loss_function)
+        self.module = _Call(nets, [stage.loss_function for stage in stages])
         names = {param: name for name, param in self.module.named_parameters()}
-        self.optimizers = list(optimizers)
-        self.names = [[names[param] for param in opt.param_groups[0]["params"]]
-                      for opt in self.optimizers]
-        self.hyper = [adam_hyperparameters(opt) for opt in self.optimizers]
-        self.targets = list(targets)
-        self.tau = tau
+        self.optimizers = [[optimizers[name] for name in stage.optimizers] for stage in stages]
+        self.names = [[[names[param] for param in opt.param_groups[0]["params"]]
+                       for opt in chosen] for chosen in self.optimizers]
+        self.hyper = [[adam_hyperparameters(opt) for opt in chosen] for chosen in self.optimizers]
+        self.targets = [list(stage.targets) for stage in stages]
+        self.taus = [stage.tau for stage in stages]
         self.graph = _shared_graph()
 
-    def run(self, *inputs: Any) -> tuple[Losses, torch.Tensor]:
-        """(losses, diagnostics) and whether all losses were finite (nothing changed if not);
-        the learning rates are read from the optimisers' `param_groups` (schedules)."""
-        params = [list(opt.param_groups[0]["params"]) for opt in self.optimizers]
-        states = [adam_state(opt) for opt in self.optimizers]
+    def run(self, stages: Sequence[Stage]) -> tuple[Losses, torch.Tensor]:
+        """(losses, diagnostics) of all stages and whether all losses were finite (a stage
+        after a non-finite one changed nothing); the learning rates are read from the
+        optimisers' `param_groups` (schedules). `stages` are this step's, with new inputs."""
+        arguments = [
+            (names, [list(opt.param_groups[0]["params"]) for opt in chosen],
+             [adam_state(opt) for opt in chosen], hyper, learning_rates(chosen), targets, tau,
+             stage.inputs)
+            for names, chosen, hyper, targets, tau, stage in zip(
+                self.names, self.optimizers, self.hyper, self.targets, self.taus, stages,
+                strict=True)
+        ]
         with torch.no_grad(), torch._dynamo.config.patch(recompile_limit=GRAPHS):
-            losses, extra, finite = self.graph(
-                self.module, self.names, params, states, self.hyper, learning_rates(
-                    self.optimizers), self.targets, self.tau, inputs,
-            )
+            losses, extra, finite = self.graph(self.module, arguments)
         return (losses, extra), finite
 
 
@@ -188,42 +211,51 @@ def _shared_graph() -> Callable[..., Any]:
     return compile_graph(_step, "compile=true")
 
 
-def _step(
-    module: _Call,
-    names: list[list[str]],
-    params: list[list[torch.Tensor]],
-    states: list[list[dict[str, torch.Tensor]]],
-    hyper: list[tuple[float, float, float]],
-    lrs: torch.Tensor,
-    targets: list[tuple[nn.Module, nn.Module]],
-    tau: float,
-    inputs: tuple[Any, ...],
-) -> Any:
-    """The traced step: gradients of the losses' sum w.r.t. the optimised parameters, Adam per
-    parameter where all losses are finite, then the targets' averaging."""
-    trained = {name: param for group_names, group in zip(names, params, strict=True)
-               for name, param in zip(group_names, group, strict=True)}
+def _step(module: _Call, stages: list[tuple[Any, ...]]) -> Any:
+    """The traced step: per stage, the gradients of its losses' sum w.r.t. its optimised
+    parameters, Adam per parameter where its and every earlier stage's losses are finite, then
+    its targets' averaging."""
+    losses: dict[str, torch.Tensor] = {}
+    extra: dict[str, torch.Tensor] = {}
+    finite = torch.ones((), dtype=torch.bool)
+    for index, (names, params, states, hyper, lrs, targets, tau, inputs) in enumerate(stages):
+        trained = {name: param for group_names, group in zip(names, params, strict=True)
+                   for name, param in zip(group_names, group, strict=True)}
+        grads, (stage_losses, stage_extra) = _gradients(module, index, trained, inputs)
+        finite = finite & torch.stack([torch.isfinite(loss)
+                                       for loss in stage_losses.values()]).all()
+        for group, (group_names, group_params, group_states) in enumerate(
+            zip(names, params, states, strict=True)
+        ):
+            for name, param, state in zip(group_names, group_params, group_states, strict=True):
+                adam_update(param, grads[name], state, lrs[group], hyper[group], finite)
+        for target, online in targets:
+            _average(target, online, tau, finite)
+        losses |= stage_losses
+        extra |= stage_extra
+    return losses, extra, finite
+
+
+def _gradients(
+    module: _Call, index: int, trained: dict[str, torch.Tensor], inputs: tuple[Any, ...]
+) -> tuple[dict[str, torch.Tensor], Losses]:
+    """d(sum of the index-th loss function's losses)/d(trained), and its (losses, extra)."""
 
     def total(trainable: dict[str, torch.Tensor]) -> Any:
-        losses, extra = torch.func.functional_call(module, trainable, inputs)
+        losses, extra = torch.func.functional_call(module, trainable, (index, *inputs))
         return sum(losses.values()), (losses, extra)
 
-    grads, (_, (losses, extra)) = torch.func.grad_and_value(total, has_aux=True)(trained)
-    finite = torch.stack([torch.isfinite(loss) for loss in losses.values()]).all()
-    for index, (group_names, group, group_states) in enumerate(
-        zip(names, params, states, strict=True)
-    ):
-        for name, param, state in zip(group_names, group, group_states, strict=True):
-            adam_update(param, grads[name], state, lrs[index], hyper[index], finite)
-    for target, online in targets:
-        for target_param, online_param in zip(
-            target.parameters(), online.parameters(), strict=True
-        ):
-            target_param.copy_(torch.where(
-                finite, torch.lerp(target_param, online_param, tau), target_param))
-        for target_buffer, online_buffer in zip(target.buffers(), online.buffers(), strict=True):
-            target_buffer.copy_(online_buffer)
-    return losses, extra, finite
+    grads, (_, aux) = torch.func.grad_and_value(total, has_aux=True)(trained)
+    return grads, aux
+
+
+def _average(target: nn.Module, online: nn.Module, tau: float, apply: torch.Tensor) -> None:
+    """target <- target + τ (online - target) where `apply`; buffers are copied."""
+    for target_param, online_param in zip(target.parameters(), online.parameters(), strict=True):
+        target_param.copy_(torch.where(
+            apply, torch.lerp(target_param, online_param, tau), target_param))
+    for target_buffer, online_buffer in zip(target.buffers(), online.buffers(), strict=True):
+        target_buffer.copy_(online_buffer)
 
 
 def learning_rates(optimizers: Sequence[torch.optim.Optimizer]) -> torch.Tensor:

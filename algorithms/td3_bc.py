@@ -28,6 +28,7 @@ from didrive.algorithms.nets import (
     MLPConfig,
     frozen_copy,
 )
+from didrive.algorithms.step import Stage
 
 
 @dataclass(frozen=True)
@@ -115,8 +116,7 @@ class TD3BC(AgentBase):
         self, batch: Batch, noise: torch.Tensor
     ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """The critic loss of one minibatch given the smoothing noise ε (a pure function of
-        tensors, for `self.optimise`); its diagnostics carry the normalised observations
-        ("obs") on to the actor step."""
+        tensors, for `self.optimise`)."""
         config = self.config
         with self.autocast():
             obs = self.normalizer(batch.observations)
@@ -129,33 +129,33 @@ class TD3BC(AgentBase):
                 targets = batch.rewards + config.discount * (1.0 - batch.dones) * next_q
             q = self.critic(obs, batch.actions)
             losses = {"critic_loss": critic_loss(q, targets)}
-        return losses, {"q_mean": q.detach().mean(), "obs": obs}
+        return losses, {"q_mean": q.detach().mean()}
 
     def actor_losses(
-        self, obs: torch.Tensor, actions: torch.Tensor
+        self, batch: Batch
     ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-        """The actor loss against the current critic, and λ (normalised observations)."""
+        """The actor loss against the current critic (the one the critic stage of the same
+        step has just updated), and λ."""
         with self.autocast():
+            obs = self.normalizer(batch.observations)
             policy_actions = self.actor(obs)
             q_pi = first_critic(self.critic, obs, policy_actions)
-            loss, lmbda = actor_loss(q_pi, policy_actions, actions, self.config.alpha)
+            loss, lmbda = actor_loss(q_pi, policy_actions, batch.actions, self.config.alpha)
         return {"actor_loss": loss}, {"lambda": lmbda}
 
     def update(self, batch: Batch) -> dict[str, float]:
         config = self.config
         noise = torch.randn(batch.actions.shape, generator=self.generator)
-        losses, extra = self.optimise(self.critic_losses, (batch, noise), ("critic",))
-        if (self.updates + 1) % config.policy_delay == 0:
-            actor, actor_extra = self.optimise(
+        stages = [Stage(self.critic_losses, (batch, noise), ("critic",))]
+        if (self.updates + 1) % config.policy_delay == 0:  # delayed actor and target updates
+            stages.append(Stage(
                 self.actor_losses,
-                (extra.pop("obs"), batch.actions),
+                (batch,),
                 ("actor",),
                 targets=[(self.critic_target, self.critic), (self.actor_target, self.actor)],
                 tau=config.tau,
-            )
-            losses |= actor
-            extra |= actor_extra
-        extra.pop("obs", None)
+            ))
+        losses, extra = self.optimise(*stages)
         self.updates += 1
         return scalars({**losses, **extra})
 
