@@ -19,8 +19,9 @@ import torch
 from toy_tasks import ToyTask, mode_centres, multimodal_bandit, nearest_mode, point_mass
 
 from didrive.algorithms import cql, iql, td3_bc
-from didrive.algorithms.base import NonFiniteLossError
+from didrive.algorithms.base import AgentBase, NonFiniteLossError, Spec, adam
 from didrive.algorithms.registry import make_algorithm, make_config
+from didrive.algorithms.step import Stage
 
 SMALL = {"critic.hidden": [64, 64], "actor.hidden": [64, 64], "batch_size": 128}
 FAST = {**SMALL, "discount": 0.9, "tau": 0.05}
@@ -332,6 +333,59 @@ def test_compiled_step_with_a_non_finite_loss_changes_nothing(name: str) -> None
         for index, state in optimizer["state"].items():
             for field_, value in state.items():
                 assert torch.equal(after["optimizers"][name_]["state"][index][field_], value)
+
+
+class Scalar(torch.nn.Module):
+    def __init__(self, value: float) -> None:
+        super().__init__()
+        self.value = torch.nn.Parameter(torch.tensor(value))
+
+
+class TwoStages(AgentBase):
+    """Two scalars a = 0, b = 0.05 under Adam (lr 0.1, so a first step moves each by ±0.1):
+    stage 1 pulls a to 1, stage 2 pulls b to the a that stage 1 has just stepped (0.1). b rises
+    to 0.15 only if stage 2 sees the stepped a; against the old a (0) it would fall to -0.05."""
+
+    name = "two_stages"
+    compilable = True
+
+    def __init__(self) -> None:
+        super().__init__(None, Spec(obs_dim=307, act_dim=2))
+        self.nets.update({"a": Scalar(0.0), "b": Scalar(0.05)})
+        self.optimizers = {key: adam(self.nets[key].parameters(), 0.1) for key in ("a", "b")}
+
+    def pull_a(self, target: torch.Tensor):
+        return {"a_loss": (self.nets["a"].value - target).pow(2)}, {}
+
+    def pull_b(self, offset: torch.Tensor):
+        a = self.nets["a"].value.detach()
+        return {"b_loss": (self.nets["b"].value - a - offset).pow(2)}, {"a_seen": a}
+
+    def step(self, offset: float) -> dict[str, float]:
+        losses, extra = self.optimise(Stage(self.pull_a, (torch.tensor(1.0),), ("a",)),
+                                      Stage(self.pull_b, (torch.tensor(offset),), ("b",)))
+        return {key: float(value) for key, value in {**losses, **extra}.items()}
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_a_later_stage_sees_the_earlier_stage_stepped(compiled: bool) -> None:
+    """The stages of one step run in order, in one compiled graph too (TD3-BC's actor stage
+    reads the critic its critic stage has just stepped); a non-finite stage changes nothing of
+    its own while the finite stage before it has stepped, eager and compiled alike."""
+    agent = TwoStages()
+    agent.set_compile(compiled)
+    result = agent.step(0.0)
+    assert result["a_seen"] == pytest.approx(0.1, abs=1e-6)
+    assert agent.nets["a"].value.item() == pytest.approx(0.1, abs=1e-6)
+    assert agent.nets["b"].value.item() == pytest.approx(0.15, abs=1e-6)
+    b_before = copy.deepcopy(agent.optimizers["b"].state_dict())
+    with pytest.raises(NonFiniteLossError, match="b_loss=nan"):
+        agent.step(float("nan"))
+    assert agent.nets["a"].value.item() == pytest.approx(0.2, abs=1e-3)  # stage 1 stepped
+    assert agent.nets["b"].value.item() == pytest.approx(0.15, abs=1e-6)
+    for index, state in b_before["state"].items():
+        for field_, value in state.items():
+            assert torch.equal(agent.optimizers["b"].state_dict()["state"][index][field_], value)
 
 
 def test_compile_is_refused_where_it_cannot_run(monkeypatch) -> None:
