@@ -121,7 +121,6 @@ def q_many(
     actions: torch.Tensor,
     *,
     detach: bool = False,
-    hand_backward: bool = True,
 ) -> torch.Tensor:
     """Q_m(s_b, a_bk) for K actions per state, (M, B, K), from `state_features(critic, s)`.
 
@@ -131,8 +130,10 @@ def q_many(
     which the weight gradients are summed). `detach=True` runs it through detached weights
     (gradients reach the actions only). ReLU critics without LayerNorm use `_ReluChunk`, a
     hand-written backward with the same maths as autograd's and no per-layer temporaries,
-    unless `hand_backward=False`: the compiled step (`torch.func.grad` under torch.compile)
-    derives its own backward from the plain ops.
+    except while torch.compile traces: the compiled step differentiates with `torch.func`,
+    under which that old-style autograd.Function gave wrong gradients without an error
+    (docs/notes/baselines-q.md, "Round 4"), and Inductor derives its own backward from the
+    plain ops anyway.
     """
     net = critic.net
     batch, count, act_dim = actions.shape
@@ -141,7 +142,7 @@ def q_many(
                for m in layers]
     action_weight = weights[0][0][:, -act_dim:]
     rest = [t for pair in weights[1:] for t in pair]
-    fused = hand_backward and isinstance(net.activation, nn.ReLU) and all(
+    fused = not torch.compiler.is_compiling() and isinstance(net.activation, nn.ReLU) and all(
         isinstance(norm, nn.Identity) for norm in net.norms
     )
     per_chunk = max(1, CHUNK_ROWS // batch)
@@ -369,7 +370,7 @@ class CQL(AgentBase):
                  next_actions[:, 1:]],
                 dim=1,
             )
-            q_all = q_many(self.critic, features, candidates, hand_backward=not self.compile)
+            q_all = q_many(self.critic, features, candidates)
             q_data = q_all[..., 0]
             penalty = conservative_penalty(
                 q_data,
@@ -391,8 +392,7 @@ class CQL(AgentBase):
 
             log_alpha = (self.nets["entropy"].value if config.automatic_entropy_tuning
                          else self.fixed_log_alpha)
-            q_pi = q_many(self.critic, features.detach(), pi_actions[:, :1], detach=True,
-                          hand_backward=not self.compile)
+            q_pi = q_many(self.critic, features.detach(), pi_actions[:, :1], detach=True)
             losses = {
                 "critic_loss": critic_loss(q_data, targets),
                 "conservative_loss": conservative,
