@@ -5,13 +5,13 @@ A step is one or more stages (`Stage`), run in order. A stage is: the losses of 
 sum, one Adam step of each of its optimisers, then the Polyak averaging of its target networks;
 a later stage sees the parameters the earlier ones stepped (TD3-BC's actor stage reads the
 critic its critic stage has just updated). Eager, that is autograd, `torch.optim.Adam` and
-`ema_update`.
-Compiled (`AgentBase.set_compile`), the whole of it is one torch.compile graph: the gradients
-come from `torch.func.grad_and_value` over the optimised parameters, the Adam update and the
-averaging are written out in torch ops, so Inductor fuses them into a few loops, with no
-autograd engine, optimiser `step` or per-tensor Python in between (batch 256, interleaved in
-one process: IQL 11.6 against 14.3 ms per update eager, TD3-BC 10.7 against 13.2, CQL 145
-against 164; docs/notes/baselines-q.md, "Round 4").
+`ema_update`. Compiled (`AgentBase.set_compile`), all the stages of a step are one
+torch.compile graph: the gradients come from `torch.func.grad_and_value` over each stage's
+optimised parameters, the Adam update and the averaging are written out in torch ops, so
+Inductor fuses them into a few loops, with no autograd engine, optimiser `step` or per-tensor
+Python in between, and one call's fixed cost (about 0.5 ms, mostly dynamo's guard check) per
+step. Against d3rlpy at batch 256 that is 2.1-2.3x for IQL and TD3-BC, 1.5x for CQL, whose
+matmuls bound it (eager 1.7-1.8x and 1.4x; docs/notes/baselines-q.md, "Round 4" and "Round 5").
 
 The compiled step keeps its Adam state in the `torch.optim.Adam` objects' own state tensors
 (`exp_avg`, `exp_avg_sq`, `step`), updated in place: checkpoints have one format whichever way
