@@ -164,6 +164,9 @@ class Algorithm(Protocol):
 class ObservationNormalizer(nn.Module):
     """(obs - mean) / std with the statistics as buffers (saved and loaded with the weights)."""
 
+    mean: torch.Tensor
+    std: torch.Tensor
+
     def __init__(self, spec: Spec) -> None:
         super().__init__()
         mean = torch.zeros(spec.obs_dim) if spec.obs_mean is None else torch.tensor(spec.obs_mean)

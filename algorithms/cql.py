@@ -39,6 +39,7 @@ from torch import nn
 from didrive.algorithms.base import AgentBase, Batch, Spec, adam, scalars
 from didrive.algorithms.nets import (
     CriticEnsemble,
+    EnsembleMLP,
     GaussianActor,
     MLPConfig,
     _normal_log_prob,
@@ -159,7 +160,7 @@ def q_many(
 
 
 def _chunk_autograd(
-    net: nn.Module,
+    net: EnsembleMLP,
     features: torch.Tensor,
     actions: torch.Tensor,
     action_weight: torch.Tensor,

@@ -350,6 +350,7 @@ class FastPolicy:
             self.guidance = self.guidance.to(self.dtype) if self.guidance is not None else None
             if self.critic is not None:
                 self.critic = copy.deepcopy(self.critic).to(self.dtype)
+            if self.critic_action_weight is not None:
                 self.critic_action_weight = self.critic_action_weight.to(self.dtype)
         self.compiled = compiled(self.decide) if cfg.inference_compile else None
 
@@ -404,7 +405,7 @@ class FastPolicy:
             sigma = math.sqrt(1.0 - ab)
             x_in = x.to(dtype)  # x itself when float32
             eps = self.denoiser.step(x_in, step, rows).float()
-            if guidance is not None:
+            if guidance is not None and state_rows is not None:  # both or neither
                 eps = eps.sub_(guidance(x_in, step, state_rows).float(),
                                alpha=guidance_scale * sigma)
             x0 = torch.sub(x, eps, alpha=sigma).mul_(1.0 / math.sqrt(ab))

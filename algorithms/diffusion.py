@@ -68,6 +68,9 @@ class Denoiser(Protocol):
 class Diffusion(nn.Module):
     """Schedule buffers plus the training loss and the samplers (no learnable weights)."""
 
+    sqrt_alpha_bars: torch.Tensor
+    sqrt_one_minus_alpha_bars: torch.Tensor
+
     def __init__(self, config: DiffusionConfig, act_dim: int) -> None:
         super().__init__()
         self.config = config
@@ -140,15 +143,15 @@ class Diffusion(nn.Module):
         used instead of autograd on `guidance` (an analytic gradient; also fine under
         `torch.inference_mode()`).
         """
-        if guidance_grad is not None:
-            guidance = _GradientOnly(guidance_grad)
+        steering: Guidance | _GradientOnly | None = (
+            _GradientOnly(guidance_grad) if guidance_grad is not None else guidance)
         n = context.shape[0]
         x = torch.randn((n, self.act_dim), generator=generator, dtype=torch.float32)
         if self.config.sampler == "ddim":
-            return self._ddim(denoiser, context, x, guidance, guidance_scale)
+            return self._ddim(denoiser, context, x, steering, guidance_scale)
         for step in reversed(range(self.steps)):
             t = torch.full((n,), step, dtype=torch.long)
-            eps = self._guided_eps(denoiser, x, t, context, guidance, guidance_scale, step)
+            eps = self._guided_eps(denoiser, x, t, context, steering, guidance_scale, step)
             x0 = self._predict_x0(x, eps, step)
             ab = self._alpha_bars[step]
             ab_prev = self._alpha_bars[step - 1] if step > 0 else 1.0
@@ -170,7 +173,7 @@ class Diffusion(nn.Module):
         denoiser: Denoiser,
         context: torch.Tensor,
         x: torch.Tensor,
-        guidance: Guidance | None,
+        guidance: Guidance | _GradientOnly | None,
         guidance_scale: float,
     ) -> torch.Tensor:
         schedule = self.ddim_steps()
@@ -195,7 +198,7 @@ class Diffusion(nn.Module):
         x: torch.Tensor,
         t: torch.Tensor,
         context: torch.Tensor,
-        guidance: Guidance | None,
+        guidance: Guidance | _GradientOnly | None,
         scale: float,
         step: int,
     ) -> torch.Tensor:

@@ -16,7 +16,7 @@ import itertools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, TypeVar
+from typing import Any, Literal, TypeVar, cast
 
 import torch
 import torch.nn.functional as F
@@ -121,7 +121,7 @@ class CriticEnsemble(nn.Module):
         place (its backward needs only its output).
         """
         net = self.net
-        first = net.hidden[0]
+        first = cast(EnsembleLinear, net.hidden[0])
         obs_dim = observations.shape[1]
         repeats = actions.shape[0] // max(observations.shape[0], 1)
         members = net.members
@@ -235,8 +235,8 @@ def ema_update(target: nn.Module, online: nn.Module, decay: float) -> None:
 
     Polyak target updates with τ are `ema_update(target, online, 1 - τ)`.
     """
-    target_params = list(target.parameters())
-    online_params = list(online.parameters())
+    target_params: list[torch.Tensor] = list(target.parameters())
+    online_params: list[torch.Tensor] = list(online.parameters())
     torch._foreach_lerp_(target_params, online_params, 1.0 - decay)
     for target_buffer, online_buffer in zip(target.buffers(), online.buffers(), strict=True):
         target_buffer.copy_(online_buffer)
@@ -246,6 +246,8 @@ class SinusoidalEmbedding(nn.Module):
     """Diffusion time t (float, any shape (B,)) -> (B, dim) sin/cos features then a small MLP:
     linear -> activation -> linear through `hidden` units (2·dim and Mish by default, the
     baselines' choice; RHDif uses dim, SiLU and its (in, out) `Dense` layers)."""
+
+    freqs: torch.Tensor
 
     def __init__(
         self, dim: int, max_period: float = 10000.0, *, hidden: int | None = None,

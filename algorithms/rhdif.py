@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import torch
 import torch.nn.functional as F
@@ -380,7 +380,7 @@ class FastDenoiser:
         self.gated = isinstance(fusion, CMCM)
         if isinstance(fusion, CMCM):
             gate = fusion.latent_gate
-            first, second = gate.channel[0], gate.channel[2]
+            first, second = cast(Dense, gate.channel[0]), cast(Dense, gate.channel[2])
             width = first.weight.shape[0]
             spatial_w, spatial_b = gate.spatial.weight, gate.spatial.bias  # (2, 1), (1,)
             # One matmul gives M_channel's first layer and the mean term of M_spatial:
@@ -397,7 +397,7 @@ class FastDenoiser:
         self.blocks = [
             (block.norm.weight, block.norm.bias, block.norm.eps, block.inner.bias,
              block.inner.weight, block.outer.bias, block.outer.weight)
-            for block in model.trunk
+            for block in cast(list[ResidualBlock], list(model.trunk))
         ]
         norm = model.head_norm
         self.head_norm = (norm.weight, norm.bias, norm.eps)
