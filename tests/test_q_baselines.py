@@ -364,7 +364,7 @@ class TwoStages(AgentBase):
     def step(self, offset: float) -> dict[str, float]:
         losses, extra = self.optimise(Stage(self.pull_a, (torch.tensor(1.0),), ("a",)),
                                       Stage(self.pull_b, (torch.tensor(offset),), ("b",)))
-        return {key: float(value) for key, value in {**losses, **extra}.items()}
+        return {key: float(value.detach()) for key, value in {**losses, **extra}.items()}
 
 
 @pytest.mark.parametrize("compiled", [False, True])
