@@ -1,6 +1,6 @@
 """The pure-torch layer type-checks: `mypy algorithms` under the project's [tool.mypy] settings
 reports nothing, so a torch `Tensor | Module` slip or a None path fails here, not at run time.
-platform/, sweeps/ and data/ are not clean yet (37 errors, mostly Ray's and polars' stubs)."""
+platform/ is not clean yet (37 errors, mostly third-party typing: highway-env, Ray, polars)."""
 
 from __future__ import annotations
 
