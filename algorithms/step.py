@@ -178,21 +178,19 @@ class CompiledStep:
         self.names = [[[names[param] for param in opt.param_groups[0]["params"]]
                        for opt in chosen] for chosen in self.optimizers]
         self.hyper = [[adam_hyperparameters(opt) for opt in chosen] for chosen in self.optimizers]
-        self.targets = [list(stage.targets) for stage in stages]
-        self.taus = [stage.tau for stage in stages]
         self.graph = _shared_graph()
 
     def run(self, stages: Sequence[Stage]) -> tuple[Losses, torch.Tensor]:
         """(losses, diagnostics) of all stages and whether all losses were finite (a stage
         after a non-finite one changed nothing); the learning rates are read from the
-        optimisers' `param_groups` (schedules). `stages` are this step's, with new inputs."""
+        optimisers' `param_groups` (schedules); inputs, targets and τ from this call's
+        `stages` (the same loss functions and optimisers as the ones it was built from)."""
         arguments = [
             (names, [list(opt.param_groups[0]["params"]) for opt in chosen],
-             [adam_state(opt) for opt in chosen], hyper, learning_rates(chosen), targets, tau,
-             stage.inputs)
-            for names, chosen, hyper, targets, tau, stage in zip(
-                self.names, self.optimizers, self.hyper, self.targets, self.taus, stages,
-                strict=True)
+             [adam_state(opt) for opt in chosen], hyper, learning_rates(chosen),
+             list(stage.targets), stage.tau, stage.inputs)
+            for names, chosen, hyper, stage in zip(
+                self.names, self.optimizers, self.hyper, stages, strict=True)
         ]
         with torch.no_grad(), torch._dynamo.config.patch(recompile_limit=GRAPHS):
             losses, extra, finite = self.graph(self.module, arguments)
