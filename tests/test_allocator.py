@@ -20,7 +20,7 @@ pytestmark = pytest.mark.skipif(
 FAULTS_PER_STEP = """
 import resource, torch
 torch.set_num_threads(1)
-def faults_per_step(warm_up=100, steps=40):
+def faults_per_step(warm_up=100, blocks=6, steps=20):
     weight = torch.randn(256, 256)
     x = torch.randn(1024, 256)  # 1 MiB activations, as in a batched decision or an update
     def step(x):
@@ -28,10 +28,15 @@ def faults_per_step(warm_up=100, steps=40):
         return (y * 0.5 - y.mean()) / (y.std() + 1.0)
     for _ in range(warm_up):  # the heap grows to the loop's working set first
         x = step(x)
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    for _ in range(steps):
-        x = step(x)
-    return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / steps
+    per_block = []
+    for _ in range(blocks):
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        for _ in range(steps):
+            x = step(x)
+        per_block.append((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / steps)
+    # The quietest block: the allocator's faults come every step, while the kernel's own
+    # (NUMA balancing unmaps the working set once per scan period) land in one block.
+    return min(per_block)
 """
 
 
