@@ -78,6 +78,12 @@ class Cell:
     seeds: int
 
 
+def _mean(values: pl.Series) -> float:
+    """The mean as a float; NaN where there is nothing to average (no rows, all null)."""
+    value = values.cast(pl.Float64).mean()
+    return float(value) if isinstance(value, int | float) else math.nan
+
+
 def cells(rows: pl.DataFrame, group: str, map_name: str) -> dict[tuple[str, int, str], Cell]:
     """(group value, vehicles, metric) -> Cell; the mean over training seeds of seed means."""
     subset = rows.filter(pl.col("map") == map_name)
@@ -90,9 +96,11 @@ def cells(rows: pl.DataFrame, group: str, map_name: str) -> dict[tuple[str, int,
     )
     for (value, vehicles), frame in per_seed.group_by(group, "vehicles"):
         for metric, _ in COLUMNS:
-            out[(str(value), int(vehicles), metric)] = Cell(
-                float(frame[metric].mean()), int(frame["n"].sum()), frame.height
-            )
+            mean = _mean(frame[metric])
+            if not math.isnan(mean):  # all null: not measured, so the table shows MISSING
+                out[(str(value), int(vehicles), metric)] = Cell(
+                    mean, int(frame["n"].sum()), frame.height
+                )
     return out
 
 
@@ -251,7 +259,7 @@ def diagnostic_panels(rows: pl.DataFrame, out: Path, vehicles: int = 60) -> list
             heights, labels = [], []
             for label, key in variants.items():
                 subset = data.filter(pl.col("table_key") == key)
-                value = float(subset[metric].cast(pl.Float64).mean()) if subset.height else math.nan
+                value = _mean(subset[metric])
                 heights.append(0.0 if math.isnan(value) else value)
                 labels.append(label if not math.isnan(value) else f"{label}\n(not measured)")
             axis.bar(labels, heights, color=["tab:blue", "tab:orange"])

@@ -306,7 +306,8 @@ def run_sweep(
                 )
             grid = tuner.fit()
             _end_running_children(child, parent.run_id, "FINISHED", "stopped_early", "true")
-            finished = [r for r in grid if r.error is None and r.metrics]
+            trials = [grid[index] for index in range(len(grid))]  # ResultGrid is not typed iterable
+            finished = [r for r in trials if r.error is None and r.metrics]
             best = _best(grid, sweep)
             parent.log_metrics({"trials": len(grid), "finished_trials": len(finished),
                                 **({f"best/{sweep.metric}": best["metric"]} if best else {})},
@@ -314,7 +315,7 @@ def run_sweep(
             results = root / "results.json"
             results.write_text(json.dumps({"best": best, "trials": [
                 {"config": r.config, "metric": (r.metrics or {}).get(sweep.metric),
-                 "error": str(r.error) if r.error else None} for r in grid]}, indent=2,
+                 "error": str(r.error) if r.error else None} for r in trials]}, indent=2,
                 default=str))
             parent.log_artifact(results)
             if best:

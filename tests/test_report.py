@@ -81,3 +81,19 @@ def test_side_by_side_video_of_two_checkpoints(results: dict[str, Path], tmp_pat
 def test_report_refuses_a_directory_that_is_not_results(tmp_path: Path, capsys) -> None:
     assert main(["report", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
     assert "not an evaluation directory" in capsys.readouterr().err
+
+
+def test_a_metric_with_no_values_is_a_missing_cell_not_a_crash() -> None:
+    import polars as pl
+
+    from didrive.platform.report import cells
+
+    rows = pl.DataFrame({
+        "method": ["iql", "iql", "cql"], "map": ["town03"] * 3, "vehicles": [20, 20, 20],
+        "train_seed": [0, 0, 0], "distance": [10.0, 20.0, None],
+        "return": [1.0, 3.0, None], "success": [1.0, 0.0, None],
+    }, schema_overrides={"distance": pl.Float64, "return": pl.Float64, "success": pl.Float64})
+    found = cells(rows, "method", "town03")
+    assert found[("iql", 20, "distance")].mean == 15.0
+    assert found[("iql", 20, "return")].mean == 2.0
+    assert not any(key[0] == "cql" for key in found)  # all null: shown as MISSING

@@ -1,6 +1,7 @@
-"""The pure-torch layer type-checks: `mypy algorithms` under the project's [tool.mypy] settings
-reports nothing, so a torch `Tensor | Module` slip or a None path fails here, not at run time.
-platform/ is not clean yet (37 errors, mostly third-party typing: highway-env, Ray, polars)."""
+"""The project type-checks: `mypy algorithms platform sweeps data` under the project's
+[tool.mypy] settings reports nothing, so a torch `Tensor | Module` slip, a None path or a
+polars value that may be null fails here, not at run time. Third-party attributes that
+highway-env and Ray leave untyped are annotated where the project relies on them."""
 
 from __future__ import annotations
 
@@ -9,9 +10,10 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+PACKAGES = ("algorithms", "platform", "sweeps", "data")
 
 
-def test_algorithms_pass_mypy() -> None:
-    result = subprocess.run([sys.executable, "-m", "mypy", "algorithms"], cwd=REPO,
-                            capture_output=True, text=True, timeout=600)
+def test_the_packages_pass_mypy() -> None:
+    result = subprocess.run([sys.executable, "-m", "mypy", *PACKAGES], cwd=REPO,
+                            capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stdout[-4000:]

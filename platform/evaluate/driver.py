@@ -273,7 +273,9 @@ def _run(
 ) -> tuple[list[dict[str, Any]], list[str], float]:
     """Rows in plan order, failures, and seconds from all actors ready to the last result."""
     source_ref = ray.put(source)
-    actors = [EvaluatorActor.remote(source_ref, config.max_steps) for _ in range(workers)]
+    # Any: Ray types a handle's methods as the plain functions, without their `.remote`.
+    actors: list[Any] = [EvaluatorActor.remote(source_ref, config.max_steps)
+                         for _ in range(workers)]
     slots = min(config.lockstep, config.episodes)
     ray.get([actor.warm_up.remote(config.maps, config.densities, slots) for actor in actors])
     started = time.perf_counter()

@@ -54,6 +54,7 @@ class EgoVehicle(Vehicle):
 
     MIN_SPEED = 0.0
     MAX_SPEED = 20.0
+    speed: float  # set by highway-env's untyped Vehicle.__init__
     MAX_ACCELERATION = 3.0
     """Acceleration at longitudinal action +1 [m/s^2]."""
     MAX_BRAKING = 6.0

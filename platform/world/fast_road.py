@@ -187,6 +187,7 @@ def _lane_geometries(lanes: list[AbstractLane]) -> tuple[list[tuple], list[int]]
     geoms: list[tuple] = []
     always: list[int] = []
     for row, lane in enumerate(lanes):
+        geom: tuple[float, ...]
         if type(lane) is StraightLane:
             geom = (
                 0,
@@ -796,7 +797,7 @@ class FastRoad(Road):
         network: RoadNetwork = None,
         vehicles: list | None = None,
         road_objects: list | None = None,
-        np_random: np.random.RandomState = None,
+        np_random: np.random.RandomState | None = None,
         record_history: bool = False,
         neighbour_vehicles_connected_lanes: bool = False,
     ) -> None:

@@ -203,7 +203,7 @@ def _town03(layout: _Layout) -> None:
     arm_offset = 2 * bend  # along-ring distance an arm covers
     shift = half - rb - 2 * bend  # straight part of an arm
     layout.anchor("ring_w_merge", Pose(-half, -arm_offset, -QUARTER))
-    ring = [
+    ring: list[tuple[str, str, Segment]] = [
         ("ring_w_merge", "ring_sw_in", Straight(edge - arm_offset)),
         ("ring_sw_in", "ring_sw_out", Arc(corner, QUARTER)),
         ("ring_sw_out", "ring_s_fork", Straight(edge - arm_offset)),
@@ -222,8 +222,8 @@ def _town03(layout: _Layout) -> None:
     layout.anchor("rb_s", Pose(0.0, -rb, 0.0))
     for start, end in (("rb_s", "rb_e"), ("rb_e", "rb_n"), ("rb_n", "rb_w"), ("rb_w", "rb_s")):
         layout.road(start, end, Arc(rb, QUARTER))
-    s_bend_in = [Arc(bend, QUARTER), Straight(shift), Arc(bend, -QUARTER)]
-    s_bend_out = [Arc(bend, -QUARTER), Straight(shift), Arc(bend, QUARTER)]
+    s_bend_in: list[Segment] = [Arc(bend, QUARTER), Straight(shift), Arc(bend, -QUARTER)]
+    s_bend_out: list[Segment] = [Arc(bend, -QUARTER), Straight(shift), Arc(bend, QUARTER)]
     layout.chain(["ring_s_fork", "arm_s_1", "arm_s_2", "rb_s"], s_bend_in)
     layout.chain(["ring_n_fork", "arm_n_1", "arm_n_2", "rb_n"], s_bend_in)
     layout.chain(["rb_e", "arm_e_1", "arm_e_2", "ring_e_merge"], s_bend_out)
@@ -240,7 +240,7 @@ def _town05(layout: _Layout) -> None:
     half_x, half_y, corner, bend = 200.0, 150.0, 25.0, 20.0
     edge_x, edge_y = half_x - corner, half_y - corner
     layout.anchor("ring_s_fork", Pose(-bend, -half_y, 0.0))
-    ring = [
+    ring: list[tuple[str, str, Segment]] = [
         ("ring_s_fork", "ring_se_in", Straight(edge_x + bend)),
         ("ring_se_in", "ring_se_out", Arc(corner, QUARTER)),
         ("ring_se_out", "ring_e_merge", Straight(edge_y + bend)),

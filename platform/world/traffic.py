@@ -15,6 +15,7 @@ import math
 import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from highway_env.road.lane import AbstractLane, CircularLane, StraightLane
@@ -54,6 +55,15 @@ class TownVehicle(IDMVehicle):
     """IDM jam distance [m], centre to centre: a 3 m bumper gap, urban rather than highway."""
     OVERLAP_GAP: float = ControlledVehicle.LENGTH
     """A background leader closer than this [m] (centre to centre) already overlaps: ignored."""
+
+    # State that highway-env's vehicles set in __init__ without annotations (it ships no types).
+    speed: float
+    heading: float
+    crashed: bool
+    impact: np.ndarray | None
+    timer: float
+    route: Route | None
+    target_lane_index: LaneIndex
 
     def __init__(
         self,
@@ -676,7 +686,7 @@ def measure_flow(
     vehicles = populate_traffic(road, count, rng)
     slots = _slots(network)
     speeds = np.zeros((steps, len(vehicles)))
-    nearby = []
+    nearby: list[int] = []
     offroad = 0
     for t in range(steps):
         road.act()
@@ -685,7 +695,7 @@ def measure_flow(
         offroad += sum(not v.on_road for v in vehicles)
         if t % 10 == 0:
             point = slots.positions[maps._rand_index(rng, len(slots.lanes))]
-            nearby.append(sum(np.linalg.norm(v.position - point) < 100.0 for v in vehicles))
+            nearby.append(sum(int(np.linalg.norm(v.position - point) < 100.0) for v in vehicles))
     window = min(100, steps)
     windows = [speeds[i : i + window].mean() for i in range(0, steps - window + 1, window)]
     return FlowStats(
@@ -712,7 +722,7 @@ def _main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--fast", action="store_true", help="use the bit-identical FastRoad")
     args = parser.parse_args()
-    classes: dict[str, type] = {}
+    classes: dict[str, Any] = {}
     if args.fast:
         from didrive.platform.world.fast_road import FastRoad, FastRoadNetwork
 
