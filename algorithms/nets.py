@@ -178,6 +178,7 @@ class GaussianActor(nn.Module):
         super().__init__()
         self.squash = squash
         self.tanh_mean = tanh_mean
+        self.act_dim = act_dim
         self.net = mlp(obs_dim, 2 * act_dim, config)
 
     def distribution(self, observations: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -199,8 +200,14 @@ class GaussianActor(nn.Module):
         self, observations: torch.Tensor, generator: torch.Generator | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Reparameterised sample and its log-probability, (B, act), (B,)."""
+        noise = torch.randn((*observations.shape[:-1], self.act_dim), generator=generator)
+        return self.sample_from(observations, noise)
+
+    def sample_from(
+        self, observations: torch.Tensor, noise: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`sample` with its standard normal draws given, (B, act), for pure loss functions."""
         mean, log_std = self.distribution(observations)
-        noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
         pre = mean + noise * log_std.exp()
         log_prob = _normal_log_prob(pre, mean, log_std)
         if not self.squash:

@@ -29,8 +29,9 @@ from typing import Literal
 import torch
 from torch import nn
 
-from didrive.algorithms.base import AgentBase, Batch, Spec, adam, check_finite, scalars
+from didrive.algorithms.base import AgentBase, Batch, Spec, adam, scalars
 from didrive.algorithms.nets import GaussianActor, MLPConfig, ValueNet
+from didrive.algorithms.step import Losses, Stage
 
 Divergence = Literal["soft_chi2", "chi2", "kl"]
 
@@ -165,6 +166,7 @@ class _StateActionNet(nn.Module):
 
 class OptiDICE(AgentBase):
     name = "optidice"
+    compilable = True
 
     def __init__(self, config: Config, spec: Spec, seed: int = 0) -> None:
         super().__init__(config, spec, seed)
@@ -183,11 +185,25 @@ class OptiDICE(AgentBase):
         self.optimizers = {
             "value": adam([*self.value.parameters(), mult.lamb_v], config.lr),
             "e": adam([*self.e_net.parameters(), mult.lamb_e], config.lr),
-            "actor": adam([*self.actor.parameters(), mult.log_entropy_coeff], config.lr),
+            # The coefficient is a parameter of the actor's optimiser only where it is learned.
+            "actor": adam([*self.actor.parameters(),
+                           *([mult.log_entropy_coeff] if config.entropy_constraint else [])],
+                          config.lr),
         }
         self.target_entropy = -float(spec.act_dim)
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def dice_losses(self, batch: Batch, noise: torch.Tensor) -> Losses:
+        """The losses of V, λ_v, e and λ_e, which every update trains; the policy's are
+        diagnostics (a pure function of the minibatch and the policy's noise, for
+        `self.optimise`)."""
+        return self._losses(batch, noise, train_policy=False)
+
+    def all_losses(self, batch: Batch, noise: torch.Tensor) -> Losses:
+        """`dice_losses` with the policy's (and, with the entropy constraint, the entropy
+        coefficient's) losses trained too, from `warmup_updates` on."""
+        return self._losses(batch, noise, train_policy=True)
+
+    def _losses(self, batch: Batch, noise: torch.Tensor, train_policy: bool) -> Losses:
         cfg, mult = self.config, self.multipliers
         with self.autocast():
             obs = self.normalizer(batch.observations)
@@ -207,7 +223,7 @@ class OptiDICE(AgentBase):
             loss_lamb_e = lamb_e_loss(e_values.detach(), e_v_fixed, mult.lamb_e, cfg.alpha, cfg.f)
 
             log_prob_data = self.actor.log_prob(obs, batch.actions)
-            _, log_prob_sampled = self.actor.sample(obs, self.generator)
+            _, log_prob_sampled = self.actor.sample_from(obs, noise)
             coeff = mult.log_entropy_coeff.exp()
             loss_pi = policy_loss(
                 log_prob_data,
@@ -218,25 +234,15 @@ class OptiDICE(AgentBase):
             loss_coeff = entropy_coeff_loss(
                 mult.log_entropy_coeff, log_prob_sampled.detach(), self.target_entropy
             )
-            losses = {"value_loss": loss_v, "e_loss": loss_e, "lamb_e_loss": loss_lamb_e,
-                      "policy_loss": loss_pi, "entropy_coeff_loss": loss_coeff}
-        check_finite({name: loss.detach() for name, loss in losses.items()}, self.updates)
-
         # Every parameter gets its gradient from its own loss only, so one backward suffices.
-        policy_due = self.updates >= cfg.warmup_updates
-        total = loss_v + loss_e + loss_lamb_e
-        if policy_due:
-            total = total + loss_pi + (loss_coeff if cfg.entropy_constraint else 0.0)
-        for optimizer in self.optimizers.values():
-            optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        self.optimizers["value"].step()
-        self.optimizers["e"].step()
-        if policy_due:
-            self.optimizers["actor"].step()
-        self.updates += 1
-        return scalars({
-            **losses,
+        trained = {"value_loss": loss_v, "e_loss": loss_e, "lamb_e_loss": loss_lamb_e}
+        reported = {"policy_loss": loss_pi, "entropy_coeff_loss": loss_coeff}
+        if train_policy:
+            trained["policy_loss"] = reported.pop("policy_loss")
+            if cfg.entropy_constraint:
+                trained["entropy_coeff_loss"] = reported.pop("entropy_coeff_loss")
+        return trained, {
+            **{name: loss.detach() for name, loss in reported.items()},
             "lamb_v": mult.lamb_v.detach(),
             "lamb_e": mult.lamb_e.detach(),
             "w_v_mean": w_v.detach().mean(),
@@ -244,7 +250,17 @@ class OptiDICE(AgentBase):
             "w_e_max": w_e.detach().max(),
             "v_mean": v.detach().mean(),
             "entropy_coeff": coeff.detach(),
-        })
+        }
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        noise = torch.randn(batch.actions.shape, generator=self.generator)
+        if self.updates >= self.config.warmup_updates:
+            stage = Stage(self.all_losses, (batch, noise), ("value", "e", "actor"))
+        else:
+            stage = Stage(self.dice_losses, (batch, noise), ("value", "e"))
+        losses, extra = self.optimise(stage)
+        self.updates += 1
+        return scalars({**losses, **extra})
 
     @torch.no_grad()
     def act(self, observations: torch.Tensor, deterministic: bool = True) -> torch.Tensor:

@@ -22,6 +22,9 @@ ALGORITHM_NAMES: tuple[str, ...] = (
     "qgpo",
     "diffusion_ql",
 )
+COMPILABLE: tuple[str, ...] = ("iql", "cql", "optidice", "td3_bc")
+"""The algorithms whose update has a compiled form (`ALGORITHM.compilable`), named here so
+that messages and help texts can list them without importing every module."""
 
 
 def algorithm_module(name: str) -> ModuleType:
@@ -62,8 +65,7 @@ def make_algorithm(
 ) -> Algorithm:
     """Build an algorithm from its (resolved) config (the default config when None), training
     in `precision` ("float32", or "bfloat16" mixed precision: `AgentBase.autocast`), each
-    training step one compiled graph when `compile` (`AgentBase.set_compile`; iql, cql and
-    td3_bc)."""
+    training step one compiled graph when `compile` (`AgentBase.set_compile`; COMPILABLE)."""
     module = algorithm_module(name)
     cls = module.ALGORITHM
     algorithm = cls(config if config is not None else module.Config(), spec, seed=seed)

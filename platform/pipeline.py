@@ -54,7 +54,8 @@ class PipelinePreset:
     """Training arithmetic of every method (TrainConfig.precision)."""
     compile: bool = False
     """Compiled training steps (TrainConfig.compile) for the methods that have them (iql, cql,
-    td3_bc); the others train eager. Worth its compile time on long runs (the paper preset)."""
+    optidice, td3_bc); the others train eager. Worth its compile time on long runs (the paper
+    preset)."""
 
 
 def _small() -> PipelinePreset:

@@ -31,7 +31,12 @@ import yaml
 from didrive.algorithms.base import Algorithm, NonFiniteLossError, Spec, check_precision
 from didrive.algorithms.checkpoint import save_checkpoint
 from didrive.algorithms.config import to_dict
-from didrive.algorithms.registry import ALGORITHM_NAMES, algorithm_module, make_algorithm
+from didrive.algorithms.registry import (
+    ALGORITHM_NAMES,
+    COMPILABLE,
+    algorithm_module,
+    make_algorithm,
+)
 from didrive.algorithms.replay import Transitions
 from didrive.data.layout import layout_table
 from didrive.data.loader import OfflineDataset, load_dataset
@@ -75,8 +80,8 @@ class TrainConfig:
     1.2–2× faster (`didrive bench train`, `bench policy`), at the cost of bf16 rounding in
     every forward pass; without them it can be slower."""
     compile: bool = False
-    """Run each training step as one torch.compile graph (`AgentBase.set_compile`; iql, cql
-    and td3_bc): the same losses, gradients and Adam update, 12–20 % faster per update at
+    """Run each training step as one torch.compile graph (`AgentBase.set_compile`; iql, cql,
+    optidice and td3_bc): the same losses, gradients and Adam update, 12–20 % faster per update at
     batch 256 (`didrive bench train`), after seconds to a minute of compiling at the first
     update. Needs a C++ compiler."""
     progress: bool = True
@@ -99,8 +104,8 @@ class TrainConfig:
                 raise ValueError(f"{name.replace('_', '-')}: must be >= 1, got {value}")
         check_precision(self.precision)
         if self.compile and not algorithm_module(self.algo).ALGORITHM.compilable:
-            raise ValueError(f"compile: {self.algo}'s update has no compiled form (iql, cql and "
-                             "td3_bc have one); train it without --compile")
+            raise ValueError(f"compile: {self.algo}'s update has no compiled form (these have "
+                             f"one: {', '.join(COMPILABLE)}); train it without --compile")
         if not self.reward_scale > 0:
             raise ValueError(f"reward_scale: must be > 0, got {self.reward_scale}")
         if self.eval_every < 0 or self.eval_every % self.log_every:

@@ -1,4 +1,5 @@
-"""IQL, CQL and TD3-BC: known answers on the toy tasks, exact pieces of the losses, determinism.
+"""IQL, CQL and TD3-BC: known answers on the toy tasks, exact pieces of the losses, determinism;
+the compiled step, which OptiDICE shares.
 
 Learning runs use small nets (64×64), γ = 0.9 and τ = 0.05 so that bootstrapping converges in a
 few hundred updates, and a Spec without normalisation statistics: the toy tasks pad their few
@@ -30,6 +31,8 @@ OVERRIDES = {
             "critic_lr": 1e-3, "value_lr": 1e-3},
     "td3_bc": {**FAST, "actor_lr": 1e-3, "critic_lr": 1e-3},
     "cql": {**FAST, "n_actions": 4, "actor_lr": 1e-3, "critic_lr": 1e-3, "entropy_lr": 1e-3},
+    # OptiDICE shares the compiled step: its policy waits two updates, so both graphs run.
+    "optidice": {"net.hidden": [64, 64], "batch_size": 128, "gamma": 0.9, "warmup_updates": 2},
 }
 
 
@@ -261,16 +264,17 @@ def test_same_seed_same_losses_and_actions(name: str) -> None:
 
 
 @pytest.mark.parametrize(("name", "precision"), [
-    ("iql", "float32"), ("cql", "float32"), ("td3_bc", "float32"), ("iql", "bfloat16"),
+    ("iql", "float32"), ("cql", "float32"), ("td3_bc", "float32"), ("optidice", "float32"),
+    ("iql", "bfloat16"),
 ])
 def test_compiled_update_is_the_eager_update(name: str, precision: str) -> None:
     """compile=true runs each training step as one torch.compile graph (gradients, Adam,
     target averaging) and must change nothing but speed: from one seed, the same losses and
-    weights as eager over four updates (TD3-BC's actor step runs on the 2nd and 4th), the same
-    generator; a compiled agent that loads a checkpoint continues exactly like the eager one.
-    In bf16 the two round the bf16 gradients differently, and Adam's first steps (±lr where a
-    gradient is near 0) then move single weights apart by up to 2·lr (measured 2e-3), so there
-    only the losses are compared, to 1e-3."""
+    weights as eager over four updates (TD3-BC's actor step runs on the 2nd and 4th, OptiDICE's
+    policy trains from the 3rd), the same generator; a compiled agent that loads a checkpoint
+    continues exactly like the eager one. In bf16 the two round the bf16 gradients differently,
+    and Adam's first steps (±lr where a gradient is near 0) then move single weights apart by
+    up to 2·lr (measured 2e-3), so there only the losses are compared, to 1e-3."""
     tolerance = {"rel": 1e-4, "abs": 1e-5} if precision == "float32" else {"rel": 1e-3, "abs": 1e-5}
     task = point_mass()
     config = make_config(name, overrides=OVERRIDES[name])
@@ -392,13 +396,20 @@ def test_compile_is_refused_where_it_cannot_run(monkeypatch) -> None:
     """An update without a compiled form, or no C++ compiler for Inductor: a one-line error
     when the algorithm is built, before any training."""
     spec = unnormalised(point_mass())
-    with pytest.raises(ValueError, match="optidice's update has no compiled form"):
-        make_algorithm("optidice", spec, compile=True)
+    with pytest.raises(ValueError, match="diffusion_ql's update has no compiled form"):
+        make_algorithm("diffusion_ql", spec, compile=True)
     monkeypatch.delenv("CXX", raising=False)
     monkeypatch.setattr("shutil.which", lambda name: None)
     with pytest.raises(RuntimeError, match="compile=true needs a C\\+\\+ compiler"):
         make_algorithm("iql", spec, compile=True)
     assert make_algorithm("iql", spec).compile is False  # eager needs no compiler
+
+
+def test_the_registry_names_exactly_the_compilable_algorithms() -> None:
+    from didrive.algorithms.registry import ALGORITHM_NAMES, COMPILABLE, algorithm_module
+
+    compilable = [name for name in ALGORITHM_NAMES if algorithm_module(name).ALGORITHM.compilable]
+    assert tuple(compilable) == COMPILABLE
 
 
 def test_cql_lagrange_variant_tunes_its_weight() -> None:

@@ -11,6 +11,7 @@ from typing import Any
 def register(commands: Any, bench: Any) -> None:
     """Add `pipeline`."""
     from didrive.algorithms.base import PRECISIONS
+    from didrive.algorithms.registry import COMPILABLE
     from didrive.platform.tracking import add_tracking_arguments
 
     del bench
@@ -27,8 +28,8 @@ def register(commands: Any, bench: Any) -> None:
                           help="training arithmetic of every method (default: the preset's, "
                           "float32); bfloat16 is mixed precision")
     pipeline.add_argument("--compile", action=argparse.BooleanOptionalAction,
-                          help="compiled training steps for iql, cql and td3_bc (default: the "
-                          "preset's; on for paper)")
+                          help=f"compiled training steps for {', '.join(COMPILABLE)} "
+                          "(default: the preset's; on for paper)")
     add_tracking_arguments(pipeline)
     pipeline.set_defaults(func=cmd_pipeline)
 
