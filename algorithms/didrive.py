@@ -43,7 +43,6 @@ from didrive.algorithms.base import (
     Batch,
     Spec,
     adam,
-    check_finite,
     scalars,
 )
 from didrive.algorithms.compiling import compile_graph
@@ -59,10 +58,10 @@ from didrive.algorithms.nets import (
     MLPConfig,
     ValueNet,
     cast_tensors,
-    ema_update,
     frozen_copy,
 )
 from didrive.algorithms.rhdif import CMCMConfig, RGSEConfig, RHDif, RHDifConfig
+from didrive.algorithms.step import Losses, Stage
 
 EXP_LINEAR_ABOVE = 20.0
 """exp(z) is continued linearly above this exponent in the IGL loss (finite loss and gradient)."""
@@ -447,6 +446,7 @@ def compiled(decide: Callable[..., torch.Tensor]) -> Callable[..., torch.Tensor]
 
 class DiDrive(AgentBase):
     name = "didrive"
+    compilable = True
 
     def __init__(self, config: Config, spec: Spec, seed: int = 0) -> None:
         super().__init__(config, spec, seed)
@@ -481,20 +481,46 @@ class DiDrive(AgentBase):
     # -- training ----------------------------------------------------------------------------
 
     def update(self, batch: Batch) -> dict[str, float]:
-        stats = self._behaviour_step(batch) if self.stage == 1 else self._dice_step(batch)
+        if self.stage == 1:
+            losses, extra = self.optimise(self._behaviour_stage(batch))
+        else:
+            cfg = self.config
+            guided = repeat_rows(batch.actions, cfg.guidance_copies)
+            t, noise = self.diffusion.draw(guided, self.generator)
+            nets = self.nets
+            stages = [Stage(
+                self.dice_losses, (batch, t, noise), ("critic", "value", "guidance"),
+                targets=[(nets["critic_target"], nets["critic"]),
+                         (nets["value_ema"], nets["value"]),
+                         (nets["guidance_ema"], nets["guidance"])],
+                tau=(cfg.tau, 1.0 - cfg.eta, 1.0 - cfg.eta),
+                max_grad_norm=cfg.grad_clip,
+            )]
+            if cfg.stage2_behaviour:
+                stages.append(self._behaviour_stage(batch))
+            losses, extra = self.optimise(*stages)
+            extra["guidance_grad_norm"] = self._guidance_grad_norm(batch, guided, t, noise)
         self.updates += 1
-        return scalars(stats)
+        return scalars({**losses, **extra})
 
-    def _behaviour_step(self, batch: Batch) -> dict[str, torch.Tensor]:
+    def _behaviour_stage(self, batch: Batch) -> Stage:
+        t, noise = self.diffusion.draw(batch.actions, self.generator)
+        return Stage(self.behaviour_losses, (batch, t, noise), ("behaviour",),
+                     max_grad_norm=self.config.grad_clip)
+
+    def behaviour_losses(self, batch: Batch, t: torch.Tensor, noise: torch.Tensor) -> Losses:
+        """RHDif's ε-matching loss at the drawn steps and noise (`Diffusion.draw`): a pure
+        function of tensors, for `self.optimise`."""
         denoiser = self.nets["denoiser"]
         with self.autocast():
             context = denoiser.encode(batch.observations)
-            loss = self.diffusion.loss(denoiser, batch.actions, context, self.generator).mean()
-        check_finite({"behaviour_loss": loss.detach()}, self.updates)
-        self._step("behaviour", loss)
-        return {"behaviour_loss": loss.detach()}
+            loss = self.diffusion.loss_with(denoiser, batch.actions, context, t, noise).mean()
+        return {"behaviour_loss": loss}, {}
 
-    def _dice_step(self, batch: Batch) -> dict[str, torch.Tensor]:
+    def dice_losses(self, batch: Batch, t: torch.Tensor, noise: torch.Tensor) -> Losses:
+        """3DICE's critic, value and guidance losses (each trains only its own network, so one
+        backward pass of their sum gives each its own gradient), all from the networks before
+        the step, and their diagnostics; (t, ε) perturb the guidance's action copies."""
         cfg = self.config
         nets = self.nets
         with self.autocast():
@@ -520,49 +546,33 @@ class DiDrive(AgentBase):
                                 clamp_at_zero=cfg.clamp_at_zero)
 
             copies = cfg.guidance_copies
-            noisy, t, _ = self.diffusion.perturb(repeat_rows(batch.actions, copies), self.generator)
+            noisy = self.diffusion.perturb_with(repeat_rows(batch.actions, copies), t, noise)
             g = nets["guidance"](repeat_rows(states, copies), noisy, t)
             g_loss = guidance_loss(g, repeat_rows(log_w, copies), lambda_var=cfg.lambda_var,
                                    lambda_mean=cfg.lambda_mean)
 
-        losses = {"critic_loss": q_loss, "value_loss": v_loss, "guidance_loss": g_loss}
-        stats: dict[str, torch.Tensor] = {}
-        if cfg.stage2_behaviour:
-            stats |= self._behaviour_step(batch)
-        check_finite({name: loss.detach() for name, loss in losses.items()}, self.updates)
-        for name, loss in zip(("critic", "value", "guidance"), losses.values(), strict=True):
-            self._step(name, loss)
-        ema_update(nets["critic_target"], nets["critic"], 1.0 - cfg.tau)
-        ema_update(nets["value_ema"], nets["value"], cfg.eta)
-        ema_update(nets["guidance_ema"], nets["guidance"], cfg.eta)
-
         w = log_w.exp()
-        with torch.no_grad():
-            # ‖∇_a g̃‖ on the first copy of up to 64 rows: cheap next to the batch's updates.
-            rows = min(64, batch.size)
-            probe = GuidanceGradient(nets["guidance_ema"], self.spec.obs_dim, self.diffusion.steps)
-            grad_norm = probe(noisy[::copies][:rows], t[::copies][:rows],
-                              probe.state_rows(states[:rows], 1)).norm(dim=-1).mean()
-        return {
-            **{name: loss.detach() for name, loss in losses.items()},
-            **stats,
+        losses = {"critic_loss": q_loss, "value_loss": v_loss, "guidance_loss": g_loss}
+        return losses, {
             "q_mean": q.detach().mean(), "q_std_members": q.detach().std(0).mean(),
             "v_mean": v.detach().mean(), "v_std": v.detach().std(),
             "advantage_mean": (q_tilde - v_tilde).mean(),
             "w_mean": w.mean(), "w_std": w.std(), "w_max": w.max(), "w_min": w.min(),
             "w_clipped_share": (log_w >= math.log(cfg.w_max) - 1e-6).float().mean(),
             "g_mean": g.detach().mean(), "g_std": g.detach().std(),
-            "guidance_grad_norm": grad_norm,
         }
 
-    def _step(self, name: str, loss: torch.Tensor) -> None:
-        optimizer = self.optimizers[name]
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if self.config.grad_clip is not None:
-            params = [p for group in optimizer.param_groups for p in group["params"]]
-            torch.nn.utils.clip_grad_norm_(params, self.config.grad_clip)
-        optimizer.step()
+    @torch.no_grad()
+    def _guidance_grad_norm(self, batch: Batch, guided: torch.Tensor, t: torch.Tensor,
+                            noise: torch.Tensor) -> torch.Tensor:
+        """‖∇_a g̃‖ of the stepped EMA guidance on the first copy of up to 64 rows: cheap next
+        to the batch's updates."""
+        copies, rows = self.config.guidance_copies, min(64, batch.size)
+        noisy = self.diffusion.perturb_with(guided, t, noise)
+        states = self.normalizer(batch.observations)
+        probe = GuidanceGradient(self.nets["guidance_ema"], self.spec.obs_dim, self.diffusion.steps)
+        return probe(noisy[::copies][:rows], t[::copies][:rows],
+                     probe.state_rows(states[:rows], 1)).norm(dim=-1).mean()
 
     # -- acting ------------------------------------------------------------------------------
 

@@ -107,13 +107,25 @@ class Diffusion(nn.Module):
         self, actions: torch.Tensor, generator: torch.Generator | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Forward process at uniform random steps: (a_t, t, ε) with a_t ~ q(a_t | a_0)."""
+        t, noise = self.draw(actions, generator)
+        return self.perturb_with(actions, t, noise), t, noise
+
+    def draw(
+        self, actions: torch.Tensor, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The random part of `perturb`: a uniform step t and ε ~ N(0, I) per action row."""
         t = torch.randint(0, self.steps, (actions.shape[0],), generator=generator)
         noise = torch.randn(actions.shape, generator=generator, dtype=actions.dtype)
-        noisy = (
+        return t, noise
+
+    def perturb_with(
+        self, actions: torch.Tensor, t: torch.Tensor, noise: torch.Tensor
+    ) -> torch.Tensor:
+        """a_t = √ᾱ_t a_0 + √(1 - ᾱ_t) ε for given (t, ε) (`draw`), for pure loss functions."""
+        return (
             self.sqrt_alpha_bars[t, None] * actions
             + self.sqrt_one_minus_alpha_bars[t, None] * noise
         )
-        return noisy, t, noise
 
     def loss(
         self,
@@ -123,7 +135,19 @@ class Diffusion(nn.Module):
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
         """The behaviour-cloning ε-matching loss, per sample (B,)."""
-        noisy, t, noise = self.perturb(actions, generator)
+        t, noise = self.draw(actions, generator)
+        return self.loss_with(denoiser, actions, context, t, noise)
+
+    def loss_with(
+        self,
+        denoiser: Denoiser,
+        actions: torch.Tensor,
+        context: torch.Tensor,
+        t: torch.Tensor,
+        noise: torch.Tensor,
+    ) -> torch.Tensor:
+        """`loss` for given (t, ε) (`draw`), per sample (B,)."""
+        noisy = self.perturb_with(actions, t, noise)
         return F.mse_loss(denoiser(noisy, t, context), noise, reduction="none").mean(-1)
 
     def sample(

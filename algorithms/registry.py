@@ -22,7 +22,7 @@ ALGORITHM_NAMES: tuple[str, ...] = (
     "qgpo",
     "diffusion_ql",
 )
-COMPILABLE: tuple[str, ...] = ("iql", "cql", "optidice", "td3_bc")
+COMPILABLE: tuple[str, ...] = ("didrive", "iql", "cql", "optidice", "td3_bc")
 """The algorithms whose update has a compiled form (`ALGORITHM.compilable`), named here so
 that messages and help texts can list them without importing every module."""
 

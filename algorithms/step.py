@@ -45,13 +45,26 @@ Targets = Sequence[tuple[nn.Module, nn.Module]]
 class Stage:
     """One stage of a training step: minimise the sum of `loss_function(*inputs)` (losses,
     diagnostics; every stage of a step names its own) with the named optimisers, then average
-    each (target, online) pair with rate `tau`."""
+    each (target, online) pair with rate `tau` (one rate, or one per pair).
+
+    `max_grad_norm` clips each optimiser's gradients to that total norm before it steps, as
+    `torch.nn.utils.clip_grad_norm_` over the optimiser's parameters does.
+    """
 
     loss_function: Callable[..., Losses]
     inputs: tuple[Any, ...]
     optimizers: tuple[str, ...]
     targets: Targets = ()
-    tau: float = 0.0
+    tau: float | tuple[float, ...] = 0.0
+    max_grad_norm: float | None = None
+
+    def rates(self) -> tuple[float, ...]:
+        """τ of each (target, online) pair."""
+        if isinstance(self.tau, tuple):
+            if len(self.tau) != len(self.targets):
+                raise ValueError(f"{len(self.tau)} rates for {len(self.targets)} targets")
+            return self.tau
+        return (self.tau,) * len(self.targets)
 
 
 def eager_step(
@@ -70,9 +83,12 @@ def eager_step(
             optimizer.zero_grad(set_to_none=True)
         sum(stage_losses.values()).backward()  # type: ignore[union-attr]
         for optimizer in chosen:
+            if stage.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(optimizer.param_groups[0]["params"],
+                                               stage.max_grad_norm)
             optimizer.step()
-        for target, online in stage.targets:
-            ema_update(target, online, 1.0 - stage.tau)
+        for (target, online), tau in zip(stage.targets, stage.rates(), strict=True):
+            ema_update(target, online, 1.0 - tau)
         losses |= stage_losses
         extra |= stage_extra
     return losses, extra
@@ -188,7 +204,7 @@ class CompiledStep:
         arguments = [
             (names, [list(opt.param_groups[0]["params"]) for opt in chosen],
              [adam_state(opt) for opt in chosen], hyper, learning_rates(chosen),
-             list(stage.targets), stage.tau, stage.inputs)
+             list(stage.targets), stage.rates(), stage.max_grad_norm, stage.inputs)
             for names, chosen, hyper, stage in zip(
                 self.names, self.optimizers, self.hyper, stages, strict=True)
         ]
@@ -216,7 +232,8 @@ def _step(module: _Call, stages: list[tuple[Any, ...]]) -> Any:
     losses: dict[str, torch.Tensor] = {}
     extra: dict[str, torch.Tensor] = {}
     finite = torch.ones((), dtype=torch.bool)
-    for index, (names, params, states, hyper, lrs, targets, tau, inputs) in enumerate(stages):
+    for index, stage in enumerate(stages):
+        names, params, states, hyper, lrs, targets, rates, max_grad_norm, inputs = stage
         trained = {name: param for group_names, group in zip(names, params, strict=True)
                    for name, param in zip(group_names, group, strict=True)}
         grads, (stage_losses, stage_extra) = _gradients(module, index, trained, inputs)
@@ -225,9 +242,12 @@ def _step(module: _Call, stages: list[tuple[Any, ...]]) -> Any:
         for group, (group_names, group_params, group_states) in enumerate(
             zip(names, params, states, strict=True)
         ):
-            for name, param, state in zip(group_names, group_params, group_states, strict=True):
-                adam_update(param, grads[name], state, lrs[group], hyper[group], finite)
-        for target, online in targets:
+            group_grads = [grads[name] for name in group_names]
+            if max_grad_norm is not None:
+                group_grads = _clipped(group_grads, max_grad_norm)
+            for param, grad, state in zip(group_params, group_grads, group_states, strict=True):
+                adam_update(param, grad, state, lrs[group], hyper[group], finite)
+        for (target, online), tau in zip(targets, rates, strict=True):
             _average(target, online, tau, finite)
         losses |= stage_losses
         extra |= stage_extra
@@ -245,6 +265,14 @@ def _gradients(
 
     grads, (_, aux) = torch.func.grad_and_value(total, has_aux=True)(trained)
     return grads, aux
+
+
+def _clipped(grads: list[torch.Tensor], max_norm: float) -> list[torch.Tensor]:
+    """`torch.nn.utils.clip_grad_norm_`'s arithmetic: scale by min(1, max_norm / (‖g‖ + 1e-6))
+    with ‖g‖ the 2-norm of all the gradients together."""
+    total = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+    scale = torch.clamp(max_norm / (total + 1e-6), max=1.0)
+    return [g * scale for g in grads]
 
 
 def _average(target: nn.Module, online: nn.Module, tau: float, apply: torch.Tensor) -> None:

@@ -53,9 +53,9 @@ class PipelinePreset:
     precision: str = "float32"
     """Training arithmetic of every method (TrainConfig.precision)."""
     compile: bool = False
-    """Compiled training steps (TrainConfig.compile) for the methods that have them (iql, cql,
-    optidice, td3_bc); the others train eager. Worth its compile time on long runs (the paper
-    preset)."""
+    """Compiled training steps (TrainConfig.compile) for the methods that have them
+    (`registry.COMPILABLE`); the others train eager. Worth its compile time on long runs (the
+    paper preset)."""
 
 
 def _small() -> PipelinePreset:

@@ -80,10 +80,10 @@ class TrainConfig:
     1.2–2× faster (`didrive bench train`, `bench policy`), at the cost of bf16 rounding in
     every forward pass; without them it can be slower."""
     compile: bool = False
-    """Run each training step as one torch.compile graph (`AgentBase.set_compile`; iql, cql,
-    optidice and td3_bc): the same losses, gradients and Adam update, 12–20 % faster per update at
-    batch 256 (`didrive bench train`), after seconds to a minute of compiling at the first
-    update. Needs a C++ compiler."""
+    """Run each training step as one torch.compile graph (`AgentBase.set_compile`; every
+    algorithm in `registry.COMPILABLE`): the same losses, gradients and Adam update, 12–36 %
+    faster per update (`didrive bench train`; docs/notes), after seconds to a minute or two
+    of compiling at the first update of each stage. Needs a C++ compiler."""
     progress: bool = True
     eval_every: int = 0
     """Closed-loop evaluation every N updates (0: never); a multiple of log_every. Its

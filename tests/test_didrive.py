@@ -291,6 +291,39 @@ def test_non_finite_reward_stops_training_with_a_clear_message() -> None:
         assert torch.equal(value, before[name])  # no optimiser step was taken
 
 
+def test_compiled_training_step_is_the_eager_one() -> None:
+    """compile=true: each training step one torch.compile graph, both stages. Two behaviour
+    updates, then two 3DICE updates, with gradient clipping that bites (max norm 0.05): the
+    same losses, diagnostics, weights, Adam state and generator as eager, to float32 rounding
+    (the graphs' reductions are ordered differently). RHDif compiles once (about 100 s cold):
+    a stage 2 that keeps training it would be a second graph with it in, and stages in
+    sequence are covered by TD3-BC's test."""
+    task = multimodal_bandit(n=256)
+    config = small_config(pretrain_steps=2, grad_clip=0.05)
+    eager, compiled = DiDrive(config, task.spec, seed=2), DiDrive(config, task.spec, seed=2)
+    compiled.set_compile(True)
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(4):
+        batch = task.transitions.sample(64, generator)
+        expected, got = eager.update(batch), compiled.update(batch)
+        assert expected.keys() == got.keys()
+        for key, value in expected.items():
+            assert got[key] == pytest.approx(value, rel=1e-4, abs=1e-5), key
+    assert expected.keys() >= {"critic_loss", "guidance_grad_norm"}
+    for (key, want), have in zip(eager.nets.state_dict().items(),
+                                 compiled.nets.state_dict().values(), strict=True):
+        torch.testing.assert_close(have, want, rtol=1e-4, atol=1e-5, msg=key)
+    for label, optimizer in eager.optimizers.items():
+        want_state = optimizer.state_dict()["state"]
+        have_state = compiled.optimizers[label].state_dict()["state"]
+        assert want_state.keys() == have_state.keys(), label
+        for index, fields in want_state.items():
+            for field_, value in fields.items():
+                torch.testing.assert_close(have_state[index][field_], value, rtol=1e-4,
+                                           atol=1e-6, msg=f"{label} {field_}")
+    assert torch.equal(eager.generator.get_state(), compiled.generator.get_state())
+
+
 # -- learning with known answers -----------------------------------------------------------------
 
 BANDIT = {

@@ -78,4 +78,6 @@ def test_every_preset_method_resolves_to_a_valid_config(name: str) -> None:
         # compiled steps on the long runs, for exactly the methods that have them
         compiled = {method.label for method in config.methods
                     if method_train_config(method, "d", "o", config).compile}
-        assert compiled == {"iql", "cql", "optidice", "td3_bc"}
+        assert compiled == {method.label for method in config.methods
+                            if method.algo not in ("qgpo", "diffusion_ql")}
+        assert "didrive-A" in compiled and "optidice" in compiled  # ablation rows too
