@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 from toy_tasks import multimodal_bandit, nearest_mode
+from training_state import assert_same_training_state
 
 from didrive.algorithms.base import NonFiniteLossError, Spec
 from didrive.algorithms.config import with_overrides
@@ -310,17 +311,7 @@ def test_compiled_training_step_is_the_eager_one() -> None:
         for key, value in expected.items():
             assert got[key] == pytest.approx(value, rel=1e-4, abs=1e-5), key
     assert expected.keys() >= {"critic_loss", "guidance_grad_norm"}
-    for (key, want), have in zip(eager.nets.state_dict().items(),
-                                 compiled.nets.state_dict().values(), strict=True):
-        torch.testing.assert_close(have, want, rtol=1e-4, atol=1e-5, msg=key)
-    for label, optimizer in eager.optimizers.items():
-        want_state = optimizer.state_dict()["state"]
-        have_state = compiled.optimizers[label].state_dict()["state"]
-        assert want_state.keys() == have_state.keys(), label
-        for index, fields in want_state.items():
-            for field_, value in fields.items():
-                torch.testing.assert_close(have_state[index][field_], value, rtol=1e-4,
-                                           atol=1e-6, msg=f"{label} {field_}")
+    assert_same_training_state(eager, compiled)
     assert torch.equal(eager.generator.get_state(), compiled.generator.get_state())
 
 

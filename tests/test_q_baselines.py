@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import torch
 from toy_tasks import ToyTask, mode_centres, multimodal_bandit, nearest_mode, point_mass
+from training_state import assert_same_training_state
 
 from didrive.algorithms import cql, iql, td3_bc
 from didrive.algorithms.base import AgentBase, NonFiniteLossError, Spec, adam
@@ -288,21 +289,7 @@ def test_compiled_update_is_the_eager_update(name: str, precision: str) -> None:
         assert expected.keys() == got.keys()
         for key, value in expected.items():
             assert got[key] == pytest.approx(value, **tolerance), key
-    for (key, want), have in zip(eager.nets.state_dict().items(),
-                                 compiled.nets.state_dict().values(), strict=True):
-        if precision == "float32":
-            torch.testing.assert_close(have, want, rtol=1e-4, atol=1e-5, msg=key)
-    # The compiled step keeps its Adam state in the torch.optim objects: same format and values.
-    for label, optimizer in eager.optimizers.items():
-        want_state = optimizer.state_dict()["state"]
-        have_state = compiled.optimizers[label].state_dict()["state"]
-        assert want_state.keys() == have_state.keys(), label
-        for index, fields in want_state.items():
-            for field_, value in fields.items():
-                assert have_state[index][field_].dtype == value.dtype, (label, field_)
-                if precision == "float32":
-                    torch.testing.assert_close(have_state[index][field_], value, rtol=1e-4,
-                                               atol=1e-6, msg=f"{label} {field_}")
+    assert_same_training_state(eager, compiled, values=precision == "float32")
     assert torch.equal(eager.generator.get_state(), compiled.generator.get_state())
     # A second compiled agent shares the first one's graph but must train its own weights
     # (the second of its updates shows whether the first one stepped the right tensors).
