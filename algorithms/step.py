@@ -2,7 +2,8 @@
 
 A step is one or more stages (`Stage`), run in order. A stage is: the losses of one minibatch
 (a pure function of tensors: the noise it needs is drawn before), one backward pass of their
-sum, one Adam step of each of its optimisers, then the Polyak averaging of its target networks;
+sum, one Adam step of each of its optimisers (after clipping that optimiser's gradient norm,
+where the stage says so), then the Polyak averaging of its target networks (a rate each);
 a later stage sees the parameters the earlier ones stepped (TD3-BC's actor stage reads the
 critic its critic stage has just updated). Eager, that is autograd, `torch.optim.Adam` and
 `ema_update`. Compiled (`AgentBase.set_compile`), all the stages of a step are one

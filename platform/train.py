@@ -81,9 +81,10 @@ class TrainConfig:
     every forward pass; without them it can be slower."""
     compile: bool = False
     """Run each training step as one torch.compile graph (`AgentBase.set_compile`; every
-    algorithm in `registry.COMPILABLE`): the same losses, gradients and Adam update, 12–36 %
-    faster per update (`didrive bench train`; docs/notes), after seconds to a minute or two
-    of compiling at the first update of each stage. Needs a C++ compiler."""
+    algorithm in `registry.COMPILABLE`): the same losses, gradients and Adam update, 4–36 %
+    faster per update (least for DiDrive's stage 2 at batch 1024, most for OptiDICE at 256;
+    docs/notes), after seconds to a minute or two of compiling at the first update of each
+    stage. Needs a C++ compiler."""
     progress: bool = True
     eval_every: int = 0
     """Closed-loop evaluation every N updates (0: never); a multiple of log_every. Its
