@@ -568,11 +568,11 @@ class DiDrive(AgentBase):
         """‖∇_a g̃‖ of the stepped EMA guidance on the first copy of up to 64 rows: cheap next
         to the batch's updates."""
         copies, rows = self.config.guidance_copies, min(64, batch.size)
-        noisy = self.diffusion.perturb_with(guided, t, noise)
-        states = self.normalizer(batch.observations)
+        first = slice(0, rows * copies, copies)  # the first copy of each of the first rows
+        noisy = self.diffusion.perturb_with(guided[first], t[first], noise[first])
+        states = self.normalizer(batch.observations[:rows])
         probe = GuidanceGradient(self.nets["guidance_ema"], self.spec.obs_dim, self.diffusion.steps)
-        return probe(noisy[::copies][:rows], t[::copies][:rows],
-                     probe.state_rows(states[:rows], 1)).norm(dim=-1).mean()
+        return probe(noisy, t[first], probe.state_rows(states, 1)).norm(dim=-1).mean()
 
     # -- acting ------------------------------------------------------------------------------
 
