@@ -489,7 +489,7 @@ class DiDrive(AgentBase):
             t, noise = self.diffusion.draw(guided, self.generator)
             nets = self.nets
             stages = [Stage(
-                self.dice_losses, (batch, t, noise), ("critic", "value", "guidance"),
+                self.dice_losses, (batch, guided, t, noise), ("critic", "value", "guidance"),
                 targets=[(nets["critic_target"], nets["critic"]),
                          (nets["value_ema"], nets["value"]),
                          (nets["guidance_ema"], nets["guidance"])],
@@ -517,10 +517,12 @@ class DiDrive(AgentBase):
             loss = self.diffusion.loss_with(denoiser, batch.actions, context, t, noise).mean()
         return {"behaviour_loss": loss}, {}
 
-    def dice_losses(self, batch: Batch, t: torch.Tensor, noise: torch.Tensor) -> Losses:
+    def dice_losses(self, batch: Batch, guided: torch.Tensor, t: torch.Tensor,
+                    noise: torch.Tensor) -> Losses:
         """3DICE's critic, value and guidance losses (each trains only its own network, so one
         backward pass of their sum gives each its own gradient), all from the networks before
-        the step, and their diagnostics; (t, ε) perturb the guidance's action copies."""
+        the step, and their diagnostics; (t, ε) perturb `guided`, the guidance's action
+        copies (`repeat_rows` of the batch's actions)."""
         cfg = self.config
         nets = self.nets
         with self.autocast():
@@ -546,7 +548,7 @@ class DiDrive(AgentBase):
                                 clamp_at_zero=cfg.clamp_at_zero)
 
             copies = cfg.guidance_copies
-            noisy = self.diffusion.perturb_with(repeat_rows(batch.actions, copies), t, noise)
+            noisy = self.diffusion.perturb_with(guided, t, noise)
             g = nets["guidance"](repeat_rows(states, copies), noisy, t)
             g_loss = guidance_loss(g, repeat_rows(log_w, copies), lambda_var=cfg.lambda_var,
                                    lambda_mean=cfg.lambda_mean)

@@ -192,6 +192,7 @@ class OptiDICE(AgentBase):
         }
         self.target_entropy = -float(spec.act_dim)
 
+    # Two loss functions, not one with a flag: the compiled step keeps one graph per function.
     def dice_losses(self, batch: Batch, noise: torch.Tensor) -> Losses:
         """The losses of V, λ_v, e and λ_e, which every update trains; the policy's are
         diagnostics (a pure function of the minibatch and the policy's noise, for
