@@ -20,7 +20,7 @@ def register(commands: Any, bench: Any) -> None:
         help="main job: collect -> train (DiDrive + baselines) -> evaluate both maps -> report",
     )
     pipeline.add_argument("--preset", default="small",
-                          help="small (~15 min on 2 cores), paper (full study), smoke (tests)")
+                          help="small (5-8 min on 2 cores), paper (full study), smoke (tests)")
     pipeline.add_argument("--out", default="runs/pipeline")
     pipeline.add_argument("--workers", type=int, default=2)
     pipeline.add_argument("--address", help="an existing Ray cluster (default: local Ray)")
