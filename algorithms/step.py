@@ -34,7 +34,7 @@ import torch
 from torch import nn
 
 from didrive.algorithms.compiling import compile_graph
-from didrive.algorithms.nets import ema_update
+from didrive.algorithms.nets import clip_grad, ema_update
 
 Losses = tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]
 """(losses, diagnostics) of one minibatch, 0-d tensors each; the step minimises the losses' sum."""
@@ -84,9 +84,7 @@ def eager_step(
             optimizer.zero_grad(set_to_none=True)
         sum(stage_losses.values()).backward()  # type: ignore[union-attr]
         for optimizer in chosen:
-            if stage.max_grad_norm is not None:
-                torch.nn.utils.clip_grad_norm_(optimizer.param_groups[0]["params"],
-                                               stage.max_grad_norm)
+            clip_grad(optimizer.param_groups[0]["params"], stage.max_grad_norm)
             optimizer.step()
         for (target, online), tau in zip(stage.targets, stage.rates(), strict=True):
             ema_update(target, online, 1.0 - tau)

@@ -7,11 +7,11 @@ the evaluator actors. A stage whose output is already complete is kept, so rerun
 command after an interruption continues where it stopped (`collect --resume` semantics for
 the dataset, finished checkpoints and evaluations are not redone).
 
-Presets: `small` finishes in 5–8 minutes on 2 cores (measured 5.1 min idle, 7.8 at load 3.5:
-a few thousand updates per method, a few evaluation episodes per cell, enough for every table
-and figure to hold measured numbers, not for paper-quality policies); `paper` is the full study
-(the paper's dataset, default training lengths, 100 evaluation episodes per cell, 3 densities,
-2 maps, 7 methods and the ablation rows), meant for a cluster (`--address`).
+Presets: `small` finishes in 5–8 minutes on 2 cores (5.1 min measured idle, 7.8 at load 3.5).
+It runs a few thousand updates per method and a few evaluation episodes per cell: enough for
+every table and figure to hold measured numbers, not for paper-quality policies. `paper` is the
+full study (the paper's dataset, default training lengths, 100 evaluation episodes per cell, 3
+densities, 2 maps, 7 methods and the ablation rows), meant for a cluster (`--address`).
 """
 
 from __future__ import annotations
