@@ -98,7 +98,9 @@ def test_config_file_then_overrides(tmp_path: Path, capsys) -> None:
         (["batch_size=many"], "batch_size: expected an integer"),
         (["--steps", "0"], "steps: must be >= 1"),
         (["--config", "/nonexistent/algo.yaml"], "--config /nonexistent/algo.yaml"),
-        (["--algo", "qgpo", "--compile"], "compile: qgpo's update has no compiled form"),
+        # one step: should qgpo ever compile, this fails at once instead of training for long
+        (["--algo", "qgpo", "--steps", "1", "--compile"],
+         "compile: qgpo's update has no compiled form"),
     ],
 )
 def test_bad_arguments_are_one_clear_line(
