@@ -18,11 +18,16 @@ Stage 2 (3DICE), one step of each of:
   no log 0) and linearised above exp(EXP_LINEAR_ABOVE);
 - PPI: Ṽ ← η Ṽ + (1 − η) V and g̃ ← η g̃ + (1 − η) g after every stage-2 update.
 Selection: guided reverse diffusion (ε̂ = ε − s · √(1 − ᾱ_t) ∇_a g̃, the paper's s = 1),
-K = 32 candidates per state, the action with the highest ensemble-mean Q.
+K = 32 candidates per state, the action with the highest ensemble-mean Q (`selection="mean"`;
+"min", "lcb" and "first", one guided sample, are the alternatives).
 
 Where the paper is ambiguous the default is the paper as written and the alternative a field
 (`clamp_at_zero`, `value_states`, `guidance_scale`); docs/notes/didrive.md records what each
-did on the same data. `dice_enabled=False` is the ablation row A (behaviour diffusion only: no
+did on the same data. Where we depart from the paper or its references, the field keeps their
+choice selectable: `dice_units="absolute"` (α and λ_v in Q units, as the paper's equations are
+written; the default "relative" measures them against mean |Q̃|), `guidance.action_repeat=1`
+(the references' plain guidance input), `selection="mean"`. `steering` tells whether 3DICE acts
+(guided against unguided candidates from the same noise, ESS of w). `dice_enabled=False` is the ablation row A (behaviour diffusion only: no
 critics, value or guidance are built, and `act` returns one diffusion sample per state).
 """
 
@@ -67,6 +72,11 @@ EXP_LINEAR_ABOVE = 20.0
 """exp(z) is continued linearly above this exponent in the IGL loss (finite loss and gradient)."""
 LOG_W_MIN = math.log(1e-40)
 """Lower clip of log w (Diffusion-DICE clamps w at 1e-40)."""
+Selection = Literal["mean", "min", "lcb", "first"]
+"""Candidate selection rules (`Config.selection`)."""
+STEERING = ("guidance_shift", "guidance_q_gain", "selection_changed", "selection_shift",
+            "candidate_w_ess")
+"""Per-state diagnostics of `DiDrive.steering`: whether 3DICE acts."""
 
 
 @dataclass(frozen=True)
@@ -84,10 +94,14 @@ class Config:
     """V(s) (Diffusion-DICE: 2×256 with LayerNorm)."""
     guidance: GuidanceNetConfig = field(
         default_factory=lambda: GuidanceNetConfig(
-            time_dim=32, net=MLPConfig(hidden=(256, 256, 256), activation="silu")
+            time_dim=32, net=MLPConfig(hidden=(256, 256, 256), activation="silu"),
+            action_repeat=32,
         )
     )
-    """g(s, a_t, t): SiLU MLP (Diffusion-DICE 4×256; 3×256 here for the latency budget)."""
+    """g(s, a_t, t): SiLU MLP (Diffusion-DICE 4×256; 3×256 here for the latency budget). The
+    noisy action enters as 32 copies, the critics' treatment (ours; 1 is the references'
+    plain input): on the 8-mode bandit one guided sample reached mode 4 in 0.38 of draws
+    instead of 0.26 after 200 3DICE updates (docs/notes/didrive.md)."""
     dice_enabled: bool = True
     """False: ablation row A, behaviour diffusion only (no critics, value, guidance)."""
     batch_size: int = 1024
@@ -108,16 +122,42 @@ class Config:
     """M, the ensemble size (paper: 16)."""
     candidates: int = 32
     """K candidates per state at decision time (paper's inference_sample: 32)."""
+    selection: Selection = "mean"
+    """How a decision picks among its K guided candidates: "mean", the argmax of the M-critic
+    mean Q (the paper's Selection equation); "min", of the ensemble minimum; "lcb", of
+    mean − selection_k · std over the members (a candidate the critics disagree on is one
+    they extrapolate to); "first", the first guided sample, no critic (the guidance alone
+    steers; the same candidates as the other rules, so they can be compared decision by
+    decision)."""
+    selection_k: float = 1.0
+    """k of the "lcb" rule (ours)."""
+    steering_probe_every: int = 10
+    """`diagnose` (evaluation) computes the steering diagnostics (`steering`) on every n-th
+    call and reports NaN on the others: each probe costs a guided and an unguided sampling."""
     tau: float = 0.005
     """Polyak rate of the target critics Q̃ (Diffusion-DICE: 0.005)."""
     eta: float = 0.995
     """PPI decay η of Ṽ and g̃ (paper: η ∈ [0, 1), value not given; our choice)."""
-    alpha: float = 0.5
-    """α, strength of the dual constraint (Diffusion-DICE's default 0.5; not in the paper)."""
+    dice_units: Literal["relative", "absolute"] = "relative"
+    """What α and λ_v are measured in. "absolute": Q units, the paper's equations as written
+    (Diffusion-DICE's α = 0.5 assumes rewards normalised to about 1 a step and converged
+    critics). "relative" (ours, TD3-BC's device): α multiplies and λ_v divides a running mean
+    |Q̃| (`QScale`), so y = (Q̃ − Ṽ)/(α mean|Q̃|) is the advantage as a share of the value:
+    w, c_clip and the V² pull mean the same whatever the reward scale and while the critics
+    are still growing towards their fixed point. Measured: with absolute α = 0.5 the density
+    ratio stayed within ±10 % of 1 for the first 3,000 3DICE updates on our world's data at
+    either reward scale, and guided samples were the behaviour samples (docs/notes/didrive.md,
+    "Calibration")."""
+    alpha: float = 0.05
+    """α, strength of the dual constraint: a share of mean |Q̃| (dice_units="relative"; ours,
+    chosen by the calibration in docs/notes/didrive.md) or Q units ("absolute";
+    Diffusion-DICE uses 0.5). An action whose advantage is −α of the value gets w = e⁻¹."""
     c_clip: float = 10.0
     """c_clip, upper clip of f* in the value loss (not given in the paper; our choice)."""
     lambda_v: float = 1e-3
-    """λ_v, weight of E[V²] (not given in the paper; our choice)."""
+    """λ_v, weight of E[V²] (not given in the paper; our choice); of E[V²]/mean|Q̃| with
+    dice_units="relative" (its gradient 2 λ_v V / mean|Q̃| ≈ 2 λ_v then sits beside the
+    (1 − γ) of the E[V] term at any scale; in Q units the pull grows with V)."""
     lambda_var: float = 1e-3
     """λ_var, weight of Var(g) (not given in the paper; our choice)."""
     lambda_mean: float = 1e-3
@@ -175,6 +215,10 @@ class Config:
                self.critic_action_repeat) < 1:
             raise ValueError("candidates, critics, guidance_copies and critic_action_repeat "
                              "must be >= 1")
+        if self.selection not in ("mean", "min", "lcb", "first"):
+            raise ValueError(f"selection must be mean, min, lcb or first, got {self.selection!r}")
+        if self.steering_probe_every < 1:
+            raise ValueError("steering_probe_every must be >= 1")
         if self.guidance.net.layer_norm or self.guidance.net.activation != "silu":
             raise ValueError("guidance.net: the analytic sampling gradient needs SiLU and no "
                              "LayerNorm")
@@ -239,6 +283,35 @@ def guidance_loss(
     return igl + lambda_var * g.var() + lambda_mean * g.mean().abs()
 
 
+class QScale(nn.Module):
+    """A running mean |Q̃| (over minibatches, PPI decay η), kept for acting: `steering` measures
+    w with the scale training used, where a decision has no minibatch of its own. Training
+    itself divides by the minibatch's mean |Q̃| (`q_scale`), as TD3-BC does: a running value
+    lags critics that are still growing (measured 0.5 of the batch's value after 500 3DICE
+    updates with η = 0.995). 0 until the first stage-2 update. A buffer, so checkpoints keep it."""
+
+    value: torch.Tensor
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("value", torch.tensor(0.0))
+
+    @torch.no_grad()
+    def track(self, batch_value: float, decay: float) -> None:
+        if math.isfinite(batch_value):
+            self.value.copy_(torch.tensor(batch_value) if not bool(self.value > 0)
+                             else decay * self.value + (1.0 - decay) * batch_value)
+
+
+SCALE_FLOOR = 1e-3
+"""Lower bound of mean |Q̃| as a scale (critics still near zero at the start of stage 2)."""
+
+
+def q_scale(q_tilde: torch.Tensor) -> torch.Tensor:
+    """mean |Q̃| over the pairs at hand (detached by the caller), floored."""
+    return q_tilde.abs().mean().clamp_min(SCALE_FLOOR)
+
+
 # -- fast inference pieces -----------------------------------------------------------------------
 
 
@@ -256,13 +329,15 @@ class GuidanceGradient:
         layers = [m for m in net.net if isinstance(m, nn.Linear)]
         first, *hidden, head = layers
         time_dim = net.time.proj[-1].out_features
-        obs, act = obs_dim, first.in_features - time_dim - obs_dim
+        obs, act_in = obs_dim, first.in_features - time_dim - obs_dim
         weight = first.weight
         self.state_weight = weight[:, :obs].t()
         self.first_bias = first.bias
-        self.action_weight = weight[:, obs : obs + act]  # (H, act), for the last product
+        # (H, act), for the last product; with r action copies W [a, …, a] = (Σ_k W_k) a.
+        self.action_weight = weight[:, obs : obs + act_in].unflatten(
+            1, (net.action_repeat, -1)).sum(1)
         self.action_weight_t = self.action_weight.t().contiguous()
-        self.time_part = F.linear(net.time(torch.arange(steps)), weight[:, obs + act :])
+        self.time_part = F.linear(net.time(torch.arange(steps)), weight[:, obs + act_in :])
         self.forward_weights = [(layer.bias, layer.weight.t().contiguous()) for layer in hidden]
         self.backward_weights = [layer.weight for layer in hidden]
         self.head = head.weight  # (1, H) = ∂g / ∂(last hidden activation)
@@ -298,23 +373,41 @@ def critic_action_weight(critic: CriticEnsemble, obs_dim: int, act_dim: int) -> 
     return weight.unflatten(1, (-1, act_dim)).sum(1) if weight.shape[1] != act_dim else weight
 
 
-def select_by_ensemble_mean(
-    critic: CriticEnsemble, states: torch.Tensor, candidates: torch.Tensor, count: int,
-    action_weight: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """argmax over each state's `count` candidates of the M-critic mean Q (state side once).
+def candidate_scores(q: torch.Tensor, rule: Selection, k: float) -> torch.Tensor:
+    """Score of each candidate from the M critics' Q (M, N) -> (N,): the ensemble mean (the
+    paper), the ensemble minimum, or the lower confidence bound mean − k · std over members."""
+    if rule == "min":
+        return q.amin(0)
+    if rule == "lcb":
+        return q.mean(0) - k * q.std(0)
+    return q.mean(0)
 
-    states (B, obs) normalised, candidates (B·count, act) -> (B, act), through
-    `CriticEnsemble.forward_repeated` with layer 1's action weight `critic_action_weight` (the
-    action copies summed; pass it to reuse it across decisions). Runs in the critic's dtype
-    and returns the given candidates.
+
+def select_candidates(
+    critic: CriticEnsemble, states: torch.Tensor, candidates: torch.Tensor, count: int,
+    rule: Selection = "mean", k: float = 1.0, action_weight: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The best of each state's `count` candidates by `candidate_scores` (state side once).
+
+    states (B, obs) normalised, candidates (B·count, act) -> the chosen (B, act) and their
+    indices (B,), through `CriticEnsemble.forward_repeated` with layer 1's action weight
+    `critic_action_weight` (the action copies summed; pass it to reuse it across decisions).
+    Runs in the critic's dtype and returns the given candidates.
     """
     dtype = critic.net.hidden[0].weight.dtype
     if action_weight is None:
         action_weight = critic_action_weight(critic, states.shape[1], candidates.shape[1])
     q = critic.forward_repeated(states.to(dtype), candidates.to(dtype), action_weight)
-    best = q.mean(0).view(-1, count).argmax(1)  # q is float32 (forward_repeated)
-    return candidates.view(-1, count, candidates.shape[1])[torch.arange(len(best)), best]
+    best = candidate_scores(q, rule, k).view(-1, count).argmax(1)  # q is float32
+    chosen = candidates.view(-1, count, candidates.shape[1])[torch.arange(len(best)), best]
+    return chosen, best
+
+
+def effective_sample_share(weights: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """ESS / N = (Σ w)² / (N Σ w²) along `dim`: 1 when all weights are equal (reweighting is
+    inert), 1/N when one sample carries all the weight."""
+    n = weights.shape[dim]
+    return weights.sum(dim).pow(2) / (n * weights.pow(2).sum(dim)).clamp_min(1e-30)
 
 
 class FastPolicy:
@@ -337,6 +430,7 @@ class FastPolicy:
         self.denoiser = agent.nets["denoiser"].sampler(steps)
         self.dice = cfg.dice_enabled
         self.count = cfg.candidates if self.dice else 1
+        self.selection, self.selection_k = cfg.selection, cfg.selection_k
         self.guidance = (GuidanceGradient(agent.nets["guidance_ema"], agent.spec.obs_dim, steps)
                          if self.dice else None)
         self.critic = agent.nets["critic"] if self.dice else None
@@ -426,8 +520,10 @@ class FastPolicy:
         actions = x.clamp_(-1.0, 1.0)  # x is the loop's own tensor, not noise[0]
         if self.critic is None or not select:
             return actions
-        return select_by_ensemble_mean(self.critic, states, actions, count,
-                                       self.critic_action_weight)
+        if self.selection == "first":
+            return actions.view(-1, count, actions.shape[1])[:, 0]
+        return select_candidates(self.critic, states, actions, count, self.selection,
+                                 self.selection_k, self.critic_action_weight)[0]
 
 
 def compiled_batch(states: int) -> int:
@@ -458,12 +554,14 @@ class DiDrive(AgentBase):
         self._inference: tuple[tuple[int, ...], FastPolicy] | None = None
         self._submodules: tuple[tuple[int, ...], list[nn.Module]] | None = None
         self._warm: set[tuple[int, int]] = set()  # (config, batch) pairs `warm_up` compiled
+        self._diagnose_calls = 0
         if config.dice_enabled:
             critic = CriticEnsemble(spec.obs_dim, spec.act_dim * config.critic_action_repeat,
                                     config.critics, config.critic)
             value = ValueNet(spec.obs_dim, config.value)
             guidance = GuidanceNet(spec.obs_dim, spec.act_dim, config.guidance)
             self.nets.update({
+                "q_scale": QScale(),
                 "critic": critic, "critic_target": frozen_copy(critic),
                 "value": value, "value_ema": frozen_copy(value),
                 "guidance": guidance, "guidance_ema": frozen_copy(guidance),
@@ -489,7 +587,8 @@ class DiDrive(AgentBase):
             t, noise = self.diffusion.draw(guided, self.generator)
             nets = self.nets
             stages = [Stage(
-                self.dice_losses, (batch, guided, t, noise), ("critic", "value", "guidance"),
+                self.dice_losses, (batch, guided, t, noise),
+                ("critic", "value", "guidance"),
                 targets=[(nets["critic_target"], nets["critic"]),
                          (nets["value_ema"], nets["value"]),
                          (nets["guidance_ema"], nets["guidance"])],
@@ -499,6 +598,7 @@ class DiDrive(AgentBase):
             if cfg.stage2_behaviour:
                 stages.append(self._behaviour_stage(batch))
             losses, extra = self.optimise(*stages)
+            self.nets["q_scale"].track(float(extra["q_tilde_abs_mean"]), cfg.eta)
             extra["guidance_grad_norm"] = self._guidance_grad_norm(batch, guided, t, noise)
         self.updates += 1
         return scalars({**losses, **extra})
@@ -533,9 +633,11 @@ class DiDrive(AgentBase):
                 td_target = batch.rewards + cfg.gamma * (1.0 - batch.dones) * next_v
                 critic_in = critic_actions(batch.actions, cfg.critic_action_repeat)
                 q_target = nets["critic_target"](states, critic_in)
-                q_tilde = q_target.mean(0) if cfg.q_aggregate == "mean" else q_target.amin(0)
+                q_tilde = self._aggregate(q_target)
                 v_tilde = nets["value_ema"](states)
-                log_w = log_density_ratio((q_tilde - v_tilde) / cfg.alpha, cfg.w_max)
+                advantage = q_tilde - v_tilde
+                alpha, lambda_v = self._dice_weights(q_scale(q_tilde))
+                log_w = log_density_ratio(advantage / alpha, cfg.w_max)
             q = nets["critic"](states, critic_in)
             q_loss = critic_loss(q, td_target)
 
@@ -543,8 +645,8 @@ class DiDrive(AgentBase):
             term_states = (self.normalizer(batch.initial_observations)
                            if cfg.value_states == "initial" else None)
             v_term = v if term_states is None else nets["value"](term_states)
-            v_loss = value_loss(q_tilde, v, v_term, alpha=cfg.alpha, gamma=cfg.gamma,
-                                c_clip=cfg.c_clip, lambda_v=cfg.lambda_v,
+            v_loss = value_loss(q_tilde, v, v_term, alpha=alpha, gamma=cfg.gamma,
+                                c_clip=cfg.c_clip, lambda_v=lambda_v,
                                 clamp_at_zero=cfg.clamp_at_zero)
 
             copies = cfg.guidance_copies
@@ -558,11 +660,27 @@ class DiDrive(AgentBase):
         return losses, {
             "q_mean": q.detach().mean(), "q_std_members": q.detach().std(0).mean(),
             "v_mean": v.detach().mean(), "v_std": v.detach().std(),
-            "advantage_mean": (q_tilde - v_tilde).mean(),
+            "advantage_mean": advantage.mean(), "advantage_std": advantage.std(),
+            "q_tilde_abs_mean": q_tilde.abs().mean(), "alpha_effective": torch.as_tensor(alpha),
             "w_mean": w.mean(), "w_std": w.std(), "w_max": w.max(), "w_min": w.min(),
+            "w_ess": effective_sample_share(w),
             "w_clipped_share": (log_w >= math.log(cfg.w_max) - 1e-6).float().mean(),
             "g_mean": g.detach().mean(), "g_std": g.detach().std(),
         }
+
+    def _aggregate(self, q_members: torch.Tensor) -> torch.Tensor:
+        """Q̃ from the target ensemble's (M, N) values (`q_aggregate`)."""
+        return q_members.mean(0) if self.config.q_aggregate == "mean" else q_members.amin(0)
+
+    def _dice_weights(
+        self, q_scale: torch.Tensor
+    ) -> tuple[torch.Tensor | float, torch.Tensor | float]:
+        """(α, λ_v) as the losses use them: the settings, or with dice_units="relative"
+        α · mean|Q̃| and λ_v / mean|Q̃|."""
+        cfg = self.config
+        if cfg.dice_units == "absolute":
+            return cfg.alpha, cfg.lambda_v
+        return cfg.alpha * q_scale, cfg.lambda_v / q_scale
 
     @torch.no_grad()
     def _guidance_grad_norm(self, batch: Batch, guided: torch.Tensor, t: torch.Tensor,
@@ -598,10 +716,72 @@ class DiDrive(AgentBase):
         their version counters), and after any other in-place write (EMA, load_state_dict,
         direct writes), which bumps a tensor's version counter.
         """
+        return self._fast_policy()(observations, guidance_scale, self.generator, select)
+
+    @torch.inference_mode()
+    def steering(self, observations: torch.Tensor, seed: int = 0) -> dict[str, torch.Tensor]:
+        """Whether 3DICE acts, per state (B,), for raw observations (B, obs).
+
+        K guided and K unguided candidates are drawn from the same noise (a generator seeded
+        with `seed`, not the agent's, so acting is unchanged):
+        - `guidance_shift`: mean ‖a_guided − a_unguided‖ over the K pairs (0: inert guidance);
+        - `guidance_q_gain`: mean over the pairs of Q̄(s, a_guided) − Q̄(s, a_unguided), Q̄ the
+          ensemble mean (> 0: guidance moves towards what the critics value);
+        - `selection_changed`: 1 where the selection rule picks another candidate than the
+          first guided sample (0 for "first"), and `selection_shift` the distance between them;
+        - `candidate_w_ess`: ESS / N of w = (f')⁻¹((Q̃ − Ṽ)/α) over the K unguided (behaviour)
+          candidates: 1 when w cannot tell them apart, so guidance has nothing to steer by.
+        Empty without 3DICE (row A has no guidance or critics).
+        """
+        cfg = self.config
+        if not cfg.dice_enabled:
+            return {}
+        policy = self._fast_policy()
+        batch, count = observations.shape[0], cfg.candidates
+        noise = policy.draw_noise(batch * count, torch.Generator().manual_seed(seed))
+        guided = policy.decide(observations, noise, cfg.guidance_scale, select=False)
+        unguided = policy.decide(observations, noise, 0.0, select=False)
+        states = self.normalizer(observations)
+        critic, target = self.nets["critic"], self.nets["critic_target"]
+        obs_dim, act_dim = self.spec.obs_dim, self.spec.act_dim
+        weight = critic_action_weight(critic, obs_dim, act_dim)
+        q_guided = critic.forward_repeated(states, guided, weight)
+        q_unguided = critic.forward_repeated(states, unguided, weight)
+        if cfg.selection == "first":
+            best = torch.zeros(batch, dtype=torch.long)
+        else:
+            best = candidate_scores(q_guided, cfg.selection, cfg.selection_k).view(
+                batch, count).argmax(1)
+        grouped = guided.view(batch, count, act_dim)
+        chosen = grouped[torch.arange(batch), best]
+        q_behaviour = target.forward_repeated(
+            states, unguided, critic_action_weight(target, obs_dim, act_dim))
+        q_tilde = self._aggregate(q_behaviour)
+        advantage = q_tilde - repeat_rows(self.nets["value_ema"](states), count)
+        trained = self.nets["q_scale"].value
+        alpha = self._dice_weights(trained if bool(trained > 0) else q_scale(q_tilde))[0]
+        w = log_density_ratio(advantage / alpha, cfg.w_max).exp().view(batch, count)
+        return {
+            "guidance_shift": (guided - unguided).norm(dim=-1).view(batch, count).mean(1),
+            "guidance_q_gain": (q_guided.mean(0) - q_unguided.mean(0)).view(batch, count).mean(1),
+            "selection_changed": (best != 0).float(),
+            "selection_shift": (chosen - grouped[:, 0]).norm(dim=-1),
+            "candidate_w_ess": effective_sample_share(w, dim=1),
+        }
+
+    def training_diagnostics(self, observations: torch.Tensor) -> dict[str, float]:
+        """`steering` averaged over a fixed probe of dataset states: logged with the training
+        metrics (and so in MLflow) at every log step, so a run's curves show "inert" (shift and
+        gain near 0, ESS near 1) or "steering". Empty in stage 1 and without 3DICE."""
+        if self.stage == 1:
+            return {}
+        return {name: float(value.mean()) for name, value in self.steering(observations).items()}
+
+    def _fast_policy(self) -> FastPolicy:
         key = self._inference_key()
         if self._inference is None or self._inference[0] != key:
             self._inference = (key, FastPolicy(self))
-        return self._inference[1](observations, guidance_scale, self.generator, select)
+        return self._inference[1]
 
     def warm_up(self, states: int) -> None:
         """With `inference_compile`, compile the graph a batch of `states` runs in (one
@@ -656,9 +836,13 @@ class DiDrive(AgentBase):
         )
         if not select:
             return actions
+        grouped = actions.view(-1, count, actions.shape[1])
+        if cfg.selection == "first":
+            return grouped[:, 0]
         critic_in = critic_actions(actions, cfg.critic_action_repeat)
-        q = self.nets["critic"](states, critic_in).mean(0).view(-1, count)
-        return actions.view(-1, count, actions.shape[1])[torch.arange(len(q)), q.argmax(1)]
+        q = self.nets["critic"](states, critic_in)
+        best = candidate_scores(q, cfg.selection, cfg.selection_k).view(-1, count).argmax(1)
+        return grouped[torch.arange(len(best)), best]
 
     # -- diagnostics -------------------------------------------------------------------------
 
@@ -673,6 +857,8 @@ class DiDrive(AgentBase):
           activation per modality (mean over channels of risk_gate − 0.5) times CMCM's spatial
           gate on that modality's token. Without CMCM: the RGSE factor alone; without RGSE:
           the spatial gate alone; without both: uniform 1/5.
+        - with 3DICE, the `steering` diagnostics (names in STEERING) on every
+          `steering_probe_every`-th call, NaN on the others.
         """
         encoded = self.nets["denoiser"].encode_full(observations)
         batch = observations.shape[0]
@@ -687,7 +873,14 @@ class DiDrive(AgentBase):
         if encoded.spatial_gate is not None:
             weights = weights * encoded.spatial_gate
         weights = weights / weights.sum(-1, keepdim=True).clamp_min(1e-12)
-        return {"risk_gate_activation": activation, "modality_risk_weights": weights}
+        out = {"risk_gate_activation": activation, "modality_risk_weights": weights}
+        if self.config.dice_enabled:
+            calls, self._diagnose_calls = self._diagnose_calls, self._diagnose_calls + 1
+            if calls % self.config.steering_probe_every == 0:
+                out.update(self.steering(observations, seed=calls))
+            else:
+                out.update({name: torch.full((batch,), float("nan")) for name in STEERING})
+        return out
 
 
 ALGORITHM = DiDrive

@@ -289,15 +289,28 @@ class GuidanceNetConfig:
     net: MLPConfig = field(
         default_factory=lambda: MLPConfig(hidden=(256, 256, 256, 256), activation="silu")
     )
+    action_repeat: int = 1
+    """The noisy action enters as this many copies side by side (1: the references' plain
+    [s, a_t, t]). The critics' `critic_action_repeat` reason applies: next to a 307-dim state
+    the 2 action inputs get a small share of Adam's step, and a net can fit its target through
+    the state alone; r copies give the action r times the step (docs/notes/didrive.md)."""
+
+    def __post_init__(self) -> None:
+        if self.action_repeat < 1:
+            raise ValueError(f"action_repeat must be >= 1, got {self.action_repeat}")
 
 
 class GuidanceNet(nn.Module):
-    """Scalar energy of a noisy action: (N, obs) normalised states, (N, act), (N,) -> (N,)."""
+    """Scalar energy of a noisy action: (N, obs) normalised states, (N, act), (N,) -> (N,).
+
+    Input [s, a_t × action_repeat, emb(t)]."""
 
     def __init__(self, obs_dim: int, act_dim: int, config: GuidanceNetConfig) -> None:
         super().__init__()
+        self.action_repeat = config.action_repeat
         self.time = SinusoidalEmbedding(config.time_dim)
-        self.net = mlp(obs_dim + act_dim + config.time_dim, 1, config.net)
+        self.net = mlp(obs_dim + act_dim * config.action_repeat + config.time_dim, 1, config.net)
 
     def forward(self, states: torch.Tensor, noisy: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([states, noisy, self.time(t)], dim=-1)).float().squeeze(-1)
+        actions = noisy.repeat(1, self.action_repeat) if self.action_repeat > 1 else noisy
+        return self.net(torch.cat([states, actions, self.time(t)], dim=-1)).float().squeeze(-1)

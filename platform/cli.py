@@ -178,6 +178,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "bench_train",
     "bench_policy",
     "bench_eval",
+    "bench_steering",
 )
 """Modules of didrive.platform.commands whose register(commands, bench) adds subcommands."""
 

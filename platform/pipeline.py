@@ -87,11 +87,14 @@ def _small() -> PipelinePreset:
 
 PAPER_OVERRIDES: dict[str, dict[str, Any]] = {
     "qgpo": {"behavior_updates": 500_000, "critic_start": 500_000, "q_updates": 250_000},
+    "didrive": {"selection": "mean"},
 }
 """Per-baseline settings of the paper preset (of 1M updates). QGPO follows the original's
 staged order (behaviour model alone, then Q for the first half of the critic stage and the
 energy throughout; the even split is ours), which also freezes the behaviour model so that
-each row's support actions are drawn once (`qgpo.SupportCache`) instead of every minibatch."""
+each row's support actions are drawn once (`qgpo.SupportCache`) instead of every minibatch.
+DiDrive and its ablation rows select candidates by the paper's rule, the ensemble-mean argmax,
+whatever `didrive.Config.selection`'s default is."""
 
 
 def _paper() -> PipelinePreset:
@@ -100,14 +103,15 @@ def _paper() -> PipelinePreset:
     steps = 1_000_000
     baselines = tuple(Method(a, a, PAPER_OVERRIDES.get(a, {}), steps=steps) for a in
                       ("iql", "cql", "optidice", "td3_bc", "qgpo", "diffusion_ql"))
+    didrive = PAPER_OVERRIDES["didrive"]
     ablations = tuple(
-        Method(f"didrive-{row}", "didrive", ablation_overrides(row), steps=steps)
+        Method(f"didrive-{row}", "didrive", {**didrive, **ablation_overrides(row)}, steps=steps)
         for row in ROWS if row != "E"
     )
     return PipelinePreset(
         name="paper",
         collect=PRESETS["paper"],
-        methods=(Method("didrive", "didrive", {}, steps=steps), *baselines, *ablations),
+        methods=(Method("didrive", "didrive", didrive, steps=steps), *baselines, *ablations),
         eval_episodes=100,
         eval_max_steps=1000,
         log_every=1_000,

@@ -196,6 +196,8 @@ def train(
     progress = _progress(config)
     if config.eval_every:  # first, so that later hooks (MLflow, Tune) see the eval/* metrics
         hooks = [periodic_evaluation(config), *hooks]
+    if hasattr(algorithm, "training_diagnostics"):
+        hooks = [probe_diagnostics(transitions, config.seed), *hooks]
     with open(out / METRICS_NAME, "w") as metrics_file:
         try:
             for step in range(1, config.steps + 1):
@@ -243,6 +245,23 @@ EVAL_METRICS: dict[str, str] = {
     "eval/lateral_deviation": "mean_lateral_deviation",
 }
 """Metric name in metrics.jsonl (and MLflow) -> column of the evaluation rows (episode mean)."""
+
+
+PROBE_STATES = 64
+"""Dataset states on which `training_diagnostics` are computed at every log step."""
+
+
+def probe_diagnostics(transitions: Transitions, seed: int) -> Hook:
+    """A hook logging the algorithm's `training_diagnostics` (DiDrive: whether 3DICE steers)
+    on one fixed set of PROBE_STATES training states, drawn once from a generator of its own
+    (the minibatch sampler's stream is unchanged), so the logged values form a curve."""
+    probe = transitions.sample(PROBE_STATES, torch.Generator().manual_seed(seed + 2))
+
+    def hook(step: int, algorithm: Algorithm, line: dict[str, float]) -> dict[str, float] | None:
+        del step, line
+        return algorithm.training_diagnostics(probe.observations)  # type: ignore[attr-defined]
+
+    return hook
 
 
 def periodic_evaluation(config: TrainConfig) -> Hook:

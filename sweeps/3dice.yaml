@@ -1,5 +1,6 @@
-# 3DICE hyperparameters (paper: eta, c_clip, lambda_v, lambda_var, lambda_mean, alpha):
-# Optuna search with ASHA early stopping on the periodic closed-loop return.
+# 3DICE hyperparameters (paper: eta, c_clip, lambda_v, lambda_var, lambda_mean, alpha; ours: the
+# guidance scale and the candidate selection rule): Optuna search with ASHA early stopping on
+# the periodic closed-loop return.
 name: 3dice
 metric: eval/return
 mode: max
@@ -19,7 +20,9 @@ search:
   lambda_v: {loguniform: [1.0e-5, 1.0e-1]}
   lambda_var: {loguniform: [1.0e-5, 1.0e-1]}
   lambda_mean: {loguniform: [1.0e-5, 1.0e-1]}
-  alpha: {loguniform: [0.05, 5.0]}
+  alpha: {loguniform: [0.005, 0.5]}       # a share of mean |Q| (dice_units: relative)
+  guidance_scale: {uniform: [0.5, 4.0]}   # Diffusion-DICE tunes 1-4 per task
+  selection: {choice: [mean, lcb, first]}
 num_samples: 40
 searcher: optuna
 scheduler:

@@ -13,6 +13,8 @@ train:
   eval_every: 20000
   eval_episodes: 5
   eval_max_steps: 1000
+overrides:
+  didrive: {selection: mean}   # the paper's candidate selection in every row of Table 3
 grid:
   row: [A, B, C, D, E]
   vehicles: [20, 40, 60]

@@ -21,13 +21,14 @@ from training_state import assert_same_training_state
 from didrive.algorithms.base import NonFiniteLossError, Spec
 from didrive.algorithms.config import with_overrides
 from didrive.algorithms.didrive import (
+    STEERING,
     Config,
     DiDrive,
     GuidanceGradient,
     critic_actions,
     guidance_loss,
     log_density_ratio,
-    select_by_ensemble_mean,
+    select_candidates,
     soft_chi2_conjugate,
     value_loss,
 )
@@ -90,9 +91,10 @@ def test_ablation_rows_build_without_the_switched_off_modules(row: str) -> None:
         assert bool(activation.isnan().all())
 
 
-def test_fast_paths_equal_the_reference_maths() -> None:
+@pytest.mark.parametrize("guidance_repeat", [1, 4])
+def test_fast_paths_equal_the_reference_maths(guidance_repeat: int) -> None:
     torch.manual_seed(0)
-    agent = DiDrive(small_config(), toy_spec())
+    agent = DiDrive(small_config(**{"guidance.action_repeat": guidance_repeat}), toy_spec())
     obs = 3 * torch.randn(3, 307)
     states = agent.normalizer(obs)
     denoiser = agent.nets["denoiser"]
@@ -110,17 +112,22 @@ def test_fast_paths_equal_the_reference_maths() -> None:
         torch.testing.assert_close(analytic, expected)
         candidates = torch.rand(12, 2) * 2 - 1
         tiled = critic_actions(candidates, agent.config.critic_action_repeat)
-        q = agent.nets["critic"](repeat_rows(states, 4), tiled).mean(0).view(3, 4)
-        best = candidates.view(3, 4, 2)[torch.arange(3), q.argmax(1)]
-        torch.testing.assert_close(select_by_ensemble_mean(agent.nets["critic"], states,
-                                                           candidates, 4), best)
+        q = agent.nets["critic"](repeat_rows(states, 4), tiled)
+        scores = {"mean": q.mean(0), "min": q.amin(0), "lcb": q.mean(0) - 2.0 * q.std(0)}
+        for rule, score in scores.items():
+            index = score.view(3, 4).argmax(1)
+            chosen, picked = select_candidates(agent.nets["critic"], states, candidates, 4,
+                                               rule, k=2.0)
+            torch.testing.assert_close(chosen, candidates.view(3, 4, 2)[torch.arange(3), index])
+            assert picked.tolist() == index.tolist()
 
 
 @pytest.mark.parametrize("overrides", [
     {}, {"diffusion.sampler": "ddim", "diffusion.sample_steps": 5},
     {"cmcm.enabled": False, "rgse.enabled": False}, {"dice_enabled": False},
-    {"guidance.net.hidden": [64]},
-], ids=["ddpm", "ddim5", "plain", "row_a", "one_hidden"])
+    {"guidance.net.hidden": [64]}, {"selection": "lcb", "guidance.action_repeat": 8},
+    {"selection": "min"}, {"selection": "first"},
+], ids=["ddpm", "ddim5", "plain", "row_a", "one_hidden", "lcb_repeat8", "min", "first"])
 def test_fused_act_equals_the_reference_decision(overrides: dict) -> None:
     """act (fused loop, tables, closed-form ∇g, cached per weights) vs act_reference (modules,
     Diffusion.sample with autograd ∇g), same generator state: measured max |Δ| ≤ 5e-6."""
@@ -318,16 +325,19 @@ def test_compiled_training_step_is_the_eager_one() -> None:
 # -- learning with known answers -----------------------------------------------------------------
 
 BANDIT = {
-    **SMALL, "batch_size": 256, "candidates": 32, "critics": 16, "alpha": 0.1,
+    **SMALL, "batch_size": 256, "candidates": 32, "critics": 16, "alpha": 0.2,
+    "guidance_scale": 2.0, "guidance.action_repeat": 32,
     "behaviour_lr": 1e-3, "value_lr": 1e-3, "critic_lr": 1e-3, "guidance_lr": 1e-3,
     "eta": 0.9, "tau": 0.05, "pretrain_steps": 800,
 }
-DICE_STEPS = 200
+"""α = 0.2 of mean |Q̃| (dice_units="relative"; Q ≈ 0.35 here, so about the 0.07 in Q units that
+the one-step bandit needs) and guidance scale 2 (Diffusion-DICE tunes 1-4 per task)."""
+DICE_STEPS = 400
 
 
 @pytest.fixture(scope="module")
 def bandit() -> dict[str, object]:
-    """One agent: 800 behaviour updates (candidates recorded), then 200 3DICE updates."""
+    """One agent: 800 behaviour updates (candidates recorded), then 400 3DICE updates."""
     task = multimodal_bandit(n=16384)
     config = with_overrides(Config(), BANDIT)
     agent = DiDrive(config, task.spec)
@@ -364,6 +374,82 @@ def test_didrive_picks_the_best_mode(bandit: dict) -> None:
     chosen = agent.act(obs).numpy()
     assert float((nearest_mode(chosen) == 4).mean()) >= 0.9
     assert task.evaluate(agent.act) > task.behaviour_return + 0.3
+
+
+def test_one_guided_sample_moves_to_the_best_mode(bandit: dict) -> None:
+    """Guidance alone (selection "first": no critic picks) moves the best mode's share from the
+    behaviour's ~1/8 to more than half.
+
+    Measured (α 0.2 relative, 400 3DICE updates): mode-4 share 0.45 / 0.65 / 0.77 at guidance
+    scale 1 / 2 / 3; with the plain guidance input (guidance.action_repeat = 1; α 0.1 in Q
+    units, 200 updates) it was 0.26 / 0.36 / 0.51 at scale 1 / 2 / 4 (docs/notes/didrive.md).
+    """
+    agent, obs = bandit["agent"], bandit["obs"]
+    behaviour_share = float((nearest_mode(bandit["behaviour"]) == 4).mean())
+    assert behaviour_share < 0.2
+    shipped = agent.config
+    agent.config = replace(shipped, selection="first")
+    try:
+        chosen = agent.act(obs).numpy()
+    finally:
+        agent.config = shipped
+    assert float((nearest_mode(chosen) == 4).mean()) >= 0.5
+
+
+def test_steering_diagnostics_tell_inert_from_steering(bandit: dict) -> None:
+    """The diagnostics are finite; trained guidance shifts the candidates towards higher Q and
+    w separates the behaviour candidates (ESS / N well below 1), while guidance scale 0 reads
+    exactly 0 shift and 0 gain, and "first" never changes the candidate. Row A has none.
+
+    Measured: shift 0.52, Q gain 0.15, candidate ESS / N 0.09 (scale 2, 400 updates); the
+    shipped calibration on our world's data (α 0.5 in Q units) read shift 0.0005-0.007,
+    gain ~1e-4 and ESS / N 0.99-1.00.
+    """
+    agent, obs = bandit["agent"], bandit["obs"][:64]
+    steering = agent.steering(obs)
+    assert set(steering) == set(STEERING)
+    assert all(bool(value.isfinite().all()) and value.shape == (64,)
+               for value in steering.values())
+    assert float(steering["guidance_shift"].mean()) > 0.2
+    assert float(steering["guidance_q_gain"].mean()) > 0.02
+    assert float(steering["candidate_w_ess"].mean()) < 0.5
+    assert float(steering["selection_changed"].mean()) > 0.5  # the critics' pick
+    shipped = agent.config
+    try:
+        agent.config = replace(shipped, guidance_scale=0.0, selection="first")
+        inert = agent.steering(obs)
+    finally:
+        agent.config = shipped
+    assert float(inert["guidance_shift"].abs().max()) == 0.0
+    assert float(inert["guidance_q_gain"].abs().max()) == 0.0
+    assert float(inert["selection_changed"].max()) == 0.0
+    assert float(inert["selection_shift"].max()) == 0.0
+    row_a = DiDrive(small_config(dice_enabled=False), toy_spec())
+    assert row_a.steering(obs) == {}
+    assert not (set(row_a.diagnose(obs)) & set(STEERING))
+
+
+def test_relative_units_make_3dice_scale_free() -> None:
+    """With dice_units="relative", multiplying every reward by c multiplies Q̃, V and the losses'
+    α and λ_v scale alike: the same seed gives the same density ratios at update 1 (the
+    networks start equal and the first step reads only batch statistics)."""
+    task = multimodal_bandit(n=512)
+    ratios = []
+    for scale in (1.0, 10.0):
+        data = task.transitions
+        scaled = Transitions.from_arrays(
+            data.observations.numpy(), data.actions.numpy(), data.rewards.numpy(),
+            data.next_observations.numpy(), data.dones.numpy(), reward_scale=scale)
+        torch.manual_seed(0)
+        agent = DiDrive(small_config(pretrain_steps=0), task.spec, seed=3)
+        with torch.no_grad():  # Q̃ and Ṽ scaled by c: their output layers times c
+            for net in ("critic_target", "value_ema"):
+                head = [m for m in agent.nets[net].modules() if hasattr(m, "weight")][-1]
+                head.weight.mul_(scale)
+                head.bias.mul_(scale)
+        out = agent.update(scaled.sample(64, agent.generator))
+        ratios.append((out["w_mean"], out["w_std"], out["alpha_effective"] / scale))
+    assert ratios[0] == pytest.approx(ratios[1], rel=1e-4)
 
 
 def _driving_transitions(steps: int = 160) -> Transitions:

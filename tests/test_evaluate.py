@@ -179,3 +179,55 @@ def test_bench_eval_pairs_its_two_runs(checkpoint: Path, capsys) -> None:
     assert 0 < report["policy_time_share"] < 1
     assert main([*args, "--episodes", "4", "--lockstep", "4"]) == 2
     assert "one group" in capsys.readouterr().err
+
+
+def test_paired_difference_pairs_episodes_by_their_seeds() -> None:
+    """Differences are taken episode by episode (whatever the row order), with an interval
+    over the episode differences; runs that share no episode are refused."""
+    from didrive.platform.evaluate.metrics import paired_difference
+
+    rows = pl.DataFrame({"map": ["town03"] * 3, "vehicles": [60] * 3, "episode_id": [0, 1, 2],
+                         "seed": [5, 6, 7], "success": [True, True, False],
+                         "return": [10.0, 20.0, 30.0]})
+    reference = rows.with_columns(pl.col("return") - 5.0, pl.lit(False).alias("success"))
+    (entry,) = paired_difference(rows, reference.reverse())
+    assert entry["pairs"] == 3
+    assert entry["return"] == {"mean": 5.0, "ci_low": 5.0, "ci_high": 5.0, "n": 3}
+    assert entry["success"]["mean"] == pytest.approx(2 / 3)
+    assert entry["success"]["ci_low"] <= 2 / 3 <= entry["success"]["ci_high"]
+    with pytest.raises(ValueError, match="no episode in common"):
+        paired_difference(rows, reference.with_columns(pl.col("seed") + 100))
+
+
+def test_bench_steering_compares_rows_a_and_e_on_paired_episodes(
+    driving_dataset: Path, checkpoint: Path, tmp_path: Path
+) -> None:
+    """`didrive bench steering` on a small stage-2 DiDrive: row A and each E variant on the same
+    episodes, the paired difference against A, the steering diagnostics in E's summaries; a
+    checkpoint that is not a stage-2 DiDrive is refused in one line."""
+    from didrive.algorithms.config import with_overrides
+    from didrive.algorithms.didrive import Config
+    from didrive.platform.bench.steering import run_steering_bench
+
+    small = {"rhdif.width": 16, "rhdif.hidden": 32, "rhdif.blocks": 1, "critics": 2,
+             "candidates": 4, "critic.hidden": [32], "value.hidden": [32],
+             "guidance.net.hidden": [32], "batch_size": 32, "pretrain_steps": 10}
+    config = TrainConfig(algo="didrive", data=str(driving_dataset), out=str(tmp_path / "dd"),
+                         steps=15, progress=False)
+    didrive = train(config, with_overrides(Config(), small)).checkpoint
+    assert didrive is not None
+    report = run_steering_bench(didrive, maps=("town03",), vehicles=(20,), episodes=2,
+                                max_steps=12, lockstep=2, workers=1, rules=("mean", "first"),
+                                out=tmp_path / "steer")
+    assert set(report["variants"]) == {"A", "E-mean", "E-first"}
+    assert report["variants"]["A"]["vs_A"] is None
+    for label in ("E-mean", "E-first"):
+        (diff,) = report["variants"][label]["vs_A"]
+        assert diff["pairs"] == 2
+        (cell,) = report["variants"][label]["summary"]
+        assert math.isfinite(cell["guidance_shift"]["mean"])
+    saved = json.loads((tmp_path / "steer" / "steering.json").read_text())
+    assert set(saved["variants"]) == set(report["variants"])
+    assert (tmp_path / "steer" / "E-mean" / "episodes.parquet").is_file()
+    with pytest.raises(ValueError, match="needs a DiDrive checkpoint with 3DICE"):
+        run_steering_bench(checkpoint, episodes=1)

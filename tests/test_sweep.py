@@ -40,7 +40,7 @@ def test_every_sweep_file_validates_in_both_sizes(name: str) -> None:
             "iql", "cql", "optidice", "td3_bc", "qgpo", "diffusion_ql", "didrive"}
     if name == "3dice":
         assert set(full.search) == {"eta", "c_clip", "lambda_v", "lambda_var", "lambda_mean",
-                                    "alpha"}
+                                    "alpha", "guidance_scale", "selection"}
 
 
 def test_bad_sweep_files_are_refused(tmp_path: Path) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -170,3 +171,28 @@ def test_periodic_evaluation_logs_curves_without_changing_training(
         assert a["critic_loss"] == b["critic_loss"]
     with pytest.raises(ValueError, match="multiple of log-every"):
         TrainConfig(out="x", eval_every=15, **base)
+
+
+def test_didrive_logs_whether_3dice_steers(driving_dataset: Path, tmp_path: Path) -> None:
+    """DiDrive's steering diagnostics (`DiDrive.steering` on a fixed probe of dataset states)
+    join the training metrics in stage 2, finite, and not in stage 1; an evaluation row carries
+    their episode means (NaN for row A, which has no guidance)."""
+    from didrive.algorithms.config import with_overrides
+    from didrive.algorithms.didrive import STEERING, Config
+    from didrive.platform.evaluate.driver import EvalConfig
+    from didrive.platform.evaluate.episode import LearnedPolicy, evaluate_in_process
+
+    small = {"rhdif.width": 16, "rhdif.hidden": 32, "rhdif.blocks": 1, "critics": 2,
+             "candidates": 4, "critic.hidden": [32], "value.hidden": [32],
+             "guidance.net.hidden": [32], "batch_size": 32, "pretrain_steps": 15}
+    config = TrainConfig(algo="didrive", data=str(driving_dataset), out=str(tmp_path / "run"),
+                         steps=20, log_every=10, progress=False)
+    result = train(config, with_overrides(Config(), small))
+    lines = [json.loads(line) for line in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
+    assert not set(STEERING) & set(lines[0])
+    assert all(math.isfinite(lines[1][name]) for name in STEERING)
+    assert 0.0 < lines[1]["candidate_w_ess"] <= 1.0
+    loaded = load_checkpoint(result.checkpoint)  # type: ignore[arg-type]
+    plan = EvalConfig(maps=("town03",), densities=(20,), episodes=1, seed=0, max_steps=25)
+    rows = evaluate_in_process(LearnedPolicy(loaded.algorithm), "didrive", plan)
+    assert all(math.isfinite(rows[name][0]) for name in STEERING)

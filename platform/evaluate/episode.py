@@ -20,6 +20,7 @@ import polars as pl
 import torch
 
 from didrive.algorithms.base import Algorithm
+from didrive.algorithms.didrive import STEERING
 from didrive.platform.evaluate.risk import cosine, step_risk
 from didrive.platform.world.config import MAP_NAMES, WorldConfig
 from didrive.platform.world.env import DrivingEnv
@@ -138,6 +139,9 @@ class _EpisodeStats:
     gate_values: list[float] = field(default_factory=list)
     alignments: list[float] = field(default_factory=list)
     latencies: list[float] = field(default_factory=list)
+    steering: dict[str, list[float]] = field(
+        default_factory=lambda: {name: [] for name in STEERING})
+    """DiDrive's per-decision steering diagnostics (NaN where not probed)."""
     info: dict[str, Any] = field(default_factory=dict)
 
     def add(self, observation: np.ndarray, reward: float, info: dict[str, Any],
@@ -152,6 +156,9 @@ class _EpisodeStats:
         if diagnostics is not None:
             self.gate_values.append(float(diagnostics["risk_gate_activation"]))
             self.alignments.append(cosine(diagnostics["modality_risk_weights"], risk.r_true))
+            for name, values in self.steering.items():
+                if name in diagnostics:
+                    values.append(float(diagnostics[name]))
         self.info = info
 
     def row(self, method: str, policy: str, seconds: float, group: int) -> dict[str, Any]:
@@ -176,6 +183,7 @@ class _EpisodeStats:
             "high_risk_throttle_mean": _mean(self.high_risk_throttle),
             "risk_gate_activation": _mean(self.gate_values),
             "risk_attention_alignment": _nanmean(self.alignments),
+            **{name: _nanmean(values) for name, values in self.steering.items()},
             "latency_ms_mean": float(np.mean(latencies)),
             "latency_ms_median": float(np.median(latencies)),
             "latency_ms_p95": float(np.percentile(latencies, 95)),

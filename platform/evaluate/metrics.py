@@ -16,6 +16,8 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from didrive.algorithms.didrive import STEERING
+
 METRICS: tuple[str, ...] = (
     "success",
     "return",
@@ -27,6 +29,7 @@ METRICS: tuple[str, ...] = (
     "high_risk_throttle_mean",
     "risk_gate_activation",
     "risk_attention_alignment",
+    *STEERING,
     "latency_ms_median",
 )
 """Aggregated quantities; booleans become rates (success rate = mean of `success`)."""
@@ -105,5 +108,36 @@ def across_seeds(rows: pl.DataFrame, seed: int = 0) -> list[dict[str, Any]]:
             pl.all_horizontal([pl.col(k) == v for k, v in zip(GROUP, keys, strict=True)])
         )
         entry["return_iqm"] = iqm(pooled["return"].to_numpy())
+        out.append(entry)
+    return out
+
+
+PAIR_KEYS: tuple[str, ...] = ("map", "vehicles", "episode_id", "seed")
+"""What identifies one episode across methods: the same keys are the same world seed."""
+
+
+def paired_difference(
+    rows: pl.DataFrame, reference: pl.DataFrame, metrics: Sequence[str] = ("success", "return"),
+    by: Sequence[str] = ("map", "vehicles"), seed: int = 0,
+) -> list[dict[str, Any]]:
+    """Per group: the mean of `rows` minus `reference` over the episodes both ran (paired by
+    PAIR_KEYS), with a percentile bootstrap interval over those episode differences. An
+    interval that excludes 0 is a difference these episodes resolve; pairing removes the
+    episode-to-episode variance that two independent means would carry."""
+    keys = list(PAIR_KEYS)
+    left = rows.select([*keys, *metrics])
+    right = reference.select([*keys, *metrics])
+    joined = left.join(right, on=keys, how="inner", suffix="_reference")
+    if joined.height == 0:
+        raise ValueError("paired_difference: no episode in common (different evaluation "
+                         "seeds, maps or densities?)")
+    out = []
+    for group_keys, group in joined.sort(list(by)).group_by(list(by), maintain_order=True):
+        entry: dict[str, Any] = dict(zip(by, group_keys, strict=True))
+        entry["pairs"] = group.height
+        for metric in metrics:
+            diff = (group[metric].cast(pl.Float64)
+                    - group[f"{metric}_reference"].cast(pl.Float64)).to_numpy()
+            entry[metric] = _stats(diff, seed)
         out.append(entry)
     return out

@@ -1,0 +1,140 @@
+"""`didrive bench steering`: does 3DICE change the closed loop? Row A against row E, paired.
+
+One trained DiDrive checkpoint is evaluated several times on the same episodes (one evaluation
+seed, so every variant meets the same worlds), each time with acting overrides only:
+- `A`: `guidance_scale=0 selection=first`, one sample of the behaviour model. Stage 2 freezes
+  the behaviour model (`stage2_behaviour=false`), so this is the run's stage-1 policy: ablation
+  row A's policy, trained on the same data for the same behaviour updates.
+- `E-<rule>`: guided candidates at the checkpoint's guidance scale (or each `--guidance-scales`
+  value), chosen by selection rule `<rule>` (`mean` is the paper's).
+
+Reported per variant and map: success rate and return with bootstrap intervals, the steering
+diagnostics' episode means (`DiDrive.steering`), and the paired difference against A with its
+bootstrap interval (`metrics.paired_difference`). With `--out`, every variant's episode rows
+(`<variant>/episodes.parquet`, `summary.json`) and the comparison (`steering.json`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from didrive.algorithms.didrive import STEERING
+from didrive.platform.evaluate.driver import EvalConfig, PolicySource, evaluate, json_safe
+from didrive.platform.evaluate.metrics import paired_difference, summarize
+from didrive.platform.raycluster import init_ray
+
+ROW_A = ("guidance_scale=0.0", "selection=first")
+"""Acting overrides that turn a stage-2 checkpoint into its frozen behaviour model's policy."""
+RULES = ("mean", "lcb", "min", "first")
+
+
+@dataclass(frozen=True)
+class Variant:
+    label: str
+    overrides: tuple[str, ...]
+
+
+def variants(rules: tuple[str, ...], scales: tuple[float | None, ...]) -> list[Variant]:
+    """Row A, then E with every (rule, scale); scale None keeps the checkpoint's."""
+    unknown = sorted(set(rules) - set(RULES))
+    if unknown:
+        raise ValueError(f"--rules: unknown rule(s) {', '.join(unknown)}; choose from "
+                         f"{', '.join(RULES)}")
+    out = [Variant("A", ROW_A)]
+    for scale in scales:
+        for rule in rules:
+            suffix = "" if scale is None else f"-s{scale:g}"
+            extra = () if scale is None else (f"guidance_scale={scale}",)
+            out.append(Variant(f"E-{rule}{suffix}", (f"selection={rule}", *extra)))
+    return out
+
+
+def check_checkpoint(path: Path) -> dict[str, Any]:
+    """The checkpoint's config, refusing what this comparison cannot read as rows A and E."""
+    from didrive.algorithms.checkpoint import read_checkpoint
+
+    payload = read_checkpoint(path)
+    config = payload["config"]
+    if payload["algorithm"] != "didrive" or not config.get("dice_enabled", True):
+        raise ValueError(f"{path}: bench steering needs a DiDrive checkpoint with 3DICE "
+                         f"(algorithm {payload['algorithm']}, dice_enabled "
+                         f"{config.get('dice_enabled')})")
+    if config.get("stage2_behaviour"):
+        raise ValueError(f"{path}: trained with stage2_behaviour=true, so its behaviour model "
+                         "is not the stage-1 one: row A cannot be read off it")
+    if int(payload["step"]) <= int(config["pretrain_steps"]):
+        raise ValueError(f"{path}: step {payload['step']} is still stage 1 (pretrain_steps "
+                         f"{config['pretrain_steps']}): no 3DICE to compare")
+    return config
+
+
+def run_steering_bench(
+    checkpoint: Path,
+    *,
+    maps: tuple[str, ...] = ("town03", "town05"),
+    vehicles: tuple[int, ...] = (60,),
+    episodes: int = 30,
+    max_steps: int = 1000,
+    seed: int = 0,
+    lockstep: int = 16,
+    workers: int = 2,
+    rules: tuple[str, ...] = RULES,
+    scales: tuple[float | None, ...] = (None,),
+    out: Path | None = None,
+) -> dict[str, Any]:
+    check_checkpoint(checkpoint)
+    config = EvalConfig(maps=maps, densities=vehicles, episodes=episodes, seed=seed,
+                        max_steps=max_steps, lockstep=lockstep)
+    started = init_ray(None, workers)
+    results = {}
+    try:
+        for variant in variants(rules, scales):
+            source = PolicySource.from_checkpoint(checkpoint, variant.label, variant.overrides)
+            clock = time.perf_counter()
+            result = evaluate(source, config, workers=workers,
+                              out=None if out is None else out / variant.label)
+            results[variant.label] = (result, time.perf_counter() - clock)
+    finally:
+        if started:
+            import ray
+
+            ray.shutdown()
+    reference = results["A"][0].rows
+    report: dict[str, Any] = {"checkpoint": str(checkpoint), "episodes": episodes,
+                              "max_steps": max_steps, "seed": seed, "variants": {}}
+    lines = [f"bench steering: {checkpoint}, {episodes} episodes per cell, {max_steps} steps, "
+             f"maps {','.join(maps)}, vehicles {','.join(map(str, vehicles))}, seed {seed}"]
+    for label, (result, seconds) in results.items():
+        summary = summarize(result.rows, by=("map", "vehicles"), seed=seed)
+        paired = (None if label == "A" else
+                  paired_difference(result.rows, reference, seed=seed))
+        report["variants"][label] = {"seconds": seconds, "summary": summary,
+                                     "vs_A": paired}
+        differences = {(d["map"], d["vehicles"]): d for d in paired or []}
+        for cell in summary:
+            line = (f"{label:>10} {cell['map']}/{cell['vehicles']}: "
+                    f"SR {_ci(cell['success'], 100)} %  return {_ci(cell['return'], 1)}")
+            diff = differences.get((cell["map"], cell["vehicles"]))
+            if diff is not None:
+                line += (f"  | vs A: SR {_ci(diff['success'], 100)} pts, "
+                         f"return {_ci(diff['return'], 1)}")
+            steering = [f"{name} {cell[name]['mean']:.3g}" for name in STEERING
+                        if name in cell and cell[name]["n"]]
+            if steering:
+                line += "  | " + ", ".join(steering)
+            lines.append(line)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        temporary = out / "steering.json.tmp"
+        temporary.write_text(json.dumps(json_safe(report), indent=2))
+        temporary.replace(out / "steering.json")
+    return {"lines": lines, **report}
+
+
+def _ci(stats: dict[str, float], factor: float) -> str:
+    return (f"{stats['mean'] * factor:.1f} [{stats['ci_low'] * factor:.1f}, "
+            f"{stats['ci_high'] * factor:.1f}]")
