@@ -253,10 +253,10 @@ def value_loss(
     v: torch.Tensor,
     v_term: torch.Tensor,
     *,
-    alpha: float,
+    alpha: float | torch.Tensor,
     gamma: float,
     c_clip: float,
-    lambda_v: float,
+    lambda_v: float | torch.Tensor,
     clamp_at_zero: bool,
 ) -> torch.Tensor:
     """Paper eq. value_loss_smooth: α E[clamp(f*((Q̃−V)/α), 0, c)] + (1−γ)E[V] + λ_v E[V²].

@@ -60,3 +60,16 @@ def dataset_fingerprint(path: Path) -> str:
     else:
         digest.update(file_sha256(path).encode())
     return digest.hexdigest()[:16]
+
+
+def machine() -> str:
+    """The CPU model and core count, for benchmark reports (speeds differ between the Intel
+    hosts with AMX and the AMD hosts without); "unknown" where /proc/cpuinfo is not readable."""
+    import os
+
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return "unknown"
+    names = [line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")]
+    return f"{names[0] if names else 'unknown CPU'}, {os.cpu_count()} cores"

@@ -228,6 +228,7 @@ def test_bench_steering_compares_rows_a_and_e_on_paired_episodes(
         assert math.isfinite(cell["guidance_shift"]["mean"])
     saved = json.loads((tmp_path / "steer" / "steering.json").read_text())
     assert set(saved["variants"]) == set(report["variants"])
+    assert (tmp_path / "steer" / "steering.txt").read_text().splitlines() == report["lines"]
     assert (tmp_path / "steer" / "E-mean" / "episodes.parquet").is_file()
     with pytest.raises(ValueError, match="needs a DiDrive checkpoint with 3DICE"):
         run_steering_bench(checkpoint, episodes=1)

@@ -11,7 +11,8 @@ seed, so every variant meets the same worlds), each time with acting overrides o
 Reported per variant and map: success rate and return with bootstrap intervals, the steering
 diagnostics' episode means (`DiDrive.steering`), and the paired difference against A with its
 bootstrap interval (`metrics.paired_difference`). With `--out`, every variant's episode rows
-(`<variant>/episodes.parquet`, `summary.json`) and the comparison (`steering.json`).
+(`<variant>/episodes.parquet`, `summary.json`), the comparison (`steering.json`) and the
+printed lines (`steering.txt`).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from typing import Any
 from didrive.algorithms.didrive import STEERING
 from didrive.platform.evaluate.driver import EvalConfig, PolicySource, evaluate, json_safe
 from didrive.platform.evaluate.metrics import paired_difference, summarize
+from didrive.platform.provenance import git_revision, machine
 from didrive.platform.raycluster import init_ray
 
 ROW_A = ("guidance_scale=0.0", "selection=first")
@@ -91,8 +93,10 @@ def run_steering_bench(
                         max_steps=max_steps, lockstep=lockstep)
     started = init_ray(None, workers)
     results = {}
+    planned = variants(rules, scales)
+    variants_by = {variant.label: variant.overrides for variant in planned}
     try:
-        for variant in variants(rules, scales):
+        for variant in planned:
             source = PolicySource.from_checkpoint(checkpoint, variant.label, variant.overrides)
             clock = time.perf_counter()
             result = evaluate(source, config, workers=workers,
@@ -105,9 +109,12 @@ def run_steering_bench(
             ray.shutdown()
     reference = results["A"][0].rows
     report: dict[str, Any] = {"checkpoint": str(checkpoint), "episodes": episodes,
-                              "max_steps": max_steps, "seed": seed, "variants": {}}
+                              "max_steps": max_steps, "seed": seed, "lockstep": lockstep,
+                              "git_revision": git_revision(), "machine": machine(),
+                              "variants": {}}
     lines = [f"bench steering: {checkpoint}, {episodes} episodes per cell, {max_steps} steps, "
-             f"maps {','.join(maps)}, vehicles {','.join(map(str, vehicles))}, seed {seed}"]
+             f"maps {','.join(maps)}, vehicles {','.join(map(str, vehicles))}, seed {seed}; "
+             f"{report['machine']}, revision {report['git_revision']}"]
     for label, (result, seconds) in results.items():
         summary = summarize(result.rows, by=("map", "vehicles"), seed=seed)
         paired = (None if label == "A" else
@@ -115,6 +122,7 @@ def run_steering_bench(
         report["variants"][label] = {"seconds": seconds, "summary": summary,
                                      "vs_A": paired}
         differences = {(d["map"], d["vehicles"]): d for d in paired or []}
+        lines.append(f"{label}: {seconds / 60:.1f} min, overrides {' '.join(variants_by[label])}")
         for cell in summary:
             line = (f"{label:>10} {cell['map']}/{cell['vehicles']}: "
                     f"SR {_ci(cell['success'], 100)} %  return {_ci(cell['return'], 1)}")
@@ -129,10 +137,15 @@ def run_steering_bench(
             lines.append(line)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        temporary = out / "steering.json.tmp"
-        temporary.write_text(json.dumps(json_safe(report), indent=2))
-        temporary.replace(out / "steering.json")
+        _write_atomic(out / "steering.json", json.dumps(json_safe(report), indent=2))
+        _write_atomic(out / "steering.txt", "\n".join(lines) + "\n")
     return {"lines": lines, **report}
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    temporary = path.with_name(path.name + ".tmp")
+    temporary.write_text(text)
+    temporary.replace(path)
 
 
 def _ci(stats: dict[str, float], factor: float) -> str:
