@@ -27,8 +27,9 @@ did on the same data. Where we depart from the paper or its references, the fiel
 choice selectable: `dice_units="absolute"` (α and λ_v in Q units, as the paper's equations are
 written; the default "relative" measures them against mean |Q̃|), `guidance.action_repeat=1`
 (the references' plain guidance input), `selection="mean"`. `steering` tells whether 3DICE acts
-(guided against unguided candidates from the same noise, ESS of w). `dice_enabled=False` is the ablation row A (behaviour diffusion only: no
-critics, value or guidance are built, and `act` returns one diffusion sample per state).
+(guided against unguided candidates from the same noise, ESS of w). `dice_enabled=False` is
+the ablation row A (behaviour diffusion only: no critics, value or guidance are built, and
+`act` returns one diffusion sample per state).
 """
 
 from __future__ import annotations

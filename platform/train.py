@@ -253,13 +253,20 @@ PROBE_STATES = 64
 
 def probe_diagnostics(transitions: Transitions, seed: int) -> Hook:
     """A hook logging the algorithm's `training_diagnostics` (DiDrive: whether 3DICE steers)
-    on one fixed set of PROBE_STATES training states, drawn once from a generator of its own
-    (the minibatch sampler's stream is unchanged), so the logged values form a curve."""
-    probe = transitions.sample(PROBE_STATES, torch.Generator().manual_seed(seed + 2))
+    on two fixed sets of PROBE_STATES training states, so the logged values form curves:
+    states drawn once from a generator of its own (the minibatch sampler's stream is
+    unchanged), and, as `risky/<name>`, the states of the lowest-reward rows (penalty events
+    and the steps before them), where the paper expects guidance to act."""
+    typical = transitions.sample(PROBE_STATES, torch.Generator().manual_seed(seed + 2))
+    lowest = torch.argsort(transitions.rewards, stable=True)[:PROBE_STATES]
+    risky = transitions.observations[lowest]
 
     def hook(step: int, algorithm: Algorithm, line: dict[str, float]) -> dict[str, float] | None:
         del step, line
-        return algorithm.training_diagnostics(probe.observations)  # type: ignore[attr-defined]
+        diagnose = algorithm.training_diagnostics  # type: ignore[attr-defined]
+        out = dict(diagnose(typical.observations))
+        out.update({f"risky/{name}": value for name, value in diagnose(risky).items()})
+        return out
 
     return hook
 

@@ -191,6 +191,7 @@ def test_didrive_logs_whether_3dice_steers(driving_dataset: Path, tmp_path: Path
     lines = [json.loads(line) for line in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
     assert not set(STEERING) & set(lines[0])
     assert all(math.isfinite(lines[1][name]) for name in STEERING)
+    assert all(math.isfinite(lines[1][f"risky/{name}"]) for name in STEERING)
     assert 0.0 < lines[1]["candidate_w_ess"] <= 1.0
     loaded = load_checkpoint(result.checkpoint)  # type: ignore[arg-type]
     plan = EvalConfig(maps=("town03",), densities=(20,), episodes=1, seed=0, max_steps=25)
