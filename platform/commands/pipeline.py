@@ -1,4 +1,5 @@
-"""`didrive pipeline [--preset small|paper|smoke] [--out DIR] [--address A]`: the main job."""
+"""`didrive pipeline [--preset small|paper|smoke] [--out DIR] [--address A] [--plan [--json]]`:
+the main job, or with `--plan` its work and cost without running it."""
 
 from __future__ import annotations
 
@@ -6,6 +7,30 @@ import argparse
 import dataclasses
 from pathlib import Path
 from typing import Any
+
+DEFAULT_CLUSTER = "sweeps/cluster.yaml"
+DEFAULT_NODES = "1,4,16"
+
+
+def add_plan_arguments(parser: Any) -> None:
+    """`--plan`, `--json`, `--cluster`, `--nodes` (shared with `didrive sweep`)."""
+    parser.add_argument("--plan", action="store_true",
+                        help="print each stage's work, CPU-hours from measured throughputs and "
+                        "wall time on N cluster nodes; runs nothing (no Ray, no MLflow, no files)")
+    parser.add_argument("--json", action="store_true",
+                        help="with --plan: the plan as JSON as the last line")
+    parser.add_argument("--cluster", default=DEFAULT_CLUSTER,
+                        help="with --plan: a Ray cluster file whose node types to plan for "
+                        f"(default {DEFAULT_CLUSTER})")
+    parser.add_argument("--nodes", default=DEFAULT_NODES,
+                        help="with --plan: node counts per node type (default "
+                        f"{DEFAULT_NODES}, and the type's max_workers)")
+
+
+def print_plan(lines: list[str], payload: dict[str, Any], as_json: bool) -> None:
+    from didrive.platform.cli import emit
+
+    emit(lines, payload, as_json)
 
 
 def register(commands: Any, bench: Any) -> None:
@@ -30,6 +55,7 @@ def register(commands: Any, bench: Any) -> None:
     pipeline.add_argument("--compile", action=argparse.BooleanOptionalAction,
                           help=f"compiled training steps for {', '.join(COMPILABLE)} "
                           "(default: the preset's; on for paper)")
+    add_plan_arguments(pipeline)
     add_tracking_arguments(pipeline)
     pipeline.set_defaults(func=cmd_pipeline)
 
@@ -38,14 +64,18 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
     from didrive.platform.pipeline import preset, run_pipeline
     from didrive.platform.tracking import tracking_from_args
 
-    tracking = tracking_from_args(args)
-    if not tracking.enabled:
-        raise ValueError("pipeline: tracking is part of the main job; drop --no-tracking")
+    if args.json and not args.plan:
+        raise ValueError("--json: goes with --plan (the pipeline prints its tables)")
     config = preset(args.preset)
     if args.precision:
         config = dataclasses.replace(config, precision=args.precision)
     if args.compile is not None:
         config = dataclasses.replace(config, compile=args.compile)
+    if args.plan:
+        return plan_pipeline(config, args)
+    tracking = tracking_from_args(args)
+    if not tracking.enabled:
+        raise ValueError("pipeline: tracking is part of the main job; drop --no-tracking")
     result = run_pipeline(config, Path(args.out), tracking, workers=args.workers,
                           address=args.address)
     print()
@@ -55,4 +85,17 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
     print(f"report: {result.tables.parent}")
     print(f"MLflow: parent run {result.run_id} in experiment {tracking.experiment!r}; open the "
           f"dashboard with  mlflow ui --backend-store-uri {tracking.resolved_uri()}")
+    return 0
+
+
+def plan_pipeline(config: Any, args: argparse.Namespace) -> int:
+    """`--plan`: the preset's work and cost, printed; nothing runs."""
+    from didrive.platform import plan
+
+    if args.workers < 1:
+        raise ValueError(f"--workers: must be >= 1, got {args.workers}")
+    targets, extra = plan.targets_for(Path(args.cluster), plan.parse_nodes(args.nodes),
+                                      plan.local_target(args.workers))
+    lines, payload = plan.present(plan.pipeline_plan(config), targets, extra)
+    print_plan(lines, payload, args.json)
     return 0

@@ -1,4 +1,4 @@
-"""`didrive sweep FILE [--size smoke] [--address A] [--resume] [--max-concurrent N]` and
+"""`didrive sweep FILE [--size smoke] [--address A] [--resume] [--max-concurrent N] [--plan]` and
 `didrive rerun RUN_ID | --sweep FILE --only key=value,...`."""
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ from typing import Any
 
 def register(commands: Any, bench: Any) -> None:
     """Add `sweep` and `rerun`."""
+    from didrive.platform.commands.pipeline import add_plan_arguments
     from didrive.platform.tracking import add_tracking_arguments
 
     del bench
@@ -20,6 +21,7 @@ def register(commands: Any, bench: Any) -> None:
     sweep.add_argument("--address", help="an existing Ray cluster (default: local Ray)")
     sweep.add_argument("--resume", action="store_true", help="continue an interrupted sweep")
     sweep.add_argument("--max-concurrent", type=int, help="trials at once (default: all CPUs)")
+    add_plan_arguments(sweep)
     add_tracking_arguments(sweep)
     sweep.set_defaults(func=cmd_sweep)
 
@@ -38,7 +40,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from didrive.platform.sweep import load_sweep, run_sweep
     from didrive.platform.tracking import tracking_from_args
 
+    if args.json and not args.plan:
+        raise ValueError("--json: goes with --plan")
     sweep = load_sweep(Path(args.file), args.size)
+    if args.plan:
+        return plan_sweep(sweep, args)
     result = run_sweep(sweep, Path(args.out), tracking_from_args(args), address=args.address,
                        resume=args.resume, max_concurrent=args.max_concurrent)
     print(f"sweep {result.name}: {result.finished}/{result.trials} trials finished; "
@@ -46,6 +52,25 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if result.best:
         print(f"best {sweep.metric} = {result.best['metric']:.4g} with {result.best['config']}")
     return 0 if result.finished == result.trials else 1
+
+
+def plan_sweep(sweep: Any, args: argparse.Namespace) -> int:
+    """`--plan`: the sweep's trials, their work and cost, printed; nothing runs."""
+    import os
+
+    from didrive.platform import plan
+    from didrive.platform.commands.pipeline import print_plan
+
+    if args.max_concurrent is not None and args.max_concurrent < 1:
+        raise ValueError(f"--max-concurrent: must be >= 1, got {args.max_concurrent}")
+    cpus = os.cpu_count() or 1
+    local = plan.local_target(min(plan.SWEEP_COLLECT_WORKERS, cpus),
+                              min(cpus, args.max_concurrent or cpus))
+    targets, extra = plan.targets_for(Path(args.cluster), plan.parse_nodes(args.nodes), local,
+                                      args.max_concurrent)
+    lines, payload = plan.present(plan.sweep_plan(sweep), targets, extra)
+    print_plan(lines, payload, args.json)
+    return 0
 
 
 def cmd_rerun(args: argparse.Namespace) -> int:

@@ -1,0 +1,183 @@
+"""`--plan`: the work and cost of a preset or a sweep file, before anything runs.
+
+The arithmetic is checked by hand against the smoke and small presets (small enough to run, so
+the numbers are the ones a run would do), the sweep files' trial counts against their grids, and
+the commands against the promise of running nothing: no Ray, no files.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from didrive.platform import plan
+from didrive.platform.cli import main
+from didrive.platform.collect.plan import SURVIVAL
+from didrive.platform.pipeline import preset
+from didrive.platform.sweep import load_sweep
+
+REPO = Path(__file__).resolve().parents[1]
+SWEEPS = REPO / "sweeps"
+CLUSTER = SWEEPS / "cluster.yaml"
+SWEEP_FILES = sorted(p.name for p in SWEEPS.glob("*.yaml") if p.name != "cluster.yaml")
+
+
+def rate(key: str) -> float:
+    return plan.MEASURED_THROUGHPUT[key].per_second
+
+
+def test_smoke_preset_work_is_the_preset_counted_by_hand() -> None:
+    smoke = plan.pipeline_plan(preset("smoke"))
+    assert smoke.collect is not None and smoke.evaluate is not None
+    # collection: 6 episodes x at most 40 steps, in shards of 3
+    assert smoke.collect.steps_at_most == 6 * 40
+    assert smoke.collect.steps_expected == round(6 * 40 * SURVIVAL)
+    assert smoke.collect.shards == 2
+    hand = round(240 * SURVIVAL) / 456.6 / 3600  # CPU-h = work / measured throughput
+    assert smoke.collect.work.cpu_seconds is not None
+    assert smoke.collect.work.cpu_seconds / 3600 == pytest.approx(hand)
+    # training: DiDrive 20 updates, 10 of them behaviour pretraining; TD3-BC 20
+    jobs = {job.label: job for job in smoke.train.jobs}
+    assert list(jobs) == ["didrive", "td3_bc"]
+    assert [w.amount for w in jobs["didrive"].work] == [10, 10]
+    assert [w.amount for w in jobs["td3_bc"].work] == [20]
+    # batch 32 was never measured: said so, not guessed, and the sums say ">="
+    assert all(w.figure is None and w.kind == "missing" for w in jobs["td3_bc"].work)
+    assert not plan.complete(smoke.work)
+    # evaluation: 2 maps x 1 density, 1 episode x at most 25 steps per cell
+    assert smoke.evaluate.cells == 2 and smoke.evaluate.groups == 2
+    decisions = {job.label: job.work[0] for job in smoke.evaluate.jobs}
+    assert decisions["didrive"].amount == decisions["td3_bc"].amount == 2 * 1 * 25
+    per_s = 24.8 * 200 / 60  # bench eval: 24.8 episodes/min of 200 steps
+    assert decisions["didrive"].cpu_seconds == pytest.approx(50 / per_s, rel=1e-3)
+    assert decisions["td3_bc"].kind == "lower bound"  # the simulator alone
+    text = "\n".join(plan.render(smoke, [], "test machine"))
+    assert "updates: 20 updates: no measured figure" in text
+    assert "total: >= " in text
+
+
+def test_small_preset_cpu_hours_are_updates_over_the_measured_rates() -> None:
+    small = plan.pipeline_plan(preset("small"))
+    didrive = next(job for job in small.train.jobs if job.label == "didrive")
+    first, second, evaluation = didrive.work
+    assert (first.amount, second.amount) == (4_000, 1_000)  # pretrain_steps 4000 of 5000
+    assert first.figure == "train/didrive/stage1/b256/float32/eager"
+    assert first.cpu_seconds == pytest.approx(4_000 * 0.0385, rel=1e-3)  # 38.5 ms per update
+    assert second.cpu_seconds == pytest.approx(1_000 * 0.0746, rel=1e-3)  # 74.6 ms
+    # eval_every 1000 over 5000 updates, 1 episode of <= 200 steps each (method_train_config)
+    assert evaluation.amount == 5 * 1 * 200
+    iql = next(job for job in small.train.jobs if job.label == "iql")
+    assert iql.work[0].cpu_seconds == pytest.approx(3_000 / rate("train/iql/b256/float32/eager"))
+    # three methods on two Ray CPUs: the longest first, then the shortest beside it
+    wall = plan.wall_time(small, plan.Target("two", 2, 2))
+    times = sorted(plan.job_seconds(job) for job in small.train.jobs)
+    assert wall.train == pytest.approx(max(times[2], times[0] + times[1]))
+
+
+def test_paper_preset_stages_and_cluster_walls() -> None:
+    paper = plan.pipeline_plan(preset("paper"))
+    assert paper.train.runs == 11 and paper.evaluate is not None
+    assert paper.evaluate.cells * len(paper.evaluate.jobs) == 2 * 3 * 11
+    assert paper.evaluate.groups == 6 * math.ceil(100 / 4)
+    jobs = {job.label: job for job in paper.train.jobs}
+    # compiled where the method has it, the staged QGPO's behaviour stage has no figure
+    assert jobs["didrive"].work[1].figure == "train/didrive/stage2/b1024/float32/compiled"
+    qgpo = jobs["qgpo"].work
+    assert [(w.amount, w.figure) for w in qgpo[:2]] == [
+        (500_000, None), (500_000, "train/qgpo/critic/b256/float32/eager")]
+    assert jobs["didrive-A"].work[0].amount == 1_000_000  # row A never leaves stage 1
+    assert jobs["didrive-B"].work[1].kind == "stand-in"
+    # 16 CPUs hold all 11 methods: training takes the longest run, whatever the node count
+    types = plan.cluster_node_types(CLUSTER)
+    assert [(t.name, t.cpus, t.max_workers) for t in types] == [("cpu_worker", 16, 4)]
+    targets = plan.cluster_targets(types, [1, 16])  # and the type's max_workers, 4
+    assert [t.cpus for t in targets] == [16, 64, 256]
+    walls = [plan.wall_time(paper, t) for t in targets]
+    longest = max(plan.job_seconds(job) for job in paper.train.jobs)
+    assert [w.train for w in walls] == pytest.approx([longest] * 3)
+    # collection: 144 shards of 50 episodes over 16 workers = 9 rounds of one shard
+    shard = paper.collect.work.cpu_seconds / 144  # type: ignore[union-attr]
+    assert walls[0].collect == pytest.approx(9 * shard / plan.COLLECT_EFFICIENCY)
+    assert walls[2].collect == pytest.approx(1 * shard / plan.COLLECT_EFFICIENCY)
+
+
+@pytest.mark.parametrize(("name", "size", "trials"), [
+    ("ablation.yaml", "full", 5 * 3 * 3), ("ablation.yaml", "smoke", 2),
+    ("baselines.yaml", "full", 7 * 2 * 3 * 3), ("baselines.yaml", "smoke", 2),
+    ("3dice.yaml", "full", 40), ("3dice.yaml", "smoke", 3),  # a search: num_samples
+])
+def test_a_sweep_plan_counts_its_trials(name: str, size: str, trials: int) -> None:
+    sweep = load_sweep(SWEEPS / name, size)
+    planned = plan.sweep_plan(sweep)
+    assert planned.train.runs == trials == len(sweep.trials()) * sweep.num_samples
+    assert planned.collect is not None and planned.collect.workers == 2
+    steps = int(sweep.train["steps"])
+    assert all(sum(w.amount for w in job.work if w.unit == "updates") == steps
+               for job in planned.train.jobs)
+
+
+def test_asha_and_scheduling_by_hand() -> None:
+    # rungs at 3, 6, 12 of 20 reports; each keeps half: 3 + 3/2 + 6/4 + 8/8
+    assert plan.asha_reports(20, 3, 2, 20) == pytest.approx(7.0)
+    assert plan.asha_reports(4, 1, 2, 4) == pytest.approx(1 + 1 / 2 + 2 / 4)
+    assert plan.asha_reports(20, 3, 2, 5) == pytest.approx(3 + 2 / 2)  # ends at its 5th
+    three_dice = plan.sweep_plan(load_sweep(SWEEPS / "3dice.yaml"))
+    assert three_dice.train.early_stopping == pytest.approx(7.0 / 20)
+    assert plan.makespan([3, 3, 2, 2, 2], 2) == 7  # 3+2+2 beside 3+2
+    assert plan.makespan([5, 1], 8) == 5
+    assert plan.rounds(144, 64) == 3
+
+
+@pytest.mark.parametrize("name", SWEEP_FILES)
+@pytest.mark.parametrize("size", ["full", "smoke"])
+def test_every_sweep_file_plans(name: str, size: str) -> None:
+    planned = plan.sweep_plan(load_sweep(SWEEPS / name, size))
+    lines, payload = plan.present(planned, [plan.local_target(2, 2)])
+    assert any(line.startswith("measured throughputs used") for line in lines)
+    json.dumps(payload)
+
+
+def test_every_measured_figure_names_a_notes_file_and_a_machine() -> None:
+    for key, figure in plan.MEASURED_THROUGHPUT.items():
+        assert figure.per_second > 0, key
+        notes = REPO / figure.source.split(",")[0]
+        assert notes.parent.name == "notes" and notes.is_file(), key
+        assert figure.machine in (plan.INTEL_AMX, plan.AMD_EPYC, plan.UNRECORDED), key
+        assert figure.command, key
+
+
+def test_plan_flag_runs_nothing_and_writes_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import ray
+
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)
+    out = tmp_path / "pipe"
+    assert main(["pipeline", "--preset", "smoke", "--out", str(out), "--plan", "--json",
+                 "--cluster", str(CLUSTER)]) == 0
+    printed = capsys.readouterr().out.strip().splitlines()
+    payload = json.loads(printed[-1])
+    assert payload["plan"]["collect"]["steps_at_most"] == 240
+    assert [w["cpus"] for w in payload["wall_seconds"]] == [2, 16, 64, 256]
+    assert payload["throughputs"]["collect/1-worker"]["per_second"] == 456.6
+    assert any("no measured figure" in line for line in printed)
+
+    sweep_out = tmp_path / "sweeps"
+    assert main(["sweep", str(SWEEPS / "ablation.yaml"), "--size", "smoke", "--out",
+                 str(sweep_out), "--plan", "--json", "--cluster", str(CLUSTER)]) == 0
+    sweep_payload = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert sum(job["count"] for job in sweep_payload["plan"]["train"]["jobs"]) == 2
+
+    assert not ray.is_initialized()
+    assert not out.exists() and not sweep_out.exists()
+    assert list(cwd.iterdir()) == []  # no mlflow.db, no runs/
+
+
+def test_json_without_plan_is_refused_in_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["pipeline", "--preset", "smoke", "--json"]) == 2
+    assert "--json" in capsys.readouterr().err
