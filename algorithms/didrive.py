@@ -19,7 +19,7 @@ Stage 2 (3DICE), one step of each of:
 - PPI: Ṽ ← η Ṽ + (1 − η) V and g̃ ← η g̃ + (1 − η) g after every stage-2 update.
 Selection: guided reverse diffusion (ε̂ = ε − s · √(1 − ᾱ_t) ∇_a g̃, the paper's s = 1),
 K = 32 candidates per state, the action with the highest ensemble-mean Q (`selection="mean"`;
-"min", "lcb" and "first", one guided sample, are the alternatives).
+"min", "lcb" and "first", one guided sample, are the alternatives; "first" is the default).
 
 Where the paper is ambiguous the default is the paper as written and the alternative a field
 (`clamp_at_zero`, `value_states`, `guidance_scale`); docs/notes/didrive.md records what each
@@ -123,13 +123,18 @@ class Config:
     """M, the ensemble size (paper: 16)."""
     candidates: int = 32
     """K candidates per state at decision time (paper's inference_sample: 32)."""
-    selection: Selection = "mean"
+    selection: Selection = "first"
     """How a decision picks among its K guided candidates: "mean", the argmax of the M-critic
-    mean Q (the paper's Selection equation); "min", of the ensemble minimum; "lcb", of
-    mean − selection_k · std over the members (a candidate the critics disagree on is one
-    they extrapolate to); "first", the first guided sample, no critic (the guidance alone
-    steers; the same candidates as the other rules, so they can be compared decision by
-    decision)."""
+    mean Q (the paper's Selection equation; the paper preset and Table 3's sweep set it);
+    "min", of the ensemble minimum; "lcb", of mean − selection_k · std over the members (a
+    candidate the critics disagree on is one they extrapolate to); "first", the first guided
+    sample, no critic (the guidance alone steers; the same candidates as the other rules, so
+    they can be compared decision by decision). Default "first", by the closed-loop
+    measurement (`didrive bench steering`, docs/notes/didrive.md): after 8,000 3DICE updates
+    every critic rule drove off the road in 60-83 % of 1000-step episodes at 60 vehicles (SR
+    0-13 % against row A's 67-77 %), because the critics' spread over a state's candidates
+    (0.023) was below their own disagreement (0.032) and the argmax turned that noise into a
+    steady lean to steering and throttle."""
     selection_k: float = 1.0
     """k of the "lcb" rule (ours)."""
     steering_probe_every: int = 10

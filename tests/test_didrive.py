@@ -126,8 +126,8 @@ def test_fast_paths_equal_the_reference_maths(guidance_repeat: int) -> None:
     {}, {"diffusion.sampler": "ddim", "diffusion.sample_steps": 5},
     {"cmcm.enabled": False, "rgse.enabled": False}, {"dice_enabled": False},
     {"guidance.net.hidden": [64]}, {"selection": "lcb", "guidance.action_repeat": 8},
-    {"selection": "min"}, {"selection": "first"},
-], ids=["ddpm", "ddim5", "plain", "row_a", "one_hidden", "lcb_repeat8", "min", "first"])
+    {"selection": "min"}, {"selection": "mean"},
+], ids=["ddpm", "ddim5", "plain", "row_a", "one_hidden", "lcb_repeat8", "min", "mean"])
 def test_fused_act_equals_the_reference_decision(overrides: dict) -> None:
     """act (fused loop, tables, closed-form ∇g, cached per weights) vs act_reference (modules,
     Diffusion.sample with autograd ∇g), same generator state: measured max |Δ| ≤ 5e-6."""
@@ -358,11 +358,13 @@ def test_behaviour_diffusion_reproduces_all_eight_modes(bandit: dict) -> None:
 
 
 def test_didrive_picks_the_best_mode(bandit: dict) -> None:
-    """Guided sampling moves candidates towards mode 4 and the Q argmax picks it.
+    """Guided sampling moves candidates towards mode 4 and the Q argmax (the paper's rule,
+    selection "mean") picks it.
 
-    Measured (critic_action_repeat = 32): mode-4 share of candidates ~0.14 unguided -> 0.26
-    guided; chosen mode 4 in 0.998 of these 512 states after 200 3DICE updates (1.000 after
-    400), reward 0.71 vs behaviour 0.30. With the plain [s, a] critic input
+    Measured before this fixture's calibration (α 0.1 in Q units, guidance scale 1, the
+    plain guidance input; critic_action_repeat = 32): mode-4 share of candidates ~0.14
+    unguided -> 0.26 guided; chosen mode 4 in 0.998 of these 512 states after 200 3DICE
+    updates (1.000 after 400), reward 0.71 vs behaviour 0.30. With the plain [s, a] critic input
     (critic_action_repeat = 1) the same run chose mode 4 in 0.855 after 200 updates (0.88–0.92
     after 400), reward 0.41: the critics memorised the reward through the state noise and
     stayed nearly linear in the action (docs/notes/didrive.md).
@@ -371,9 +373,14 @@ def test_didrive_picks_the_best_mode(bandit: dict) -> None:
     guided = agent.sample_actions(obs, agent.config.guidance_scale, select=False).numpy()
     unguided_share = float((nearest_mode(bandit["behaviour"]) == 4).mean())
     assert float((nearest_mode(guided) == 4).mean()) > unguided_share + 0.05
-    chosen = agent.act(obs).numpy()
-    assert float((nearest_mode(chosen) == 4).mean()) >= 0.9
-    assert task.evaluate(agent.act) > task.behaviour_return + 0.3
+    shipped = agent.config
+    agent.config = replace(shipped, selection="mean")
+    try:
+        chosen = agent.act(obs).numpy()
+        assert float((nearest_mode(chosen) == 4).mean()) >= 0.9
+        assert task.evaluate(agent.act) > task.behaviour_return + 0.3
+    finally:
+        agent.config = shipped
 
 
 def test_one_guided_sample_moves_to_the_best_mode(bandit: dict) -> None:
@@ -398,15 +405,23 @@ def test_one_guided_sample_moves_to_the_best_mode(bandit: dict) -> None:
 
 def test_steering_diagnostics_tell_inert_from_steering(bandit: dict) -> None:
     """The diagnostics are finite; trained guidance shifts the candidates towards higher Q and
-    w separates the behaviour candidates (ESS / N well below 1), while guidance scale 0 reads
-    exactly 0 shift and 0 gain, and "first" never changes the candidate. Row A has none.
+    w separates the behaviour candidates (ESS / N well below 1), and the paper's rule picks
+    other candidates than the first, while guidance scale 0 reads exactly 0 shift and 0 gain,
+    and "first" never changes the candidate. Row A has none.
 
     Measured: shift 0.52, Q gain 0.15, candidate ESS / N 0.09 (scale 2, 400 updates); the
     shipped calibration on our world's data (α 0.5 in Q units) read shift 0.0005-0.007,
     gain ~1e-4 and ESS / N 0.99-1.00.
     """
     agent, obs = bandit["agent"], bandit["obs"][:64]
-    steering = agent.steering(obs)
+    shipped = agent.config
+    try:
+        agent.config = replace(shipped, selection="mean")
+        steering = agent.steering(obs)
+        agent.config = replace(shipped, guidance_scale=0.0, selection="first")
+        inert = agent.steering(obs)
+    finally:
+        agent.config = shipped
     assert set(steering) == set(STEERING)
     assert all(bool(value.isfinite().all()) and value.shape == (64,)
                for value in steering.values())
@@ -414,12 +429,6 @@ def test_steering_diagnostics_tell_inert_from_steering(bandit: dict) -> None:
     assert float(steering["guidance_q_gain"].mean()) > 0.02
     assert float(steering["candidate_w_ess"].mean()) < 0.5
     assert float(steering["selection_changed"].mean()) > 0.5  # the critics' pick
-    shipped = agent.config
-    try:
-        agent.config = replace(shipped, guidance_scale=0.0, selection="first")
-        inert = agent.steering(obs)
-    finally:
-        agent.config = shipped
     assert float(inert["guidance_shift"].abs().max()) == 0.0
     assert float(inert["guidance_q_gain"].abs().max()) == 0.0
     assert float(inert["selection_changed"].max()) == 0.0

@@ -242,14 +242,16 @@ def test_the_world_confirms_the_known_answer(leader: dict) -> None:
 
 def test_didrive_brakes_for_the_leader(leader: dict) -> None:
     """The behaviour model alone (guidance off, all candidates) brakes in about half of its
-    samples. The guided candidates lean to braking, and DiDrive's decision (the argmax of the
-    critics' mean Q over 32 guided candidates) brakes in at least 90 % of the fresh states.
+    samples. The guided candidates lean to braking, DiDrive's decision by the paper's rule (the
+    argmax of the critics' mean Q over 32 guided candidates) brakes in at least 90 % of the
+    fresh states, and one guided sample (selection "first", the default) clearly more often
+    than the behaviour model.
 
     Measured brake shares, behaviour / guided candidates / act, agent seeds 0-2 (this test
-    uses seed 0), at the defaults (α 0.05 relative, 32 guidance action copies): 0.41 / 0.80 /
-    1.00, 0.47 / 0.86 / 1.00, 0.52 / 0.74 / 1.00; one guided sample (selection "first")
-    0.72 / 0.84 / 0.81, the "lcb" rule 1.00 each. Steering diagnostics on these states:
-    guidance shift 0.39-0.68, Q gain 0.9-1.9, candidate w ESS / N 0.33-0.45
+    uses seed 0), at the defaults (α 0.05 relative, 32 guidance action copies): 0.41 / 0.83 /
+    1.00, 0.47 / 0.90 / 1.00, 0.52 / 0.73 / 1.00; one guided sample (selection "first")
+    0.78 / 0.88 / 0.78, the "lcb" rule 1.00 each. Steering diagnostics on these states:
+    guidance shift 0.39-0.75, Q gain 0.9-2.3, candidate w ESS / N 0.34-0.45
     (docs/notes/didrive.md, "Calibration"). With α 0.5 in Q units and the plain guidance
     input (as at 2d853c5) the guided candidates braked in 0.76-0.85. With both guidance and
     selection off, the next test's share is about one half.
@@ -259,8 +261,16 @@ def test_didrive_brakes_for_the_leader(leader: dict) -> None:
     assert 0.3 <= behaviour <= 0.7, behaviour
     guided = brake_share(agent.sample_actions(obs, agent.config.guidance_scale, select=False))
     assert guided >= behaviour + 0.15, (guided, behaviour)
-    chosen = brake_share(agent.act(obs))
+    shipped = agent.config
+    try:
+        agent.config = replace(shipped, selection="mean")
+        chosen = brake_share(agent.act(obs))
+        agent.config = replace(shipped, selection="first")
+        first = brake_share(agent.act(obs.repeat(4, 1)))
+    finally:
+        agent.config = shipped
     assert chosen >= 0.9, chosen
+    assert first >= behaviour + 0.15, (first, behaviour)
 
 
 def test_without_guidance_and_selection_the_decision_is_a_coin_flip(leader: dict) -> None:

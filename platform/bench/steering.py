@@ -89,6 +89,7 @@ def run_steering_bench(
     out: Path | None = None,
 ) -> dict[str, Any]:
     check_checkpoint(checkpoint)
+    revision = git_revision()  # of the code that runs, read before the long run
     config = EvalConfig(maps=maps, densities=vehicles, episodes=episodes, seed=seed,
                         max_steps=max_steps, lockstep=lockstep)
     started = init_ray(None, workers)
@@ -110,7 +111,7 @@ def run_steering_bench(
     reference = results["A"][0].rows
     report: dict[str, Any] = {"checkpoint": str(checkpoint), "episodes": episodes,
                               "max_steps": max_steps, "seed": seed, "lockstep": lockstep,
-                              "git_revision": git_revision(), "machine": machine(),
+                              "git_revision": revision, "machine": machine(),
                               "variants": {}}
     lines = [f"bench steering: {checkpoint}, {episodes} episodes per cell, {max_steps} steps, "
              f"maps {','.join(maps)}, vehicles {','.join(map(str, vehicles))}, seed {seed}; "
