@@ -72,6 +72,11 @@ def _latency(variants: dict[str, Any], obs: torch.Tensor, repeats: int) -> dict[
     return out
 
 
+PAPER_DECISION = Config(selection="mean")
+"""The decision the latency figures time: the paper's, 32 guided candidates and the 16-critic
+argmax (the default selection, "first", skips the critics)."""
+
+
 def _throughput(agent: DiDrive, data: Transitions, steps: int) -> float:
     batch_size = agent.config.batch_size
     agent.update(data.sample(batch_size, agent.generator))  # warm-up
@@ -89,10 +94,10 @@ def run_policy_bench(
     generator = torch.Generator().manual_seed(seed)
     spec = Spec(obs_dim=OBS_DIM, act_dim=2)
     load = os.getloadavg()[0]
-    agent = DiDrive(with_overrides(Config(), {"pretrain_steps": 0}), spec, seed=seed)
-    ddim = DiDrive(with_overrides(Config(), {"diffusion.sampler": "ddim",
-                                             "diffusion.sample_steps": 5}), spec, seed=seed)
-    compiled = DiDrive(with_overrides(Config(), {"pretrain_steps": 0,
+    agent = DiDrive(with_overrides(PAPER_DECISION, {"pretrain_steps": 0}), spec, seed=seed)
+    ddim = DiDrive(with_overrides(PAPER_DECISION, {"diffusion.sampler": "ddim",
+                                                   "diffusion.sample_steps": 5}), spec, seed=seed)
+    compiled = DiDrive(with_overrides(PAPER_DECISION, {"pretrain_steps": 0,
                                                  "inference_compile": True}), spec, seed=seed)
     compiled.load_state_dict(agent.state_dict())  # the same weights as the eager variants
     obs = _observations(1, generator)
@@ -108,7 +113,7 @@ def run_policy_bench(
     }
     latency = _latency(variants, obs, repeats)
     load_after = os.getloadavg()[0]
-    half = DiDrive(with_overrides(Config(), {"pretrain_steps": 0,
+    half = DiDrive(with_overrides(PAPER_DECISION, {"pretrain_steps": 0,
                                              "inference_dtype": "bfloat16"}), spec, seed=seed)
     many = _observations(BATCHED_STATES, generator)
     batched = {
