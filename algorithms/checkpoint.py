@@ -19,7 +19,12 @@ import torch
 
 from didrive.algorithms.base import Algorithm, Spec
 from didrive.algorithms.config import ConfigError, to_dict, with_overrides
-from didrive.algorithms.registry import ALGORITHM_NAMES, make_algorithm, make_config
+from didrive.algorithms.registry import (
+    ALGORITHM_NAMES,
+    algorithm_module,
+    make_algorithm,
+    make_config,
+)
 
 FORMAT = "didrive-checkpoint"
 FORMAT_VERSION = 1
@@ -94,6 +99,13 @@ def read_checkpoint(path: Path | str) -> dict[str, Any]:
     return payload
 
 
+def with_legacy_defaults(name: str, raw: Mapping[str, Any]) -> dict[str, Any]:
+    """A stored config with the algorithm's `LEGACY_DEFAULTS` filled in where it lacks them:
+    settings added later whose new default would change what an old checkpoint does."""
+    legacy = getattr(algorithm_module(name), "LEGACY_DEFAULTS", {})
+    return {**legacy, **raw}
+
+
 def load_checkpoint(
     path: Path | str,
     *,
@@ -114,7 +126,7 @@ def load_checkpoint(
         raise CheckpointError(path, f"checkpoint of {name!r}, expected {expect_algorithm!r}")
     try:
         spec = Spec.from_dict(payload["spec"])
-        config = make_config(name, payload["config"])
+        config = make_config(name, with_legacy_defaults(name, payload["config"]))
     except (ConfigError, KeyError, TypeError, ValueError) as error:
         raise CheckpointError(
             path, f"stored config or spec does not fit this code: {error}"

@@ -36,9 +36,9 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
@@ -75,6 +75,10 @@ LOG_W_MIN = math.log(1e-40)
 """Lower clip of log w (Diffusion-DICE clamps w at 1e-40)."""
 Selection = Literal["mean", "min", "lcb", "first"]
 """Candidate selection rules (`Config.selection`)."""
+LEGACY_DEFAULTS: dict[str, str] = {"selection": "mean", "dice_units": "absolute"}
+"""What a stored config written before these settings existed (2d853c5 and earlier) meant by
+leaving them out: `load_checkpoint` fills them in, so an old checkpoint acts as it did.
+(`guidance.action_repeat` needs no entry: GuidanceNetConfig's own default is the old input.)"""
 STEERING = ("guidance_shift", "guidance_q_gain", "selection_changed", "selection_shift",
             "candidate_w_ess")
 """Per-state diagnostics of `DiDrive.steering`: whether 3DICE acts."""
@@ -575,6 +579,14 @@ class DiDrive(AgentBase):
             self.optimizers["critic"] = adam(critic.parameters(), config.critic_lr)
             self.optimizers["value"] = adam(value.parameters(), config.value_lr)
             self.optimizers["guidance"] = adam(guidance.parameters(), config.guidance_lr)
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """AgentBase's, accepting a state from before `QScale` existed (its value then 0: not
+        yet tracked, so `steering` uses the candidates' own scale)."""
+        nets = state.get("nets")
+        if self.config.dice_enabled and nets is not None and "q_scale.value" not in nets:
+            state = {**state, "nets": {**nets, "q_scale.value": torch.tensor(0.0)}}
+        super().load_state_dict(state)
 
     @property
     def stage(self) -> int:

@@ -119,3 +119,19 @@ def test_overrides_that_change_the_weights_are_refused(didrive_checkpoint: Path)
         load_checkpoint(didrive_checkpoint, overrides=["critics=3"])
     with pytest.raises(ValueError, match="no_such_field"):
         load_checkpoint(didrive_checkpoint, overrides=["no_such_field=1"])
+
+
+def test_a_checkpoint_from_before_the_new_settings_acts_as_it_did(didrive_checkpoint: Path) -> None:
+    """A DiDrive checkpoint written before `selection`, `dice_units` and the running Q scale
+    existed (2d853c5) loads with the meaning it had: the critics' argmax and α in Q units."""
+    payload = torch.load(didrive_checkpoint, weights_only=False)
+    for key in ("selection", "dice_units"):
+        del payload["config"][key]
+    del payload["state"]["nets"]["q_scale.value"]
+    torch.save(payload, didrive_checkpoint)
+    loaded = load_checkpoint(didrive_checkpoint).algorithm
+    assert loaded.config.selection == "mean" and loaded.config.dice_units == "absolute"
+    assert float(loaded.nets["q_scale"].value) == 0.0
+    assert loaded.act(torch.randn(2, OBS_DIM)).shape == (2, 2)
+    fresh = make_algorithm("didrive", Spec(OBS_DIM, 2))
+    assert fresh.config.selection == "first"  # new runs get the new defaults
