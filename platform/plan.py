@@ -29,7 +29,7 @@ from typing import Any
 
 import yaml
 
-from didrive.platform.collect.plan import SURVIVAL, CollectConfig
+from didrive.platform.collect.plan import SURVIVAL, CollectConfig, format_seconds
 
 # -- the measured figures ------------------------------------------------------------------------
 
@@ -686,14 +686,6 @@ def hours(seconds: float | None) -> str:
     return f"{value:.3g}" if value < 10 else f"{value:,.0f}"
 
 
-def duration(seconds: float) -> str:
-    if seconds < 90:
-        return f"{seconds:.0f} s"
-    if seconds < 5400:
-        return f"{seconds / 60:.0f} min"
-    return f"{seconds / 3600:.1f} h"
-
-
 def cpu_hours(items: Sequence[Work]) -> str:
     """"12.34 CPU-h", with "≥" where some of the work has no figure or only a lower bound."""
     return f"{'' if complete(items) else '>= '}{hours(cpu_seconds(items))} CPU-h"
@@ -765,12 +757,12 @@ def render(plan: Plan, walls: Sequence[WallTime], machine: str) -> list[str]:
     if walls:
         lines.append("wall time (collect + train + evaluate = total):")
         for wall in walls:
-            early = (f" (early stopping: train ~{duration(wall.train_early_stopping)})"
+            early = (f" (early stopping: train ~{format_seconds(wall.train_early_stopping)})"
                      if wall.train_early_stopping is not None else "")
             note = f" [{wall.target.note}]" if wall.target.note else ""
-            lines.append(f"  {wall.target.label}{note}: {duration(wall.collect)} + "
-                         f"{duration(wall.train)} + {duration(wall.evaluate)} = "
-                         f"{duration(wall.total)}{early}")
+            lines.append(f"  {wall.target.label}{note}: {format_seconds(wall.collect)} + "
+                         f"{format_seconds(wall.train)} + {format_seconds(wall.evaluate)} = "
+                         f"{format_seconds(wall.total)}{early}")
         lines += [f"  parallel efficiency: collection {COLLECT_EFFICIENCY:.2f} and evaluation "
                   f"{EVAL_EFFICIENCY:.2f} per worker (measured with 2 workers on 2 cores, "
                   "assumed for more); training: no measured figure, none applied",
