@@ -23,6 +23,11 @@ ROWS: dict[str, dict[str, bool]] = {
 }
 """Row -> dotted DiDrive config overrides."""
 FULL_MODEL = "E"
+ROW_A_ACTING = ("guidance_scale=0.0", "selection=first")
+"""Acting overrides that turn a row-E checkpoint into row A: one sample of its behaviour model,
+no guidance. Stage 2 freezes the behaviour model (`stage2_behaviour=false`), so this is the
+run's stage-1 policy, trained on the same data for the same behaviour updates: row A without
+a training of its own."""
 
 
 def overrides(row: str) -> dict[str, bool]:

@@ -7,15 +7,18 @@ the evaluator actors. A stage whose output is already complete is kept, so rerun
 command after an interruption continues where it stopped (`collect --resume` semantics for
 the dataset, finished checkpoints and evaluations are not redone).
 
-Presets: `small` finishes in 5–8 minutes on 2 cores (5.1 min measured idle, 7.8 at load 3.5).
-It runs a few thousand updates per method and a few evaluation episodes per cell: enough for
-every table and figure to hold measured numbers, not for paper-quality policies. `paper` is the
-full study (the paper's dataset, default training lengths, 100 evaluation episodes per cell, 3
-densities, 2 maps, 7 methods and the ablation rows), meant for a cluster (`--address`).
+Presets: `small` runs a few thousand updates per method and a few evaluation episodes per cell
+in minutes: enough for every table and figure to hold measured numbers, not for paper-quality
+policies. `study` is one training seed of the comparison this machine can afford (within 150
+minutes on 2 cores; seeds run separately with `--seed` and merge in `didrive report`). `paper`
+is the full study (the paper's dataset, default training lengths, 100 evaluation episodes per
+cell, 3 densities, 2 maps, 7 methods and the ablation rows), meant for a cluster (`--address`).
+Their measured wall times are in docs/notes/study.md.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -29,12 +32,25 @@ from didrive.platform.tracking import TrackingConfig, tracked_run
 
 @dataclass(frozen=True)
 class Method:
-    """One trained policy of the study: a label, an algorithm and its config overrides."""
+    """One policy of the study: a label, an algorithm and its config overrides; trained, or
+    read off another method's checkpoint with acting overrides (`checkpoint_of`)."""
 
     label: str
     algo: str
     overrides: dict[str, Any] = field(default_factory=dict)
     steps: int = 2_000
+    reward_scale: float | str | None = None
+    """TrainConfig.reward_scale of this method's training (None: TrainConfig's default)."""
+    checkpoint_of: str | None = None
+    """Evaluate this method's checkpoint (a label earlier in the preset) instead of training."""
+    acting: tuple[str, ...] = ()
+    """Dotted acting overrides of the checkpoint's config at evaluation (`checkpoint_of`)."""
+    ablation_row: str | None = None
+    """The Table 3 row these evaluations are (set where acting overrides make the row)."""
+
+    @property
+    def trained(self) -> bool:
+        return self.checkpoint_of is None
 
 
 @dataclass(frozen=True)
@@ -47,15 +63,33 @@ class PipelinePreset:
     eval_densities: tuple[int, ...] = (20, 40, 60)
     eval_episodes: int = 2
     eval_max_steps: int = 300
+    eval_seed: int = 0
+    """Evaluation seed: the same episodes for every method and training seed (paired)."""
+    eval_lockstep: int = 4
+    """EvalConfig.lockstep of the final evaluations."""
     log_every: int = 100
     eval_every: int = 0
+    curve_episodes: int = 1
+    """Episodes of each periodic evaluation during training (the learning curves)."""
     seed: int = 0
+    """Training seed of every method (`didrive pipeline --seed`); the dataset keeps its own."""
     precision: str = "float32"
     """Training arithmetic of every method (TrainConfig.precision)."""
     compile: bool = False
     """Compiled training steps (TrainConfig.compile) for the methods that have them
     (`registry.COMPILABLE`); the others train eager. Worth its compile time on long runs (the
     paper preset)."""
+
+    def __post_init__(self) -> None:
+        labels = [m.label for m in self.methods]
+        if len(set(labels)) != len(labels):
+            raise ValueError(f"preset {self.name}: method labels repeat: {labels}")
+        trained = {m.label: m.algo for m in self.methods if m.trained}
+        for method in self.methods:
+            source = method.checkpoint_of
+            if source is not None and trained.get(source) != method.algo:
+                raise ValueError(f"preset {self.name}: {method.label} reads the checkpoint of "
+                                 f"{source!r}, which is not a trained {method.algo} method here")
 
 
 def _small() -> PipelinePreset:
@@ -120,8 +154,57 @@ def _paper() -> PipelinePreset:
     )
 
 
+STUDY_UPDATES = 12_000
+"""Updates of every trained method of the study preset (DiDrive: 4,000 behaviour + 8,000
+3DICE, so row A, read off the same checkpoint, has had 4,000)."""
+STUDY_REWARD_SCALES: dict[str, float | str] = {"iql": "return_range", "cql": 1.0}
+"""Reward preprocessing of the study's baselines whose settings are in Q units, as their
+references train (docs/notes/study.md, "Settings against the references"): CORL's IQL
+multiplies rewards by horizon / return range (β = 3 assumes a step near 1); CORL's CQL trains
+on raw rewards (α = 5 and the entropy bonus assume raw MuJoCo-scale rewards). TD3-BC,
+Diffusion-QL and DiDrive (`dice_units="relative"`) divide by the Q scale and keep the platform's
+0.05."""
+
+
+def _study() -> PipelinePreset:
+    """One training seed in at most 150 minutes on 2 cores (docs/notes/study.md): the paper's
+    protocol at this machine's scale. Equal updates for every trained method; row A read off
+    DiDrive's checkpoint; 30 paired episodes per cell, 1,000 steps, both maps at 60 vehicles;
+    evaluation seed 1000, unseen by the issue-18 runs that chose DiDrive's defaults."""
+    from didrive.platform.ablation import ROW_A_ACTING
+    from didrive.platform.collect import CollectConfig
+
+    didrive = {"batch_size": 256, "pretrain_steps": 4_000, "critics": 16, "candidates": 32}
+    trained = [  # longest first: Ray starts them in this order on the free CPUs
+        Method("diffusion_ql", "diffusion_ql", {}, STUDY_UPDATES),
+        Method("cql", "cql", {}, STUDY_UPDATES, STUDY_REWARD_SCALES["cql"]),
+        Method("didrive", "didrive", didrive, STUDY_UPDATES),
+        Method("iql", "iql", {}, STUDY_UPDATES, STUDY_REWARD_SCALES["iql"]),
+        Method("td3_bc", "td3_bc", {}, STUDY_UPDATES),
+    ]
+    row_a = Method("didrive-A", "didrive", checkpoint_of="didrive", acting=ROW_A_ACTING,
+                   ablation_row="A")
+    return PipelinePreset(
+        name="study",
+        collect=CollectConfig(map="town03", densities=(20, 40, 60), episodes=300,
+                              shard_episodes=50, max_steps=400, seed=0),
+        methods=(*trained, row_a),
+        eval_maps=("town03", "town05"),
+        eval_densities=(60,),
+        eval_episodes=30,
+        eval_max_steps=1000,
+        eval_seed=1000,
+        eval_lockstep=16,
+        log_every=500,
+        eval_every=2_000,
+        curve_episodes=3,
+    )
+
+
 def _smoke() -> PipelinePreset:
-    """Seconds, for tests: every stage runs for real on a handful of steps."""
+    """Seconds, for tests: every stage runs for real on a handful of steps, row A read off
+    DiDrive's checkpoint included."""
+    from didrive.platform.ablation import ROW_A_ACTING
     from didrive.platform.collect import CollectConfig
 
     return PipelinePreset(
@@ -131,6 +214,8 @@ def _smoke() -> PipelinePreset:
         methods=(
             Method("didrive", "didrive", {"batch_size": 32, "pretrain_steps": 10}, steps=20),
             Method("td3_bc", "td3_bc", {"batch_size": 32}, steps=20),
+            Method("didrive-A", "didrive", checkpoint_of="didrive", acting=ROW_A_ACTING,
+                   ablation_row="A"),
         ),
         eval_densities=(20,),
         eval_episodes=1,
@@ -143,6 +228,7 @@ def _smoke() -> PipelinePreset:
 PRESETS: dict[str, Callable[[], PipelinePreset]] = {
     "smoke": _smoke,
     "small": _small,
+    "study": _study,
     "paper": _paper,
 }
 
@@ -163,6 +249,66 @@ class PipelineResult:
 
 
 Say = Callable[[str], None]
+LOG_NAME = "pipeline.log"
+"""Every line the pipeline says, time-stamped, appended under `out/` (progress included)."""
+PROGRESS_SECONDS = 60.0
+"""How often a long stage says how far it is."""
+
+
+def logged(say: Say, path: Path) -> Say:
+    """`say`, and each line appended to `path` with the wall-clock time."""
+
+    def both(line: str) -> None:
+        say(line)
+        with open(path, "a") as log:
+            log.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {line}\n")
+
+    return both
+
+
+def format_eta(seconds: float) -> str:
+    from didrive.platform.collect.plan import format_seconds
+
+    return format_seconds(seconds) if math.isfinite(seconds) else "unknown"
+
+
+@dataclass
+class Progress:
+    """Work done over time for one job, and the ETA its observed rate gives."""
+
+    total: int
+    first: tuple[float, int] | None = None
+    last: tuple[float, int] | None = None
+
+    def observe(self, done: int, now: float) -> None:
+        if self.first is None:
+            self.first = (now, done)
+        self.last = (now, done)
+
+    def eta(self, fallback_rate: float = math.nan) -> float:
+        """Seconds left: the rate between the first and the last observation, else
+        `fallback_rate` (per second)."""
+        if self.last is None:
+            return math.nan
+        (t0, d0), (t1, d1) = self.first or self.last, self.last
+        rate = (d1 - d0) / (t1 - t0) if t1 > t0 and d1 > d0 else fallback_rate
+        return (self.total - d1) / rate if rate > 0 else math.nan
+
+
+def last_metrics(run_dir: Path) -> dict[str, Any] | None:
+    """The last complete line of a running training's metrics.jsonl (None before the first)."""
+    import json
+
+    path = run_dir / "metrics.jsonl"
+    if not path.is_file():
+        return None
+    lines = path.read_text().splitlines()
+    for line in reversed(lines):
+        try:
+            return json.loads(line)
+        except ValueError:
+            continue  # a line being written
+    return None
 
 
 def run_pipeline(
@@ -181,6 +327,7 @@ def run_pipeline(
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    say = logged(say, out / LOG_NAME)
     started = time.perf_counter()
     stages: dict[str, float] = {}
     params = {"preset": config.name, "methods": ",".join(m.label for m in config.methods),
@@ -205,7 +352,8 @@ def run_pipeline(
             if started_ray:
                 ray.shutdown()
         t0 = time.perf_counter()
-        tables = _report(evaluations, [out / "train" / m.label for m in config.methods],
+        tables = _report(evaluations, [out / "train" / m.label for m in config.methods
+                                       if m.trained],
                          out / "report", child, say)
         stages["report"] = time.perf_counter() - t0
         parent.log_metrics({f"seconds/{k}": v for k, v in stages.items()}, step=0)
@@ -242,12 +390,14 @@ def method_train_config(method: Method, dataset: str, out: str, preset: Pipeline
     from didrive.platform.train import TrainConfig
 
     eval_every = preset.eval_every if preset.eval_every <= method.steps else 0
+    scale = {} if method.reward_scale is None else {"reward_scale": method.reward_scale}
     return TrainConfig(
         algo=method.algo, data=dataset, out=out, steps=method.steps, seed=preset.seed,
         log_every=preset.log_every, checkpoint_every=max(method.steps // 2, 1), progress=False,
-        eval_every=eval_every, eval_episodes=1, eval_vehicles=40, eval_max_steps=200,
-        precision=preset.precision,
+        eval_every=eval_every, eval_episodes=preset.curve_episodes, eval_vehicles=40,
+        eval_max_steps=200, precision=preset.precision,
         compile=preset.compile and algorithm_module(method.algo).ALGORITHM.compilable,
+        **scale,
     )
 
 
@@ -276,6 +426,8 @@ def _train_all(
     done: dict[str, Path] = {}
     pending = {}
     for method in config.methods:
+        if not method.trained:
+            continue
         final = out / method.label / CHECKPOINT_NAME
         if final.is_file():
             say(f"[2/4] train {method.label}: kept {final}")
@@ -284,12 +436,36 @@ def _train_all(
         say(f"[2/4] train {method.label} ({method.algo}, {method.steps} updates)")
         ref = task.remote(method, str(dataset), str(out / method.label), config, tracking)
         pending[ref] = method.label
+    steps = {m.label: m.steps for m in config.methods}
+    progress = {label: Progress(steps[label]) for label in pending.values()}
     while pending:
-        ready, _ = ray.wait(list(pending), num_returns=1)
+        ready, _ = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_SECONDS)
+        if not ready:
+            say("[2/4] " + training_progress(out, sorted(pending.values()), progress))
+            continue
         label = pending.pop(ready[0])
         done[label] = Path(ray.get(ready[0]))
         say(f"[2/4] trained {label}: {done[label]}")
+    for method in config.methods:
+        if method.checkpoint_of is not None:
+            done[method.label] = done[method.checkpoint_of]
     return done
+
+
+def training_progress(out: Path, running: list[str], progress: dict[str, Progress]) -> str:
+    """One line: each unfinished method's updates so far and its ETA (or that it waits)."""
+    now = time.monotonic()
+    parts = []
+    for label in running:
+        line = last_metrics(out / label)
+        if line is None or "step" not in line:
+            parts.append(f"{label} waiting")
+            continue
+        job = progress[label]
+        job.observe(int(line["step"]), now)
+        eta = job.eta(float(line.get("updates_per_s", math.nan)))
+        parts.append(f"{label} {line['step']}/{job.total} ETA {format_eta(eta)}")
+    return "training: " + ", ".join(parts)
 
 
 def _evaluate_all(
@@ -305,10 +481,11 @@ def _evaluate_all(
     from didrive.platform.tracking import summary_metrics
 
     plan = EvalConfig(maps=config.eval_maps, densities=config.eval_densities,
-                      episodes=config.eval_episodes, seed=config.seed,
-                      max_steps=config.eval_max_steps)
+                      episodes=config.eval_episodes, seed=config.eval_seed,
+                      max_steps=config.eval_max_steps, lockstep=config.eval_lockstep)
     directories = []
-    for label, checkpoint in checkpoints.items():
+    for method in config.methods:
+        label, checkpoint = method.label, checkpoints[method.label]
         target = out / label
         directories.append(target)
         if (target / SUMMARY_NAME).is_file():
@@ -316,15 +493,37 @@ def _evaluate_all(
             continue
         cells = len(plan.maps) * len(plan.densities)
         say(f"[3/4] evaluate {label}: {cells} cells x {plan.episodes} episodes")
-        source = PolicySource.from_checkpoint(checkpoint, label)
+        source = PolicySource.from_checkpoint(checkpoint, label, method.acting)
+        if method.ablation_row is not None:
+            source = replace(source, meta={**source.meta, "ablation_row": method.ablation_row})
         tags = {"method": label, **{k: v for k, v in source.meta.items() if k != "checkpoint"}}
         with tracked_run(tracking, "evaluate", f"evaluate-{label}",
-                         {"eval.episodes": plan.episodes, "eval.max_steps": plan.max_steps},
+                         {"eval.episodes": plan.episodes, "eval.max_steps": plan.max_steps,
+                          "eval.seed": plan.seed, "eval.lockstep": plan.lockstep},
                          tags) as run:
-            result = evaluate(source, plan, workers=workers, address=address, out=target)
+            result = evaluate(source, plan, workers=workers, address=address, out=target,
+                              progress=episode_progress(f"[3/4] evaluate {label}", say))
             run.log_metrics(summary_metrics(result.summary), step=0)
             run.log_artifacts(target, "evaluation")
     return directories
+
+
+def episode_progress(prefix: str, say: Say) -> Callable[[int, int], None]:
+    """An evaluation progress callback that says episodes done and the ETA at most once per
+    PROGRESS_SECONDS (and at the end)."""
+    started = time.monotonic()
+    last_said = [started]
+
+    def report(done: int, total: int) -> None:
+        now = time.monotonic()
+        if now - last_said[0] < PROGRESS_SECONDS and done < total:
+            return
+        last_said[0] = now
+        rate = done / (now - started) if now > started else 0.0
+        eta = (total - done) / rate if rate > 0 else math.nan
+        say(f"{prefix}: {done}/{total} episodes, ETA {format_eta(eta)}")
+
+    return report
 
 
 def _report(

@@ -455,13 +455,6 @@ def didrive_stand_in(algo: str, config: Any, acting: bool = False) -> str:
     return f"stand-in: the full paper-size model's figure (this one: {', '.join(changes)})"
 
 
-def eval_lockstep() -> int:
-    """`EvalConfig.lockstep`'s default, which the pipeline's evaluations keep."""
-    from didrive.platform.evaluate.driver import EvalConfig
-
-    return EvalConfig().lockstep
-
-
 def pipeline_plan(preset: Any) -> Plan:
     """The plan of a `didrive.platform.pipeline.PipelinePreset`."""
     from didrive.algorithms.registry import make_config
@@ -471,15 +464,18 @@ def pipeline_plan(preset: Any) -> Plan:
     evaluations = []
     decisions = len(preset.eval_maps) * len(preset.eval_densities) * preset.eval_episodes \
         * preset.eval_max_steps
+    trained = {m.label: m for m in preset.methods}
     for method in preset.methods:
-        config = make_config(method.algo, {}, method.overrides)
-        train = method_train_config(method, "dataset", "out", preset)
-        jobs.append(training_job(method.label, method.algo, config, train))
+        config = make_config(method.algo, {}, trained[method.checkpoint_of or method.label]
+                             .overrides)
+        if method.trained:
+            train = method_train_config(method, "dataset", "out", preset)
+            jobs.append(training_job(method.label, method.algo, config, train))
         evaluations.append(Job(method.label, method.algo, (decision_work(
             f"evaluate {method.label}", method.algo, decisions,
             didrive_stand_in(method.algo, config, acting=True)),)))
     evaluate = EvalStage(tuple(preset.eval_maps), tuple(preset.eval_densities),
-                         preset.eval_episodes, preset.eval_max_steps, eval_lockstep(),
+                         preset.eval_episodes, preset.eval_max_steps, preset.eval_lockstep,
                          tuple(evaluations))
     return Plan("pipeline", preset.name, collect_stage(preset.collect), TrainStage(tuple(jobs)),
                 evaluate)

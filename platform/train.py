@@ -65,9 +65,11 @@ class TrainConfig:
     steps: int = 100_000
     """Gradient updates in total (DiDrive: stage 1 and stage 2 together)."""
     seed: int = 0
-    reward_scale: float = 0.05
+    reward_scale: float | str = 0.05
     """Rewards are multiplied by this before training: a clean step earns ≤ 0.25, a crash −5,
-    which keeps Q ≈ r / (1 − γ) ≈ 20 in the range the networks' defaults suit."""
+    which keeps Q ≈ r / (1 − γ) ≈ 20 in the range the networks' defaults suit. Or
+    "return_range": CORL's IQL preprocessing, resolved from the training episodes
+    (`resolve_reward_scale`), for settings that a reference wrote in Q units."""
     validation_fraction: float = 0.1
     """Episodes held out (by the loader's stratified episode split) from training."""
     log_every: int = 100
@@ -107,8 +109,7 @@ class TrainConfig:
         if self.compile and not algorithm_module(self.algo).ALGORITHM.compilable:
             raise ValueError(f"compile: {self.algo}'s update has no compiled form (these have "
                              f"one: {', '.join(COMPILABLE)}); train it without --compile")
-        if not self.reward_scale > 0:
-            raise ValueError(f"reward_scale: must be > 0, got {self.reward_scale}")
+        check_reward_scale(self.reward_scale)
         if self.eval_every < 0 or self.eval_every % self.log_every:
             raise ValueError(
                 f"eval-every: must be 0 or a multiple of log-every ({self.log_every}), "
@@ -127,6 +128,36 @@ class TrainResult:
     """The NonFiniteLossError message when training stopped early."""
     run_id: str | None = None
     """The MLflow run, when tracked."""
+
+
+RETURN_RANGE = "return_range"
+"""The named reward scale: horizon / (max − min episode return) of the training episodes."""
+
+
+def check_reward_scale(setting: float | str) -> None:
+    if isinstance(setting, str):
+        if setting != RETURN_RANGE:
+            raise ValueError(f"reward_scale: a number > 0 or {RETURN_RANGE!r}, got {setting!r}")
+    elif not setting > 0:
+        raise ValueError(f"reward_scale: must be > 0, got {setting}")
+
+
+def resolve_reward_scale(setting: float | str, dataset: OfflineDataset) -> float:
+    """The factor rewards are multiplied by. "return_range" is horizon / (max − min episode
+    return) over the training episodes, horizon the longest of them: CORL's IQL (and
+    Diffusion-DICE's loader) multiply MuJoCo rewards by 1000 / return range, which puts a
+    typical step near 1, the scale that IQL's β = 3 was chosen at."""
+    check_reward_scale(setting)
+    if not isinstance(setting, str):
+        return float(setting)
+    starts = dataset.episodes[EPISODE_START]
+    in_train = dataset.train_mask[starts]
+    returns = dataset.episodes["episode_return"][in_train]
+    spread = float(returns.max() - returns.min()) if len(returns) else 0.0
+    if not spread > 0:
+        raise ValueError(f"reward_scale {RETURN_RANGE!r}: the training episodes of "
+                         f"{dataset.source} have no return range (all returns equal)")
+    return float(dataset.episodes["length"][in_train].max()) / spread
 
 
 def training_data(dataset: OfflineDataset, reward_scale: float) -> tuple[Transitions, Spec]:
@@ -182,10 +213,12 @@ def train(
         dataset = load_dataset(
             Path(config.data), config.validation_fraction, config.seed, next_observations=False
         )
-    transitions, spec = training_data(dataset, config.reward_scale)
+    reward_scale = resolve_reward_scale(config.reward_scale, dataset)
+    transitions, spec = training_data(dataset, reward_scale)
     algorithm = make_algorithm(config.algo, spec, algorithm_config, seed=config.seed,
                                precision=config.precision, compile=config.compile)
     facts = run_facts(config, algorithm_config)
+    facts["reward_scale_applied"] = reward_scale
     (out / CONFIG_NAME).write_text(yaml.safe_dump(facts, sort_keys=False))
     batch_size = int(algorithm_config.batch_size)
     sampler = torch.Generator().manual_seed(config.seed + 1)

@@ -37,13 +37,23 @@ def test_pipeline_smoke_runs_every_stage_tracked_and_continues(
     assert len(parents) == 1 and parents[0].info.status == "FINISHED"
     children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parents[0].info.run_id]
     kinds = sorted(r.data.tags["kind"] for r in children)
-    assert kinds == ["collect", "evaluate", "evaluate", "report", "train", "train"]
+    assert kinds == ["collect", "evaluate", "evaluate", "evaluate", "report", "train", "train"]
     assert all(r.info.status == "FINISHED" for r in runs)
     train_run = next(r for r in children
                      if r.data.tags["kind"] == "train" and r.data.tags["algorithm"] == "didrive")
     assert train_run.data.tags["ablation_row"] == "E"
     artifacts = [a.path for a in client.list_artifacts(train_run.info.run_id, "checkpoints")]
     assert "checkpoints/checkpoint.pt" in artifacts
+    # Row A is DiDrive's checkpoint acting without guidance: no training of its own, its
+    # evaluation on the same episodes is Table 3's row A.
+    row_a = next(r for r in children if r.data.tags.get("method") == "didrive-A")
+    assert row_a.data.tags["ablation_row"] == "A"
+    assert row_a.data.tags["overrides"] == "guidance_scale=0.0 selection=first"
+    table3 = tables.split("**Table 3")[1]
+    row_a_line = next(line for line in table3.splitlines() if line.startswith("| A |"))
+    assert row_a_line.count("—") == 6
+    log = (out / "pipeline.log").read_text()
+    assert "[2/4] train didrive" in log and "[4/4] report" in log
 
     # The paper's tables straight from the MLflow runs give the same Table 1.
     assert main(["report", "--experiment", "pipe", "--tracking-uri", uri, "--out",

@@ -24,13 +24,12 @@ from pathlib import Path
 from typing import Any
 
 from didrive.algorithms.didrive import STEERING
+from didrive.platform.ablation import ROW_A_ACTING
 from didrive.platform.evaluate.driver import EvalConfig, PolicySource, evaluate, json_safe
 from didrive.platform.evaluate.metrics import paired_difference, summarize
 from didrive.platform.provenance import git_revision, machine
 from didrive.platform.raycluster import init_ray
 
-ROW_A = ("guidance_scale=0.0", "selection=first")
-"""Acting overrides that turn a stage-2 checkpoint into its frozen behaviour model's policy."""
 RULES = ("mean", "lcb", "min", "first")
 
 
@@ -46,7 +45,7 @@ def variants(rules: tuple[str, ...], scales: tuple[float | None, ...]) -> list[V
     if unknown:
         raise ValueError(f"--rules: unknown rule(s) {', '.join(unknown)}; choose from "
                          f"{', '.join(RULES)}")
-    out = [Variant("A", ROW_A)]
+    out = [Variant("A", ROW_A_ACTING)]
     for scale in scales:
         for rule in rules:
             suffix = "" if scale is None else f"-s{scale:g}"

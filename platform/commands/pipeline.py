@@ -45,8 +45,13 @@ def register(commands: Any, bench: Any) -> None:
         help="main job: collect -> train (DiDrive + baselines) -> evaluate both maps -> report",
     )
     pipeline.add_argument("--preset", default="small",
-                          help="small (5-8 min on 2 cores), paper (full study), smoke (tests)")
+                          help="small (minutes), study (one seed of the committed study, <= 150 "
+                          "min on 2 cores), paper (full study, a cluster), smoke (tests)")
     pipeline.add_argument("--out", default="runs/pipeline")
+    pipeline.add_argument("--seed", type=int,
+                          help="training seed of every method (default: the preset's, 0); the "
+                          "dataset and the evaluation episodes stay the preset's, so seeds "
+                          "run in separate sittings pair up in `didrive report`")
     pipeline.add_argument("--workers", type=int, default=2)
     pipeline.add_argument("--address", help="an existing Ray cluster (default: local Ray)")
     pipeline.add_argument("--precision", choices=PRECISIONS,
@@ -71,6 +76,8 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
         config = dataclasses.replace(config, precision=args.precision)
     if args.compile is not None:
         config = dataclasses.replace(config, compile=args.compile)
+    if args.seed is not None:
+        config = dataclasses.replace(config, seed=args.seed)
     if args.plan:
         return plan_pipeline(config, args)
     tracking = tracking_from_args(args)

@@ -28,7 +28,9 @@ def register(commands: Any, bench: Any) -> None:
     train.add_argument("--config", help="YAML file with algorithm settings")
     train.add_argument("--steps", type=int, default=100_000, help="gradient updates in total")
     train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--reward-scale", type=float, default=0.05)
+    train.add_argument("--reward-scale", type=reward_scale_arg, default=0.05,
+                       help="factor on rewards, or return_range (horizon / episode return "
+                       "range of the training split, CORL's IQL preprocessing)")
     train.add_argument("--validation-fraction", type=float, default=0.1)
     train.add_argument("--log-every", type=int, default=100)
     train.add_argument("--checkpoint-every", type=int, default=10_000)
@@ -129,3 +131,16 @@ def cmd_train(args: argparse.Namespace) -> int:
               f"(experiment {args.experiment!r}; `mlflow ui --backend-store-uri "
               f"{tracking.resolved_uri()}`)")
     return 0
+
+
+def reward_scale_arg(text: str) -> float | str:
+    """A number, or the name of a scale resolved from the dataset."""
+    from didrive.platform.train import RETURN_RANGE
+
+    if text.replace("-", "_") == RETURN_RANGE:
+        return RETURN_RANGE
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"a number or {RETURN_RANGE}, got {text!r}") from None
