@@ -23,7 +23,9 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import polars as pl
 
 from didrive.platform.ablation import FULL_MODEL, ROWS
@@ -45,6 +47,38 @@ COLUMNS: tuple[tuple[str, str], ...] = (
     ("success", "SR"),
 )
 MISSING = "—"
+METRIC_LABELS: dict[str, str] = {
+    "success": "success rate",
+    "return": "episode return",
+    "distance": "distance [m]",
+    "collision": "collision rate",
+    "offroad": "off-road rate",
+    "ttc_below_2_5_rate": "share of steps with TTC < 2.5 s",
+    "high_risk_throttle_mean": "throttle in high-risk states",
+    "risk_gate_activation": "risk gate activation",
+    "risk_attention_alignment": "risk attention alignment",
+}
+"""Display names of the metrics in tables and figures."""
+INTERVAL_METRICS: tuple[str, ...] = ("success", "return", "distance", "collision", "offroad")
+"""The columns of the interval tables and the paired differences."""
+REFERENCE = "didrive"
+"""The table key every other method is compared with, pair by pair."""
+
+
+def display_name(key: str) -> str:
+    """A table key as a row name: the method's, or 'DiDrive row X' for an ablation row."""
+    if key in METHODS:
+        return METHODS[key]
+    if key.startswith("didrive[") and key.endswith("]"):
+        return f"DiDrive row {key[8:-1]}"
+    return key
+
+
+def ordered_keys(rows: pl.DataFrame) -> list[str]:
+    """The table keys present: the paper's method order, then ablation rows, then others."""
+    present = set(rows["table_key"].unique().to_list())
+    order = [*METHODS, *(f"didrive[{row}]" for row in ROWS if row != FULL_MODEL)]
+    return [k for k in order if k in present] + sorted(present - set(order))
 
 
 def load_results(paths: Sequence[Path]) -> pl.DataFrame:
@@ -185,6 +219,94 @@ def paper_tables(rows: pl.DataFrame, densities: Sequence[int] = (20, 40, 60)) ->
     }
 
 
+def _format(metric: str, value: float) -> str:
+    if math.isnan(value):
+        return MISSING
+    if metric in ("success", "collision", "offroad"):
+        return f"{100 * value:.0f}"
+    return f"{value:.0f}"
+
+
+def _interval(metric: str, stats: dict[str, float], signed: bool = False) -> str:
+    mean = _format(metric, stats["mean"])
+    if mean == MISSING:
+        return MISSING
+    if signed and not mean.startswith("-"):
+        mean = "+" + mean
+    low, high = _format(metric, stats["ci_low"]), _format(metric, stats["ci_high"])
+    resolved = signed and (stats["ci_low"] > 0 or stats["ci_high"] < 0)
+    text = f"{mean} [{low}, {high}]"
+    return f"**{text}**" if resolved else text
+
+
+def cell_stats(rows: pl.DataFrame, metric: str, seed: int = 0) -> dict[str, float]:
+    """A cell's `seeded_stats`: mean over training seeds of seed means, two-level interval."""
+    from didrive.platform.evaluate.metrics import seeded_stats
+
+    seeds = rows["train_seed"].fill_null(-1).to_numpy()
+    return seeded_stats(rows[metric].cast(pl.Float64).to_numpy(), seeds, seed)
+
+
+def interval_tables(rows: pl.DataFrame) -> str:
+    """Per map and density: every method's metrics with 95 % intervals (over training seeds
+    and episodes), and its paired difference against DiDrive on the same episodes and seeds;
+    a difference whose interval excludes 0 is in bold."""
+    from didrive.platform.evaluate.metrics import paired_difference
+
+    keys = ordered_keys(rows)
+    names = [METRIC_LABELS[m] for m in INTERVAL_METRICS]
+    lines = ["## Intervals and paired differences", "",
+             "Rates in %; mean [95 % bootstrap interval], the interval over training seeds and "
+             "episodes within them. Δ: the method minus DiDrive on the same episodes and "
+             "training seeds; **bold**: an interval that excludes 0.", ""]
+    for (map_name, vehicles), cell in rows.sort("map", "vehicles").group_by(
+            ["map", "vehicles"], maintain_order=True):
+        reference = cell.filter(pl.col("table_key") == REFERENCE)
+        lines += [f"**{map_name}, {vehicles} vehicles**", "",
+                  "| Method | episodes × seeds | " + " | ".join(names)
+                  + " | Δ success vs DiDrive | Δ return vs DiDrive |",
+                  "|" + "---|" * (len(names) + 4)]
+        for key in keys:
+            subset = cell.filter(pl.col("table_key") == key)
+            if subset.is_empty():
+                continue
+            stats = {m: cell_stats(subset, m) for m in INTERVAL_METRICS}
+            seeds = stats["success"]["seeds"]
+            counts = f"{stats['success']['n'] // max(seeds, 1)} × {seeds}"
+            values = [_interval(m, stats[m]) for m in INTERVAL_METRICS]
+            if key == REFERENCE or reference.is_empty():
+                deltas = [MISSING, MISSING]
+            else:
+                (entry,) = paired_difference(subset, reference, ("success", "return"))
+                deltas = [_interval("success", entry["success"], signed=True),
+                          _interval("return", entry["return"], signed=True)]
+            lines.append(f"| {display_name(key)} | {counts} | " + " | ".join(values + deltas)
+                         + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def paired_against_reference(rows: pl.DataFrame) -> list[dict[str, object]]:
+    """Every method's paired difference against DiDrive per (map, vehicles), for
+    aggregates.json."""
+    from didrive.platform.evaluate.metrics import paired_difference
+
+    reference = rows.filter(pl.col("table_key") == REFERENCE)
+    if reference.is_empty():
+        return []
+    out: list[dict[str, object]] = []
+    for key in ordered_keys(rows):
+        subset = rows.filter(pl.col("table_key") == key)
+        if key == REFERENCE:
+            continue
+        try:
+            entries = paired_difference(subset, reference, INTERVAL_METRICS)
+        except ValueError:
+            continue  # no episode in common: not a paired comparison
+        out += [{"method": key, "reference": REFERENCE, **entry} for entry in entries]
+    return out
+
+
 def write_aggregates(rows: pl.DataFrame, out: Path) -> Path:
     """Every cell's metrics with 95 % bootstrap intervals: over episodes, and over training
     seeds where a method was evaluated with more than one (`aggregates.json`)."""
@@ -198,37 +320,55 @@ def write_aggregates(rows: pl.DataFrame, out: Path) -> Path:
     methods = several.filter(pl.col("seeds") > 1)["method"].to_list()
     if methods:
         document["over_seeds"] = across_seeds(seeded.filter(pl.col("method").is_in(methods)))
+    document["paired_vs_didrive"] = paired_against_reference(rows)
     path = out / "aggregates.json"
     path.write_text(json.dumps(json_safe(document), indent=2))
     return path
 
 
+def _read_curve(run: Path) -> list[dict[str, float]]:
+    path = Path(run) / "metrics.jsonl"
+    if not path.is_file():
+        raise ValueError(f"{run}: no metrics.jsonl (not a training run directory)")
+    lines = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+    return [x for x in lines if "eval/return" in x]
+
+
 def learning_curves(run_dirs: Sequence[Path], out: Path) -> Path | None:
-    """Total reward and lane deviation of periodic evaluation over training updates."""
+    """Total reward and lane deviation of periodic evaluation over training updates. Runs of
+    the same method (the same directory name, one per training seed) make one curve: the mean
+    over seeds, with a band of the 95 % bootstrap interval over seeds where there are two or
+    more."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    curves = []
+    from didrive.platform.evaluate.metrics import bootstrap_ci
+
+    by_method: dict[str, list[list[dict[str, float]]]] = {}
     for run in run_dirs:
-        path = Path(run) / "metrics.jsonl"
-        if not path.is_file():
-            raise ValueError(f"{run}: no metrics.jsonl (not a training run directory)")
-        lines = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
-        points = [x for x in lines if "eval/return" in x]
+        points = _read_curve(Path(run))
         if points:
-            curves.append((Path(run).name, points))
-    if not curves:
+            by_method.setdefault(Path(run).name, []).append(points)
+    if not by_method:
         return None
     figure, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for label, points in curves:
-        steps = [p["step"] for p in points]
-        axes[0].plot(steps, [p["eval/return"] for p in points], marker="o", label=label)
-        axes[1].plot(steps, [p["eval/lateral_deviation"] for p in points], marker="o", label=label)
+    panels = (("eval/return", "return"), ("eval/lateral_deviation", "mean |lateral offset| [m]"))
+    for label, seeds in by_method.items():
+        steps = sorted(set.intersection(*(set(p["step"] for p in pts) for pts in seeds)))
+        name = f"{display_name(label)} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})"
+        for axis, (metric, _) in zip(axes, panels, strict=True):
+            values = np.array([[next(p[metric] for p in pts if p["step"] == step)
+                                for step in steps] for pts in seeds], dtype=np.float64)
+            (line,) = axis.plot(steps, np.nanmean(values, axis=0), marker="o", label=name)
+            if len(seeds) > 1:
+                bands = [bootstrap_ci(values[:, i]) for i in range(len(steps))]
+                axis.fill_between(steps, [b[0] for b in bands], [b[1] for b in bands],
+                                  color=line.get_color(), alpha=0.2)
     axes[0].set(title="total reward (periodic evaluation)", xlabel="update", ylabel="return")
-    axes[1].set(title="lane deviation", xlabel="update", ylabel="mean |lateral offset| [m]")
-    axes[0].legend()
+    axes[1].set(title="lane deviation", xlabel="update", ylabel=panels[1][1])
+    axes[0].legend(fontsize=8)
     figure.tight_layout()
     path = out / "learning_curves.png"
     figure.savefig(path, dpi=100)
@@ -243,34 +383,78 @@ PANELS: dict[str, tuple[str, tuple[str, ...]]] = {
 """Panel -> (the 'w/o module' ablation row compared with the full model, its four metrics)."""
 
 
+def _bars(axis: Any, rows: pl.DataFrame, keys: Sequence[str], metric: str) -> None:
+    """One bar per table key: the cell mean with its 95 % interval as an error bar; a key
+    without measured rows reads 'not measured'."""
+    labels, heights, lows, highs = [], [], [], []
+    for key in keys:
+        subset = rows.filter(pl.col("table_key") == key)
+        stats = cell_stats(subset, metric) if not subset.is_empty() else None
+        measured = stats is not None and not math.isnan(stats["mean"])
+        labels.append(display_name(key) if measured else f"{display_name(key)}\n(not measured)")
+        mean = stats["mean"] if measured else 0.0
+        heights.append(mean)
+        lows.append(mean - stats["ci_low"] if measured else 0.0)
+        highs.append(stats["ci_high"] - mean if measured else 0.0)
+    axis.bar(labels, heights, yerr=[lows, highs], capsize=4,
+             color=[f"C{i}" for i in range(len(keys))])
+    axis.set_title(METRIC_LABELS.get(metric, metric), fontsize=9)
+    axis.tick_params(axis="x", labelrotation=30, labelsize=7)
+
+
 def diagnostic_panels(rows: pl.DataFrame, out: Path, vehicles: int = 60) -> list[Path]:
-    """The paper's CMCM and RGSE analysis figures (complex scenario by default)."""
+    """The paper's CMCM and RGSE analysis figures (complex scenario by default), each bar
+    with its 95 % interval."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     paths = []
+    data = rows.filter((pl.col("map") == "town03") & (pl.col("vehicles") == vehicles))
     for name, (without, metrics) in PANELS.items():
-        variants = {"full model": "didrive", f"w/o {name.upper()}": f"didrive[{without}]"}
-        data = rows.filter((pl.col("map") == "town03") & (pl.col("vehicles") == vehicles))
-        figure, axes = plt.subplots(1, 4, figsize=(13, 3.2))
+        figure, axes = plt.subplots(1, 4, figsize=(13, 3.6))
         for axis, metric in zip(axes, metrics, strict=True):
-            heights, labels = [], []
-            for label, key in variants.items():
-                subset = data.filter(pl.col("table_key") == key)
-                value = _mean(subset[metric])
-                heights.append(0.0 if math.isnan(value) else value)
-                labels.append(label if not math.isnan(value) else f"{label}\n(not measured)")
-            axis.bar(labels, heights, color=["tab:blue", "tab:orange"])
-            axis.set_title(metric.replace("_", " "))
-        figure.suptitle(f"{name.upper()} analysis, town03, {vehicles} vehicles")
+            _bars(axis, data, ("didrive", f"didrive[{without}]"), metric)
+        figure.suptitle(f"{name.upper()} analysis, town03, {vehicles} vehicles (full model "
+                        f"against w/o {name.upper()}, row {without}; 95 % intervals)")
         figure.tight_layout()
         path = out / f"{name}_panel.png"
         figure.savefig(path, dpi=100)
         plt.close(figure)
         paths.append(path)
     return paths
+
+
+def comparison_figure(rows: pl.DataFrame, out: Path) -> Path | None:
+    """Success rate, return and off-road rate of every method on each map at the densest
+    traffic measured, with 95 % intervals over training seeds and episodes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if rows.is_empty():
+        return None
+    vehicles = int(rows["vehicles"].max())
+    maps = sorted(rows["map"].unique().to_list())
+    keys = ordered_keys(rows)
+    metrics = ("success", "return", "offroad")
+    figure, axes = plt.subplots(len(maps), len(metrics), figsize=(14, 3.8 * len(maps)),
+                                squeeze=False)
+    for row, map_name in enumerate(maps):
+        data = rows.filter((pl.col("map") == map_name) & (pl.col("vehicles") == vehicles))
+        for column, metric in enumerate(metrics):
+            axis = axes[row][column]
+            _bars(axis, data, keys, metric)
+            axis.set_title(f"{map_name}: {METRIC_LABELS[metric]}", fontsize=9)
+    seeds = rows["train_seed"].n_unique()
+    figure.suptitle(f"{vehicles} vehicles; mean over {seeds} training seed(s), 95 % intervals")
+    figure.tight_layout()
+    path = out / "comparison.png"
+    figure.savefig(path, dpi=100)
+    plt.close(figure)
+    return path
 
 
 def write_report(
@@ -290,6 +474,7 @@ def write_report(
         (out / f"{name}.tex").write_text(table.latex())
         written.append(out / f"{name}.tex")
         markdown.append(table.markdown())
+    markdown.append(interval_tables(rows))
     (out / "tables.md").write_text("\n".join(markdown))
     written.append(out / "tables.md")
     written.append(write_aggregates(rows, out))
@@ -297,4 +482,7 @@ def write_report(
     if curve is not None:
         written.append(curve)
     written += diagnostic_panels(rows, out, panel_vehicles)
+    comparison = comparison_figure(rows, out)
+    if comparison is not None:
+        written.append(comparison)
     return written

@@ -199,6 +199,50 @@ def test_paired_difference_pairs_episodes_by_their_seeds() -> None:
         paired_difference(rows, reference.with_columns(pl.col("seed") + 100))
 
 
+def test_seeded_interval_carries_seed_to_seed_variance() -> None:
+    """Three training seeds that disagree (means 0, 10, 20, tight episodes): the mean of seed
+    means is 10 whatever the episode counts, and the two-level interval is wide where pooling
+    the episodes would pretend it is narrow. One seed reduces to the episode bootstrap."""
+    from didrive.platform.evaluate.metrics import (
+        mean_of_seed_means,
+        seeded_bootstrap_ci,
+        seeded_stats,
+    )
+
+    rng = np.random.default_rng(0)
+    values = np.concatenate([rng.normal(0, 1, 30), rng.normal(10, 1, 60), rng.normal(20, 1, 30)])
+    groups = np.repeat([0, 1, 2], [30, 60, 30])
+    assert mean_of_seed_means(values, groups) == pytest.approx(10, abs=0.5)
+    low, high = seeded_bootstrap_ci(values, groups, seed=0)
+    pooled_low, pooled_high = bootstrap_ci(values, seed=0)
+    assert low < 5 and high > 15  # seeds drawn with replacement: 0..20 in reach
+    assert pooled_high - pooled_low < 0.3 * (high - low)
+    assert seeded_bootstrap_ci(values, groups, seed=0) == (low, high)  # seeded: reproducible
+    one = values[groups == 1]
+    assert seeded_bootstrap_ci(one, np.ones(60), seed=3) == bootstrap_ci(one, seed=3)
+    stats = seeded_stats(values, groups)
+    assert stats["seeds"] == 3 and stats["n"] == 120
+
+
+def test_paired_difference_pairs_training_seeds_too() -> None:
+    """With several training seeds on both sides, an episode pairs with the same episode of
+    the same training seed; the interval then spans the seeds' disagreement."""
+    from didrive.platform.evaluate.metrics import paired_difference
+
+    base = pl.DataFrame({"map": ["town03"] * 4, "vehicles": [60] * 4,
+                         "episode_id": [0, 1, 0, 1], "seed": [5, 6, 5, 6],
+                         "train_seed": [0, 0, 1, 1], "success": [True, False, True, True],
+                         "return": [10.0, 20.0, 30.0, 40.0]})
+    # seed 0 better by 1, seed 1 better by 9 than the reference on every episode
+    shift = pl.when(pl.col("train_seed") == 0).then(1.0).otherwise(9.0)
+    reference = base.with_columns(pl.col("return") - shift)
+    (entry,) = paired_difference(base, reference.reverse())
+    assert entry["pairs"] == 4
+    assert entry["return"]["mean"] == pytest.approx(5.0)
+    assert entry["return"]["seeds"] == 2
+    assert entry["return"]["ci_low"] == pytest.approx(1.0) and entry["return"]["ci_high"] == 9.0
+
+
 def test_bench_steering_compares_rows_a_and_e_on_paired_episodes(
     driving_dataset: Path, checkpoint: Path, tmp_path: Path
 ) -> None:

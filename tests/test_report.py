@@ -65,6 +65,52 @@ def test_tables_show_measured_cells_bold_best_and_dashes(results: dict[str, Path
     assert "wrote" in capsys.readouterr().out
 
 
+def test_seeds_evaluated_apart_merge_into_one_set_of_tables(results: dict[str, Path],
+                                                            tmp_path: Path) -> None:
+    """Per-seed results of separate sittings (here: each method's episodes again as training
+    seed 1, returns shifted) give one table over seeds, intervals over seeds and episodes, and
+    the paired difference of each method against DiDrive's seeds on the same episodes."""
+    import json
+
+    import polars as pl
+
+    from didrive.platform.evaluate.driver import EPISODES_NAME, SUMMARY_NAME
+
+    def as_seed(source: Path, target: Path, seed: int, shift: float, **columns: str) -> Path:
+        target.mkdir(parents=True)
+        rows = pl.read_parquet(source / EPISODES_NAME).with_columns(
+            pl.lit(seed, dtype=pl.Int64).alias("train_seed"), pl.col("return") + shift,
+            *(pl.lit(v).alias(k) for k, v in columns.items()))
+        rows.write_parquet(target / EPISODES_NAME)
+        (target / SUMMARY_NAME).write_text((source / SUMMARY_NAME).read_text())
+        return target
+
+    dirs = []
+    for seed, shift in ((0, 0.0), (1, 100.0)):
+        dirs.append(as_seed(results["td3_bc"], tmp_path / f"s{seed}" / "td3_bc", seed, shift))
+        dirs.append(as_seed(results["iql"], tmp_path / f"s{seed}" / "didrive", seed, 0.0,
+                            algorithm="didrive", ablation_row="E"))
+    assert main(["report", *map(str, dirs), "--out", str(tmp_path / "r"),
+                 "--panel-vehicles", "20"]) == 0
+    tables = (tmp_path / "r" / "tables.md").read_text()
+    table1 = tables.split("**Table 2")[0]
+    assert "Cells measured over: 4 episodes / 2 seed(s)" in table1
+    intervals = tables.split("## Intervals and paired differences")[1]
+    td3 = next(line for line in intervals.splitlines() if line.startswith("| TD3-BC"))
+    assert "| 2 × 2 |" in td3
+    aggregates = json.loads((tmp_path / "r" / "aggregates.json").read_text())
+    (paired,) = [p for p in aggregates["paired_vs_didrive"] if p["method"] == "td3_bc"]
+    assert paired["pairs"] == 4 and paired["return"]["seeds"] == 2
+    own = pl.concat([pl.read_parquet(d / EPISODES_NAME) for d in dirs[0::2]])
+    ref = pl.concat([pl.read_parquet(d / EPISODES_NAME) for d in dirs[1::2]])
+    expected = (own.group_by("train_seed").agg(pl.col("return").mean()).sort("train_seed")
+                ["return"] - ref.group_by("train_seed").agg(pl.col("return").mean())
+                .sort("train_seed")["return"]).mean()
+    assert paired["return"]["mean"] == pytest.approx(expected)
+    assert {a["method"] for a in aggregates["over_seeds"]} == {"td3_bc", "didrive"}
+    assert (tmp_path / "r" / "comparison.png").stat().st_size > 1000
+
+
 def test_side_by_side_video_of_two_checkpoints(results: dict[str, Path], tmp_path: Path) -> None:
     code = main(["report", str(results["td3_bc"]), "--out", str(tmp_path / "r"), "--video",
                  str(results["ckpt_td3_bc"]), str(results["ckpt_iql"]), "--video-steps", "6",

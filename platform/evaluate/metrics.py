@@ -55,6 +55,63 @@ def bootstrap_ci(
     return float(low), float(high)
 
 
+def seed_means(values: np.ndarray, groups: np.ndarray) -> list[np.ndarray]:
+    """The finite values of each group (training seed), groups in sorted order, empty ones
+    dropped."""
+    values = np.asarray(values, dtype=np.float64)
+    groups = np.asarray(groups)
+    out = []
+    for group in np.unique(groups):
+        chosen = values[groups == group]
+        chosen = chosen[np.isfinite(chosen)]
+        if len(chosen):
+            out.append(chosen)
+    return out
+
+
+def mean_of_seed_means(values: np.ndarray, groups: np.ndarray) -> float:
+    """Each training seed's mean over its episodes, averaged over seeds (every seed weighs
+    the same, however many episodes it ran)."""
+    per_seed = seed_means(values, groups)
+    return float(np.mean([v.mean() for v in per_seed])) if per_seed else math.nan
+
+
+def seeded_bootstrap_ci(
+    values: np.ndarray, groups: np.ndarray, seed: int = 0, samples: int = BOOTSTRAP_SAMPLES
+) -> tuple[float, float]:
+    """Percentile interval of `mean_of_seed_means` by a two-level bootstrap: draw training
+    seeds with replacement, then episodes with replacement within each drawn seed. The
+    interval carries both the seed-to-seed and the episode-to-episode variance; with one
+    seed it is the episode bootstrap (`bootstrap_ci`)."""
+    per_seed = seed_means(values, groups)
+    if not per_seed:
+        return math.nan, math.nan
+    if len(per_seed) == 1:
+        return bootstrap_ci(per_seed[0], seed, samples)
+    rng = np.random.default_rng(seed)
+    count = len(per_seed)
+    # draws[b, j]: the seed in slot j of resample b; each slot resamples its episodes afresh
+    draws = rng.integers(0, count, size=(samples, count))
+    totals = np.zeros(samples)
+    for slot in range(count):
+        for index, episodes in enumerate(per_seed):
+            chosen = draws[:, slot] == index
+            if chosen.any():
+                picks = rng.integers(0, len(episodes), size=(int(chosen.sum()), len(episodes)))
+                totals[chosen] += episodes[picks].mean(axis=1)
+    tail = (1 - CONFIDENCE) / 2 * 100
+    low, high = np.percentile(totals / count, [tail, 100 - tail])
+    return float(low), float(high)
+
+
+def seeded_stats(values: np.ndarray, groups: np.ndarray, seed: int = 0) -> dict[str, float]:
+    """{mean, ci_low, ci_high, n (episodes), seeds} of `seeded_bootstrap_ci`."""
+    per_seed = seed_means(values, groups)
+    low, high = seeded_bootstrap_ci(values, groups, seed)
+    return {"mean": mean_of_seed_means(values, groups), "ci_low": low, "ci_high": high,
+            "n": int(sum(len(v) for v in per_seed)), "seeds": len(per_seed)}
+
+
 def iqm(values: np.ndarray) -> float:
     """Interquartile mean: the mean of the middle 50 % (robust to a few outlier episodes)."""
     values = np.sort(np.asarray(values, dtype=np.float64)[np.isfinite(values)])
@@ -114,6 +171,7 @@ def across_seeds(rows: pl.DataFrame, seed: int = 0) -> list[dict[str, Any]]:
 
 PAIR_KEYS: tuple[str, ...] = ("map", "vehicles", "episode_id", "seed")
 """What identifies one episode across methods: the same keys are the same world seed."""
+SEED_KEY = "train_seed"
 
 
 def paired_difference(
@@ -121,10 +179,13 @@ def paired_difference(
     by: Sequence[str] = ("map", "vehicles"), seed: int = 0,
 ) -> list[dict[str, Any]]:
     """Per group: the mean of `rows` minus `reference` over the episodes both ran (paired by
-    PAIR_KEYS), with a percentile bootstrap interval over those episode differences. An
-    interval that excludes 0 is a difference these episodes resolve; pairing removes the
-    episode-to-episode variance that two independent means would carry."""
-    keys = list(PAIR_KEYS)
+    PAIR_KEYS, and by training seed where both carry several), with a bootstrap interval over
+    those differences (`seeded_stats`: over seeds, then episodes). An interval that excludes 0
+    is a difference these episodes resolve; pairing removes the episode-to-episode variance
+    that two independent means would carry."""
+    seeded = all(SEED_KEY in frame.columns and frame[SEED_KEY].drop_nulls().n_unique() > 1
+                 for frame in (rows, reference))
+    keys = [*PAIR_KEYS, SEED_KEY] if seeded else list(PAIR_KEYS)
     left = rows.select([*keys, *metrics])
     right = reference.select([*keys, *metrics])
     joined = left.join(right, on=keys, how="inner", suffix="_reference")
@@ -138,6 +199,7 @@ def paired_difference(
         for metric in metrics:
             diff = (group[metric].cast(pl.Float64)
                     - group[f"{metric}_reference"].cast(pl.Float64)).to_numpy()
-            entry[metric] = _stats(diff, seed)
+            entry[metric] = (seeded_stats(diff, group[SEED_KEY].to_numpy(), seed) if seeded
+                             else _stats(diff, seed))
         out.append(entry)
     return out
