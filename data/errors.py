@@ -1,4 +1,4 @@
-"""The one error a dataset problem raises: a ValueError naming the file and the problem."""
+"""The errors a dataset problem raises: ValueErrors naming the file and the problem."""
 
 from __future__ import annotations
 
@@ -20,3 +20,17 @@ class DatasetError(ValueError):
     def __reduce__(self) -> tuple:
         # Ray and multiprocessing pickle exceptions; rebuild from the two parts, not from str().
         return (type(self), (self.file, self.problem))
+
+
+class ShardChecksumError(DatasetError):
+    """A shard's bytes differ from the sha256 its manifest recorded: it changed after collection
+    (edited, truncated, a disk fault). Raised before h5py sees the file, whose reaction to
+    damaged metadata ranges from a deep traceback to a hang."""
+
+    def __init__(self, file: Path | str, problem: str = "") -> None:
+        super().__init__(
+            file,
+            problem
+            or "sha256 mismatch with manifest.json (changed after collection or corrupt); "
+            "`didrive collect ... --resume` recollects it",
+        )

@@ -5,7 +5,9 @@ arrays do not depend on which collector finished which shard first. The arrays a
 once and filled shard by shard: peak memory is the dataset plus one shard's largest array.
 At the paper's scale (1.1 M steps) `observations` is 1.35 GB and `next_observations` another
 1.35 GB; pass `next_observations=False` to keep only the per-episode final observation and get
-next states through `OfflineDataset.next_observations_at`.
+next states through `OfflineDataset.next_observations_at`. A directory's shards are checked
+against the manifest's sha256 before HDF5 reads them (streamed sha256, about a second per GB:
+docs/notes/dataset.md), so a shard changed after collection is refused by name.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import numpy as np
 
 from didrive.data.errors import DatasetError
 from didrive.data.layout import OBS_DIM
-from didrive.data.manifest import read_manifest
+from didrive.data.manifest import read_manifest, verify_shards
 from didrive.data.schema import EPISODE_FIELDS, EPISODE_START, ROOT_ARRAYS
 from didrive.data.shards import open_shard, read_index, reading
 
@@ -181,14 +183,14 @@ def load_dataset(
 
 
 def shard_paths(path: Path) -> list[Path]:
-    """The shard files of a dataset directory (manifest order) or the file itself."""
+    """The shard files of a dataset directory (manifest order, each verified against its sha256:
+    ShardChecksumError names a changed one) or the file itself."""
     path = Path(path)
     if path.is_dir():
         manifest = read_manifest(path)
-        paths = [path / entry.name for entry in manifest.shards]
-        if not paths:
+        if not manifest.shards:
             raise DatasetError(path / "manifest.json", "manifest lists no shards")
-        return paths
+        return verify_shards(path, manifest)
     if not path.exists():
         raise DatasetError(path, "no such dataset file or directory")
     return [path]

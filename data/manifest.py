@@ -1,20 +1,21 @@
 """The dataset manifest: `manifest.json` next to the shards, listing each one with its checksum.
 
 A dataset directory is complete exactly when its manifest lists every shard file in it and each
-listed file matches its sha256; the manifest is rewritten atomically after every shard.
+listed file matches its sha256; the manifest is rewritten atomically after every shard. Whatever
+reuses a shard (the loader, `collect --resume`, the dataset fingerprint) checks its bytes against
+that sha256 first (`verify_shard`).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
-import secrets
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, TypeGuard
 
-from didrive.data.errors import DatasetError
+from didrive.data.atomic import write_text_atomic
+from didrive.data.errors import DatasetError, ShardChecksumError
 from didrive.data.shards import ShardSummary
 
 MANIFEST_NAME = "manifest.json"
@@ -74,22 +75,37 @@ def file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def write_manifest(directory: Path, manifest: DatasetManifest) -> Path:
-    """Write `directory/manifest.json` atomically (temporary file, fsync, os.replace)."""
-    directory = Path(directory)
-    path = directory / MANIFEST_NAME
-    tmp = directory / f".{MANIFEST_NAME}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-    text = json.dumps(manifest.to_dict(), indent=1, sort_keys=True) + "\n"
+_VERIFIED: set[tuple[int, int, int, int, str]] = set()
+"""Shards whose bytes matched their sha256 in this process, by (device, inode, size, mtime_ns,
+sha256): loading a dataset and fingerprinting it then hash each shard once, and any rewrite of
+the file (new inode or mtime) is hashed again."""
+
+
+def verify_shard(directory: Path, entry: ShardEntry) -> Path:
+    """The shard's path once its bytes match `entry.sha256`; DatasetError when it is missing,
+    ShardChecksumError when it differs (before any HDF5 library reads it)."""
+    path = Path(directory) / entry.name
     try:
-        with open(tmp, "w") as handle:
-            handle.write(text)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+        stat = path.stat()
+    except FileNotFoundError:
+        raise DatasetError(path, "missing shard: in manifest.json but not on disk") from None
+    key = (stat.st_dev, stat.st_ino, stat.st_size, stat.st_mtime_ns, entry.sha256)
+    if key not in _VERIFIED:
+        if file_sha256(path) != entry.sha256:
+            raise ShardChecksumError(path)
+        _VERIFIED.add(key)
     return path
+
+
+def verify_shards(directory: Path, manifest: DatasetManifest) -> list[Path]:
+    """Every listed shard verified (`verify_shard`), in manifest order."""
+    return [verify_shard(directory, entry) for entry in manifest.shards]
+
+
+def write_manifest(directory: Path, manifest: DatasetManifest) -> Path:
+    """Write `directory/manifest.json` atomically."""
+    text = json.dumps(manifest.to_dict(), indent=1, sort_keys=True)
+    return write_text_atomic(Path(directory) / MANIFEST_NAME, text + "\n")
 
 
 def read_manifest(directory: Path) -> DatasetManifest:
@@ -134,6 +150,11 @@ def _parse_shard(path: Path, position: int, entry: Any) -> ShardEntry:
         raise DatasetError(path, f"{where} ({name}): 'episode_ids' must be a list of integers")
     if not _is_int(steps) or steps < 0:
         raise DatasetError(path, f"{where} ({name}): 'steps' must be a non-negative integer")
+    if sha is None:
+        raise DatasetError(
+            path, f"{where} ({name}): no 'sha256' (a manifest this code cannot verify); "
+            "recollect the dataset"
+        )
     if not isinstance(sha, str) or len(sha) != 64:
         raise DatasetError(path, f"{where} ({name}): 'sha256' must be 64 hex digits")
     return ShardEntry(name=name, episode_ids=list(ids), steps=steps, sha256=sha)

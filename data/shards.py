@@ -19,8 +19,6 @@ surfaces as a read error instead of silently wrong numbers.
 from __future__ import annotations
 
 import json
-import os
-import secrets
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -30,6 +28,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from didrive.data.atomic import TMP_SUFFIX, atomic_path
 from didrive.data.checks import episode_problems, nonfinite_problem
 from didrive.data.errors import DatasetError
 from didrive.data.layout import layout_table
@@ -47,8 +46,6 @@ from didrive.data.schema import (
 
 SHARD_SUFFIXES: tuple[str, ...] = (".h5", ".hdf5")
 """File endings treated as shards when a dataset directory is scanned."""
-TMP_SUFFIX = ".tmp"
-"""Unfinished writes are `.<name>.<pid>.<random>.tmp` next to the target; never a shard name."""
 COMPRESSION = "gzip"
 COMPRESSION_LEVEL = 4
 CHUNK_BYTES = 1 << 19
@@ -84,16 +81,8 @@ def write_shard(
     path = Path(path)
     _check_records(episodes)
     _check_attrs(attrs)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}{TMP_SUFFIX}")
-    try:
-        with h5py.File(tmp, "w", libver=LIBVER) as file:
-            _write_contents(file, episodes, attrs)
-        _fsync(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync(path.parent)
+    with atomic_path(path) as tmp, h5py.File(tmp, "w", libver=LIBVER) as file:
+        _write_contents(file, episodes, attrs)
     return ShardSummary(
         path, tuple(r.meta.episode_id for r in episodes), sum(r.meta.length for r in episodes)
     )
@@ -194,14 +183,6 @@ def _encode_attr(key: str, value: Any) -> Any:
     if isinstance(value, str | bool | int | float | np.integer | np.floating | np.bool_):
         return value
     raise ValueError(f"write_shard: attr {key!r} has unsupported type {type(value).__name__}")
-
-
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 # -- reading ------------------------------------------------------------------------------------

@@ -19,7 +19,7 @@ import numpy as np
 from didrive.data.checks import episode_problems, nonfinite_problem
 from didrive.data.errors import DatasetError
 from didrive.data.layout import layout_table
-from didrive.data.manifest import MANIFEST_NAME, DatasetManifest, file_sha256, read_manifest
+from didrive.data.manifest import MANIFEST_NAME, DatasetManifest, read_manifest, verify_shard
 from didrive.data.schema import (
     EPISODE_START,
     INFO_ARRAYS,
@@ -276,13 +276,11 @@ def _listed_shards(
             yield [DatasetError(directory / MANIFEST_NAME, f"{entry.name} listed twice")], None
             continue
         seen.add(entry.name)
-        if not path.is_file():
-            yield [DatasetError(path, "missing shard: in manifest.json but not on disk")], None
-            continue
-        if file_sha256(path) != entry.sha256:
+        try:
             # Known-damaged bytes are not handed to HDF5: corrupt metadata can make it spin.
-            message = "sha256 mismatch with manifest.json (file changed or corrupt)"
-            yield [DatasetError(path, message)], None
+            verify_shard(directory, entry)
+        except DatasetError as error:
+            yield [error], None
             continue
         summary, problems = validate_shard(path)
         if summary is not None:

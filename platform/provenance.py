@@ -12,7 +12,7 @@ from importlib import metadata
 from pathlib import Path
 
 from didrive.data.errors import DatasetError
-from didrive.data.manifest import file_sha256, read_manifest
+from didrive.data.manifest import file_sha256, read_manifest, verify_shards
 
 PACKAGES: tuple[str, ...] = ("didrive", "numpy", "torch", "gymnasium", "highway-env", "h5py", "ray")
 
@@ -49,13 +49,20 @@ def git_revision() -> str:
 
 
 def dataset_fingerprint(path: Path) -> str:
-    """16 hex digits: a hash of the shard checksums in the manifest (or of the one shard file)."""
+    """16 hex digits: a hash of the shards' names and bytes (or of the one shard file).
+
+    Each shard is hashed and checked against the manifest (ShardChecksumError names one that
+    changed), so a fingerprint always describes the bytes on disk, never only what the manifest
+    claims; the value equals the manifest-derived one of an intact dataset.
+    """
     path = Path(path)
     if not path.exists():
         raise DatasetError(path, "no such dataset file or directory")
     digest = hashlib.sha256()
     if path.is_dir():
-        for entry in sorted(read_manifest(path).shards, key=lambda entry: entry.name):
+        manifest = read_manifest(path)
+        verify_shards(path, manifest)
+        for entry in sorted(manifest.shards, key=lambda entry: entry.name):
             digest.update(f"{entry.name}:{entry.sha256}\n".encode())
     else:
         digest.update(file_sha256(path).encode())

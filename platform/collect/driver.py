@@ -34,13 +34,14 @@ from typing import Any
 import ray
 from ray.exceptions import RayActorError, RayTaskError
 
-from didrive.data.errors import DatasetError
+from didrive.data.errors import DatasetError, ShardChecksumError
 from didrive.data.manifest import (
     MANIFEST_NAME,
     DatasetManifest,
     ShardEntry,
     file_sha256,
     read_manifest,
+    verify_shard,
     write_manifest,
 )
 from didrive.data.schema import (
@@ -220,13 +221,16 @@ def check_plan(manifest: DatasetManifest, config: CollectConfig, out: Path) -> N
         )
 
 
-def prepare_output(plan: CollectionPlan, out: Path, resume: bool) -> dict[int, ShardEntry]:
+def prepare_output(
+    plan: CollectionPlan, out: Path, resume: bool, log: Callable[[str], None] | None = None
+) -> dict[int, ShardEntry]:
     """Check `out` against the plan and return the complete shards to keep, by index.
 
     A directory with a dataset needs `resume`; with it, leftover temporary files are deleted,
-    shards listed in the manifest are kept if their file exists, and shard files written after
-    the last manifest update are kept if shard_summary reads them with the planned episode ids.
-    Anything else under a planned shard name is deleted and redone.
+    shards listed in the manifest are kept if their bytes match the manifest's sha256, and shard
+    files written after the last manifest update are kept if shard_summary reads them with the
+    planned episode ids. Anything else under a planned shard name (a shard changed after
+    collection included) is deleted and redone; `log` hears about each changed one.
     """
     config = plan.config
     if out.exists() and not out.is_dir():
@@ -251,7 +255,10 @@ def prepare_output(plan: CollectionPlan, out: Path, resume: bool) -> dict[int, S
         path = out / shard.name
         entry = listed.get(shard.name)
         if entry is not None and path.exists() and tuple(entry.episode_ids) == shard.episode_ids:
-            kept[shard.index] = entry
+            if _intact(out, entry, log):
+                kept[shard.index] = entry
+            else:
+                path.unlink()
         elif path.exists():
             found = _complete_shard(path, shard)
             if found is None:
@@ -271,6 +278,18 @@ def _read_manifest_for_resume(out: Path) -> DatasetManifest:
         return read_manifest(out)
     except DatasetError as error:
         raise ValueError(f"--resume: {error}") from None
+
+
+def _intact(out: Path, entry: ShardEntry, log: Callable[[str], None] | None) -> bool:
+    """Whether a listed shard's bytes still match the manifest's sha256."""
+    try:
+        verify_shard(out, entry)
+    except ShardChecksumError:
+        if log is not None:
+            log(f"resume: {out / entry.name} differs from its sha256 in {MANIFEST_NAME} "
+                "(changed after collection); recollecting it")
+        return False
+    return True
 
 
 def _complete_shard(path: Path, shard: ShardPlan) -> ShardEntry | None:
@@ -352,7 +371,7 @@ def collect(
     options = options or RunOptions()
     out = Path(out)
     plan = make_plan(config)
-    kept = prepare_output(plan, out, options.resume)
+    kept = prepare_output(plan, out, options.resume, log)
     manifest = new_manifest(config, kept.values())
     write_manifest(out, manifest)
     result = CollectResult(out=out, manifest=manifest, shards_kept=sorted(kept))

@@ -11,7 +11,6 @@ once, so no episode is lost or counted twice.
 
 from __future__ import annotations
 
-import json
 import os
 import tempfile
 import time
@@ -24,6 +23,7 @@ import polars as pl
 import ray
 from ray.exceptions import RayActorError, RayTaskError
 
+from didrive.data.atomic import atomic_path, write_json_atomic
 from didrive.platform.evaluate.episode import (
     EnvPool,
     EvalEpisode,
@@ -341,7 +341,8 @@ def finish(
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        frame.write_parquet(out / EPISODES_NAME)
+        with atomic_path(out / EPISODES_NAME) as tmp:
+            frame.write_parquet(tmp)
         policy_seconds = float(frame["policy_seconds"].sum())
         document = {
             "method": source.label,
@@ -357,7 +358,7 @@ def finish(
             "package_versions": package_versions(),
             "summary": summary,
         }
-        (out / SUMMARY_NAME).write_text(json.dumps(json_safe(document), indent=2))
+        write_json_atomic(out / SUMMARY_NAME, json_safe(document), indent=2)
     return result
 
 
