@@ -174,6 +174,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "evaluate",
     "report",
     "pipeline",
+    "study",
     "sweep",
     "bench_train",
     "bench_policy",

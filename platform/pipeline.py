@@ -328,6 +328,7 @@ def run_pipeline(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     say = logged(say, out / LOG_NAME)
+    say(f"[0/4] pipeline {config.name}, training seed {config.seed}, into {out}")
     started = time.perf_counter()
     stages: dict[str, float] = {}
     params = {"preset": config.name, "methods": ",".join(m.label for m in config.methods),
@@ -536,4 +537,5 @@ def _report(
         written = write_report(evaluations, out, runs)
         for path in written:
             run.log_artifact(path, "report")
+    say(f"[4/4] report: {len(written)} files")
     return out / "tables.md"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -10,6 +11,7 @@ from mlflow import MlflowClient
 from didrive.algorithms.registry import ALGORITHM_NAMES, make_config
 from didrive.platform.cli import main
 from didrive.platform.pipeline import PRESETS, method_train_config, preset
+from didrive.platform.study import export_seed, rebuild_report, stage_seconds
 
 
 def test_pipeline_smoke_runs_every_stage_tracked_and_continues(
@@ -65,6 +67,42 @@ def test_pipeline_smoke_runs_every_stage_tracked_and_continues(
     assert main(args) == 0
     again = capsys.readouterr().out
     assert "train didrive: kept" in again and "evaluate td3_bc: kept" in again
+
+    # The study's export keeps what the tables are built from, and its report rebuilds from
+    # those files alone to the same tables.
+    results = tmp_path / "results"
+    export_seed(out, results / "seed0", "didrive pipeline --preset smoke")
+    assert not list(results.rglob("*.pt")) and not list(results.rglob("*.h5"))
+    provenance = json.loads((results / "seed0" / "provenance.json").read_text())
+    assert provenance["training_seed"] == [0] and provenance["machine"]
+    assert provenance["stage_seconds"]["train"] > 0
+    rebuild_report(results)
+    rebuilt = (results / "report" / "tables.md").read_text()
+    assert rebuilt.split("## Intervals")[0] == tables.split("## Intervals")[0]
+
+
+def test_stage_seconds_count_each_sitting_and_no_gap_between() -> None:
+    log = """2026-12-18 10:00:00 [0/4] pipeline study, training seed 0, into x
+2026-12-18 10:00:00 [1/4] collect 300 episodes into x/dataset
+2026-12-18 10:05:00 [2/4] train didrive (didrive, 12000 updates)
+2026-12-18 10:35:00 [2/4] training: didrive 6000/12000 ETA 30 min
+2026-12-18 12:00:00 [0/4] pipeline study, training seed 0, into x
+2026-12-18 12:00:00 [1/4] collect 300 episodes into x/dataset (resuming)
+2026-12-18 12:00:30 [2/4] train didrive (didrive, 12000 updates)
+2026-12-18 12:40:30 [2/4] trained didrive: x
+2026-12-18 12:40:30 [3/4] evaluate didrive: 2 cells x 30 episodes
+2026-12-18 12:50:30 [4/4] report into x/report
+2026-12-18 12:50:40 [4/4] report: 9 files
+not a stamped line
+"""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "pipeline.log"
+        path.write_text(log)
+        seconds = stage_seconds(path)
+    assert seconds == {"collect": 330.0, "train": 1800.0 + 2400.0, "evaluate": 600.0,
+                       "report": 10.0}
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))

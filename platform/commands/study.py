@@ -1,0 +1,46 @@
+"""`didrive study --seed N [--runs DIR] [--results DIR]`: one seed of the committed study."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+DEFAULT_RUNS = "runs/study"
+DEFAULT_RESULTS = "docs/results/study"
+
+
+def register(commands: Any, bench: Any) -> None:
+    """Add `study`."""
+    from didrive.platform.tracking import add_tracking_arguments
+
+    del bench
+    study = commands.add_parser(
+        "study",
+        help="one training seed of the study preset (continues an interrupted one), its "
+        "summaries exported and the report over every exported seed rebuilt",
+    )
+    study.add_argument("--seed", type=int, required=True, help="training seed")
+    study.add_argument("--runs", default=DEFAULT_RUNS,
+                       help=f"pipeline runs, one seedN/ each (default {DEFAULT_RUNS})")
+    study.add_argument("--results", default=DEFAULT_RESULTS,
+                       help=f"exported summaries and the report (default {DEFAULT_RESULTS})")
+    study.add_argument("--workers", type=int, default=2)
+    study.add_argument("--address", help="an existing Ray cluster (default: local Ray)")
+    add_tracking_arguments(study)
+    study.set_defaults(func=cmd_study)
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    from didrive.platform.study import run_study_seed
+    from didrive.platform.tracking import tracking_from_args
+
+    tracking = tracking_from_args(args)
+    if not tracking.enabled:
+        raise ValueError("study: tracking is part of the study; drop --no-tracking")
+    written = run_study_seed(args.seed, Path(args.runs), Path(args.results), tracking,
+                             workers=args.workers, address=args.address, argv=sys.argv[1:])
+    for path in written:
+        print(f"wrote {path}")
+    return 0

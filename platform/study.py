@@ -1,0 +1,136 @@
+"""The committed study: one training seed per sitting, its small summaries kept in the repo,
+and the tables over every seed rebuilt from them.
+
+`didrive study --seed N` runs (or continues) `didrive pipeline --preset study --seed N` under
+`runs/study/seedN/`, then copies what the tables and figures are built from into
+`docs/results/study/seedN/` (no dataset, no checkpoint):
+- `eval/<method>/episodes.parquet` and `summary.json`: every evaluation episode's row;
+- `train/<method>/config.yaml` and `metrics.jsonl`: settings, revision and learning curves;
+- `pipeline.log` and `provenance.json`: the command, the git revision, the machine, and the
+  wall time of each stage (from the log's time stamps, so sittings that continued a seed after
+  an interruption still count every stage once, and the interruption not at all).
+Then `didrive report` over every exported seed writes `docs/results/study/report/`; the same
+command rebuilds it from the committed files alone (`report_command`).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import shutil
+from collections.abc import Sequence
+from dataclasses import replace
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from didrive.platform.pipeline import LOG_NAME, Say, preset, run_pipeline
+from didrive.platform.tracking import TrackingConfig
+
+STUDY_PRESET = "study"
+KEPT_FILES: dict[str, tuple[str, ...]] = {
+    "eval": ("episodes.parquet", "summary.json"),
+    "train": ("config.yaml", "metrics.jsonl"),
+}
+"""Per stage directory of a pipeline run: the files of each method that the report reads."""
+PROVENANCE_NAME = "provenance.json"
+STAGES = ("collect", "train", "evaluate", "report")
+"""The pipeline's stages in the order its log numbers them ([1/4] … [4/4])."""
+
+
+def stage_seconds(log: Path) -> dict[str, float]:
+    """Wall seconds of each stage from a pipeline log: a stage runs from its first line to the
+    next stage's first line (the report to the log's last line). A stage a later sitting kept
+    ("kept …") costs that sitting's seconds only; a gap between sittings counts for none."""
+    stamped = []
+    for line in log.read_text().splitlines():
+        try:
+            when = datetime.strptime(line[:19], "%Y-%m-%d %H:%M:%S")
+        except ValueError:
+            continue
+        text = line[20:]
+        stage = next((i for i in range(-1, len(STAGES)) if text.startswith(f"[{i + 1}/")), None)
+        if stage is not None:
+            stamped.append((when, stage))
+    seconds = dict.fromkeys(STAGES, 0.0)
+    for (when, stage), (after, next_stage) in itertools.pairwise(stamped):
+        # a sitting starts with [0/4] (or, in older logs, again at an earlier stage): no time
+        # is counted across the gap before it
+        if stage >= 0 and next_stage >= stage:
+            seconds[STAGES[stage]] += (after - when).total_seconds()
+    return seconds
+
+
+def export_seed(run: Path, into: Path, command: str) -> Path:
+    """Copy one pipeline run's summaries into `into` with its provenance; returns `into`."""
+    from didrive.platform.provenance import machine
+
+    log = run / LOG_NAME
+    if not log.is_file():
+        raise ValueError(f"{run}: no {LOG_NAME} (not a pipeline run directory)")
+    revisions, seeds = set(), set()
+    for stage, names in KEPT_FILES.items():
+        for method in sorted(p for p in (run / stage).iterdir() if p.is_dir()):
+            target = into / stage / method.name
+            target.mkdir(parents=True, exist_ok=True)
+            for name in names:
+                if not (method / name).is_file():
+                    raise ValueError(f"{method}: no {name}; finish the run first")
+                shutil.copy2(method / name, target / name)
+            if stage == "train":
+                facts = yaml.safe_load((method / "config.yaml").read_text())
+                revisions.add(str(facts.get("git_revision")))
+                seeds.add(int(facts["train"]["seed"]))
+    shutil.copy2(log, into / LOG_NAME)
+    seconds = stage_seconds(log)
+    provenance: dict[str, Any] = {
+        "command": command,
+        "git_revision": sorted(revisions),
+        "training_seed": sorted(seeds),
+        "machine": machine(),
+        "stage_seconds": seconds,
+        "total_seconds": sum(seconds.values()),
+    }
+    (into / PROVENANCE_NAME).write_text(json.dumps(provenance, indent=2) + "\n")
+    return into
+
+
+def exported_seeds(results: Path) -> list[Path]:
+    return sorted(p for p in results.glob("seed*") if (p / PROVENANCE_NAME).is_file())
+
+
+def report_command(results: Path) -> str:
+    """The command that rebuilds the study's report from its committed summaries."""
+    return (f"didrive report {results}/seed*/eval/* --runs {results}/seed*/train/* "
+            f"--out {results}/report")
+
+
+def rebuild_report(results: Path) -> list[Path]:
+    """`didrive report` over every exported seed, into `results/report`."""
+    from didrive.platform.report import write_report
+
+    seeds = exported_seeds(results)
+    if not seeds:
+        raise ValueError(f"{results}: no exported seed (seed*/{PROVENANCE_NAME})")
+    evaluations = [p for seed in seeds for p in sorted((seed / "eval").iterdir())]
+    runs = [p for seed in seeds for p in sorted((seed / "train").iterdir())]
+    return write_report(evaluations, results / "report", runs)
+
+
+def run_study_seed(
+    seed: int, runs: Path, results: Path, tracking: TrackingConfig, *, workers: int = 2,
+    address: str | None = None, say: Say = print, argv: Sequence[str] = (),
+) -> list[Path]:
+    """Run (or continue) one seed of the study, export it, rebuild the report over seeds."""
+    config = replace(preset(STUDY_PRESET), seed=seed)
+    run = runs / f"seed{seed}"
+    run_pipeline(config, run, tracking, workers=workers, address=address, say=say)
+    command = " ".join(["didrive", *argv]) if argv else f"didrive study --seed {seed}"
+    export_seed(run, results / f"seed{seed}", command)
+    written = rebuild_report(results)
+    say(f"study: seed {seed} exported to {results / f'seed{seed}'}; report over "
+        f"{len(exported_seeds(results))} seed(s) in {results / 'report'} "
+        f"(rebuild: {report_command(results)})")
+    return written
