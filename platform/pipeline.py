@@ -454,13 +454,17 @@ def _train_all(
 
 
 def training_progress(out: Path, running: list[str], progress: dict[str, Progress]) -> str:
-    """One line: each unfinished method's updates so far and its ETA (or that it waits)."""
+    """One line: each unfinished method's updates so far and its ETA (or that it has started
+    and not logged yet, or waits for a CPU)."""
+    from didrive.platform.train import CONFIG_NAME
+
     now = time.monotonic()
     parts = []
     for label in running:
         line = last_metrics(out / label)
         if line is None or "step" not in line:
-            parts.append(f"{label} waiting")
+            started = (out / label / CONFIG_NAME).is_file()  # written as training starts
+            parts.append(f"{label} {'started' if started else 'queued'}")
             continue
         job = progress[label]
         job.observe(int(line["step"]), now)

@@ -129,3 +129,22 @@ def test_every_preset_method_resolves_to_a_valid_config(name: str) -> None:
         assert compiled == {method.label for method in config.methods
                             if method.algo not in ("qgpo", "diffusion_ql")}
         assert "didrive-A" in compiled and "optidice" in compiled  # ablation rows too
+
+
+def test_training_progress_names_each_job_and_its_eta(tmp_path: Path) -> None:
+    from didrive.platform.pipeline import Progress, training_progress
+
+    (tmp_path / "cql").mkdir()
+    (tmp_path / "cql" / "config.yaml").write_text("train: {}\n")
+    (tmp_path / "iql").mkdir()
+    (tmp_path / "iql" / "config.yaml").write_text("train: {}\n")
+    (tmp_path / "iql" / "metrics.jsonl").write_text(
+        '{"step": 500, "updates_per_s": 10.0}\n{"step": 1000, "updates_per_s": 10.0}\n{"st')
+    jobs = {"cql": Progress(4000), "iql": Progress(4000), "td3_bc": Progress(4000)}
+    line = training_progress(tmp_path, ["cql", "iql", "td3_bc"], jobs)
+    # a half-written last line is skipped; the ETA falls back to the logged rate at first
+    assert line == "training: cql started, iql 1000/4000 ETA 5 min, td3_bc queued"
+    progress = Progress(100)
+    progress.observe(10, now=0.0)
+    progress.observe(30, now=10.0)
+    assert progress.eta() == 35.0  # 70 left at the observed 2 per second
