@@ -151,6 +151,13 @@ class Algorithm(Protocol):
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None: ...
 
+    def training_state(self) -> dict[str, Any]:
+        """State that continuing training needs beyond `state_dict` and acting does not (kept
+        in the resumable step checkpoints only)."""
+        ...
+
+    def load_training_state(self, state: Mapping[str, Any]) -> None: ...
+
     def set_precision(self, precision: str) -> None:
         """"float32" or "bfloat16" mixed-precision training (`AgentBase.autocast`)."""
         ...
@@ -317,6 +324,13 @@ class AgentBase:
             optimizer.load_state_dict(state["optimizers"][name])
         self.updates = int(state["updates"])
         self.generator.set_state(state["generator"])
+
+    def training_state(self) -> dict[str, Any]:
+        """None beyond the state dict for most algorithms."""
+        return {}
+
+    def load_training_state(self, state: Mapping[str, Any]) -> None:
+        del state
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         return [p for p in self.nets.parameters() if p.requires_grad]

@@ -51,9 +51,12 @@ class Checkpoint:
 
 
 def save_checkpoint(
-    path: Path | str, algorithm: Algorithm, step: int, meta: Mapping[str, Any] | None = None
+    path: Path | str, algorithm: Algorithm, step: int, meta: Mapping[str, Any] | None = None,
+    trainer: Mapping[str, Any] | None = None,
 ) -> Path:
-    """Write atomically (temporary file, then rename): a crash never leaves half a checkpoint."""
+    """Write atomically (temporary file, then rename): a crash never leaves half a checkpoint.
+    `trainer`: what a resumed training needs beyond the weights (its generators, the
+    algorithm's training-only state); kept out of the final checkpoint that acting reads."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
@@ -66,6 +69,8 @@ def save_checkpoint(
         "meta": dict(meta or {}),
         "state": algorithm.state_dict(),
     }
+    if trainer is not None:
+        payload["trainer"] = dict(trainer)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     torch.save(payload, tmp)
     os.replace(tmp, path)

@@ -196,6 +196,16 @@ class QGPO(AgentBase):
         super().load_state_dict(state)
         self.support_cache.clear()  # drawn from the replaced behaviour model
 
+    def training_state(self) -> dict[str, Any]:
+        """The support actions drawn so far: a resumed run reuses them instead of drawing new
+        ones from another point of the generator's stream."""
+        return {"support_actions": self.support_cache.actions,
+                "support_filled": self.support_cache.filled}
+
+    def load_training_state(self, state: Mapping[str, Any]) -> None:
+        self.support_cache.actions = state["support_actions"].clone()
+        self.support_cache.filled = state["support_filled"].clone()
+
     def _due(self) -> tuple[bool, bool, bool]:
         cfg, step = self.config, self.updates
         behavior = cfg.behavior_updates is None or step < cfg.behavior_updates

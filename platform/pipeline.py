@@ -384,17 +384,26 @@ def _collect(
     return out
 
 
+CHECKPOINTS_PER_RUN = 10
+"""Step checkpoints per training job: a preempted or killed job resumes from the latest, losing
+at most a tenth of its updates."""
+
+
 def method_train_config(method: Method, dataset: str, out: str, preset: PipelinePreset) -> Any:
     """The TrainConfig of one method's job: the preset's seed, logging, evaluation, precision,
-    and compiled steps where the method has them."""
+    and compiled steps where the method has them. A job that finds its directory from an
+    earlier attempt (a retried task, a rerun pipeline) resumes it from its latest checkpoint,
+    or starts it over where it had none."""
     from didrive.algorithms.registry import algorithm_module
-    from didrive.platform.train import TrainConfig
+    from didrive.platform.train import TrainConfig, continuing
 
     eval_every = preset.eval_every if preset.eval_every <= method.steps else 0
     scale = {} if method.reward_scale is None else {"reward_scale": method.reward_scale}
     return TrainConfig(
         algo=method.algo, data=dataset, out=out, steps=method.steps, seed=preset.seed,
-        log_every=preset.log_every, checkpoint_every=max(method.steps // 2, 1), progress=False,
+        log_every=preset.log_every, progress=False,
+        checkpoint_every=max(method.steps // CHECKPOINTS_PER_RUN, 1),
+        existing=continuing(Path(out)),
         eval_every=eval_every, eval_episodes=preset.curve_episodes, eval_vehicles=40,
         eval_max_steps=200, precision=preset.precision,
         compile=preset.compile and algorithm_module(method.algo).ALGORITHM.compilable,

@@ -39,7 +39,7 @@ def rerun_run(run_id: str, out: Path, tracking: TrackingConfig) -> tuple[str, Pa
     known = {f.name for f in fields(TrainConfig)}
     train = TrainConfig(**{k: v for k, v in facts["train"].items() if k in known})
     target = Path(out) / f"rerun-{run_id[:8]}"
-    train = replace(train, out=str(target), progress=False)
+    train = replace(train, out=str(target), progress=False, existing="refuse")
     algorithm = make_config(train.algo, facts["algorithm"])
     result = train_tracked(train, algorithm, tracking, tags={"rerun_of": run_id})
     assert result.run_id is not None

@@ -45,6 +45,14 @@ from didrive.platform.provenance import dataset_fingerprint, git_revision, packa
 
 CHECKPOINT_NAME = "checkpoint.pt"
 METRICS_NAME = "metrics.jsonl"
+EXISTING_MODES = ("refuse", "resume", "overwrite")
+RESUME_FREE = ("progress", "existing", "out", "data")
+"""TrainConfig fields a resume may change: they change nothing that is computed (the data
+itself is compared by its fingerprint)."""
+
+
+class RunDirError(ValueError):
+    """A run directory that this training may not start in or resume from, named."""
 CONFIG_NAME = "config.yaml"
 
 Hook = Callable[[int, Algorithm, dict[str, float]], dict[str, float] | None]
@@ -96,8 +104,15 @@ class TrainConfig:
     eval_vehicles: int = 40
     eval_max_steps: int = 1000
     eval_seed: int = 0
+    existing: str = "refuse"
+    """When `out` already holds a run: "refuse" (one line, nothing touched), "resume" (continue
+    from its latest step checkpoint exactly as if never stopped) or "overwrite" (its files
+    deleted first, so none of them is taken for this run's)."""
 
     def __post_init__(self) -> None:
+        if self.existing not in EXISTING_MODES:
+            raise ValueError(f"existing: one of {', '.join(EXISTING_MODES)}, got "
+                             f"{self.existing!r}")
         if self.algo not in ALGORITHM_NAMES:
             names = ", ".join(ALGORITHM_NAMES)
             raise ValueError(f"--algo: unknown algorithm {self.algo!r}; choose one of {names}")
@@ -219,26 +234,29 @@ def train(
                                precision=config.precision, compile=config.compile)
     facts = run_facts(config, algorithm_config)
     facts["reward_scale_applied"] = reward_scale
-    (out / CONFIG_NAME).write_text(yaml.safe_dump(facts, sort_keys=False))
     batch_size = int(algorithm_config.batch_size)
     sampler = torch.Generator().manual_seed(config.seed + 1)
-    result = TrainResult(out=out, steps=0, checkpoint=None)
+    start = prepare_run_dir(config, facts, algorithm, sampler)
+    if start == config.steps:  # a resume of a finished run: nothing left to do
+        return TrainResult(out=out, steps=start, checkpoint=out / CHECKPOINT_NAME)
+    (out / CONFIG_NAME).write_text(yaml.safe_dump(facts, sort_keys=False))
+    result = TrainResult(out=out, steps=start, checkpoint=None)
     started = time.perf_counter()
     window: dict[str, float] = {}
     window_start = started
-    progress = _progress(config)
+    progress = _progress(config, start)
     if config.eval_every:  # first, so that later hooks (MLflow, Tune) see the eval/* metrics
         hooks = [periodic_evaluation(config), *hooks]
     if hasattr(algorithm, "training_diagnostics"):
         hooks = [probe_diagnostics(transitions, config.seed), *hooks]
-    with open(out / METRICS_NAME, "w") as metrics_file:
+    with open(out / METRICS_NAME, "a" if start else "w") as metrics_file:
         try:
-            for step in range(1, config.steps + 1):
+            for step in range(start + 1, config.steps + 1):
                 metrics = algorithm.update(transitions.sample(batch_size, sampler))
                 for name, value in metrics.items():
                     window[name] = window.get(name, 0.0) + value
                 if step % config.log_every == 0 or step == config.steps:
-                    count = (step - 1) % config.log_every + 1
+                    count = step - max(start, (step - 1) // config.log_every * config.log_every)
                     now = time.perf_counter()
                     line = {name: total / count for name, total in window.items()}
                     line["updates_per_s"] = count / max(now - window_start, 1e-9)
@@ -250,9 +268,8 @@ def train(
                     window, window_start = {}, time.perf_counter()  # evaluation time excluded
                 if step % config.checkpoint_every == 0 and step != config.steps:
                     require_finite_weights(algorithm, step)
-                    save_checkpoint(
-                        out / "checkpoints" / f"step_{step}.pt", algorithm, step, facts
-                    )
+                    save_checkpoint(out / "checkpoints" / f"step_{step}.pt", algorithm, step,
+                                    facts, trainer=trainer_state(algorithm, sampler))
                 result.steps = step
                 if progress is not None:
                     progress.update(1)
@@ -396,9 +413,150 @@ def _finite(line: dict[str, float]) -> dict[str, float | None]:
     return {name: (value if math.isfinite(value) else None) for name, value in line.items()}
 
 
-def _progress(config: TrainConfig) -> Any:
+def _progress(config: TrainConfig, start: int) -> Any:
     if not config.progress:
         return None
     from tqdm import tqdm
 
-    return tqdm(total=config.steps, desc=f"train {config.algo}", unit="step", mininterval=1.0)
+    return tqdm(total=config.steps, initial=start, desc=f"train {config.algo}", unit="step",
+                mininterval=1.0)
+
+
+# -- run directories: refuse, overwrite, resume -------------------------------------------------
+
+
+def step_checkpoints(out: Path) -> list[tuple[int, Path]]:
+    """The run's `checkpoints/step_<N>.pt`, by N."""
+    found = []
+    for path in (out / "checkpoints").glob("step_*.pt"):
+        suffix = path.stem.removeprefix("step_")
+        if suffix.isdigit():
+            found.append((int(suffix), path))
+    return sorted(found)
+
+
+def run_files(out: Path) -> list[Path]:
+    """The files of an earlier run in `out` (empty: no run there)."""
+    named = [out / name for name in (CONFIG_NAME, METRICS_NAME, CHECKPOINT_NAME)]
+    return [p for p in named if p.exists()] + [p for _, p in step_checkpoints(out)]
+
+
+def resumable(out: Path) -> bool:
+    """Whether `out` holds a step checkpoint a resume can continue from (or a finished run)."""
+    return (out / CHECKPOINT_NAME).is_file() or bool(step_checkpoints(out))
+
+
+def continuing(out: Path) -> str:
+    """`existing` for a job that may find its own earlier attempt in `out` (a retried Ray task
+    or Tune trial): resume it from its latest checkpoint, or start over where it wrote none."""
+    return "resume" if resumable(out) else "overwrite"
+
+
+def trainer_state(algorithm: Algorithm, sampler: torch.Generator) -> dict[str, Any]:
+    """What a resume needs beyond the algorithm's state dict: the minibatch sampler's position,
+    the global torch and numpy generators, and the algorithm's training-only state."""
+    keys, position, has_gauss, cached = np.random.get_state()[1:]
+    return {
+        "sampler": sampler.get_state(),
+        "torch": torch.get_rng_state(),
+        "numpy": {"keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
+                  "position": int(position), "has_gauss": int(has_gauss),
+                  "cached_gaussian": float(cached)},
+        "algorithm": algorithm.training_state(),
+    }
+
+
+def restore_trainer_state(state: dict[str, Any], algorithm: Algorithm,
+                          sampler: torch.Generator) -> None:
+    sampler.set_state(state["sampler"])
+    torch.set_rng_state(state["torch"])
+    numpy = state["numpy"]
+    np.random.set_state(("MT19937", numpy["keys"].numpy().astype(np.uint32), numpy["position"],
+                         numpy["has_gauss"], numpy["cached_gaussian"]))
+    algorithm.load_training_state(state["algorithm"])
+
+
+def _comparable(facts: dict[str, Any]) -> dict[str, Any]:
+    """The facts a resume must share with the run it continues, flattened to dotted keys."""
+    from didrive.algorithms.config import flatten
+
+    train = {k: v for k, v in facts["train"].items() if k not in RESUME_FREE}
+    kept = {"train": train, "algorithm": facts["algorithm"],
+            "dataset_fingerprint": facts["dataset_fingerprint"]}
+    return flatten(json.loads(json.dumps(kept, default=str)))
+
+
+def check_same_run(stored: dict[str, Any], facts: dict[str, Any], path: Path) -> None:
+    """Refuse to continue a run under other settings, naming the first field that differs."""
+    old, new = _comparable(stored), _comparable(facts)
+    for key in sorted(set(old) | set(new)):
+        if old.get(key) != new.get(key):
+            raise RunDirError(f"resume: {path} was trained with {key}={old.get(key)!r}, this "
+                              f"run has {new.get(key)!r}; resume with the same settings, or "
+                              "start over with --overwrite")
+
+
+def prepare_run_dir(config: TrainConfig, facts: dict[str, Any], algorithm: Algorithm,
+                    sampler: torch.Generator) -> int:
+    """Apply `config.existing` to the run directory; returns the update to continue after (0:
+    a fresh run). A resume loads the latest readable step checkpoint (weights, optimisers,
+    targets, step, RNGs, sampler) and cuts metrics.jsonl back to the lines it had written."""
+    from didrive.algorithms.checkpoint import CheckpointError, read_checkpoint
+
+    out = Path(config.out)
+    earlier = run_files(out)
+    if config.existing == "refuse":
+        if earlier:
+            raise RunDirError(f"train: {out} already holds a run ({earlier[0].name}); pass "
+                              "--resume to continue it or --overwrite to start over")
+        return 0
+    if config.existing == "overwrite":
+        for path in earlier:
+            path.unlink()
+        return 0
+    final = out / CHECKPOINT_NAME
+    if final.is_file():
+        payload = read_checkpoint(final)
+        check_same_run(payload.get("meta", {}), facts, final)
+        if int(payload["step"]) == config.steps:
+            return config.steps
+    for step, path in reversed(step_checkpoints(out)):
+        try:
+            payload = read_checkpoint(path)
+        except CheckpointError:
+            continue  # cut short by the kill: the one before it is whole
+        if "trainer" not in payload:
+            raise RunDirError(f"resume: {path} has no trainer state (written before resumable "
+                              "checkpoints); start over with --overwrite")
+        if payload["algorithm"] != config.algo:
+            raise RunDirError(f"resume: {path} is a {payload['algorithm']} checkpoint, this "
+                              f"run trains {config.algo}")
+        check_same_run(payload.get("meta", {}), facts, path)
+        try:
+            algorithm.load_state_dict(payload["state"])
+        except (RuntimeError, KeyError, ValueError) as error:
+            raise RunDirError(f"resume: {path} does not fit {config.algo} with these "
+                              f"settings: {str(error).splitlines()[0]}") from None
+        restore_trainer_state(payload["trainer"], algorithm, sampler)
+        keep_metrics_until(out / METRICS_NAME, step)
+        return step
+    raise RunDirError(f"resume: no checkpoint to resume in {out / 'checkpoints'} (a run "
+                      "writes one every --checkpoint-every updates)")
+
+
+def keep_metrics_until(path: Path, step: int) -> None:
+    """Drop the lines of updates after `step` (written before the kill, redone now)."""
+    import os
+
+    if not path.is_file():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            if int(json.loads(line)["step"]) <= step:
+                kept.append(line)
+        except (ValueError, KeyError, TypeError):
+            continue  # a line cut by the kill
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(f"{line}\n" for line in kept))
+    os.replace(tmp, path)

@@ -40,6 +40,12 @@ def register(commands: Any, bench: Any) -> None:
     train.add_argument("--compile", action="store_true",
                        help="each training step one torch.compile graph (iql, cql, td3_bc; "
                        "same maths, faster updates after a first-update compile)")
+    existing = train.add_mutually_exclusive_group()
+    existing.add_argument("--resume", action="store_true",
+                          help="continue the run in --out from its latest step checkpoint "
+                          "(the same command otherwise; the result equals an uninterrupted run)")
+    existing.add_argument("--overwrite", action="store_true",
+                          help="delete the run in --out first (default: refuse to touch it)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.add_argument("--eval-every", type=int, default=0,
                        help="closed-loop evaluation every N updates (eval/* learning curves)")
@@ -111,6 +117,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         eval_map=args.eval_map,
         eval_vehicles=args.eval_vehicles,
         eval_max_steps=args.eval_max_steps,
+        existing="resume" if args.resume else "overwrite" if args.overwrite else "refuse",
     )
     try:
         tracking = tracking_from_args(args)
