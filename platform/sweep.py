@@ -9,7 +9,14 @@ ASHA can stop poor 3DICE settings early.
 
 Fault tolerance: a failed trial is retried (`FailureConfig(max_failures)`); a driver killed
 mid-sweep is continued with `resume=True` (Tune's experiment state: finished trials are not
-redone; trial runs the killed driver left RUNNING in MLflow are marked FAILED).
+redone; trial runs the killed driver left RUNNING in MLflow are marked FAILED), and only for the
+plan recorded in `sweep.json` (a changed sweep file is refused, naming the field).
+
+Run states: a trial process that dies (crash, out of memory, its node lost) cannot end its own
+MLflow run, so the driver's `TrialRunStates` callback ends it FAILED when Tune reports the
+failure; only a trial the scheduler (ASHA) stopped ends FINISHED with `stopped_early`. Ctrl-C or
+SIGTERM on the driver ends the parent and the running trials' runs KILLED. The tracking URI and
+the dataset path are made absolute in the driver, before anything is shipped to a trial.
 
 Grid keys with a meaning of their own: `algo`, `row` (ablation row, see platform/ablation.py),
 `seed`, `map` and `vehicles` (where the periodic evaluation drives). Any other key is a dotted
@@ -30,7 +37,14 @@ from typing import Any
 
 import yaml
 
-from didrive.platform.tracking import TrackedRun, TrackingConfig, tracked_run
+from didrive.data.atomic import write_json_atomic
+from didrive.platform.tracking import (
+    TrackedRun,
+    TrackingConfig,
+    ending_run,
+    run_status,
+    tracked_run,
+)
 
 SPECIAL_KEYS = ("algo", "row", "seed", "map", "vehicles")
 TRAIN_FIELDS = ("steps", "log_every", "checkpoint_every", "reward_scale", "validation_fraction",
@@ -206,7 +220,7 @@ def run_trial(params: dict[str, Any], sweep: Sweep, dataset: str, root: str,
     import ray
     from ray import tune
 
-    from didrive.platform.train import TrainConfig, train_tracked
+    from didrive.platform.train import TrainConfig, continuing, train_tracked
 
     point = {k: params[k] for k in sweep.grid if k in params}
     sampled = {k: params[k] for k in sweep.search if k in params}
@@ -215,7 +229,7 @@ def run_trial(params: dict[str, Any], sweep: Sweep, dataset: str, root: str,
     out = Path(root) / "trials" / trial
     train = TrainConfig(
         algo=str(point.get("algo", sweep.algo)), data=dataset, out=str(out),
-        seed=int(point.get("seed", 0)), progress=False,
+        seed=int(point.get("seed", 0)), progress=False, existing=continuing(out),
         eval_map=str(point.get("map", "town03")), eval_vehicles=int(point.get("vehicles", 40)),
         **sweep.train,
     )
@@ -225,8 +239,8 @@ def run_trial(params: dict[str, Any], sweep: Sweep, dataset: str, root: str,
         if sweep.metric in line:
             tune.report({**line, "step": step})
 
-    tags = {"sweep": sweep.name, "trial": trial,
-            "ray_node_id": ray.get_runtime_context().get_node_id(),
+    tags = {"sweep": sweep.name, "trial": trial, "trial_id": context.get_trial_id(),
+            "ray_node_id": ray.get_runtime_context().get_node_id(), "pid": os.getpid(),
             **{f"grid.{k}": v for k, v in point.items()}}
     if "row" in point:
         tags["ablation_row"] = point["row"]
@@ -263,15 +277,21 @@ def run_sweep(
     root = (Path(out) / sweep.name).resolve()
     root.mkdir(parents=True, exist_ok=True)
     state_path = root / SWEEP_STATE
-    state = json.loads(state_path.read_text()) if state_path.is_file() else {}
+    state = _read_state(state_path)
     if resume and not state:
         raise SweepError(f"--resume: {root} holds no sweep to continue")
     if not resume and state:
         raise SweepError(f"{root} already holds sweep {sweep.name!r}; use --resume to continue "
                          f"it or another --out")
+    if resume:
+        check_plan(state, sweep, state_path)
+    tracking = tracking.resolved()  # trials run in Tune's per-trial working directories
     # Tune saves its experiment state on a timer ("auto": rarely, for cheap trials); a driver
     # killed between saves would redo trials that had finished. Save at most every 2 s.
     os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", "2")
+    # Tune's own Ctrl-C handler stops the trials and returns from fit() as if the sweep were
+    # done; without it Ctrl-C raises here like SIGTERM, and the runs end KILLED.
+    os.environ.setdefault("TUNE_DISABLE_SIGINT_HANDLER", "1")
     started_ray = init_ray(address, os.cpu_count() or 1)
     try:
         dataset = _dataset(sweep, root)
@@ -301,22 +321,28 @@ def run_sweep(
                     run_config=tune.RunConfig(
                         name="tune", storage_path=str(root),
                         failure_config=tune.FailureConfig(max_failures=sweep.max_failures),
+                        callbacks=[trial_run_states(child, bool(sweep.scheduler))],
                         verbose=0,
                     ),
                 )
-            grid = tuner.fit()
-            _end_running_children(child, parent.run_id, "FINISHED", "stopped_early", "true")
+            try:
+                grid = tuner.fit()
+            except BaseException as error:
+                _end_running_children(child, parent.run_id, run_status(error), "interrupted",
+                                      f"the sweep's driver stopped: {type(error).__name__}")
+                raise
+            _end_running_children(child, parent.run_id, "FAILED", "lost",
+                                  "the trial ended without ending its run")
             trials = [grid[index] for index in range(len(grid))]  # ResultGrid is not typed iterable
             finished = [r for r in trials if r.error is None and r.metrics]
             best = _best(grid, sweep)
             parent.log_metrics({"trials": len(grid), "finished_trials": len(finished),
                                 **({f"best/{sweep.metric}": best["metric"]} if best else {})},
                                step=0)
-            results = root / "results.json"
-            results.write_text(json.dumps({"best": best, "trials": [
+            results = write_json_atomic(root / "results.json", {"best": best, "trials": [
                 {"config": r.config, "metric": (r.metrics or {}).get(sweep.metric),
                  "error": str(r.error) if r.error else None} for r in trials]}, indent=2,
-                default=str))
+                default=str)
             parent.log_artifact(results)
             if best:
                 parent.set_tags({"best_config": json.dumps(best["config"], default=str)})
@@ -356,8 +382,9 @@ def _scheduler(sweep: Sweep) -> Any:
 
 
 def _dataset(sweep: Sweep, root: Path) -> Path:
+    """The sweep's dataset as an absolute path (relative: to the working directory here)."""
     if "path" in sweep.data:
-        path = Path(sweep.data["path"])
+        path = Path(sweep.data["path"]).resolve()
         if not path.exists():
             raise SweepError(f"{sweep.path}: data.path {path} does not exist")
         return path
@@ -376,7 +403,7 @@ def sweep_parent_run(
     tracking: TrackingConfig, sweep: Sweep, state: dict[str, Any], state_path: Path
 ) -> Iterator[TrackedRun]:
     """The sweep's parent run: a new one (recorded in sweep.json), or on resume the recorded one
-    re-opened. Either way it ends FINISHED, or FAILED if the sweep raises."""
+    re-opened. Either way it ends with the status of how the sweep ended (`ending_run`)."""
     from mlflow import MlflowClient
 
     from didrive.algorithms.config import flatten
@@ -385,39 +412,125 @@ def sweep_parent_run(
         params = flatten({"sweep": {k: v for k, v in sweep.raw.items() if k != "description"}})
         tags = {"sweep": sweep.name, "sweep_file": str(sweep.path)}
         with tracked_run(tracking, "sweep", f"sweep-{sweep.name}", params, tags) as run:
-            state_path.write_text(json.dumps({"parent_run_id": run.run_id,
-                                              "sweep": sweep.name}))
+            write_json_atomic(state_path, {"parent_run_id": run.run_id, "sweep": sweep.name,
+                                           "plan": sweep_plan(sweep)}, indent=1, sort_keys=True)
             yield run
         return
     client = MlflowClient(tracking_uri=tracking.resolved_uri())
     recorded = client.get_run(state["parent_run_id"])
     client.update_run(recorded.info.run_id, status="RUNNING")
-    status = "FAILED"
+    handle = TrackedRun(client, recorded.info.run_id, recorded.info.experiment_id)
+    with ending_run(handle):
+        yield handle
+
+
+def sweep_plan(sweep: Sweep) -> dict[str, Any]:
+    """What a resume must continue: the sweep file with its size applied (no description), and
+    the dataset path made absolute."""
+    plan = {k: copy.deepcopy(v) for k, v in sweep.raw.items() if k != "description"}
+    if "path" in sweep.data:
+        plan["data"] = {**plan.get("data", {}), "path": str(Path(sweep.data["path"]).resolve())}
+    return json.loads(json.dumps(plan, default=str))
+
+
+def _read_state(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        return {}
     try:
-        yield TrackedRun(client, recorded.info.run_id, recorded.info.experiment_id)
-        status = "FINISHED"
-    finally:
-        client.set_terminated(recorded.info.run_id, status=status)
+        state = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise SweepError(f"{path}: unreadable sweep state ({error})") from None
+    if not isinstance(state, dict):
+        raise SweepError(f"{path}: sweep state must be a JSON object")
+    return state
+
+
+def check_plan(state: dict[str, Any], sweep: Sweep, state_path: Path) -> None:
+    """SweepError naming the first field where this sweep differs from the recorded plan.
+
+    A sweep.json from before plans were recorded has nothing to compare and is continued."""
+    from didrive.algorithms.config import flatten
+
+    if "plan" not in state:
+        return
+    recorded, current = flatten(state["plan"]), flatten(sweep_plan(sweep))
+    for key in sorted(set(recorded) | set(current)):
+        if recorded.get(key) != current.get(key):
+            raise SweepError(
+                f"--resume: {state_path.parent} was started with {key} = "
+                f"{recorded.get(key, '(unset)')!r}, {sweep.path} now gives "
+                f"{current.get(key, '(unset)')!r}; resume with the original sweep file and "
+                "--size, or use another --out"
+            )
 
 
 def _end_running_children(
-    tracking: TrackingConfig, parent_run_id: str, status: str, tag: str, note: str
+    tracking: TrackingConfig, parent_run_id: str, status: str, tag: str, note: str,
+    trial_id: str | None = None,
 ) -> int:
-    """End every child run of the sweep still RUNNING with `status`, tagged `tag=note`.
+    """End every child run of the sweep (of one trial, with `trial_id`) still RUNNING with
+    `status`, tagged `tag=note`.
 
-    After `fit`: trials the scheduler stopped early were killed mid-run (FINISHED,
-    stopped_early). On resume: trials the killed driver left behind (FAILED, interrupted).
+    On resume: trials the killed driver left behind (FAILED, interrupted). When fit() raises
+    (Ctrl-C, SIGTERM): the trials about to be killed with the driver's Ray (KILLED). After
+    fit(): runs no callback accounted for (FAILED, lost).
     """
     from mlflow import MlflowClient
 
     client = MlflowClient(tracking_uri=tracking.resolved_uri())
     parent = client.get_run(parent_run_id)
+    only_trial = f" and tags.trial_id = '{trial_id}'" if trial_id else ""
     running = client.search_runs(
         [parent.info.experiment_id],
         filter_string=f"tags.mlflow.parentRunId = '{parent_run_id}' and "
-                      "attributes.status = 'RUNNING'",
+                      f"attributes.status = 'RUNNING'{only_trial}",
     )
     for run in running:
         client.set_tag(run.info.run_id, tag, note)
         client.set_terminated(run.info.run_id, status=status)
     return len(running)
+
+
+def trial_run_states(tracking: TrackingConfig, scheduled: bool) -> Any:
+    """A Tune callback (run in the driver) that ends the MLflow runs a trial process could not
+    end itself, with the status of what happened to it.
+
+    A trial that errored or whose process died (out of memory, its node lost) is FAILED, also
+    when Tune retries it (the retry is a new run). A trial Tune completed while its run is still
+    RUNNING was stopped from outside: by the scheduler (`scheduled`: FINISHED, stopped_early),
+    otherwise FAILED. A trial that ends by itself has already ended its run.
+    """
+    from ray import tune
+
+    class TrialRunStates(tune.Callback):
+        def on_trial_recover(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+            self._end(trial, "FAILED", "failure", f"retried: {_trial_error(trial)}")
+
+        def on_trial_error(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+            self._end(trial, "FAILED", "failure", _trial_error(trial))
+
+        def on_trial_complete(
+            self, iteration: int, trials: list, trial: Any, **info: Any
+        ) -> None:
+            if scheduled:
+                self._end(trial, "FINISHED", "stopped_early", "true")
+            else:
+                self._end(trial, "FAILED", "failure", "stopped from outside the trial")
+
+        def _end(self, trial: Any, status: str, tag: str, note: str) -> None:
+            assert tracking.parent_run_id is not None
+            _end_running_children(tracking, tracking.parent_run_id, status, tag, note,
+                                  trial_id=trial.trial_id)
+
+    return TrialRunStates()
+
+
+def _trial_error(trial: Any) -> str:
+    """The first line of Tune's record of a trial's error ('unknown error' without one)."""
+    path = getattr(trial, "error_file", None)
+    try:
+        text = Path(path).read_text() if path else ""
+    except OSError:
+        text = ""
+    lines = [line for line in text.strip().splitlines() if line.strip()]
+    return lines[-1][:500] if lines else "unknown error"

@@ -1,10 +1,16 @@
 """MLflow tracking of every collect, train, evaluate and sweep run.
 
 The store is `sqlite:///mlflow.db` in the working directory unless `--tracking-uri` or the
-standard `MLFLOW_TRACKING_URI` says otherwise (a server on a cluster's head node). Runs are
-created through `MlflowClient` (no global "active run"), so one process can hold a sweep's
-parent run while trial runs come and go, and every run ends FINISHED or FAILED: the context
-manager marks it FAILED on any exception, Ctrl-C included, and re-raises.
+standard `MLFLOW_TRACKING_URI` says otherwise (a server on a cluster's head node). A relative
+SQLite path is made absolute against the working directory, and a driver ships
+`TrackingConfig.resolved()` to its workers, so every process of a command (Tune runs each trial
+in a working directory of its own) writes to the store of the directory the user ran it in.
+
+Runs are created through `MlflowClient` (no global "active run"), so one process can hold a
+sweep's parent run while trial runs come and go. Every run ends with a status that says what
+happened (`run_status`): FINISHED, KILLED on Ctrl-C or SIGTERM (in the main thread the context
+manager turns SIGTERM into `Terminated`, a KeyboardInterrupt, so `finally` blocks run), FAILED on
+any other exception.
 
 Layout for the dashboard's compare view: params are the flattened resolved configs
 (`algorithm.alpha`, `train.steps`, …), tags carry the facts to filter by (kind, algorithm,
@@ -14,8 +20,11 @@ has one metric name in every run (`critic_loss`, `eval/return`, `town03/40/succe
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
+import signal
+import threading
 import time
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
@@ -44,19 +53,37 @@ class TrackingConfig:
     def resolved_uri(self) -> str:
         return resolve_tracking_uri(self.uri)
 
+    def resolved(self) -> TrackingConfig:
+        """This config with the URI fixed here (absolute), to ship to processes that run in
+        other working directories or see another environment."""
+        return dataclasses.replace(self, uri=self.resolved_uri()) if self.enabled else self
+
 
 def resolve_tracking_uri(cli_value: str | None = None) -> str:
-    """--tracking-uri, then $MLFLOW_TRACKING_URI, then an absolute sqlite path in the cwd.
+    """--tracking-uri, then $MLFLOW_TRACKING_URI, then sqlite:///mlflow.db; a relative SQLite
+    path is made absolute against the working directory.
 
     A plain directory (or file:) URI is refused here in one line: it selects MLflow's file
     store, which MLflow 3 refuses from deep inside its client unless MLFLOW_ALLOW_FILE_STORE
     is set.
     """
     if cli_value:
-        return _check_store(cli_value, "--tracking-uri")
+        return absolute_sqlite(_check_store(cli_value, "--tracking-uri"))
     if os.environ.get("MLFLOW_TRACKING_URI"):
-        return _check_store(os.environ["MLFLOW_TRACKING_URI"], "MLFLOW_TRACKING_URI")
-    return f"sqlite:///{Path.cwd() / 'mlflow.db'}"
+        uri = _check_store(os.environ["MLFLOW_TRACKING_URI"], "MLFLOW_TRACKING_URI")
+        return absolute_sqlite(uri)
+    return absolute_sqlite(DEFAULT_TRACKING_URI)
+
+
+def absolute_sqlite(uri: str) -> str:
+    """`sqlite:///rel.db` -> `sqlite:////<cwd>/rel.db`; any other URI unchanged. MLflow reads a
+    relative path against each process's own working directory."""
+    if not uri.startswith("sqlite:///"):
+        return uri
+    path, separator, query = uri.removeprefix("sqlite:///").partition("?")
+    if not path or path == ":memory:" or os.path.isabs(path):
+        return uri
+    return f"sqlite:///{os.path.abspath(path)}{separator}{query}"
 
 
 BARE_SCHEMES = ("databricks", "databricks-uc", "uc")
@@ -175,21 +202,74 @@ def tracked_run(
         run_name=run_name,
     )
     handle = TrackedRun(client, run.info.run_id, experiment_id)
-    status = "FAILED"
-    try:
+    with ending_run(handle):
         if params:
             handle.log_params(params)
         yield handle
-        status = "FINISHED"
-    except SystemExit as exit_:
-        # A clean exit mid-run: Ray Tune stops a trial (ASHA) by raising SystemExit(0) from
-        # tune.report. The run did what it was asked to; it just ended early.
-        if exit_.code in (0, None):
+
+
+@contextmanager
+def ending_run(handle: TrackedRun) -> Iterator[None]:
+    """End `handle`'s run when the block ends, with the status of how it ended (`run_status`);
+    SIGTERM in the block raises `Terminated` (`sigterm_raises`)."""
+    with sigterm_raises():
+        status = "FAILED"
+        try:
+            yield
             status = "FINISHED"
-            handle.set_tags({"stopped_early": "true"})
-        raise
+        except BaseException as error:
+            status = run_status(error)
+            if isinstance(error, SystemExit) and status == "FINISHED":
+                # Ray Tune stops a trial (ASHA) by raising SystemExit(0) from tune.report: the
+                # run did what it was asked to, it just ended early.
+                handle.set_tags({"stopped_early": "true"})
+            raise
+        finally:
+            handle.client.set_terminated(handle.run_id, status=status)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM inside a tracked run: unwinds like Ctrl-C, and the run ends KILLED."""
+
+
+def run_status(error: BaseException | None) -> str:
+    """The MLflow status of a run that ended with `error` (None: it returned)."""
+    if error is None:
+        return "FINISHED"
+    if isinstance(error, KeyboardInterrupt):  # Ctrl-C, Terminated, ray.cancel
+        return "KILLED"
+    if isinstance(error, SystemExit):
+        if error.code in (0, None):
+            return "FINISHED"
+        if error.code == signal.SIGTERM:  # ray.init's driver handler: sys.exit(signum)
+            return "KILLED"
+    return "FAILED"
+
+
+@contextmanager
+def sigterm_raises() -> Iterator[None]:
+    """SIGTERM raises Terminated for the duration of the block (main thread only: Python runs
+    handlers there, and Tune runs trials in other threads). On exit the previous handler is back;
+    if SIGTERM arrived and that handler is a function (Ray's worker and driver handlers exit the
+    process), it is called too, so the process still ends the way it would have."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.getsignal(signal.SIGTERM)
+    received: list[int] = []
+
+    def handler(signum: int, frame: Any) -> None:
+        del frame
+        received.append(signum)
+        raise Terminated(f"signal {signal.Signals(signum).name}")
+
+    signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
     finally:
-        client.set_terminated(handle.run_id, status=status)
+        signal.signal(signal.SIGTERM, previous)
+        if received and callable(previous):
+            previous(received[0], None)
 
 
 def train_params(facts: Mapping[str, Any]) -> dict[str, Any]:

@@ -90,8 +90,11 @@ def test_smoke_ablation_sweep_logs_children_and_reruns(tmp_path: Path, capsys) -
     assert main(["rerun", row_a.info.run_id, "--out", str(tmp_path / "re"), *common]) == 0
     rerun = [r for r in _children(uri, "sw") if r.data.tags.get("rerun_of") == row_a.info.run_id]
     assert len(rerun) == 1 and rerun[0].info.status == "FINISHED"
-    assert rerun[0].data.params == row_a.data.params | {"train.out": rerun[0].data.params[
-        "train.out"]}
+    # The same settings; only where it writes and how it treats that directory differ (a trial
+    # continues its own earlier attempt, a rerun refuses a directory that holds a run).
+    differ = ("train.out", "train.existing")
+    assert rerun[0].data.params == row_a.data.params | {k: rerun[0].data.params[k]
+                                                        for k in differ}
     assert main(["rerun", "--sweep", str(SWEEPS / "ablation.yaml"), "--size", "smoke", "--only",
                  "row=E", "--out", str(tmp_path / "slice"), *common]) == 0
     sliced = [r for r in _children(uri, "sw") if r.data.tags.get("sweep") == "ablation-rerun-rowE"]

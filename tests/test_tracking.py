@@ -24,11 +24,17 @@ def _runs(uri: str, experiment: str) -> list:  # type: ignore[type-arg]
 
 def test_uri_resolution(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     assert resolve_tracking_uri("http://127.0.0.1:5000") == "http://127.0.0.1:5000"
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", "sqlite:///elsewhere.db")
-    assert resolve_tracking_uri() == "sqlite:///elsewhere.db"
-    monkeypatch.delenv("MLFLOW_TRACKING_URI")
     monkeypatch.chdir(tmp_path)
+    # A relative SQLite path means the file in this directory, from every process it reaches.
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "sqlite:///elsewhere.db")
+    assert resolve_tracking_uri() == f"sqlite:///{tmp_path / 'elsewhere.db'}"
+    assert resolve_tracking_uri("sqlite:///sub/x.db") == f"sqlite:///{tmp_path / 'sub/x.db'}"
+    assert resolve_tracking_uri("sqlite:////abs/x.db") == "sqlite:////abs/x.db"
+    monkeypatch.delenv("MLFLOW_TRACKING_URI")
     assert resolve_tracking_uri() == f"sqlite:///{tmp_path / 'mlflow.db'}"
+    shipped = TrackingConfig().resolved()
+    monkeypatch.chdir(tmp_path.parent)
+    assert shipped.resolved_uri() == f"sqlite:///{tmp_path / 'mlflow.db'}"
 
 
 @pytest.mark.parametrize("uri", ["/tmp/mlruns", "mlruns", "file:///tmp/mlruns"])
@@ -107,6 +113,6 @@ def test_parent_and_child_runs(mlflow_store: str) -> None:
     runs = {r.info.run_name: r for r in _runs(mlflow_store, "t-sweep")}
     assert runs["sweep"].info.status == "FINISHED"
     assert runs["trial-0"].info.status == "FINISHED"
-    assert runs["trial-1"].info.status == "FAILED"
+    assert runs["trial-1"].info.status == "KILLED"  # Ctrl-C: killed, not a failure of its own
     for name in ("trial-0", "trial-1"):
         assert runs[name].data.tags["mlflow.parentRunId"] == parent.run_id

@@ -98,6 +98,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     except EvaluateError as error:
         print(f"didrive: error: {error}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print("didrive: interrupted; the evaluation's MLflow run ended KILLED", file=sys.stderr)
+        return 130
     finally:
         if bar is not None:
             bar.close()

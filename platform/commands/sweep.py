@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -45,8 +46,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     sweep = load_sweep(Path(args.file), args.size)
     if args.plan:
         return plan_sweep(sweep, args)
-    result = run_sweep(sweep, Path(args.out), tracking_from_args(args), address=args.address,
-                       resume=args.resume, max_concurrent=args.max_concurrent)
+    try:
+        result = run_sweep(sweep, Path(args.out), tracking_from_args(args), address=args.address,
+                           resume=args.resume, max_concurrent=args.max_concurrent)
+    except KeyboardInterrupt:
+        print(f"didrive: interrupted; the sweep's MLflow runs ended KILLED, continue it with "
+              f"`didrive sweep {args.file} --size {args.size} --resume`", file=sys.stderr)
+        return 130
     print(f"sweep {result.name}: {result.finished}/{result.trials} trials finished; "
           f"results {result.out / 'results.json'}; MLflow parent run {result.parent_run_id}")
     if result.best:

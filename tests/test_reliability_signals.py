@@ -1,0 +1,76 @@
+"""SIGTERM on a tracked command ends its MLflow run KILLED, with and without Ray in the process.
+
+Real subprocesses, real signals, a real SQLite store.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from mlflow import MlflowClient
+
+SLEEPER = """\
+import sys, time
+from didrive.platform.tracking import TrackingConfig, tracked_run
+with tracked_run(TrackingConfig(sys.argv[1], "sig"), "train", "sleeper") as run:
+    print(run.run_id, flush=True)
+    time.sleep(120)
+"""
+
+
+def test_sigterm_on_a_tracked_command_ends_its_run_killed(tmp_path: Path) -> None:
+    """No Ray in this process: the tracked run's own SIGTERM handler unwinds it."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    process = subprocess.Popen([sys.executable, "-c", SLEEPER, uri], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    assert process.stdout is not None
+    run_id = process.stdout.readline().strip()
+    process.send_signal(signal.SIGTERM)
+    _, err = process.communicate(timeout=60)
+    assert process.returncode != 0 and "Terminated" in err
+    assert MlflowClient(tracking_uri=uri).get_run(run_id).info.status == "KILLED"
+
+
+def ray_started(pid: int) -> bool:
+    """Whether `pid` has child processes (ray.init starts the GCS and the raylet as children)."""
+    try:
+        return bool(Path(f"/proc/{pid}/task/{pid}/children").read_text().split())
+    except OSError:
+        return False
+
+
+def test_sigterm_on_evaluate_after_ray_init_ends_its_run_killed(tmp_path: Path) -> None:
+    """`didrive evaluate` opens its run, then `ray.init` replaces the SIGTERM handler with its
+    own `sys.exit(SIGTERM)`: the run still ends KILLED and the command exits non-zero."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    command = [sys.executable, "-m", "didrive.platform.cli", "evaluate", "--policy", "expert",
+               "--map", "town03", "--vehicles", "60", "--episodes", "200", "--max-steps", "1000",
+               "--workers", "1", "--no-progress", "--out", str(tmp_path / "ev"),
+               "--tracking-uri", uri, "--experiment", "sig"]
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    process = subprocess.Popen(command, env=env, start_new_session=True,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 180
+        while not ray_started(process.pid):
+            assert process.poll() is None and time.time() < deadline, "Ray never started"
+            time.sleep(0.2)
+        time.sleep(8)  # ray.init has returned and the evaluator actor is running episodes
+        assert process.poll() is None, "the evaluation ended before it could be interrupted"
+        process.send_signal(signal.SIGTERM)
+        process.communicate(timeout=120)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, signal.SIGKILL)
+    assert process.returncode != 0
+    client = MlflowClient(tracking_uri=uri)
+    experiment = client.get_experiment_by_name("sig")
+    (run,) = client.search_runs([experiment.experiment_id])
+    assert run.info.status == "KILLED"
+    assert not (tmp_path / "ev" / "summary.json").exists()
