@@ -244,7 +244,8 @@ def run_trial(params: dict[str, Any], sweep: Sweep, dataset: str, root: str,
             **{f"grid.{k}": v for k, v in point.items()}}
     if "row" in point:
         tags["ablation_row"] = point["row"]
-    # The metric hook runs after train_tracked's MLflow hook (the line is logged first).
+    # tune.report may not return (ASHA stops the trial there), so the line must reach MLflow
+    # first: train_tracked has to run its MLflow hook before these hooks.
     train_tracked(train, algorithm_config(sweep, point, sampled), tracking, hooks=[report],
                   tags=tags)
 
