@@ -140,3 +140,24 @@ def test_collect_resume_recollects_a_changed_shard(
     assert report.ok, [str(p) for p in report.problems]
     assert load_dataset(dataset).size == before.total_steps
     assert not stale_temporaries(dataset)
+
+
+@pytest.mark.parametrize(
+    ("change", "named"),
+    [(["--seed", "12"], "seed 11 != 12"), (["--vehicles", "5,10"], "densities [5] != [5, 10]"),
+     (["--max-steps", "30"], "max_steps 20 != 30")],
+)
+def test_collect_resume_refuses_a_changed_plan_in_one_line(
+    dataset: Path, change: list[str], named: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    before = {p.name: file_sha256(p) for p in dataset.iterdir()}
+    plan = {"--episodes": "4", "--vehicles": "5", "--shard-episodes": "2", "--max-steps": "20",
+            "--seed": "11"}
+    plan.update(dict(zip(change[::2], change[1::2], strict=True)))
+    flags = [part for pair in plan.items() for part in pair]
+    assert main(["collect", "--out", str(dataset), *flags, "--resume", "--no-progress",
+                 "--no-tracking"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("didrive: error: --resume:") and named in err, err
+    assert err.count("\n") == 1
+    assert {p.name: file_sha256(p) for p in dataset.iterdir()} == before  # nothing touched
