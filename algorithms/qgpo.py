@@ -256,8 +256,8 @@ class QGPO(AgentBase):
             new_rows, _ = self.support_cache.missing(rows)
             if len(new_rows):
                 with self.autocast():
-                    self._draw_support(new_rows, transitions.observations[new_rows],
-                                       transitions.next_observations[new_rows])
+                    self._draw_support(new_rows, transitions.observations_at(new_rows),
+                                       transitions.next_observations_at(new_rows))
                 drawn += len(new_rows)
         return drawn
 

@@ -17,15 +17,28 @@ from didrive.algorithms.base import Batch
 
 @dataclass(frozen=True, eq=False)
 class Transitions:
-    """Flat (N, ...) float32 tensors of transitions plus the rows that start an episode."""
+    """Transitions as rows into one table of states, so a dataset's observations are held once.
 
-    observations: torch.Tensor
+    Transition i is (s, a, r, s', done) with s = states[state_rows[i]] and s' =
+    states[next_rows[i]], or, where next_rows[i] < 0 (an episode's last step, whose s' is no
+    row's s), s' = finals[-1 - next_rows[i]]. The training loop passes the loaded dataset's
+    observation array itself as `states` (no copy) and its per-episode final observations as
+    `finals`; `from_arrays` keeps plain (s, s') arrays as states and finals.
+    """
+
+    states: torch.Tensor
+    """(M, obs) float32."""
+    finals: torch.Tensor
+    """(F, obs) float32, F >= 1: next states that are no row of `states`."""
+    state_rows: torch.Tensor
+    """(N,) int64 rows of `states`."""
+    next_rows: torch.Tensor
+    """(N,) int64: a row of `states`, or -1 - (a row of `finals`)."""
     actions: torch.Tensor
     rewards: torch.Tensor
-    next_observations: torch.Tensor
     dones: torch.Tensor
     initial_rows: torch.Tensor
-    """int64 rows whose state is an episode's first (s0 for DICE objectives)."""
+    """int64 rows of `states` that are an episode's first state (s0 for DICE objectives)."""
 
     @classmethod
     def from_arrays(
@@ -51,37 +64,83 @@ class Transitions:
         if size == 0:
             raise ValueError("transitions: no rows")
         starts = np.arange(size) if initial_rows is None else np.asarray(initial_rows)
-        if len(starts) == 0:
+        return cls.from_state_table(
+            observations, next_observations, np.arange(size), -1 - np.arange(size), actions,
+            rewards, dones, starts, reward_scale)
+
+    @classmethod
+    def from_state_table(
+        cls,
+        states: np.ndarray,
+        finals: np.ndarray,
+        state_rows: np.ndarray,
+        next_rows: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        dones: np.ndarray,
+        initial_rows: np.ndarray,
+        reward_scale: float = 1.0,
+    ) -> Transitions:
+        """Transitions over a state table; float32 `states` and `finals` are used in place."""
+        if len(initial_rows) == 0:
             raise ValueError("transitions: no episode starts")
+        finals = np.asarray(finals, dtype=np.float32)
+        if len(finals) == 0:  # gathers need a row; no next_rows entry points at it
+            finals = np.zeros((1, np.shape(states)[1]), dtype=np.float32)
         return cls(
-            observations=torch.as_tensor(np.asarray(observations, dtype=np.float32)),
+            states=torch.as_tensor(np.asarray(states, dtype=np.float32)),
+            finals=torch.as_tensor(finals),
+            state_rows=torch.as_tensor(np.asarray(state_rows, dtype=np.int64)),
+            next_rows=torch.as_tensor(np.asarray(next_rows, dtype=np.int64)),
             actions=torch.as_tensor(np.asarray(actions, dtype=np.float32)),
             rewards=torch.as_tensor(np.asarray(rewards, dtype=np.float32) * reward_scale),
-            next_observations=torch.as_tensor(np.asarray(next_observations, dtype=np.float32)),
             dones=torch.as_tensor(np.asarray(dones, dtype=np.float32)),
-            initial_rows=torch.as_tensor(starts.astype(np.int64)),
+            initial_rows=torch.as_tensor(np.asarray(initial_rows, dtype=np.int64)),
         )
 
     @property
     def size(self) -> int:
-        return int(self.observations.shape[0])
+        return int(self.state_rows.shape[0])
+
+    def observations_at(self, rows: torch.Tensor) -> torch.Tensor:
+        """s of the given transitions."""
+        return torch.index_select(self.states, 0, torch.index_select(self.state_rows, 0, rows))
+
+    def next_observations_at(self, rows: torch.Tensor) -> torch.Tensor:
+        """s' of the given transitions: from the state table, or from `finals` at an episode's
+        end (two gathers and a select, no data-dependent branch)."""
+        index = torch.index_select(self.next_rows, 0, rows)
+        final = index < 0
+        from_states = torch.index_select(self.states, 0, index.clamp(min=0))
+        from_finals = torch.index_select(self.finals, 0, (-1 - index).clamp(min=0))
+        return torch.where(final.unsqueeze(1), from_finals, from_states)
+
+    @property
+    def observations(self) -> torch.Tensor:
+        """Every transition's s, gathered (a copy: for small tasks and tests)."""
+        return self.observations_at(torch.arange(self.size))
+
+    @property
+    def next_observations(self) -> torch.Tensor:
+        """Every transition's s', gathered (a copy: for small tasks and tests)."""
+        return self.next_observations_at(torch.arange(self.size))
 
     def sample(self, batch_size: int, generator: torch.Generator) -> Batch:
         """`batch_size` rows uniformly with replacement, and as many episode starts.
 
         Rows are gathered with `index_select`, which copies whole rows: about 4x faster than
         advanced indexing (`t[rows]`, an element-wise gather) at 307 floats a row, with the same
-        values (`didrive bench train` is sensitive to the ~0.7 ms this saves per update).
+        values.
         """
         rows = torch.randint(0, self.size, (batch_size,), generator=generator)
         starts = torch.index_select(self.initial_rows, 0, torch.randint(
             0, len(self.initial_rows), (batch_size,), generator=generator))
         return Batch(
-            observations=torch.index_select(self.observations, 0, rows),
+            observations=self.observations_at(rows),
             actions=torch.index_select(self.actions, 0, rows),
             rewards=torch.index_select(self.rewards, 0, rows),
-            next_observations=torch.index_select(self.next_observations, 0, rows),
+            next_observations=self.next_observations_at(rows),
             dones=torch.index_select(self.dones, 0, rows),
-            initial_observations=torch.index_select(self.observations, 0, starts),
+            initial_observations=torch.index_select(self.states, 0, starts),
             rows=rows,
         )

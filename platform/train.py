@@ -143,6 +143,8 @@ class TrainResult:
     """The NonFiniteLossError message when training stopped early."""
     run_id: str | None = None
     """The MLflow run, when tracked."""
+    resumed_from: int = 0
+    """The step checkpoint this run continued from (0: it started at update 0)."""
 
 
 RETURN_RANGE = "return_range"
@@ -175,20 +177,30 @@ def resolve_reward_scale(setting: float | str, dataset: OfflineDataset) -> float
     return float(dataset.episodes["length"][in_train].max()) / spread
 
 
+def next_state_rows(dataset: OfflineDataset, rows: np.ndarray) -> np.ndarray:
+    """`Transitions.next_rows` of the given dataset rows: the next row within an episode, or
+    -1 - the episode's index (its final observation) at its last step."""
+    rows = np.asarray(rows, dtype=np.int64)
+    last = (dataset.terminals[rows] > 0) | (dataset.timeouts[rows] > 0)
+    episode = np.searchsorted(dataset.episodes[EPISODE_START], rows, side="right") - 1
+    return np.where(last, -1 - episode, rows + 1)
+
+
 def training_data(dataset: OfflineDataset, reward_scale: float) -> tuple[Transitions, Spec]:
     """Transitions of the training split and the Spec with its normalisation statistics."""
     rows = dataset.rows("train")
     if len(rows) == 0:
         raise ValueError(f"{dataset.source}: the training split is empty")
     starts = dataset.episodes[EPISODE_START][dataset.train_mask[dataset.episodes[EPISODE_START]]]
-    initial_rows = np.searchsorted(rows, starts)
-    transitions = Transitions.from_arrays(
-        dataset.observations[rows],
+    transitions = Transitions.from_state_table(
+        dataset.observations,  # in place: the only copy of the observations in the process
+        dataset.final_observations,
+        rows,
+        next_state_rows(dataset, rows),
         dataset.actions[rows],
         dataset.rewards[rows],
-        dataset.next_observations_at(rows),
         dataset.terminals[rows].astype(np.float32),
-        initial_rows=initial_rows,
+        initial_rows=starts,
         reward_scale=reward_scale,
     )
     norm = dataset.normalization
@@ -219,8 +231,10 @@ def train(
     *,
     hooks: Sequence[Hook] = (),
     dataset: OfflineDataset | None = None,
+    started: Callable[[int], None] | None = None,
 ) -> TrainResult:
-    """Train one algorithm; raises NonFiniteLossError (after keeping the checkpoints so far)."""
+    """Train one algorithm; raises NonFiniteLossError (after keeping the checkpoints so far).
+    `started(step)` is told the update it continues after (0: a fresh run) before the first."""
     torch.set_num_threads(config.threads)
     out = Path(config.out)
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
@@ -237,10 +251,12 @@ def train(
     batch_size = int(algorithm_config.batch_size)
     sampler = torch.Generator().manual_seed(config.seed + 1)
     start = prepare_run_dir(config, facts, algorithm, sampler)
+    if started is not None:
+        started(start)
     if start == config.steps:  # a resume of a finished run: nothing left to do
         return TrainResult(out=out, steps=start, checkpoint=out / CHECKPOINT_NAME)
     (out / CONFIG_NAME).write_text(yaml.safe_dump(facts, sort_keys=False))
-    result = TrainResult(out=out, steps=start, checkpoint=None)
+    result = TrainResult(out=out, steps=start, checkpoint=None, resumed_from=start)
     started = time.perf_counter()
     window: dict[str, float] = {}
     window_start = started
@@ -309,7 +325,7 @@ def probe_diagnostics(transitions: Transitions, seed: int) -> Hook:
     and the steps before them), where the paper expects guidance to act."""
     typical = transitions.sample(PROBE_STATES, torch.Generator().manual_seed(seed + 2))
     lowest = torch.argsort(transitions.rewards, stable=True)[:PROBE_STATES]
-    risky = transitions.observations[lowest]
+    risky = transitions.observations_at(lowest)
 
     def hook(step: int, algorithm: Algorithm, line: dict[str, float]) -> dict[str, float] | None:
         del step, line
@@ -398,7 +414,14 @@ def train_tracked(
     out = Path(config.out)
     with tracked_run(tracking, "train", name, train_params(facts), run_tags) as run:
         try:
-            result = train(config, algorithm_config, hooks=[*hooks, metrics_hook(run)])
+            # MLflow first: a caller's hook may not return (Tune's ASHA stops a trial inside
+            # tune.report), and the line it stopped at must be logged already
+            def started(step: int) -> None:
+                if step:
+                    run.set_tags({"resumed_from_step": step})
+
+            result = train(config, algorithm_config, hooks=[metrics_hook(run), *hooks],
+                           started=started)
             result.run_id = run.run_id
         finally:
             run.log_artifact(out / CONFIG_NAME)

@@ -197,3 +197,36 @@ def test_didrive_logs_whether_3dice_steers(driving_dataset: Path, tmp_path: Path
     plan = EvalConfig(maps=("town03",), densities=(20,), episodes=1, seed=0, max_steps=25)
     rows = evaluate_in_process(LearnedPolicy(loaded.algorithm), "didrive", plan)
     assert all(math.isfinite(rows[name][0]) for name in STEERING)
+
+
+def test_training_holds_the_observations_once_and_samples_the_same_minibatches(
+    driving_dataset: Path,
+) -> None:
+    """The training split's transitions index the loaded dataset's observation array in place
+    (no copy of it, no next-observation copy), and draw exactly the minibatches that copied
+    (s, s') arrays of the split would give."""
+    import numpy as np
+
+    from didrive.algorithms.replay import Transitions
+    from didrive.data.loader import load_dataset
+    from didrive.data.schema import EPISODE_START
+    from didrive.platform.train import training_data
+
+    dataset = load_dataset(driving_dataset, 0.3, 0, next_observations=False)
+    transitions, _ = training_data(dataset, 0.05)
+    assert transitions.states.data_ptr() == torch.from_numpy(dataset.observations).data_ptr()
+    rows = dataset.rows("train")
+    starts = dataset.episodes[EPISODE_START][dataset.train_mask[dataset.episodes[EPISODE_START]]]
+    copied = Transitions.from_arrays(
+        dataset.observations[rows], dataset.actions[rows], dataset.rewards[rows],
+        dataset.next_observations_at(rows), dataset.terminals[rows].astype(np.float32),
+        initial_rows=np.searchsorted(rows, starts), reward_scale=0.05)
+    assert transitions.size == copied.size == len(rows)
+    for draw in range(3):
+        ours = transitions.sample(64, torch.Generator().manual_seed(draw))
+        theirs = copied.sample(64, torch.Generator().manual_seed(draw))
+        for name in ("observations", "actions", "rewards", "next_observations", "dones",
+                     "initial_observations", "rows"):
+            assert torch.equal(getattr(ours, name), getattr(theirs, name)), name
+    full = transitions.next_observations  # every episode end included, not only sampled ones
+    assert torch.equal(full, copied.next_observations)

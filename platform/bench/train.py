@@ -204,7 +204,7 @@ def cross_check(
     seconds, cpu_seconds = timed_chunks(steps_of, steps)
     rows = torch.randperm(transitions.size, generator=torch.Generator().manual_seed(seed))
     rows = rows[:AGREEMENT_ROWS]
-    obs, actions = transitions.observations[rows], transitions.actions[rows]
+    obs, actions = transitions.observations_at(rows), transitions.actions[rows]
     load_after = os.getloadavg()[0]
     theirs_rate = steps / seconds["d3rlpy"]
     result: dict[str, Any] = {}
