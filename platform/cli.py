@@ -249,11 +249,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     func: Callable[[argparse.Namespace], int] = args.func
+    from didrive.platform.tracking import sigterm_raises
+
     try:
-        return func(args)
+        with sigterm_raises():  # a preempted node's SIGTERM unwinds like Ctrl-C
+            return func(args)
     except ValueError as error:
         print(f"didrive: error: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C, or SIGTERM (tracking's handler raises it)
+        print("didrive: interrupted; a tracked run ended KILLED", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -327,6 +327,7 @@ def run_pipeline(
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    tracking = tracking.resolved()  # the same store for the tasks, whatever their directory
     say = logged(say, out / LOG_NAME)
     say(f"[0/4] pipeline {config.name}, training seed {config.seed}, into {out}")
     started = time.perf_counter()

@@ -29,6 +29,8 @@ import copy
 import itertools
 import json
 import os
+import shutil
+import tempfile
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -227,6 +229,10 @@ def run_trial(params: dict[str, Any], sweep: Sweep, dataset: str, root: str,
     context = tune.get_context()
     trial = context.get_trial_name()
     out = Path(root) / "trials" / trial
+    restored = tune.get_checkpoint()  # a retried or resumed trial's last reported checkpoint
+    if restored is not None:
+        with restored.as_directory() as folder:
+            restore_trial_checkpoint(Path(folder), out)
     train = TrainConfig(
         algo=str(point.get("algo", sweep.algo)), data=dataset, out=str(out),
         seed=int(point.get("seed", 0)), progress=False, existing=continuing(out),
@@ -234,10 +240,21 @@ def run_trial(params: dict[str, Any], sweep: Sweep, dataset: str, root: str,
         **sweep.train,
     )
 
+    reported = [latest_step(out)]
+
     def report(step: int, algorithm: Any, line: dict[str, float]) -> None:
         del algorithm
-        if sweep.metric in line:
+        if sweep.metric not in line:
+            return
+        newest = latest_step(out)
+        if newest <= reported[0]:
             tune.report({**line, "step": step})
+            return
+        reported[0] = newest
+        with tempfile.TemporaryDirectory() as folder:  # Tune copies it to its storage
+            tune.report({**line, "step": step},
+                        checkpoint=tune.Checkpoint.from_directory(
+                            trial_checkpoint(out, newest, Path(folder))))
 
     tags = {"sweep": sweep.name, "trial": trial, "trial_id": context.get_trial_id(),
             "ray_node_id": ray.get_runtime_context().get_node_id(), "pid": os.getpid(),
@@ -248,6 +265,40 @@ def run_trial(params: dict[str, Any], sweep: Sweep, dataset: str, root: str,
     # first: train_tracked has to run its MLflow hook before these hooks.
     train_tracked(train, algorithm_config(sweep, point, sampled), tracking, hooks=[report],
                   tags=tags)
+
+
+def latest_step(out: Path) -> int:
+    """The newest step checkpoint of a trial's run directory (0: none)."""
+    from didrive.platform.train import step_checkpoints
+
+    found = step_checkpoints(out)
+    return found[-1][0] if found else 0
+
+
+def trial_checkpoint(out: Path, step: int, folder: Path) -> Path:
+    """A Tune checkpoint of a trial: its step checkpoint and the metrics lines so far, all a
+    resume needs (`didrive train`'s own format, so the trial resumes through `--resume`)."""
+    from didrive.platform.train import METRICS_NAME
+
+    shutil.copy2(out / "checkpoints" / f"step_{step}.pt", folder / f"step_{step}.pt")
+    shutil.copy2(out / METRICS_NAME, folder / METRICS_NAME)
+    return folder
+
+
+def restore_trial_checkpoint(folder: Path, out: Path) -> int:
+    """Put a Tune checkpoint's step file and metrics back into the trial's run directory
+    where they are newer than what it holds (a retry on another node finds none of its own),
+    so that the training resumes from it; returns the step restored (0: nothing newer)."""
+    from didrive.platform.train import METRICS_NAME
+
+    steps = sorted(int(p.stem[5:]) for p in folder.glob("step_*.pt") if p.stem[5:].isdigit())
+    if not steps or steps[-1] <= latest_step(out):
+        return 0
+    step = steps[-1]
+    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+    shutil.copy2(folder / f"step_{step}.pt", out / "checkpoints" / f"step_{step}.pt")
+    shutil.copy2(folder / METRICS_NAME, out / METRICS_NAME)
+    return step
 
 
 @dataclass
@@ -322,6 +373,7 @@ def run_sweep(
                     run_config=tune.RunConfig(
                         name="tune", storage_path=str(root),
                         failure_config=tune.FailureConfig(max_failures=sweep.max_failures),
+                        checkpoint_config=tune.CheckpointConfig(num_to_keep=2),
                         callbacks=[trial_run_states(child, bool(sweep.scheduler))],
                         verbose=0,
                     ),

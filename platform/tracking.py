@@ -167,6 +167,25 @@ def _metric_name(name: str) -> str:
     return "".join(c if c.isalnum() or c in "_-./ " else "_" for c in name)
 
 
+EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")
+"""The experiment tag that makes MLflow 3's UI open an experiment on its runs table (training
+runs) instead of the GenAI traces page it shows an untagged experiment."""
+
+
+def experiment_for(client: Any, tracking: TrackingConfig) -> str:
+    """The id of `tracking.experiment`, created where missing, and marked as a model
+    development experiment (`EXPERIMENT_KIND`), also where an older run created it."""
+    tag, kind = EXPERIMENT_KIND
+    experiment = client.get_experiment_by_name(tracking.experiment)
+    if experiment is None:
+        return str(client.create_experiment(
+            tracking.experiment, artifact_location=artifact_location(tracking.resolved_uri()),
+            tags={tag: kind}))
+    if experiment.tags.get(tag) is None:
+        client.set_experiment_tag(experiment.experiment_id, tag, kind)
+    return str(experiment.experiment_id)
+
+
 @contextmanager
 def tracked_run(
     tracking: TrackingConfig,
@@ -181,14 +200,7 @@ def tracked_run(
     from didrive.platform.provenance import git_revision, package_versions
 
     client = MlflowClient(tracking_uri=tracking.resolved_uri())
-    experiment = client.get_experiment_by_name(tracking.experiment)
-    experiment_id = (
-        experiment.experiment_id
-        if experiment is not None
-        else client.create_experiment(
-            tracking.experiment, artifact_location=artifact_location(tracking.resolved_uri())
-        )
-    )
+    experiment_id = experiment_for(client, tracking)
     all_tags: dict[str, Any] = {
         "kind": kind,
         "git_revision": git_revision(),

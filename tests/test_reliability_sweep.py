@@ -75,6 +75,23 @@ def kill_group(process: subprocess.Popen) -> None:
         os.killpg(process.pid, signal.SIGKILL)
 
 
+def kill_the_trial_once(directory: Path, uri: str, ready: Callable[[], bool]) -> list:  # type: ignore[type-arg]
+    """Run the sweep in `directory`, SIGKILL its (one) trial's process once `ready()`, let
+    Tune retry it; returns the train runs, the killed one first."""
+    driver = start_sweep(directory, uri)
+    try:
+        wait_for(ready, driver, 300)
+        (victim,) = runs(uri, "train")
+        os.kill(int(victim.data.tags["pid"]), signal.SIGKILL)
+        _, err = driver.communicate(timeout=300)
+        assert driver.returncode == 0, err[-3000:]
+    finally:
+        kill_group(driver)
+    found = runs(uri, "train")
+    assert found[0].info.run_id == victim.info.run_id
+    return found
+
+
 def test_default_store_is_the_one_in_the_working_directory(
     driving_dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
     capsys: pytest.CaptureFixture[str],
@@ -110,20 +127,11 @@ def test_a_killed_trial_process_is_failed_and_its_retry_finishes(
     FINISHED with stopped_early, and Tune's retry is a new run that finishes."""
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     write_sweep(tmp_path, driving_dataset, steps=1500, eval_every=500, seeds="[0]")
-    driver = start_sweep(tmp_path, uri)
-    try:
-        def training() -> bool:
-            return any(r.info.status == "RUNNING" and r.data.metrics for r in runs(uri, "train"))
 
-        wait_for(training, driver, 240)
-        (victim,) = runs(uri, "train")
-        os.kill(int(victim.data.tags["pid"]), signal.SIGKILL)
-        _, err = driver.communicate(timeout=300)
-        assert driver.returncode == 0, err[-3000:]
-    finally:
-        kill_group(driver)
-    first, retry = runs(uri, "train")
-    assert first.info.run_id == victim.info.run_id
+    def training() -> bool:
+        return any(r.info.status == "RUNNING" and r.data.metrics for r in runs(uri, "train"))
+
+    first, retry = kill_the_trial_once(tmp_path, uri, training)
     assert first.info.status == "FAILED" and first.data.tags["failure"].startswith("retried")
     assert retry.info.status == "FINISHED"
     assert first.data.tags["trial_id"] == retry.data.tags["trial_id"]

@@ -148,3 +148,31 @@ def test_a_resume_refuses_another_algorithms_run(driving_dataset: Path, tmp_path
     (out / "checkpoint.pt").unlink()
     assert main(["train", "--algo", "td3_bc", "--resume", *common]) == 2
     assert "is a iql checkpoint, this run trains td3_bc" in capsys.readouterr().err
+
+
+def test_sigterm_on_train_is_one_line_and_the_run_resumes(driving_dataset: Path,
+                                                           tmp_path: Path) -> None:
+    """`didrive train` stopped by SIGTERM (a preempted node) exits 130 with one line saying how
+    to continue, no traceback, and the same command with --resume finishes the run."""
+    import time
+
+    out = tmp_path / "run"
+    args = ["train", "--algo", "td3_bc", "--data", str(driving_dataset), "--out", str(out),
+            "--steps", "3000", "--checkpoint-every", "100", "--log-every", "50",
+            "--no-progress", "--no-tracking", "batch_size=16"]
+    process = subprocess.Popen([sys.executable, "-m", "didrive.platform.cli", *args],
+                               stderr=subprocess.PIPE, text=True,
+                               env={**os.environ, "OMP_NUM_THREADS": "1"})
+    deadline = time.monotonic() + 300
+    while not (out / "checkpoints" / "step_100.pt").is_file():
+        assert process.poll() is None and time.monotonic() < deadline
+        time.sleep(0.05)
+    process.send_signal(signal.SIGTERM)
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == 130, err[-2000:]
+    assert "Traceback" not in err and "--resume" in err
+    assert not (out / "checkpoint.pt").exists()
+    assert main([*args[:-1], "--resume", "batch_size=16"]) == 0
+    assert read_checkpoint(out / "checkpoint.pt")["step"] == 3000
+    steps = [line["step"] for line in _metric_lines(out / "metrics.jsonl")]
+    assert steps == list(range(50, 3001, 50))  # none lost, none twice

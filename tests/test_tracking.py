@@ -116,3 +116,41 @@ def test_parent_and_child_runs(mlflow_store: str) -> None:
     assert runs["trial-1"].info.status == "KILLED"  # Ctrl-C: killed, not a failure of its own
     for name in ("trial-0", "trial-1"):
         assert runs[name].data.tags["mlflow.parentRunId"] == parent.run_id
+
+
+def test_the_line_a_hook_stops_training_at_is_already_in_mlflow(
+    driving_dataset: Path, tmp_path: Path, mlflow_store: str
+) -> None:
+    """A caller's hook that does not return (Tune's ASHA stops a trial inside tune.report)
+    comes after the MLflow hook: the metrics of the step it stopped at are logged."""
+
+    class StoppedError(Exception):
+        pass
+
+    def stop(step, algorithm, line):  # type: ignore[no-untyped-def]
+        if step == 20:
+            raise StoppedError
+
+    config = TrainConfig(algo="td3_bc", data=str(driving_dataset), out=str(tmp_path / "run"),
+                         steps=30, log_every=10, progress=False)
+    with pytest.raises(StoppedError):
+        train_tracked(config, make_config("td3_bc", {"batch_size": 32}),
+                      TrackingConfig(mlflow_store, "t-stopped"), hooks=[stop])
+    (run,) = _runs(mlflow_store, "t-stopped")
+    history = MlflowClient(mlflow_store).get_metric_history(run.info.run_id, "critic_loss")
+    assert sorted(m.step for m in history) == [10, 20]
+
+
+def test_experiments_open_on_their_runs_table(mlflow_store: str) -> None:
+    """MLflow 3's UI shows an untagged experiment as a GenAI one (its "send your first trace"
+    page); ours carry the model-development kind, set on older ones too."""
+    from didrive.platform.tracking import EXPERIMENT_KIND
+
+    client = MlflowClient(mlflow_store)
+    older = client.create_experiment("t-older")  # as a run before this change made it
+    for name in ("t-new", "t-older"):
+        with tracked_run(TrackingConfig(mlflow_store, name), "train", "run"):
+            pass
+        tags = client.get_experiment_by_name(name).tags
+        assert tags[EXPERIMENT_KIND[0]] == EXPERIMENT_KIND[1]
+    assert client.get_experiment(older).tags[EXPERIMENT_KIND[0]] == "custom_model_development"

@@ -122,6 +122,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     try:
         tracking = tracking_from_args(args)
         result = train_tracked(run, config, tracking)
+    except KeyboardInterrupt:
+        print(f"didrive: interrupted; continue with the same command and --resume (from the "
+              f"latest checkpoint in {Path(args.out) / 'checkpoints'})", file=sys.stderr)
+        return 130
     except NonFiniteLossError as error:
         print(
             f"didrive: error: training stopped: {error}; checkpoints written so far are kept in "
