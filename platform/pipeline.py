@@ -440,10 +440,12 @@ def _train_all(
         if not method.trained:
             continue
         final = out / method.label / CHECKPOINT_NAME
-        if final.is_file():
+        if finished_training(final, method.steps):
             say(f"[2/4] train {method.label}: kept {final}")
             done[method.label] = final
             continue
+        if final.is_file():
+            say(f"[2/4] train {method.label}: {final} is damaged or short; resuming the run")
         say(f"[2/4] train {method.label} ({method.algo}, {method.steps} updates)")
         ref = task.remote(method, str(dataset), str(out / method.label), config, tracking)
         pending[ref] = method.label
@@ -461,6 +463,19 @@ def _train_all(
         if method.checkpoint_of is not None:
             done[method.label] = done[method.checkpoint_of]
     return done
+
+
+def finished_training(final: Path, steps: int) -> bool:
+    """Whether a method's final checkpoint is there, readable and of all its updates (the file
+    is checked, not trusted for being there)."""
+    from didrive.algorithms.checkpoint import CheckpointError, read_checkpoint
+
+    if not final.is_file():
+        return False
+    try:
+        return int(read_checkpoint(final)["step"]) == steps
+    except CheckpointError:
+        return False
 
 
 def training_progress(out: Path, running: list[str], progress: dict[str, Progress]) -> str:

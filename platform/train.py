@@ -539,10 +539,14 @@ def prepare_run_dir(config: TrainConfig, facts: dict[str, Any], algorithm: Algor
         return 0
     final = out / CHECKPOINT_NAME
     if final.is_file():
-        payload = read_checkpoint(final)
-        check_same_run(payload.get("meta", {}), facts, final)
-        if int(payload["step"]) == config.steps:
-            return config.steps
+        try:
+            payload = read_checkpoint(final)
+        except CheckpointError:
+            final.unlink()  # damaged: the resume writes it again from the step checkpoints
+        else:
+            check_same_run(payload.get("meta", {}), facts, final)
+            if int(payload["step"]) == config.steps:
+                return config.steps
     for step, path in reversed(step_checkpoints(out)):
         try:
             payload = read_checkpoint(path)

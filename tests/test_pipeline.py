@@ -7,7 +7,9 @@ from pathlib import Path
 
 import pytest
 from mlflow import MlflowClient
+from test_resume import assert_identical_state
 
+from didrive.algorithms.checkpoint import read_checkpoint
 from didrive.algorithms.registry import ALGORITHM_NAMES, make_config
 from didrive.platform.cli import main
 from didrive.platform.pipeline import PRESETS, method_train_config, preset
@@ -67,6 +69,15 @@ def test_pipeline_smoke_runs_every_stage_tracked_and_continues(
     assert main(args) == 0
     again = capsys.readouterr().out
     assert "train didrive: kept" in again and "evaluate td3_bc: kept" in again
+
+    # A final checkpoint damaged after the fact is not trusted for being there: the job
+    # resumes from its step checkpoints and writes it again, the same bytes of weights.
+    final = out / "train" / "didrive" / "checkpoint.pt"
+    weights = read_checkpoint(final)["state"]
+    final.write_bytes(final.read_bytes()[:1000])
+    assert main(args) == 0
+    assert "is damaged or short; resuming" in capsys.readouterr().out
+    assert_identical_state(read_checkpoint(final)["state"], weights)
 
     # The study's export keeps what the tables are built from, and its report rebuilds from
     # those files alone to the same tables.
