@@ -32,6 +32,16 @@ def register(commands: Any, bench: Any) -> None:
     evaluate.add_argument("--lockstep", type=int, default=4,
                           help="episodes a learned policy drives side by side, batched")
     evaluate.add_argument("--out", required=True)
+    existing = evaluate.add_mutually_exclusive_group()
+    existing.add_argument("--resume", action="store_true",
+                          help="finish the evaluation in --out: rerun only the episode groups "
+                          "it has not kept (same settings; the result equals an unbroken run)")
+    existing.add_argument("--overwrite", action="store_true",
+                          help="delete the evaluation in --out first (default: refuse to touch it)")
+    evaluate.add_argument("--group-timeout", type=float,
+                          help="seconds an actor may take to run one lockstep group (to start: "
+                          "at least 120 s) before it is killed and replaced and the group rerun "
+                          "(default: 120 s + 50 ms per episode step of a group)")
     evaluate.add_argument("--no-progress", action="store_true")
     evaluate.add_argument("--json", action="store_true", help="add a JSON line with the summary")
     evaluate.add_argument("overrides", nargs="*", metavar="key=value",
@@ -46,6 +56,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         EvalConfig,
         EvaluateError,
         PolicySource,
+        check_out,
+        eval_plan,
         evaluate,
     )
 
@@ -65,6 +77,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                          f"not to --policy {args.policy}")
     else:
         source = PolicySource.from_world_policy(args.policy)
+    out = Path(args.out)
+    existing = "resume" if args.resume else "overwrite" if args.overwrite else "refuse"
+    check_out(out, existing, eval_plan(source, config))  # before any run or episode starts
     bar = None if args.no_progress else _bar(len(maps) * len(config.densities) * args.episodes)
     from didrive.platform.tracking import (
         maybe_tracked_run,
@@ -72,7 +87,6 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         tracking_from_args,
     )
 
-    out = Path(args.out)
     params = {"eval.maps": ",".join(maps), "eval.densities": args.vehicles,
               "eval.episodes": args.episodes, "eval.seed": args.seed,
               "eval.max_steps": args.max_steps, "eval.workers": args.workers,
@@ -89,6 +103,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 workers=args.workers,
                 address=args.address,
                 out=out,
+                existing=existing,
+                group_timeout=args.group_timeout,
                 progress=None if bar is None else lambda done, total: bar.update(done - bar.n),
             )
             if run is not None:
@@ -99,7 +115,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         print(f"didrive: error: {error}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("didrive: interrupted; the evaluation's MLflow run ended KILLED", file=sys.stderr)
+        print("didrive: interrupted; the evaluation's MLflow run ended KILLED; finish it with "
+              "the same command and --resume", file=sys.stderr)
         return 130
     finally:
         if bar is not None:
@@ -112,8 +129,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         f"collision {entry['collision']['mean']:.0%}, off-road {entry['offroad']['mean']:.0%}"
         for entry in result.summary
     ]
+    ran, kept = result.rows.height - result.kept, f" ({result.kept} kept)" if result.kept else ""
     lines.append(
-        f"{result.rows.height} episodes in {result.seconds:.1f} s "
+        f"{result.rows.height} episodes{kept}: {ran} run in {result.seconds:.1f} s "
         f"({result.episodes_per_minute:.1f}/min); results in {args.out}"
     )
     emit(lines, {"summary": result.summary, "failures": result.failures}, args.json)

@@ -2,16 +2,25 @@
 
 Every evaluator actor receives the policy's weights once (one object in the Ray object store,
 built into an algorithm when the actor starts) and keeps one environment per (map, density).
-The driver keeps W actors busy with one episode per task. A task whose actor dies mid-episode
-is retried by Ray on the restarted actor (`max_restarts` / `max_task_retries`), and an actor
-that is gone for good is replaced and its episode resubmitted: the rerun uses the same seed and
-gives the same row, results are keyed by (map, density, episode id), and each key is stored
-once, so no episode is lost or counted twice.
+The driver keeps W actors busy with one lockstep group of episodes per task. A task whose actor
+dies mid-episode is retried by Ray on the restarted actor (`max_restarts` / `max_task_retries`).
+Every wait is bounded: an actor that does not start, or a group that has no result within the
+group timeout, is presumed stuck; the actor is killed (`ray.kill`) and replaced, and the group
+rerun on a fresh actor, as collection does for a stuck shard. The rerun uses the same seeds and
+gives the same rows; a group that fails MAX_GROUP_ATTEMPTS times is reported by its episode ids.
+
+With `out`, every finished group is written at once to `out/partial/` (one Parquet file each,
+atomically, beside the plan they belong to), so a killed evaluation loses only the groups in
+flight: `existing="resume"` checks the plan, reruns only the missing groups and writes
+`episodes.parquet` + `summary.json` exactly as an unbroken run would.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
+import shutil
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -24,6 +33,7 @@ import ray
 from ray.exceptions import RayActorError, RayTaskError
 
 from didrive.data.atomic import atomic_path, write_json_atomic
+from didrive.data.shards import stale_temporaries
 from didrive.platform.evaluate.episode import (
     EnvPool,
     EvalEpisode,
@@ -42,14 +52,33 @@ from didrive.platform.world.policies import POLICIES, DrivingPolicy, make_policy
 
 EPISODES_NAME = "episodes.parquet"
 SUMMARY_NAME = "summary.json"
+PARTIAL_DIR = "partial"
+PLAN_NAME = "plan.json"
 MAX_RESTARTS = 2
 MAX_TASK_RETRIES = 2
-MAX_RESUBMITS = 3
-"""Replacement actors one episode may use before the evaluation gives up on it."""
+MAX_GROUP_ATTEMPTS = 3
+"""Submissions of one episode group (each after its actor died or hung, to a fresh actor)
+before it is reported failed."""
+EXISTING_MODES = ("refuse", "resume", "overwrite")
+TIMEOUT_FLOOR_S = 120.0
+"""Part of every group timeout (a compile when a lockstep group shrinks, Ray's restart of an
+actor that died mid-group), and the least time an actor may take to start (imports, weights,
+environments, a compiled policy's graphs)."""
+SECONDS_PER_EPISODE_STEP = 0.05
+"""Per step of each episode of a group. Paper-size DiDrive in float32 measured 11 ms per
+episode step at lockstep 4-16 and 22 ms at lockstep 1 (decision + simulator, 2-core machine;
+docs/notes/evaluation-pipeline.md): with the floor, a group may run at least 4x slower than
+that before it is taken for hung."""
+WAIT_S = 1.0
+"""Seconds per ray.wait: how often the driver looks at its deadlines."""
 
 
 class EvaluateError(RuntimeError):
     """An evaluation that cannot complete (an episode that raises, an actor that keeps dying)."""
+
+
+class EvalDirError(ValueError):
+    """An output directory this evaluation may not write into or resume, named in one line."""
 
 
 def _first_line(error: BaseException) -> str:
@@ -148,11 +177,16 @@ def _train_facts(meta: dict[str, Any]) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class EvalFault:
-    """Test hook: the actor running `episode_id` exits after `after_steps` decisions, once."""
+    """Test hook: the actor running `episode_id` fails after `after_steps` decisions, the first
+    `times` times (counted as lines appended to `marker` before it fails). `hang=False` exits
+    the process (a dead actor); `hang=True` sleeps for an hour instead (a stuck actor: only the
+    group timeout sees it)."""
 
     episode_id: int
     after_steps: int
     marker: str
+    hang: bool = False
+    times: int = 1
 
 
 class _FaultyPolicy:
@@ -167,20 +201,31 @@ class _FaultyPolicy:
     def _tick(self) -> None:
         self.count += 1
         marker = Path(self.fault.marker)
-        if self.count >= self.fault.after_steps and not marker.exists():
-            marker.write_text(f"pid {os.getpid()} died in episode {self.fault.episode_id}")
+        fired = len(marker.read_text().splitlines()) if marker.exists() else 0
+        if self.count >= self.fault.after_steps and fired < self.fault.times:
+            how = "hung" if self.fault.hang else "died"
+            with marker.open("a") as handle:
+                handle.write(f"pid {os.getpid()} {how} in episode {self.fault.episode_id}\n")
+            if self.fault.hang:
+                time.sleep(3600.0)
             os._exit(1)
 
     def act(self, observation: Any, env: DrivingEnv) -> Any:
         self._tick()
         return self.inner.act(observation, env)
 
-    def act_many(self, observations: Any) -> Any:
-        self._tick()
-        return self.inner.act_many(observations)  # type: ignore[attr-defined]
-
     def __getattr__(self, name: str) -> Any:
-        return getattr(self.inner, name)
+        """The inner policy's attributes; `act_many` (ticking) only where it has one, so a world
+        policy keeps its episode-by-episode path under the fault."""
+        value = getattr(self.inner, name)
+        if name != "act_many":
+            return value
+
+        def act_many(observations: Any) -> Any:
+            self._tick()
+            return value(observations)
+
+        return act_many
 
 
 class EvalWorker:
@@ -229,15 +274,29 @@ class EvalResult:
     summary: list[dict[str, Any]]
     seconds: float
     failures: list[str] = field(default_factory=list)
-    """Episodes resubmitted after their actor was gone for good."""
+    """Group attempts and actor starts that failed (died or hung) and were redone on a fresh
+    actor."""
     out: Path | None = None
+    kept: int = 0
+    """Episodes taken from an earlier, interrupted sitting (`existing="resume"`), not rerun."""
 
     @property
     def episodes_per_minute(self) -> float:
-        return self.rows.height / self.seconds * 60 if self.seconds else 0.0
+        """This sitting's rate: the episodes it ran over its seconds."""
+        ran = self.rows.height - self.kept
+        return ran / self.seconds * 60 if self.seconds else 0.0
 
 
 Progress = Callable[[int, int], None]
+Group = tuple[EvalEpisode, ...]
+Rows = list[dict[str, Any]]
+
+
+def default_group_timeout(config: EvalConfig) -> float:
+    """Seconds one group may run before its actor is presumed stuck: a floor plus a generous
+    per-step cost for every episode step of a full group."""
+    group = min(config.lockstep, config.episodes)
+    return TIMEOUT_FLOOR_S + SECONDS_PER_EPISODE_STEP * config.max_steps * group
 
 
 def evaluate(
@@ -249,78 +308,332 @@ def evaluate(
     out: Path | None = None,
     fault: EvalFault | None = None,
     progress: Progress | None = None,
+    existing: str = "resume",
+    group_timeout: float | None = None,
 ) -> EvalResult:
-    """Run every planned episode on `workers` Ray actors; write Parquet + summary if `out`."""
+    """Run every planned episode on `workers` Ray actors; write Parquet + summary if `out`.
+
+    `existing` says what to do when `out` already holds this evaluation, finished or partial:
+    "resume" (the default, so a retried pipeline stage continues: check the plan, rerun only
+    the missing groups; a finished one is returned as stored), "overwrite" (its files deleted
+    first) or "refuse" (EvalDirError, the CLI's default). `group_timeout`: seconds a group may
+    run before its actor is replaced (default: `default_group_timeout(config)`; an actor's
+    start may take at least TIMEOUT_FLOOR_S)."""
     if workers < 1:
         raise ValueError(f"--workers: must be >= 1, got {workers}")
-    episodes = plan_episodes(config.seed, config.maps, config.densities, config.episodes)
-    started_ray = init_ray(address, workers)
-    try:
-        rows, failures, seconds = _run(source, config, episodes, workers, fault, progress)
-    finally:
-        if started_ray:
-            ray.shutdown()
-    return finish(source, config, rows, seconds, failures, out)
+    timeout = default_group_timeout(config) if group_timeout is None else group_timeout
+    if not timeout > 0:
+        raise ValueError(f"--group-timeout: must be > 0, got {group_timeout!r}")
+    plan = eval_plan(source, config)
+    groups = episode_groups(
+        plan_episodes(config.seed, config.maps, config.densities, config.episodes),
+        config.lockstep)
+    done: dict[str, Rows] = {}
+    if out is not None:
+        out = Path(out)
+        if check_out(out, existing, plan) == "finished":
+            shutil.rmtree(out / PARTIAL_DIR, ignore_errors=True)  # killed before it was removed
+            return stored_result(out)
+        done = prepare_partial(out, existing, plan, groups)
+    kept = sum(len(rows) for rows in done.values())
+    todo = [group for group in groups if group_name(group) not in done]
+    sink = _Sink(out, progress, done, sum(len(group) for group in groups))
+    driver = _Driver(source, config, timeout, fault, sink)
+    if todo:
+        started_ray = init_ray(address, workers)
+        try:
+            driver.run(todo, min(workers, len(todo)))
+        finally:
+            if started_ray:
+                ray.shutdown()
+    if driver.failed:
+        where = "" if out is None else f"; the finished ones are in {out / PARTIAL_DIR}: --resume"
+        raise EvaluateError(f"{len(driver.failed)} episode group(s) failed: "
+                            + "; ".join(f"{k}: {v}" for k, v in driver.failed.items()) + where)
+    rows = [row for group in groups for row in done[group_name(group)]]
+    result = finish(source, config, rows, driver.seconds, driver.failures, out, kept=kept)
+    if out is not None:
+        shutil.rmtree(out / PARTIAL_DIR, ignore_errors=True)  # episodes.parquet now holds them
+    return result
 
 
-def _run(
-    source: PolicySource,
-    config: EvalConfig,
-    episodes: Sequence[EvalEpisode],
-    workers: int,
-    fault: EvalFault | None,
-    progress: Progress | None,
-) -> tuple[list[dict[str, Any]], list[str], float]:
-    """Rows in plan order, failures, and seconds from all actors ready to the last result."""
-    source_ref = ray.put(source)
-    # Any: Ray types a handle's methods as the plain functions, without their `.remote`.
-    actors: list[Any] = [EvaluatorActor.remote(source_ref, config.max_steps)
-                         for _ in range(workers)]
-    slots = min(config.lockstep, config.episodes)
-    ray.get([actor.warm_up.remote(config.maps, config.densities, slots) for actor in actors])
-    started = time.perf_counter()
-    todo = list(reversed(episode_groups(episodes, config.lockstep)))
-    pending: dict[Any, tuple[Any, tuple[EvalEpisode, ...]]] = {}
-    results: dict[tuple[str, int, int], dict[str, Any]] = {}
-    failures: list[str] = []
-    idle = list(actors)
-    try:
-        while todo or pending:
-            while idle and todo:
-                actor, group = idle.pop(), todo.pop()
-                pending[actor.run.remote(group, fault)] = (actor, group)
-            ready, _ = ray.wait(list(pending), num_returns=1)
-            actor, group = pending.pop(ready[0])
-            key = (group[0].map, group[0].vehicles, tuple(e.episode_id for e in group))
+# -- the output directory: plan, partial groups, refuse / resume / overwrite ---------------------
+
+
+def eval_plan(source: PolicySource, config: EvalConfig) -> dict[str, Any]:
+    """What a resume must continue, flat: the policy (the checkpoint's bytes by sha256, or the
+    world policy), its label, acting overrides and ablation row, and every EvalConfig field."""
+    checkpoint = source.checkpoint
+    return {
+        "method": source.label,
+        "checkpoint_sha256": None if checkpoint is None else hashlib.sha256(checkpoint).hexdigest(),
+        "world_policy": source.world_policy,
+        "overrides": list(source.overrides),
+        "ablation_row": source.meta.get("ablation_row"),
+        **json.loads(json.dumps(asdict(config))),
+    }
+
+
+def group_name(group: Group) -> str:
+    """A group's file name under partial/: its (map, density) and first episode id."""
+    first = group[0]
+    return f"{first.map}_{first.vehicles}_{first.episode_id:06d}.parquet"
+
+
+def describe(group: Group) -> str:
+    return f"{group[0].map}/{group[0].vehicles} episodes {[e.episode_id for e in group]}"
+
+
+def _stored_plan(out: Path) -> tuple[str, dict[str, Any] | None] | None:
+    """(what holds it, the recorded plan or None if unreadable) of the evaluation in `out`."""
+    for name, path, key in ((SUMMARY_NAME, out / SUMMARY_NAME, "plan"),
+                            (f"{PARTIAL_DIR}/{PLAN_NAME}", out / PARTIAL_DIR / PLAN_NAME, None)):
+        if path.is_file():
             try:
-                rows = ray.get(ready[0])
-            except RayTaskError as error:  # the episode itself raised: rerunning cannot help
-                raise EvaluateError(f"episodes {key} failed: {_first_line(error)}") from None
-            except RayActorError as error:
-                failures.append(f"{key}: {type(error).__name__}")
-                if sum(f.startswith(f"{key}:") for f in failures) > MAX_RESUBMITS:
-                    raise EvaluateError(f"episodes {key}: their actor died {MAX_RESUBMITS + 1} "
-                                        "times; giving up") from None
+                document = json.loads(path.read_text())
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+                return name, None
+            plan = document.get(key) if key else document
+            return name, plan if isinstance(plan, dict) else None
+    if (out / EPISODES_NAME).is_file():
+        return EPISODES_NAME, None
+    return None
+
+
+def check_out(out: Path, existing: str, plan: dict[str, Any]) -> str:
+    """What `out` holds for this evaluation: "empty", "partial" or "finished"; EvalDirError if
+    `existing` forbids going on (one line: the file, or the first plan field that differs)."""
+    if existing not in EXISTING_MODES:
+        raise ValueError(f"existing: one of {', '.join(EXISTING_MODES)}, got {existing!r}")
+    if out.exists() and not out.is_dir():
+        raise EvalDirError(f"--out: {out} is a file, not a directory")
+    stored = _stored_plan(out) if out.is_dir() else None
+    if stored is None or existing == "overwrite":
+        return "empty"
+    name, recorded = stored
+    if existing == "refuse":
+        raise EvalDirError(f"evaluate: {out} already holds an evaluation ({name}); pass --resume "
+                           "to finish it or --overwrite to start over")
+    if recorded is None:
+        raise EvalDirError(f"--resume: {out / name} records no readable evaluation plan; start "
+                           "over with --overwrite")
+    for key in sorted(set(recorded) | set(plan)):
+        if recorded.get(key) != plan.get(key):
+            raise EvalDirError(f"--resume: {out} holds an evaluation with {key} = "
+                               f"{recorded.get(key, '(unset)')!r}, this one has "
+                               f"{plan.get(key, '(unset)')!r}; resume with the same settings, "
+                               "or start over with --overwrite")
+    return "finished" if name == SUMMARY_NAME else "partial"
+
+
+def stored_result(out: Path) -> EvalResult:
+    """A finished evaluation as written: this sitting ran nothing (0 s), every row is kept."""
+    rows = pl.read_parquet(out / EPISODES_NAME)
+    document = json.loads((out / SUMMARY_NAME).read_text())
+    return EvalResult(rows, document["summary"], 0.0, list(document.get("failures", [])), out,
+                      kept=rows.height)
+
+
+def prepare_partial(out: Path, existing: str, plan: dict[str, Any],
+                    groups: Sequence[Group]) -> dict[str, Rows]:
+    """Make `out/partial/` ready for this plan and return the finished groups found there.
+
+    Overwrite (or nothing to resume): the evaluation's files are deleted and the plan recorded.
+    Resume: temporaries of a killed write are deleted, and a group file is kept only if it
+    holds exactly its planned episodes (map, density, id, seed) in order; any other is redone."""
+    partial = out / PARTIAL_DIR
+    if existing == "overwrite" or not (partial / PLAN_NAME).is_file():
+        for path in (out / EPISODES_NAME, out / SUMMARY_NAME):
+            path.unlink(missing_ok=True)
+        shutil.rmtree(partial, ignore_errors=True)
+        partial.mkdir(parents=True)
+        write_json_atomic(partial / PLAN_NAME, plan, indent=2)
+        return {}
+    for path in stale_temporaries(partial):
+        path.unlink()
+    done = {}
+    for group in groups:
+        path = partial / group_name(group)
+        if not path.is_file():
+            continue
+        rows = _read_group(path)
+        if rows is not None and _matches(rows, group):
+            done[group_name(group)] = rows
+        else:
+            path.unlink()
+    return done
+
+
+def _read_group(path: Path) -> Rows | None:
+    try:
+        return pl.read_parquet(path).to_dicts()
+    except (OSError, pl.exceptions.PolarsError):
+        return None
+
+
+def _matches(rows: Rows, group: Group) -> bool:
+    """Whether `rows` are `group`'s episodes, in the group's order."""
+    got = [(r.get("map"), r.get("vehicles"), r.get("episode_id"), r.get("seed")) for r in rows]
+    return got == [(e.map, e.vehicles, e.episode_id, e.seed) for e in group]
+
+
+def save_group(out: Path, group: Group, rows: Rows) -> None:
+    """One finished group's rows, atomically: a killed driver leaves whole files or none."""
+    with atomic_path(out / PARTIAL_DIR / group_name(group)) as tmp:
+        pl.DataFrame(rows).write_parquet(tmp)
+
+
+# -- the driver loop -----------------------------------------------------------------------------
+
+
+@dataclass
+class _Sink:
+    """Where finished groups go: `done` by group name, `out/partial/`, the progress callback."""
+
+    out: Path | None
+    progress: Progress | None
+    done: dict[str, Rows]
+    total: int
+
+    def __post_init__(self) -> None:
+        if self.progress is not None and self.done:
+            self.progress(sum(len(rows) for rows in self.done.values()), self.total)
+
+    def add(self, group: Group, rows: Rows) -> None:
+        self.done[group_name(group)] = rows
+        if self.out is not None:
+            save_group(self.out, group, rows)
+        if self.progress is not None:
+            self.progress(sum(len(rows) for rows in self.done.values()), self.total)
+
+
+@dataclass
+class _Running:
+    actor: Any
+    group: Group
+    deadline: float
+
+
+class _Driver:
+    """Keeps the actors busy with groups; every wait is bounded by `timeout` (see module doc)."""
+
+    def __init__(self, source: PolicySource, config: EvalConfig, timeout: float,
+                 fault: EvalFault | None, sink: _Sink) -> None:
+        self.source, self.config, self.timeout, self.fault = source, config, timeout, fault
+        self.sink = sink
+        self.workers = 0
+        self.seconds = 0.0
+        """From every first actor ready to the last result."""
+        self.source_ref: Any = None
+        self.start_timeout = max(timeout, TIMEOUT_FLOOR_S)
+        """An actor's start does not scale with the group, and a short group timeout (tests)
+        must not kill an actor still importing on a loaded node."""
+        self.starting: dict[Any, tuple[Any, float]] = {}
+        """warm_up ref -> (actor, deadline) of actors not ready yet."""
+        self.pending: dict[Any, _Running] = {}
+        self.idle: list[Any] = []
+        self.todo: list[Group] = []
+        """A stack: the next group is last (a rerun goes there, first in line)."""
+        self.attempts: dict[str, int] = {}
+        self.start_failures = 0
+        self.failures: list[str] = []
+        self.failed: dict[str, str] = {}
+        """describe(group) -> why, for groups that failed MAX_GROUP_ATTEMPTS times."""
+
+    def run(self, todo: Sequence[Group], workers: int) -> None:
+        """Run `todo` on `workers` actors (replaced as they die or hang)."""
+        self.todo, self.workers = list(reversed(todo)), workers
+        self.source_ref = ray.put(self.source)
+        try:
+            for _ in range(workers):
+                self.new_actor()
+            while self.starting:  # timing starts with ready actors (compiled off the clock)
+                self.step()
+            started = time.perf_counter()
+            while self.todo or self.pending:
+                self.fill()
+                self.step()
+            self.seconds = time.perf_counter() - started
+        finally:
+            for actor in [*self.idle, *(r.actor for r in self.pending.values()),
+                          *(actor for actor, _ in self.starting.values())]:
                 ray.kill(actor, no_restart=True)
-                actors.remove(actor)
-                replacement = EvaluatorActor.remote(source_ref, config.max_steps)
-                actors.append(replacement)
-                idle.append(replacement)
-                todo.append(group)
-                continue
-            for row in rows:
-                row_key = (row["map"], row["vehicles"], row["episode_id"])
-                if row_key in results:
-                    raise RuntimeError(f"episode {row_key} returned twice")
-                results[row_key] = row
-            idle.append(actor)
-            if progress is not None:
-                progress(len(results), len(episodes))
-    finally:
-        for actor in actors:
-            ray.kill(actor, no_restart=True)
-    seconds = time.perf_counter() - started
-    return [results[(e.map, e.vehicles, e.episode_id)] for e in episodes], failures, seconds
+
+    def new_actor(self) -> None:
+        config = self.config
+        actor: Any = EvaluatorActor.remote(self.source_ref, config.max_steps)
+        slots = min(config.lockstep, config.episodes)
+        ref = actor.warm_up.remote(config.maps, config.densities, slots)
+        self.starting[ref] = (actor, time.perf_counter() + self.start_timeout)
+
+    def fill(self) -> None:
+        while self.idle and self.todo:
+            actor, group = self.idle.pop(), self.todo.pop()
+            name = group_name(group)
+            self.attempts[name] = self.attempts.get(name, 0) + 1
+            ref = actor.run.remote(group, self.fault)
+            self.pending[ref] = _Running(actor, group, time.perf_counter() + self.timeout)
+
+    def step(self) -> None:
+        """One bounded wait, then every result that came and every deadline that passed."""
+        refs = [*self.pending, *self.starting]
+        ready, _ = ray.wait(refs, num_returns=1, timeout=WAIT_S) if refs else ([], [])
+        for ref in ready:
+            if ref in self.starting:
+                self.started(ref)
+            else:
+                self.collect(ref)
+        now = time.perf_counter()
+        for ref in [r for r, (_, deadline) in self.starting.items() if now > deadline]:
+            actor, _ = self.starting.pop(ref)
+            self.start_failed(actor, f"not ready after {self.start_timeout:g} s")
+        for ref in [r for r, running in self.pending.items() if now > running.deadline]:
+            self.retry(self.pending.pop(ref), f"no result after {self.timeout:g} s")
+
+    def started(self, ref: Any) -> None:
+        actor, _ = self.starting.pop(ref)
+        try:
+            ray.get(ref, timeout=WAIT_S)
+        except (RayActorError, RayTaskError) as error:
+            self.start_failed(actor, _first_line(error))
+            return
+        self.idle.append(actor)
+
+    def start_failed(self, actor: Any, why: str) -> None:
+        ray.kill(actor, no_restart=True)
+        self.start_failures += 1
+        self.failures.append(f"actor start {self.start_failures}: {why}")
+        if self.start_failures >= MAX_GROUP_ATTEMPTS * self.workers:
+            raise EvaluateError(f"evaluator actors failed to start {self.start_failures} "
+                                f"times; last: {why}")
+        self.new_actor()
+
+    def collect(self, ref: Any) -> None:
+        running = self.pending.pop(ref)
+        try:
+            rows = ray.get(ref, timeout=WAIT_S)
+        except RayTaskError as error:  # the episode itself raised: rerunning cannot help
+            self.failed[describe(running.group)] = f"{_first_line(error)} (raised; not rerun)"
+            self.idle.append(running.actor)
+            return
+        except RayActorError as error:
+            self.retry(running, f"{type(error).__name__}: {_first_line(error)}")
+            return
+        if not _matches(rows, running.group):
+            raise EvaluateError(f"{describe(running.group)}: the actor returned other episodes")
+        self.idle.append(running.actor)
+        self.sink.add(running.group, rows)
+
+    def retry(self, running: _Running, why: str) -> None:
+        """Kill the group's actor and replace it; rerun the group next, or report it failed."""
+        ray.kill(running.actor, no_restart=True)
+        self.new_actor()
+        attempt = self.attempts[group_name(running.group)]
+        self.failures.append(f"{describe(running.group)} attempt {attempt}: {why}")
+        if attempt >= MAX_GROUP_ATTEMPTS:
+            self.failed[describe(running.group)] = f"{why}, {attempt} attempts"
+        else:
+            self.todo.append(running.group)
 
 
 def finish(
@@ -330,6 +643,7 @@ def finish(
     seconds: float,
     failures: list[str],
     out: Path | None,
+    kept: int = 0,
 ) -> EvalResult:
     frame = pl.DataFrame(rows).with_columns(
         pl.lit(source.meta.get("algorithm", source.label), dtype=pl.String).alias("algorithm"),
@@ -337,7 +651,7 @@ def finish(
         pl.lit(source.meta.get("train_seed"), dtype=pl.Int64).alias("train_seed"),
     )
     summary = summarize(frame, seed=config.seed)
-    result = EvalResult(frame, summary, seconds, failures, out)
+    result = EvalResult(frame, summary, seconds, failures, out, kept)
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
@@ -354,6 +668,8 @@ def finish(
             "episodes_per_minute": result.episodes_per_minute,
             "policy_time_share": policy_seconds / max(float(frame["episode_seconds"].sum()), 1e-9),
             "failures": failures,
+            "resumed_episodes": kept,
+            "plan": eval_plan(source, config),
             "git_revision": git_revision(),
             "package_versions": package_versions(),
             "summary": summary,
