@@ -374,7 +374,8 @@ def _collect(
     resume = (out / "manifest.json").exists()
     say(f"[1/4] collect {config.collect.episodes} episodes into {out}"
         + (" (resuming)" if resume else ""))
-    options = RunOptions(workers=workers, address=address, resume=resume, progress=False)
+    options = RunOptions(workers=workers, address=address, resume=resume, progress=False,
+                         on_shard=episode_progress("[1/4] collect", say))
     with tracked_run(tracking, "collect", "collect", flatten({"collect": config.collect.to_dict()}),
                      {"map": config.collect.map, "dataset": str(out)}) as run:
         result = collect(config.collect, out, options)
@@ -539,8 +540,8 @@ def _evaluate_all(
 
 
 def episode_progress(prefix: str, say: Say) -> Callable[[int, int], None]:
-    """An evaluation progress callback that says episodes done and the ETA at most once per
-    PROGRESS_SECONDS (and at the end)."""
+    """A progress callback (collection's shards, evaluation's episodes) that says episodes
+    done and the ETA at most once per PROGRESS_SECONDS (and at the end)."""
     started = time.monotonic()
     last_said = [started]
 

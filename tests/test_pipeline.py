@@ -58,6 +58,8 @@ def test_pipeline_smoke_runs_every_stage_tracked_and_continues(
     assert row_a_line.count("—") == 6
     log = (out / "pipeline.log").read_text()
     assert "[2/4] train didrive" in log and "[4/4] report" in log
+    assert "[1/4] collect: 6/6 episodes" in log  # each long stage says how far it is
+    assert "[3/4] evaluate didrive: 2/2 episodes" in log
 
     # The paper's tables straight from the MLflow runs give the same Table 1.
     assert main(["report", "--experiment", "pipe", "--tracking-uri", uri, "--out",

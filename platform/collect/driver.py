@@ -124,6 +124,9 @@ class RunOptions:
     """Keep the complete shards already in `out` and collect the rest."""
     progress: bool = True
     """Show a tqdm bar of episodes and steps (stderr)."""
+    on_shard: Callable[[int, int], None] | None = None
+    """Told (episodes done, episodes planned) each time a shard is written: a caller's own
+    progress report (the pipeline's log), beside or instead of the bar."""
     max_restarts: int = DEFAULT_MAX_RESTARTS
     """Ray restarts of a dead collector actor."""
     max_task_retries: int = DEFAULT_MAX_TASK_RETRIES
@@ -529,6 +532,9 @@ class _Driver:
         write_manifest(self.out, result.manifest)
         self.progress.done_episodes += len(shard_result["episode_ids"])
         self.progress.done_steps += shard_result["steps"]
+        if self.options.on_shard is not None:
+            self.options.on_shard(self.progress.initial_episodes + self.progress.done_episodes,
+                                  self.progress.total)
 
     def stop(self) -> None:
         """Close the bar and kill every actor of this run (they hold the cluster's CPUs)."""
