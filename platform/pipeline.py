@@ -519,9 +519,12 @@ def _evaluate_all(
         label, checkpoint = method.label, checkpoints[method.label]
         target = out / label
         directories.append(target)
-        if (target / SUMMARY_NAME).is_file():
+        if finished_evaluation(target):
             say(f"[3/4] evaluate {label}: kept {target}")
             continue
+        damaged = (target / SUMMARY_NAME).exists()  # finished once, unreadable now
+        if damaged:
+            say(f"[3/4] evaluate {label}: {target} is damaged; evaluating it again")
         cells = len(plan.maps) * len(plan.densities)
         say(f"[3/4] evaluate {label}: {cells} cells x {plan.episodes} episodes")
         source = PolicySource.from_checkpoint(checkpoint, label, method.acting)
@@ -533,10 +536,29 @@ def _evaluate_all(
                           "eval.seed": plan.seed, "eval.lockstep": plan.lockstep},
                          tags) as run:
             result = evaluate(source, plan, workers=workers, address=address, out=target,
-                              progress=episode_progress(f"[3/4] evaluate {label}", say))
+                              progress=episode_progress(f"[3/4] evaluate {label}", say),
+                              existing="overwrite" if damaged else "resume")
             run.log_metrics(summary_metrics(result.summary), step=0)
             run.log_artifacts(target, "evaluation")
     return directories
+
+
+def finished_evaluation(target: Path) -> bool:
+    """Whether an evaluation directory holds a readable summary and as many readable episode
+    rows as the summary counts (checked, not trusted for being there). Anything less is
+    evaluated again: `evaluate` resumes its kept groups and refuses another plan."""
+    import json
+
+    import polars as pl
+
+    from didrive.platform.evaluate.driver import EPISODES_NAME, SUMMARY_NAME
+
+    try:
+        summary = json.loads((target / SUMMARY_NAME).read_text())
+        rows = pl.read_parquet(target / EPISODES_NAME).height
+    except (OSError, ValueError, pl.exceptions.PolarsError):
+        return False
+    return isinstance(summary, dict) and summary.get("episodes") == rows
 
 
 def episode_progress(prefix: str, say: Say) -> Callable[[int, int], None]:

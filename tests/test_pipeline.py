@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 
+import polars as pl
 import pytest
 from mlflow import MlflowClient
 from test_resume import assert_identical_state
@@ -80,6 +82,15 @@ def test_pipeline_smoke_runs_every_stage_tracked_and_continues(
     assert main(args) == 0
     assert "is damaged or short; resuming" in capsys.readouterr().out
     assert_identical_state(read_checkpoint(final)["state"], weights)
+    # ... and so is a kept evaluation: a truncated episodes file is evaluated again.
+    episodes = out / "eval" / "td3_bc" / "episodes.parquet"
+    kept = episodes.read_bytes()
+    episodes.write_bytes(kept[:100])
+    assert main(args) == 0
+    assert "evaluate td3_bc:" in (log := capsys.readouterr().out) and "is damaged" in log
+    same = ["map", "vehicles", "episode_id", "seed", "return", "success", "distance"]
+    assert pl.read_parquet(episodes).select(same).equals(
+        pl.read_parquet(io.BytesIO(kept)).select(same))  # the same episodes, the same rows
 
     # The study's export keeps what the tables are built from, and its report rebuilds from
     # those files alone to the same tables.

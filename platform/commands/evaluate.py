@@ -9,6 +9,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from didrive.platform.commands import add_existing_arguments, existing_mode
+
 
 def register(commands: Any, bench: Any) -> None:
     """Add `evaluate`."""
@@ -32,12 +34,9 @@ def register(commands: Any, bench: Any) -> None:
     evaluate.add_argument("--lockstep", type=int, default=4,
                           help="episodes a learned policy drives side by side, batched")
     evaluate.add_argument("--out", required=True)
-    existing = evaluate.add_mutually_exclusive_group()
-    existing.add_argument("--resume", action="store_true",
-                          help="finish the evaluation in --out: rerun only the episode groups "
-                          "it has not kept (same settings; the result equals an unbroken run)")
-    existing.add_argument("--overwrite", action="store_true",
-                          help="delete the evaluation in --out first (default: refuse to touch it)")
+    add_existing_arguments(evaluate, "finish the evaluation in --out: rerun only the episode "
+                           "groups it has not kept (same settings; the result equals an "
+                           "unbroken run)", "evaluation")
     evaluate.add_argument("--group-timeout", type=float,
                           help="seconds an actor may take to run one lockstep group (to start: "
                           "at least 120 s) before it is killed and replaced and the group rerun "
@@ -78,7 +77,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     else:
         source = PolicySource.from_world_policy(args.policy)
     out = Path(args.out)
-    existing = "resume" if args.resume else "overwrite" if args.overwrite else "refuse"
+    existing = existing_mode(args)
     check_out(out, existing, eval_plan(source, config))  # before any run or episode starts
     bar = None if args.no_progress else _bar(len(maps) * len(config.densities) * args.episodes)
     from didrive.platform.tracking import (

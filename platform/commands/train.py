@@ -11,6 +11,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from didrive.platform.commands import add_existing_arguments, existing_mode
+
 
 def register(commands: Any, bench: Any) -> None:
     """Add `train` (no benchmarks)."""
@@ -40,12 +42,9 @@ def register(commands: Any, bench: Any) -> None:
     train.add_argument("--compile", action="store_true",
                        help="each training step one torch.compile graph (iql, cql, td3_bc; "
                        "same maths, faster updates after a first-update compile)")
-    existing = train.add_mutually_exclusive_group()
-    existing.add_argument("--resume", action="store_true",
-                          help="continue the run in --out from its latest step checkpoint "
-                          "(the same command otherwise; the result equals an uninterrupted run)")
-    existing.add_argument("--overwrite", action="store_true",
-                          help="delete the run in --out first (default: refuse to touch it)")
+    add_existing_arguments(train, "continue the run in --out from its latest step checkpoint "
+                           "(the same command otherwise; the result equals an uninterrupted "
+                           "run)", "run")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.add_argument("--eval-every", type=int, default=0,
                        help="closed-loop evaluation every N updates (eval/* learning curves)")
@@ -117,7 +116,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         eval_map=args.eval_map,
         eval_vehicles=args.eval_vehicles,
         eval_max_steps=args.eval_max_steps,
-        existing="resume" if args.resume else "overwrite" if args.overwrite else "refuse",
+        existing=existing_mode(args),
     )
     try:
         tracking = tracking_from_args(args)
