@@ -321,6 +321,20 @@ def test_stuck_actor_is_killed_after_the_shard_timeout_and_its_shard_redone(
 def test_shard_timeout_must_be_positive() -> None:
     with pytest.raises(ValueError, match="--shard-timeout"):
         RunOptions(shard_timeout=0.0)
+    with pytest.raises(ValueError, match="start_timeout"):
+        RunOptions(start_timeout=0.0)
+
+
+def test_every_wait_on_the_collectors_is_bounded(tmp_path: Path) -> None:
+    """Without a shard timeout a stuck shard is still abandoned (the default grows with the
+    shard's planned steps), and collectors that cannot start in time stop the run with one
+    line instead of a wait without end."""
+    from didrive.platform.collect.driver import CollectError, default_shard_timeout
+
+    assert default_shard_timeout(PLAN) == 120.0 + 0.02 * PLAN.shard_episodes * PLAN.max_steps
+    with pytest.raises(CollectError, match="did not start within"):
+        collect(PLAN, tmp_path / "data", RunOptions(workers=2, progress=False,
+                                                    start_timeout=1e-3))
 
 
 def wait_for_shards(out: Path, process: subprocess.Popen, count: int, limit: float = 90) -> int:

@@ -24,6 +24,7 @@ them by pid. A driver joined to a cluster with `address` leaves nothing: its act
 
 from __future__ import annotations
 
+import contextlib
 import time
 import uuid
 from collections.abc import Callable, Iterable
@@ -32,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 import ray
-from ray.exceptions import RayActorError, RayTaskError
+from ray.exceptions import GetTimeoutError, RayActorError, RayTaskError
 
 from didrive.data.errors import DatasetError, ShardChecksumError
 from didrive.data.manifest import (
@@ -111,6 +112,13 @@ class PlanMismatchError(ValueError):
     """The output directory holds a dataset of a different plan."""
 
 
+def default_shard_timeout(config: CollectConfig) -> float:
+    """120 s + 20 ms per step of a full shard: 50 steps/s, against 457 steps/s for one
+    collector on an idle 2-core host (docs/notes/dataset.md) and 165 per collector for two on
+    the loaded AMD EPYC host (docs/notes/study.md)."""
+    return 120.0 + 0.02 * config.shard_episodes * config.max_steps
+
+
 @dataclass(frozen=True)
 class RunOptions:
     """How to run a plan: where, how wide, and how hard to retry."""
@@ -137,7 +145,11 @@ class RunOptions:
     """Seconds per ray.wait; also the progress bar's refresh period."""
     shard_timeout: float | None = None
     """Seconds a shard may run before its actor is presumed stuck, killed and the shard
-    resubmitted to a fresh actor (None: wait forever). Size it well above the slowest shard."""
+    resubmitted to a fresh actor (None: `default_shard_timeout`, 120 s + 20 ms per planned
+    step, about 5x the slowest rate measured on a loaded 2-core host)."""
+    start_timeout: float = 300.0
+    """Seconds the collectors may take to start (import, build their worlds) before the run
+    stops with an error instead of waiting on a cluster that cannot place them."""
     fault: FaultInjection | None = None
     """Tests only; see FaultInjection."""
 
@@ -148,6 +160,8 @@ class RunOptions:
             raise ValueError("max_shard_attempts: must be > 0")
         if self.shard_timeout is not None and not self.shard_timeout > 0:
             raise ValueError(f"--shard-timeout: must be > 0, got {self.shard_timeout!r}")
+        if not self.start_timeout > 0:
+            raise ValueError(f"start_timeout: must be > 0, got {self.start_timeout!r}")
 
 
 @dataclass
@@ -450,9 +464,14 @@ class _Driver:
         self.board = ProgressBoard.options(name=self.board_name).remote()
         self.idle = [self.new_actor() for _ in range(min(self.options.workers, len(self.queue)))]
         try:
-            ray.get([actor.ready.remote(self.config) for actor in self.idle])
+            ray.get([actor.ready.remote(self.config) for actor in self.idle],
+                    timeout=self.options.start_timeout)
         except (RayActorError, RayTaskError) as error:
             raise CollectError(f"a collector failed to start: {_first_line(error)}") from None
+        except GetTimeoutError:
+            raise CollectError(f"the collectors did not start within "
+                               f"{self.options.start_timeout:g} s (does the cluster have "
+                               f"{len(self.idle)} free CPUs?)") from None
 
     def loop(self) -> None:
         started = time.perf_counter()
@@ -464,7 +483,8 @@ class _Driver:
                 self.finish(ref)
             self.expire()
             if self.progress.bar is not None:
-                self.progress.update(ray.get(self.board.snapshot.remote()))
+                with contextlib.suppress(GetTimeoutError):  # the bar waits, the run does not
+                    self.progress.update(ray.get(self.board.snapshot.remote(), timeout=10))
         self.result.seconds = time.perf_counter() - started
 
     def fill(self) -> None:
@@ -482,7 +502,7 @@ class _Driver:
         """Kill the actors of shards running longer than shard_timeout and resubmit the shards."""
         limit = self.options.shard_timeout
         if limit is None:
-            return
+            limit = default_shard_timeout(self.config)
         now = time.perf_counter()
         for ref in [r for r, at in self.submitted.items() if now - at > limit]:
             actor, shard = self.pending.pop(ref)
