@@ -18,7 +18,7 @@ def register(commands: Any, bench: Any) -> None:
     """Add `train` (no benchmarks)."""
     del bench
     from didrive.algorithms.base import PRECISIONS
-    from didrive.algorithms.registry import ALGORITHM_NAMES
+    from didrive.algorithms.registry import ALGORITHM_NAMES, COMPILABLE
     from didrive.platform.tracking import add_tracking_arguments
 
     train = commands.add_parser(
@@ -40,7 +40,7 @@ def register(commands: Any, bench: Any) -> None:
     train.add_argument("--precision", choices=PRECISIONS, default="float32",
                        help="bfloat16: mixed-precision training (bf16 matmuls, float32 weights)")
     train.add_argument("--compile", action="store_true",
-                       help="each training step one torch.compile graph (iql, cql, td3_bc; "
+                       help=f"each training step one torch.compile graph ({', '.join(COMPILABLE)}; "
                        "same maths, faster updates after a first-update compile)")
     add_existing_arguments(train, "continue the run in --out from its latest step checkpoint "
                            "(the same command otherwise; the result equals an uninterrupted "
