@@ -299,7 +299,9 @@ def last_metrics(run_dir: Path) -> dict[str, Any] | None:
     """The last complete line of a running training's metrics.jsonl (None before the first)."""
     import json
 
-    path = run_dir / "metrics.jsonl"
+    from didrive.platform.train import METRICS_NAME
+
+    path = run_dir / METRICS_NAME
     if not path.is_file():
         return None
     lines = path.read_text().splitlines()

@@ -26,13 +26,15 @@ from typing import Any
 
 import yaml
 
+from didrive.platform.evaluate.driver import EPISODES_NAME, SUMMARY_NAME
 from didrive.platform.pipeline import LOG_NAME, Say, preset, run_pipeline
 from didrive.platform.tracking import TrackingConfig
+from didrive.platform.train import CONFIG_NAME, METRICS_NAME
 
 STUDY_PRESET = "study"
 KEPT_FILES: dict[str, tuple[str, ...]] = {
-    "eval": ("episodes.parquet", "summary.json"),
-    "train": ("config.yaml", "metrics.jsonl"),
+    "eval": (EPISODES_NAME, SUMMARY_NAME),
+    "train": (CONFIG_NAME, METRICS_NAME),
 }
 """Per stage directory of a pipeline run: the files of each method that the report reads."""
 PROVENANCE_NAME = "provenance.json"
@@ -80,7 +82,7 @@ def export_seed(run: Path, into: Path, command: str) -> Path:
                     raise ValueError(f"{method}: no {name}; finish the run first")
                 shutil.copy2(method / name, target / name)
             if stage == "train":
-                facts = yaml.safe_load((method / "config.yaml").read_text())
+                facts = yaml.safe_load((method / CONFIG_NAME).read_text())
                 revisions.add(str(facts.get("git_revision")))
                 seeds.add(int(facts["train"]["seed"]))
     shutil.copy2(log, into / LOG_NAME)
