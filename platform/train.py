@@ -237,6 +237,7 @@ def train(
     `started(step)` is told the update it continues after (0: a fresh run) before the first."""
     torch.set_num_threads(config.threads)
     out = Path(config.out)
+    check_run_dir(config)  # before the dataset is loaded: a refusal costs nothing
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     if dataset is None:
         dataset = load_dataset(
@@ -519,6 +520,18 @@ def check_same_run(stored: dict[str, Any], facts: dict[str, Any], path: Path) ->
                               "start over with --overwrite")
 
 
+def check_run_dir(config: TrainConfig) -> None:
+    """The refusals that need no dataset: a run in the way of a fresh one, nothing to resume."""
+    out = Path(config.out)
+    earlier = run_files(out)
+    if config.existing == "refuse" and earlier:
+        raise RunDirError(f"train: {out} already holds a run ({earlier[0].name}); pass "
+                          "--resume to continue it or --overwrite to start over")
+    if config.existing == "resume" and not resumable(out):
+        raise RunDirError(f"resume: no checkpoint to resume in {out / 'checkpoints'} (a run "
+                          "writes one every --checkpoint-every updates)")
+
+
 def prepare_run_dir(config: TrainConfig, facts: dict[str, Any], algorithm: Algorithm,
                     sampler: torch.Generator) -> int:
     """Apply `config.existing` to the run directory; returns the update to continue after (0:
@@ -527,14 +540,11 @@ def prepare_run_dir(config: TrainConfig, facts: dict[str, Any], algorithm: Algor
     from didrive.algorithms.checkpoint import CheckpointError, read_checkpoint
 
     out = Path(config.out)
-    earlier = run_files(out)
+    check_run_dir(config)
     if config.existing == "refuse":
-        if earlier:
-            raise RunDirError(f"train: {out} already holds a run ({earlier[0].name}); pass "
-                              "--resume to continue it or --overwrite to start over")
         return 0
     if config.existing == "overwrite":
-        for path in earlier:
+        for path in run_files(out):
             path.unlink()
         return 0
     final = out / CHECKPOINT_NAME
