@@ -16,7 +16,6 @@ command rebuilds it from the committed files alone (`report_command`).
 from __future__ import annotations
 
 import itertools
-import json
 import shutil
 from collections.abc import Sequence
 from dataclasses import replace
@@ -26,6 +25,7 @@ from typing import Any
 
 import yaml
 
+from didrive.data.atomic import write_json_atomic
 from didrive.platform.evaluate.driver import EPISODES_NAME, SUMMARY_NAME
 from didrive.platform.pipeline import LOG_NAME, Say, preset, run_pipeline
 from didrive.platform.tracking import TrackingConfig
@@ -95,7 +95,7 @@ def export_seed(run: Path, into: Path, command: str) -> Path:
         "stage_seconds": seconds,
         "total_seconds": sum(seconds.values()),
     }
-    (into / PROVENANCE_NAME).write_text(json.dumps(provenance, indent=2) + "\n")
+    write_json_atomic(into / PROVENANCE_NAME, provenance, indent=2)
     return into
 
 

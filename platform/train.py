@@ -38,6 +38,7 @@ from didrive.algorithms.registry import (
     make_algorithm,
 )
 from didrive.algorithms.replay import Transitions
+from didrive.data.atomic import write_text_atomic
 from didrive.data.layout import layout_table
 from didrive.data.loader import OfflineDataset, load_dataset
 from didrive.data.schema import EPISODE_START
@@ -256,7 +257,7 @@ def train(
         started(start)
     if start == config.steps:  # a resume of a finished run: nothing left to do
         return TrainResult(out=out, steps=start, checkpoint=out / CHECKPOINT_NAME)
-    (out / CONFIG_NAME).write_text(yaml.safe_dump(facts, sort_keys=False))
+    write_text_atomic(out / CONFIG_NAME, yaml.safe_dump(facts, sort_keys=False))
     result = TrainResult(out=out, steps=start, checkpoint=None, resumed_from=start)
     started = time.perf_counter()
     window: dict[str, float] = {}
@@ -583,8 +584,6 @@ def prepare_run_dir(config: TrainConfig, facts: dict[str, Any], algorithm: Algor
 
 def keep_metrics_until(path: Path, step: int) -> None:
     """Drop the lines of updates after `step` (written before the kill, redone now)."""
-    import os
-
     if not path.is_file():
         return
     kept = []
@@ -594,6 +593,4 @@ def keep_metrics_until(path: Path, step: int) -> None:
                 kept.append(line)
         except (ValueError, KeyError, TypeError):
             continue  # a line cut by the kill
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("".join(f"{line}\n" for line in kept))
-    os.replace(tmp, path)
+    write_text_atomic(path, "".join(f"{line}\n" for line in kept))
