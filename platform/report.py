@@ -389,8 +389,9 @@ def _bars(axis: Any, rows: pl.DataFrame, keys: Sequence[str], metric: str) -> No
     labels, heights, lows, highs = [], [], [], []
     for key in keys:
         subset = rows.filter(pl.col("table_key") == key)
-        stats = cell_stats(subset, metric) if not subset.is_empty() else None
-        measured = stats is not None and not math.isnan(stats["mean"])
+        nothing = {"mean": math.nan, "ci_low": math.nan, "ci_high": math.nan}
+        stats = cell_stats(subset, metric) if not subset.is_empty() else nothing
+        measured = not math.isnan(stats["mean"])
         labels.append(display_name(key) if measured else f"{display_name(key)}\n(not measured)")
         mean = stats["mean"] if measured else 0.0
         heights.append(mean)
@@ -436,7 +437,7 @@ def comparison_figure(rows: pl.DataFrame, out: Path) -> Path | None:
 
     if rows.is_empty():
         return None
-    vehicles = int(rows["vehicles"].max())
+    vehicles = max(int(v) for v in rows["vehicles"].to_list())
     maps = sorted(rows["map"].unique().to_list())
     keys = ordered_keys(rows)
     metrics = ("success", "return", "offroad")

@@ -232,10 +232,10 @@ def train(
     *,
     hooks: Sequence[Hook] = (),
     dataset: OfflineDataset | None = None,
-    started: Callable[[int], None] | None = None,
+    on_start: Callable[[int], None] | None = None,
 ) -> TrainResult:
     """Train one algorithm; raises NonFiniteLossError (after keeping the checkpoints so far).
-    `started(step)` is told the update it continues after (0: a fresh run) before the first."""
+    `on_start(step)` is told the update it continues after (0: a fresh run) before the first."""
     torch.set_num_threads(config.threads)
     out = Path(config.out)
     check_run_dir(config)  # before the dataset is loaded: a refusal costs nothing
@@ -253,8 +253,8 @@ def train(
     batch_size = int(algorithm_config.batch_size)
     sampler = torch.Generator().manual_seed(config.seed + 1)
     start = prepare_run_dir(config, facts, algorithm, sampler)
-    if started is not None:
-        started(start)
+    if on_start is not None:
+        on_start(start)
     if start == config.steps:  # a resume of a finished run: nothing left to do
         return TrainResult(out=out, steps=start, checkpoint=out / CHECKPOINT_NAME)
     write_text_atomic(out / CONFIG_NAME, yaml.safe_dump(facts, sort_keys=False))
@@ -418,12 +418,12 @@ def train_tracked(
         try:
             # MLflow first: a caller's hook may not return (Tune's ASHA stops a trial inside
             # tune.report), and the line it stopped at must be logged already
-            def started(step: int) -> None:
+            def tag_resumed(step: int) -> None:
                 if step:
                     run.set_tags({"resumed_from_step": step})
 
             result = train(config, algorithm_config, hooks=[metrics_hook(run), *hooks],
-                           started=started)
+                           on_start=tag_resumed)
             result.run_id = run.run_id
         finally:
             run.log_artifact(out / CONFIG_NAME)
@@ -480,7 +480,9 @@ def continuing(out: Path) -> str:
 def trainer_state(algorithm: Algorithm, sampler: torch.Generator) -> dict[str, Any]:
     """What a resume needs beyond the algorithm's state dict: the minibatch sampler's position,
     the global torch and numpy generators, and the algorithm's training-only state."""
-    keys, position, has_gauss, cached = np.random.get_state()[1:]
+    state = np.random.get_state(legacy=True)
+    assert isinstance(state, tuple)  # ("MT19937", keys, position, has_gauss, cached)
+    _, keys, position, has_gauss, cached = state
     return {
         "sampler": sampler.get_state(),
         "torch": torch.get_rng_state(),
