@@ -204,6 +204,8 @@ class LocalCluster:
     root: Path
     token: str
     env: dict[str, str]
+    head_cpus: int = 1
+    workers: int = 1
     gcs_port: int = 0
     dashboard_port: int = 0
     nodes: list[Node] = field(default_factory=list)
@@ -217,20 +219,25 @@ class LocalCluster:
         self._start_node("head", [
             "--head", f"--port={self.gcs_port}", "--dashboard-host=127.0.0.1",
             f"--dashboard-port={self.dashboard_port}", f"--ray-client-server-port={client_port}",
-        ], head_ports)
+        ], head_ports, self.head_cpus)
         self.wait_for_nodes(1)
-        self._start_node("worker", [
-            f"--address=127.0.0.1:{self.gcs_port}", '--resources={"worker_node": 1}',
-        ], _free_ports(6))
-        self.wait_for_nodes(2)
+        for number in range(self.workers):
+            self._start_node("worker", [
+                f"--address=127.0.0.1:{self.gcs_port}", '--resources={"worker_node": 1}',
+            ], _free_ports(6))
+            self.wait_for_nodes(2 + number)
 
-    def _start_node(self, name: str, args: list[str], ports: list[int]) -> None:
+    def node_of(self, pid: int) -> Node:
+        """The node whose session holds process `pid` (a worker process runs in its raylet's)."""
+        return next(node for node in self.nodes if pid in _session_pids(node.process.pid))
+
+    def _start_node(self, name: str, args: list[str], ports: list[int], cpus: int = 1) -> None:
         # Short paths: Ray's Unix sockets live under the temp dir (108-byte limit).
         temp_dir = Path(tempfile.mkdtemp(prefix=f"drc-{name[0]}-", dir="/tmp"))
         log = self.root / f"ray-{name}.log"
         manager, objects, agent, agent_grpc, runtime_env, metrics = ports
         command = [
-            str(BIN / "ray"), "start", "--block", *args, "--num-cpus=1",
+            str(BIN / "ray"), "start", "--block", *args, f"--num-cpus={cpus}",
             f"--temp-dir={temp_dir}", "--disable-usage-stats",
             f"--object-store-memory={96 * 1024**2}",
             f"--node-manager-port={manager}", f"--object-manager-port={objects}",
@@ -289,9 +296,9 @@ class LocalCluster:
         return self.leftovers()
 
 
-@pytest.fixture(scope="module")
-def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LocalCluster]:
-    root = tmp_path_factory.mktemp("cluster")
+@contextlib.contextmanager
+def local_cluster(root: Path, head_cpus: int = 1, workers: int = 1) -> Iterator[LocalCluster]:
+    """A private cluster on this machine, stopped (every process it started) at the end."""
     # A private token (Ray 2.61 authenticates the dashboard, Jobs API and RPCs with one): the
     # user's ~/.ray/auth_token is neither read nor written.
     token = secrets.token_hex(32)
@@ -302,7 +309,7 @@ def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LocalCluster]:
            if not k.startswith("RAY_") and k != "MLFLOW_TRACKING_URI"}
     env.update(RAY_USAGE_STATS_ENABLED="0", RAY_AUTH_TOKEN_PATH=str(token_file),
                OMP_NUM_THREADS="1", PYGAME_HIDE_SUPPORT_PROMPT="1")
-    local = LocalCluster(root, token, env)
+    local = LocalCluster(root, token, env, head_cpus, workers)
     try:
         local.start()
         yield local
@@ -313,18 +320,40 @@ def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LocalCluster]:
         assert not left, f"Ray processes still alive after stopping the test cluster: {left}"
 
 
-def _submit_and_wait(cluster: LocalCluster, argv: list[str], working_dir: Path) -> dict[str, Any]:
-    """Submit `didrive ARGV` through Ray Jobs; wait for SUCCEEDED; the job's info."""
-    from ray.job_submission import JobStatus, JobSubmissionClient
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LocalCluster]:
+    """A head and a worker node with one CPU each."""
+    with local_cluster(tmp_path_factory.mktemp("cluster")) as local:
+        yield local
 
-    client = JobSubmissionClient(cluster.dashboard,
-                                 headers={"Authorization": f"Bearer {cluster.token}"})
-    submission = client.submit_job(
+
+def _jobs(cluster: LocalCluster) -> Any:
+    from ray.job_submission import JobSubmissionClient
+
+    return JobSubmissionClient(cluster.dashboard,
+                               headers={"Authorization": f"Bearer {cluster.token}"})
+
+
+def _submit(cluster: LocalCluster, argv: list[str], working_dir: Path) -> str:
+    """Submit `didrive ARGV` through Ray Jobs; its submission id."""
+    return str(_jobs(cluster).submit_job(
         entrypoint=shlex.join([str(BIN / "didrive"), *argv]),
         # No env_vars here: init_ray gives the driver's runtime_env OMP_NUM_THREADS and
         # PYGAME_HIDE_SUPPORT_PROMPT, and Ray refuses a job whose runtime_env sets the same keys.
         runtime_env={"working_dir": str(working_dir)},
-    )
+    ))
+
+
+def _submit_and_wait(cluster: LocalCluster, argv: list[str], working_dir: Path) -> dict[str, Any]:
+    """Submit `didrive ARGV` through Ray Jobs; wait for SUCCEEDED; the job's info."""
+    return _wait(cluster, _submit(cluster, argv, working_dir))
+
+
+def _wait(cluster: LocalCluster, submission: str) -> dict[str, Any]:
+    """Wait for a submitted job to succeed; its info and logs."""
+    from ray.job_submission import JobStatus
+
+    client = _jobs(cluster)
     deadline = time.monotonic() + JOB_TIMEOUT_S
     status = client.get_job_status(submission)
     while not status.is_terminal() and time.monotonic() < deadline:
@@ -407,3 +436,60 @@ def test_smoke_sweep_runs_trials_on_both_nodes_and_logs_them(
     nodes = {row["node_id"] for row in cluster.alive_nodes()}
     assert len(nodes) == 2
     assert {r.data.tags["ray_node_id"] for r in trials} == nodes
+
+
+LOST_NODE_SWEEP = """\
+name: lost
+algo: td3_bc
+data: {{path: {data}}}
+train: {{steps: 3000, log_every: 10, eval_every: 250, checkpoint_every: 250, eval_episodes: 1,
+        eval_max_steps: 10}}
+overrides: {{td3_bc: {{batch_size: 32}}}}
+max_failures: 1
+grid: {{seed: [0]}}
+"""
+
+
+def test_a_trial_whose_node_is_lost_continues_on_another_from_its_checkpoint(
+    driving_dataset: Path, tmp_path: Path
+) -> None:
+    """Two worker nodes (the head has no CPU for trials): the node running the trial is killed
+    (every process of it, SIGKILL, as a preempted spot node); Tune retries the trial on the
+    other node, which continues from the checkpoint the trial last reported, not update 0."""
+    from mlflow import MlflowClient
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    sweep = tmp_path / "lost.yaml"
+    sweep.write_text(LOST_NODE_SWEEP.format(data=driving_dataset))
+    (tmp_path / "cluster").mkdir()
+    with local_cluster(tmp_path / "cluster", head_cpus=0, workers=2) as cluster:
+        submission = _submit(cluster, [
+            "sweep", str(sweep), "--address", "auto", "--max-concurrent", "1",
+            "--out", str(tmp_path / "sweeps"), "--tracking-uri", uri, "--experiment", "lost",
+        ], _job_dir(tmp_path))
+        client = MlflowClient(tracking_uri=uri)
+        deadline = time.monotonic() + JOB_TIMEOUT_S
+        victim = None
+        while victim is None:
+            assert time.monotonic() < deadline, "the trial never reported a checkpoint"
+            time.sleep(1)
+            found = client.get_experiment_by_name("lost")
+            runs = client.search_runs([found.experiment_id]) if found else []
+            for run in runs:
+                steps = [m.step for m in client.get_metric_history(run.info.run_id,
+                                                                   "eval/return")]
+                if run.data.tags.get("kind") == "train" and max(steps, default=0) >= 750:
+                    victim = run  # the 500 report carried the 250 checkpoint
+        lost = cluster.node_of(int(victim.data.tags["pid"]))
+        assert lost is not cluster.nodes[0], "the head has no CPU for a trial"
+        _kill(_session_pids(lost.process.pid), signal.SIGKILL)
+        job = _wait(cluster, submission)
+    assert "1/1 trials finished" in job["logs"]
+    runs = client.search_runs([client.get_experiment_by_name("lost").experiment_id])
+    train = sorted((r for r in runs if r.data.tags.get("kind") == "train"),
+                   key=lambda r: r.info.start_time)
+    first, retry = train
+    assert first.info.run_id == victim.info.run_id and first.info.status == "FAILED"
+    assert retry.info.status == "FINISHED"
+    assert retry.data.tags["ray_node_id"] != first.data.tags["ray_node_id"]
+    assert int(retry.data.tags["resumed_from_step"]) >= 500
