@@ -43,6 +43,7 @@ from didrive.data.atomic import write_json_atomic
 from didrive.platform.tracking import (
     TrackedRun,
     TrackingConfig,
+    end_running_children,
     ending_run,
     run_status,
     tracked_run,
@@ -351,7 +352,7 @@ def run_sweep(
         with sweep_parent_run(parent_tracking, sweep, state, state_path) as parent:
             child = TrackingConfig(tracking.uri, tracking.experiment, parent.run_id)
             if resume:
-                _end_running_children(child, parent.run_id, "FAILED", "interrupted",
+                end_running_children(child, parent.run_id, "FAILED", "interrupted",
                                       "driver killed; trial rerun on resume")
             trainable = tune.with_resources(
                 tune.with_parameters(run_trial, sweep=sweep, dataset=str(dataset),
@@ -381,10 +382,10 @@ def run_sweep(
             try:
                 grid = tuner.fit()
             except BaseException as error:
-                _end_running_children(child, parent.run_id, run_status(error), "interrupted",
+                end_running_children(child, parent.run_id, run_status(error), "interrupted",
                                       f"the sweep's driver stopped: {type(error).__name__}")
                 raise
-            _end_running_children(child, parent.run_id, "FAILED", "lost",
+            end_running_children(child, parent.run_id, "FAILED", "lost",
                                   "the trial ended without ending its run")
             trials = [grid[index] for index in range(len(grid))]  # ResultGrid is not typed iterable
             finished = [r for r in trials if r.error is None and r.metrics]
@@ -517,33 +518,6 @@ def check_plan(state: dict[str, Any], sweep: Sweep, state_path: Path) -> None:
             )
 
 
-def _end_running_children(
-    tracking: TrackingConfig, parent_run_id: str, status: str, tag: str, note: str,
-    trial_id: str | None = None,
-) -> int:
-    """End every child run of the sweep (of one trial, with `trial_id`) still RUNNING with
-    `status`, tagged `tag=note`.
-
-    On resume: trials the killed driver left behind (FAILED, interrupted). When fit() raises
-    (Ctrl-C, SIGTERM): the trials about to be killed with the driver's Ray (KILLED). After
-    fit(): runs no callback accounted for (FAILED, lost).
-    """
-    from mlflow import MlflowClient
-
-    client = MlflowClient(tracking_uri=tracking.resolved_uri())
-    parent = client.get_run(parent_run_id)
-    only_trial = f" and tags.trial_id = '{trial_id}'" if trial_id else ""
-    running = client.search_runs(
-        [parent.info.experiment_id],
-        filter_string=f"tags.mlflow.parentRunId = '{parent_run_id}' and "
-                      f"attributes.status = 'RUNNING'{only_trial}",
-    )
-    for run in running:
-        client.set_tag(run.info.run_id, tag, note)
-        client.set_terminated(run.info.run_id, status=status)
-    return len(running)
-
-
 def trial_run_states(tracking: TrackingConfig, scheduled: bool) -> Any:
     """A Tune callback (run in the driver) that ends the MLflow runs a trial process could not
     end itself, with the status of what happened to it.
@@ -572,7 +546,7 @@ def trial_run_states(tracking: TrackingConfig, scheduled: bool) -> Any:
 
         def _end(self, trial: Any, status: str, tag: str, note: str) -> None:
             assert tracking.parent_run_id is not None
-            _end_running_children(tracking, tracking.parent_run_id, status, tag, note,
+            end_running_children(tracking, tracking.parent_run_id, status, tag, note,
                                   trial_id=trial.trial_id)
 
     return TrialRunStates()

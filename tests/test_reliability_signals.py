@@ -74,3 +74,40 @@ def test_sigterm_on_evaluate_after_ray_init_ends_its_run_killed(tmp_path: Path) 
     (run,) = client.search_runs([experiment.experiment_id])
     assert run.info.status == "KILLED"
     assert not (tmp_path / "ev" / "summary.json").exists()
+
+
+def test_sigterm_on_the_pipeline_leaves_no_run_running(tmp_path: Path) -> None:
+    """SIGTERM while the pipeline's training tasks run: the parent and the stages' runs (in Ray
+    tasks the driver then kills) end KILLED, none is left RUNNING, and the command fails."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    command = [sys.executable, "-m", "didrive.platform.cli", "pipeline", "--preset", "smoke",
+               "--out", str(tmp_path / "pipe"), "--tracking-uri", uri, "--experiment", "sig"]
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    process = subprocess.Popen(command, env=env, start_new_session=True,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    client = MlflowClient(tracking_uri=uri)
+
+    def training_runs() -> list:  # type: ignore[type-arg]
+        experiment = client.get_experiment_by_name("sig")
+        if experiment is None:
+            return []
+        return client.search_runs([experiment.experiment_id],
+                                  filter_string="tags.kind = 'train'")
+
+    try:
+        deadline = time.time() + 240
+        while not any(r.info.status == "RUNNING" for r in training_runs()):
+            assert process.poll() is None and time.time() < deadline, "no training run started"
+            time.sleep(0.1)
+        process.send_signal(signal.SIGTERM)
+        _, err = process.communicate(timeout=120)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, signal.SIGKILL)
+    assert process.returncode != 0, err[-2000:]
+    runs = client.search_runs([client.get_experiment_by_name("sig").experiment_id])
+    assert not [r.info.run_name for r in runs if r.info.status == "RUNNING"]
+    (parent,) = [r for r in runs if r.data.tags["kind"] == "pipeline"]
+    assert parent.info.status == "KILLED"
+    assert any(r.info.status == "KILLED" and r.data.tags.get("interrupted")
+               for r in runs if r.data.tags["kind"] == "train")
