@@ -401,7 +401,7 @@ def _collect(
 
 CHECKPOINTS_PER_RUN = 10
 """Step checkpoints per training job: a preempted or killed job resumes from the latest, losing
-at most a tenth of its updates."""
+at most a tenth of its updates. The newest 2 stay on disk (and go to MLflow)."""
 
 
 def method_train_config(method: Method, dataset: str, out: str, preset: PipelinePreset) -> Any:
@@ -417,7 +417,7 @@ def method_train_config(method: Method, dataset: str, out: str, preset: Pipeline
     return TrainConfig(
         algo=method.algo, data=dataset, out=out, steps=method.steps, seed=preset.seed,
         log_every=preset.log_every, progress=False,
-        checkpoint_every=max(method.steps // CHECKPOINTS_PER_RUN, 1),
+        checkpoint_every=max(method.steps // CHECKPOINTS_PER_RUN, 1), keep_checkpoints=2,
         existing=continuing(Path(out)),
         eval_every=eval_every, eval_episodes=preset.curve_episodes, eval_vehicles=40,
         eval_max_steps=200, precision=preset.precision,

@@ -50,7 +50,8 @@ from didrive.platform.tracking import (
 )
 
 SPECIAL_KEYS = ("algo", "row", "seed", "map", "vehicles")
-TRAIN_FIELDS = ("steps", "log_every", "checkpoint_every", "reward_scale", "validation_fraction",
+TRAIN_FIELDS = ("steps", "log_every", "checkpoint_every", "keep_checkpoints", "reward_scale",
+                "validation_fraction",
                 "eval_every", "eval_episodes", "eval_max_steps", "eval_seed", "precision",
                 "compile")
 SWEEP_STATE = "sweep.json"

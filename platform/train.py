@@ -47,7 +47,7 @@ from didrive.platform.provenance import dataset_fingerprint, git_revision, packa
 CHECKPOINT_NAME = "checkpoint.pt"
 METRICS_NAME = "metrics.jsonl"
 EXISTING_MODES = ("refuse", "resume", "overwrite")
-RESUME_FREE = ("progress", "existing", "out", "data")
+RESUME_FREE = ("progress", "existing", "out", "data", "keep_checkpoints")
 """TrainConfig fields a resume may change: they change nothing that is computed (the data
 itself is compared by its fingerprint)."""
 
@@ -83,6 +83,9 @@ class TrainConfig:
     """Episodes held out (by the loader's stratified episode split) from training."""
     log_every: int = 100
     checkpoint_every: int = 10_000
+    keep_checkpoints: int = 0
+    """Step checkpoints kept on disk, the newest ones (0: every one). A resume needs only the
+    newest; jobs that checkpoint often keep 2 (a kill while writing leaves the one before)."""
     threads: int = 1
     """torch intra-op threads; one is fastest for these network sizes on a shared CPU."""
     precision: str = "float32"
@@ -111,6 +114,8 @@ class TrainConfig:
     deleted first, so none of them is taken for this run's)."""
 
     def __post_init__(self) -> None:
+        if self.keep_checkpoints < 0:
+            raise ValueError(f"keep_checkpoints: must be >= 0, got {self.keep_checkpoints}")
         if self.existing not in EXISTING_MODES:
             raise ValueError(f"existing: one of {', '.join(EXISTING_MODES)}, got "
                              f"{self.existing!r}")
@@ -288,6 +293,7 @@ def train(
                     require_finite_weights(algorithm, step)
                     save_checkpoint(out / "checkpoints" / f"step_{step}.pt", algorithm, step,
                                     facts, trainer=trainer_state(algorithm, sampler))
+                    prune_checkpoints(out, config.keep_checkpoints)
                 result.steps = step
                 if progress is not None:
                     progress.update(1)
@@ -458,6 +464,13 @@ def step_checkpoints(out: Path) -> list[tuple[int, Path]]:
         if suffix.isdigit():
             found.append((int(suffix), path))
     return sorted(found)
+
+
+def prune_checkpoints(out: Path, keep: int) -> None:
+    """Delete all but the newest `keep` step checkpoints (0: keep every one)."""
+    if keep:
+        for _, path in step_checkpoints(out)[:-keep]:
+            path.unlink()
 
 
 def run_files(out: Path) -> list[Path]:

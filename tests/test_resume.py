@@ -176,3 +176,17 @@ def test_sigterm_on_train_is_one_line_and_the_run_resumes(driving_dataset: Path,
     assert read_checkpoint(out / "checkpoint.pt")["step"] == 3000
     steps = [line["step"] for line in _metric_lines(out / "metrics.jsonl")]
     assert steps == list(range(50, 3001, 50))  # none lost, none twice
+
+
+def test_only_the_newest_checkpoints_are_kept_and_they_resume(driving_dataset: Path,
+                                                              tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    args = ["train", "--algo", "td3_bc", "--data", str(driving_dataset), "--out", str(out),
+            "--steps", "30", "--checkpoint-every", "5", "--keep-checkpoints", "2",
+            "--log-every", "5", "--no-progress", "--no-tracking", "batch_size=16"]
+    assert main(args) == 0
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["step_20.pt",
+                                                                       "step_25.pt"]
+    (out / "checkpoint.pt").unlink()
+    assert main([*args[:-1], "--resume", "batch_size=16"]) == 0  # from 25, to the same end
+    assert read_checkpoint(out / "checkpoint.pt")["step"] == 30

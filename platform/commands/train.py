@@ -36,6 +36,8 @@ def register(commands: Any, bench: Any) -> None:
     train.add_argument("--validation-fraction", type=float, default=0.1)
     train.add_argument("--log-every", type=int, default=100)
     train.add_argument("--checkpoint-every", type=int, default=10_000)
+    train.add_argument("--keep-checkpoints", type=int, default=0,
+                       help="step checkpoints kept on disk, the newest (default 0: all)")
     train.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest here)")
     train.add_argument("--precision", choices=PRECISIONS, default="float32",
                        help="bfloat16: mixed-precision training (bf16 matmuls, float32 weights)")
@@ -107,6 +109,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         validation_fraction=args.validation_fraction,
         log_every=args.log_every,
         checkpoint_every=args.checkpoint_every,
+        keep_checkpoints=args.keep_checkpoints,
         threads=args.threads,
         precision=args.precision,
         compile=args.compile,
