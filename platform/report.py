@@ -258,7 +258,8 @@ def interval_tables(rows: pl.DataFrame) -> str:
     lines = ["## Intervals and paired differences", "",
              "Rates in %; mean [95 % bootstrap interval], the interval over training seeds and "
              "episodes within them. Δ: the method minus DiDrive on the same episodes and "
-             "training seeds; **bold**: an interval that excludes 0.", ""]
+             "training seeds (— where they share none); **bold**: an interval that "
+             "excludes 0.", ""]
     for (map_name, vehicles), cell in rows.sort("map", "vehicles").group_by(
             ["map", "vehicles"], maintain_order=True):
         reference = cell.filter(pl.col("table_key") == REFERENCE)
@@ -274,12 +275,15 @@ def interval_tables(rows: pl.DataFrame) -> str:
             seeds = stats["success"]["seeds"]
             counts = f"{stats['success']['n'] // max(seeds, 1)} × {seeds}"
             values = [_interval(m, stats[m]) for m in INTERVAL_METRICS]
-            if key == REFERENCE or reference.is_empty():
-                deltas = [MISSING, MISSING]
-            else:
-                (entry,) = paired_difference(subset, reference, ("success", "return"))
-                deltas = [_interval("success", entry["success"], signed=True),
-                          _interval("return", entry["return"], signed=True)]
+            deltas = [MISSING, MISSING]  # DiDrive itself, or no episode in common with it
+            if key != REFERENCE and not reference.is_empty():
+                try:
+                    (entry,) = paired_difference(subset, reference, ("success", "return"))
+                except ValueError:
+                    entry = None
+                if entry is not None:
+                    deltas = [_interval("success", entry["success"], signed=True),
+                              _interval("return", entry["return"], signed=True)]
             lines.append(f"| {display_name(key)} | {counts} | " + " | ".join(values + deltas)
                          + " |")
         lines.append("")

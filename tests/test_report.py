@@ -143,3 +143,18 @@ def test_a_metric_with_no_values_is_a_missing_cell_not_a_crash() -> None:
     assert found[("iql", 20, "distance")].mean == 15.0
     assert found[("iql", 20, "return")].mean == 2.0
     assert not any(key[0] == "cql" for key in found)  # all null: shown as MISSING
+
+
+def test_a_method_with_no_episode_in_common_with_didrive_has_no_paired_difference() -> None:
+    import polars as pl
+
+    from didrive.platform.report import interval_tables
+
+    rows = pl.DataFrame({
+        "table_key": ["didrive", "iql"], "map": ["town03"] * 2, "vehicles": [60, 60],
+        "episode_id": [0, 0], "seed": [1, 2], "train_seed": [0, 0], "success": [1.0, 0.0],
+        "return": [1.0, 2.0], "distance": [1.0, 1.0], "collision": [0.0, 1.0],
+        "offroad": [0.0, 0.0]})
+    table = interval_tables(rows)
+    iql = next(line for line in table.splitlines() if line.startswith("| IQL"))
+    assert iql.endswith("| — | — |") and "100 [100, 100]" in iql  # its collisions, in %
