@@ -264,7 +264,7 @@ def run_trial(params: dict[str, Any], sweep: Sweep, dataset: str, root: str,
     if "row" in point:
         tags["ablation_row"] = point["row"]
     # tune.report may not return (ASHA stops the trial there), so the line must reach MLflow
-    # first: train_tracked has to run its MLflow hook before these hooks.
+    # first: train_tracked runs its MLflow hook before these hooks.
     train_tracked(train, algorithm_config(sweep, point, sampled), tracking, hooks=[report],
                   tags=tags)
 
