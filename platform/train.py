@@ -149,8 +149,6 @@ class TrainResult:
     """The NonFiniteLossError message when training stopped early."""
     run_id: str | None = None
     """The MLflow run, when tracked."""
-    resumed_from: int = 0
-    """The step checkpoint this run continued from (0: it started at update 0)."""
 
 
 RETURN_RANGE = "return_range"
@@ -263,7 +261,7 @@ def train(
     if start == config.steps:  # a resume of a finished run: nothing left to do
         return TrainResult(out=out, steps=start, checkpoint=out / CHECKPOINT_NAME)
     write_text_atomic(out / CONFIG_NAME, yaml.safe_dump(facts, sort_keys=False))
-    result = TrainResult(out=out, steps=start, checkpoint=None, resumed_from=start)
+    result = TrainResult(out=out, steps=start, checkpoint=None)
     started = time.perf_counter()
     window: dict[str, float] = {}
     window_start = started
