@@ -31,7 +31,6 @@ from didrive.platform.tracking import (
     TrackingConfig,
     end_running_children,
     run_status,
-    sigterm_raises,
     tracked_run,
 )
 
@@ -348,17 +347,16 @@ def run_pipeline(
         child = replace(tracking, parent_run_id=parent.run_id)
         started_ray = init_ray(address, workers)
         try:
-            with sigterm_raises():  # again: ray.init's own handler exits without unwinding
-                t0 = time.perf_counter()
-                dataset = _collect(config, out / "dataset", child, workers, address, say)
-                stages["collect"] = time.perf_counter() - t0
-                t0 = time.perf_counter()
-                checkpoints = _train_all(config, dataset, out / "train", child, say)
-                stages["train"] = time.perf_counter() - t0
-                t0 = time.perf_counter()
-                evaluations = _evaluate_all(config, checkpoints, out / "eval", child, workers,
-                                            address, say)
-                stages["evaluate"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            dataset = _collect(config, out / "dataset", child, workers, address, say)
+            stages["collect"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            checkpoints = _train_all(config, dataset, out / "train", child, say)
+            stages["train"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            evaluations = _evaluate_all(config, checkpoints, out / "eval", child, workers,
+                                        address, say)
+            stages["evaluate"] = time.perf_counter() - t0
         except BaseException as error:  # the stages' runs in Ray tasks cannot end their own
             end_running_children(child, parent.run_id, run_status(error), "interrupted",
                                  f"the pipeline stopped: {type(error).__name__}")

@@ -7,6 +7,9 @@ store. With an address, join that cluster. Workers run one BLAS/OpenMP thread ea
 from __future__ import annotations
 
 import os
+import signal
+import threading
+from typing import Any
 
 import ray
 
@@ -17,9 +20,30 @@ WORKER_ENV = {"PYGAME_HIDE_SUPPORT_PROMPT": "1", "OMP_NUM_THREADS": "1", **MALLO
 
 
 def init_ray(address: str | None, num_cpus: int) -> bool:
-    """Start (or join) Ray unless it already runs; True when this call started it."""
+    """Start (or join) Ray unless it already runs; True when this call started it.
+
+    A SIGTERM handler the caller installed (tracking.sigterm_raises) stays in place: ray.init
+    replaces it with `sys.exit(signum)`, and a SystemExit raised while the driver blocks in
+    ray.wait or ray.get comes out of Ray as SystemExit(1), so a preempted job would look like a
+    crash. A KeyboardInterrupt raised there comes out as KeyboardInterrupt."""
     if ray.is_initialized():
         return False
+    caller_handler = _caller_sigterm_handler()
+    _start_ray(address, num_cpus)
+    if caller_handler is not None:
+        signal.signal(signal.SIGTERM, caller_handler)
+    return True
+
+
+def _caller_sigterm_handler() -> Any:
+    """The Python SIGTERM handler in force in the main thread, or None (default or elsewhere)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    handler = signal.getsignal(signal.SIGTERM)
+    return handler if callable(handler) else None
+
+
+def _start_ray(address: str | None, num_cpus: int) -> None:
     runtime_env = {"env_vars": dict(WORKER_ENV)}
     if address:
         # A Ray Job may set OMP_NUM_THREADS (or any of these) in its own runtime_env, which its
@@ -36,4 +60,3 @@ def init_ray(address: str | None, num_cpus: int) -> bool:
             runtime_env=runtime_env,
             object_store_memory=128 * 1024**2,
         )
-    return True

@@ -111,3 +111,35 @@ def test_sigterm_on_the_pipeline_leaves_no_run_running(tmp_path: Path) -> None:
     assert parent.info.status == "KILLED"
     assert any(r.info.status == "KILLED" and r.data.tags.get("interrupted")
                for r in runs if r.data.tags["kind"] == "train")
+
+
+BLOCKED_IN_RAY = """\
+import os, signal, threading, time
+import ray
+from didrive.platform.raycluster import init_ray
+from didrive.platform.tracking import run_status, sigterm_raises
+
+@ray.remote
+def sleep() -> None:
+    time.sleep(120)
+
+with sigterm_raises():
+    init_ray(None, 1)
+    ref = sleep.remote()
+    threading.Timer(3.0, os.kill, (os.getpid(), signal.SIGTERM)).start()
+    try:
+        ray.get(ref)
+    except BaseException as error:
+        print(type(error).__name__, run_status(error), flush=True)
+"""
+
+
+def test_sigterm_while_the_driver_blocks_in_ray_get_reads_as_killed(tmp_path: Path) -> None:
+    """The signal lands inside ray.get, where Ray would turn ray.init's `sys.exit(SIGTERM)` into
+    SystemExit(1), a crash; init_ray keeps the caller's handler, so it stays an interruption."""
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    done = subprocess.run([sys.executable, "-c", BLOCKED_IN_RAY], env=env, cwd=tmp_path,
+                          capture_output=True, text=True, timeout=180)
+    # Ray re-raises the handler's Terminated as a plain KeyboardInterrupt
+    assert done.stdout.split() == ["KeyboardInterrupt", "KILLED"], (
+        done.stdout + done.stderr[-2000:])
