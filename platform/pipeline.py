@@ -27,6 +27,7 @@ from typing import Any
 
 from didrive.platform.ablation import ROWS
 from didrive.platform.ablation import overrides as ablation_overrides
+from didrive.platform.jobs import STALL_SECONDS, Job, JobWatch, TrainFault, mark_started
 from didrive.platform.tracking import (
     TrackingConfig,
     end_running_children,
@@ -326,8 +327,11 @@ def run_pipeline(
     workers: int = 2,
     address: str | None = None,
     say: Say = print,
+    stall_seconds: float = STALL_SECONDS,
+    fault: TrainFault | None = None,
 ) -> PipelineResult:
-    """Run (or continue) the whole study; returns where the tables are."""
+    """Run (or continue) the whole study; returns where the tables are. A training job silent
+    for `stall_seconds` is cancelled and resumed (`jobs`); `fault` is a test hook."""
     import ray
 
     from didrive.platform.raycluster import init_ray
@@ -351,7 +355,8 @@ def run_pipeline(
             dataset = _collect(config, out / "dataset", child, workers, address, say)
             stages["collect"] = time.perf_counter() - t0
             t0 = time.perf_counter()
-            checkpoints = _train_all(config, dataset, out / "train", child, say)
+            checkpoints = _train_all(config, dataset, out / "train", child, say, stall_seconds,
+                                     fault)
             stages["train"] = time.perf_counter() - t0
             t0 = time.perf_counter()
             evaluations = _evaluate_all(config, checkpoints, out / "eval", child, workers,
@@ -426,28 +431,36 @@ def method_train_config(method: Method, dataset: str, out: str, preset: Pipeline
 
 def _train_one(
     method: Method, dataset: str, out: str, preset: PipelinePreset, tracking: TrackingConfig,
+    attempt: int, fault: TrainFault | None,
 ) -> str:
     """One training job (a Ray task): returns the final checkpoint's path."""
     from didrive.algorithms.registry import make_config
     from didrive.platform.train import train_tracked
 
+    mark_started(Path(out), attempt)
     train_config = method_train_config(method, dataset, out, preset)
     algorithm = make_config(method.algo, {}, method.overrides)
-    result = train_tracked(train_config, algorithm, tracking, tags={"method": method.label})
+    hooks = [fault.hook()] if fault is not None and fault.label == method.label else []
+    result = train_tracked(train_config, algorithm, tracking, hooks=hooks,
+                           tags={"method": method.label, "attempt": attempt})
     assert result.checkpoint is not None
     return str(result.checkpoint)
 
 
 def _train_all(
-    config: PipelinePreset, dataset: Path, out: Path, tracking: TrackingConfig, say: Say
+    config: PipelinePreset, dataset: Path, out: Path, tracking: TrackingConfig, say: Say,
+    stall_seconds: float = STALL_SECONDS, fault: TrainFault | None = None,
 ) -> dict[str, Path]:
+    """Each trained method's final checkpoint: kept where finished, else trained by a Ray task
+    under a bounded wait (`jobs.JobWatch`)."""
     import ray
 
     from didrive.platform.train import CHECKPOINT_NAME
 
     task = ray.remote(num_cpus=1, max_retries=1)(_train_one)
     done: dict[str, Path] = {}
-    pending = {}
+    jobs: list[Job] = []
+    progress: dict[str, Progress] = {}
     for method in config.methods:
         if not method.trained:
             continue
@@ -459,18 +472,24 @@ def _train_all(
         if final.is_file():
             say(f"[2/4] train {method.label}: {final} is damaged or short; resuming the run")
         say(f"[2/4] train {method.label} ({method.algo}, {method.steps} updates)")
-        ref = task.remote(method, str(dataset), str(out / method.label), config, tracking)
-        pending[ref] = method.label
-    steps = {m.label: m.steps for m in config.methods}
-    progress = {label: Progress(steps[label]) for label in pending.values()}
-    while pending:
-        ready, _ = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_SECONDS)
-        if not ready:
-            say("[2/4] " + training_progress(out, sorted(pending.values()), progress))
-            continue
-        label = pending.pop(ready[0])
-        done[label] = Path(ray.get(ready[0]))
-        say(f"[2/4] trained {label}: {done[label]}")
+
+        def submit(attempt: int, method: Method = method) -> Any:
+            return task.remote(method, str(dataset), str(out / method.label), config, tracking,
+                               attempt, fault)
+
+        jobs.append(Job(method.label, out / method.label, submit))
+        progress[method.label] = Progress(method.steps)
+
+    def end_stalled(job: Job, attempt: int, why: str) -> None:
+        assert tracking.parent_run_id is not None
+        end_running_children(tracking, tracking.parent_run_id, "FAILED", "stalled",
+                             f"attempt {attempt}: {why}; cancelled", {"method": job.label})
+
+    watch = JobWatch(stall_seconds=stall_seconds, report_seconds=PROGRESS_SECONDS,
+                     say=lambda line: say(f"[2/4] {line}"), on_stall=end_stalled,
+                     report=lambda labels: say("[2/4] " + training_progress(out, labels,
+                                                                            progress)))
+    done.update({label: Path(path) for label, path in watch.run(jobs).items()})
     for method in config.methods:
         if method.checkpoint_of is not None:
             done[method.label] = done[method.checkpoint_of]

@@ -27,6 +27,7 @@ import yaml
 
 from didrive.data.atomic import write_json_atomic
 from didrive.platform.evaluate.driver import EPISODES_NAME, SUMMARY_NAME
+from didrive.platform.jobs import STALL_SECONDS
 from didrive.platform.pipeline import LOG_NAME, Say, preset, run_pipeline
 from didrive.platform.tracking import TrackingConfig
 from didrive.platform.train import CONFIG_NAME, METRICS_NAME
@@ -123,12 +124,14 @@ def rebuild_report(results: Path) -> list[Path]:
 
 def run_study_seed(
     seed: int, runs: Path, results: Path, tracking: TrackingConfig, *, workers: int = 2,
-    address: str | None = None, say: Say = print, argv: Sequence[str] = (),
+    address: str | None = None, say: Say = print, stall_seconds: float = STALL_SECONDS,
+    argv: Sequence[str] = (),
 ) -> list[Path]:
     """Run (or continue) one seed of the study, export it, rebuild the report over seeds."""
     config = replace(preset(STUDY_PRESET), seed=seed)
     run = runs / f"seed{seed}"
-    run_pipeline(config, run, tracking, workers=workers, address=address, say=say)
+    run_pipeline(config, run, tracking, workers=workers, address=address, say=say,
+                 stall_seconds=stall_seconds)
     command = " ".join(["didrive", *argv]) if argv else f"didrive study --seed {seed}"
     export_seed(run, results / f"seed{seed}", command)
     written = rebuild_report(results)

@@ -548,7 +548,7 @@ def trial_run_states(tracking: TrackingConfig, scheduled: bool) -> Any:
         def _end(self, trial: Any, status: str, tag: str, note: str) -> None:
             assert tracking.parent_run_id is not None
             end_running_children(tracking, tracking.parent_run_id, status, tag, note,
-                                  trial_id=trial.trial_id)
+                                  {"trial_id": trial.trial_id})
 
     return TrialRunStates()
 

@@ -344,25 +344,27 @@ def tracking_from_args(args: Any) -> TrackingConfig:
 
 def end_running_children(
     tracking: TrackingConfig, parent_run_id: str, status: str, tag: str, note: str,
-    trial_id: str | None = None,
+    matching: Mapping[str, str] | None = None,
 ) -> int:
-    """End every child run of a parent (of one trial, with `trial_id`) still RUNNING with
-    `status`, tagged `tag=note`: the runs of processes that cannot end their own.
+    """End every child run of a parent (those with the tags `matching`: one trial, one
+    pipeline job) still RUNNING with `status`, tagged `tag=note`: the runs of processes that
+    cannot end their own.
 
     A sweep on resume: trials the killed driver left behind (FAILED, interrupted); when fit()
     raises (Ctrl-C, SIGTERM): the trials about to be killed with the driver's Ray (KILLED);
     after fit(): runs no callback accounted for (FAILED, lost). A pipeline stopped by Ctrl-C or
-    SIGTERM: its stages' runs in the Ray tasks it is about to kill.
+    SIGTERM: its stages' runs in the Ray tasks it is about to kill; a pipeline job cancelled as
+    stalled: its attempt's run (FAILED).
     """
     from mlflow import MlflowClient
 
     client = MlflowClient(tracking_uri=tracking.resolved_uri())
     parent = client.get_run(parent_run_id)
-    only_trial = f" and tags.trial_id = '{trial_id}'" if trial_id else ""
+    tags = "".join(f" and tags.{key} = '{value}'" for key, value in (matching or {}).items())
     running = client.search_runs(
         [parent.info.experiment_id],
         filter_string=f"tags.mlflow.parentRunId = '{parent_run_id}' and "
-                      f"attributes.status = 'RUNNING'{only_trial}",
+                      f"attributes.status = 'RUNNING'{tags}",
     )
     for run in running:
         client.set_tag(run.info.run_id, tag, note)

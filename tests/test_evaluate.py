@@ -274,5 +274,12 @@ def test_bench_steering_compares_rows_a_and_e_on_paired_episodes(
     assert set(saved["variants"]) == set(report["variants"])
     assert (tmp_path / "steer" / "steering.txt").read_text().splitlines() == report["lines"]
     assert (tmp_path / "steer" / "E-mean" / "episodes.parquet").is_file()
+    again = {"maps": ("town03",), "vehicles": (20,), "episodes": 2, "max_steps": 12,
+             "lockstep": 2, "workers": 1, "rules": ("mean", "first"), "out": tmp_path / "steer"}
+    with pytest.raises(ValueError, match=r"steer/A already holds an evaluation"):
+        run_steering_bench(didrive, **again)  # refused before any episode: nothing lost
+    read_back = run_steering_bench(didrive, existing="resume", **again)
+    assert all(variant["episodes_kept"] == 2 for variant in read_back["variants"].values())
+    assert "2 episodes read back, not timed" in read_back["lines"][1]
     with pytest.raises(ValueError, match="needs a DiDrive checkpoint with 3DICE"):
         run_steering_bench(checkpoint, episodes=1)

@@ -25,7 +25,14 @@ from typing import Any
 
 from didrive.algorithms.didrive import STEERING
 from didrive.platform.ablation import ROW_A_ACTING
-from didrive.platform.evaluate.driver import EvalConfig, PolicySource, evaluate, json_safe
+from didrive.platform.evaluate.driver import (
+    EvalConfig,
+    PolicySource,
+    check_out,
+    eval_plan,
+    evaluate,
+    json_safe,
+)
 from didrive.platform.evaluate.metrics import paired_difference, summarize
 from didrive.platform.provenance import git_revision, machine
 from didrive.platform.raycluster import init_ray
@@ -86,22 +93,30 @@ def run_steering_bench(
     rules: tuple[str, ...] = RULES,
     scales: tuple[float | None, ...] = (None,),
     out: Path | None = None,
+    existing: str = "refuse",
 ) -> dict[str, Any]:
+    """`existing` (refuse, resume, overwrite) is what to do with variants' evaluations already
+    in `out`; every variant is checked before the first episode runs."""
     check_checkpoint(checkpoint)
     revision = git_revision()  # of the code that runs, read before the long run
     config = EvalConfig(maps=maps, densities=vehicles, episodes=episodes, seed=seed,
                         max_steps=max_steps, lockstep=lockstep)
-    started = init_ray(None, workers)
-    results = {}
     planned = variants(rules, scales)
     variants_by = {variant.label: variant.overrides for variant in planned}
+    sources = {variant.label: PolicySource.from_checkpoint(checkpoint, variant.label,
+                                                           variant.overrides)
+               for variant in planned}
+    if out is not None:
+        for label, source in sources.items():
+            check_out(out / label, existing, eval_plan(source, config))
+    started = init_ray(None, workers)
+    results = {}
     try:
-        for variant in planned:
-            source = PolicySource.from_checkpoint(checkpoint, variant.label, variant.overrides)
+        for label, source in sources.items():
             clock = time.perf_counter()
-            result = evaluate(source, config, workers=workers,
-                              out=None if out is None else out / variant.label)
-            results[variant.label] = (result, time.perf_counter() - clock)
+            result = evaluate(source, config, workers=workers, existing=existing,
+                              out=None if out is None else out / label)
+            results[label] = (result, time.perf_counter() - clock)
     finally:
         if started:
             import ray
@@ -119,10 +134,12 @@ def run_steering_bench(
         summary = summarize(result.rows, by=("map", "vehicles"), seed=seed)
         paired = (None if label == "A" else
                   paired_difference(result.rows, reference, seed=seed))
-        report["variants"][label] = {"seconds": seconds, "summary": summary,
-                                     "vs_A": paired}
+        report["variants"][label] = {"seconds": seconds, "episodes_kept": result.kept,
+                                     "summary": summary, "vs_A": paired}
         differences = {(d["map"], d["vehicles"]): d for d in paired or []}
-        lines.append(f"{label}: {seconds / 60:.1f} min, overrides {' '.join(variants_by[label])}")
+        kept = f" ({result.kept} episodes read back, not timed)" if result.kept else ""
+        lines.append(f"{label}: {seconds / 60:.1f} min{kept}, overrides "
+                     f"{' '.join(variants_by[label])}")
         for cell in summary:
             line = (f"{label:>10} {cell['map']}/{cell['vehicles']}: "
                     f"SR {_ci(cell['success'], 100)} %  return {_ci(cell['return'], 1)}")

@@ -10,6 +10,10 @@ from typing import Any
 def cmd_bench_steering(args: argparse.Namespace) -> int:
     from didrive.platform.bench.steering import run_steering_bench
     from didrive.platform.cli import emit_report, parse_densities
+    from didrive.platform.commands import existing_mode
+
+    if not args.out and (args.resume or args.overwrite):
+        raise ValueError("--resume / --overwrite: go with --out")
 
     scales = tuple(float(s) for s in args.guidance_scales.split(",")) if args.guidance_scales \
         else (None,)
@@ -25,6 +29,7 @@ def cmd_bench_steering(args: argparse.Namespace) -> int:
         rules=tuple(r.strip() for r in args.rules.split(",") if r.strip()),
         scales=scales,
         out=Path(args.out) if args.out else None,
+        existing=existing_mode(args),
     )
     emit_report(report, args.json)
     return 0
@@ -32,6 +37,8 @@ def cmd_bench_steering(args: argparse.Namespace) -> int:
 
 def register(commands: Any, bench: Any) -> None:
     """Add `steering` to `didrive bench`."""
+    from didrive.platform.commands import add_existing_arguments
+
     del commands
     kind = bench.add_parser(
         "steering", help="does 3DICE change the closed loop: row A vs row E, paired episodes")
@@ -48,5 +55,8 @@ def register(commands: Any, bench: Any) -> None:
     kind.add_argument("--guidance-scales", default="",
                       help="comma-separated guidance scales (default: the checkpoint's)")
     kind.add_argument("--out", help="directory for every variant's rows and steering.json")
+    add_existing_arguments(kind, "continue the variants' evaluations kept in --out (a variant "
+                           "finished before is read back; its episodes per minute are then "
+                           "its first sitting's)", "variants' evaluations")
     kind.add_argument("--json", action="store_true")
     kind.set_defaults(func=cmd_bench_steering)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -60,9 +61,29 @@ def register(commands: Any, bench: Any) -> None:
     pipeline.add_argument("--compile", action=argparse.BooleanOptionalAction,
                           help=f"compiled training steps for {', '.join(COMPILABLE)} "
                           "(default: the preset's; on for paper)")
+    add_stall_argument(pipeline)
     add_plan_arguments(pipeline)
     add_tracking_arguments(pipeline)
     pipeline.set_defaults(func=cmd_pipeline)
+
+
+def stage_errors() -> tuple[type[Exception], ...]:
+    """The errors a stage stops the pipeline with, each a whole sentence for the user."""
+    from didrive.platform.collect.driver import CollectError, ShardTimeoutError
+    from didrive.platform.evaluate.driver import EvaluateError
+    from didrive.platform.jobs import StalledJobError
+
+    return CollectError, ShardTimeoutError, EvaluateError, StalledJobError
+
+
+def add_stall_argument(parser: argparse.ArgumentParser) -> None:
+    """`--stall-timeout`: the bound on a started training job's silence (`platform.jobs`)."""
+    from didrive.platform.jobs import STALL_SECONDS
+
+    parser.add_argument("--stall-timeout", type=float, default=STALL_SECONDS, metavar="SECONDS",
+                        help="a started training job that writes no metrics line or checkpoint "
+                        "for this long is cancelled and resumed from its latest checkpoint "
+                        f"(default {STALL_SECONDS:g})")
 
 
 def cmd_pipeline(args: argparse.Namespace) -> int:
@@ -83,8 +104,12 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
     tracking = tracking_from_args(args)
     if not tracking.enabled:
         raise ValueError("pipeline: tracking is part of the main job; drop --no-tracking")
-    result = run_pipeline(config, Path(args.out), tracking, workers=args.workers,
-                          address=args.address)
+    try:
+        result = run_pipeline(config, Path(args.out), tracking, workers=args.workers,
+                              address=args.address, stall_seconds=args.stall_timeout)
+    except stage_errors() as error:
+        print(f"didrive: error: {error}", file=sys.stderr)
+        return 1
     print()
     print(result.tables.read_text())
     stages = ", ".join(f"{k} {v:.0f} s" for k, v in result.stage_seconds.items())

@@ -13,6 +13,7 @@ DEFAULT_RESULTS = "docs/results/study"
 
 def register(commands: Any, bench: Any) -> None:
     """Add `study`."""
+    from didrive.platform.commands.pipeline import add_stall_argument
     from didrive.platform.tracking import add_tracking_arguments
 
     del bench
@@ -28,19 +29,26 @@ def register(commands: Any, bench: Any) -> None:
                        help=f"exported summaries and the report (default {DEFAULT_RESULTS})")
     study.add_argument("--workers", type=int, default=2)
     study.add_argument("--address", help="an existing Ray cluster (default: local Ray)")
+    add_stall_argument(study)
     add_tracking_arguments(study)
     study.set_defaults(func=cmd_study)
 
 
 def cmd_study(args: argparse.Namespace) -> int:
+    from didrive.platform.commands.pipeline import stage_errors
     from didrive.platform.study import run_study_seed
     from didrive.platform.tracking import tracking_from_args
 
     tracking = tracking_from_args(args)
     if not tracking.enabled:
         raise ValueError("study: tracking is part of the study; drop --no-tracking")
-    written = run_study_seed(args.seed, Path(args.runs), Path(args.results), tracking,
-                             workers=args.workers, address=args.address, argv=sys.argv[1:])
+    try:
+        written = run_study_seed(args.seed, Path(args.runs), Path(args.results), tracking,
+                                 workers=args.workers, address=args.address,
+                                 stall_seconds=args.stall_timeout, argv=sys.argv[1:])
+    except stage_errors() as error:
+        print(f"didrive: error: {error}", file=sys.stderr)
+        return 1
     for path in written:
         print(f"wrote {path}")
     return 0

@@ -1,0 +1,193 @@
+"""Training jobs as Ray tasks, waited on with a bound: a job that stops making progress is
+cancelled and submitted again.
+
+A job has started once its task wrote `task.json` into its run directory (first thing, before
+the dataset loads). From then on it makes progress by writing there: a metrics line, a step
+checkpoint, the final checkpoint. A started job that changes nothing there for
+`stall_seconds` is taken as hung (a deadlocked process, a stuck file-system mount): its task
+is cancelled with `force=True`, which kills its worker process; its MLflow run, which that
+process can no longer end, ends FAILED tagged `stalled`; and it is submitted again, resuming
+from its latest step checkpoint (`train.continuing`). A job that stalls `attempts` times stops
+the stage with `StalledJobError`, naming it. A job not started yet (waiting for a CPU or a node) is
+not judged, and a worker or node that dies is Ray's to see (the task's `max_retries`).
+
+The clock is the driver's: a change is timed when the driver sees it, so the nodes' clocks and
+the storage's timestamps need not agree with the driver's.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from didrive.data.atomic import write_text_atomic
+
+STARTED_NAME = "task.json"
+"""Written by a job's task as it starts: attempt, host, process id, time."""
+STALL_SECONDS = 1800.0
+"""Default bound on a started job's silence. The longest gap measured between two writes of a
+healthy job is a logging interval plus a curve evaluation: 500 updates at 1.7 updates/s (CQL
+and Diffusion-QL under load on the 2-core AMD host) is about 5 minutes; the paper preset's
+1,000 updates at 7 updates/s, 2.5 minutes."""
+STALL_ATTEMPTS = 3
+"""Attempts per job, the first included, before a stall stops the stage."""
+
+
+class StalledJobError(RuntimeError):
+    """A training job made no progress within its bound on every attempt."""
+
+
+@dataclass
+class Job:
+    """One training job: `submit(attempt)` starts its task (attempt 1 first) and returns the
+    task's ObjectRef, whose value is the job's result."""
+
+    label: str
+    run_dir: Path
+    submit: Callable[[int], Any]
+
+
+@dataclass
+class _Running:
+    job: Job
+    attempt: int
+    seen: tuple[int, int] | None = None
+    """The run directory's (newest mtime, total size) when it last changed; None: not started."""
+    changed_at: float = 0.0
+    """Driver's monotonic time of that change."""
+
+
+def mark_started(run_dir: Path, attempt: int) -> None:
+    """The task's first act: `task.json` says this attempt runs, where and since when."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    facts = {"attempt": attempt, "host": socket.gethostname(), "pid": os.getpid(),
+             "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    write_text_atomic(run_dir / STARTED_NAME, json.dumps(facts) + "\n")
+
+
+def started_attempt(run_dir: Path) -> int | None:
+    """The attempt `task.json` names (None: no task of this job has started)."""
+    try:
+        return int(json.loads((run_dir / STARTED_NAME).read_text())["attempt"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def activity(run_dir: Path) -> tuple[int, int]:
+    """(newest mtime in ns, total size) of the files in the run directory and one level below
+    (`checkpoints/`): any metrics line or checkpoint written changes it."""
+    newest, size = 0, 0
+    for folder in (run_dir, run_dir / "checkpoints"):
+        try:
+            entries = list(os.scandir(folder))
+        except OSError:
+            continue
+        for entry in entries:
+            try:
+                if entry.is_file():
+                    stat = entry.stat()
+                    newest, size = max(newest, stat.st_mtime_ns), size + stat.st_size
+            except OSError:
+                continue  # replaced while we looked (an atomic write)
+    return newest, size
+
+
+@dataclass
+class JobWatch:
+    """Waits on jobs' tasks; see the module docstring. `on_stall(job, attempt, why)` runs for
+    each cancelled attempt (the pipeline ends its MLflow run there); `report(labels)` runs every
+    `report_seconds` with the unfinished jobs."""
+
+    stall_seconds: float = STALL_SECONDS
+    attempts: int = STALL_ATTEMPTS
+    report_seconds: float = 60.0
+    say: Callable[[str], None] = print
+    on_stall: Callable[[Job, int, str], None] = lambda job, attempt, why: None
+    report: Callable[[list[str]], None] = lambda labels: None
+    clock: Callable[[], float] = time.monotonic
+    running: dict[Any, _Running] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.stall_seconds > 0:
+            raise ValueError(f"--stall-timeout: must be > 0 seconds, got {self.stall_seconds!r}")
+        if self.attempts < 1:
+            raise ValueError(f"stall attempts: must be >= 1, got {self.attempts}")
+
+    def run(self, jobs: Sequence[Job]) -> dict[str, Any]:
+        """Every job's result, by label."""
+        import ray
+
+        for job in jobs:
+            self.running[job.submit(1)] = _Running(job, 1)
+        results: dict[str, Any] = {}
+        poll = min(self.report_seconds, self.stall_seconds / 4)
+        last_report = self.clock()
+        while self.running:
+            ready, _ = ray.wait(list(self.running), num_returns=1, timeout=poll)
+            for ref in ready:
+                job = self.running.pop(ref).job
+                results[job.label] = ray.get(ref)
+                self.say(f"trained {job.label}: {results[job.label]}")
+            self.check_stalls()
+            if self.running and self.clock() - last_report >= self.report_seconds:
+                self.report(sorted(r.job.label for r in self.running.values()))
+                last_report = self.clock()
+        return results
+
+    def check_stalls(self) -> None:
+        now = self.clock()
+        for ref, entry in list(self.running.items()):
+            if started_attempt(entry.job.run_dir) != entry.attempt:
+                continue  # queued, or the task of an earlier attempt is still being killed
+            seen = activity(entry.job.run_dir)
+            if seen != entry.seen:
+                entry.seen, entry.changed_at = seen, now
+            elif now - entry.changed_at > self.stall_seconds:
+                self.restart(ref, entry, f"no progress for {now - entry.changed_at:.0f} s")
+
+    def restart(self, ref: Any, entry: _Running, why: str) -> None:
+        import ray
+
+        ray.cancel(ref, force=True)
+        del self.running[ref]
+        job = entry.job
+        self.on_stall(job, entry.attempt, why)
+        if entry.attempt >= self.attempts:
+            raise StalledJobError(
+                f"training {job.label}: {why} on each of {entry.attempt} attempts (run "
+                f"directory {job.run_dir}); its checkpoints are kept: rerun the same command "
+                "to continue")
+        self.say(f"training {job.label}: {why}; cancelled attempt {entry.attempt}, resuming "
+                 "it from its latest checkpoint")
+        self.running[job.submit(entry.attempt + 1)] = _Running(job, entry.attempt + 1)
+
+
+@dataclass(frozen=True)
+class TrainFault:
+    """Test hook: the job `label`'s task hangs (sleeps `hang_seconds`) at its first metrics
+    line at or past `at_step`, the first `times` times (counted as lines appended to
+    `marker`)."""
+
+    label: str
+    at_step: int
+    marker: str
+    times: int = 1
+    hang_seconds: float = 3600.0
+
+    def hook(self) -> Callable[[int, Any, dict[str, float]], None]:
+        def hang(step: int, algorithm: Any, line: dict[str, float]) -> None:
+            del algorithm, line
+            marker = Path(self.marker)
+            fired = len(marker.read_text().splitlines()) if marker.exists() else 0
+            if step >= self.at_step and fired < self.times:
+                with open(marker, "a") as log:
+                    log.write(f"{step}\n")
+                time.sleep(self.hang_seconds)
+
+        return hang

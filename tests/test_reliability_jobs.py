@@ -1,0 +1,87 @@
+"""The pipeline's training jobs under a bounded wait: a job that hangs is cancelled (its worker
+killed) and resumed from its latest checkpoint; one that hangs on every attempt stops the stage
+with the job named. Real Ray tasks, real training, a real MLflow store."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import ray
+from mlflow import MlflowClient
+
+from didrive.platform.jobs import Job, JobWatch, StalledJobError, TrainFault, mark_started
+from didrive.platform.pipeline import Method, _train_all, preset
+from didrive.platform.raycluster import init_ray
+from didrive.platform.tracking import TrackingConfig, tracked_run
+from didrive.platform.train import CHECKPOINT_NAME, METRICS_NAME
+
+
+@pytest.fixture(scope="module")
+def local_ray() -> Iterator[None]:
+    init_ray(None, 1)
+    yield
+    ray.shutdown()
+
+
+def test_a_hung_training_job_is_cancelled_and_resumes_from_its_checkpoint(
+    local_ray: None, driving_dataset: Path, tmp_path: Path
+) -> None:
+    steps = 300  # step checkpoints every 30; the hang comes at the line of step 100
+    config = replace(preset("smoke"), log_every=10,
+                     methods=(Method("td3_bc", "td3_bc", {"batch_size": 32}, steps=steps),))
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    marker = tmp_path / "hung"
+    # a watch that missed the hang would wait the 150 s out: the timing below then fails
+    fault = TrainFault("td3_bc", at_step=100, marker=str(marker), hang_seconds=150.0)
+    said: list[str] = []
+    with tracked_run(TrackingConfig(uri, "jobs"), "pipeline", "parent") as parent:
+        tracking = TrackingConfig(uri, "jobs", parent_run_id=parent.run_id)
+        started = time.monotonic()
+        done = _train_all(config, driving_dataset, tmp_path / "train", tracking, said.append,
+                          stall_seconds=6.0, fault=fault)
+        elapsed = time.monotonic() - started
+    assert marker.read_text().split() == ["100"]  # it hung once
+    assert elapsed < 150, "the hung attempt was waited out"
+    assert any("no progress for" in line and "cancelled attempt 1" in line for line in said)
+    run_dir = tmp_path / "train" / "td3_bc"
+    assert done == {"td3_bc": run_dir / CHECKPOINT_NAME}
+    lines = [json.loads(line) for line in (run_dir / METRICS_NAME).read_text().splitlines()]
+    assert [line["step"] for line in lines] == list(range(10, steps + 1, 10))  # each once
+    client = MlflowClient(tracking_uri=uri)
+    runs = client.search_runs([parent.experiment_id],
+                              f"tags.mlflow.parentRunId = '{parent.run_id}'",
+                              order_by=["attributes.start_time ASC"])
+    assert [(r.info.status, r.data.tags["attempt"]) for r in runs] == [("FAILED", "1"),
+                                                                        ("FINISHED", "2")]
+    assert "no progress for" in runs[0].data.tags["stalled"]
+    assert runs[1].data.tags["resumed_from_step"] == "90"  # not from update 0
+
+
+@ray.remote(num_cpus=1)
+def _silent_task(run_dir: str, attempt: int) -> None:
+    mark_started(Path(run_dir), attempt)
+    time.sleep(60)  # a watch that missed it gets None back, and pytest.raises fails
+
+
+def test_a_job_that_hangs_on_every_attempt_stops_the_stage_naming_it(
+    local_ray: None, tmp_path: Path
+) -> None:
+    stalls: list[int] = []
+    job = Job("cql", tmp_path / "cql", lambda attempt: _silent_task.remote(str(tmp_path / "cql"),
+                                                                          attempt))
+    watch = JobWatch(stall_seconds=2.0, attempts=2, say=lambda line: None,
+                     on_stall=lambda job, attempt, why: stalls.append(attempt))
+    with pytest.raises(StalledJobError, match=r"training cql: no progress for \d+ s on each of "
+                                              r"2 attempts"):
+        watch.run([job])
+    assert stalls == [1, 2]
+
+
+def test_stall_bound_is_checked() -> None:
+    with pytest.raises(ValueError, match="--stall-timeout: must be > 0"):
+        JobWatch(stall_seconds=0)
