@@ -16,6 +16,7 @@ command rebuilds it from the committed files alone (`report_command`).
 from __future__ import annotations
 
 import itertools
+import json
 import shutil
 from collections.abc import Sequence
 from dataclasses import replace
@@ -73,7 +74,8 @@ def export_seed(run: Path, into: Path, command: str) -> Path:
     log = run / LOG_NAME
     if not log.is_file():
         raise ValueError(f"{run}: no {LOG_NAME} (not a pipeline run directory)")
-    revisions, seeds = set(), set()
+    revisions: dict[str, set[str]] = {stage: set() for stage in KEPT_FILES}
+    seeds = set()
     for stage, names in KEPT_FILES.items():
         for method in sorted(p for p in (run / stage).iterdir() if p.is_dir()):
             target = into / stage / method.name
@@ -84,13 +86,16 @@ def export_seed(run: Path, into: Path, command: str) -> Path:
                 shutil.copy2(method / name, target / name)
             if stage == "train":
                 facts = yaml.safe_load((method / CONFIG_NAME).read_text())
-                revisions.add(str(facts.get("git_revision")))
+                revisions[stage].add(str(facts.get("git_revision")))
                 seeds.add(int(facts["train"]["seed"]))
+            else:  # a later sitting may evaluate with newer code than trained
+                summary = json.loads((method / SUMMARY_NAME).read_text())
+                revisions[stage].add(str(summary.get("git_revision")))
     shutil.copy2(log, into / LOG_NAME)
     seconds = stage_seconds(log)
     provenance: dict[str, Any] = {
         "command": command,
-        "git_revision": sorted(revisions),
+        "git_revision": {stage: sorted(found) for stage, found in revisions.items()},
         "training_seed": sorted(seeds),
         "machine": machine(),
         "stage_seconds": seconds,
