@@ -130,6 +130,14 @@ class Batch:
     def size(self) -> int:
         return int(self.observations.shape[0])
 
+    def to(self, device: torch.device) -> Batch:
+        """This minibatch on `device` (asynchronous copies from pinned memory); `rows` stay
+        where they are: they index host-side tables (QGPO's support cache)."""
+        moved = {name: getattr(self, name).to(device, non_blocking=True)
+                 for name in ("observations", "actions", "rewards", "next_observations", "dones",
+                              "initial_observations")}
+        return Batch(**moved, rows=self.rows)
+
 
 @runtime_checkable
 class Algorithm(Protocol):
@@ -138,6 +146,12 @@ class Algorithm(Protocol):
     name: str
     config: Any
     spec: Spec
+    device: torch.device
+    """Where its networks live; `act` and `update` take tensors there (`Batch.to`)."""
+
+    def to(self, device: torch.device | str) -> None:
+        """Networks and optimiser state onto `device`."""
+        ...
 
     def update(self, batch: Batch) -> dict[str, float]:
         """One gradient step; returns scalar diagnostics (losses first)."""
@@ -251,6 +265,22 @@ class AgentBase:
         self.precision: Precision = "float32"
         self.compile = False
         self._steps: dict[str, CompiledStep] = {}
+        self.device = torch.device("cpu")
+        """Where the networks, optimiser state and minibatches live (`to`); the generator
+        stays on the CPU (`didrive.algorithms.devices`)."""
+
+    def to(self, device: torch.device | str) -> None:
+        """Every network (targets, EMA copies, the normaliser) and every optimiser's state on
+        `device`, from the next update or action on. Checkpoints load on the CPU, then move."""
+        device = torch.device(device)
+        self.nets.to(device)
+        for optimizer in self.optimizers.values():
+            for state in optimizer.state.values():
+                for key, value in state.items():
+                    if isinstance(value, torch.Tensor):
+                        state[key] = value.to(device)
+        self._steps.clear()  # compiled graphs are per device
+        self.device = device
 
     def set_compile(self, enabled: bool) -> None:
         """Run each training step as one compiled graph (`didrive.algorithms.step`) from the
@@ -301,7 +331,8 @@ class AgentBase:
         Backward ops run in their forward op's dtype without the context (autocast's rule);
         acting never uses it. Under "float32" the context is disabled and changes nothing.
         """
-        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bfloat16")
+        return torch.autocast(self.device.type, dtype=torch.bfloat16,
+                              enabled=self.precision == "bfloat16")
 
     def state_dict(self) -> dict[str, Any]:
         return {

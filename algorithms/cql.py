@@ -129,9 +129,10 @@ def q_many(
     its state columns (computed once per state) and its action columns. The K actions go through
     in chunks of about CHUNK_ROWS rows (rows are independent, so this only changes the order in
     which the weight gradients are summed). `detach=True` runs it through detached weights
-    (gradients reach the actions only). ReLU critics without LayerNorm use `_ReluChunk`, a
-    hand-written backward with the same maths as autograd's and no per-layer temporaries,
-    except while torch.compile traces: the compiled step differentiates with `torch.func`,
+    (gradients reach the actions only). ReLU critics without LayerNorm on the CPU use
+    `_ReluChunk`, a hand-written backward with the same maths as autograd's and no per-layer
+    temporaries (a CPU cache optimisation; other devices take autograd), except while
+    torch.compile traces: the compiled step differentiates with `torch.func`,
     under which that old-style autograd.Function gave wrong gradients without an error
     (docs/notes/baselines-q.md, "Round 4"), and Inductor derives its own backward from the
     plain ops anyway.
@@ -143,9 +144,9 @@ def q_many(
                for m in layers]
     action_weight = weights[0][0][:, -act_dim:]
     rest = [t for pair in weights[1:] for t in pair]
-    fused = not torch.compiler.is_compiling() and isinstance(net.activation, nn.ReLU) and all(
-        isinstance(norm, nn.Identity) for norm in net.norms
-    )
+    fused = (features.device.type == "cpu" and not torch.compiler.is_compiling()
+             and isinstance(net.activation, nn.ReLU)
+             and all(isinstance(norm, nn.Identity) for norm in net.norms))
     per_chunk = max(1, CHUNK_ROWS // batch)
     out = []
     for start in range(0, count, per_chunk):
@@ -418,9 +419,10 @@ class CQL(AgentBase):
 
     def update(self, batch: Batch) -> dict[str, float]:
         n, (size, act_dim) = self.config.n_actions, batch.actions.shape
-        noise = torch.randn((size, n + 1, act_dim), generator=self.generator)
-        next_noise = torch.randn((size, n + 1, act_dim), generator=self.generator)
-        uniform = torch.rand((size, n, act_dim), generator=self.generator) * 2.0 - 1.0
+        noise = torch.randn((size, n + 1, act_dim), generator=self.generator).to(self.device)
+        next_noise = torch.randn((size, n + 1, act_dim), generator=self.generator).to(self.device)
+        uniform = torch.rand((size, n, act_dim), generator=self.generator).to(self.device)
+        uniform = uniform * 2.0 - 1.0
         losses, extra = self.optimise(Stage(
             self.losses,
             (batch, noise, next_noise, uniform),

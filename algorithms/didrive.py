@@ -347,7 +347,8 @@ class GuidanceGradient:
         self.action_weight = weight[:, obs : obs + act_in].unflatten(
             1, (net.action_repeat, -1)).sum(1)
         self.action_weight_t = self.action_weight.t().contiguous()
-        self.time_part = F.linear(net.time(torch.arange(steps)), weight[:, obs + act_in :])
+        self.time_part = F.linear(net.time(torch.arange(steps, device=weight.device)),
+                                  weight[:, obs + act_in :])
         self.forward_weights = [(layer.bias, layer.weight.t().contiguous()) for layer in hidden]
         self.backward_weights = [layer.weight for layer in hidden]
         self.head = head.weight  # (1, H) = ∂g / ∂(last hidden activation)
@@ -409,7 +410,8 @@ def select_candidates(
         action_weight = critic_action_weight(critic, states.shape[1], candidates.shape[1])
     q = critic.forward_repeated(states.to(dtype), candidates.to(dtype), action_weight)
     best = candidate_scores(q, rule, k).view(-1, count).argmax(1)  # q is float32
-    chosen = candidates.view(-1, count, candidates.shape[1])[torch.arange(len(best)), best]
+    rows = torch.arange(len(best), device=best.device)
+    chosen = candidates.view(-1, count, candidates.shape[1])[rows, best]
     return chosen, best
 
 
@@ -462,7 +464,8 @@ class FastPolicy:
         select: bool,
     ) -> torch.Tensor:
         states = observations.shape[0]
-        noise = self.draw_noise(states * self.count, generator)
+        noise = [z.to(observations.device) for z in self.draw_noise(states * self.count,
+                                                                     generator)]
         if self.compiled is None:
             return self.decide(observations, noise, guidance_scale, select)
         # The padding rows (copies of the last state, zero noise) are decided independently of
@@ -756,7 +759,8 @@ class DiDrive(AgentBase):
             return {}
         policy = self._fast_policy()
         batch, count = observations.shape[0], cfg.candidates
-        noise = policy.draw_noise(batch * count, torch.Generator().manual_seed(seed))
+        noise = [z.to(observations.device)
+                 for z in policy.draw_noise(batch * count, torch.Generator().manual_seed(seed))]
         guided = policy.decide(observations, noise, cfg.guidance_scale, select=False)
         unguided = policy.decide(observations, noise, 0.0, select=False)
         states = self.normalizer(observations)
@@ -766,12 +770,12 @@ class DiDrive(AgentBase):
         q_guided = critic.forward_repeated(states, guided, weight)
         q_unguided = critic.forward_repeated(states, unguided, weight)
         if cfg.selection == "first":
-            best = torch.zeros(batch, dtype=torch.long)
+            best = torch.zeros(batch, dtype=torch.long, device=guided.device)
         else:
             best = candidate_scores(q_guided, cfg.selection, cfg.selection_k).view(
                 batch, count).argmax(1)
         grouped = guided.view(batch, count, act_dim)
-        chosen = grouped[torch.arange(batch), best]
+        chosen = grouped[torch.arange(batch, device=best.device), best]
         q_behaviour = target.forward_repeated(
             states, unguided, critic_action_weight(target, obs_dim, act_dim))
         q_tilde = self._aggregate(q_behaviour)
@@ -812,7 +816,7 @@ class DiDrive(AgentBase):
         if (id(self.config), batch) in self._warm:
             return
         saved = self.generator.get_state()
-        self.act(torch.zeros(batch, self.spec.obs_dim))
+        self.act(torch.zeros(batch, self.spec.obs_dim, device=self.device))
         self.generator.set_state(saved)
         self._warm.add((id(self.config), batch))
 
@@ -860,7 +864,7 @@ class DiDrive(AgentBase):
         critic_in = critic_actions(actions, cfg.critic_action_repeat)
         q = self.nets["critic"](states, critic_in)
         best = candidate_scores(q, cfg.selection, cfg.selection_k).view(-1, count).argmax(1)
-        return grouped[torch.arange(len(best)), best]
+        return grouped[torch.arange(len(best), device=best.device), best]
 
     # -- diagnostics -------------------------------------------------------------------------
 
@@ -881,13 +885,13 @@ class DiDrive(AgentBase):
         encoded = self.nets["denoiser"].encode_full(observations)
         batch = observations.shape[0]
         modalities = len(self.nets["denoiser"].tokens.blocks)
-        weights = torch.ones(batch, modalities)
+        weights = observations.new_ones(batch, modalities)
         if encoded.risk_gate is not None:
             per_modality = (encoded.risk_gate - 0.5).mean(-1)
             activation = per_modality.mean(-1)
             weights = weights * per_modality
         else:
-            activation = torch.full((batch,), float("nan"))
+            activation = observations.new_full((batch,), float("nan"))
         if encoded.spatial_gate is not None:
             weights = weights * encoded.spatial_gate
         weights = weights / weights.sum(-1, keepdim=True).clamp_min(1e-12)
@@ -897,7 +901,8 @@ class DiDrive(AgentBase):
             if calls % self.config.steering_probe_every == 0:
                 out.update(self.steering(observations, seed=calls))
             else:
-                out.update({name: torch.full((batch,), float("nan")) for name in STEERING})
+                out.update({name: observations.new_full((batch,), float("nan"))
+                            for name in STEERING})
         return out
 
 

@@ -116,7 +116,7 @@ class Diffusion(nn.Module):
         """The random part of `perturb`: a uniform step t and ε ~ N(0, I) per action row."""
         t = torch.randint(0, self.steps, (actions.shape[0],), generator=generator)
         noise = torch.randn(actions.shape, generator=generator, dtype=actions.dtype)
-        return t, noise
+        return t.to(actions.device), noise.to(actions.device)
 
     def perturb_with(
         self, actions: torch.Tensor, t: torch.Tensor, noise: torch.Tensor
@@ -170,11 +170,12 @@ class Diffusion(nn.Module):
         steering: Guidance | _GradientOnly | None = (
             _GradientOnly(guidance_grad) if guidance_grad is not None else guidance)
         n = context.shape[0]
-        x = torch.randn((n, self.act_dim), generator=generator, dtype=torch.float32)
+        device = context.device
+        x = torch.randn((n, self.act_dim), generator=generator, dtype=torch.float32).to(device)
         if self.config.sampler == "ddim":
             return self._ddim(denoiser, context, x, steering, guidance_scale)
         for step in reversed(range(self.steps)):
-            t = torch.full((n,), step, dtype=torch.long)
+            t = torch.full((n,), step, dtype=torch.long, device=device)
             eps = self._guided_eps(denoiser, x, t, context, steering, guidance_scale, step)
             x0 = self._predict_x0(x, eps, step)
             ab = self._alpha_bars[step]
@@ -186,7 +187,7 @@ class Diffusion(nn.Module):
             )
             if step > 0:
                 std = math.sqrt(beta * (1 - ab_prev) / (1 - ab))
-                noise = torch.randn(x.shape, generator=generator, dtype=x.dtype)
+                noise = torch.randn(x.shape, generator=generator, dtype=x.dtype).to(device)
                 x = mean + std * noise
             else:
                 x = mean
@@ -202,7 +203,7 @@ class Diffusion(nn.Module):
     ) -> torch.Tensor:
         schedule = self.ddim_steps()
         for i, step in enumerate(schedule):
-            t = torch.full((x.shape[0],), step, dtype=torch.long)
+            t = torch.full((x.shape[0],), step, dtype=torch.long, device=x.device)
             eps = self._guided_eps(denoiser, x, t, context, guidance, guidance_scale, step)
             x0 = self._predict_x0(x, eps, step)
             ab = self._alpha_bars[step]

@@ -179,8 +179,10 @@ class DiffusionQL(AgentBase):
         if self.config.selection == "argmax":
             index = q.argmax(1)
         else:
-            index = torch.multinomial(F.softmax(q, dim=1), 1, generator=self.generator).squeeze(1)
-        return actions.view(n, count, -1)[torch.arange(n), index]
+            probabilities = F.softmax(q, dim=1).cpu()  # drawn from the CPU generator
+            index = torch.multinomial(probabilities, 1, generator=self.generator).squeeze(1)
+        rows = torch.arange(n, device=actions.device)
+        return actions.view(n, count, -1)[rows, index.to(actions.device)]
 
 
 ALGORITHM = DiffusionQL

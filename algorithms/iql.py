@@ -190,7 +190,7 @@ class IQL(AgentBase):
         mean, log_std = self.actor(self.normalizer(observations))
         if deterministic:
             return mean.clamp(-1.0, 1.0)
-        noise = torch.randn(mean.shape, generator=self.generator, dtype=mean.dtype)
+        noise = torch.randn(mean.shape, generator=self.generator, dtype=mean.dtype).to(mean.device)
         return (mean + noise * log_std.exp()).clamp(-1.0, 1.0)
 
     @torch.no_grad()

@@ -201,6 +201,7 @@ class GaussianActor(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Reparameterised sample and its log-probability, (B, act), (B,)."""
         noise = torch.randn((*observations.shape[:-1], self.act_dim), generator=generator)
+        noise = noise.to(observations.device)
         return self.sample_from(observations, noise)
 
     def sample_from(

@@ -230,7 +230,7 @@ class OptiDICE(AgentBase):
                 log_prob_data,
                 w_e.detach(),
                 log_prob_sampled,
-                coeff.detach() if cfg.entropy_constraint else torch.zeros(()),
+                coeff.detach() if cfg.entropy_constraint else coeff.new_zeros(()),
             )
             loss_coeff = entropy_coeff_loss(
                 mult.log_entropy_coeff, log_prob_sampled.detach(), self.target_entropy
@@ -254,7 +254,7 @@ class OptiDICE(AgentBase):
         }
 
     def update(self, batch: Batch) -> dict[str, float]:
-        noise = torch.randn(batch.actions.shape, generator=self.generator)
+        noise = torch.randn(batch.actions.shape, generator=self.generator).to(self.device)
         if self.updates >= self.config.warmup_updates:
             stage = Stage(self.all_losses, (batch, noise), ("value", "e", "actor"))
         else:

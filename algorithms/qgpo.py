@@ -160,10 +160,11 @@ class SupportCache:
         return unique, first
 
     def store(self, rows: torch.Tensor, support: torch.Tensor, next_support: torch.Tensor) -> None:
-        """support, next_support: (len(rows)·K, act), grouped by row."""
+        """support, next_support: (len(rows)·K, act), grouped by row (kept on the CPU, beside
+        the dataset's row indices, whatever device drew them)."""
         k, act = self.shape[1], self.shape[2]
-        self.actions[rows, 0] = support.view(-1, k, act)
-        self.actions[rows, 1] = next_support.view(-1, k, act)
+        self.actions[rows, 0] = support.view(-1, k, act).cpu()
+        self.actions[rows, 1] = next_support.view(-1, k, act).cpu()
         self.filled[rows] = True
 
     def lookup(self, rows: torch.Tensor, which: int) -> torch.Tensor:
@@ -235,7 +236,8 @@ class QGPO(AgentBase):
         if len(new_rows):
             self._draw_support(new_rows, batch.observations[positions],
                                batch.next_observations[positions])
-        return cache.lookup(batch.rows, 0), cache.lookup(batch.rows[live], 1)
+        at_s = cache.lookup(batch.rows, 0).to(self.device)
+        return at_s, cache.lookup(batch.rows[live.cpu()], 1).to(self.device)
 
     def _draw_support(
         self, rows: torch.Tensor, observations: torch.Tensor, next_observations: torch.Tensor
@@ -311,8 +313,8 @@ class QGPO(AgentBase):
         if energy_due:
             with self.autocast():
                 t = torch.randint(0, self.diffusion.steps, (size,), generator=self.generator)
-                t_rep = repeat_rows(t, k)
-                noise = torch.randn(support_s.shape, generator=self.generator)
+                t_rep = repeat_rows(t.to(self.device), k)
+                noise = torch.randn(support_s.shape, generator=self.generator).to(self.device)
                 noisy = (
                     self.diffusion.sqrt_alpha_bars[t_rep, None] * support_s
                     + self.diffusion.sqrt_one_minus_alpha_bars[t_rep, None] * noise
@@ -347,7 +349,7 @@ class QGPO(AgentBase):
         if count == 1:
             return actions
         q = self.critic(states, actions).min(0).values.view(n, count)
-        return actions.view(n, count, -1)[torch.arange(n), q.argmax(1)]
+        return actions.view(n, count, -1)[torch.arange(n, device=q.device), q.argmax(1)]
 
 
 ALGORITHM = QGPO

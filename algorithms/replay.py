@@ -7,7 +7,7 @@ seed fixes every minibatch.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 import torch
@@ -39,6 +39,9 @@ class Transitions:
     dones: torch.Tensor
     initial_rows: torch.Tensor
     """int64 rows of `states` that are an episode's first state (s0 for DICE objectives)."""
+    batch_device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+    """Where `sample` delivers minibatches: the arrays' own device, or a GPU that their pinned
+    host copies feed when they do not fit on it (`placed`)."""
 
     @classmethod
     def from_arrays(
@@ -102,14 +105,32 @@ class Transitions:
     def size(self) -> int:
         return int(self.state_rows.shape[0])
 
+    @property
+    def nbytes(self) -> int:
+        return sum(getattr(self, f.name).nbytes for f in fields(self) if f.name != "batch_device")
+
+    def placed(self, device: torch.device, fits: float = 0.5) -> Transitions:
+        """These transitions for training on `device`: moved there when they take at most
+        `fits` of its free memory (minibatches are then gathered on it), else left in pinned
+        host memory, gathered there and copied over per minibatch. The CPU: themselves."""
+        if device.type == "cpu":
+            return self
+        arrays = [f.name for f in fields(self) if f.name != "batch_device"]
+        if self.nbytes <= fits * _free_bytes(device):
+            return replace(self, **{name: getattr(self, name).to(device) for name in arrays},
+                           batch_device=device)
+        return replace(self, **{name: getattr(self, name).pin_memory() for name in arrays},
+                       batch_device=device)
+
     def observations_at(self, rows: torch.Tensor) -> torch.Tensor:
-        """s of the given transitions."""
+        """s of the given transitions (rows on any device)."""
+        rows = rows.to(self.state_rows.device)
         return torch.index_select(self.states, 0, torch.index_select(self.state_rows, 0, rows))
 
     def next_observations_at(self, rows: torch.Tensor) -> torch.Tensor:
         """s' of the given transitions: from the state table, or from `finals` at an episode's
         end (two gathers and a select, no data-dependent branch)."""
-        index = torch.index_select(self.next_rows, 0, rows)
+        index = torch.index_select(self.next_rows, 0, rows.to(self.next_rows.device))
         final = index < 0
         from_states = torch.index_select(self.states, 0, index.clamp(min=0))
         from_finals = torch.index_select(self.finals, 0, (-1 - index).clamp(min=0))
@@ -133,14 +154,22 @@ class Transitions:
         values.
         """
         rows = torch.randint(0, self.size, (batch_size,), generator=generator)
-        starts = torch.index_select(self.initial_rows, 0, torch.randint(
-            0, len(self.initial_rows), (batch_size,), generator=generator))
-        return Batch(
-            observations=self.observations_at(rows),
-            actions=torch.index_select(self.actions, 0, rows),
-            rewards=torch.index_select(self.rewards, 0, rows),
-            next_observations=self.next_observations_at(rows),
-            dones=torch.index_select(self.dones, 0, rows),
+        start_picks = torch.randint(0, len(self.initial_rows), (batch_size,), generator=generator)
+        here = self.states.device  # the draws come from a CPU generator on every device
+        at = rows.to(here)
+        starts = torch.index_select(self.initial_rows, 0, start_picks.to(here))
+        batch = Batch(
+            observations=self.observations_at(at),
+            actions=torch.index_select(self.actions, 0, at),
+            rewards=torch.index_select(self.rewards, 0, at),
+            next_observations=self.next_observations_at(at),
+            dones=torch.index_select(self.dones, 0, at),
             initial_observations=torch.index_select(self.states, 0, starts),
             rows=rows,
         )
+        return batch if here == self.batch_device else batch.to(self.batch_device)
+
+
+def _free_bytes(device: torch.device) -> int:
+    free, _ = torch.cuda.mem_get_info(device)
+    return int(free)

@@ -374,7 +374,7 @@ class FastDenoiser:
         self.model = model
         weight = model.latent_in.weight  # (act + time_dim, D)
         self.action_weight = weight[: model.act_dim]
-        embeddings = model.time(torch.arange(steps))
+        embeddings = model.time(torch.arange(steps, device=weight.device))
         self.table = torch.addmm(model.latent_in.bias, embeddings, weight[model.act_dim :])
         fusion = model.fusion
         self.gated = isinstance(fusion, CMCM)

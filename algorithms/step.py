@@ -128,7 +128,7 @@ def adam_state(optimizer: torch.optim.Optimizer) -> list[dict[str, torch.Tensor]
     for param in optimizer.param_groups[0]["params"]:
         state = optimizer.state[param]
         if not state:
-            state["step"] = torch.zeros((), dtype=torch.float32)
+            state["step"] = torch.zeros((), dtype=torch.float32, device=param.device)
             state["exp_avg"] = torch.zeros_like(param, memory_format=torch.preserve_format)
             state["exp_avg_sq"] = torch.zeros_like(param, memory_format=torch.preserve_format)
         states.append(state)

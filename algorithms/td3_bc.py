@@ -145,7 +145,7 @@ class TD3BC(AgentBase):
 
     def update(self, batch: Batch) -> dict[str, float]:
         config = self.config
-        noise = torch.randn(batch.actions.shape, generator=self.generator)
+        noise = torch.randn(batch.actions.shape, generator=self.generator).to(self.device)
         stages = [Stage(self.critic_losses, (batch, noise), ("critic",))]
         if (self.updates + 1) % config.policy_delay == 0:  # delayed actor and target updates
             stages.append(Stage(

@@ -180,6 +180,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "bench_policy",
     "bench_eval",
     "bench_steering",
+    "bench_device",
 )
 """Modules of didrive.platform.commands whose register(commands, bench) adds subcommands."""
 

@@ -28,6 +28,7 @@ from typing import Any
 from didrive.platform.ablation import ROWS
 from didrive.platform.ablation import overrides as ablation_overrides
 from didrive.platform.jobs import STALL_SECONDS, Job, JobWatch, TrainFault, mark_started
+from didrive.platform.raycluster import gpu_share
 from didrive.platform.tracking import (
     TrackingConfig,
     end_running_children,
@@ -329,9 +330,15 @@ def run_pipeline(
     say: Say = print,
     stall_seconds: float = STALL_SECONDS,
     fault: TrainFault | None = None,
+    device: str = "cpu",
 ) -> PipelineResult:
     """Run (or continue) the whole study; returns where the tables are. A training job silent
-    for `stall_seconds` is cancelled and resumed (`jobs`); `fault` is a test hook."""
+    for `stall_seconds` is cancelled and resumed (`jobs`); `fault` is a test hook. `device`
+    (`raycluster.worker_device`): where training jobs and evaluator actors run; on a GPU each
+    training job asks Ray for a whole one and the evaluator actors share one."""
+    from didrive.platform.raycluster import worker_device
+
+    device = worker_device(device, address)  # one line before anything starts
     import ray
 
     from didrive.platform.raycluster import init_ray
@@ -356,11 +363,11 @@ def run_pipeline(
             stages["collect"] = time.perf_counter() - t0
             t0 = time.perf_counter()
             checkpoints = _train_all(config, dataset, out / "train", child, say, stall_seconds,
-                                     fault)
+                                     fault, device)
             stages["train"] = time.perf_counter() - t0
             t0 = time.perf_counter()
             evaluations = _evaluate_all(config, checkpoints, out / "eval", child, workers,
-                                        address, say)
+                                        address, say, device)
             stages["evaluate"] = time.perf_counter() - t0
         except BaseException as error:  # the stages' runs in Ray tasks cannot end their own
             end_running_children(child, parent.run_id, run_status(error), "interrupted",
@@ -407,7 +414,9 @@ CHECKPOINTS_PER_RUN = 10
 at most a tenth of its updates. The newest 2 stay on disk (and go to MLflow)."""
 
 
-def method_train_config(method: Method, dataset: str, out: str, preset: PipelinePreset) -> Any:
+def method_train_config(
+    method: Method, dataset: str, out: str, preset: PipelinePreset, device: str = "cpu"
+) -> Any:
     """The TrainConfig of one method's job: the preset's seed, logging, evaluation, precision,
     and compiled steps where the method has them. A job that finds its directory from an
     earlier attempt (a retried task, a rerun pipeline) resumes it from its latest checkpoint,
@@ -425,20 +434,21 @@ def method_train_config(method: Method, dataset: str, out: str, preset: Pipeline
         eval_every=eval_every, eval_episodes=preset.curve_episodes, eval_vehicles=40,
         eval_max_steps=200, precision=preset.precision,
         compile=preset.compile and algorithm_module(method.algo).ALGORITHM.compilable,
+        device=device,
         **scale,
     )
 
 
 def _train_one(
     method: Method, dataset: str, out: str, preset: PipelinePreset, tracking: TrackingConfig,
-    attempt: int, fault: TrainFault | None,
+    attempt: int, fault: TrainFault | None, device: str = "cpu",
 ) -> str:
     """One training job (a Ray task): returns the final checkpoint's path."""
     from didrive.algorithms.registry import make_config
     from didrive.platform.train import train_tracked
 
     mark_started(Path(out), attempt)
-    train_config = method_train_config(method, dataset, out, preset)
+    train_config = method_train_config(method, dataset, out, preset, device)
     algorithm = make_config(method.algo, {}, method.overrides)
     hooks = [fault.hook()] if fault is not None and fault.label == method.label else []
     result = train_tracked(train_config, algorithm, tracking, hooks=hooks,
@@ -449,7 +459,7 @@ def _train_one(
 
 def _train_all(
     config: PipelinePreset, dataset: Path, out: Path, tracking: TrackingConfig, say: Say,
-    stall_seconds: float = STALL_SECONDS, fault: TrainFault | None = None,
+    stall_seconds: float = STALL_SECONDS, fault: TrainFault | None = None, device: str = "cpu",
 ) -> dict[str, Path]:
     """Each trained method's final checkpoint: kept where finished, else trained by a Ray task
     under a bounded wait (`jobs.JobWatch`)."""
@@ -457,7 +467,7 @@ def _train_all(
 
     from didrive.platform.train import CHECKPOINT_NAME
 
-    task = ray.remote(num_cpus=1, max_retries=1)(_train_one)
+    task = ray.remote(num_cpus=1, num_gpus=gpu_share(device, 1), max_retries=1)(_train_one)
     done: dict[str, Path] = {}
     jobs: list[Job] = []
     progress: dict[str, Progress] = {}
@@ -475,7 +485,7 @@ def _train_all(
 
         def submit(attempt: int, method: Method = method) -> Any:
             return task.remote(method, str(dataset), str(out / method.label), config, tracking,
-                               attempt, fault)
+                               attempt, fault, device)
 
         jobs.append(Job(method.label, out / method.label, submit))
         progress[method.label] = Progress(method.steps)
@@ -531,7 +541,7 @@ def training_progress(out: Path, running: list[str], progress: dict[str, Progres
 
 def _evaluate_all(
     config: PipelinePreset, checkpoints: dict[str, Path], out: Path, tracking: TrackingConfig,
-    workers: int, address: str | None, say: Say,
+    workers: int, address: str | None, say: Say, device: str = "cpu",
 ) -> list[Path]:
     from didrive.platform.evaluate.driver import (
         SUMMARY_NAME,
@@ -567,7 +577,7 @@ def _evaluate_all(
                          tags) as run:
             result = evaluate(source, plan, workers=workers, address=address, out=target,
                               progress=episode_progress(f"[3/4] evaluate {label}", say),
-                              existing="overwrite" if damaged else "resume")
+                              existing="overwrite" if damaged else "resume", device=device)
             run.log_metrics(summary_metrics(result.summary), step=0)
             run.log_artifacts(target, "evaluation")
     return directories

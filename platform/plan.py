@@ -564,6 +564,7 @@ class NodeType:
     instance_type: str
     cpus: int
     max_workers: int
+    gpus: int = 0
 
 
 def cluster_node_types(path: Path) -> list[NodeType]:
@@ -571,11 +572,13 @@ def cluster_node_types(path: Path) -> list[NodeType]:
     raw = yaml.safe_load(Path(path).read_text())
     types = []
     for name, spec in (raw.get("available_node_types") or {}).items():
-        cpus = int((spec.get("resources") or {}).get("CPU", 0))
+        resources = spec.get("resources") or {}
+        cpus = int(resources.get("CPU", 0))
         if cpus > 0:
-            types.append(NodeType(name, str((spec.get("node_config") or {}).get(
-                "InstanceType", "?")), cpus, int(spec.get("max_workers", raw.get("max_workers",
-                                                                                     0)))))
+            types.append(NodeType(
+                name, str((spec.get("node_config") or {}).get("InstanceType", "?")), cpus,
+                int(spec.get("max_workers", raw.get("max_workers", 0))),
+                int(resources.get("GPU", 0))))
     return types
 
 
@@ -656,6 +659,10 @@ def wall_time(plan: Plan, target: Target) -> WallTime:
     return WallTime(target, collect, train, evaluate, early)
 
 
+GPU_NOTE = ("its CPUs only: no GPU throughput is measured yet (scripts/gpu-check measures "
+            "one on a GPU machine)")
+
+
 def cluster_targets(types: Sequence[NodeType], nodes: Sequence[int],
                     max_concurrent: int | None = None) -> list[Target]:
     """N nodes of each type, `--workers` = all their CPUs; trials capped at max_concurrent."""
@@ -664,10 +671,13 @@ def cluster_targets(types: Sequence[NodeType], nodes: Sequence[int],
         counts = sorted({*nodes, node_type.max_workers} - {0})
         for count in counts:
             cpus = count * node_type.cpus
-            note = (f"above max_workers {node_type.max_workers}"
-                    if count > node_type.max_workers else "")
+            notes = [f"above max_workers {node_type.max_workers}"
+                     if count > node_type.max_workers else "",
+                     GPU_NOTE if node_type.gpus else ""]
+            note = "; ".join(n for n in notes if n)
+            gpus = f", {node_type.gpus} GPU" if node_type.gpus else ""
             targets.append(Target(f"{count} x {node_type.name} ({node_type.instance_type}, "
-                                  f"{node_type.cpus} CPU)",
+                                  f"{node_type.cpus} CPU{gpus})",
                                   min(cpus, max_concurrent or cpus), cpus, note))
     return targets
 

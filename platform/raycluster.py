@@ -60,3 +60,23 @@ def _start_ray(address: str | None, num_cpus: int) -> None:
             runtime_env=runtime_env,
             object_store_memory=128 * 1024**2,
         )
+
+
+def worker_device(device: str, address: str | None) -> str:
+    """The device Ray workers (evaluator actors, training tasks) run on for `--device`:
+    "cpu" or "cuda" (Ray picks the GPU of each worker and exposes it to it as cuda:0). On a
+    local machine "auto" and "cuda" are checked against this machine (one clear line where it
+    has no CUDA device); with an address (a cluster whose driver may have no GPU) "auto" means
+    the CPU and "cuda" is taken at its word."""
+    from didrive.algorithms.devices import check_device_name, resolve_device
+
+    name = check_device_name(device).strip().lower()
+    if address is None:
+        return "cuda" if resolve_device(name).type == "cuda" else "cpu"
+    return "cpu" if name in ("auto", "cpu") else "cuda"
+
+
+def gpu_share(device: str, workers: int) -> float:
+    """The fraction of a GPU each of `workers` workers on `device` asks Ray for, so that they
+    share one GPU: 0 on the CPU."""
+    return 1.0 / max(workers, 1) if device == "cuda" else 0.0

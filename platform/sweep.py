@@ -33,7 +33,7 @@ import shutil
 import tempfile
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -50,10 +50,18 @@ from didrive.platform.tracking import (
 )
 
 SPECIAL_KEYS = ("algo", "row", "seed", "map", "vehicles")
-TRAIN_FIELDS = ("steps", "log_every", "checkpoint_every", "keep_checkpoints", "reward_scale",
-                "validation_fraction",
-                "eval_every", "eval_episodes", "eval_max_steps", "eval_seed", "precision",
-                "compile")
+SET_BY_TRIAL = ("algo", "data", "out", "seed", "progress", "existing", "eval_map",
+                "eval_vehicles")
+"""TrainConfig fields each trial sets itself (from its grid point and the sweep's folders); a
+sweep file's `train:` may set any other TrainConfig field (`train_fields`)."""
+
+
+def train_fields() -> tuple[str, ...]:
+    from didrive.platform.train import TrainConfig
+
+    return tuple(f.name for f in fields(TrainConfig) if f.name not in SET_BY_TRIAL)
+
+
 SWEEP_STATE = "sweep.json"
 
 
@@ -77,6 +85,8 @@ class Sweep:
     searcher: str
     scheduler: dict[str, Any] | None
     max_failures: int
+    gpus_per_trial: float = 1.0
+    """GPUs each trial asks Ray for when `train.device` is cuda (a fraction shares one)."""
     raw: dict[str, Any] = field(repr=False, default_factory=dict)
 
     def trials(self) -> list[dict[str, Any]]:
@@ -84,6 +94,15 @@ class Sweep:
         keys = list(self.grid)
         return [dict(zip(keys, values, strict=True))
                 for values in itertools.product(*(self.grid[k] for k in keys))]
+
+
+def trial_resources(sweep: Sweep) -> dict[str, float]:
+    """What each trial asks Ray for: one CPU, and `gpus_per_trial` GPUs when it trains on
+    CUDA (Ray then shows the trial only its GPUs, as cuda:0 and up)."""
+    device = str(sweep.train.get("device", "auto")).strip().lower()
+    if device.startswith("cuda"):
+        return {"cpu": 1, "gpu": sweep.gpus_per_trial}
+    return {"cpu": 1}
 
 
 def _merge(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
@@ -113,7 +132,8 @@ def load_sweep(path: Path, size: str | None = None) -> Sweep:
             raise SweepError(f"{path}: no size {size!r}; sizes: full, {', '.join(sizes)}")
         raw = _merge(raw, sizes[size])
     known = {"name", "description", "metric", "mode", "algo", "data", "train", "overrides",
-             "grid", "search", "num_samples", "searcher", "scheduler", "max_failures"}
+             "grid", "search", "num_samples", "searcher", "scheduler", "max_failures",
+             "gpus_per_trial"}
     unknown = sorted(set(raw) - known)
     if unknown:
         raise SweepError(f"{path}: unknown key(s) {', '.join(unknown)}")
@@ -133,6 +153,7 @@ def load_sweep(path: Path, size: str | None = None) -> Sweep:
         searcher=str(raw.get("searcher", "random")),
         scheduler=raw.get("scheduler"),
         max_failures=int(raw.get("max_failures", 1)),
+        gpus_per_trial=float(raw.get("gpus_per_trial", 1.0)),
         raw=raw,
     )
     _validate(sweep)
@@ -141,6 +162,7 @@ def load_sweep(path: Path, size: str | None = None) -> Sweep:
 
 def _validate(sweep: Sweep) -> None:
     from didrive.algorithms.base import check_precision
+    from didrive.algorithms.devices import check_device_name
     from didrive.algorithms.registry import ALGORITHM_NAMES
     from didrive.platform.ablation import ROWS
 
@@ -152,7 +174,7 @@ def _validate(sweep: Sweep) -> None:
     if not sweep.train.get("eval_every"):
         raise SweepError(f"{where}: train.eval_every must be set: trials report the metric "
                          f"{sweep.metric!r} from periodic evaluation")
-    unknown = sorted(set(sweep.train) - set(TRAIN_FIELDS))
+    unknown = sorted(set(sweep.train) - set(train_fields()))
     if unknown:
         raise SweepError(f"{where}: train: unknown field(s) {', '.join(unknown)}")
     if "precision" in sweep.train:
@@ -160,6 +182,12 @@ def _validate(sweep: Sweep) -> None:
             check_precision(sweep.train["precision"])
         except ValueError as error:
             raise SweepError(f"{where}: train.{error}") from None
+    try:
+        check_device_name(str(sweep.train.get("device", "auto")))
+    except ValueError as error:
+        raise SweepError(f"{where}: train.{error.args[0].lstrip('-')}") from None
+    if not 0 < sweep.gpus_per_trial <= 8:
+        raise SweepError(f"{where}: gpus_per_trial must be in (0, 8], got {sweep.gpus_per_trial}")
     if not isinstance(sweep.train.get("compile", False), bool):
         raise SweepError(f"{where}: train.compile must be true or false, "
                          f"got {sweep.train['compile']!r}")
@@ -358,7 +386,7 @@ def run_sweep(
             trainable = tune.with_resources(
                 tune.with_parameters(run_trial, sweep=sweep, dataset=str(dataset),
                                      root=str(root), tracking=child),
-                {"cpu": 1},
+                trial_resources(sweep),
             )
             experiment = root / "tune"
             if resume and tune.Tuner.can_restore(str(experiment)):

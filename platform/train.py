@@ -31,6 +31,7 @@ import yaml
 from didrive.algorithms.base import Algorithm, NonFiniteLossError, Spec, check_precision
 from didrive.algorithms.checkpoint import save_checkpoint
 from didrive.algorithms.config import to_dict
+from didrive.algorithms.devices import check_device_name, resolve_device
 from didrive.algorithms.registry import (
     ALGORITHM_NAMES,
     COMPILABLE,
@@ -47,9 +48,9 @@ from didrive.platform.provenance import dataset_fingerprint, git_revision, packa
 CHECKPOINT_NAME = "checkpoint.pt"
 METRICS_NAME = "metrics.jsonl"
 EXISTING_MODES = ("refuse", "resume", "overwrite")
-RESUME_FREE = ("progress", "existing", "out", "data", "keep_checkpoints")
+RESUME_FREE = ("progress", "existing", "out", "data", "keep_checkpoints", "device")
 """TrainConfig fields a resume may change: they change nothing that is computed (the data
-itself is compared by its fingerprint)."""
+itself is compared by its fingerprint; another device changes floating-point rounding only)."""
 
 
 class RunDirError(ValueError):
@@ -99,6 +100,10 @@ class TrainConfig:
     faster per update (least for DiDrive's stage 2 at batch 1024, most for OptiDICE at 256;
     docs/notes), after seconds to a minute or two of compiling at the first update of each
     stage. Needs a C++ compiler."""
+    device: str = "auto"
+    """auto (the first CUDA device where there is one, else the CPU), cpu, cuda or cuda:N: the
+    networks, optimiser state and minibatches live there (the dataset too where it fits,
+    `Transitions.placed`). Checked against the machine when training starts."""
     progress: bool = True
     eval_every: int = 0
     """Closed-loop evaluation every N updates (0: never); a multiple of log_every. Its
@@ -127,6 +132,7 @@ class TrainConfig:
             if value < 1:
                 raise ValueError(f"{name.replace('_', '-')}: must be >= 1, got {value}")
         check_precision(self.precision)
+        check_device_name(self.device)
         if self.compile and not algorithm_module(self.algo).ALGORITHM.compilable:
             raise ValueError(f"compile: {self.algo}'s update has no compiled form (these have "
                              f"one: {', '.join(COMPILABLE)}); train it without --compile")
@@ -241,6 +247,7 @@ def train(
     `on_start(step)` is told the update it continues after (0: a fresh run) before the first."""
     torch.set_num_threads(config.threads)
     out = Path(config.out)
+    device = resolve_device(config.device)
     check_run_dir(config)  # before the dataset is loaded: a refusal costs nothing
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     if dataset is None:
@@ -255,7 +262,9 @@ def train(
     facts["reward_scale_applied"] = reward_scale
     batch_size = int(algorithm_config.batch_size)
     sampler = torch.Generator().manual_seed(config.seed + 1)
-    start = prepare_run_dir(config, facts, algorithm, sampler)
+    start = prepare_run_dir(config, facts, algorithm, sampler)  # a resume loads on the CPU
+    algorithm.to(device)
+    transitions = transitions.placed(device)
     if on_start is not None:
         on_start(start)
     if start == config.steps:  # a resume of a finished run: nothing left to do

@@ -72,6 +72,37 @@ available_node_types:
         - DeviceName: /dev/sda1
           Ebs: {VolumeSize: 100}
 
+  gpu_worker:
+    min_workers: 0
+    max_workers: 2
+    # One NVIDIA A10G (24 GB) and 8 vCPUs: training with `--device cuda` (a pipeline training
+    # job asks Ray for a whole GPU, a sweep trial for `gpus_per_trial`, evaluator actors share
+    # one). Ray's GPU image, and torch's CUDA build from PyPI (its default Linux wheel) in
+    # place of the CPU wheel that setup_commands installs on every node. docs/cluster.md,
+    # "Training on GPUs".
+    resources: {"CPU": 8, "GPU": 1, "worker_node": 1}
+    node_config:
+      InstanceType: g5.2xlarge
+      KeyName: didrive-cluster
+      InstanceMarketOptions:
+        MarketType: spot
+      BlockDeviceMappings:
+        - DeviceName: /dev/sda1
+          Ebs: {VolumeSize: 150}
+    docker:
+      worker_image: rayproject/ray:2.61.0-py311-gpu
+    # This type's own list replaces the global worker_setup_commands: the CUDA torch, then the
+    # same MLflow tunnel as every worker (see worker_setup_commands below).
+    worker_setup_commands:
+      - pip uninstall -q -y torch && pip install -q torch==2.13.0
+      - python -c "import torch; assert torch.cuda.is_available(), 'no CUDA device'"
+      - chmod 600 ~/.ssh/didrive-cluster.pem
+      - >-
+        pgrep -f "127.0.0.1:5000:127.0.0.1:5000" >/dev/null ||
+        ssh -i ~/.ssh/didrive-cluster.pem -o StrictHostKeyChecking=accept-new
+        -o ServerAliveInterval=30 -o ExitOnForwardFailure=yes
+        -f -N -L 127.0.0.1:5000:127.0.0.1:5000 ubuntu@$RAY_HEAD_IP
+
 head_node_type: head
 
 # REMOTE: LOCAL, copied to every node before setup_commands. The wheel carries the code and the

@@ -3,6 +3,8 @@
 Finite losses; every trainable parameter changes; `act` shape and range; save -> load gives
 identical actions; same seed => identical losses and actions (and another seed does not);
 poisoned weights stop `update` with NonFiniteLossError; the config round-trips through a dict.
+The behaviour checks run on every available device (the CPU always, CUDA where there is one),
+and a checkpoint saved on one device acts the same on another.
 bf16 mixed-precision training keeps every weight, gradient and optimiser state float32, replays
 a seed, and stays near the float32 run.
 Small networks keep this fast; the algorithms' own tests show learning at realistic settings.
@@ -61,25 +63,34 @@ def task():  # type: ignore[no-untyped-def]
     return multimodal_bandit(n=256, seed=0)
 
 
-def build(name: str, task, seed: int = 0, precision: str = "float32") -> AgentBase:  # type: ignore[no-untyped-def]
+NO_CUDA = pytest.mark.skipif(not torch.cuda.is_available(),
+                             reason="no CUDA device on this machine")
+DEVICES = ["cpu", pytest.param("cuda", marks=NO_CUDA)]
+
+
+def build(name: str, task, seed: int = 0, precision: str = "float32",  # type: ignore[no-untyped-def]
+          device: str = "cpu") -> AgentBase:
     config = make_config(name, {"batch_size": BATCH}, SMALL[name])
     algorithm = make_algorithm(name, task.spec, config, seed=seed, precision=precision)
     assert isinstance(algorithm, AgentBase)
+    algorithm.to(device)
     return algorithm
 
 
 def run_updates(algorithm: AgentBase, task, seed: int = 0) -> list[dict[str, float]]:  # type: ignore[no-untyped-def]
     generator = torch.Generator().manual_seed(seed)
-    return [algorithm.update(task.transitions.sample(BATCH, generator)) for _ in range(UPDATES)]
+    transitions = task.transitions.placed(algorithm.device)
+    return [algorithm.update(transitions.sample(BATCH, generator)) for _ in range(UPDATES)]
 
 
-def states(task, n: int = 8) -> torch.Tensor:  # type: ignore[no-untyped-def]
-    return torch.as_tensor(task.observations[:n])
+def states(task, n: int = 8, device: str | torch.device = "cpu") -> torch.Tensor:  # type: ignore[no-untyped-def]
+    return torch.as_tensor(task.observations[:n]).to(device)
 
 
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("name", ALGORITHM_NAMES)
-def test_finite_losses_and_every_parameter_changes(name: str, task) -> None:
-    algorithm = build(name, task)
+def test_finite_losses_and_every_parameter_changes(name: str, task, device: str) -> None:
+    algorithm = build(name, task, device=device)
     named = algorithm.nets.named_parameters()
     before = {n: p.detach().clone() for n, p in named if p.requires_grad}
     logs = run_updates(algorithm, task)
@@ -96,12 +107,14 @@ def test_finite_losses_and_every_parameter_changes(name: str, task) -> None:
     assert algorithm.updates == UPDATES
 
 
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("name", ALGORITHM_NAMES)
-def test_act_shape_and_range(name: str, task) -> None:
-    algorithm = build(name, task)
+def test_act_shape_and_range(name: str, task, device: str) -> None:
+    algorithm = build(name, task, device=device)
     run_updates(algorithm, task)
     for deterministic in (True, False):
-        actions = algorithm.act(states(task, 5), deterministic=deterministic)
+        actions = algorithm.act(states(task, 5, algorithm.device), deterministic=deterministic)
+        assert actions.device == algorithm.device
         assert actions.shape == (5, 2)
         assert actions.dtype == torch.float32
         assert bool(((actions >= -1) & (actions <= 1)).all())
@@ -124,13 +137,49 @@ def test_save_load_gives_identical_actions(name: str, task, tmp_path: Path) -> N
     assert loaded.algorithm.update(batch) == algorithm.update(batch)
 
 
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("name", ALGORITHM_NAMES)
-def test_same_seed_same_run_other_seed_other_run(name: str, task) -> None:
-    first, second, other = build(name, task, 1), build(name, task, 1), build(name, task, 2)
+def test_same_seed_same_run_other_seed_other_run(name: str, task, device: str) -> None:
+    first, second, other = (build(name, task, seed, device=device) for seed in (1, 1, 2))
     assert run_updates(first, task) == run_updates(second, task)
-    torch.testing.assert_close(first.act(states(task)), second.act(states(task)), rtol=0, atol=0)
+    obs = states(task, device=device)
+    torch.testing.assert_close(first.act(obs), second.act(obs), rtol=0, atol=0)
     run_updates(other, task)
-    assert not torch.equal(first.act(states(task)), other.act(states(task)))
+    assert not torch.equal(first.act(obs), other.act(obs))
+
+
+@pytest.mark.parametrize("name", ALGORITHM_NAMES)
+def test_to_moves_every_tensor_of_the_state(name: str, task) -> None:
+    """After `to(device)` every network tensor and optimiser state is there (checked with
+    PyTorch's data-less meta device, which any machine has); the generator stays a CPU one."""
+    algorithm = build(name, task)
+    run_updates(algorithm, task)  # the optimisers hold state now
+    algorithm.to("meta")
+    state = algorithm.state_dict()
+    tensors = [*state["nets"].values(),
+               *_float_tensors([opt["state"] for opt in state["optimizers"].values()])]
+    assert tensors and {t.device.type for t in tensors} == {"meta"}
+    assert algorithm.device == torch.device("meta")
+    assert algorithm.generator.device == torch.device("cpu")
+
+
+CROSSINGS = [pytest.param("cpu", "cuda", marks=NO_CUDA), pytest.param("cuda", "cpu", marks=NO_CUDA)]
+
+
+@pytest.mark.parametrize(("saved_on", "loaded_on"), CROSSINGS)
+@pytest.mark.parametrize("name", ALGORITHM_NAMES)
+def test_checkpoint_saved_on_one_device_acts_the_same_on_another(
+    name: str, task, tmp_path: Path, saved_on: str, loaded_on: str
+) -> None:
+    """The same noise on both (CPU generators), so the actions differ by rounding only."""
+    algorithm = build(name, task, device=saved_on)
+    run_updates(algorithm, task)
+    path = save_checkpoint(tmp_path / "c.pt", algorithm, step=UPDATES)
+    expected = algorithm.act(states(task, device=saved_on), deterministic=False).cpu()
+    loaded = load_checkpoint(path, expect_algorithm=name).algorithm
+    loaded.to(loaded_on)
+    acted = loaded.act(states(task, device=loaded_on), deterministic=False).cpu()
+    torch.testing.assert_close(acted, expected, rtol=1e-3, atol=1e-3)
 
 
 @pytest.mark.parametrize("name", ALGORITHM_NAMES)

@@ -70,6 +70,13 @@ def test_cluster_yaml_passes_ray_validation_and_binds_to_loopback() -> None:
     assert workers and all(t["resources"]["CPU"] > 0 for t in workers)
     assert any("worker_node" in t["resources"] for t in workers)
     assert prepared["max_workers"] >= max(t.get("min_workers", 0) for t in workers)
+    # a GPU worker type: the CUDA build of the pinned torch, and the MLflow tunnel of every
+    # worker (its own worker_setup_commands replace the global ones)
+    (gpu,) = [t for t in workers if t["resources"].get("GPU")]
+    gpu_setup = " ".join(gpu["worker_setup_commands"])
+    assert "pip install -q torch==2.13.0" in gpu_setup and "cuda.is_available()" in gpu_setup
+    assert "-L 127.0.0.1:5000:127.0.0.1:5000 ubuntu@$RAY_HEAD_IP" in gpu_setup
+    assert gpu["docker"]["worker_image"].endswith("-gpu")
 
     setup = " ".join(prepared["setup_commands"])
     assert "torch==2.13.0" in setup and "didrive" in setup

@@ -92,7 +92,12 @@ def test_paper_preset_stages_and_cluster_walls() -> None:
     assert jobs["didrive-B"].work[1].kind == "stand-in"
     # 16 CPUs hold all 11 methods: training takes the longest run, whatever the node count
     types = plan.cluster_node_types(CLUSTER)
-    assert [(t.name, t.cpus, t.max_workers) for t in types] == [("cpu_worker", 16, 4)]
+    assert [(t.name, t.cpus, t.max_workers, t.gpus) for t in types] == [
+        ("cpu_worker", 16, 4, 0), ("gpu_worker", 8, 2, 1)]
+    # a GPU type is planned by its CPUs, and says so (no GPU throughput measured yet)
+    (gpu_target, *_) = plan.cluster_targets(types[1:], [1])
+    assert "1 GPU" in gpu_target.label and gpu_target.note == plan.GPU_NOTE
+    types = types[:1]
     targets = plan.cluster_targets(types, [1, 16])  # and the type's max_workers, 4
     assert [t.cpus for t in targets] == [16, 64, 256]
     walls = [plan.wall_time(paper, t) for t in targets]
@@ -163,7 +168,8 @@ def test_plan_flag_runs_nothing_and_writes_nothing(
     printed = capsys.readouterr().out.strip().splitlines()
     payload = json.loads(printed[-1])
     assert payload["plan"]["collect"]["steps_at_most"] == 240
-    assert [w["cpus"] for w in payload["wall_seconds"]] == [2, 16, 64, 256]
+    # this machine, then 1, 4 (max_workers), 16 CPU workers and 1, 2 (max_workers), 4, 16 GPU ones
+    assert [w["cpus"] for w in payload["wall_seconds"]] == [2, 16, 64, 256, 8, 16, 32, 128]
     assert payload["throughputs"]["collect/1-worker"]["per_second"] == 456.6
     assert any("no measured figure" in line for line in printed)
 

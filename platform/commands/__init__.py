@@ -22,3 +22,12 @@ def add_existing_arguments(parser: Any, resume_help: str, what: str) -> None:
 def existing_mode(args: Any) -> str:
     """The `existing` setting (`refuse`, `resume` or `overwrite`) the flags ask for."""
     return "resume" if args.resume else "overwrite" if args.overwrite else "refuse"
+
+
+def add_device_argument(parser: Any, what: str) -> None:
+    """`--device auto|cpu|cuda[:N]` (`didrive.algorithms.devices`)."""
+    from didrive.algorithms.devices import DEVICE_CHOICES
+
+    parser.add_argument("--device", default="auto",
+                        help=f"where {what} runs: {DEVICE_CHOICES} (default auto: the first "
+                        "CUDA device where there is one, else the CPU)")

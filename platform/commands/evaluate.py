@@ -9,7 +9,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from didrive.platform.commands import add_existing_arguments, existing_mode
+from didrive.platform.commands import (
+    add_device_argument,
+    add_existing_arguments,
+    existing_mode,
+)
 
 
 def register(commands: Any, bench: Any) -> None:
@@ -37,6 +41,7 @@ def register(commands: Any, bench: Any) -> None:
     add_existing_arguments(evaluate, "finish the evaluation in --out: rerun only the episode "
                            "groups it has not kept (same settings; the result equals an "
                            "unbroken run)", "evaluation")
+    add_device_argument(evaluate, "a learned policy")
     evaluate.add_argument("--group-timeout", type=float,
                           help="seconds an actor may take to run one lockstep group (to start: "
                           "at least 120 s) before it is killed and replaced and the group rerun "
@@ -76,6 +81,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                          f"not to --policy {args.policy}")
     else:
         source = PolicySource.from_world_policy(args.policy)
+    if source.world_policy is None:
+        from didrive.platform.raycluster import worker_device
+
+        worker_device(args.device, args.address)  # one line before any run or actor starts
     out = Path(args.out)
     existing = existing_mode(args)
     check_out(out, existing, eval_plan(source, config))  # before any run or episode starts
@@ -104,6 +113,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 out=out,
                 existing=existing,
                 group_timeout=args.group_timeout,
+                device=args.device,
                 progress=None if bar is None else lambda done, total: bar.update(done - bar.n),
             )
             if run is not None:

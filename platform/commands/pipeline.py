@@ -38,6 +38,7 @@ def register(commands: Any, bench: Any) -> None:
     """Add `pipeline`."""
     from didrive.algorithms.base import PRECISIONS
     from didrive.algorithms.registry import COMPILABLE
+    from didrive.platform.commands import add_device_argument
     from didrive.platform.tracking import add_tracking_arguments
 
     del bench
@@ -61,6 +62,7 @@ def register(commands: Any, bench: Any) -> None:
     pipeline.add_argument("--compile", action=argparse.BooleanOptionalAction,
                           help=f"compiled training steps for {', '.join(COMPILABLE)} "
                           "(default: the preset's; on for paper)")
+    add_device_argument(pipeline, "training and learned policies' evaluation")
     add_stall_argument(pipeline)
     add_plan_arguments(pipeline)
     add_tracking_arguments(pipeline)
@@ -106,7 +108,8 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
         raise ValueError("pipeline: tracking is part of the main job; drop --no-tracking")
     try:
         result = run_pipeline(config, Path(args.out), tracking, workers=args.workers,
-                              address=args.address, stall_seconds=args.stall_timeout)
+                              address=args.address, stall_seconds=args.stall_timeout,
+                              device=args.device)
     except stage_errors() as error:
         print(f"didrive: error: {error}", file=sys.stderr)
         return 1

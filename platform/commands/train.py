@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from didrive.platform.commands import add_existing_arguments, existing_mode
+from didrive.platform.commands import add_device_argument, add_existing_arguments, existing_mode
 
 
 def register(commands: Any, bench: Any) -> None:
@@ -41,6 +41,7 @@ def register(commands: Any, bench: Any) -> None:
     train.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest here)")
     train.add_argument("--precision", choices=PRECISIONS, default="float32",
                        help="bfloat16: mixed-precision training (bf16 matmuls, float32 weights)")
+    add_device_argument(train, "training")
     train.add_argument("--compile", action="store_true",
                        help=f"each training step one torch.compile graph ({', '.join(COMPILABLE)}; "
                        "same maths, faster updates after a first-update compile)")
@@ -113,6 +114,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         threads=args.threads,
         precision=args.precision,
         compile=args.compile,
+        device=args.device,
         progress=not args.no_progress,
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,

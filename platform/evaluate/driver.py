@@ -45,7 +45,7 @@ from didrive.platform.evaluate.episode import (
 )
 from didrive.platform.evaluate.metrics import summarize
 from didrive.platform.provenance import git_revision, package_versions
-from didrive.platform.raycluster import init_ray
+from didrive.platform.raycluster import gpu_share, init_ray, worker_device
 from didrive.platform.world.config import MAP_NAMES
 from didrive.platform.world.env import DrivingEnv
 from didrive.platform.world.policies import POLICIES, DrivingPolicy, make_policy
@@ -154,16 +154,19 @@ class PolicySource:
             raise ValueError(f"--policy: unknown policy {name!r}; choose one of {sorted(POLICIES)}")
         return cls(name, None, name, {"policy": name})
 
-    def build(self) -> DrivingPolicy:
+    def build(self, device: str = "cpu") -> DrivingPolicy:
+        """The policy, a learned one with its networks on `device`."""
         if self.world_policy is not None:
             return make_policy(self.world_policy)
         from didrive.algorithms.checkpoint import load_checkpoint
+        from didrive.algorithms.devices import resolve_device
 
         assert self.checkpoint is not None
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / "checkpoint.pt"
             path.write_bytes(self.checkpoint)
             loaded = load_checkpoint(path, overrides=self.overrides)
+        loaded.algorithm.to(resolve_device(device))
         return LearnedPolicy(loaded.algorithm, self.label)
 
 
@@ -231,12 +234,12 @@ class _FaultyPolicy:
 class EvalWorker:
     """Runs evaluation episode groups in one process (the Ray actor class, usable without Ray)."""
 
-    def __init__(self, source: PolicySource, max_steps: int) -> None:
+    def __init__(self, source: PolicySource, max_steps: int, device: str = "cpu") -> None:
         import torch
 
         torch.set_num_threads(1)
         self.source = source
-        self.policy = source.build()
+        self.policy = source.build(device)
         self.pool = EnvPool(max_steps)
 
     def run(self, group: Sequence[EvalEpisode], fault: EvalFault | None = None
@@ -310,8 +313,13 @@ def evaluate(
     progress: Progress | None = None,
     existing: str = "resume",
     group_timeout: float | None = None,
+    device: str = "cpu",
 ) -> EvalResult:
     """Run every planned episode on `workers` Ray actors; write Parquet + summary if `out`.
+
+    `device` (auto, cpu, cuda: `raycluster.worker_device`) is where a learned policy's
+    networks run; on a GPU the actors share it (each asks Ray for 1/workers of one). It is
+    no part of the plan: a resume may use another.
 
     `existing` says what to do when `out` already holds this evaluation, finished or partial:
     "resume" (the default, so a retried pipeline stage continues: check the plan, rerun only
@@ -321,6 +329,7 @@ def evaluate(
     start may take at least TIMEOUT_FLOOR_S)."""
     if workers < 1:
         raise ValueError(f"--workers: must be >= 1, got {workers}")
+    actor_device = "cpu" if source.world_policy is not None else worker_device(device, address)
     timeout = default_group_timeout(config) if group_timeout is None else group_timeout
     if not timeout > 0:
         raise ValueError(f"--group-timeout: must be > 0, got {group_timeout!r}")
@@ -338,7 +347,7 @@ def evaluate(
     kept = sum(len(rows) for rows in done.values())
     todo = [group for group in groups if group_name(group) not in done]
     sink = _Sink(out, progress, done, sum(len(group) for group in groups))
-    driver = _Driver(source, config, timeout, fault, sink)
+    driver = _Driver(source, config, timeout, fault, sink, actor_device)
     if todo:
         started_ray = init_ray(address, workers)
         try:
@@ -518,9 +527,9 @@ class _Driver:
     """Keeps the actors busy with groups; every wait is bounded by `timeout` (see module doc)."""
 
     def __init__(self, source: PolicySource, config: EvalConfig, timeout: float,
-                 fault: EvalFault | None, sink: _Sink) -> None:
+                 fault: EvalFault | None, sink: _Sink, device: str = "cpu") -> None:
         self.source, self.config, self.timeout, self.fault = source, config, timeout, fault
-        self.sink = sink
+        self.sink, self.device = sink, device
         self.workers = 0
         self.seconds = 0.0
         """From every first actor ready to the last result."""
@@ -561,7 +570,9 @@ class _Driver:
 
     def new_actor(self) -> None:
         config = self.config
-        actor: Any = EvaluatorActor.remote(self.source_ref, config.max_steps)
+        share = gpu_share(self.device, self.workers)
+        actor: Any = EvaluatorActor.options(num_gpus=share).remote(
+            self.source_ref, config.max_steps, self.device)
         slots = min(config.lockstep, config.episodes)
         ref = actor.warm_up.remote(config.maps, config.densities, slots)
         self.starting[ref] = (actor, time.perf_counter() + self.start_timeout)

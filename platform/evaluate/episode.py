@@ -96,12 +96,17 @@ class LearnedPolicy:
 
     def act(self, observation: np.ndarray, env: DrivingEnv) -> np.ndarray:
         del env
-        state = torch.as_tensor(np.asarray(observation, dtype=np.float32)).unsqueeze(0)
+        state = self._on_device(np.asarray(observation)[None])
         started = time.perf_counter()
         with torch.inference_mode():
-            action = self.algorithm.act(state, deterministic=True)
+            action = self.algorithm.act(state, deterministic=True).cpu()
         self.latencies.append(time.perf_counter() - started)
         return action[0].numpy().astype(np.float64)
+
+    def _on_device(self, observations: np.ndarray) -> torch.Tensor:
+        """(B, obs) float32 states where the algorithm's networks are."""
+        states = torch.as_tensor(np.asarray(observations, dtype=np.float32))
+        return states.to(self.algorithm.device)
 
     def diagnose(self, observation: np.ndarray) -> dict[str, np.ndarray] | None:
         """Risk gate activation and per-modality weights for one state (DiDrive only)."""
@@ -111,16 +116,15 @@ class LearnedPolicy:
     def diagnose_many(self, observations: np.ndarray) -> dict[str, np.ndarray] | None:
         if self._diagnose is None:
             return None
-        states = torch.as_tensor(np.asarray(observations, dtype=np.float32))
         with torch.inference_mode():
-            out = self._diagnose(states)
-        return {name: value.numpy() for name, value in out.items()}
+            out = self._diagnose(self._on_device(observations))
+        return {name: value.cpu().numpy() for name, value in out.items()}
 
     def act_many(self, observations: np.ndarray) -> np.ndarray:
         """(B, obs) -> (B, act): one batched decision (timed by the caller)."""
-        states = torch.as_tensor(np.asarray(observations, dtype=np.float32))
         with torch.inference_mode():
-            return self.algorithm.act(states, deterministic=True).numpy().astype(np.float64)
+            actions = self.algorithm.act(self._on_device(observations), deterministic=True)
+        return actions.cpu().numpy().astype(np.float64)
 
 
 @dataclass
