@@ -75,3 +75,21 @@ def test_bad_arguments_get_one_clear_line(args: list[str], message: str) -> None
     assert result.returncode == 2
     assert message in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_train_flags_are_the_train_config_fields_with_its_defaults() -> None:
+    """Every TrainConfig field has a `didrive train` flag (or one of another shape), and each
+    flag's default is the dataclass's: a setting is defined once."""
+    import dataclasses
+
+    from didrive.platform.cli import build_parser
+    from didrive.platform.commands.train import NOT_FLAGS, train_flags
+    from didrive.platform.train import TrainConfig
+
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    assert set(train_flags()) | set(NOT_FLAGS) == names
+    args = build_parser().parse_args(["train", "--algo", "iql"])
+    for field in dataclasses.fields(TrainConfig):
+        if field.name in train_flags():
+            assert getattr(args, field.name) == field.default, field.name
+    assert build_parser().parse_args(["train", "--algo", "iql", "--compile"]).compile is True

@@ -11,14 +11,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from didrive.platform.commands import add_device_argument, add_existing_arguments, existing_mode
+from didrive.platform.commands import add_existing_arguments, existing_mode
 
 
 def register(commands: Any, bench: Any) -> None:
     """Add `train` (no benchmarks)."""
     del bench
     from didrive.algorithms.base import PRECISIONS
-    from didrive.algorithms.registry import ALGORITHM_NAMES, COMPILABLE
+    from didrive.algorithms.registry import ALGORITHM_NAMES
     from didrive.platform.tracking import add_tracking_arguments
 
     train = commands.add_parser(
@@ -28,33 +28,12 @@ def register(commands: Any, bench: Any) -> None:
     train.add_argument("--data", help="dataset directory (manifest.json) or one .h5 shard")
     train.add_argument("--out", help="run directory (config.yaml, metrics.jsonl, checkpoints)")
     train.add_argument("--config", help="YAML file with algorithm settings")
-    train.add_argument("--steps", type=int, default=100_000, help="gradient updates in total")
-    train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--reward-scale", type=reward_scale_arg, default=0.05,
-                       help="factor on rewards, or return_range (horizon / episode return "
-                       "range of the training split, CORL's IQL preprocessing)")
-    train.add_argument("--validation-fraction", type=float, default=0.1)
-    train.add_argument("--log-every", type=int, default=100)
-    train.add_argument("--checkpoint-every", type=int, default=10_000)
-    train.add_argument("--keep-checkpoints", type=int, default=0,
-                       help="step checkpoints kept on disk, the newest (default 0: all)")
-    train.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest here)")
-    train.add_argument("--precision", choices=PRECISIONS, default="float32",
-                       help="bfloat16: mixed-precision training (bf16 matmuls, float32 weights)")
-    add_device_argument(train, "training")
-    train.add_argument("--compile", action="store_true",
-                       help=f"each training step one torch.compile graph ({', '.join(COMPILABLE)}; "
-                       "same maths, faster updates after a first-update compile)")
+    add_train_config_arguments(train, train_flags(), choices={"precision": PRECISIONS},
+                               types={"reward_scale": reward_scale_arg})
     add_existing_arguments(train, "continue the run in --out from its latest step checkpoint "
                            "(the same command otherwise; the result equals an uninterrupted "
                            "run)", "run")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
-    train.add_argument("--eval-every", type=int, default=0,
-                       help="closed-loop evaluation every N updates (eval/* learning curves)")
-    train.add_argument("--eval-episodes", type=int, default=2)
-    train.add_argument("--eval-map", default="town03")
-    train.add_argument("--eval-vehicles", type=int, default=40)
-    train.add_argument("--eval-max-steps", type=int, default=1000)
     train.add_argument(
         "--print-config", action="store_true", help="print the resolved algorithm config and exit"
     )
@@ -100,29 +79,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     from didrive.platform.tracking import tracking_from_args
     from didrive.platform.train import TrainConfig, train_tracked
 
-    run = TrainConfig(
-        algo=args.algo,
-        data=args.data,
-        out=args.out,
-        steps=args.steps,
-        seed=args.seed,
-        reward_scale=args.reward_scale,
-        validation_fraction=args.validation_fraction,
-        log_every=args.log_every,
-        checkpoint_every=args.checkpoint_every,
-        keep_checkpoints=args.keep_checkpoints,
-        threads=args.threads,
-        precision=args.precision,
-        compile=args.compile,
-        device=args.device,
-        progress=not args.no_progress,
-        eval_every=args.eval_every,
-        eval_episodes=args.eval_episodes,
-        eval_map=args.eval_map,
-        eval_vehicles=args.eval_vehicles,
-        eval_max_steps=args.eval_max_steps,
-        existing=existing_mode(args),
-    )
+    run = TrainConfig(algo=args.algo, data=args.data, out=args.out,
+                      progress=not args.no_progress, existing=existing_mode(args),
+                      **{name: getattr(args, name) for name in train_flags()})
     try:
         tracking = tracking_from_args(args)
         result = train_tracked(run, config, tracking)
@@ -146,6 +105,64 @@ def cmd_train(args: argparse.Namespace) -> int:
               f"(experiment {args.experiment!r}; `mlflow ui --backend-store-uri "
               f"{tracking.resolved_uri()}`)")
     return 0
+
+
+NOT_FLAGS = ("algo", "data", "out", "progress", "existing")
+"""TrainConfig fields whose flags have another shape: --algo, --data and --out are checked
+first, --no-progress and --resume / --overwrite say the others differently."""
+
+
+def train_flags() -> dict[str, str | None]:
+    """Every other TrainConfig field, as `--field-name`, with its help (None: the name says it;
+    tests/test_cli.py checks that no field is left out)."""
+    from didrive.algorithms.devices import DEVICE_CHOICES
+    from didrive.algorithms.registry import COMPILABLE
+
+    return {
+        "steps": "gradient updates in total",
+        "seed": None,
+        "reward_scale": "factor on rewards, or return_range (horizon / episode return range "
+                        "of the training split, CORL's IQL preprocessing)",
+        "validation_fraction": None,
+        "log_every": None,
+        "checkpoint_every": None,
+        "keep_checkpoints": "step checkpoints kept on disk, the newest (0: all)",
+        "threads": "torch threads (1 is fastest here)",
+        "precision": "bfloat16: mixed-precision training (bf16 matmuls, float32 weights)",
+        "compile": f"each training step one torch.compile graph ({', '.join(COMPILABLE)}; same "
+                   "maths, faster updates after a first-update compile)",
+        "device": f"where training runs: {DEVICE_CHOICES} (auto: the first CUDA device where "
+                  "there is one, else the CPU)",
+        "eval_every": "closed-loop evaluation every N updates (eval/* learning curves)",
+        "eval_episodes": None,
+        "eval_map": None,
+        "eval_vehicles": None,
+        "eval_max_steps": None,
+        "eval_seed": None,
+    }
+
+
+def add_train_config_arguments(
+    parser: argparse.ArgumentParser, helps: dict[str, str | None],
+    choices: dict[str, Any], types: dict[str, Any],
+) -> None:
+    """`--field-name` for each TrainConfig field in `helps`, its type and default taken from the
+    dataclass (a bool field is an on/off switch), so the CLI cannot drift from the config."""
+    import dataclasses
+
+    from didrive.platform.train import TrainConfig
+
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    for name, text in helps.items():
+        default = defaults[name]
+        flag = "--" + name.replace("_", "-")
+        if isinstance(default, bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default,
+                                help=text)
+            continue
+        parser.add_argument(flag, type=types.get(name, type(default)), default=default,
+                            choices=choices.get(name),
+                            help=f"{text + ' ' if text else ''}(default {default})")
 
 
 def reward_scale_arg(text: str) -> float | str:
