@@ -100,15 +100,6 @@ class Config:
     """3×256 ReLU actor (CORL TanhGaussianPolicy base network)."""
 
 
-def state_features(critic: CriticEnsemble, obs: torch.Tensor) -> torch.Tensor:
-    """The state columns of the critics' first layer plus its bias, W_s·s + b: (M, B, H)."""
-    first = critic.net.hidden[0]
-    obs_dim = obs.shape[-1]
-    return torch.baddbmm(
-        first.bias, obs.expand(critic.members, -1, -1), first.weight[:, :obs_dim]
-    )
-
-
 CHUNK_ROWS = 2048
 """Rows (state, action pairs) per member that `q_many` pushes through the critic at once: the
 (M, rows, 256) activations of a chunk stay a few MB, so the allocator reuses them instead of
@@ -123,7 +114,7 @@ def q_many(
     *,
     detach: bool = False,
 ) -> torch.Tensor:
-    """Q_m(s_b, a_bk) for K actions per state, (M, B, K), from `state_features(critic, s)`.
+    """Q_m(s_b, a_bk) for K actions per state, (M, B, K), from `critic.state_part(s)`.
 
     Exactly the ensemble's forward on (s_b, a_bk) for every k: the first linear map splits into
     its state columns (computed once per state) and its action columns. The K actions go through
@@ -366,7 +357,7 @@ class CQL(AgentBase):
                 next_q = self.critic_target(next_obs, backup).min(0).values
                 targets = batch.rewards + config.discount * (1.0 - batch.dones) * next_q
 
-            features = state_features(self.critic, obs)
+            features = self.critic.state_part(obs)
             candidates = torch.cat(
                 [batch.actions.unsqueeze(1), uniform, pi_actions[:, 1:].detach(),
                  next_actions[:, 1:]],

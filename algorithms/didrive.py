@@ -380,7 +380,7 @@ class GuidanceGradient:
 
 def critic_action_weight(critic: CriticEnsemble, obs_dim: int, act_dim: int) -> torch.Tensor:
     """Layer 1's action columns with the r action copies summed: [a, …, a] W = a Σ_k W_k."""
-    weight = critic.net.hidden[0].weight[:, obs_dim:]  # (M, r·act, H)
+    weight = critic.action_columns(obs_dim)  # (M, r·act, H)
     return weight.unflatten(1, (-1, act_dim)).sum(1) if weight.shape[1] != act_dim else weight
 
 
@@ -405,7 +405,7 @@ def select_candidates(
     `critic_action_weight` (the action copies summed; pass it to reuse it across decisions).
     Runs in the critic's dtype and returns the given candidates.
     """
-    dtype = critic.net.hidden[0].weight.dtype
+    dtype = critic.dtype
     if action_weight is None:
         action_weight = critic_action_weight(critic, states.shape[1], candidates.shape[1])
     q = critic.forward_repeated(states.to(dtype), candidates.to(dtype), action_weight)

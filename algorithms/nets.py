@@ -108,6 +108,44 @@ class CriticEnsemble(nn.Module):
     def forward(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([observations, actions], dim=-1)).squeeze(-1)
 
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.net.hidden[0].weight.dtype
+
+    def state_part(self, observations: torch.Tensor) -> torch.Tensor:
+        """Layer 1's state columns and bias, W_s s + b, for (B, obs): (M, B, H). Adding an
+        action's part a W_a gives layer 1's pre-activation on (s, a)."""
+        first = cast(EnsembleLinear, self.net.hidden[0])
+        obs_dim = observations.shape[-1]
+        return torch.baddbmm(first.bias, observations.expand(self.members, -1, -1),
+                             first.weight[:, :obs_dim])
+
+    def action_columns(self, obs_dim: int) -> torch.Tensor:
+        """Layer 1's action columns W_a: (M, act, H)."""
+        return cast(EnsembleLinear, self.net.hidden[0]).weight[:, obs_dim:]
+
+    def member_q(self, index: int, observations: torch.Tensor, actions: torch.Tensor,
+                 detach_weights: bool = False) -> torch.Tensor:
+        """Q_index(s, a), (B,); with `detach_weights` its gradient reaches the inputs only
+        (an actor's loss through a critic it does not train)."""
+        net = self.net
+        x = torch.cat([observations, actions], dim=-1)
+        for linear, norm in zip(net.hidden, net.norms, strict=True):
+            weight, bias = linear.weight[index], linear.bias[index]
+            if detach_weights:
+                weight, bias = weight.detach(), bias.detach()
+            x = torch.addmm(bias, x, weight)
+            if detach_weights and isinstance(norm, nn.LayerNorm):
+                x = F.layer_norm(x, norm.normalized_shape, norm.weight.detach(),
+                                 norm.bias.detach(), norm.eps)
+            else:
+                x = norm(x)
+            x = net.activation(x)
+        weight, bias = net.head.weight[index], net.head.bias[index]
+        if detach_weights:
+            weight, bias = weight.detach(), bias.detach()
+        return torch.addmm(bias, x, weight).float().squeeze(-1)
+
     def forward_repeated(
         self, observations: torch.Tensor, actions: torch.Tensor,
         action_weight: torch.Tensor | None = None,
@@ -121,13 +159,11 @@ class CriticEnsemble(nn.Module):
         place (its backward needs only its output).
         """
         net = self.net
-        first = cast(EnsembleLinear, net.hidden[0])
         obs_dim = observations.shape[1]
         repeats = actions.shape[0] // max(observations.shape[0], 1)
         members = net.members
-        state_part = torch.baddbmm(first.bias, observations.unsqueeze(0).expand(members, -1, -1),
-                                   first.weight[:, :obs_dim])  # (M, B, H)
-        weight = first.weight[:, obs_dim:] if action_weight is None else action_weight
+        state_part = self.state_part(observations)
+        weight = self.action_columns(obs_dim) if action_weight is None else action_weight
         x = torch.bmm(actions.unsqueeze(0).expand(members, -1, -1), weight)  # (M, B·r, H)
         # Each state's part added to its r rows by broadcasting (no repeated copy of it).
         x.view(members, observations.shape[0], repeats, x.shape[-1]).add_(state_part.unsqueeze(2))

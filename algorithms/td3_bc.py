@@ -81,16 +81,6 @@ def actor_loss(
     return -lmbda * q_pi.mean() + (policy_actions - actions).pow(2).mean(), lmbda
 
 
-def first_critic(critic: CriticEnsemble, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-    """Q_1(s, a), (B,), through detached weights of member 0: gradients flow to the inputs only."""
-    net = critic.net
-    x = torch.cat([obs, actions], dim=-1)
-    for linear, norm in zip(net.hidden, net.norms, strict=True):
-        x = net.activation(norm(torch.addmm(linear.bias[0].detach(), x, linear.weight[0].detach())))
-    head = torch.addmm(net.head.bias[0].detach(), x, net.head.weight[0].detach())
-    return head.float().squeeze(-1)
-
-
 class TD3BC(AgentBase):
     name = "td3_bc"
     compilable = True
@@ -139,7 +129,7 @@ class TD3BC(AgentBase):
         with self.autocast():
             obs = self.normalizer(batch.observations)
             policy_actions = self.actor(obs)
-            q_pi = first_critic(self.critic, obs, policy_actions)
+            q_pi = self.critic.member_q(0, obs, policy_actions, detach_weights=True)
             loss, lmbda = actor_loss(q_pi, policy_actions, batch.actions, self.config.alpha)
         return {"actor_loss": loss}, {"lambda": lmbda}
 

@@ -89,6 +89,27 @@ def test_ensemble_on_repeated_actions_equals_the_repeated_states(layer_norm: boo
         torch.testing.assert_close(a, b)
 
 
+@pytest.mark.parametrize("layer_norm", [False, True])
+def test_ensemble_member_and_layer_one_parts(layer_norm: bool) -> None:
+    """The public pieces other algorithms use: one member's Q (with detached weights its
+    gradient reaches the inputs only) and layer 1 split into its state and action parts."""
+    torch.manual_seed(0)
+    ensemble = CriticEnsemble(5, 2, members=3,
+                              config=MLPConfig(hidden=(16, 16), layer_norm=layer_norm))
+    obs, act = torch.randn(4, 5), torch.randn(4, 2, requires_grad=True)
+    full = ensemble(obs, act)
+    for index in range(3):
+        torch.testing.assert_close(ensemble.member_q(index, obs, act), full[index])
+    q = ensemble.member_q(1, obs, act, detach_weights=True)
+    q.sum().backward()
+    assert act.grad is not None and all(p.grad is None for p in ensemble.parameters())
+    first = ensemble.net.hidden[0]
+    pre = ensemble.state_part(obs) + torch.bmm(act.detach().expand(3, -1, -1),
+                                               ensemble.action_columns(5))
+    torch.testing.assert_close(pre, first(torch.cat([obs, act.detach()], -1).expand(3, -1, -1)))
+    assert ensemble.dtype == torch.float32
+
+
 def test_ema_update_moves_target_by_one_minus_decay() -> None:
     online, target = torch.nn.Linear(3, 3), torch.nn.Linear(3, 3)
     before = target.weight.detach().clone()

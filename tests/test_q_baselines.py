@@ -130,11 +130,11 @@ def test_cql_q_many_equals_the_ensemble_forward() -> None:
     torch.manual_seed(0)
     critic = cql.CriticEnsemble(7, 2, members=2, config=cql.DEEP)
     obs, actions = torch.randn(5, 7), torch.rand(5, 4, 2) * 2 - 1
-    fast = cql.q_many(critic, cql.state_features(critic, obs), actions)
+    fast = cql.q_many(critic, critic.state_part(obs), actions)
     slow = critic(obs.repeat_interleave(4, 0), actions.reshape(20, 2)).view(2, 5, 4)
     torch.testing.assert_close(fast, slow)
     torch.testing.assert_close(
-        cql.q_many(critic, cql.state_features(critic, obs), actions, detach=True), slow
+        cql.q_many(critic, critic.state_part(obs), actions, detach=True), slow
     )
 
 
@@ -157,7 +157,7 @@ def test_cql_q_many_chunked_gradients_equal_autograd(
         q.logsumexp(-1).pow(2).sum().backward()
         return [q.detach(), actions.grad.clone()] + [p.grad.clone() for p in critic.parameters()]
 
-    fast = grads(lambda: cql.q_many(critic, cql.state_features(critic, obs), actions))
+    fast = grads(lambda: cql.q_many(critic, critic.state_part(obs), actions))
     slow = grads(
         lambda: critic(obs.repeat_interleave(9, 0), actions.reshape(45, 2)).view(2, 5, 9)
     )
@@ -165,7 +165,7 @@ def test_cql_q_many_chunked_gradients_equal_autograd(
         torch.testing.assert_close(a, b)
     critic.zero_grad(set_to_none=True)
     actions.grad = None
-    detached = cql.q_many(critic, cql.state_features(critic, obs).detach(), actions, detach=True)
+    detached = cql.q_many(critic, critic.state_part(obs).detach(), actions, detach=True)
     detached.logsumexp(-1).pow(2).sum().backward()
     torch.testing.assert_close(actions.grad, slow[1])
     assert all(p.grad is None for p in critic.parameters())
@@ -185,7 +185,7 @@ def test_cql_q_many_backward_under_bf16_autocast() -> None:
         actions.grad = None
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=mixed):
             if fast:
-                q = cql.q_many(critic, cql.state_features(critic, obs), actions)
+                q = cql.q_many(critic, critic.state_part(obs), actions)
             else:
                 q = critic(obs.repeat_interleave(9, 0), actions.reshape(-1, 2)).view(2, 16, 9)
             loss = q.logsumexp(-1).pow(2).sum()
