@@ -110,7 +110,7 @@ class CriticEnsemble(nn.Module):
 
     @property
     def dtype(self) -> torch.dtype:
-        return self.net.hidden[0].weight.dtype
+        return cast(EnsembleLinear, self.net.hidden[0]).weight.dtype
 
     def state_part(self, observations: torch.Tensor) -> torch.Tensor:
         """Layer 1's state columns and bias, W_s s + b, for (B, obs): (M, B, H). Adding an
@@ -130,7 +130,8 @@ class CriticEnsemble(nn.Module):
         (an actor's loss through a critic it does not train)."""
         net = self.net
         x = torch.cat([observations, actions], dim=-1)
-        for linear, norm in zip(net.hidden, net.norms, strict=True):
+        for layer, norm in zip(net.hidden, net.norms, strict=True):
+            linear = cast(EnsembleLinear, layer)
             weight, bias = linear.weight[index], linear.bias[index]
             if detach_weights:
                 weight, bias = weight.detach(), bias.detach()

@@ -20,8 +20,11 @@ from __future__ import annotations
 import json
 import os
 import socket
+import sys
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -166,6 +169,42 @@ class JobWatch:
         self.say(f"training {job.label}: {why}; cancelled attempt {entry.attempt}, resuming "
                  "it from its latest checkpoint")
         self.running[job.submit(entry.attempt + 1)] = _Running(job, entry.attempt + 1)
+
+
+STALLED_EXIT = 75
+"""Exit status of a process `exit_when_stalled` ended (EX_TEMPFAIL: try again)."""
+
+
+@contextmanager
+def exit_when_stalled(run_dir: Path, stall_seconds: float = STALL_SECONDS) -> Iterator[None]:
+    """For a process whose supervisor waits on it without a bound (a Tune trial: Tune waits on
+    its actor as long as it lives): a watchdog thread ends the process with STALLED_EXIT when
+    the run directory has not changed for `stall_seconds`, so that the supervisor's retry
+    (the sweep's `max_failures`) continues from the latest checkpoint. It exits with
+    `os._exit`: a hung main thread would never see an exception."""
+    if not stall_seconds > 0:
+        raise ValueError(f"stall_timeout: must be > 0 seconds, got {stall_seconds!r}")
+    stop = threading.Event()
+
+    def watch() -> None:
+        seen, changed = activity(run_dir), time.monotonic()
+        while not stop.wait(min(30.0, stall_seconds / 4)):
+            now, current = time.monotonic(), activity(run_dir)
+            if current != seen:
+                seen, changed = current, now
+            elif now - changed > stall_seconds:
+                print(f"didrive: {run_dir}: no progress for {now - changed:.0f} s; ending this "
+                      "process so that it is retried from its latest checkpoint",
+                      file=sys.stderr, flush=True)
+                os._exit(STALLED_EXIT)
+
+    watcher = threading.Thread(target=watch, name="stall-watch", daemon=True)
+    watcher.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        watcher.join()
 
 
 @dataclass(frozen=True)

@@ -40,6 +40,7 @@ from typing import Any
 import yaml
 
 from didrive.data.atomic import write_json_atomic
+from didrive.platform.jobs import STALL_SECONDS, exit_when_stalled
 from didrive.platform.tracking import (
     TrackedRun,
     TrackingConfig,
@@ -87,6 +88,9 @@ class Sweep:
     max_failures: int
     gpus_per_trial: float = 1.0
     """GPUs each trial asks Ray for when `train.device` is cuda (a fraction shares one)."""
+    stall_timeout: float = STALL_SECONDS
+    """A trial whose run directory does not change for this long ends its process, and Tune
+    retries it from its checkpoint (`jobs.exit_when_stalled`)."""
     raw: dict[str, Any] = field(repr=False, default_factory=dict)
 
     def trials(self) -> list[dict[str, Any]]:
@@ -133,7 +137,7 @@ def load_sweep(path: Path, size: str | None = None) -> Sweep:
         raw = _merge(raw, sizes[size])
     known = {"name", "description", "metric", "mode", "algo", "data", "train", "overrides",
              "grid", "search", "num_samples", "searcher", "scheduler", "max_failures",
-             "gpus_per_trial"}
+             "gpus_per_trial", "stall_timeout"}
     unknown = sorted(set(raw) - known)
     if unknown:
         raise SweepError(f"{path}: unknown key(s) {', '.join(unknown)}")
@@ -154,6 +158,7 @@ def load_sweep(path: Path, size: str | None = None) -> Sweep:
         scheduler=raw.get("scheduler"),
         max_failures=int(raw.get("max_failures", 1)),
         gpus_per_trial=float(raw.get("gpus_per_trial", 1.0)),
+        stall_timeout=float(raw.get("stall_timeout", STALL_SECONDS)),
         raw=raw,
     )
     _validate(sweep)
@@ -186,6 +191,9 @@ def _validate(sweep: Sweep) -> None:
         check_device_name(str(sweep.train.get("device", "auto")))
     except ValueError as error:
         raise SweepError(f"{where}: train.{error.args[0].lstrip('-')}") from None
+    if not sweep.stall_timeout > 0:
+        raise SweepError(f"{where}: stall_timeout must be > 0 seconds, got "
+                         f"{sweep.stall_timeout}")
     if not 0 < sweep.gpus_per_trial <= 8:
         raise SweepError(f"{where}: gpus_per_trial must be in (0, 8], got {sweep.gpus_per_trial}")
     if not isinstance(sweep.train.get("compile", False), bool):
@@ -293,8 +301,9 @@ def run_trial(params: dict[str, Any], sweep: Sweep, dataset: str, root: str,
         tags["ablation_row"] = point["row"]
     # tune.report may not return (ASHA stops the trial there), so the line must reach MLflow
     # first: train_tracked runs its MLflow hook before these hooks.
-    train_tracked(train, algorithm_config(sweep, point, sampled), tracking, hooks=[report],
-                  tags=tags)
+    with exit_when_stalled(out, sweep.stall_timeout):  # Tune waits on a hung trial forever
+        train_tracked(train, algorithm_config(sweep, point, sampled), tracking,
+                      hooks=[report], tags=tags)
 
 
 def latest_step(out: Path) -> int:

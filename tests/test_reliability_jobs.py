@@ -31,7 +31,9 @@ def local_ray() -> Iterator[None]:
 def test_a_hung_training_job_is_cancelled_and_resumes_from_its_checkpoint(
     local_ray: None, driving_dataset: Path, tmp_path: Path
 ) -> None:
-    steps = 300  # step checkpoints every 30; the hang comes at the line of step 100
+    # step checkpoints every 30; the hang comes at the line of step 100. The bound, 20 s,
+    # leaves a retried task time to start and load its data on a loaded 2-core host.
+    steps = 300
     config = replace(preset("smoke"), log_every=10,
                      methods=(Method("td3_bc", "td3_bc", {"batch_size": 32}, steps=steps),))
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
@@ -43,7 +45,7 @@ def test_a_hung_training_job_is_cancelled_and_resumes_from_its_checkpoint(
         tracking = TrackingConfig(uri, "jobs", parent_run_id=parent.run_id)
         started = time.monotonic()
         done = _train_all(config, driving_dataset, tmp_path / "train", tracking, said.append,
-                          stall_seconds=6.0, fault=fault)
+                          stall_seconds=20.0, fault=fault)
         elapsed = time.monotonic() - started
     assert marker.read_text().split() == ["100"]  # it hung once
     assert elapsed < 150, "the hung attempt was waited out"
@@ -85,3 +87,35 @@ def test_a_job_that_hangs_on_every_attempt_stops_the_stage_naming_it(
 def test_stall_bound_is_checked() -> None:
     with pytest.raises(ValueError, match="--stall-timeout: must be > 0"):
         JobWatch(stall_seconds=0)
+
+
+GUARDED = """\
+import sys, time
+from pathlib import Path
+from didrive.platform.jobs import exit_when_stalled
+run_dir = Path(sys.argv[1])
+run_dir.mkdir(exist_ok=True)
+with exit_when_stalled(run_dir, 2.0):
+    for step in range(int(sys.argv[2])):  # a line a second: progress
+        (run_dir / "metrics.jsonl").write_text(f"{step}\\n" * (step + 1))
+        time.sleep(0.5)
+    time.sleep(60)  # then a hang
+print("finished")
+"""
+
+
+@pytest.mark.parametrize("lines", [0, 8])
+def test_a_process_that_stops_writing_ends_itself_for_a_retry(tmp_path: Path, lines: int) -> None:
+    """What a Tune trial runs under: silent for the bound, the process ends with STALLED_EXIT
+    (Tune then retries it); while it writes, the watchdog leaves it alone."""
+    import subprocess
+    import sys
+
+    from didrive.platform.jobs import STALLED_EXIT
+
+    started = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", GUARDED, str(tmp_path / "run"), str(lines)],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == STALLED_EXIT, done.stderr[-2000:]
+    assert "no progress for" in done.stderr and "finished" not in done.stdout
+    assert 2.0 + lines * 0.5 <= time.monotonic() - started < 30  # not before the bound
