@@ -34,10 +34,8 @@ from didrive.data.atomic import write_text_atomic
 STARTED_NAME = "task.json"
 """Written by a job's task as it starts: attempt, host, process id, time."""
 STALL_SECONDS = 1800.0
-"""Default bound on a started job's silence. The longest gap measured between two writes of a
-healthy job is a logging interval plus a curve evaluation: 500 updates at 1.7 updates/s (CQL
-and Diffusion-QL under load on the 2-core AMD host) is about 5 minutes; the paper preset's
-1,000 updates at 7 updates/s, 2.5 minutes."""
+"""Default bound on a started job's silence: several times the longest silence of a healthy job
+(a logging interval plus a curve evaluation), measured in docs/notes/reliability.md."""
 STALL_ATTEMPTS = 3
 """Attempts per job, the first included, before a stall stops the stage."""
 
