@@ -130,13 +130,13 @@ def rebuild_report(results: Path) -> list[Path]:
 def run_study_seed(
     seed: int, runs: Path, results: Path, tracking: TrackingConfig, *, workers: int = 2,
     address: str | None = None, say: Say = print, stall_seconds: float = STALL_SECONDS,
-    argv: Sequence[str] = (),
+    device: str = "cpu", argv: Sequence[str] = (),
 ) -> list[Path]:
     """Run (or continue) one seed of the study, export it, rebuild the report over seeds."""
     config = replace(preset(STUDY_PRESET), seed=seed)
     run = runs / f"seed{seed}"
     run_pipeline(config, run, tracking, workers=workers, address=address, say=say,
-                 stall_seconds=stall_seconds)
+                 stall_seconds=stall_seconds, device=device)
     command = " ".join(["didrive", *argv]) if argv else f"didrive study --seed {seed}"
     export_seed(run, results / f"seed{seed}", command)
     written = rebuild_report(results)

@@ -13,6 +13,7 @@ DEFAULT_RESULTS = "docs/results/study"
 
 def register(commands: Any, bench: Any) -> None:
     """Add `study`."""
+    from didrive.platform.commands import add_device_argument
     from didrive.platform.commands.pipeline import add_stall_argument
     from didrive.platform.tracking import add_tracking_arguments
 
@@ -29,6 +30,7 @@ def register(commands: Any, bench: Any) -> None:
                        help=f"exported summaries and the report (default {DEFAULT_RESULTS})")
     study.add_argument("--workers", type=int, default=2)
     study.add_argument("--address", help="an existing Ray cluster (default: local Ray)")
+    add_device_argument(study, "training and learned policies' evaluation")
     add_stall_argument(study)
     add_tracking_arguments(study)
     study.set_defaults(func=cmd_study)
@@ -45,7 +47,8 @@ def cmd_study(args: argparse.Namespace) -> int:
     try:
         written = run_study_seed(args.seed, Path(args.runs), Path(args.results), tracking,
                                  workers=args.workers, address=args.address,
-                                 stall_seconds=args.stall_timeout, argv=sys.argv[1:])
+                                 stall_seconds=args.stall_timeout, device=args.device,
+                                 argv=sys.argv[1:])
     except stage_errors() as error:
         print(f"didrive: error: {error}", file=sys.stderr)
         return 1
