@@ -227,8 +227,8 @@ def seed_everything(seed: int) -> torch.Generator:
 
 def adam(parameters: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
     """The optimiser of every algorithm: Adam with torch's fused kernel, one call per step for
-    all tensors instead of a Python loop over them (DiDrive's update 11 % faster at batch 256,
-    same losses; docs/notes/didrive.md)."""
+    all tensors instead of a Python loop over them (same losses; measured in
+    docs/notes/didrive.md)."""
     return torch.optim.Adam(parameters, lr=lr, fused=True)
 
 

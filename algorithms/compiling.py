@@ -25,8 +25,8 @@ def compile_graph(function: Callable[..., Any], setting: str) -> Callable[..., A
     """torch.compile (Inductor) of `function` as one static-shape graph (`check_compiler`
     first).
 
-    cpp_wrapper: the graph's kernels are called from C++, not Python (DiDrive's decision 8.85
-    vs 9.66 ms, docs/notes/didrive.md).
+    cpp_wrapper: the graph's kernels are called from C++, not Python, which saves Python's
+    per-kernel call cost (measured in docs/notes/didrive.md).
     """
     check_compiler(setting)
     return torch.compile(function, fullgraph=True, dynamic=False, options={"cpp_wrapper": True})

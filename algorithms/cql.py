@@ -22,8 +22,8 @@ runs once per state with N samples drawn from that one distribution (the referen
 state N times through the network), and the actor term evaluates the critic through detached
 weights so it computes no critic weight gradients. The 31 × B (state, action) rows go through
 the critic in cache-sized chunks with a hand-written ReLU backward (`_ReluChunk`, tested equal
-to autograd), so an update maps no fresh pages (it was ~10k page faults per update) and keeps
-no per-layer temporaries. One backward pass covers all losses; every parameter set takes one
+to autograd), so an update maps no fresh pages and keeps no per-layer temporaries
+(docs/notes/baselines-q.md). One backward pass covers all losses; every parameter set takes one
 optimiser step.
 """
 
@@ -103,8 +103,8 @@ class Config:
 CHUNK_ROWS = 2048
 """Rows (state, action pairs) per member that `q_many` pushes through the critic at once: the
 (M, rows, 256) activations of a chunk stay a few MB, so the allocator reuses them instead of
-mapping fresh pages every update (one 31×256-row pass was 16 MB per tensor, ~10k page faults
-per update), and each ReLU reads what the matmul before it has just written to cache."""
+mapping fresh pages every update (one 31×256-row pass was 16 MB per tensor), and each ReLU
+reads what the matmul before it has just written to cache."""
 
 
 def q_many(

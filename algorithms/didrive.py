@@ -185,16 +185,16 @@ class Config:
     inference_dtype: Literal["float32", "bfloat16"] = "float32"
     """dtype of the networks inside `act` (the fused sampler's weights are cast once per set of
     weights; noise, the DDPM update and the returned actions stay float32). bfloat16 pays off
-    for batched decisions (lockstep evaluation) on CPUs with AMX: 1.8-2.2x per state at 16
-    states, slower for one state (docs/notes/didrive.md). An acting setting, not a training one:
+    for batched decisions (lockstep evaluation) on CPUs with AMX, and is slower for one state
+    (docs/notes/didrive.md). An acting setting, not a training one:
     `didrive evaluate ... inference_dtype=bfloat16`."""
     inference_compile: bool = False
     """Run each decision (encode, the K-step loop, the selection) as one torch.compile
     (Inductor) graph: the same noise draws and, to float rounding, the same actions as the eager
-    fused loop; one state 11.4 -> 8.8 ms, 32 states in bf16 3.6 -> 2.9 ms per state on one CPU
-    thread (docs/notes/didrive.md). Batches are padded to a power of two (`compiled_batch`),
-    one static graph each, compiled by its first decision (25-55 s, 2-7 s with a warm Inductor
-    cache; evaluation compiles outside its timed decisions). Needs a C++ compiler. An acting
+    fused loop, faster per decision (docs/notes/didrive.md). Batches are padded to a power of
+    two (`compiled_batch`), one static graph each, compiled by its first decision (tens of
+    seconds, a few with a warm Inductor cache; evaluation compiles outside its timed
+    decisions). Needs a C++ compiler. An acting
     setting, like inference_dtype."""
     guidance_copies: int = 4
     """Noised copies of each dataset action in the IGL loss (Diffusion-DICE uses several)."""
@@ -431,7 +431,7 @@ class FastPolicy:
     generator, in the same order, as `Diffusion.sample`; `DiDrive.act_reference` is the unfused
     path it must equal (tested). `decide`, a function of the observations and that noise only,
     is what `inference_compile` hands to torch.compile (static shapes: a dynamic-shape graph
-    measured 15.6 instead of 9 ms for one state).
+    was much slower, docs/notes/didrive.md).
     """
 
     def __init__(self, agent: DiDrive) -> None:
@@ -823,7 +823,8 @@ class DiDrive(AgentBase):
     def _inference_key(self) -> tuple[int, ...]:
         """What `FastPolicy` depends on: the update count, the config, the modules and the
         identity and version counter of each of their tensors. The submodule list is cached
-        per set of top-level modules (walking `parameters()` cost ~0.2 ms per decision)."""
+        per set of top-level modules (walking `parameters()` at every decision was a visible
+        share of its cost)."""
         modules = [self.normalizer, self.nets["denoiser"]]
         if self.config.dice_enabled:
             modules += [self.nets["guidance_ema"], self.nets["critic"]]

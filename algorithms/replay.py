@@ -149,9 +149,9 @@ class Transitions:
     def sample(self, batch_size: int, generator: torch.Generator) -> Batch:
         """`batch_size` rows uniformly with replacement, and as many episode starts.
 
-        Rows are gathered with `index_select`, which copies whole rows: about 4x faster than
-        advanced indexing (`t[rows]`, an element-wise gather) at 307 floats a row, with the same
-        values.
+        Rows are gathered with `index_select`, which copies whole rows, rather than advanced
+        indexing (`t[rows]`, an element-wise gather, several times slower at 307 floats a
+        row), with the same values.
         """
         rows = torch.randint(0, self.size, (batch_size,), generator=generator)
         start_picks = torch.randint(0, len(self.initial_rows), (batch_size,), generator=generator)

@@ -10,9 +10,9 @@ critic its critic stage has just updated). Eager, that is autograd, `torch.optim
 torch.compile graph: the gradients come from `torch.func.grad_and_value` over each stage's
 optimised parameters, the Adam update and the averaging are written out in torch ops, so
 Inductor fuses them into a few loops, with no autograd engine, optimiser `step` or per-tensor
-Python in between, and one call's fixed cost (about 0.5 ms, mostly dynamo's guard check) per
-step. Against d3rlpy at batch 256 that is 2.1-2.3x for IQL and TD3-BC, 1.5x for CQL, whose
-matmuls bound it (eager 1.7-1.8x and 1.4x; docs/notes/baselines-q.md, "Round 4" and "Round 5").
+Python in between, and one call's fixed cost (mostly dynamo's guard check) per step. What
+that buys against d3rlpy and against eager is measured by `didrive bench train`
+(docs/notes/baselines-q.md, "Round 4" and "Round 5").
 
 The compiled step keeps its Adam state in the `torch.optim.Adam` objects' own state tensors
 (`exp_avg`, `exp_avg_sq`, `step`), updated in place: checkpoints have one format whichever way

@@ -92,14 +92,13 @@ class TrainConfig:
     precision: str = "float32"
     """"float32", or "bfloat16" mixed precision (`AgentBase.autocast`: matmuls in bf16, weights,
     optimiser state and losses float32). On a CPU with bf16 matrix units (AMX) it trains
-    1.2–2× faster (`didrive bench train`, `bench policy`), at the cost of bf16 rounding in
-    every forward pass; without them it can be slower."""
+    faster (`didrive bench train`, `bench policy`; figures in docs/notes), at the cost of bf16
+    rounding in every forward pass; without them it can be slower."""
     compile: bool = False
     """Run each training step as one torch.compile graph (`AgentBase.set_compile`; every
-    algorithm in `registry.COMPILABLE`): the same losses, gradients and Adam update, 4–36 %
-    faster per update (least for DiDrive's stage 2 at batch 1024, most for OptiDICE at 256;
-    docs/notes), after seconds to a minute or two of compiling at the first update of each
-    stage. Needs a C++ compiler."""
+    algorithm in `registry.COMPILABLE`): the same losses, gradients and Adam update, faster
+    per update (figures in docs/notes), after up to a minute or two of compiling at the first
+    update of each stage. Needs a C++ compiler."""
     device: str = "auto"
     """auto (the first CUDA device where there is one, else the CPU), cpu, cuda or cuda:N: the
     networks, optimiser state and minibatches live there (the dataset too where it fits,
