@@ -7,13 +7,11 @@ from each copy's CPU generator, so it is the same too: `didrive.algorithms.devic
 device run then differs from the CPU run by floating-point rounding only, which grows with the
 updates: the check compares every logged loss of the last update and the deterministic actions
 on 256 training states, relative to their scale, against `TOLERANCE`. Speed: updates per
-second at each batch size, on the CPU (one thread) and on the device (synchronised before the
-clock stops), after two warm-up updates.
+second at each batch size, on the CPU (one thread) and on the device (`bench.train.speed`).
 """
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +21,7 @@ from didrive.algorithms.devices import resolve_device
 from didrive.algorithms.registry import ALGORITHM_NAMES, make_algorithm, make_config
 from didrive.algorithms.replay import Transitions
 from didrive.data.loader import load_dataset
-from didrive.platform.bench.train import REWARD_SCALE, dataset_path
+from didrive.platform.bench.train import REWARD_SCALE, dataset_path, speed
 from didrive.platform.provenance import machine
 from didrive.platform.train import training_data
 
@@ -33,11 +31,6 @@ loss's |device - cpu| / (|cpu| + 1), an action's max |device - cpu| (actions are
 Rounding differences in float32 stay orders of magnitude below it over a few hundred updates;
 a device bug (a wrong draw, a missed transfer, another kernel's semantics) does not."""
 PARITY_STATES = 256
-
-
-def _synchronise(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def parity(
@@ -67,24 +60,6 @@ def parity(
             "action_max_error": round(action_error, 6), "passed": worst <= TOLERANCE}
 
 
-def updates_per_second(
-    name: str, transitions: Transitions, spec: Any, device: torch.device, batch_size: int,
-    steps: int,
-) -> float:
-    algorithm = make_algorithm(name, spec, make_config(name, overrides={"batch_size": batch_size}))
-    algorithm.to(device)
-    placed = transitions.placed(device)
-    generator = torch.Generator().manual_seed(0)
-    for _ in range(2):
-        algorithm.update(placed.sample(batch_size, generator))
-    _synchronise(device)
-    started = time.perf_counter()
-    for _ in range(steps):
-        algorithm.update(placed.sample(batch_size, generator))
-    _synchronise(device)
-    return steps / (time.perf_counter() - started)
-
-
 def run_device_bench(
     device_name: str = "cuda", data: Path | None = None, updates: int = 200,
     batch_sizes: tuple[int, ...] = (256, 1024), speed_steps: int = 20, seed: int = 0,
@@ -103,10 +78,9 @@ def run_device_bench(
     for name in algorithms:
         check = parity(name, transitions, spec, device, updates, batch_sizes[0], seed)
         rates = {str(size): {
-            "cpu": round(updates_per_second(name, transitions, spec, torch.device("cpu"), size,
-                                            speed_steps), 2),
-            "device": round(updates_per_second(name, transitions, spec, device, size,
-                                               speed_steps), 2)} for size in batch_sizes}
+            "cpu": round(speed(name, transitions, spec, size, speed_steps), 2),
+            "device": round(speed(name, transitions, spec, size, speed_steps, device=device), 2),
+        } for size in batch_sizes}
         results[name] = {**check, "updates_per_s": rates}
         worst_loss = max(check["loss_relative_error"].values(), default=0.0)
         lines.append(

@@ -58,6 +58,7 @@ from didrive.data.loader import load_dataset
 from didrive.platform.train import training_data
 
 REWARD_SCALE = 0.05
+CPU = torch.device("cpu")
 CROSS_CHECKED = ("iql", "cql", "td3_bc")
 LIKE_D3RLPY = {"cql": {"deterministic_backup": True}}
 """Where our default follows another reference than d3rlpy, the cross-check takes d3rlpy's
@@ -279,21 +280,32 @@ def speed(
     name: str, transitions: Transitions, spec: Any, batch_size: int, steps: int,
     overrides: dict[str, Any] | None = None, prefill_support: bool = False,
     precision: str = "float32", compile_steps: bool = False,
+    device: torch.device = CPU,
 ) -> float:
-    """Updates per second after two warm-up updates (which compile, with `compile_steps`);
-    `prefill_support` first draws QGPO's support for every row (its cached critic stage)."""
+    """Updates per second on `device` after two warm-up updates (which compile, with
+    `compile_steps`); `prefill_support` first draws QGPO's support for every row (its cached
+    critic stage). A GPU is synchronised before the clock is read."""
     algo = make_algorithm(name, spec, make_config(
         name, overrides={"batch_size": batch_size, **(overrides or {})}), precision=precision,
         compile=compile_steps)
+    algo.to(device)
+    transitions = transitions.placed(device)
     if prefill_support:
         algo.prefill_support(transitions)  # type: ignore[attr-defined]
     generator = torch.Generator().manual_seed(0)
     for _ in range(2):
         algo.update(transitions.sample(batch_size, generator))
+    _synchronise(device)
     started = time.perf_counter()
     for _ in range(steps):
         algo.update(transitions.sample(batch_size, generator))
+    _synchronise(device)
     return steps / (time.perf_counter() - started)
+
+
+def _synchronise(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
 
 
 def run_train_bench(
