@@ -55,13 +55,26 @@ class Job:
 
 
 @dataclass
+class Silence:
+    """How long a run directory has gone unchanged (`activity`), timed by this process's
+    clock from the first look."""
+
+    run_dir: Path
+    seen: tuple[int, int] | None = None
+    since: float = 0.0
+
+    def seconds(self, now: float) -> float:
+        current = activity(self.run_dir)
+        if current != self.seen:
+            self.seen, self.since = current, now
+        return now - self.since
+
+
+@dataclass
 class _Running:
     job: Job
     attempt: int
-    seen: tuple[int, int] | None = None
-    """The run directory's (newest mtime, total size) when it last changed; None: not started."""
-    changed_at: float = 0.0
-    """Driver's monotonic time of that change."""
+    silence: Silence
 
 
 def mark_started(run_dir: Path, attempt: int) -> None:
@@ -125,7 +138,7 @@ class JobWatch:
         import ray
 
         for job in jobs:
-            self.running[job.submit(1)] = _Running(job, 1)
+            self.running[job.submit(1)] = _Running(job, 1, Silence(job.run_dir))
         results: dict[str, Any] = {}
         poll = min(self.report_seconds, self.stall_seconds / 4)
         last_report = self.clock()
@@ -146,11 +159,9 @@ class JobWatch:
         for ref, entry in list(self.running.items()):
             if started_attempt(entry.job.run_dir) != entry.attempt:
                 continue  # queued, or the task of an earlier attempt is still being killed
-            seen = activity(entry.job.run_dir)
-            if seen != entry.seen:
-                entry.seen, entry.changed_at = seen, now
-            elif now - entry.changed_at > self.stall_seconds:
-                self.restart(ref, entry, f"no progress for {now - entry.changed_at:.0f} s")
+            silent = entry.silence.seconds(now)
+            if silent > self.stall_seconds:
+                self.restart(ref, entry, f"no progress for {silent:.0f} s")
 
     def restart(self, ref: Any, entry: _Running, why: str) -> None:
         import ray
@@ -166,7 +177,8 @@ class JobWatch:
                 "to continue")
         self.say(f"training {job.label}: {why}; cancelled attempt {entry.attempt}, resuming "
                  "it from its latest checkpoint")
-        self.running[job.submit(entry.attempt + 1)] = _Running(job, entry.attempt + 1)
+        self.running[job.submit(entry.attempt + 1)] = _Running(job, entry.attempt + 1,
+                                                                Silence(job.run_dir))
 
 
 STALLED_EXIT = 75
@@ -184,14 +196,14 @@ def exit_when_stalled(run_dir: Path, stall_seconds: float = STALL_SECONDS) -> It
         raise ValueError(f"stall_timeout: must be > 0 seconds, got {stall_seconds!r}")
     stop = threading.Event()
 
+    silence = Silence(run_dir)
+    silence.seconds(time.monotonic())
+
     def watch() -> None:
-        seen, changed = activity(run_dir), time.monotonic()
         while not stop.wait(min(30.0, stall_seconds / 4)):
-            now, current = time.monotonic(), activity(run_dir)
-            if current != seen:
-                seen, changed = current, now
-            elif now - changed > stall_seconds:
-                print(f"didrive: {run_dir}: no progress for {now - changed:.0f} s; ending this "
+            silent = silence.seconds(time.monotonic())
+            if silent > stall_seconds:
+                print(f"didrive: {run_dir}: no progress for {silent:.0f} s; ending this "
                       "process so that it is retried from its latest checkpoint",
                       file=sys.stderr, flush=True)
                 os._exit(STALLED_EXIT)
