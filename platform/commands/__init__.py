@@ -24,10 +24,13 @@ def existing_mode(args: Any) -> str:
     return "resume" if args.resume else "overwrite" if args.overwrite else "refuse"
 
 
-def add_device_argument(parser: Any, what: str) -> None:
-    """`--device auto|cpu|cuda[:N]` (`didrive.algorithms.devices`)."""
+def device_help(what: str) -> str:
     from didrive.algorithms.devices import DEVICE_CHOICES
 
-    parser.add_argument("--device", default="auto",
-                        help=f"where {what} runs: {DEVICE_CHOICES} (default auto: the first "
-                        "CUDA device where there is one, else the CPU)")
+    return (f"where {what} runs: {DEVICE_CHOICES} (auto: the first CUDA device where there is "
+            "one, else the CPU)")
+
+
+def add_device_argument(parser: Any, what: str) -> None:
+    """`--device auto|cpu|cuda[:N]` (`didrive.algorithms.devices`), default auto."""
+    parser.add_argument("--device", default="auto", help=device_help(what))

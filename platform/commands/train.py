@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from didrive.platform.commands import add_existing_arguments, existing_mode
+from didrive.platform.commands import add_existing_arguments, device_help, existing_mode
 
 
 def register(commands: Any, bench: Any) -> None:
@@ -115,7 +115,6 @@ first, --no-progress and --resume / --overwrite say the others differently."""
 def train_flags() -> dict[str, str | None]:
     """Every other TrainConfig field, as `--field-name`, with its help (None: the name says it;
     tests/test_cli.py checks that no field is left out)."""
-    from didrive.algorithms.devices import DEVICE_CHOICES
     from didrive.algorithms.registry import COMPILABLE
 
     return {
@@ -131,8 +130,7 @@ def train_flags() -> dict[str, str | None]:
         "precision": "bfloat16: mixed-precision training (bf16 matmuls, float32 weights)",
         "compile": f"each training step one torch.compile graph ({', '.join(COMPILABLE)}; same "
                    "maths, faster updates after a first-update compile)",
-        "device": f"where training runs: {DEVICE_CHOICES} (auto: the first CUDA device where "
-                  "there is one, else the CPU)",
+        "device": device_help("training"),
         "eval_every": "closed-loop evaluation every N updates (eval/* learning curves)",
         "eval_episodes": None,
         "eval_map": None,
