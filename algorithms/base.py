@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from didrive.algorithms.compiling import check_compiler
-from didrive.algorithms.step import CompiledStep, Losses, Stage, eager_step
+from didrive.algorithms.step import CompiledStep, Losses, Stage, adam_settings, eager_step
 from didrive.data.layout import layout_table
 
 
@@ -181,6 +181,10 @@ class Algorithm(Protocol):
         algorithm's update has no compiled form."""
         ...
 
+    def set_optimizer(self, kind: str, weight_decay: float = 0.0) -> None:
+        """Every optimiser as `kind` (OPTIMIZERS), before the first update."""
+        ...
+
 
 class ObservationNormalizer(nn.Module):
     """(obs - mean) / std with the statistics as buffers (saved and loaded with the weights)."""
@@ -225,11 +229,34 @@ def seed_everything(seed: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
 
 
-def adam(parameters: Iterable[torch.Tensor], lr: float) -> torch.optim.Adam:
-    """The optimiser of every algorithm: Adam with torch's fused kernel, one call per step for
-    all tensors instead of a Python loop over them (same losses; measured in
-    docs/notes/didrive.md)."""
-    return torch.optim.Adam(parameters, lr=lr, fused=True)
+OPTIMIZERS: dict[str, type[torch.optim.Adam]] = {
+    "adam": torch.optim.Adam,
+    "adamw": torch.optim.AdamW,
+}
+"""The optimisers a training run can name (`TrainConfig.optimizer`, `AgentBase.set_optimizer`).
+Every algorithm's reference trains with Adam; AdamW is Adam with decoupled weight decay."""
+
+
+def check_optimizer(kind: str, weight_decay: float) -> None:
+    """A one-line ValueError for an optimiser name or weight decay torch.optim would refuse."""
+    if kind not in OPTIMIZERS:
+        raise ValueError(f"optimizer: must be one of {', '.join(OPTIMIZERS)}, got {kind!r}")
+    if not math.isfinite(weight_decay) or weight_decay < 0.0:
+        raise ValueError(f"weight_decay: must be a finite number >= 0, got {weight_decay}")
+
+
+def make_optimizer(
+    kind: str, parameters: Iterable[Any], lr: float, weight_decay: float = 0.0
+) -> torch.optim.Optimizer:
+    """`kind` (OPTIMIZERS) over `parameters` (tensors, or parameter groups as dicts with their
+    own settings), with torch's fused kernel: one call per step for all tensors."""
+    check_optimizer(kind, weight_decay)
+    return OPTIMIZERS[kind](parameters, lr=lr, weight_decay=weight_decay, fused=True)
+
+
+def adam(parameters: Iterable[torch.Tensor], lr: float) -> torch.optim.Optimizer:
+    """The optimiser each algorithm builds: its reference's Adam (`set_optimizer` swaps it)."""
+    return make_optimizer("adam", parameters, lr)
 
 
 def scalars(values: Mapping[str, torch.Tensor | float]) -> dict[str, float]:
@@ -292,8 +319,29 @@ class AgentBase:
                              "train it with compile off")
         if enabled:
             check_compiler("compile=true")  # before any update, not at the first one
+            self._check_compilable_optimizers()
         self._steps.clear()
         self.compile = enabled
+
+    def set_optimizer(self, kind: str, weight_decay: float = 0.0) -> None:
+        """Every optimiser rebuilt as `kind` (OPTIMIZERS) with `weight_decay`, keeping its
+        parameter groups and their learning rates; before the first update (a checkpoint's
+        optimiser state loads into the rebuilt optimisers)."""
+        if any(optimizer.state for optimizer in self.optimizers.values()):
+            raise ValueError("optimizer: set it before the first update")
+        for name, optimizer in self.optimizers.items():
+            groups = [{"params": group["params"], "lr": group["lr"]}
+                      for group in optimizer.param_groups]
+            self.optimizers[name] = make_optimizer(kind, groups, groups[0]["lr"], weight_decay)
+        self._steps.clear()
+        if self.compile:
+            self._check_compilable_optimizers()
+
+    def _check_compilable_optimizers(self) -> None:
+        """ValueError now, not at the first update, for an optimiser the compiled step cannot
+        run (`step.adam_settings`)."""
+        for optimizer in self.optimizers.values():
+            adam_settings(optimizer)
 
     def optimise(self, *stages: Stage) -> Losses:
         """One training step, its stages in order. A stage: `loss_function(*inputs)` (a pure

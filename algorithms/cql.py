@@ -17,13 +17,11 @@ Per minibatch, all terms from the pre-update networks:
 The actor is a tanh-squashed Gaussian with a state-dependent std (core `GaussianActor`).
 
 Speed without changing the maths: the 3N + 1 actions per state share the critic's first layer
-on s (W_s·s is computed once per state and the action part W_a·a added per action), the policy
-runs once per state with N samples drawn from that one distribution (the reference repeats the
-state N times through the network), and the actor term evaluates the critic through detached
-weights so it computes no critic weight gradients. The 31 × B (state, action) rows go through
-the critic in cache-sized chunks with a hand-written ReLU backward (`_ReluChunk`, tested equal
-to autograd), so an update maps no fresh pages and keeps no per-layer temporaries
-(docs/notes/baselines-q.md). One backward pass covers all losses; every parameter set takes one
+on s (`CriticEnsemble.q_of_actions`: W_s·s is computed once per state and the action part
+W_a·a added per action, in cache-sized chunks), the policy runs once per state with N samples
+drawn from that one distribution (the reference repeats the state N times through the
+network), and the actor term evaluates the critic through detached weights so it computes no
+critic weight gradients. One backward pass covers all losses; every parameter set takes one
 optimiser step.
 """
 
@@ -33,13 +31,11 @@ import math
 from dataclasses import dataclass, field
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from didrive.algorithms.base import AgentBase, Batch, Spec, adam, scalars
 from didrive.algorithms.nets import (
     CriticEnsemble,
-    EnsembleMLP,
     GaussianActor,
     MLPConfig,
     _normal_log_prob,
@@ -101,137 +97,9 @@ class Config:
 
 
 CHUNK_ROWS = 2048
-"""Rows (state, action pairs) per member that `q_many` pushes through the critic at once: the
-(M, rows, 256) activations of a chunk stay a few MB, so the allocator reuses them instead of
-mapping fresh pages every update (one 31×256-row pass was 16 MB per tensor), and each ReLU
-reads what the matmul before it has just written to cache."""
-
-
-def q_many(
-    critic: CriticEnsemble,
-    features: torch.Tensor,
-    actions: torch.Tensor,
-    *,
-    detach: bool = False,
-) -> torch.Tensor:
-    """Q_m(s_b, a_bk) for K actions per state, (M, B, K), from `critic.state_part(s)`.
-
-    Exactly the ensemble's forward on (s_b, a_bk) for every k: the first linear map splits into
-    its state columns (computed once per state) and its action columns. The K actions go through
-    in chunks of about CHUNK_ROWS rows (rows are independent, so this only changes the order in
-    which the weight gradients are summed). `detach=True` runs it through detached weights
-    (gradients reach the actions only). ReLU critics without LayerNorm on the CPU use
-    `_ReluChunk`, a hand-written backward with the same maths as autograd's and no per-layer
-    temporaries (a CPU cache optimisation; other devices take autograd), except while
-    torch.compile traces: the compiled step differentiates with `torch.func`,
-    under which that old-style autograd.Function gave wrong gradients without an error
-    (docs/notes/baselines-q.md, "Round 4"), and Inductor derives its own backward from the
-    plain ops anyway.
-    """
-    net = critic.net
-    batch, count, act_dim = actions.shape
-    layers = [*net.hidden, net.head]
-    weights = [(m.weight.detach(), m.bias.detach()) if detach else (m.weight, m.bias)
-               for m in layers]
-    action_weight = weights[0][0][:, -act_dim:]
-    rest = [t for pair in weights[1:] for t in pair]
-    fused = (features.device.type == "cpu" and not torch.compiler.is_compiling()
-             and isinstance(net.activation, nn.ReLU)
-             and all(isinstance(norm, nn.Identity) for norm in net.norms))
-    per_chunk = max(1, CHUNK_ROWS // batch)
-    out = []
-    for start in range(0, count, per_chunk):
-        part = actions[:, start : start + per_chunk]
-        if fused:
-            q = _ReluChunk.apply(features, part, action_weight, *rest)
-        else:
-            q = _chunk_autograd(net, features, part, action_weight, weights[1:], detach)
-        out.append(q)
-    q = out[0] if len(out) == 1 else torch.cat(out, dim=-1)
-    return q.float()  # float32 also when the chunks ran in bf16 (AgentBase.autocast)
-
-
-def _chunk_autograd(
-    net: EnsembleMLP,
-    features: torch.Tensor,
-    actions: torch.Tensor,
-    action_weight: torch.Tensor,
-    weights: list[tuple[torch.Tensor, torch.Tensor]],
-    detach: bool,
-) -> torch.Tensor:
-    """One chunk of `q_many` through autograd (any activation / LayerNorm)."""
-    members, (batch, k, act_dim) = features.shape[0], actions.shape
-
-    def norm(index: int, x: torch.Tensor) -> torch.Tensor:
-        layer = net.norms[index]
-        if detach and isinstance(layer, nn.LayerNorm):
-            return F.layer_norm(x, layer.normalized_shape, layer.weight.detach(),
-                                layer.bias.detach(), layer.eps)
-        return layer(x)
-
-    action_part = torch.matmul(actions.reshape(1, batch * k, act_dim), action_weight)
-    x = features.unsqueeze(2) + action_part.view(members, batch, k, -1)
-    x = net.activation(norm(0, x)).view(members, batch * k, -1)
-    for index, (w, b) in enumerate(weights[:-1], start=1):
-        x = net.activation(norm(index, torch.baddbmm(b, x, w)))
-    w, b = weights[-1]
-    return torch.baddbmm(b, x, w).view(members, batch, k)
-
-
-class _ReluChunk(torch.autograd.Function):
-    """relu(f_b + a_bk W_a) -> [relu(x W + b)]* -> x W_h + b_h for a chunk of K actions.
-
-    Inputs: features (M, B, H), actions (B, K, A), W_a (M, A, H), then (W, b) per later layer;
-    output (M, B, K). The backward is autograd's chain rule written out: the ReLU masks come
-    from the saved post-activation values and are applied to the incoming gradient in place;
-    bias gradients are row sums, weight gradients x^T g, the feature gradient sums over K.
-    """
-
-    @staticmethod
-    @torch.amp.custom_fwd(device_type="cpu")  # backward under the forward's autocast state
-    def forward(ctx, features, actions, action_weight, *rest):  # type: ignore[no-untyped-def]
-        members, (batch, k, act_dim) = features.shape[0], actions.shape
-        x = torch.matmul(actions.reshape(1, batch * k, act_dim), action_weight)
-        x = x.view(members, batch, k, -1).add_(features.unsqueeze(2)).relu_()
-        x = x.view(members, batch * k, -1)
-        hidden = [x]
-        for index in range(0, len(rest) - 2, 2):
-            x = torch.baddbmm(rest[index + 1], x, rest[index]).relu_()
-            hidden.append(x)
-        q = torch.baddbmm(rest[-1], x, rest[-2])
-        ctx.save_for_backward(actions, action_weight, *rest, *hidden)
-        ctx.layers = len(hidden)
-        return q.view(members, batch, k)
-
-    @staticmethod
-    @torch.amp.custom_bwd(device_type="cpu")
-    def backward(ctx, grad_q):  # type: ignore[no-untyped-def]
-        saved = ctx.saved_tensors
-        actions, action_weight = saved[0], saved[1]
-        rest, hidden = saved[2 : len(saved) - ctx.layers], saved[len(saved) - ctx.layers :]
-        needs = ctx.needs_input_grad
-        members, (batch, k, act_dim) = action_weight.shape[0], actions.shape
-        grads_rest: list[torch.Tensor | None] = [None] * len(rest)
-        g = grad_q.reshape(members, batch * k, 1)
-        for layer in range(len(hidden) - 1, -1, -1):
-            weight_index = 2 * layer
-            x = hidden[layer]
-            if needs[3 + weight_index]:
-                grads_rest[weight_index] = torch.bmm(x.transpose(1, 2), g)
-            if needs[4 + weight_index]:
-                grads_rest[weight_index + 1] = g.sum(1, keepdim=True)
-            g = torch.bmm(g, rest[weight_index].transpose(1, 2))
-            torch.ops.aten.threshold_backward.grad_input(g, x, 0.0, grad_input=g)
-        grad_features = grad_actions = grad_action_weight = None
-        if needs[0]:
-            grad_features = g.view(members, batch, k, -1).sum(2)
-        if needs[2]:
-            flat = actions.reshape(batch * k, act_dim)
-            grad_action_weight = torch.matmul(flat.t(), g)
-        if needs[1]:
-            grad_actions = torch.bmm(g, action_weight.transpose(1, 2)).sum(0)
-            grad_actions = grad_actions.view(batch, k, act_dim)
-        return grad_features, grad_actions, grad_action_weight, *grads_rest
+"""Rows (state, action pairs) per member that go through the critic at once
+(`CriticEnsemble.q_of_actions`): the (M, rows, 256) activations of a chunk stay a few MB, in
+cache, instead of 16 MB per tensor for all 31×256 rows (docs/notes/devices.md)."""
 
 
 def sample_many(
@@ -363,7 +231,7 @@ class CQL(AgentBase):
                  next_actions[:, 1:]],
                 dim=1,
             )
-            q_all = q_many(self.critic, features, candidates)
+            q_all = self.critic.q_of_actions(features, candidates, chunk_rows=CHUNK_ROWS)
             q_data = q_all[..., 0]
             penalty = conservative_penalty(
                 q_data,
@@ -385,7 +253,8 @@ class CQL(AgentBase):
 
             log_alpha = (self.nets["entropy"].value if config.automatic_entropy_tuning
                          else self.fixed_log_alpha)
-            q_pi = q_many(self.critic, features.detach(), pi_actions[:, :1], detach=True)
+            q_pi = self.critic.q_of_actions(features.detach(), pi_actions[:, :1],
+                                            detach_weights=True)
             losses = {
                 "critic_loss": critic_loss(q_data, targets),
                 "conservative_loss": conservative,

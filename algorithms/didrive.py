@@ -103,7 +103,8 @@ class Config:
             action_repeat=32,
         )
     )
-    """g(s, a_t, t): SiLU MLP (Diffusion-DICE 4×256; 3×256 here for the latency budget). The
+    """g(s, a_t, t): SiLU MLP (Diffusion-DICE 4×256; 3×256 here for the latency budget; other
+    activations and LayerNorm act through autograd's ∇g, `guidance_gradient`). The
     noisy action enters as 32 copies, the critics' treatment (ours; 1 is the references'
     plain input): on the 8-mode bandit one guided sample reached mode 4 in 0.38 of draws
     instead of 0.26 after 200 3DICE updates (docs/notes/didrive.md)."""
@@ -229,9 +230,10 @@ class Config:
             raise ValueError(f"selection must be mean, min, lcb or first, got {self.selection!r}")
         if self.steering_probe_every < 1:
             raise ValueError("steering_probe_every must be >= 1")
-        if self.guidance.net.layer_norm or self.guidance.net.activation != "silu":
-            raise ValueError("guidance.net: the analytic sampling gradient needs SiLU and no "
-                             "LayerNorm")
+        if self.inference_compile and not closed_form_applies(self.guidance.net):
+            raise ValueError("inference_compile: the compiled decision needs the closed-form "
+                             "∇g (guidance.net with SiLU and no LayerNorm); this guidance "
+                             "net acts through autograd, uncompiled")
 
 
 # -- pure loss functions -------------------------------------------------------------------------
@@ -323,6 +325,51 @@ def q_scale(q_tilde: torch.Tensor) -> torch.Tensor:
 
 
 # -- fast inference pieces -----------------------------------------------------------------------
+
+
+def closed_form_applies(net: MLPConfig) -> bool:
+    """Whether `GuidanceGradient` covers a guidance network of this shape (SiLU, no LayerNorm);
+    any other acts through `AutogradGuidanceGradient`."""
+    return net.activation == "silu" and not net.layer_norm
+
+
+def guidance_gradient(
+    net: GuidanceNet, config: MLPConfig, obs_dim: int, steps: int
+) -> GuidanceGradient | AutogradGuidanceGradient:
+    """∇_a g for sampling: the closed form where it applies, else autograd (same values)."""
+    if closed_form_applies(config):
+        return GuidanceGradient(net, obs_dim, steps)
+    return AutogradGuidanceGradient(net)
+
+
+class AutogradGuidanceGradient:
+    """∇_a g(s, a_t, t) of any GuidanceNet through autograd, with `GuidanceGradient`'s
+    interface: the plain form, for the networks the closed form does not cover. It runs in
+    float32 whatever the acting dtype and also inside `torch.inference_mode()` (it leaves it
+    for the gradient)."""
+
+    def __init__(self, net: GuidanceNet) -> None:
+        self.net = net
+
+    def to(self, dtype: torch.dtype) -> AutogradGuidanceGradient:
+        del dtype  # the inputs are cast to float32 instead
+        return self
+
+    def state_rows(self, states: torch.Tensor, repeats: int) -> torch.Tensor:
+        """The normalised states (B, obs), each repeated `repeats` times: (B·r, obs)."""
+        return repeat_rows(states, repeats)
+
+    def __call__(
+        self, noisy: torch.Tensor, t: int | torch.Tensor, state_rows: torch.Tensor
+    ) -> torch.Tensor:
+        """∇_a g for a_t (N, act) at step t (an int, or (N,) indices), states (N, obs)."""
+        steps = (torch.full((noisy.shape[0],), t, device=noisy.device) if isinstance(t, int)
+                 else t)
+        with torch.inference_mode(False), torch.enable_grad():
+            probe = noisy.float().clone().requires_grad_(True)
+            energy = self.net(state_rows.float().clone(), probe, steps.clone()).sum()
+            (grad,) = torch.autograd.grad(energy, probe)
+        return grad.to(noisy.dtype)
 
 
 class GuidanceGradient:
@@ -426,12 +473,13 @@ class FastPolicy:
     """Everything `act` needs that depends only on the weights, built once per set of weights.
 
     The reverse-diffusion loop is fused: per step one call of the tabulated denoiser, one of
-    the closed-form guidance gradient and the DDPM (or DDIM) update with precomputed
-    coefficients. The noise is drawn first (`draw_noise`): the same draws from the same
-    generator, in the same order, as `Diffusion.sample`; `DiDrive.act_reference` is the unfused
-    path it must equal (tested). `decide`, a function of the observations and that noise only,
-    is what `inference_compile` hands to torch.compile (static shapes: a dynamic-shape graph
-    was much slower, docs/notes/didrive.md).
+    the guidance gradient (`guidance_gradient`: closed form for a SiLU net without LayerNorm,
+    autograd for any other) and the DDPM (or DDIM) update with precomputed coefficients.
+    The noise is drawn first (`draw_noise`): the same draws from the same generator, in the
+    same order, as `Diffusion.sample`; `DiDrive.act_reference` is the unfused path it must
+    equal (tested). `decide`, a function of the observations and that noise only, is what
+    `inference_compile` hands to torch.compile (static shapes: a dynamic-shape graph was much
+    slower, docs/notes/didrive.md).
     """
 
     def __init__(self, agent: DiDrive) -> None:
@@ -443,8 +491,8 @@ class FastPolicy:
         self.dice = cfg.dice_enabled
         self.count = cfg.candidates if self.dice else 1
         self.selection, self.selection_k = cfg.selection, cfg.selection_k
-        self.guidance = (GuidanceGradient(agent.nets["guidance_ema"], agent.spec.obs_dim, steps)
-                         if self.dice else None)
+        self.guidance = (guidance_gradient(agent.nets["guidance_ema"], cfg.guidance.net,
+                                           agent.spec.obs_dim, steps) if self.dice else None)
         self.critic = agent.nets["critic"] if self.dice else None
         self.critic_action_weight = (
             critic_action_weight(self.critic, agent.spec.obs_dim, agent.spec.act_dim)
@@ -712,7 +760,8 @@ class DiDrive(AgentBase):
         first = slice(0, rows * copies, copies)  # the first copy of each of the first rows
         noisy = self.diffusion.perturb_with(guided[first], t[first], noise[first])
         states = self.normalizer(batch.observations[:rows])
-        probe = GuidanceGradient(self.nets["guidance_ema"], self.spec.obs_dim, self.diffusion.steps)
+        probe = guidance_gradient(self.nets["guidance_ema"], self.config.guidance.net,
+                                  self.spec.obs_dim, self.diffusion.steps)
         return probe(noisy, t[first], probe.state_rows(states, 1)).norm(dim=-1).mean()
 
     # -- acting ------------------------------------------------------------------------------

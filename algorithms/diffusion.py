@@ -232,9 +232,9 @@ class Diffusion(nn.Module):
             return eps
         if isinstance(guidance, _GradientOnly):
             return eps - scale * math.sqrt(1 - self._alpha_bars[step]) * guidance.grad(x, t)
-        with torch.enable_grad():
-            probe = x.detach().requires_grad_(True)
-            (grad,) = torch.autograd.grad(guidance(probe, t).sum(), probe)
+        with torch.inference_mode(False), torch.enable_grad():  # also when acting in it
+            probe = x.detach().clone().requires_grad_(True)
+            (grad,) = torch.autograd.grad(guidance(probe, t.clone()).sum(), probe)
         return eps - scale * math.sqrt(1 - self._alpha_bars[step]) * grad
 
 

@@ -132,20 +132,45 @@ class CriticEnsemble(nn.Module):
         x = torch.cat([observations, actions], dim=-1)
         for layer, norm in zip(net.hidden, net.norms, strict=True):
             linear = cast(EnsembleLinear, layer)
-            weight, bias = linear.weight[index], linear.bias[index]
-            if detach_weights:
-                weight, bias = weight.detach(), bias.detach()
-            x = torch.addmm(bias, x, weight)
-            if detach_weights and isinstance(norm, nn.LayerNorm):
-                x = F.layer_norm(x, norm.normalized_shape, norm.weight.detach(),
-                                 norm.bias.detach(), norm.eps)
-            else:
-                x = norm(x)
-            x = net.activation(x)
-        weight, bias = net.head.weight[index], net.head.bias[index]
-        if detach_weights:
-            weight, bias = weight.detach(), bias.detach()
-        return torch.addmm(bias, x, weight).float().squeeze(-1)
+            weight, bias = _held(linear.weight[index], detach_weights), _held(
+                linear.bias[index], detach_weights)
+            x = net.activation(_normed(norm, torch.addmm(bias, x, weight), detach_weights))
+        head = cast(EnsembleLinear, net.head)
+        return torch.addmm(_held(head.bias[index], detach_weights), x,
+                           _held(head.weight[index], detach_weights)).float().squeeze(-1)
+
+    def q_of_actions(self, state_part: torch.Tensor, actions: torch.Tensor,
+                     detach_weights: bool = False, chunk_rows: int | None = None
+                     ) -> torch.Tensor:
+        """Q_m(s_b, a_bk) of K actions per state, (M, B, K), from `state_part(s)` (M, B, H)
+        and actions (B, K, act): the forward on every (s_b, a_bk) with layer 1's state part
+        computed once per state and its action part a W_a added per action. With
+        `detach_weights` the gradient reaches the state part and the actions only.
+        `chunk_rows` runs the actions through in chunks of about that many rows per member
+        (rows are independent: only the order in which weight gradients are summed changes),
+        so that each chunk's activations stay in cache (docs/notes/baselines-q.md)."""
+        batch, count = actions.shape[:2]
+        per_chunk = count if chunk_rows is None else max(1, chunk_rows // batch)
+        if per_chunk < count:
+            return torch.cat([self.q_of_actions(state_part, actions[:, start:start + per_chunk],
+                                                detach_weights)
+                              for start in range(0, count, per_chunk)], dim=-1)
+        net = self.net
+        members, act_dim = self.members, actions.shape[2]
+        first = cast(EnsembleLinear, net.hidden[0])
+        action_part = torch.matmul(actions.reshape(1, batch * count, act_dim),
+                                   _held(first.weight[:, -act_dim:], detach_weights))
+        x = (state_part.unsqueeze(2) + action_part.view(members, batch, count, -1)).view(
+            members, batch * count, -1)
+        for index, norm in enumerate(net.norms):
+            if index:
+                layer = cast(EnsembleLinear, net.hidden[index])
+                x = torch.baddbmm(_held(layer.bias, detach_weights), x,
+                                  _held(layer.weight, detach_weights))
+            x = net.activation(_normed(norm, x, detach_weights))
+        head = cast(EnsembleLinear, net.head)
+        q = torch.baddbmm(_held(head.bias, detach_weights), x, _held(head.weight, detach_weights))
+        return q.view(members, batch, count).float()
 
     def forward_repeated(
         self, observations: torch.Tensor, actions: torch.Tensor,
@@ -175,6 +200,19 @@ class CriticEnsemble(nn.Module):
             x = norm(x)
             x = torch.relu_(x) if relu else net.activation(x)
         return net.head(x).float().squeeze(-1)
+
+
+def _held(weight: torch.Tensor, detach: bool) -> torch.Tensor:
+    """`weight`, detached when a loss goes through a network it does not train."""
+    return weight.detach() if detach else weight
+
+
+def _normed(norm: nn.Module, x: torch.Tensor, detach_weights: bool) -> torch.Tensor:
+    """`norm(x)`; a LayerNorm's affine weights detached with `detach_weights`."""
+    if detach_weights and isinstance(norm, nn.LayerNorm):
+        return F.layer_norm(x, norm.normalized_shape, _held(norm.weight, True),
+                            _held(norm.bias, True), norm.eps)
+    return norm(x)
 
 
 class ValueNet(nn.Module):

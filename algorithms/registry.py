@@ -62,14 +62,19 @@ def make_algorithm(
     seed: int = 0,
     precision: str = "float32",
     compile: bool = False,  # noqa: A002 (the setting's name everywhere: TrainConfig.compile)
+    optimizer: str = "adam",
+    weight_decay: float = 0.0,
 ) -> Algorithm:
     """Build an algorithm from its (resolved) config (the default config when None), training
-    in `precision` ("float32", or "bfloat16" mixed precision: `AgentBase.autocast`), each
+    in `precision` ("float32", or "bfloat16" mixed precision: `AgentBase.autocast`) with
+    `optimizer` (OPTIMIZERS; "adam" is what each reference uses) and `weight_decay`, each
     training step one compiled graph when `compile` (`AgentBase.set_compile`; COMPILABLE)."""
     module = algorithm_module(name)
     cls = module.ALGORITHM
     algorithm = cls(config if config is not None else module.Config(), spec, seed=seed)
     algorithm.set_precision(precision)
+    if (optimizer, weight_decay) != ("adam", 0.0):
+        algorithm.set_optimizer(optimizer, weight_decay)
     if compile:
         algorithm.set_compile(True)
     return algorithm  # type: ignore[no-any-return]

@@ -8,30 +8,34 @@ a later stage sees the parameters the earlier ones stepped (TD3-BC's actor stage
 critic its critic stage has just updated). Eager, that is autograd, `torch.optim.Adam` and
 `ema_update`. Compiled (`AgentBase.set_compile`), all the stages of a step are one
 torch.compile graph: the gradients come from `torch.func.grad_and_value` over each stage's
-optimised parameters, the Adam update and the averaging are written out in torch ops, so
-Inductor fuses them into a few loops, with no autograd engine, optimiser `step` or per-tensor
-Python in between, and one call's fixed cost (mostly dynamo's guard check) per step. What
-that buys against d3rlpy and against eager is measured by `didrive bench train`
-(docs/notes/baselines-q.md, "Round 4" and "Round 5").
+optimised parameters, each optimiser steps with torch's own Adam (`torch.optim.adam.adam`, the
+single-tensor form, which Inductor fuses into the loops around it), and the averaging follows,
+with no autograd engine, optimiser `step` or per-tensor Python in between. What that buys
+against d3rlpy and against eager is measured by `didrive bench train` (docs/notes/devices.md).
 
-The compiled step keeps its Adam state in the `torch.optim.Adam` objects' own state tensors
-(`exp_avg`, `exp_avg_sq`, `step`), updated in place: checkpoints have one format whichever way
-an agent trained, and a compiled agent resumes an eager one's checkpoint and vice versa. Its
-update is torch's Adam formula (tested: the same weights and moments as `torch.optim.Adam`).
-A stage whose losses (or an earlier stage's) are not all finite changes nothing (no weight,
-moment or counter) and the caller raises, as eager does before stepping that stage.
+The compiled step runs torch.optim.Adam and AdamW, any parameter groups and any of their
+settings (weight decay, decoupled or not, AMSGrad, maximize), reading each group's settings
+and learning rate at every call; other optimisers train eager. It keeps the optimisers' own
+state tensors (`exp_avg`, `exp_avg_sq`, `step`) and updates them in place: checkpoints have one
+format whichever way an agent trained, and a compiled agent resumes an eager one's checkpoint
+and vice versa. A stage whose losses (or an earlier stage's) are not all finite changes nothing
+(no weight, moment or counter) and the caller raises, as eager does before stepping that stage.
+A parameter that a stage's losses do not reach gets a zero gradient here, where torch.optim
+would skip it (its `.grad` stays None): under weight decay the two would differ, so every
+parameter of a stage's optimisers must take part in its losses (true of every algorithm here;
+the compiled-equals-eager tests under AdamW would show otherwise).
 """
 
 from __future__ import annotations
 
 import functools
-import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import torch
 from torch import nn
+from torch.optim.adam import adam as torch_adam
 
 from didrive.algorithms.compiling import compile_graph
 from didrive.algorithms.nets import clip_grad, ema_update
@@ -84,7 +88,7 @@ def eager_step(
             optimizer.zero_grad(set_to_none=True)
         sum(stage_losses.values()).backward()  # type: ignore[union-attr]
         for optimizer in chosen:
-            clip_grad(optimizer.param_groups[0]["params"], stage.max_grad_norm)
+            clip_grad(optimized_parameters(optimizer), stage.max_grad_norm)
             optimizer.step()
         for (target, online), tau in zip(stage.targets, stage.rates(), strict=True):
             ema_update(target, online, 1.0 - tau)
@@ -107,78 +111,101 @@ class _Call(nn.Module):
         return self.functions[index](*inputs)
 
 
-def adam_hyperparameters(optimizer: torch.optim.Optimizer) -> tuple[float, float, float]:
-    """(β1, β2, ε) of a plain Adam (one parameter group; no weight decay, AMSGrad or maximise),
-    the only kind the compiled step writes out; ValueError for anything else."""
-    if not isinstance(optimizer, torch.optim.Adam) or len(optimizer.param_groups) != 1:
-        raise ValueError("compile: the compiled step supports torch.optim.Adam with one "
-                         "parameter group")
-    group = optimizer.param_groups[0]
-    if group["weight_decay"] or group["amsgrad"] or group["maximize"]:
-        raise ValueError("compile: the compiled step supports Adam without weight decay, "
-                         "AMSGrad or maximize")
-    beta1, beta2 = group["betas"]
-    return float(beta1), float(beta2), float(group["eps"])
+def optimized_parameters(optimizer: torch.optim.Optimizer) -> list[torch.Tensor]:
+    """Every parameter the optimiser steps, over all its groups."""
+    return [param for group in optimizer.param_groups for param in group["params"]]
 
 
-def adam_state(optimizer: torch.optim.Optimizer) -> list[dict[str, torch.Tensor]]:
-    """The optimiser's state per parameter, created as `torch.optim.Adam` (fused) creates it on
-    its first step when it has none yet: a float32 0-d `step`, zero moments."""
-    states = []
-    for param in optimizer.param_groups[0]["params"]:
-        state = optimizer.state[param]
-        if not state:
-            state["step"] = torch.zeros((), dtype=torch.float32, device=param.device)
-            state["exp_avg"] = torch.zeros_like(param, memory_format=torch.preserve_format)
-            state["exp_avg_sq"] = torch.zeros_like(param, memory_format=torch.preserve_format)
-        states.append(state)
-    return states
+@dataclass(frozen=True)
+class AdamSettings:
+    """One parameter group's Adam settings but its learning rate (a graph constant each)."""
+
+    beta1: float
+    beta2: float
+    eps: float
+    weight_decay: float
+    amsgrad: bool
+    maximize: bool
+    decoupled_weight_decay: bool
+    """AdamW's weight decay, p <- p (1 - lr·λ), instead of Adam's λ p added to the gradient."""
+
+    @classmethod
+    def of(cls, group: Mapping[str, Any]) -> AdamSettings:
+        if group.get("differentiable"):
+            raise ValueError("compile: the compiled step does not run a differentiable Adam")
+        beta1, beta2 = group["betas"]
+        return cls(float(beta1), float(beta2), float(group["eps"]),
+                   float(group["weight_decay"]), bool(group["amsgrad"]),
+                   bool(group["maximize"]), bool(group.get("decoupled_weight_decay", False)))
 
 
-def adam_update(
-    param: torch.Tensor,
-    grad: torch.Tensor,
-    state: Mapping[str, torch.Tensor],
+def adam_settings(optimizer: torch.optim.Optimizer) -> list[AdamSettings]:
+    """The settings of each of the optimiser's groups; ValueError for an optimiser that is not
+    torch.optim.Adam or AdamW (AdamW is an Adam with decoupled weight decay)."""
+    if not isinstance(optimizer, torch.optim.Adam):
+        raise ValueError(f"compile: the compiled step runs torch.optim.Adam and AdamW, not "
+                         f"{type(optimizer).__name__}; train it with compile off")
+    return [AdamSettings.of(group) for group in optimizer.param_groups]
+
+
+def adam_state(optimizer: torch.optim.Optimizer) -> list[list[dict[str, torch.Tensor]]]:
+    """The optimiser's state per group and parameter, created where it has none yet as
+    torch.optim.Adam (fused) creates it on its first step: a float32 0-d `step` on the
+    parameter's device, zero moments (and the AMSGrad maximum where the group uses it)."""
+    groups = []
+    for group in optimizer.param_groups:
+        states = []
+        for param in group["params"]:
+            state = optimizer.state[param]
+            if not state:
+                state["step"] = torch.zeros((), dtype=torch.float32, device=param.device)
+                state["exp_avg"] = torch.zeros_like(param, memory_format=torch.preserve_format)
+                state["exp_avg_sq"] = torch.zeros_like(param, memory_format=torch.preserve_format)
+                if group["amsgrad"]:
+                    state["max_exp_avg_sq"] = torch.zeros_like(
+                        param, memory_format=torch.preserve_format)
+            states.append(state)
+        groups.append(states)
+    return groups
+
+
+def adam_where(
+    params: Sequence[torch.Tensor],
+    grads: list[torch.Tensor],
+    states: Sequence[Mapping[str, torch.Tensor]],
     lr: torch.Tensor,
-    hyper: tuple[float, float, float],
+    settings: AdamSettings,
     apply: torch.Tensor,
 ) -> None:
-    """torch's Adam step for one parameter, in place, where `apply` (a 0-d bool) is true:
-    m ← β1 m + (1-β1) g, v ← β2 v + (1-β2) g², p ← p - lr/(1-β1^t) · m / (√v/√(1-β2^t) + ε).
+    """torch's Adam step of one parameter group where `apply` (a 0-d bool) is true.
 
-    The bias corrections are computed as torch.optim.Adam computes them, in float64, as
-    exp(t·log β): Inductor inlines 0-d work into the loop over the parameter's elements, where
-    `β ** t` with a tensor t is a scalar libm `powf` per element and per correction, while the
-    float64 scalars are computed once and exp is vectorised anyway (IQL's update 11.2 -> 10.4
-    ms, TD3-BC's 8.8 -> 8.2, interleaved; docs/notes/baselines-q.md, "Round 5").
-    """
-    beta1, beta2, eps = hyper
-    step = state["step"] + 1.0
-    exp_avg = torch.lerp(state["exp_avg"], grad, 1.0 - beta1)
-    exp_avg_sq = state["exp_avg_sq"] * beta2 + (1.0 - beta2) * grad * grad
-    steps = step.double()
-    step_size = (lr / bias_correction(beta1, steps)).float()
-    correction_sqrt = bias_correction(beta2, steps).sqrt().float()
-    updated = param - step_size * (exp_avg / (exp_avg_sq.sqrt() / correction_sqrt + eps))
-    param.copy_(torch.where(apply, updated, param))
-    state["exp_avg"].copy_(torch.where(apply, exp_avg, state["exp_avg"]))
-    state["exp_avg_sq"].copy_(torch.where(apply, exp_avg_sq, state["exp_avg_sq"]))
-    state["step"].copy_(torch.where(apply, step, state["step"]))
-
-
-def bias_correction(beta: float, steps: torch.Tensor) -> torch.Tensor:
-    """1 - β^t for a float64 step count t, as exp(t·log β) (β = 0 gives 1, as 0^t does)."""
-    log_beta = math.log(beta) if beta > 0.0 else -math.inf
-    return 1.0 - torch.exp(steps * log_beta)
+    `torch.optim.adam.adam` updates in place and unconditionally, so it steps copies of the
+    parameters and state, and each original takes its copy's value where `apply` (Inductor
+    fuses the copies and the selects into the update's loop)."""
+    moments = ("exp_avg", "exp_avg_sq", *(("max_exp_avg_sq",) if settings.amsgrad else ()))
+    held = {"param": list(params)} | {key: [state[key] for state in states]
+                                      for key in (*moments, "step")}
+    stepped = {key: [tensor.clone() for tensor in tensors] for key, tensors in held.items()}
+    torch_adam(
+        stepped["param"], grads, stepped["exp_avg"], stepped["exp_avg_sq"],
+        stepped.get("max_exp_avg_sq", []), stepped["step"],
+        foreach=False, capturable=False, lr=lr, beta1=settings.beta1, beta2=settings.beta2,
+        eps=settings.eps, weight_decay=settings.weight_decay, amsgrad=settings.amsgrad,
+        maximize=settings.maximize, decoupled_weight_decay=settings.decoupled_weight_decay,
+    )
+    for key, originals in held.items():
+        for original, new in zip(originals, stepped[key], strict=True):
+            original.copy_(torch.where(apply, new, original))
 
 
 class CompiledStep:
     """The stages of one kind of step as a compiled graph (`run`).
 
     Everything the graph reads or writes is passed to it on every call (the networks as a
-    module, the parameters, the optimisers' current state tensors): nothing is captured, so
-    one graph serves every agent of a configuration, and a checkpoint loaded into the
-    optimisers (which replaces their state tensors) is what the next step updates.
+    module, the parameters, the optimisers' settings, learning rates and current state
+    tensors): nothing is captured, so one graph serves every agent of a configuration, and a
+    checkpoint loaded into the optimisers (which replaces their state tensors) is what the next
+    step updates.
     """
 
     def __init__(
@@ -190,22 +217,21 @@ class CompiledStep:
         self.module = _Call(nets, [stage.loss_function for stage in stages])
         names = {param: name for name, param in self.module.named_parameters()}
         self.optimizers = [[optimizers[name] for name in stage.optimizers] for stage in stages]
-        self.names = [[[names[param] for param in opt.param_groups[0]["params"]]
+        self.names = [[[[names[param] for param in group["params"]] for group in opt.param_groups]
                        for opt in chosen] for chosen in self.optimizers]
-        self.hyper = [[adam_hyperparameters(opt) for opt in chosen] for chosen in self.optimizers]
         self.graph = _shared_graph()
 
     def run(self, stages: Sequence[Stage]) -> tuple[Losses, torch.Tensor]:
         """(losses, diagnostics) of all stages and whether all losses were finite (a stage
-        after a non-finite one changed nothing); the learning rates are read from the
-        optimisers' `param_groups` (schedules); inputs, targets and τ from this call's
+        after a non-finite one changed nothing); the optimisers' settings and learning rates
+        are read from their `param_groups` (schedules); inputs, targets and τ from this call's
         `stages` (the same loss functions and optimisers as the ones it was built from)."""
         arguments = [
-            (names, [list(opt.param_groups[0]["params"]) for opt in chosen],
-             [adam_state(opt) for opt in chosen], hyper, learning_rates(chosen),
-             list(stage.targets), stage.rates(), stage.max_grad_norm, stage.inputs)
-            for names, chosen, hyper, stage in zip(
-                self.names, self.optimizers, self.hyper, stages, strict=True)
+            (names, [[list(group["params"]) for group in opt.param_groups] for opt in chosen],
+             [adam_state(opt) for opt in chosen], [adam_settings(opt) for opt in chosen],
+             [learning_rates(opt) for opt in chosen], list(stage.targets), stage.rates(),
+             stage.max_grad_norm, stage.inputs)
+            for names, chosen, stage in zip(self.names, self.optimizers, stages, strict=True)
         ]
         with torch.no_grad(), torch._dynamo.config.patch(recompile_limit=GRAPHS):
             losses, extra, finite = self.graph(self.module, arguments)
@@ -226,26 +252,28 @@ def _shared_graph() -> Callable[..., Any]:
 
 def _step(module: _Call, stages: list[tuple[Any, ...]]) -> Any:
     """The traced step: per stage, the gradients of its losses' sum w.r.t. its optimised
-    parameters, Adam per parameter where its and every earlier stage's losses are finite, then
-    its targets' averaging."""
+    parameters, each optimiser's Adam per group where its and every earlier stage's losses are
+    finite, then its targets' averaging."""
     losses: dict[str, torch.Tensor] = {}
     extra: dict[str, torch.Tensor] = {}
     finite = torch.ones((), dtype=torch.bool)
     for index, stage in enumerate(stages):
-        names, params, states, hyper, lrs, targets, rates, max_grad_norm, inputs = stage
-        trained = {name: param for group_names, group in zip(names, params, strict=True)
+        names, params, states, settings, lrs, targets, rates, max_grad_norm, inputs = stage
+        trained = {name: param
+                   for optimizer_names, optimizer_params in zip(names, params, strict=True)
+                   for group_names, group in zip(optimizer_names, optimizer_params, strict=True)
                    for name, param in zip(group_names, group, strict=True)}
         grads, (stage_losses, stage_extra) = _gradients(module, index, trained, inputs)
         finite = finite & torch.stack([torch.isfinite(loss)
                                        for loss in stage_losses.values()]).all()
-        for group, (group_names, group_params, group_states) in enumerate(
-            zip(names, params, states, strict=True)
-        ):
-            group_grads = [grads[name] for name in group_names]
+        for optimizer_names, *optimizer in zip(names, params, states, settings, lrs, strict=True):
+            optimizer_grads = [[grads[name] for name in group] for group in optimizer_names]
             if max_grad_norm is not None:
-                group_grads = _clipped(group_grads, max_grad_norm)
-            for param, grad, state in zip(group_params, group_grads, group_states, strict=True):
-                adam_update(param, grad, state, lrs[group], hyper[group], finite)
+                optimizer_grads = _clipped(optimizer_grads, max_grad_norm)
+            for group_params, group_states, group_settings, lr, group_grads in zip(
+                *optimizer, optimizer_grads, strict=True
+            ):
+                adam_where(group_params, group_grads, group_states, lr, group_settings, finite)
         for (target, online), tau in zip(targets, rates, strict=True):
             _average(target, online, tau, finite)
         losses |= stage_losses
@@ -266,12 +294,13 @@ def _gradients(
     return grads, aux
 
 
-def _clipped(grads: list[torch.Tensor], max_norm: float) -> list[torch.Tensor]:
-    """`torch.nn.utils.clip_grad_norm_`'s arithmetic: scale by min(1, max_norm / (‖g‖ + 1e-6))
-    with ‖g‖ the 2-norm of all the gradients together."""
-    total = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+def _clipped(grads: list[list[torch.Tensor]], max_norm: float) -> list[list[torch.Tensor]]:
+    """`torch.nn.utils.clip_grad_norm_`'s arithmetic over all of an optimiser's groups: scale
+    by min(1, max_norm / (‖g‖ + 1e-6)) with ‖g‖ the 2-norm of all the gradients together."""
+    total = torch.linalg.vector_norm(torch.stack(
+        [torch.linalg.vector_norm(grad) for group in grads for grad in group]))
     scale = torch.clamp(max_norm / (total + 1e-6), max=1.0)
-    return [g * scale for g in grads]
+    return [[grad * scale for grad in group] for group in grads]
 
 
 def _average(target: nn.Module, online: nn.Module, tau: float, apply: torch.Tensor) -> None:
@@ -283,8 +312,8 @@ def _average(target: nn.Module, online: nn.Module, tau: float, apply: torch.Tens
         target_buffer.copy_(online_buffer)
 
 
-def learning_rates(optimizers: Sequence[torch.optim.Optimizer]) -> torch.Tensor:
-    """The optimisers' current learning rates as one float64 tensor, as exact as the Python
-    floats torch.optim uses (schedules set `param_groups`)."""
-    return torch.tensor([float(opt.param_groups[0]["lr"]) for opt in optimizers],
+def learning_rates(optimizer: torch.optim.Optimizer) -> torch.Tensor:
+    """The optimiser's current learning rate per group as one float64 tensor, as exact as the
+    Python floats torch.optim uses (schedules set `param_groups`)."""
+    return torch.tensor([float(group["lr"]) for group in optimizer.param_groups],
                         dtype=torch.float64)

@@ -20,7 +20,7 @@ import json
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +28,13 @@ import numpy as np
 import torch
 import yaml
 
-from didrive.algorithms.base import Algorithm, NonFiniteLossError, Spec, check_precision
+from didrive.algorithms.base import (
+    Algorithm,
+    NonFiniteLossError,
+    Spec,
+    check_optimizer,
+    check_precision,
+)
 from didrive.algorithms.checkpoint import save_checkpoint
 from didrive.algorithms.config import to_dict
 from didrive.algorithms.devices import check_device_name, resolve_device
@@ -99,6 +105,12 @@ class TrainConfig:
     algorithm in `registry.COMPILABLE`): the same losses, gradients and Adam update, faster
     per update (figures in docs/notes), after up to a minute or two of compiling at the first
     update of each stage. Needs a C++ compiler."""
+    optimizer: str = "adam"
+    """The optimiser of every network (`algorithms.base.OPTIMIZERS`): "adam", what each
+    algorithm's reference uses, or "adamw" (decoupled weight decay); compiled steps run both."""
+    weight_decay: float = 0.0
+    """The optimisers' weight decay: L2 added to the gradient under "adam", decoupled under
+    "adamw" (torch.optim's meanings)."""
     device: str = "auto"
     """auto (the first CUDA device where there is one, else the CPU), cpu, cuda or cuda:N: the
     networks, optimiser state and minibatches live there (the dataset too where it fits,
@@ -131,6 +143,7 @@ class TrainConfig:
             if value < 1:
                 raise ValueError(f"{name.replace('_', '-')}: must be >= 1, got {value}")
         check_precision(self.precision)
+        check_optimizer(self.optimizer, self.weight_decay)
         check_device_name(self.device)
         if self.compile and not algorithm_module(self.algo).ALGORITHM.compilable:
             raise ValueError(f"compile: {self.algo}'s update has no compiled form (these have "
@@ -256,7 +269,8 @@ def train(
     reward_scale = resolve_reward_scale(config.reward_scale, dataset)
     transitions, spec = training_data(dataset, reward_scale)
     algorithm = make_algorithm(config.algo, spec, algorithm_config, seed=config.seed,
-                               precision=config.precision, compile=config.compile)
+                               precision=config.precision, compile=config.compile,
+                               optimizer=config.optimizer, weight_decay=config.weight_decay)
     facts = run_facts(config, algorithm_config)
     facts["reward_scale_applied"] = reward_scale
     batch_size = int(algorithm_config.batch_size)
@@ -351,6 +365,10 @@ def probe_diagnostics(transitions: Transitions, seed: int) -> Hook:
     return hook
 
 
+PERIODIC_EVAL_LOCKSTEP = 4
+"""Episodes a periodic evaluation decides for at once (in-process, one batched policy call)."""
+
+
 def periodic_evaluation(config: TrainConfig) -> Hook:
     """A hook running `eval_episodes` closed-loop episodes in-process every `eval_every` steps.
 
@@ -370,7 +388,7 @@ def periodic_evaluation(config: TrainConfig) -> Hook:
         episodes: int = config.eval_episodes
         seed: int = config.eval_seed
         max_steps: int = config.eval_max_steps
-        lockstep: int = 4
+        lockstep: int = PERIODIC_EVAL_LOCKSTEP
 
     def hook(step: int, algorithm: Algorithm, line: dict[str, float]) -> dict[str, float] | None:
         del line
@@ -534,6 +552,9 @@ def _comparable(facts: dict[str, Any]) -> dict[str, Any]:
 
 def check_same_run(stored: dict[str, Any], facts: dict[str, Any], path: Path) -> None:
     """Refuse to continue a run under other settings, naming the first field that differs."""
+    # A field added to TrainConfig after the stored run was trained: that run had its default.
+    defaults = {f.name: f.default for f in fields(TrainConfig) if f.default is not MISSING}
+    stored = {**stored, "train": {**defaults, **stored["train"]}}
     old, new = _comparable(stored), _comparable(facts)
     for key in sorted(set(old) | set(new)):
         if old.get(key) != new.get(key):

@@ -22,10 +22,12 @@ from didrive.algorithms.base import NonFiniteLossError, Spec
 from didrive.algorithms.config import with_overrides
 from didrive.algorithms.didrive import (
     STEERING,
+    AutogradGuidanceGradient,
     Config,
     DiDrive,
     GuidanceGradient,
     critic_actions,
+    guidance_gradient,
     guidance_loss,
     log_density_ratio,
     select_candidates,
@@ -127,10 +129,13 @@ def test_fast_paths_equal_the_reference_maths(guidance_repeat: int) -> None:
     {"cmcm.enabled": False, "rgse.enabled": False}, {"dice_enabled": False},
     {"guidance.net.hidden": [64]}, {"selection": "lcb", "guidance.action_repeat": 8},
     {"selection": "min"}, {"selection": "mean"},
-], ids=["ddpm", "ddim5", "plain", "row_a", "one_hidden", "lcb_repeat8", "min", "mean"])
+    {"guidance.net.layer_norm": True}, {"guidance.net.activation": "mish"},
+], ids=["ddpm", "ddim5", "plain", "row_a", "one_hidden", "lcb_repeat8", "min", "mean",
+        "guidance_layer_norm", "guidance_mish"])
 def test_fused_act_equals_the_reference_decision(overrides: dict) -> None:
-    """act (fused loop, tables, closed-form ∇g, cached per weights) vs act_reference (modules,
-    Diffusion.sample with autograd ∇g), same generator state: measured max |Δ| ≤ 5e-6."""
+    """act (fused loop, tables, closed-form ∇g, or autograd's for a guidance net the closed
+    form does not cover, cached per weights) vs act_reference (modules, Diffusion.sample with
+    autograd ∇g), same generator state: measured max |Δ| ≤ 5e-6."""
     torch.manual_seed(1)
     agent = DiDrive(small_config(**overrides), toy_spec())
     obs = 3 * torch.randn(4, 307)
@@ -149,6 +154,25 @@ def test_fused_act_equals_the_reference_decision(overrides: dict) -> None:
     fused = agent.act(obs)
     agent.generator.set_state(state)
     torch.testing.assert_close(fused, agent.act_reference(obs), atol=2e-5, rtol=0)
+
+
+def test_a_guidance_net_beyond_the_closed_form_trains_and_steers() -> None:
+    """A guidance net with LayerNorm and GELU: 3DICE's stage 2 trains it, the ∇g diagnostic
+    and the steering probe go through autograd's gradient (`guidance_gradient`), and a
+    compiled decision, which needs the closed form, is refused in one line at the config."""
+    net = {"guidance.net.layer_norm": True, "guidance.net.activation": "gelu"}
+    agent = DiDrive(small_config(**net, pretrain_steps=1), toy_spec())
+    assert isinstance(guidance_gradient(agent.nets["guidance_ema"], agent.config.guidance.net,
+                                        307, 15), AutogradGuidanceGradient)
+    task = multimodal_bandit(n=256)
+    for _ in range(3):
+        out = agent.update(task.transitions.sample(32, agent.generator))
+    assert math.isfinite(out["guidance_grad_norm"]) and out["guidance_grad_norm"] > 0.0
+    steering = agent.steering(3 * torch.randn(4, 307))
+    assert steering["guidance_shift"].shape == (4,)
+    assert bool((steering["guidance_shift"] > 0).all())
+    with pytest.raises(ValueError, match="inference_compile: the compiled decision needs"):
+        small_config(**net, inference_compile=True)
 
 
 @pytest.mark.parametrize("overrides", [{}, {"cmcm.enabled": False, "rgse.enabled": False}],
@@ -524,3 +548,10 @@ def test_bench_policy_reports_every_figure(capsys) -> None:
     assert min(report["batched_ms_per_state"].values()) > 0
     assert set(report["train_steps_per_s_bf16"]) == {"stage1", "stage2"}
     assert min(report["train_steps_per_s_bf16"].values()) > 0
+    # the matmul floor: ~0.63 GFLOP a decision (docs/notes/didrive.md: denoiser 307 M,
+    # guidance 252 M, critics 67 M) at this thread's best rate of the dominant shape
+    assert 0.5 < report["matmul_gflop_per_decision"] < 0.8, report["matmul_gflop_per_decision"]
+    assert report["matmul_floor_ms"] == pytest.approx(
+        report["matmul_gflop_per_decision"] / report["gemm_gflop_per_s"] * 1e3, rel=1e-2)
+    assert report["floor_ratio"] == pytest.approx(
+        report["latency_ms_median"] / report["matmul_floor_ms"], rel=1e-2)

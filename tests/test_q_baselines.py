@@ -126,24 +126,15 @@ def test_iql_cosine_schedule_matches_torch() -> None:
         sched.step()
 
 
-def test_cql_q_many_equals_the_ensemble_forward() -> None:
-    torch.manual_seed(0)
-    critic = cql.CriticEnsemble(7, 2, members=2, config=cql.DEEP)
-    obs, actions = torch.randn(5, 7), torch.rand(5, 4, 2) * 2 - 1
-    fast = cql.q_many(critic, critic.state_part(obs), actions)
-    slow = critic(obs.repeat_interleave(4, 0), actions.reshape(20, 2)).view(2, 5, 4)
-    torch.testing.assert_close(fast, slow)
-    torch.testing.assert_close(
-        cql.q_many(critic, critic.state_part(obs), actions, detach=True), slow
-    )
-
-
+@pytest.mark.parametrize("chunk_rows", [None, 10])
 @pytest.mark.parametrize("layer_norm", [False, True])
-def test_cql_q_many_chunked_gradients_equal_autograd(
-    monkeypatch: pytest.MonkeyPatch, layer_norm: bool
+def test_q_of_actions_is_the_ensemble_forward_on_every_pair(
+    layer_norm: bool, chunk_rows: int | None
 ) -> None:
-    """The hand-written ReLU backward (and the autograd path with LayerNorm), several chunks."""
-    monkeypatch.setattr(cql, "CHUNK_ROWS", 10)  # 5 states -> 2 actions per chunk, 5 chunks
+    """CQL's Q of 3N + 1 actions per state (`CriticEnsemble.q_of_actions`, layer 1's state part
+    shared by a state's actions, whole or in chunks: 10 rows are 2 actions of the 5 states):
+    the values and gradients of the plain forward on every (state, action) pair; with detached
+    weights the gradient reaches the actions only."""
     torch.manual_seed(0)
     config = dataclasses.replace(cql.DEEP, layer_norm=layer_norm)
     critic = cql.CriticEnsemble(7, 2, members=2, config=config).double()
@@ -151,56 +142,27 @@ def test_cql_q_many_chunked_gradients_equal_autograd(
     actions = (torch.rand(5, 9, 2, dtype=torch.double) * 2 - 1).requires_grad_()
 
     def grads(q_fn):
-        critic.zero_grad()
+        critic.zero_grad(set_to_none=True)
         actions.grad = None
         q = q_fn()
         q.logsumexp(-1).pow(2).sum().backward()
         return [q.detach(), actions.grad.clone()] + [p.grad.clone() for p in critic.parameters()]
 
-    fast = grads(lambda: cql.q_many(critic, critic.state_part(obs), actions))
-    slow = grads(
+    shared = grads(lambda: critic.q_of_actions(critic.state_part(obs), actions,
+                                               chunk_rows=chunk_rows))
+    plain = grads(
         lambda: critic(obs.repeat_interleave(9, 0), actions.reshape(45, 2)).view(2, 5, 9)
     )
-    for a, b in zip(fast, slow, strict=True):
+    for a, b in zip(shared, plain, strict=True):
         torch.testing.assert_close(a, b)
     critic.zero_grad(set_to_none=True)
     actions.grad = None
-    detached = cql.q_many(critic, critic.state_part(obs).detach(), actions, detach=True)
+    detached = critic.q_of_actions(critic.state_part(obs).detach(), actions,
+                                   detach_weights=True, chunk_rows=chunk_rows)
+    torch.testing.assert_close(detached.detach(), plain[0])
     detached.logsumexp(-1).pow(2).sum().backward()
-    torch.testing.assert_close(actions.grad, slow[1])
+    torch.testing.assert_close(actions.grad, plain[1])
     assert all(p.grad is None for p in critic.parameters())
-
-
-def test_cql_q_many_backward_under_bf16_autocast() -> None:
-    """Mixed precision through the hand-written backward (custom_fwd/custom_bwd): float32
-    gradients of the float32 weights and actions, as close to the float32 ones as autograd's
-    own bf16 gradients are (measured: action gradients 8–9 % off, weights 0.2–2.4 %)."""
-    torch.manual_seed(0)
-    critic = cql.CriticEnsemble(7, 2, members=2, config=cql.DEEP)
-    obs = torch.randn(16, 7)
-    actions = (torch.rand(16, 9, 2) * 2 - 1).requires_grad_()
-
-    def grads(mixed: bool, fast: bool) -> list[torch.Tensor]:
-        critic.zero_grad(set_to_none=True)
-        actions.grad = None
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=mixed):
-            if fast:
-                q = cql.q_many(critic, critic.state_part(obs), actions)
-            else:
-                q = critic(obs.repeat_interleave(9, 0), actions.reshape(-1, 2)).view(2, 16, 9)
-            loss = q.logsumexp(-1).pow(2).sum()
-        assert q.dtype == torch.float32
-        loss.backward()
-        return [actions.grad.clone()] + [p.grad.clone() for p in critic.parameters()]
-
-    exact = grads(False, False)
-    for reference, fast, autograd in zip(exact, grads(True, True), grads(True, False),
-                                         strict=True):
-        assert fast.dtype == torch.float32
-        assert not torch.equal(reference, fast), "autocast changed nothing"
-        error = float((fast - reference).norm() / reference.norm())
-        autograd_error = float((autograd - reference).norm() / reference.norm())
-        assert error < 1.5 * autograd_error + 0.01, (error, autograd_error)
 
 
 def test_cql_deterministic_backup_changes_only_the_td_target() -> None:
@@ -264,23 +226,32 @@ def test_same_seed_same_losses_and_actions(name: str) -> None:
     assert np.isfinite([v for step in runs[0][0] for v in step.values()]).all()
 
 
-@pytest.mark.parametrize(("name", "precision"), [
-    ("iql", "float32"), ("cql", "float32"), ("td3_bc", "float32"), ("optidice", "float32"),
-    ("iql", "bfloat16"),
+@pytest.mark.parametrize(("name", "precision", "optimizer"), [
+    ("iql", "float32", ("adam", 0.0)), ("cql", "float32", ("adam", 0.0)),
+    ("td3_bc", "float32", ("adam", 0.0)), ("optidice", "float32", ("adam", 0.0)),
+    ("iql", "bfloat16", ("adam", 0.0)),
+    ("td3_bc", "float32", ("adamw", 0.1)), ("optidice", "float32", ("adamw", 0.1)),
 ])
-def test_compiled_update_is_the_eager_update(name: str, precision: str) -> None:
-    """compile=true runs each training step as one torch.compile graph (gradients, Adam,
-    target averaging) and must change nothing but speed: from one seed, the same losses and
-    weights as eager over four updates (TD3-BC's actor step runs on the 2nd and 4th, OptiDICE's
-    policy trains from the 3rd), the same generator; a compiled agent that loads a checkpoint
-    continues exactly like the eager one. In bf16 the two round the bf16 gradients differently,
-    and Adam's first steps (±lr where a gradient is near 0) then move single weights apart by
-    up to 2·lr (measured 2e-3), so there only the losses are compared, to 1e-3."""
+def test_compiled_update_is_the_eager_update(
+    name: str, precision: str, optimizer: tuple[str, float]
+) -> None:
+    """compile=true runs each training step as one torch.compile graph (gradients, torch's
+    Adam, target averaging) and must change nothing but speed: from one seed, the same losses
+    and weights as eager over four updates (TD3-BC's actor step runs on the 2nd and 4th,
+    OptiDICE's policy trains from the 3rd), the same generator; a compiled agent that loads a
+    checkpoint continues exactly like the eager one. Also with AdamW's weight decay
+    (`set_optimizer`). In bf16 the two round the bf16 gradients differently, and Adam's first
+    steps (±lr where a gradient is near 0) then move single weights apart by up to 2·lr
+    (measured 2e-3), so there only the losses are compared, to 1e-3. Adam's L2 term is tested
+    on `Grouped`: Inductor rounds g + λp one ulp apart from eager, which those first steps
+    amplify in the same way."""
     tolerance = {"rel": 1e-4, "abs": 1e-5} if precision == "float32" else {"rel": 1e-3, "abs": 1e-5}
     task = point_mass()
     config = make_config(name, overrides=OVERRIDES[name])
     spec = unnormalised(task)
-    eager, compiled = (make_algorithm(name, spec, config, precision=precision, compile=flag)
+    kind, weight_decay = optimizer
+    eager, compiled = (make_algorithm(name, spec, config, precision=precision, compile=flag,
+                                      optimizer=kind, weight_decay=weight_decay)
                        for flag in (False, True))
     generator = torch.Generator().manual_seed(3)
     for _ in range(4):
@@ -293,7 +264,8 @@ def test_compiled_update_is_the_eager_update(name: str, precision: str) -> None:
     assert torch.equal(eager.generator.get_state(), compiled.generator.get_state())
     # A second compiled agent shares the first one's graph but must train its own weights
     # (the second of its updates shows whether the first one stepped the right tensors).
-    resumed = make_algorithm(name, spec, config, precision=precision, compile=True)
+    resumed = make_algorithm(name, spec, config, precision=precision, compile=True,
+                             optimizer=kind, weight_decay=weight_decay)
     resumed.load_state_dict(copy.deepcopy(eager.state_dict()))  # as from a checkpoint file
     for _ in range(2):
         batch = task.transitions.sample(config.batch_size, generator)
@@ -379,6 +351,62 @@ def test_a_later_stage_sees_the_earlier_stage_stepped(compiled: bool) -> None:
             assert torch.equal(agent.optimizers["b"].state_dict()["state"][index][field_], value)
 
 
+class Grouped(AgentBase):
+    """Two scalars in one optimiser with two parameter groups of their own settings, pulled
+    to 1 and -1: the compiled step must step each group with its own learning rate, weight
+    decay and AMSGrad maximum, as torch.optim does (to float32 rounding: Inductor may fuse
+    Adam's L2 term g + λp into one multiply-add, measured 7e-6 relative after 4 steps)."""
+
+    name = "grouped"
+    compilable = True
+
+    def __init__(self, optimizer: type[torch.optim.Optimizer]) -> None:
+        super().__init__(None, Spec(obs_dim=307, act_dim=2))
+        self.nets.update({"a": Scalar(0.0), "b": Scalar(0.5)})
+        self.optimizers = {"both": optimizer([
+            {"params": self.nets["a"].parameters(), "lr": 0.1, "weight_decay": 0.5},
+            {"params": self.nets["b"].parameters(), "lr": 0.03, "amsgrad": True},
+        ], lr=0.01)}
+
+    def pull(self, scale: torch.Tensor):
+        a, b = self.nets["a"].value, self.nets["b"].value
+        return {"a_loss": (a - 1.0).pow(2) * scale, "b_loss": (b + 1.0).pow(2) * scale}, {}
+
+    def step(self, scale: float) -> None:
+        self.optimise(Stage(self.pull, (torch.tensor(scale),), ("both",), max_grad_norm=0.5))
+        self.updates += 1
+
+
+@pytest.mark.parametrize("optimizer", [torch.optim.Adam, torch.optim.AdamW])
+def test_compiled_step_runs_each_parameter_group_with_its_own_settings(optimizer) -> None:
+    eager, compiled = Grouped(optimizer), Grouped(optimizer)
+    compiled.set_compile(True)
+    for scale in (1.0, 3.0, 0.2, 0.2):  # the AMSGrad maximum keeps the large second moment
+        eager.step(scale)
+        compiled.step(scale)
+    for key in ("a", "b"):
+        assert compiled.nets[key].value.item() == pytest.approx(
+            eager.nets[key].value.item(), rel=1e-5), key
+    for (index, state), (_, expected) in zip(compiled.optimizers["both"].state_dict()["state"]
+                                             .items(), eager.optimizers["both"].state_dict()
+                                             ["state"].items(), strict=True):
+        assert set(state) == set(expected), index
+        for field_, value in expected.items():
+            assert torch.allclose(state[field_].float(), value.float(), rtol=1e-5), field_
+    assert eager.nets["b"].value.item() != pytest.approx(0.5)  # both groups moved
+
+
+def test_compile_refuses_an_optimiser_it_cannot_run() -> None:
+    """The compiled step runs Adam and AdamW: anything else is refused when compile is set,
+    in one line naming the optimiser, before any update."""
+    agent = TwoStages()
+    agent.optimizers["a"] = torch.optim.SGD(agent.nets["a"].parameters(), lr=0.1)
+    with pytest.raises(ValueError, match="AdamW, not SGD; train it with compile off"):
+        agent.set_compile(True)
+    agent.step(0.0)  # eager trains any torch.optim optimiser
+    assert agent.nets["a"].value.item() == pytest.approx(0.2, abs=1e-6)  # SGD: 0.1·2·(1-0)
+
+
 def test_compile_is_refused_where_it_cannot_run(monkeypatch) -> None:
     """An update without a compiled form, or no C++ compiler for Inductor: a one-line error
     when the algorithm is built, before any training."""
@@ -419,7 +447,8 @@ def test_bench_train_cross_check_reports_every_variant(driving_dataset) -> None:
     stay close."""
     from didrive.platform.bench.train import CROSS_CHECKED, run_train_bench
 
-    report = run_train_bench(data=driving_dataset, steps=8, batch_sizes=(32,), speed_steps=0)
+    report = run_train_bench(data=driving_dataset, steps=8, batch_sizes=(32,), speed_steps=0,
+                             bf16=True)  # bf16 is timed by default only on CPUs with AMX
     for key in ("ratio_vs_d3rlpy", "ratio_vs_d3rlpy_eager", "ratio_vs_d3rlpy_bf16"):
         assert set(report[key]) == set(CROSS_CHECKED), key
     for name in CROSS_CHECKED:

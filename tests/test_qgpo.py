@@ -245,6 +245,26 @@ def test_energy_guidance_moves_samples_towards_the_best_mode(bandit) -> None:
     assert shares[1] > 1.5 * shares[0], shares
 
 
+def test_the_evaluator_acts_with_energy_guidance_as_act_does(bandit) -> None:
+    """Closed-loop evaluation decides under torch.inference_mode (LearnedPolicy); the energy's
+    gradient must still be taken there (it once raised "does not require grad" for every
+    QGPO episode), and give act's actions under no_grad from the same generator state."""
+    from didrive.platform.evaluate.episode import LearnedPolicy
+
+    task, agent, _ = bandit
+    states = np.repeat(task.observations[:2], 8, axis=0)
+    agent.config = replace(agent.config, guidance_scale=3.0)
+    try:
+        agent.generator.manual_seed(5)
+        with torch.no_grad():
+            expected = agent.act(torch.as_tensor(states)).numpy()
+        agent.generator.manual_seed(5)
+        acted = LearnedPolicy(agent).act_many(states)
+    finally:
+        agent.config = replace(agent.config, guidance_scale=1.0)
+    np.testing.assert_allclose(acted, expected, rtol=1e-6, atol=1e-6)
+
+
 @pytest.mark.slow
 def test_a_gaussian_actor_averages_the_modes(bandit) -> None:
     """The contrast: BC with a Gaussian puts its mean between the modes (measured (−0.01, 0.00))

@@ -230,3 +230,24 @@ def test_training_holds_the_observations_once_and_samples_the_same_minibatches(
             assert torch.equal(getattr(ours, name), getattr(theirs, name)), name
     full = transitions.next_observations  # every episode end included, not only sampled ones
     assert torch.equal(full, copied.next_observations)
+
+
+def test_a_run_stored_before_a_train_field_existed_resumes_with_that_fields_default(
+    tmp_path: Path,
+) -> None:
+    """A run trained before TrainConfig had `optimizer` and `weight_decay` had their defaults:
+    its resume is accepted, and a resume under another optimiser is still refused, naming it."""
+    import copy
+    import dataclasses
+
+    from didrive.platform.train import RunDirError, TrainConfig, check_same_run
+
+    train = dataclasses.asdict(TrainConfig(algo="iql", data="ds", out="run"))
+    facts = {"train": train, "algorithm": {"batch_size": 256}, "dataset_fingerprint": "abc"}
+    stored = copy.deepcopy(facts)
+    del stored["train"]["optimizer"], stored["train"]["weight_decay"]
+    check_same_run(stored, facts, tmp_path)
+    other = copy.deepcopy(facts)
+    other["train"]["optimizer"] = "adamw"
+    with pytest.raises(RunDirError, match=r"train\.optimizer='adam', this run has 'adamw'"):
+        check_same_run(stored, other, tmp_path)

@@ -17,7 +17,7 @@ from didrive.platform.commands import add_existing_arguments, device_help, exist
 def register(commands: Any, bench: Any) -> None:
     """Add `train` (no benchmarks)."""
     del bench
-    from didrive.algorithms.base import PRECISIONS
+    from didrive.algorithms.base import OPTIMIZERS, PRECISIONS
     from didrive.algorithms.registry import ALGORITHM_NAMES
     from didrive.platform.tracking import add_tracking_arguments
 
@@ -28,7 +28,8 @@ def register(commands: Any, bench: Any) -> None:
     train.add_argument("--data", help="dataset directory (manifest.json) or one .h5 shard")
     train.add_argument("--out", help="run directory (config.yaml, metrics.jsonl, checkpoints)")
     train.add_argument("--config", help="YAML file with algorithm settings")
-    add_train_config_arguments(train, train_flags(), choices={"precision": PRECISIONS},
+    choices = {"precision": PRECISIONS, "optimizer": tuple(OPTIMIZERS)}
+    add_train_config_arguments(train, train_flags(), choices=choices,
                                types={"reward_scale": reward_scale_arg})
     add_existing_arguments(train, "continue the run in --out from its latest step checkpoint "
                            "(the same command otherwise; the result equals an uninterrupted "
@@ -130,6 +131,8 @@ def train_flags() -> dict[str, str | None]:
         "precision": "bfloat16: mixed-precision training (bf16 matmuls, float32 weights)",
         "compile": f"each training step one torch.compile graph ({', '.join(COMPILABLE)}; same "
                    "maths, faster updates after a first-update compile)",
+        "optimizer": "each algorithm's reference trains with adam",
+        "weight_decay": "L2 under adam, decoupled under adamw",
         "device": device_help("training"),
         "eval_every": "closed-loop evaluation every N updates (eval/* learning curves)",
         "eval_episodes": None,
