@@ -69,14 +69,34 @@ def dataset_fingerprint(path: Path) -> str:
     return digest.hexdigest()[:16]
 
 
+def _cpuinfo() -> list[str] | None:
+    """The lines of /proc/cpuinfo; None where it is not readable."""
+    try:
+        return Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return None
+
+
+def cpu_has_amx() -> bool:
+    """True where the CPU reports AMX bf16 tiles (/proc/cpuinfo's amx_bf16 flag): the CPUs on
+    which bf16 mixed precision is fast; elsewhere it runs at a tenth of float32's speed."""
+    lines = _cpuinfo() or []
+    return any(line.startswith("flags") and "amx_bf16" in line.split() for line in lines)
+
+
 def machine() -> str:
     """The CPU model and core count, for benchmark reports (speeds differ between the Intel
     hosts with AMX and the AMD hosts without); "unknown" where /proc/cpuinfo is not readable."""
     import os
 
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-    except OSError:
+    lines = _cpuinfo()
+    if lines is None:
         return "unknown"
     names = [line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")]
     return f"{names[0] if names else 'unknown CPU'}, {os.cpu_count()} cores"
+
+
+def cpu_model(machine: str) -> str:
+    """`machine()`'s CPU model without the core count: "AMD EPYC, 2 cores" -> "AMD EPYC"
+    (per-process figures do not depend on how many cores the host has)."""
+    return machine.rsplit(", ", 1)[0] if machine.endswith(" cores") else machine

@@ -17,6 +17,11 @@ median and p90 over `repeats` decisions after a warm-up, for
 The variants are timed interleaved (one call of each per round), so the min / median / p90 of
 each come from the same stretch of machine load; the load average before and after is reported.
 
+Matmul floor: the decision's matmul FLOPs (torch's FlopCounterMode on the eager decision, the
+same maths) at the best rate this thread runs its dominant shape, (candidates, 256) @ (256,
+256) (`bench train`'s `gemm_rate`): no implementation's decision takes less, and
+`floor_ratio` is the guided median over it (target at most FLOOR_TARGET).
+
 Batched: per-state time of one `act` call on BATCHED_STATES states, float32 against
 `inference_dtype=bfloat16` (interleaved).
 
@@ -72,6 +77,20 @@ def _latency(variants: dict[str, Any], obs: torch.Tensor, repeats: int) -> dict[
     return out
 
 
+FLOOR_TARGET = 2.0
+"""The guided decision's median may take at most this many times its matmul floor."""
+
+
+def matmul_floor_ms(agent: DiDrive, obs: torch.Tensor) -> tuple[float, float, float]:
+    """(floor in ms, matmul GFLOP per decision, GFLOP/s of the dominant shape) of one
+    decision of `agent` on `obs`."""
+    from didrive.platform.bench.train import gemm_rate, matmul_flops
+
+    flops = matmul_flops(lambda: agent.act(obs), calls=1)
+    rate = gemm_rate(agent.config.candidates)
+    return flops / (rate * 1e9) * 1e3, flops / 1e9, rate
+
+
 PAPER_DECISION = Config(selection="mean")
 """The decision the latency figures time: the paper's, 32 guided candidates and the 16-critic
 argmax (the default selection, "first", skips the critics)."""
@@ -113,6 +132,8 @@ def run_policy_bench(
     }
     latency = _latency(variants, obs, repeats)
     load_after = os.getloadavg()[0]
+    floor_ms, decision_gflop, gemm_gflops = matmul_floor_ms(agent, obs)
+    floor_ratio = latency["guided"]["median"] / floor_ms
     half = DiDrive(with_overrides(PAPER_DECISION, {"pretrain_steps": 0,
                                              "inference_dtype": "bfloat16"}), spec, seed=seed)
     many = _observations(BATCHED_STATES, generator)
@@ -147,6 +168,11 @@ def run_policy_bench(
         **{f"latency_ms_median_{name}": round(v["median"], 3)
            for name, v in latency.items() if name != "guided"},
         "target_latency_ms": 10.0,
+        "matmul_floor_ms": round(floor_ms, 3),
+        "matmul_gflop_per_decision": round(decision_gflop, 4),
+        "gemm_gflop_per_s": round(gemm_gflops, 1),
+        "floor_ratio": round(floor_ratio, 2),
+        "floor_target": FLOOR_TARGET,
         "compile_s": round(compile_s, 1),
         "batched_states": BATCHED_STATES,
         "batched_ms_per_state": {k: round(v, 3) for k, v in batched.items()},
@@ -171,6 +197,10 @@ def run_policy_bench(
         f"  (guided = inference_compile=true, compiled in {compile_s:.1f} s before timing; "
         "the others run eagerly)",
         f"  target median <= 10 ms: {'met' if latency['guided']['median'] <= 10 else 'NOT met'}",
+        f"  matmul floor {floor_ms:.2f} ms ({decision_gflop:.3f} GFLOP per decision at "
+        f"{gemm_gflops:.0f} GFLOP/s, the best rate of ({report['candidates']}, 256) @ (256, "
+        f"256) here): guided median x{floor_ratio:.2f} of it (target <= x{FLOOR_TARGET:g}: "
+        f"{'met' if floor_ratio <= FLOOR_TARGET else 'NOT met'})",
         f"batched, {BATCHED_STATES} states per call (lockstep evaluation), per state: "
         + ", ".join(f"{name} {v:.2f} ms" for name, v in batched.items())
         + " (inference_dtype)",

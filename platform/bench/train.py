@@ -25,9 +25,11 @@ training step one compiled graph (`AgentBase.set_compile`; the headline `ratio_v
 arithmetic as d3rlpy's, compile time reported as `compile_s` and kept off the clock), float32
 eager (the default training loop: `ratio_vs_d3rlpy_eager`), and bf16 mixed precision
 (`AgentBase.autocast`: `ratio_vs_d3rlpy_bf16`, not like-for-like since d3rlpy trains in
-float32, so reported beside the headline, never in its place). The all-algorithm table has
-`steps_per_s_bf16` and, for the algorithms with a compiled update, `steps_per_s_compiled`
-twins.
+float32, so reported beside the headline, never in its place; timed by default only on CPUs
+with AMX, elsewhere it runs at a tenth of float32's rate). The all-algorithm table
+(steps/s of all seven at each batch size, with `speed_steps` > 0; it takes most of a full
+run's time, so the default is the cross-check alone) has `steps_per_s_bf16` and, for the
+algorithms with a compiled update, `steps_per_s_compiled` twins.
 
 d3rlpy is imported only here (a benchmark-only dependency).
 """
@@ -167,15 +169,16 @@ def timed_chunks(
 
 def cross_check(
     name: str, transitions: Transitions, spec: Any, d3_dataset: Any, steps: int, batch_size: int,
-    seed: int,
+    seed: int, bf16: bool = True,
 ) -> dict[str, Any]:
-    """Our VARIANTS against d3rlpy (float32), interleaved; all of ours draw the same
-    minibatches (one generator of the same seed each)."""
+    """Our VARIANTS (without `bf16` when it is False) against d3rlpy (float32), interleaved;
+    all of ours draw the same minibatches (one generator of the same seed each)."""
     config = make_config(name, overrides={"batch_size": batch_size, **LIKE_D3RLPY.get(name, {})})
+    variants = {k: v for k, v in VARIANTS.items() if bf16 or k != "bf16"}
     ours = {variant: make_algorithm(name, spec, config, seed=seed, precision=precision,
                                     compile=compile_steps)
-            for variant, (precision, compile_steps) in VARIANTS.items()}
-    generators = {variant: torch.Generator().manual_seed(seed) for variant in VARIANTS}
+            for variant, (precision, compile_steps) in variants.items()}
+    generators = {variant: torch.Generator().manual_seed(seed) for variant in variants}
     theirs = d3rlpy_algorithm(name, batch_size, spec)
     theirs.build_with_dataset(d3_dataset)
 
@@ -187,7 +190,7 @@ def cross_check(
 
         return step
 
-    steps_of = {variant: our_step(variant) for variant in VARIANTS}
+    steps_of = {variant: our_step(variant) for variant in variants}
     steps_of["d3rlpy"] = lambda: theirs.update(d3_dataset.sample_transition_batch(batch_size))
     started = time.perf_counter()
     steps_of["compiled"]()  # compiles the step graphs (TD3-BC's actor step on its 2nd update)
@@ -199,7 +202,7 @@ def cross_check(
     # torch's counter does not see inside them); the eager side then takes the two extra
     # updates the compiled one took, so that all of ours stay on the same minibatches.
     flops = {side: matmul_flops(steps_of[side]) for side in ("eager", "d3rlpy")}
-    for _ in range(2):
+    for _ in range(2 if bf16 else 0):
         steps_of["bf16"]()
     load_before = os.getloadavg()[0]
     seconds, cpu_seconds = timed_chunks(steps_of, steps)
@@ -309,14 +312,21 @@ def _synchronise(device: torch.device) -> None:
 
 
 def run_train_bench(
-    data: Path | None = None,
-    steps: int = 200,
-    batch_sizes: tuple[int, ...] = (256, 1024),
-    speed_steps: int = 10,
+    data: Path | None,
+    steps: int,
+    batch_sizes: tuple[int, ...],
+    speed_steps: int,
     seed: int = 0,
+    bf16: bool | None = None,
 ) -> dict[str, Any]:
-    """Lines for people and the figures for --json (see the module docstring)."""
+    """Lines for people and the figures for --json (see the module docstring). `bf16`: time
+    bf16 mixed precision too; None: where the CPU has AMX (`cpu_has_amx`), since elsewhere it
+    runs at about a tenth of float32's rate and would take most of the bench's time."""
     from didrive.data.export import to_d3rlpy
+    from didrive.platform.provenance import cpu_has_amx
+
+    if bf16 is None:
+        bf16 = cpu_has_amx()
 
     torch.set_num_threads(1)
     load = os.getloadavg()[0]
@@ -328,13 +338,16 @@ def run_train_bench(
         f"dataset {data or 'collected in-process (12 episodes)'}: {transitions.size:,} training "
         f"transitions; rewards x{REWARD_SCALE}; 1 thread; load average before {load:.2f}",
     ]
+    if not bf16:
+        lines.append("bf16 mixed precision not timed (the default where the CPU has no AMX "
+                     "bf16: there it runs at about a tenth of float32's rate; --bf16 times it)")
     cross: dict[str, Any] = {}
     ceiling = round(gemm_rate(batch_sizes[0]), 1)
     lines.append(f"matmul ceiling: ({batch_sizes[0]}, 256) @ (256, 256) runs at {ceiling:.0f} "
                  "GFLOP/s on this thread (best of 5)")
     for name in CROSS_CHECKED:
         cross[name] = result = cross_check(
-            name, transitions, spec, d3_dataset, steps, batch_sizes[0], seed
+            name, transitions, spec, d3_dataset, steps, batch_sizes[0], seed, bf16
         )
         # The ratio ours would reach if every matmul FLOP it does ran at the ceiling and
         # nothing else took any time (a bound for the 256-row shapes; CQL's 2,048-row chunks
@@ -342,20 +355,23 @@ def run_train_bench(
         result["ceiling_ratio"] = round(
             ceiling / result["d3rlpy_gflop_per_s"]
             * result["d3rlpy_gflop_per_update"] / result["gflop_per_update"], 2)
+        mixed = (f", {result['steps_per_s_bf16']:7.1f} bf16 mixed" if bf16 else "",
+                 f", bf16 x{result['ratio_bf16']:.2f}" if bf16 else "",
+                 f", bf16 {result['mean_q_data_bf16']:.3f}" if bf16 else "",
+                 f", {result['action_mse_bf16']:.4f}" if bf16 else "")
         lines.append(
             f"{name:7s} batch {batch_sizes[0]}: ours {result['steps_per_s']:7.1f} steps/s "
-            f"compiled ({result['steps_per_s_eager']:7.1f} eager, "
-            f"{result['steps_per_s_bf16']:7.1f} bf16 mixed), d3rlpy "
+            f"compiled ({result['steps_per_s_eager']:7.1f} eager{mixed[0]}), d3rlpy "
             f"{result['d3rlpy_steps_per_s']:7.1f} -> x{result['ratio']:.2f} (eager "
-            f"x{result['ratio_eager']:.2f}, bf16 x{result['ratio_bf16']:.2f}; CPU time "
+            f"x{result['ratio_eager']:.2f}{mixed[1]}; CPU time "
             f"x{result['cpu_ratio']:.2f}; compile {result['compile_s']:.0f} s; load "
             f"{result['load_average'][0]:.1f} -> {result['load_average'][1]:.1f})"
         )
         lines.append(
             f"{'':7s} after {steps} steps mean Q(s,a) {result['mean_q_data']:.3f} (eager "
-            f"{result['mean_q_data_eager']:.3f}, bf16 {result['mean_q_data_bf16']:.3f}) vs "
+            f"{result['mean_q_data_eager']:.3f}{mixed[2]}) vs "
             f"{result['d3rlpy_mean_q_data']:.3f}, action MSE {result['action_mse']:.4f} "
-            f"({result['action_mse_eager']:.4f}, {result['action_mse_bf16']:.4f}) vs "
+            f"({result['action_mse_eager']:.4f}{mixed[3]}) vs "
             f"{result['d3rlpy_action_mse']:.4f}"
         )
         lines.append(
@@ -378,14 +394,16 @@ def run_train_bench(
             str(size): round(speed(name, transitions, spec, size, speed_steps), 2)
             for size in batch_sizes
         }
-        mixed = {
-            str(size): round(speed(name, transitions, spec, size, speed_steps,
-                                   precision="bfloat16"), 2)
-            for size in batch_sizes
-        }
-        table[name], table_bf16[name] = rates, mixed
+        table[name] = rates
+        if bf16:
+            table_bf16[name] = {
+                str(size): round(speed(name, transitions, spec, size, speed_steps,
+                                       precision="bfloat16"), 2)
+                for size in batch_sizes
+            }
         lines.append(f"{name:13s} " + ", ".join(
-            f"batch {k}: {v:7.2f} steps/s (bf16 {mixed[k]:7.2f})" for k, v in rates.items()))
+            f"batch {k}: {v:7.2f} steps/s"
+            + (f" (bf16 {table_bf16[name][k]:7.2f})" if bf16 else "") for k, v in rates.items()))
         if algorithm_module(name).ALGORITHM.compilable:
             table_compiled[name] = fused = {
                 str(size): round(speed(name, transitions, spec, size, speed_steps,
@@ -417,7 +435,9 @@ def run_train_bench(
         "cpu_ratio_vs_d3rlpy": {name: cross[name]["cpu_ratio"] for name in CROSS_CHECKED},
         "matmul_ceiling_gflop_per_s": ceiling,
         "ceiling_ratio_vs_d3rlpy": {name: cross[name]["ceiling_ratio"] for name in CROSS_CHECKED},
-        "ratio_vs_d3rlpy_bf16": {name: cross[name]["ratio_bf16"] for name in CROSS_CHECKED},
+        "ratio_vs_d3rlpy_bf16": ({name: cross[name]["ratio_bf16"] for name in CROSS_CHECKED}
+                                 if bf16 else {}),
+        "bf16": bf16,
         "steps_per_s": table,
         "steps_per_s_bf16": table_bf16,
         "steps_per_s_compiled": table_compiled,

@@ -31,11 +31,17 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
         batch_sizes=parse_batch_sizes(args.batch_sizes),
         speed_steps=args.speed_steps,
         seed=args.seed,
+        bf16=args.bf16,
     )
     from didrive.platform.cli import emit_report
 
     emit_report(report, args.json)
     return 0
+
+
+HEADLINE_STEPS = 100
+"""Updates per side of the default cross-check: the headline (`ratio_vs_d3rlpy`) in a few
+minutes; the all-algorithm table, most of a full run's time, is opt-in (`--speed-steps`)."""
 
 
 def register(commands: Any, bench: Any) -> None:
@@ -47,12 +53,17 @@ def register(commands: Any, bench: Any) -> None:
         "steps/s of every algorithm",
     )
     kind.add_argument("--data", help="dataset directory (default: collect a small one)")
-    kind.add_argument("--steps", type=int, default=200, help="updates per cross-checked run")
+    kind.add_argument("--steps", type=int, default=HEADLINE_STEPS,
+                      help="updates per side of the cross-check (the headline ratios)")
     kind.add_argument("--batch-sizes", default="256,1024", help="first one is the cross-check's")
     kind.add_argument(
-        "--speed-steps", type=int, default=10,
-        help="timed updates per cell of the all-algorithm table (0: skip the table)",
+        "--speed-steps", type=int, default=0,
+        help="timed updates per cell of the all-algorithm table, which takes most of the "
+        "bench's time (default 0: the headline only; 10 is a full run)",
     )
+    kind.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
+                      help="time bf16 mixed precision too (default: where the CPU has AMX bf16; "
+                      "elsewhere it runs at about a tenth of float32's rate)")
     kind.add_argument("--seed", type=int, default=0)
     kind.add_argument("--json", action="store_true")
     kind.set_defaults(func=cmd_bench_train)
