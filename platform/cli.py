@@ -181,6 +181,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "bench_eval",
     "bench_steering",
     "bench_device",
+    "bench_throughput",
 )
 """Modules of didrive.platform.commands whose register(commands, bench) adds subcommands."""
 

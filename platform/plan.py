@@ -3,8 +3,10 @@
 `didrive pipeline --preset P --plan` and `didrive sweep FILE --plan` print, for each stage,
 the work it will do (collection: episodes and env steps; training: updates per method or trial
 at its batch size; evaluation: episodes × steps per cell), its CPU-hours at the throughputs in
-`MEASURED_THROUGHPUT`, and its wall time on this machine and on N nodes of each node type of a
-Ray cluster file (`sweeps/cluster.yaml`). Nothing starts: no Ray, no MLflow, no file written.
+`MEASURED_THROUGHPUT` (or in a file of figures that `didrive bench throughput` measured on the
+machine at hand: `--figures FILE`), and its wall time on this machine and on N nodes of each
+node type of a Ray cluster file (`sweeps/cluster.yaml`). Nothing starts: no Ray, no MLflow, no
+file written.
 
 Every rate is a measured figure with its source (the docs/notes file, the command that measured
 it, the machine). Where none was measured for a piece of work, the plan says "no measured
@@ -20,10 +22,11 @@ plan names it. How the stages spread over CPUs:
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -181,22 +184,139 @@ MEASURED_THROUGHPUT: dict[str, Throughput] = {
         _per_min(47.5), "decisions", _EVAL, _BENCH_EVAL, INTEL_AMX,
         "47.5 episodes/min with 2 workers together (1.91x one)"),
 }
-"""Rates measured with one torch thread per process, by key. Work with no entry here is
-reported as "no measured figure", never guessed."""
+"""Rates measured with one torch thread per process, by key: the built-in table, from the
+development hosts. Work with no entry here (or in `--figures`) is reported as "no measured
+figure", never guessed."""
+
+Figures = Mapping[str, Throughput]
+"""A table of measured rates by key (MEASURED_THROUGHPUT, or it overlaid with a file's)."""
 
 COLLECT_KEY = "collect/1-worker"
+COLLECT_PAIR_KEY = "collect/2-workers"
 SIMULATOR_KEY = "simulator/40"
-EVAL_KEY = "evaluate/didrive/lockstep4/float32/1-worker"
+EVAL_LOCKSTEP = 4
+"""The lockstep of the built-in evaluation figure (EVAL_KEY)."""
 
 
-def per_worker_efficiency(one: str, two: str) -> float:
-    """Share of one worker's rate each of two workers keeps (measured with 2 on 2 cores)."""
-    table = MEASURED_THROUGHPUT
-    return table[two].per_second / (2.0 * table[one].per_second)
+def evaluate_key(algo: str, lockstep: int, workers: int = 1) -> str:
+    """The key of `algo`'s closed-loop decisions/s in groups of `lockstep` episodes on
+    `workers` evaluator actors (float32, the algorithm's default config)."""
+    plural = "s" if workers > 1 else ""
+    return f"evaluate/{algo}/lockstep{lockstep}/float32/{workers}-worker{plural}"
 
 
-COLLECT_EFFICIENCY = per_worker_efficiency(COLLECT_KEY, "collect/2-workers")
-EVAL_EFFICIENCY = per_worker_efficiency(EVAL_KEY, "evaluate/didrive/lockstep4/float32/2-workers")
+EVAL_KEY = evaluate_key("didrive", EVAL_LOCKSTEP)
+
+
+def per_worker_efficiency(figures: Figures, one: str, two: str) -> float:
+    """Share of one worker's rate each of two workers keeps (measured with 2 on 2 cores), at
+    most 1: a measured gain above it is the noise of short timings, not planned on."""
+    return min(1.0, figures[two].per_second / (2.0 * figures[one].per_second))
+
+
+def collect_efficiency(figures: Figures) -> float:
+    return per_worker_efficiency(figures, COLLECT_KEY, COLLECT_PAIR_KEY)
+
+
+def eval_efficiency(figures: Figures, lockstep: int) -> float:
+    """From DiDrive's pair at `lockstep` where the table has it (the costliest policy: the one
+    whose evaluation dominates), else the built-in lockstep-4 pair."""
+    one, two = evaluate_key("didrive", lockstep), evaluate_key("didrive", lockstep, 2)
+    if one in figures and two in figures:
+        return per_worker_efficiency(figures, one, two)
+    return per_worker_efficiency(figures, EVAL_KEY, evaluate_key("didrive", EVAL_LOCKSTEP, 2))
+
+
+TRAIN_PAIR_KEYS = ("train/side-by-side/1-process", "train/side-by-side/2-processes")
+"""One training cell's updates/s alone and, summed, with two copies at once on two cores: the
+share of its rate each training keeps when the runs share a node (memory and cache)."""
+
+
+def train_efficiency(figures: Figures) -> float | None:
+    """Per-process share of the alone rate with 2 trainings side by side; None: unmeasured."""
+    one, two = TRAIN_PAIR_KEYS
+    if one in figures and two in figures:
+        return per_worker_efficiency(figures, one, two)
+    return None
+
+
+FIGURES_FORMAT = "didrive-throughput/1"
+"""The `format` of a figures file written by `didrive bench throughput --out`."""
+UNITS = ("env steps", "updates", "decisions")
+
+
+def figures_payload(figures: Mapping[str, Throughput], machine: str, command: str,
+                    measured_at: str) -> dict[str, Any]:
+    """A figures file's contents (`load_figures` reads it back)."""
+    return {"format": FIGURES_FORMAT, "machine": machine, "command": command,
+            "measured_at": measured_at,
+            "figures": {key: dataclasses.asdict(value) for key, value in figures.items()}}
+
+
+def load_figures(path: Path) -> dict[str, Throughput]:
+    """The figures of a `didrive bench throughput --out` file, checked: ValueError in one line
+    naming the file (and the key) for anything else."""
+    where = f"--figures {path}"
+    try:
+        raw = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{where}: no such file (write one with didrive bench throughput "
+                         "--out)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(f"{where}: not a readable JSON file ({error})") from None
+    if not isinstance(raw, dict) or raw.get("format") != FIGURES_FORMAT:
+        raise ValueError(f"{where}: not a figures file (format {FIGURES_FORMAT!r}, as didrive "
+                         "bench throughput --out writes)")
+    entries = raw.get("figures")
+    if not isinstance(entries, dict) or not entries:
+        raise ValueError(f"{where}: 'figures' must map keys to measured rates")
+    table = {}
+    names = {f.name for f in dataclasses.fields(Throughput)}
+    for key, entry in entries.items():
+        if not isinstance(entry, dict) or not {"per_second", "unit"} <= set(entry) \
+                or not set(entry) <= names:
+            raise ValueError(f"{where}: [{key}] must have per_second and unit (and only "
+                             f"{', '.join(sorted(names))})")
+        rate = entry["per_second"]
+        if isinstance(rate, bool) or not isinstance(rate, int | float) \
+                or not math.isfinite(rate) or rate <= 0:
+            raise ValueError(f"{where}: [{key}] per_second must be a number > 0, got {rate!r}")
+        if entry["unit"] not in UNITS:
+            raise ValueError(f"{where}: [{key}] unit must be one of {', '.join(UNITS)}, got "
+                             f"{entry['unit']!r}")
+        table[key] = Throughput(**{"source": str(path), "command": "", "machine": "",
+                                   **entry})
+    return table
+
+
+def committed_figures(machine: str) -> Path | None:
+    """The figures file shipped in `didrive.sweeps/figures` that was measured on this CPU
+    model (by `didrive bench throughput`), or None."""
+    import importlib.resources
+
+    from didrive.platform.provenance import cpu_model
+
+    folder = importlib.resources.files("didrive.sweeps") / "figures"
+    if not folder.is_dir():
+        return None
+    for entry in sorted(folder.iterdir(), key=lambda e: e.name):
+        if entry.name.endswith(".json"):
+            raw = json.loads(entry.read_text())
+            if cpu_model(str(raw.get("machine", ""))) == cpu_model(machine):
+                return Path(str(entry))
+    return None
+
+
+def figures_table(path: Path | None, machine: str = "") -> tuple[Figures, str]:
+    """The built-in table, overlaid with the figures of `path`, or without one of the file
+    committed for this machine's CPU model (`committed_figures`) where there is one."""
+    if path is None and machine:
+        path = committed_figures(machine)
+    if path is None:
+        return MEASURED_THROUGHPUT, ""
+    return {**MEASURED_THROUGHPUT, **load_figures(path)}, str(path)
+
+
 SWEEP_COLLECT_WORKERS = 2
 """A sweep collects its own dataset on min(2, CPUs) workers (platform/sweep.py `_dataset`)."""
 
@@ -207,15 +327,15 @@ def train_key(algo: str, stage: str, batch: int, precision: str, compiled: bool)
 
 
 def training_figure(
-    algo: str, stage: str, batch: int, precision: str, compiled: bool
+    figures: Figures, algo: str, stage: str, batch: int, precision: str, compiled: bool
 ) -> tuple[str | None, str]:
     """The key of the figure for this training work and a note when it is not the exact one:
     compiled work without a compiled figure takes the eager one (slower: an upper bound)."""
     exact = train_key(algo, stage, batch, precision, compiled)
-    if exact in MEASURED_THROUGHPUT:
+    if exact in figures:
         return exact, ""
     eager = train_key(algo, stage, batch, precision, False)
-    if compiled and eager in MEASURED_THROUGHPUT:
+    if compiled and eager in figures:
         return eager, "no compiled figure: the eager one (compiled steps measured 4-36 % faster)"
     return None, ""
 
@@ -231,23 +351,26 @@ class Work:
     amount: int
     unit: str
     figure: str | None
-    """Key in MEASURED_THROUGHPUT; None: no measured figure."""
+    """Key of the figure used (in the plan's `figures`); None: no measured figure."""
     per_second: float | None
     cpu_seconds: float | None
     kind: str
     """"measured" (its own figure), "stand-in" (another configuration's figure, see note),
     "lower bound" (the figure covers part of the work) or "missing"."""
     note: str = ""
+    wants: str = ""
+    """The key of this work's own figure, what `didrive bench throughput` measures for it
+    ("" where the simulator's rate is all there is to measure)."""
 
 
-def work(label: str, amount: int, unit: str, figure: str | None, *, kind: str = "measured",
-         note: str = "") -> Work:
+def work(figures: Figures, label: str, amount: int, unit: str, figure: str | None, *,
+         wants: str = "", kind: str = "measured", note: str = "") -> Work:
     """A Work with its CPU seconds: amount / rate, or None without a figure."""
     if figure is None or amount == 0:
         return Work(label, amount, unit, None, None, 0.0 if amount == 0 else None,
-                    "measured" if amount == 0 else "missing", note)
-    rate = MEASURED_THROUGHPUT[figure].per_second
-    return Work(label, amount, unit, figure, rate, amount / rate, kind, note)
+                    "measured" if amount == 0 else "missing", note, wants)
+    rate = figures[figure].per_second
+    return Work(label, amount, unit, figure, rate, amount / rate, kind, note, wants)
 
 
 @dataclass(frozen=True)
@@ -332,6 +455,10 @@ class Plan:
     train: TrainStage
     evaluate: EvalStage | None
     notes: tuple[str, ...] = ()
+    figures: Figures = field(default_factory=lambda: MEASURED_THROUGHPUT)
+    """The table every Work's figure comes from."""
+    figures_source: str = ""
+    """The file of `figures` measured by `didrive bench throughput` ("": the built-in table)."""
 
     @property
     def work(self) -> tuple[Work, ...]:
@@ -345,17 +472,17 @@ class Plan:
 # -- stages --------------------------------------------------------------------------------------
 
 
-def collect_stage(config: CollectConfig, workers: int | None = None) -> CollectStage:
+def collect_stage(figures: Figures, config: CollectConfig,
+                  workers: int | None = None) -> CollectStage:
     """Episodes, shards and env steps of a collection: at most episodes × max_steps, expected
     SURVIVAL of that (collect/plan.py)."""
     shards = math.ceil(config.episodes / config.shard_episodes)
     at_most = config.episodes * config.max_steps
     expected = round(at_most * SURVIVAL)
     return CollectStage(config.to_dict(), shards, at_most, expected,
-                        work("expected", expected, "env steps",
-                             COLLECT_KEY, note=f"at most {at_most:,} steps: "
-                             f"{hours(at_most / MEASURED_THROUGHPUT[COLLECT_KEY].per_second)} "
-                             "CPU-h"),
+                        work(figures, "expected", expected, "env steps", COLLECT_KEY,
+                             wants=COLLECT_KEY, note=f"at most {at_most:,} steps: "
+                             f"{hours(at_most / figures[COLLECT_KEY].per_second)} CPU-h"),
                         workers)
 
 
@@ -375,15 +502,17 @@ def qgpo_split(steps: int, behavior_updates: int | None, critic_start: int) -> t
     return alone, together, steps - max(behaviour_end, critics_from)
 
 
-def update_work(algo: str, config: Any, steps: int, precision: str, compiled: bool,
-                stand_in: str = "") -> list[Work]:
+def update_work(figures: Figures, algo: str, config: Any, steps: int, precision: str,
+                compiled: bool, stand_in: str = "") -> list[Work]:
     """Each training stage of one run: its updates at the figure for (algo, stage, batch)."""
     batch = int(config.batch_size)
     kind = "stand-in" if stand_in else "measured"
 
     def piece(stage: str, label: str, amount: int) -> Work:
-        key, note = training_figure(algo, stage, batch, precision, compiled)
-        return work(label, amount, "updates", key, kind=kind if key else "missing",
+        key, note = training_figure(figures, algo, stage, batch, precision, compiled)
+        return work(figures, label, amount, "updates", key,
+                    wants=train_key(algo, stage, batch, precision, compiled),
+                    kind=kind if key else "missing",
                     note="; ".join(n for n in (stand_in if key else "", note) if n))
 
     if algo == "didrive":
@@ -400,31 +529,42 @@ def update_work(algo: str, config: Any, steps: int, precision: str, compiled: bo
     return [piece("", "updates", steps)]
 
 
-def decision_work(label: str, algo: str, decisions: int, stand_in: str = "") -> Work:
-    """Closed-loop decisions (policy + env step): DiDrive's evaluation figure; for any other
+def decision_work(figures: Figures, label: str, algo: str, decisions: int, lockstep: int,
+                  stand_in: str = "") -> Work:
+    """Closed-loop decisions (policy + env step) at the algorithm's own figure for `lockstep`;
+    without one, DiDrive's built-in lockstep-4 figure stands in for DiDrive, and for any other
     policy only the simulator's rate is measured, a lower bound on the time."""
-    if algo == "didrive":
-        return work(label, decisions, "decisions", EVAL_KEY,
+    own = evaluate_key(algo, lockstep)
+    if own in figures:
+        return work(figures, label, decisions, "decisions", own, wants=own,
                     kind="stand-in" if stand_in else "measured", note=stand_in)
-    return work(label, decisions, "decisions", SIMULATOR_KEY, kind="lower bound",
-                note=f"no figure for {algo}'s decisions: the simulator's alone")
+    if algo == "didrive":  # here lockstep != EVAL_LOCKSTEP: EVAL_KEY is always in the table
+        note = "; ".join(n for n in (stand_in, f"lockstep {EVAL_LOCKSTEP}'s figure") if n)
+        return work(figures, label, decisions, "decisions", EVAL_KEY, wants=own,
+                    kind="stand-in", note=note)
+    return work(figures, label, decisions, "decisions", SIMULATOR_KEY, wants=own,
+                kind="lower bound", note=f"no figure for {algo}'s decisions: the simulator's "
+                "alone")
 
 
 def periodic_evaluations(steps: int, eval_every: int) -> int:
     return steps // eval_every if eval_every else 0
 
 
-def training_job(label: str, algo: str, config: Any, train: Any, count: int = 1) -> Job:
+def training_job(figures: Figures, label: str, algo: str, config: Any, train: Any,
+                 count: int = 1) -> Job:
     """One training run (a TrainConfig `train` and its algorithm `config`) as work on one CPU:
     its updates per stage and its periodic closed-loop evaluations."""
-    items = update_work(algo, config, train.steps, train.precision, train.compile,
+    from didrive.platform.train import PERIODIC_EVAL_LOCKSTEP
+
+    items = update_work(figures, algo, config, train.steps, train.precision, train.compile,
                         didrive_stand_in(algo, config))
     evaluations = periodic_evaluations(train.steps, train.eval_every)
     if evaluations:
         decisions = evaluations * train.eval_episodes * train.eval_max_steps
         items.append(decision_work(
-            f"periodic evaluation ({evaluations} x {train.eval_episodes} episodes x <= "
-            f"{train.eval_max_steps} steps)", algo, decisions,
+            figures, f"periodic evaluation ({evaluations} x {train.eval_episodes} episodes x <= "
+            f"{train.eval_max_steps} steps)", algo, decisions, PERIODIC_EVAL_LOCKSTEP,
             didrive_stand_in(algo, config, acting=True)))
     detail = (f"{algo}, {train.steps:,} updates, batch {config.batch_size}, {train.precision}"
               f"{', compiled' if train.compile else ''}")
@@ -455,8 +595,9 @@ def didrive_stand_in(algo: str, config: Any, acting: bool = False) -> str:
     return f"stand-in: the full paper-size model's figure (this one: {', '.join(changes)})"
 
 
-def pipeline_plan(preset: Any) -> Plan:
-    """The plan of a `didrive.platform.pipeline.PipelinePreset`."""
+def pipeline_plan(preset: Any, figures: Figures = MEASURED_THROUGHPUT,
+                  figures_source: str = "") -> Plan:
+    """The plan of a `didrive.platform.pipeline.PipelinePreset` at `figures`."""
     from didrive.algorithms.registry import make_config
     from didrive.platform.pipeline import method_train_config
 
@@ -470,15 +611,15 @@ def pipeline_plan(preset: Any) -> Plan:
                              .overrides)
         if method.trained:
             train = method_train_config(method, "dataset", "out", preset)
-            jobs.append(training_job(method.label, method.algo, config, train))
+            jobs.append(training_job(figures, method.label, method.algo, config, train))
         evaluations.append(Job(method.label, method.algo, (decision_work(
-            f"evaluate {method.label}", method.algo, decisions,
+            figures, f"evaluate {method.label}", method.algo, decisions, preset.eval_lockstep,
             didrive_stand_in(method.algo, config, acting=True)),)))
     evaluate = EvalStage(tuple(preset.eval_maps), tuple(preset.eval_densities),
                          preset.eval_episodes, preset.eval_max_steps, preset.eval_lockstep,
                          tuple(evaluations))
-    return Plan("pipeline", preset.name, collect_stage(preset.collect), TrainStage(tuple(jobs)),
-                evaluate)
+    return Plan("pipeline", preset.name, collect_stage(figures, preset.collect),
+                TrainStage(tuple(jobs)), evaluate, figures=figures, figures_source=figures_source)
 
 
 def asha_reports(max_t: int, grace_period: int, reduction_factor: float, reports: int) -> float:
@@ -514,9 +655,10 @@ ASHA_DEFAULTS = {"max_t": 100, "grace_period": 1, "reduction_factor": 4}
 """Ray Tune's ASHAScheduler defaults, for the keys a sweep file leaves out."""
 
 
-def sweep_plan(sweep: Any) -> Plan:
-    """The plan of a `didrive.platform.sweep.Sweep`: its trials (grid points × num_samples),
-    each one CPU, and the dataset it collects (none when it names one)."""
+def sweep_plan(sweep: Any, figures: Figures = MEASURED_THROUGHPUT,
+               figures_source: str = "") -> Plan:
+    """The plan of a `didrive.platform.sweep.Sweep` at `figures`: its trials (grid points ×
+    num_samples), each one CPU, and the dataset it collects (none when it names one)."""
     from didrive.platform.sweep import algorithm_config
     from didrive.platform.train import TrainConfig
 
@@ -526,7 +668,7 @@ def sweep_plan(sweep: Any) -> Plan:
         algo = str(point.get("algo", sweep.algo))
         config = algorithm_config(sweep, point, sampled)
         train = TrainConfig(algo=algo, data="dataset", out="out", **sweep.train)
-        job = training_job("", algo, config, train)
+        job = training_job(figures, "", algo, config, train)
         groups.setdefault((job.detail, job.work), []).append(point)
     jobs = [Job(grid_label(points), detail, items, len(points) * sweep.num_samples)
             for (detail, items), points in groups.items()]
@@ -546,13 +688,13 @@ def sweep_plan(sweep: Any) -> Plan:
     notes: list[str] = []
     if "collect" in sweep.data:
         config = CollectConfig.from_dict(dict(sweep.data["collect"]))
-        collect = collect_stage(config, workers=SWEEP_COLLECT_WORKERS)
+        collect = collect_stage(figures, config, workers=SWEEP_COLLECT_WORKERS)
     else:
         notes.append(f"dataset given ({sweep.data['path']}): nothing to collect")
     if sweep.search:
         notes.append("search values do not change a trial's cost here (none sets a size)")
     return Plan("sweep", sweep.name, collect, TrainStage(tuple(jobs), early, early_note), None,
-                tuple(notes))
+                tuple(notes), figures, figures_source)
 
 
 # -- where it runs -------------------------------------------------------------------------------
@@ -616,11 +758,11 @@ def efficiency(workers: int, per_worker: float) -> float:
     return 1.0 if workers <= 1 else per_worker
 
 
-def collect_wall(stage: CollectStage, workers: int) -> float:
+def collect_wall(stage: CollectStage, workers: int, per_worker: float) -> float:
     """Shards are the unit: ceil(shards / workers) rounds of one shard's time."""
     used = min(stage.workers or workers, stage.shards)
     shard = (stage.work.cpu_seconds or 0.0) / stage.shards
-    return rounds(stage.shards, used) * shard / efficiency(used, COLLECT_EFFICIENCY)
+    return rounds(stage.shards, used) * shard / efficiency(used, per_worker)
 
 
 def makespan(durations: Sequence[float], slots: int) -> float:
@@ -632,9 +774,13 @@ def makespan(durations: Sequence[float], slots: int) -> float:
     return max(free, default=0.0)
 
 
-def train_wall(stage: TrainStage, slots: int) -> tuple[float, float | None]:
-    """(every run to its end, with early stopping's expected share where there is one)."""
-    durations = [job_seconds(job) for job in stage.jobs for _ in range(job.count)]
+def train_wall(stage: TrainStage, slots: int,
+               per_process: float | None = None) -> tuple[float, float | None]:
+    """(every run to its end, with early stopping's expected share where there is one); each
+    run slowed to `per_process` of its alone rate when two or more run at once."""
+    runs = sum(job.count for job in stage.jobs)
+    slowdown = per_process if per_process and min(slots, runs) > 1 else 1.0
+    durations = [job_seconds(job) / slowdown for job in stage.jobs for _ in range(job.count)]
     full = makespan(durations, slots)
     if stage.early_stopping is None:
         return full, None
@@ -642,20 +788,23 @@ def train_wall(stage: TrainStage, slots: int) -> tuple[float, float | None]:
     return full, max(expected / max(1, slots), max(durations, default=0.0))
 
 
-def evaluate_wall(stage: EvalStage, workers: int) -> float:
+def evaluate_wall(stage: EvalStage, workers: int, per_worker: float) -> float:
     """Methods one after another; a method's lockstep groups over the evaluator actors."""
     used = min(workers, stage.groups)
     total = 0.0
     for job in stage.jobs:
         group = job_seconds(job) / stage.groups
-        total += rounds(stage.groups, used) * group / efficiency(used, EVAL_EFFICIENCY)
+        total += rounds(stage.groups, used) * group / efficiency(used, per_worker)
     return total
 
 
 def wall_time(plan: Plan, target: Target) -> WallTime:
-    collect = collect_wall(plan.collect, target.workers) if plan.collect else 0.0
-    train, early = train_wall(plan.train, target.cpus)
-    evaluate = evaluate_wall(plan.evaluate, target.workers) if plan.evaluate else 0.0
+    collect = (collect_wall(plan.collect, target.workers, collect_efficiency(plan.figures))
+               if plan.collect else 0.0)
+    train, early = train_wall(plan.train, target.cpus, train_efficiency(plan.figures))
+    evaluate = (evaluate_wall(plan.evaluate, target.workers,
+                              eval_efficiency(plan.figures, plan.evaluate.lockstep))
+                if plan.evaluate else 0.0)
     return WallTime(target, collect, train, evaluate, early)
 
 
@@ -700,7 +849,8 @@ def cpu_hours(items: Sequence[Work]) -> str:
 def _work_line(item: Work) -> str:
     if item.figure is None:
         return (f"{item.label}: {item.amount:,} {item.unit}: no measured figure"
-                + (f" ({item.note})" if item.note else ""))
+                + (f" ({item.note})" if item.note else "")
+                + (f" (didrive bench throughput measures [{item.wants}])" if item.wants else ""))
     bound = ">= " if item.kind == "lower bound" else ""
     note = f"; {item.note}" if item.note else ""
     return (f"{item.label}: {item.amount:,} {item.unit} / {item.per_second:g} per s "
@@ -750,10 +900,22 @@ def evaluate_lines(stage: EvalStage) -> list[str]:
             *[f"  {_work_line(item)}" for job in stage.jobs for item in job.work], ""]
 
 
+def figures_used(plan: Plan) -> list[str]:
+    """The keys of the figures the plan's sums and wall times use."""
+    used = {item.figure for item in plan.work if item.figure}
+    if train_efficiency(plan.figures) is not None:
+        used |= set(TRAIN_PAIR_KEYS)
+    return sorted(used)
+
+
 def render(plan: Plan, walls: Sequence[WallTime], machine: str) -> list[str]:
     """The plan as lines for a reader deciding what to rent."""
+    source = (f"{plan.figures_source} (didrive bench throughput), the built-in table for "
+              "the rest" if plan.figures_source else "the built-in table (development hosts; "
+              "didrive bench throughput --out F measures this machine's, --figures F uses "
+              "them)")
     lines = [f"plan of {plan.kind} {plan.name!r}: nothing runs (no Ray, no MLflow, no files)",
-             f"this machine: {machine}", ""]
+             f"this machine: {machine}", f"figures: {source}", ""]
     if plan.collect:
         lines += collect_lines(plan.collect)
     lines += train_lines(plan.train, plan.kind == "sweep")
@@ -769,9 +931,15 @@ def render(plan: Plan, walls: Sequence[WallTime], machine: str) -> list[str]:
             lines.append(f"  {wall.target.label}{note}: {format_seconds(wall.collect)} + "
                          f"{format_seconds(wall.train)} + {format_seconds(wall.evaluate)} = "
                          f"{format_seconds(wall.total)}{early}")
-        lines += [f"  parallel efficiency: collection {COLLECT_EFFICIENCY:.2f} and evaluation "
-                  f"{EVAL_EFFICIENCY:.2f} per worker (measured with 2 workers on 2 cores, "
-                  "assumed for more); training: no measured figure, none applied",
+        evaluation = (f" and evaluation {eval_efficiency(plan.figures, plan.evaluate.lockstep):.2f}"
+                      if plan.evaluate else "")
+        per_process = train_efficiency(plan.figures)
+        training = (f"training {per_process:.2f} per run with 2 side by side (measured on 2 "
+                    "cores, assumed for more)" if per_process is not None
+                    else "training: no measured figure, none applied")
+        lines += [f"  parallel efficiency: collection {collect_efficiency(plan.figures):.2f}"
+                  f"{evaluation} per worker (measured with 2 workers on 2 cores, "
+                  f"assumed for more); {training}",
                   ("  cluster rows pass --workers = all their CPUs" if plan.kind == "pipeline"
                    else "  cluster rows run as many trials at once as CPUs (or --max-concurrent)")
                   + "; a cloud vCPU is often a hyperthread and the figures come from 2-core "
@@ -780,8 +948,8 @@ def render(plan: Plan, walls: Sequence[WallTime], machine: str) -> list[str]:
                   "times leave it out too", ""]
     lines += list(plan.notes)
     lines.append("measured throughputs used (one process, one torch thread):")
-    for key in sorted({item.figure for item in plan.work if item.figure}):
-        figure = MEASURED_THROUGHPUT[key]
+    for key in figures_used(plan):
+        figure = plan.figures[key]
         note = f"; {figure.note}" if figure.note else ""
         lines += [f"  [{key}] {figure.per_second:g} {figure.unit}/s{note}",
                   f"      {figure.source}; {figure.command}; {figure.machine}"]
@@ -790,9 +958,11 @@ def render(plan: Plan, walls: Sequence[WallTime], machine: str) -> list[str]:
 
 def payload(plan: Plan, walls: Sequence[WallTime]) -> dict[str, Any]:
     """The plan as JSON-ready data: stages, CPU-hours, wall times, the figures used."""
-    used = sorted({item.figure for item in plan.work if item.figure})
+    used = figures_used(plan)
+    stages = dataclasses.asdict(dataclasses.replace(plan, figures={}))
+    del stages["figures"]
     return {
-        "plan": dataclasses.asdict(plan),
+        "plan": stages,
         "cpu_hours": {
             "collect": (plan.collect.work.cpu_seconds or 0.0) / 3600 if plan.collect else 0.0,
             "train": cpu_seconds(plan.train.work) / 3600,
@@ -804,7 +974,7 @@ def payload(plan: Plan, walls: Sequence[WallTime]) -> dict[str, Any]:
         "wall_seconds": [{**dataclasses.asdict(w.target), "collect": w.collect, "train": w.train,
                           "evaluate": w.evaluate, "total": w.total,
                           "train_early_stopping": w.train_early_stopping} for w in walls],
-        "throughputs": {key: dataclasses.asdict(MEASURED_THROUGHPUT[key]) for key in used},
+        "throughputs": {key: dataclasses.asdict(plan.figures[key]) for key in used},
     }
 
 

@@ -184,11 +184,11 @@ def test_wheel_holds_every_source_module(sources: list[str], wheel_names: set[st
 
 
 def test_wheel_holds_sweep_definitions(sources: list[str], wheel_names: set[str]) -> None:
-    yamls = [f for f in _under(sources, "sweeps") if f.endswith((".yaml", ".yml"))]
+    yamls = [f for f in _under(sources, "sweeps") if f.endswith((".yaml", ".yml", ".json"))]
     missing = [f for f in yamls if _wheel_path("didrive.sweeps", "sweeps", f) not in wheel_names]
     assert not missing, (
-        "sweep files missing from the wheel; check [tool.setuptools.package-data] (only *.yaml in "
-        "listed packages is shipped):\n  " + "\n  ".join(missing)
+        "sweep files missing from the wheel (the figures files of sweeps/figures included: --plan "
+        "reads them); check [tool.setuptools.package-data]:\n  " + "\n  ".join(missing)
     )
 
 

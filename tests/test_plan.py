@@ -105,8 +105,9 @@ def test_paper_preset_stages_and_cluster_walls() -> None:
     assert [w.train for w in walls] == pytest.approx([longest] * 3)
     # collection: 144 shards of 50 episodes over 16 workers = 9 rounds of one shard
     shard = paper.collect.work.cpu_seconds / 144  # type: ignore[union-attr]
-    assert walls[0].collect == pytest.approx(9 * shard / plan.COLLECT_EFFICIENCY)
-    assert walls[2].collect == pytest.approx(1 * shard / plan.COLLECT_EFFICIENCY)
+    per_worker = plan.collect_efficiency(paper.figures)
+    assert walls[0].collect == pytest.approx(9 * shard / per_worker)
+    assert walls[2].collect == pytest.approx(1 * shard / per_worker)
 
 
 @pytest.mark.parametrize(("name", "size", "trials"), [
@@ -170,7 +171,12 @@ def test_plan_flag_runs_nothing_and_writes_nothing(
     assert payload["plan"]["collect"]["steps_at_most"] == 240
     # this machine, then 1, 4 (max_workers), 16 CPU workers and 1, 2 (max_workers), 4, 16 GPU ones
     assert [w["cpus"] for w in payload["wall_seconds"]] == [2, 16, 64, 256, 8, 16, 32, 128]
-    assert payload["throughputs"]["collect/1-worker"]["per_second"] == 456.6
+    from didrive.platform.provenance import machine
+
+    # the figures committed for this CPU model where there are some, else the built-in ones
+    figures, _ = plan.figures_table(None, machine())
+    assert payload["throughputs"]["collect/1-worker"]["per_second"] == figures[
+        "collect/1-worker"].per_second
     assert any("no measured figure" in line for line in printed)
 
     sweep_out = tmp_path / "sweeps"
@@ -187,3 +193,146 @@ def test_plan_flag_runs_nothing_and_writes_nothing(
 def test_json_without_plan_is_refused_in_one_line(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["pipeline", "--preset", "smoke", "--json"]) == 2
     assert "--json" in capsys.readouterr().err
+
+
+def hand_figures(keys: list[str]) -> dict[str, plan.Throughput]:
+    """Round rates by kind of work: 100 updates/s, 50 decisions/s with 1 evaluator (80 with
+    2), 400 env steps/s collected with 1 worker (600 with 2), 500 in the bare simulator."""
+    rates = {"train": 100.0, "simulator": 500.0}
+    units = {"train": "updates", "evaluate": "decisions", "collect": "env steps",
+             "simulator": "env steps"}
+    table = {}
+    for key in keys:
+        kind = key.split("/")[0]
+        two = key.endswith("2-workers")
+        value = rates.get(kind) or {"evaluate": 80.0 if two else 50.0,
+                                    "collect": 600.0 if two else 400.0}[kind]
+        table[key] = plan.Throughput(value, units[kind], "by hand", "test", "test machine")
+    return table
+
+
+def write_figures(path: Path, table: dict[str, plan.Throughput]) -> Path:
+    path.write_text(json.dumps(plan.figures_payload(table, "test machine", "test", "now")))
+    return path
+
+
+def test_a_figures_file_prices_every_piece_of_the_plan_it_was_measured_for(
+    tmp_path: Path,
+) -> None:
+    """What `didrive bench throughput` measures for a plan (`wanted_keys`) prices all of it:
+    no stand-in, no lower bound, and the arithmetic is the file's rates."""
+    from didrive.platform.bench.throughput import wanted_keys
+
+    smoke = preset("smoke")
+    keys = wanted_keys([plan.pipeline_plan(smoke)])
+    assert "train/td3_bc/b32/float32/eager" in keys  # the batch the built-in table lacks
+    assert "evaluate/td3_bc/lockstep4/float32/2-workers" in keys
+    path = write_figures(tmp_path / "figures.json", hand_figures(keys))
+    figures, source = plan.figures_table(path)
+    priced = plan.pipeline_plan(smoke, figures, source)
+    assert plan.complete(priced.work)
+    assert {item.figure for item in priced.work if item.amount} <= set(keys)
+    jobs = {job.label: job for job in priced.train.jobs}
+    assert [w.cpu_seconds for w in jobs["didrive"].work] == [10 / 100, 10 / 100]
+    assert priced.collect is not None and priced.collect.work.cpu_seconds == pytest.approx(
+        round(240 * SURVIVAL) / 400)
+    assert priced.evaluate is not None
+    evaluations = {job.label: job.work[0] for job in priced.evaluate.jobs}
+    assert evaluations["td3_bc"].cpu_seconds == pytest.approx(50 / 50)  # no longer ">="
+    assert plan.eval_efficiency(figures, 4) == pytest.approx(80 / (2 * 50))
+    # 2 groups per method on 2 workers: one round of one group each, at 0.8 per worker
+    wall = plan.wall_time(priced, plan.Target("two", 2, 2))
+    assert wall.evaluate == pytest.approx(sum(
+        plan.job_seconds(job) / 2 / 0.8 for job in priced.evaluate.jobs))
+    # the two trainings side by side keep 100 / (2 x 100) of their rate each; alone, all
+    durations = [plan.job_seconds(job) for job in priced.train.jobs]
+    assert plan.train_efficiency(figures) == pytest.approx(0.5)
+    assert wall.train == pytest.approx(plan.makespan([d / 0.5 for d in durations], 2))
+    assert plan.wall_time(priced, plan.Target("one", 1, 1)).train == pytest.approx(
+        sum(durations))
+    text = "\n".join(plan.render(priced, [wall], "test machine"))
+    assert "training 0.50 per run with 2 side by side" in text
+    assert f"figures: {path} (didrive bench throughput)" in text
+    assert "test; test machine" in text
+
+
+@pytest.mark.parametrize(("contents", "message"), [
+    (None, "no such file"),
+    ("{not json", "not a readable JSON file"),
+    (json.dumps({"figures": {}}), "not a figures file"),
+    (json.dumps({"format": plan.FIGURES_FORMAT, "figures": {}}), "'figures' must map"),
+    (json.dumps({"format": plan.FIGURES_FORMAT, "figures": {
+        "train/iql/b256/float32/eager": {"per_second": -1.0, "unit": "updates"}}}),
+     r"\[train/iql/b256/float32/eager\] per_second must be a number > 0, got -1.0"),
+    (json.dumps({"format": plan.FIGURES_FORMAT, "figures": {
+        "simulator/40": {"per_second": 3.0, "unit": "steps"}}}), "unit must be one of"),
+    (json.dumps({"format": plan.FIGURES_FORMAT, "figures": {
+        "simulator/40": {"per_second": 3.0}}}), "must have per_second and unit"),
+])
+def test_a_bad_figures_file_is_refused_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], contents: str | None, message: str
+) -> None:
+    path = tmp_path / "figures.json"
+    if contents is not None:
+        path.write_text(contents)
+    with pytest.raises(ValueError, match=message):
+        plan.load_figures(path)
+    assert main(["pipeline", "--preset", "smoke", "--plan", "--figures", str(path)]) == 2
+    error = capsys.readouterr().err.strip()
+    assert error.startswith("didrive: error: --figures") and "\n" not in error, error
+
+
+def test_figures_without_plan_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["pipeline", "--preset", "smoke", "--figures", "f.json"]) == 2
+    assert "--figures: goes with --plan" in capsys.readouterr().err
+
+
+def test_bench_throughput_measures_what_the_plan_wants_and_the_plan_prices_with_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The real bench (training steps, evaluator and collector actors on a local Ray) on the
+    smoke preset, tiny: every figure its plan wants, on this machine, and the plan of that
+    preset from the file is complete."""
+    from didrive.platform.bench.throughput import wanted_keys
+    from didrive.platform.provenance import machine
+
+    out = tmp_path / "figures.json"
+    assert main(["bench", "throughput", "--preset", "smoke", "--steps", "1", "--eval-steps",
+                 "10", "--collect-steps", "10", "--out", str(out)]) == 0
+    capsys.readouterr()
+    raw = json.loads(out.read_text())
+    assert raw["failed"] == {}
+    assert raw["machine"] == machine() and "--preset smoke" in raw["command"]
+    keys = wanted_keys([plan.pipeline_plan(preset("smoke"))])
+    assert sorted(raw["figures"]) == sorted(keys)
+    assert all(entry["machine"] == machine() for entry in raw["figures"].values())
+    assert main(["pipeline", "--preset", "smoke", "--plan", "--figures", str(out),
+                 "--json"]) == 0
+    payload = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert payload["cpu_hours"]["complete"]
+    assert set(payload["throughputs"]) <= set(keys)
+
+
+FIGURE_FILES = sorted((SWEEPS / "figures").glob("*.json"))
+
+
+@pytest.mark.parametrize("path", FIGURE_FILES, ids=[p.name for p in FIGURE_FILES])
+def test_a_committed_figures_file_loads_and_prices_plans_on_its_cpu_model(path: Path) -> None:
+    """Each file in sweeps/figures is a real `didrive bench throughput` output: it loads, it
+    is what `--plan` uses on a machine of that CPU model (whatever its core count), and it
+    prices the presets it was measured for completely."""
+    raw = json.loads(path.read_text())
+    figures = plan.load_figures(path)
+    assert all(f.machine == raw["machine"] and f.command == raw["command"]
+               for f in figures.values())
+    from didrive.platform.provenance import cpu_model
+
+    model = cpu_model(raw["machine"])
+    assert plan.committed_figures(f"{model}, 64 cores") == path
+    assert plan.committed_figures("Some Other CPU, 2 cores") is None
+    table, source = plan.figures_table(None, f"{model}, 8 cores")
+    for name in ("study", "paper"):
+        if f"--preset {name}" in raw["command"]:
+            priced = plan.pipeline_plan(preset(name), table, source)
+            assert all(item.kind != "lower bound" and item.figure for item in priced.work
+                       if item.amount and item.wants in figures), name

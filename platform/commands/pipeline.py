@@ -14,7 +14,7 @@ DEFAULT_NODES = "1,4,16"
 
 
 def add_plan_arguments(parser: Any) -> None:
-    """`--plan`, `--json`, `--cluster`, `--nodes` (shared with `didrive sweep`)."""
+    """`--plan`, `--json`, `--cluster`, `--nodes`, `--figures` (shared with `didrive sweep`)."""
     parser.add_argument("--plan", action="store_true",
                         help="print each stage's work, CPU-hours from measured throughputs and "
                         "wall time on N cluster nodes; runs nothing (no Ray, no MLflow, no files)")
@@ -26,6 +26,10 @@ def add_plan_arguments(parser: Any) -> None:
     parser.add_argument("--nodes", default=DEFAULT_NODES,
                         help="with --plan: node counts per node type (default "
                         f"{DEFAULT_NODES}, and the type's max_workers)")
+    parser.add_argument("--figures", default=None,
+                        help="with --plan: throughputs measured on the machine at hand by "
+                        "didrive bench throughput --out FILE (default: the file in "
+                        "sweeps/figures measured on this CPU model, else the built-in table)")
 
 
 def print_plan(lines: list[str], payload: dict[str, Any], as_json: bool) -> None:
@@ -94,6 +98,8 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
 
     if args.json and not args.plan:
         raise ValueError("--json: goes with --plan (the pipeline prints its tables)")
+    if args.figures and not args.plan:
+        raise ValueError("--figures: goes with --plan (the figures price a plan)")
     config = preset(args.preset)
     if args.precision:
         config = dataclasses.replace(config, precision=args.precision)
@@ -126,11 +132,14 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
 def plan_pipeline(config: Any, args: argparse.Namespace) -> int:
     """`--plan`: the preset's work and cost, printed; nothing runs."""
     from didrive.platform import plan
+    from didrive.platform.provenance import machine
 
     if args.workers < 1:
         raise ValueError(f"--workers: must be >= 1, got {args.workers}")
     targets, extra = plan.targets_for(Path(args.cluster), plan.parse_nodes(args.nodes),
                                       plan.local_target(args.workers))
-    lines, payload = plan.present(plan.pipeline_plan(config), targets, extra)
+    figures, source = plan.figures_table(Path(args.figures) if args.figures else None,
+                                         machine())
+    lines, payload = plan.present(plan.pipeline_plan(config, figures, source), targets, extra)
     print_plan(lines, payload, args.json)
     return 0

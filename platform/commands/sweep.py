@@ -43,6 +43,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
     if args.json and not args.plan:
         raise ValueError("--json: goes with --plan")
+    if args.figures and not args.plan:
+        raise ValueError("--figures: goes with --plan (the figures price a plan)")
     sweep = load_sweep(Path(args.file), args.size)
     if args.plan:
         return plan_sweep(sweep, args)
@@ -66,6 +68,7 @@ def plan_sweep(sweep: Any, args: argparse.Namespace) -> int:
 
     from didrive.platform import plan
     from didrive.platform.commands.pipeline import print_plan
+    from didrive.platform.provenance import machine
 
     if args.max_concurrent is not None and args.max_concurrent < 1:
         raise ValueError(f"--max-concurrent: must be >= 1, got {args.max_concurrent}")
@@ -74,7 +77,9 @@ def plan_sweep(sweep: Any, args: argparse.Namespace) -> int:
                               min(cpus, args.max_concurrent or cpus))
     targets, extra = plan.targets_for(Path(args.cluster), plan.parse_nodes(args.nodes), local,
                                       args.max_concurrent)
-    lines, payload = plan.present(plan.sweep_plan(sweep), targets, extra)
+    figures, source = plan.figures_table(Path(args.figures) if args.figures else None,
+                                         machine())
+    lines, payload = plan.present(plan.sweep_plan(sweep, figures, source), targets, extra)
     print_plan(lines, payload, args.json)
     return 0
 
