@@ -1,0 +1,57 @@
+train:
+  algo: td3_bc
+  data: /work/runs/study/seed2/dataset
+  out: /work/runs/study/seed2/train/td3_bc
+  steps: 12000
+  seed: 2
+  reward_scale: 0.05
+  validation_fraction: 0.1
+  log_every: 500
+  checkpoint_every: 1200
+  keep_checkpoints: 2
+  threads: 1
+  precision: float32
+  compile: false
+  device: cpu
+  progress: false
+  eval_every: 2000
+  eval_episodes: 3
+  eval_map: town03
+  eval_vehicles: 40
+  eval_max_steps: 200
+  eval_seed: 0
+  existing: overwrite
+algorithm:
+  batch_size: 256
+  discount: 0.99
+  tau: 0.005
+  alpha: 2.5
+  policy_noise: 0.2
+  noise_clip: 0.5
+  policy_delay: 2
+  actor_lr: 0.0003
+  critic_lr: 0.0003
+  critics: 2
+  critic:
+    hidden:
+    - 256
+    - 256
+    activation: relu
+    layer_norm: false
+  actor:
+    hidden:
+    - 256
+    - 256
+    activation: relu
+    layer_norm: false
+git_revision: b6cbca0333f4387e23bbe37f2409103de161f08d
+dataset_fingerprint: 882c3de2b5348eb6
+package_versions:
+  didrive: 0.1.0
+  numpy: 2.4.6
+  torch: 2.13.0+cpu
+  gymnasium: 1.4.0
+  highway-env: 1.12.1
+  h5py: 3.16.0
+  ray: 2.61.0
+reward_scale_applied: 0.05
