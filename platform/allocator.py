@@ -16,7 +16,8 @@ updates, stage 2 faulted 22,573 times per update (docs/notes/baselines-q.md, "Ro
 
 `MALLOC_ENV` sets the same thresholds for processes started later (Ray workers: glibc reads
 it at start-up, see `raycluster.WORKER_ENV`); `keep_freed_memory` sets them in the running
-process (the `didrive` command). Other C libraries ignore both.
+process (the `didrive` command). Other C libraries ignore both. Whether they buy speed, not
+only fewer faults, is `didrive bench allocator`'s question (docs/notes/devices.md).
 """
 
 from __future__ import annotations

@@ -182,6 +182,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "bench_steering",
     "bench_device",
     "bench_throughput",
+    "bench_allocator",
 )
 """Modules of didrive.platform.commands whose register(commands, bench) adds subcommands."""
 

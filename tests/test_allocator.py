@@ -89,3 +89,37 @@ def test_ray_workers_start_with_the_thresholds() -> None:
     untuned = _faults_in_fresh_process(False)
     assert faults < 0.1 * untuned, f"{faults} page faults per step in a Ray worker ({untuned} " \
         "without the thresholds)"
+
+
+def test_bench_allocator_times_each_mode_in_its_own_fresh_process(
+    driving_dataset, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`didrive bench allocator`, tiny: every sample ran in a process of its own mode (the
+    thresholds set in each tuned one, never in a plain one, whatever this process has), the
+    order alternates by round, and the verdict follows the paired ratios it reports."""
+    import json
+
+    from didrive.platform.bench.allocator import KEEP_GAIN, paired_ratio
+    from didrive.platform.cli import main
+
+    key = "train/iql/b256/float32/eager"
+    assert main(["bench", "allocator", "--data", str(driving_dataset), "--rounds", "2",
+                 "--cell", f"{key}=3", "--json"]) == 0
+    payload = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    cell = payload["cells"][key]
+    assert cell["thresholds_set"] == {"plain": [False], "tuned": [True]}
+    assert cell["order"] == ["plain", "tuned", "tuned", "plain"]
+    rates = cell["updates_per_s"]
+    assert len(rates["plain"]) == len(rates["tuned"]) == 2 and min(rates["plain"]) > 0
+    assert cell["ratio"] == round(paired_ratio(rates["plain"], rates["tuned"])[0], 3)
+    assert payload["keep"] == (cell["ratio_interval_90"][0] >= KEEP_GAIN)
+
+
+def test_bench_allocator_refuses_a_cell_it_cannot_train(capsys: pytest.CaptureFixture[str]
+                                                        ) -> None:
+    from didrive.platform.cli import main
+
+    assert main(["bench", "allocator", "--cell", "train/nope/b256/float32/eager=3"]) == 2
+    assert "no algorithm 'nope'" in capsys.readouterr().err
+    assert main(["bench", "allocator", "--cell", "train/iql/b256/float32/eager=0"]) == 2
+    assert "positive whole number" in capsys.readouterr().err
