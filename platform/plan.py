@@ -577,9 +577,9 @@ MEASURED_DIDRIVE = {"critics": 16, "candidates": 32, "diffusion steps": 15}
 
 def didrive_stand_in(algo: str, config: Any, acting: bool = False) -> str:
     """Why the measured DiDrive's figure stands in for this one, or "" where it is its own.
-    Rows without RGSE or CMCM build smaller nets; row A (no 3DICE) trains only stage 1, whose
-    figure is its own, and acts with one behaviour sample, no critics; other sizes train and
-    act with other costs. Only the paper-size full model was measured."""
+    Rows without RGSE or CMCM build smaller nets; row A (no 3DICE, or a row-E checkpoint acting
+    with guidance scale 0) acts without the guidance gradient; other sizes train and act with
+    other costs. Only the paper-size full model was measured."""
     if algo != "didrive":
         return ""
     changes = [f"no {name}" for name, on in (("RGSE", config.rgse.enabled),
@@ -588,8 +588,8 @@ def didrive_stand_in(algo: str, config: Any, acting: bool = False) -> str:
              "diffusion steps": config.diffusion.sample_steps or config.diffusion.steps}
     used = ("critics", "candidates", "diffusion steps") if acting else ("critics",)
     changes += [f"{sizes[k]} {k}" for k in used if sizes[k] != MEASURED_DIDRIVE[k]]
-    if acting and not config.dice_enabled:
-        changes.append("no 3DICE")
+    if acting and (not config.dice_enabled or config.guidance_scale == 0):
+        changes.append("no 3DICE guidance")
     if not changes:
         return ""
     return f"stand-in: the full paper-size model's figure (this one: {', '.join(changes)})"
@@ -598,6 +598,7 @@ def didrive_stand_in(algo: str, config: Any, acting: bool = False) -> str:
 def pipeline_plan(preset: Any, figures: Figures = MEASURED_THROUGHPUT,
                   figures_source: str = "") -> Plan:
     """The plan of a `didrive.platform.pipeline.PipelinePreset` at `figures`."""
+    from didrive.algorithms.config import with_overrides
     from didrive.algorithms.registry import make_config
     from didrive.platform.pipeline import method_train_config
 
@@ -609,12 +610,13 @@ def pipeline_plan(preset: Any, figures: Figures = MEASURED_THROUGHPUT,
     for method in preset.methods:
         config = make_config(method.algo, {}, trained[method.checkpoint_of or method.label]
                              .overrides)
+        acting = with_overrides(config, method.acting)  # a row read off another's checkpoint
         if method.trained:
             train = method_train_config(method, "dataset", "out", preset)
             jobs.append(training_job(figures, method.label, method.algo, config, train))
         evaluations.append(Job(method.label, method.algo, (decision_work(
             figures, f"evaluate {method.label}", method.algo, decisions, preset.eval_lockstep,
-            didrive_stand_in(method.algo, config, acting=True)),)))
+            didrive_stand_in(method.algo, acting, acting=True)),)))
     evaluate = EvalStage(tuple(preset.eval_maps), tuple(preset.eval_densities),
                          preset.eval_episodes, preset.eval_max_steps, preset.eval_lockstep,
                          tuple(evaluations))

@@ -77,6 +77,17 @@ def test_small_preset_cpu_hours_are_updates_over_the_measured_rates() -> None:
     assert wall.train == pytest.approx(max(times[2], times[0] + times[1]))
 
 
+def test_row_a_read_off_row_e_is_priced_as_a_stand_in_for_its_unguided_decisions() -> None:
+    """The study's row A is row E's checkpoint acting with guidance scale 0: its decisions
+    skip the guidance gradient, so DiDrive's measured figure only stands in for them."""
+    study = plan.pipeline_plan(preset("study"))
+    assert study.evaluate is not None
+    evaluations = {job.label: job.work[0] for job in study.evaluate.jobs}
+    assert "no 3DICE" not in evaluations["didrive"].note
+    assert evaluations["didrive-A"].kind == "stand-in"
+    assert "no 3DICE guidance" in evaluations["didrive-A"].note
+
+
 def test_paper_preset_stages_and_cluster_walls() -> None:
     paper = plan.pipeline_plan(preset("paper"))
     assert paper.train.runs == 11 and paper.evaluate is not None
