@@ -36,7 +36,8 @@ DEFAULT_CELLS: dict[str, int] = {
 """Cell (a `bench throughput` training key) -> timed updates, about 5 s each on a 2-core AMD
 EPYC: DiDrive's two stages at the paper's batch, CQL and IQL at theirs."""
 KEEP_GAIN = 1.05
-"""The thresholds earn their place where some cell's paired ratio is at least this."""
+"""The thresholds earn their place where some cell's paired ratio has a 90 % interval that
+starts at this or above."""
 MODES = ("plain", "tuned")
 
 
