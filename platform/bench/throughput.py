@@ -318,9 +318,11 @@ def run_throughput_bench(plans: Sequence[Plan], command: str, data: Path | None 
     if acting or collecting:
         import ray
 
-        started_ray = not ray.is_initialized()
-        if started_ray:  # one local Ray of 2 CPUs for every 1- and 2-worker measurement
-            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        from didrive.platform.raycluster import init_ray
+
+        # one local Ray of 2 CPUs for every 1- and 2-worker measurement, its workers started
+        # as the pipeline's are (raycluster.WORKER_ENV)
+        started_ray = init_ray(None, 2)
         try:
             figures |= measure_evaluation(acting, eval_steps, log, failures)
             if collecting:
