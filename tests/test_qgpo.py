@@ -253,7 +253,8 @@ def test_the_evaluator_acts_with_energy_guidance_as_act_does(bandit) -> None:
 
     task, agent, _ = bandit
     states = np.repeat(task.observations[:2], 8, axis=0)
-    agent.config = replace(agent.config, guidance_scale=3.0)
+    shared = agent.config  # the module's fixture: restored below
+    agent.config = replace(shared, guidance_scale=3.0)
     try:
         agent.generator.manual_seed(5)
         with torch.no_grad():
@@ -261,7 +262,7 @@ def test_the_evaluator_acts_with_energy_guidance_as_act_does(bandit) -> None:
         agent.generator.manual_seed(5)
         acted = LearnedPolicy(agent).act_many(states)
     finally:
-        agent.config = replace(agent.config, guidance_scale=1.0)
+        agent.config = shared
     np.testing.assert_allclose(acted, expected, rtol=1e-6, atol=1e-6)
 
 
