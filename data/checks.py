@@ -12,7 +12,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from didrive.data.schema import EpisodeMeta
+from didrive.data.schema import END_CAUSES, NONE, OFFROAD, UNTYPED, EpisodeMeta
 
 RETURN_RTOL = 1e-4
 RETURN_ATOL = 1e-2
@@ -68,6 +68,14 @@ def episode_problems(
         if bool(getattr(meta, field)) != value:
             stored = getattr(meta, field)
             problems.append(f"{where}: index says {field}={stored}, arrays say {value}")
+    cause = meta.end_cause
+    consistent = (
+        cause in END_CAUSES
+        and (cause == NONE) == (not crashed and not offroad)
+        and (cause == OFFROAD) == (offroad and not crashed)
+    )
+    if cause != UNTYPED and not consistent:
+        problems.append(f"{where}: end_cause {cause!r} but crashed={crashed} offroad={offroad}")
     if bool(terminals[-1]) != (crashed or offroad):
         problems.append(
             f"{where}: terminal={bool(terminals[-1])} but crashed={crashed} offroad={offroad}"

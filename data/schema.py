@@ -6,6 +6,7 @@ per-episode index; this module is the single description both the writer and the
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -68,7 +69,44 @@ class EpisodeMeta:
     collision: bool
     offroad: bool
     distance: float
+    end_cause: str = "untyped"
+    """What ended the episode: one of END_CAUSES, or UNTYPED in shards written before causes
+    were recorded."""
+    impact_dx: float = math.nan
+    """The other vehicle's centre ahead of the ego's at impact, ego frame [m]; NaN without one."""
+    impact_dy: float = math.nan
+    impact_heading: float = math.nan
+    impact_ego_speed: float = math.nan
+    impact_other_speed: float = math.nan
 
+
+NONE = "none"
+"""Ran to the horizon (or is still running)."""
+HIT_FROM_BEHIND = "hit_from_behind"
+RAN_INTO_LEADER = "ran_into_leader"
+LANE_CHANGE_EGO = "lane_change_ego"
+"""A side swipe while the ego moved sideways toward the other faster than it toward the ego."""
+LANE_CHANGE_OTHER = "lane_change_other"
+CROSSING = "crossing"
+"""Headings far apart at impact: a crossing, merge or roundabout-entry conflict."""
+OFFROAD = "offroad"
+END_CAUSES: tuple[str, ...] = (
+    NONE, HIT_FROM_BEHIND, RAN_INTO_LEADER, LANE_CHANGE_EGO, LANE_CHANGE_OTHER, CROSSING, OFFROAD,
+)
+"""What can end an episode, as the world types it (didrive.platform.world.collisions)."""
+UNTYPED = "untyped"
+"""Only in shards written before causes were recorded; never produced by the world."""
+
+OPTIONAL_EPISODE_FIELDS: dict[str, object] = {
+    "end_cause": UNTYPED,
+    "impact_dx": math.nan,
+    "impact_dy": math.nan,
+    "impact_heading": math.nan,
+    "impact_ego_speed": math.nan,
+    "impact_other_speed": math.nan,
+}
+"""Index fields added on 2026-12-23 (what ended the episode), and what a shard written before
+reads as: such a dataset stays readable, its episodes untyped."""
 
 EPISODE_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(EpisodeMeta))
 
@@ -84,6 +122,12 @@ EPISODE_DTYPES: dict[str, str] = {
     "collision": "bool",
     "offroad": "bool",
     "distance": "float64",
+    "end_cause": "S",  # ASCII bytes, like map
+    "impact_dx": "float64",
+    "impact_dy": "float64",
+    "impact_heading": "float64",
+    "impact_ego_speed": "float64",
+    "impact_other_speed": "float64",
 }
 """On-disk dtype of each `episodes/<field>` array."""
 
@@ -91,6 +135,7 @@ EPISODE_START = "start"
 """`episodes/start`: the episode's first row in the shard's root arrays (int64)."""
 
 assert tuple(EPISODE_DTYPES) == EPISODE_FIELDS
+assert set(OPTIONAL_EPISODE_FIELDS) <= set(EPISODE_FIELDS)
 
 
 @dataclass

@@ -37,6 +37,7 @@ from didrive.data.schema import (
     EPISODE_FIELDS,
     EPISODE_START,
     INFO_ARRAYS,
+    OPTIONAL_EPISODE_FIELDS,
     POLICY_NAMES,
     ROOT_ARRAYS,
     SCHEMA_VERSION,
@@ -160,7 +161,7 @@ def _encode_index(metas: Sequence[EpisodeMeta]) -> dict[str, np.ndarray]:
         values = [getattr(meta, field) for meta in metas]
         if field == "policy":
             columns[field] = np.array([POLICY_NAMES.index(v) for v in values], dtype=np.uint8)
-        elif field == "map":
+        elif EPISODE_DTYPES[field] == "S":
             columns[field] = np.array([v.encode("ascii") for v in values], dtype="S")
         else:
             columns[field] = np.array(values, dtype=EPISODE_DTYPES[field])
@@ -250,6 +251,8 @@ def read_index(path: Path) -> dict[str, np.ndarray]:
     with open_shard(path) as file:
         raw = {}
         for field in (*EPISODE_FIELDS, EPISODE_START):
+            if field in OPTIONAL_EPISODE_FIELDS and f"episodes/{field}" not in file:
+                continue  # a shard written before the field existed: filled in below
             node = require(file, f"episodes/{field}", path)
             expected = EPISODE_DTYPES.get(field, "int64")
             if node.dtype.kind != np.dtype(expected).kind or node.ndim != 1:
@@ -267,8 +270,18 @@ def read_index(path: Path) -> dict[str, np.ndarray]:
             path, f"episodes/policy has codes outside 0..{len(POLICY_NAMES) - 1} (unknown policy)"
         )
     raw["policy"] = np.array([POLICY_NAMES[c] for c in codes], dtype=object)
-    raw["map"] = np.array([m.decode("ascii", "replace") for m in raw["map"]], dtype=object)
+    count = len(raw["episode_id"])
+    for field, default in OPTIONAL_EPISODE_FIELDS.items():
+        if field not in raw:
+            raw[field] = np.full(count, default, dtype=object if isinstance(default, str)
+                                 else EPISODE_DTYPES[field])
+    for field in ("map", "end_cause"):
+        raw[field] = np.array([_text(v) for v in raw[field]], dtype=object)
     return raw
+
+
+def _text(value: bytes | str) -> str:
+    return value.decode("ascii", "replace") if isinstance(value, bytes) else value
 
 
 def index_metas(index: dict[str, np.ndarray]) -> list[EpisodeMeta]:

@@ -36,6 +36,9 @@ class DatasetStats:
     distributions: pl.DataFrame
     """Per (quantity, policy): count, mean, std, min, q01 … q99, max."""
     heavy_tail: dict[str, float]
+    end_causes: pl.DataFrame
+    """Per (policy, end_cause): episodes, share of the policy's episodes, and the mean relative
+    position and speeds at impact ("untyped": shards written before causes were recorded)."""
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -47,6 +50,7 @@ class DatasetStats:
             "by_policy_density": self.by_policy_density.to_dicts(),
             "distributions": self.distributions.to_dicts(),
             "heavy_tail": self.heavy_tail,
+            "end_causes": self.end_causes.to_dicts(),
         }
 
     def to_text(self) -> str:
@@ -65,6 +69,7 @@ def dataset_stats(path: Path) -> DatasetStats:
         by_policy_density=group_table(episodes, ["policy", "vehicles"]),
         distributions=distribution_table(episodes, steps),
         heavy_tail=heavy_tail(episodes, steps),
+        end_causes=end_cause_table(episodes),
     )
 
 
@@ -92,6 +97,25 @@ def _read(path: Path) -> tuple[pl.DataFrame, pl.DataFrame]:
             )
         )
     return pl.concat(frames).sort("episode_id"), pl.concat(steps)
+
+
+IMPACT_COLUMNS: tuple[str, ...] = (
+    "impact_dx", "impact_dy", "impact_ego_speed", "impact_other_speed",
+)
+
+
+def end_cause_table(episodes: pl.DataFrame) -> pl.DataFrame:
+    """What ended the episodes, per policy: counts, shares and the mean state at impact."""
+    per_policy = episodes.group_by("policy").agg(pl.len().alias("policy_episodes"))
+    return (
+        episodes.group_by(["policy", "end_cause"])
+        .agg(pl.len().alias("episodes"),
+             *[pl.col(c).fill_nan(None).mean().alias(f"mean_{c}") for c in IMPACT_COLUMNS])
+        .join(per_policy, on="policy")
+        .with_columns(share=pl.col("episodes") / pl.col("policy_episodes"))
+        .drop("policy_episodes")
+        .sort(["policy", "end_cause"])
+    )
 
 
 def group_table(episodes: pl.DataFrame, keys: list[str]) -> pl.DataFrame:
@@ -210,6 +234,9 @@ def render_text(stats: DatasetStats) -> str:
         "",
         "heavy tail:",
         *(f"  {key}: {_fmt(value)}" for key, value in stats.heavy_tail.items()),
+        "",
+        "what ended the episodes (impact: the other vehicle in the ego's frame, speeds in m/s):",
+        *table_lines(stats.end_causes),
     ]
     return "\n".join(lines)
 

@@ -12,7 +12,15 @@ from typing import Literal
 import numpy as np
 
 from didrive.data.layout import OBS_DIM
-from didrive.data.schema import INFO_ARRAYS, ROOT_ARRAYS, EpisodeMeta, EpisodeRecord
+from didrive.data.schema import (
+    INFO_ARRAYS,
+    NONE,
+    OFFROAD,
+    RAN_INTO_LEADER,
+    ROOT_ARRAYS,
+    EpisodeMeta,
+    EpisodeRecord,
+)
 
 Ending = Literal["timeout", "collision", "offroad"]
 PENALTY = -100.0
@@ -71,5 +79,14 @@ def synthetic_episode(
         collision=end == "collision",
         offroad=end == "offroad",
         distance=float(infos["progress"][-1]),
+        **_end_cause(end),
     )
     return EpisodeRecord(meta=meta, arrays=arrays, infos=infos)
+
+
+def _end_cause(end: Ending) -> dict[str, object]:
+    """The index's end-cause fields for a synthetic ending (a collision: a rear-end at 4 m/s)."""
+    if end == "collision":
+        return {"end_cause": RAN_INTO_LEADER, "impact_dx": 5.0, "impact_dy": 0.0,
+                "impact_heading": 0.0, "impact_ego_speed": 4.0, "impact_other_speed": 1.0}
+    return {"end_cause": NONE if end == "timeout" else OFFROAD}

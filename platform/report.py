@@ -290,6 +290,35 @@ def interval_tables(rows: pl.DataFrame) -> str:
     return "\n".join(lines)
 
 
+def end_cause_table(rows: pl.DataFrame) -> pl.DataFrame:
+    """Per method (table key) and map: episodes and the share each cause ended."""
+    from didrive.platform.evaluate.metrics import end_causes
+
+    return end_causes(rows.with_columns(pl.col("table_key").alias("method")))
+
+
+def end_cause_tables(rows: pl.DataFrame) -> str:
+    """Per map: what ended each method's episodes, in % (world/collisions.py names them)."""
+    table = end_cause_table(rows)
+    causes = [c for c in table.columns if c not in ("method", "map", "episodes")]
+    lines = ["## What ended the episodes", "",
+             "Share of episodes in %: none = ran to the horizon; hit_from_behind = another "
+             "vehicle drove into the ego's rear; ran_into_leader = the ego drove into the "
+             "vehicle ahead; lane_change_ego / lane_change_other = a side swipe while that "
+             "vehicle moved sideways; crossing = headings more than 20° apart (merge, "
+             "roundabout entry, crossing); untyped = rows written before causes were "
+             "recorded.", ""]
+    order = {key: i for i, key in enumerate(ordered_keys(rows))}
+    for (map_name,), cell in table.group_by(["map"], maintain_order=True):
+        lines += [f"**{map_name}**", "", "| Method | episodes | " + " | ".join(causes) + " |",
+                  "|" + "---|" * (len(causes) + 2)]
+        for entry in sorted(cell.iter_rows(named=True), key=lambda e: order[e["method"]]):
+            shares = " | ".join(f"{100 * entry[c]:.0f}" for c in causes)
+            lines.append(f"| {display_name(entry['method'])} | {entry['episodes']} | {shares} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
 def paired_against_reference(rows: pl.DataFrame) -> list[dict[str, object]]:
     """Every method's paired difference against DiDrive per (map, vehicles), for
     aggregates.json."""
@@ -325,6 +354,7 @@ def write_aggregates(rows: pl.DataFrame, out: Path) -> Path:
     if methods:
         document["over_seeds"] = across_seeds(seeded.filter(pl.col("method").is_in(methods)))
     document["paired_vs_didrive"] = paired_against_reference(rows)
+    document["end_causes"] = end_cause_table(rows).to_dicts()
     path = out / "aggregates.json"
     path.write_text(json.dumps(json_safe(document), indent=2))
     return path
@@ -480,6 +510,7 @@ def write_report(
         written.append(out / f"{name}.tex")
         markdown.append(table.markdown())
     markdown.append(interval_tables(rows))
+    markdown.append(end_cause_tables(rows))
     (out / "tables.md").write_text("\n".join(markdown))
     written.append(out / "tables.md")
     written.append(write_aggregates(rows, out))

@@ -29,7 +29,7 @@ import yaml
 from didrive.data.atomic import write_json_atomic
 from didrive.platform.evaluate.driver import EPISODES_NAME, SUMMARY_NAME
 from didrive.platform.jobs import STALL_SECONDS
-from didrive.platform.pipeline import LOG_NAME, Say, preset, run_pipeline
+from didrive.platform.pipeline import LOG_NAME, PipelinePreset, Say, preset, run_pipeline
 from didrive.platform.tracking import TrackingConfig
 from didrive.platform.train import CONFIG_NAME, METRICS_NAME
 
@@ -105,13 +105,53 @@ def export_seed(run: Path, into: Path, command: str) -> Path:
     return into
 
 
+REFERENCE_DIR = "reference"
+REFERENCE_POLICIES: tuple[str, ...] = ("expert", "stopped")
+"""World policies scored on the study's episodes beside the methods: the privileged expert
+(what driving well scores) and an ego that brakes to a stop (what caution alone scores)."""
+
+
+def reference_label(policy: str, traffic: str) -> str:
+    return f"{policy} ({traffic} world)"
+
+
+def run_reference_rows(results: Path, *, workers: int = 2, address: str | None = None,
+                       say: Say = print, study: PipelinePreset | None = None) -> list[Path]:
+    """The reference policies on the study's evaluation episodes (`study`'s, default the
+    study preset's) in every traffic model (v1: the world the v1 study ran in; v2: the fixed
+    one), into `results/reference/<traffic>/<policy>/`; an interrupted run resumes."""
+    from didrive.platform.evaluate.driver import EvalConfig, PolicySource, evaluate
+    from didrive.platform.world.config import TRAFFIC_MODELS
+
+    study = study or preset(STUDY_PRESET)
+    written = []
+    for traffic in TRAFFIC_MODELS:
+        config = EvalConfig(maps=study.eval_maps, densities=study.eval_densities,
+                            episodes=study.eval_episodes, seed=study.eval_seed,
+                            max_steps=study.eval_max_steps, lockstep=1, traffic=traffic)
+        for policy in REFERENCE_POLICIES:
+            label = reference_label(policy, traffic)
+            out = results / REFERENCE_DIR / traffic / policy
+            say(f"reference rows: {label} -> {out}")
+            evaluate(PolicySource.from_world_policy(policy, label), config, workers=workers,
+                     address=address, out=out, existing="resume")
+            written.append(out)
+    return written
+
+
+def reference_evaluations(results: Path) -> list[Path]:
+    """The reference rows' evaluation directories under `results`, if any were run."""
+    return sorted(p for p in (results / REFERENCE_DIR).glob("*/*") if (p / SUMMARY_NAME).is_file())
+
+
 def exported_seeds(results: Path) -> list[Path]:
     return sorted(p for p in results.glob("seed*") if (p / PROVENANCE_NAME).is_file())
 
 
 def report_command(results: Path) -> str:
     """The command that rebuilds the study's report from its committed summaries."""
-    return (f"didrive report {results}/seed*/eval/* --runs {results}/seed*/train/* "
+    references = f" {results}/{REFERENCE_DIR}/*/*" if reference_evaluations(results) else ""
+    return (f"didrive report {results}/seed*/eval/*{references} --runs {results}/seed*/train/* "
             f"--out {results}/report")
 
 
@@ -123,6 +163,7 @@ def rebuild_report(results: Path) -> list[Path]:
     if not seeds:
         raise ValueError(f"{results}: no exported seed (seed*/{PROVENANCE_NAME})")
     evaluations = [p for seed in seeds for p in sorted((seed / "eval").iterdir())]
+    evaluations += reference_evaluations(results)
     runs = [p for seed in seeds for p in sorted((seed / "train").iterdir())]
     return write_report(evaluations, results / "report", runs)
 

@@ -389,6 +389,7 @@ def periodic_evaluation(config: TrainConfig) -> Hook:
         seed: int = config.eval_seed
         max_steps: int = config.eval_max_steps
         lockstep: int = PERIODIC_EVAL_LOCKSTEP
+        traffic: str = "v2"
 
     def hook(step: int, algorithm: Algorithm, line: dict[str, float]) -> dict[str, float] | None:
         del line

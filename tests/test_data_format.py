@@ -96,7 +96,8 @@ def test_round_trip_index_attrs_and_arrays(tmp_path: Path) -> None:
     assert summary == shard_summary(path)
     assert summary.episode_ids == tuple(range(3, 9)) and summary.episodes == 6
     assert summary.steps == sum(r.meta.length for r in records)
-    assert index_metas(read_index(path)) == [r.meta for r in records]
+    read_back = [dataclasses.asdict(m) for m in index_metas(read_index(path))]
+    np.testing.assert_equal(read_back, [dataclasses.asdict(r.meta) for r in records])  # NaN == NaN
     attrs = read_attrs(path)
     assert attrs["schema_version"] == SCHEMA_VERSION
     assert attrs["observation_layout"] == layout_table()

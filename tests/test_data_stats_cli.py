@@ -79,6 +79,37 @@ def test_stats_numbers(dataset: Path) -> None:
     text = stats.to_text()
     assert "4 episodes, 29 steps" in text and "penalty_event_step_share: 0.069" in text
 
+    causes = {(r["policy"], r["end_cause"]): r for r in stats.end_causes.to_dicts()}
+    assert set(causes) == {("expert", "none"), ("expert", "ran_into_leader"),
+                           ("random", "none"), ("random", "offroad")}
+    rear_end = causes[("expert", "ran_into_leader")]
+    assert rear_end["episodes"] == 1 and rear_end["share"] == 0.5
+    assert rear_end["mean_impact_dx"] == 5.0 and rear_end["mean_impact_ego_speed"] == 4.0
+    assert causes[("random", "offroad")]["mean_impact_dx"] is None  # no other vehicle
+    assert "what ended the episodes" in text and "ran_into_leader" in text
+
+
+def test_a_dataset_written_before_end_causes_reads_as_untyped(dataset: Path) -> None:
+    """A shard without the episode index's end-cause arrays (written before 2026-12-23) stays
+    readable; its episodes count as untyped, and validation passes."""
+    import h5py
+
+    from didrive.data.manifest import file_sha256
+    from didrive.data.schema import OPTIONAL_EPISODE_FIELDS
+    from didrive.data.validate import validate_dataset
+
+    for shard in sorted(dataset.glob("*.h5")):
+        with h5py.File(shard, "a") as file:
+            for field in OPTIONAL_EPISODE_FIELDS:
+                del file[f"episodes/{field}"]
+    manifest = json.loads((dataset / "manifest.json").read_text())
+    for entry in manifest["shards"]:  # the shards' bytes changed: list their new hashes
+        entry["sha256"] = file_sha256(dataset / entry["name"])
+    (dataset / "manifest.json").write_text(json.dumps(manifest))
+    stats = dataset_stats(dataset)
+    assert set(stats.end_causes["end_cause"].to_list()) == {"untyped"}
+    assert validate_dataset(dataset).ok
+
 
 def test_histogram_png(dataset: Path, tmp_path: Path) -> None:
     out = histogram_png(dataset, tmp_path / "plots" / "h.png")

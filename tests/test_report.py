@@ -60,6 +60,13 @@ def test_tables_show_measured_cells_bold_best_and_dashes(results: dict[str, Path
     aggregates = json.loads((tmp_path / "r" / "aggregates.json").read_text())
     assert {a["method"] for a in aggregates["over_episodes"]} == {"td3_bc", "iql"}
     assert "over_seeds" not in aggregates  # one training seed each
+    causes = {(c["method"], c["map"]): c for c in aggregates["end_causes"]}
+    assert set(causes) == {("td3_bc", "town03"), ("iql", "town03")}
+    for entry in causes.values():  # every episode has exactly one cause
+        assert entry["episodes"] == 2
+        assert sum(v for k, v in entry.items() if k not in ("method", "map", "episodes")) == 1.0
+    section = tables.split("## What ended the episodes")[1]
+    assert "| TD3-BC | 2 |" in section and "hit_from_behind" in section
     for name in ("learning_curves.png", "cmcm_panel.png", "rgse_panel.png"):
         assert (tmp_path / "r" / name).stat().st_size > 1000
     assert "wrote" in capsys.readouterr().out

@@ -33,6 +33,7 @@ from didrive.platform.collect.plan import (
     policy_seed,
     world_config,
 )
+from didrive.platform.world.collisions import IMPACT_KEYS
 from didrive.platform.world.config import WorldConfig
 from didrive.platform.world.env import DrivingEnv
 from didrive.platform.world.policies import (
@@ -127,6 +128,7 @@ def record_episode(
         collision=bool(info["crashed"]),
         offroad=bool(info["offroad"]),
         distance=float(info["progress"]),
+        **{key: info[key] for key in IMPACT_KEYS},  # what ended it: world/collisions.py
     )
     return EpisodeRecord(meta=meta, arrays=arrays, infos=infos)
 

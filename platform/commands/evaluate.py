@@ -26,7 +26,8 @@ def register(commands: Any, bench: Any) -> None:
     )
     source = evaluate.add_mutually_exclusive_group(required=True)
     source.add_argument("--checkpoint", help="a checkpoint written by `didrive train`")
-    source.add_argument("--policy", help="a world policy instead (expert, random, uniform)")
+    source.add_argument("--policy", help="a world policy instead (expert, random, uniform, "
+                        "stopped)")
     evaluate.add_argument("--label", help="method name in results (default: the algorithm)")
     evaluate.add_argument("--map", default="town03,town05", help="comma-separated maps")
     evaluate.add_argument("--vehicles", default="20,40,60", help="comma-separated densities")
@@ -37,6 +38,9 @@ def register(commands: Any, bench: Any) -> None:
     evaluate.add_argument("--max-steps", type=int, default=1000)
     evaluate.add_argument("--lockstep", type=int, default=4,
                           help="episodes a learned policy drives side by side, batched")
+    evaluate.add_argument("--traffic", default="v2",
+                          help="background traffic model: v2 (default) or v1, the world of the "
+                          "v1 study, where traffic could drive into a slow ego")
     evaluate.add_argument("--out", required=True)
     add_existing_arguments(evaluate, "finish the evaluation in --out: rerun only the episode "
                            "groups it has not kept (same settings; the result equals an "
@@ -73,6 +77,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         seed=args.seed,
         max_steps=args.max_steps,
         lockstep=args.lockstep,
+        traffic=args.traffic,
     )
     if args.checkpoint:
         source = PolicySource.from_checkpoint(Path(args.checkpoint), args.label, args.overrides)
@@ -80,7 +85,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise ValueError(f"overrides {' '.join(args.overrides)} apply to a --checkpoint, "
                          f"not to --policy {args.policy}")
     else:
-        source = PolicySource.from_world_policy(args.policy)
+        source = PolicySource.from_world_policy(args.policy, args.label)
     if source.world_policy is None:
         from didrive.platform.raycluster import worker_device
 
@@ -98,7 +103,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     params = {"eval.maps": ",".join(maps), "eval.densities": args.vehicles,
               "eval.episodes": args.episodes, "eval.seed": args.seed,
               "eval.max_steps": args.max_steps, "eval.workers": args.workers,
-              "eval.lockstep": args.lockstep}
+              "eval.lockstep": args.lockstep, "eval.traffic": args.traffic}
     tags = {"method": source.label, "map": ",".join(maps), "density": args.vehicles,
             **{k: v for k, v in source.meta.items() if k != "checkpoint"},
             "checkpoint": source.meta.get("checkpoint")}

@@ -23,7 +23,12 @@ def register(commands: Any, bench: Any) -> None:
         help="one training seed of the study preset (continues an interrupted one), its "
         "summaries exported and the report over every exported seed rebuilt",
     )
-    study.add_argument("--seed", type=int, required=True, help="training seed")
+    what = study.add_mutually_exclusive_group(required=True)
+    what.add_argument("--seed", type=int, help="training seed")
+    what.add_argument("--reference", action="store_true",
+                      help="instead of a seed: the expert and a stopped ego on the study's "
+                      "episodes in both traffic models (v1, v2) into RESULTS/reference/, and "
+                      "the report rebuilt")
     study.add_argument("--runs", default=DEFAULT_RUNS,
                        help=f"pipeline runs, one seedN/ each (default {DEFAULT_RUNS})")
     study.add_argument("--results", default=DEFAULT_RESULTS,
@@ -38,9 +43,20 @@ def register(commands: Any, bench: Any) -> None:
 
 def cmd_study(args: argparse.Namespace) -> int:
     from didrive.platform.commands.pipeline import stage_errors
-    from didrive.platform.study import run_study_seed
+    from didrive.platform.study import rebuild_report, run_reference_rows, run_study_seed
     from didrive.platform.tracking import tracking_from_args
 
+    if args.reference:
+        try:
+            written = run_reference_rows(Path(args.results), workers=args.workers,
+                                         address=args.address)
+        except stage_errors() as error:
+            print(f"didrive: error: {error}", file=sys.stderr)
+            return 1
+        written += rebuild_report(Path(args.results))
+        for path in written:
+            print(f"wrote {path}")
+        return 0
     tracking = tracking_from_args(args)
     if not tracking.enabled:
         raise ValueError("study: tracking is part of the study; drop --no-tracking")

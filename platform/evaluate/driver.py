@@ -46,7 +46,7 @@ from didrive.platform.evaluate.episode import (
 from didrive.platform.evaluate.metrics import summarize
 from didrive.platform.provenance import git_revision, package_versions
 from didrive.platform.raycluster import gpu_share, init_ray, worker_device
-from didrive.platform.world.config import MAP_NAMES
+from didrive.platform.world.config import MAP_NAMES, TRAFFIC_MODELS
 from didrive.platform.world.env import DrivingEnv
 from didrive.platform.world.policies import POLICIES, DrivingPolicy, make_policy
 
@@ -101,6 +101,8 @@ class EvalConfig:
     lockstep: int = 4
     """Episodes a learned policy drives side by side with batched decisions (1: one by one).
     Rows depend on the grouping, so it is part of the evaluation config like the seed."""
+    traffic: str = "v2"
+    """The world's background traffic model (WorldConfig.traffic; v1 reproduces the v1 study)."""
 
     def __post_init__(self) -> None:
         unknown = [m for m in self.maps if m not in MAP_NAMES]
@@ -114,6 +116,9 @@ class EvalConfig:
             raise ValueError(f"--max-steps: must be >= 1, got {self.max_steps}")
         if self.lockstep < 1:
             raise ValueError(f"--lockstep: must be >= 1, got {self.lockstep}")
+        if self.traffic not in TRAFFIC_MODELS:
+            raise ValueError(f"--traffic: unknown model {self.traffic!r}; choose from "
+                             f"{list(TRAFFIC_MODELS)}")
 
 
 @dataclass(frozen=True)
@@ -149,10 +154,10 @@ class PolicySource:
                    tuple(overrides))
 
     @classmethod
-    def from_world_policy(cls, name: str) -> PolicySource:
+    def from_world_policy(cls, name: str, label: str | None = None) -> PolicySource:
         if name not in POLICIES:
             raise ValueError(f"--policy: unknown policy {name!r}; choose one of {sorted(POLICIES)}")
-        return cls(name, None, name, {"policy": name})
+        return cls(label or name, None, name, {"policy": name})
 
     def build(self, device: str = "cpu") -> DrivingPolicy:
         """The policy, a learned one with its networks on `device`."""
@@ -234,13 +239,14 @@ class _FaultyPolicy:
 class EvalWorker:
     """Runs evaluation episode groups in one process (the Ray actor class, usable without Ray)."""
 
-    def __init__(self, source: PolicySource, max_steps: int, device: str = "cpu") -> None:
+    def __init__(self, source: PolicySource, max_steps: int, device: str = "cpu",
+                 traffic: str = "v2") -> None:
         import torch
 
         torch.set_num_threads(1)
         self.source = source
         self.policy = source.build(device)
-        self.pool = EnvPool(max_steps)
+        self.pool = EnvPool(max_steps, traffic)
 
     def run(self, group: Sequence[EvalEpisode], fault: EvalFault | None = None
             ) -> list[dict[str, Any]]:
@@ -572,7 +578,7 @@ class _Driver:
         config = self.config
         share = gpu_share(self.device, self.workers)
         actor: Any = EvaluatorActor.options(num_gpus=share).remote(
-            self.source_ref, config.max_steps, self.device)
+            self.source_ref, config.max_steps, self.device, config.traffic)
         slots = min(config.lockstep, config.episodes)
         ref = actor.warm_up.remote(config.maps, config.densities, slots)
         self.starting[ref] = (actor, time.perf_counter() + self.start_timeout)

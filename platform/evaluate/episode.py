@@ -22,6 +22,7 @@ import torch
 from didrive.algorithms.base import Algorithm
 from didrive.algorithms.didrive import STEERING
 from didrive.platform.evaluate.risk import cosine, step_risk
+from didrive.platform.world.collisions import IMPACT_KEYS
 from didrive.platform.world.config import MAP_NAMES, WorldConfig
 from didrive.platform.world.env import DrivingEnv
 from didrive.platform.world.policies import DrivingPolicy
@@ -63,6 +64,7 @@ class EvalPlan(Protocol):
     seed: int
     max_steps: int
     lockstep: int
+    traffic: str
 
 
 def warm_up(subject: object, states: int) -> None:
@@ -181,6 +183,7 @@ class _EpisodeStats:
             "success": bool(info["success"]),
             "collision": bool(info["crashed"]),
             "offroad": bool(info["offroad"]),
+            **{key: info[key] for key in IMPACT_KEYS},  # what ended it: world/collisions.py
             "mean_lateral_deviation": self.lateral / steps,
             "ttc_below_2_5_rate": self.near_steps / steps,
             "high_risk_steps": len(self.high_risk_throttle),
@@ -304,14 +307,15 @@ def episode_groups(
 class EnvPool:
     """Environments by (map, density, slot), built on first use and reused."""
 
-    def __init__(self, max_steps: int) -> None:
-        self.max_steps = max_steps
+    def __init__(self, max_steps: int, traffic: str = "v2") -> None:
+        self.max_steps, self.traffic = max_steps, traffic
         self._envs: dict[tuple[str, int, int], DrivingEnv] = {}
 
     def get(self, map_name: str, vehicles: int, slot: int = 0) -> DrivingEnv:
         key = (map_name, vehicles, slot)
         if key not in self._envs:
-            world = WorldConfig(map=map_name, vehicles=vehicles, max_steps=self.max_steps)
+            world = WorldConfig(map=map_name, vehicles=vehicles, max_steps=self.max_steps,
+                                traffic=self.traffic)
             self._envs[key] = DrivingEnv(world)
         return self._envs[key]
 
@@ -331,7 +335,7 @@ def evaluate_in_process(
     policy: DrivingPolicy, label: str, config: EvalPlan
 ) -> pl.DataFrame:
     """The same episodes and groups as the Ray evaluation, in this process (no Ray)."""
-    pool = EnvPool(config.max_steps)
+    pool = EnvPool(config.max_steps, config.traffic)
     episodes = plan_episodes(config.seed, config.maps, config.densities, config.episodes)
     rows = [row for group in episode_groups(episodes, config.lockstep)
             for row in run_group(pool, policy, group, label)]

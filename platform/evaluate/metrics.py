@@ -17,6 +17,7 @@ import numpy as np
 import polars as pl
 
 from didrive.algorithms.didrive import STEERING
+from didrive.data.schema import END_CAUSES, UNTYPED
 
 METRICS: tuple[str, ...] = (
     "success",
@@ -203,3 +204,19 @@ def paired_difference(
                              else _stats(diff, seed))
         out.append(entry)
     return out
+
+
+def end_causes(rows: pl.DataFrame, by: Sequence[str] = ("method", "map")) -> pl.DataFrame:
+    """Per group: episodes, and the share of them each cause ended (`world/collisions.py`;
+    "none": ran to the end). Rows written before causes were recorded count as "untyped"."""
+    causes = rows["end_cause"] if "end_cause" in rows.columns else None
+    typed = rows.with_columns(
+        end_cause=pl.lit(UNTYPED) if causes is None else causes.fill_null(UNTYPED))
+    present = set(typed["end_cause"].unique().to_list())
+    order = [*END_CAUSES, *sorted(present - set(END_CAUSES))]  # untyped (old rows) at the end
+    return (
+        typed.group_by(list(by))
+        .agg(pl.len().alias("episodes"),
+             *[(pl.col("end_cause") == cause).mean().alias(cause) for cause in order])
+        .sort(list(by))
+    )

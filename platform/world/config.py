@@ -7,6 +7,10 @@ from dataclasses import asdict, dataclass, field
 
 MAP_NAMES: tuple[str, ...] = ("town03", "town05")
 """town03: training map (roundabout + junctions); town05: unseen map (grid with a crossing)."""
+TRAFFIC_MODELS: tuple[str, ...] = ("v1", "v2")
+"""Background traffic: v2 brakes for the ego behind an overlapping background vehicle;
+v1 is the world of the v1 study (docs/results/study), where such a ghost hid the ego from the
+follower (see traffic.TownVehicle.neighbours). v1 exists only to reproduce that study."""
 
 
 @dataclass(frozen=True)
@@ -46,6 +50,8 @@ class WorldConfig:
     """Decisions per second [Hz]."""
     simulation_frequency: int = 10
     """Simulation steps per second [Hz]; an integer multiple of policy_frequency."""
+    traffic: str = "v2"
+    """Background traffic model (TRAFFIC_MODELS); v1 only reproduces the v1 study."""
     fast: bool = True
     """Use the indexed road and vectorised sensors (bit-identical to the stock simulator)."""
     lidar_range: float = 50.0
@@ -92,6 +98,8 @@ def validate_world_config(config: WorldConfig) -> None:
     _require(
         config.map in MAP_NAMES, "map", f"unknown map {config.map!r}; choose one of {MAP_NAMES}"
     )
+    _require(config.traffic in TRAFFIC_MODELS, "traffic",
+             f"unknown traffic model {config.traffic!r}; choose one of {TRAFFIC_MODELS}")
     _require(
         isinstance(config.vehicles, int) and not isinstance(config.vehicles, bool),
         "vehicles",

@@ -20,7 +20,7 @@ from highway_env.utils import wrap_to_pi
 from highway_env.vehicle.kinematics import Vehicle
 
 from didrive.data.layout import OBS_DIM, ROUTE_WAYPOINTS
-from didrive.platform.world import maps, traffic
+from didrive.platform.world import collisions, maps, traffic
 from didrive.platform.world.config import WorldConfig
 from didrive.platform.world.fast_road import FastRoad, FastRoadNetwork
 from didrive.platform.world.lidar import ego_lidar, ego_lidar_reference
@@ -105,6 +105,8 @@ class DrivingEnv(AbstractEnv):
     ) -> None:
         self.world = with_overrides(config or WorldConfig(), overrides)
         self._network: RoadNetwork | None = None
+        self.end_cause = collisions.EndCause()
+        """What ended the episode (collisions.NONE while it runs or when it ran to the end)."""
         self.front_vehicle = FrontVehicle(gap=0.0, closing_speed=0.0)
         # AbstractEnv.__init__ calls reset(), which builds the scene: ego, route and route lane
         # exist from here on.
@@ -138,6 +140,7 @@ class DrivingEnv(AbstractEnv):
         self.time = self.steps = 0
         self.episode_step = 0
         self.done = False
+        self.end_cause = collisions.EndCause()
         self._build_scene()
         self._prev_action = np.zeros(2)
         self._progress = 0.0
@@ -155,6 +158,8 @@ class DrivingEnv(AbstractEnv):
             self.road.act()
             self.road.step(1.0 / self.world.simulation_frequency)
             self.steps += 1
+            if self.ego.crashed and not self.end_cause.recorded:
+                self.end_cause = collisions.collision_cause(self.ego, self.road)  # at impact
         self.time += self.world.dt
         self.episode_step += 1
         self._prev_action = action
@@ -162,6 +167,9 @@ class DrivingEnv(AbstractEnv):
         motion = self._motion(prev_speed=prev_speed, prev_heading=prev_heading)
         obs, info = self._observe(motion)
         terminated = bool(info["crashed"] or info["offroad"])
+        if info["offroad"] and not self.end_cause.recorded:
+            self.end_cause = collisions.offroad_cause(motion.speed)
+        info.update(self.end_cause.info())
         truncated = bool(not terminated and self.episode_step >= self.world.max_steps)
         info["success"] = truncated
         self.done = terminated or truncated
@@ -199,6 +207,7 @@ class DrivingEnv(AbstractEnv):
             self.world.vehicles,
             self.np_random,
             keep_clear=[(self.ego.position.copy(), EGO_CLEARANCE)],
+            vehicle_cls=traffic.VEHICLE_CLASSES[self.world.traffic],
         )
 
     def _keep_route(self) -> None:
@@ -334,6 +343,7 @@ class DrivingEnv(AbstractEnv):
             ),
             "position": ego.position.copy(),
             "lane_index": self.route_lane,
+            **self.end_cause.info(),
         }
 
 

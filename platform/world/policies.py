@@ -261,7 +261,26 @@ class ExplorationPolicy:
         return np.clip(expert_action + self._noise, -1.0, 1.0)
 
 
-POLICIES = {"expert": ExpertPolicy, "random": ExplorationPolicy, "uniform": UniformRandomPolicy}
+class StoppedPolicy:
+    """Brakes to a standstill at once and stays there, wheels straight: a reference row.
+
+    The most cautious driver there is. In a world that does not punish caution it is never hit
+    from behind; success (no collision or off-road in the horizon) is then the share of
+    episodes where nobody runs into it from the side, and its return shows the stop penalty.
+    """
+
+    name = "stopped"
+
+    def reset(self, env: DrivingEnv, seed: int) -> None:
+        del env, seed
+
+    def act(self, observation: np.ndarray, env: DrivingEnv) -> np.ndarray:
+        del observation, env
+        return np.array([-1.0, 0.0])
+
+
+POLICIES = {"expert": ExpertPolicy, "random": ExplorationPolicy, "uniform": UniformRandomPolicy,
+            "stopped": StoppedPolicy}
 """Policies by name, as the CLI and the collectors refer to them."""
 
 

@@ -24,7 +24,7 @@ from highway_env.utils import Vector
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
-from highway_env.vehicle.objects import RoadObject
+from highway_env.vehicle.objects import Landmark, RoadObject
 
 from didrive.platform.world import maps
 
@@ -106,13 +106,52 @@ class TownVehicle(IDMVehicle):
         if self.enable_lane_change:
             self.change_lane_policy()
         steering = self.steering_control(self.target_lane_index)
-        front, rear = self.road.neighbour_vehicles(self, self.lane_index)
+        front, rear = self.neighbours(self.lane_index)
         acceleration = self.acceleration(self, front, rear)
         if self.lane_index != self.target_lane_index:  # changing lane: mind both lanes
-            front, rear = self.road.neighbour_vehicles(self, self.target_lane_index)
+            front, rear = self.neighbours(self.target_lane_index)
             acceleration = min(acceleration, self.acceleration(self, front, rear))
         acceleration = _clamp(acceleration, -self.ACC_MAX, self.ACC_MAX)
         self.action = {"steering": steering, "acceleration": acceleration}
+
+    def neighbours(self, lane_index: LaneIndex) -> tuple[RoadObject | None, RoadObject | None]:
+        """The road's (leader, follower) on `lane_index`, looking past a ghost leader.
+
+        The road's neighbour search returns the nearest vehicle ahead, whoever it is. A
+        background leader that already overlaps this vehicle is a ghost (they drive through each
+        other, see `acceleration`); if the search stopped there, IDM would run on a free road and
+        drive through whatever stands beyond the ghost, the ego included, which background
+        vehicles cannot drive through. So the leader is then the nearest vehicle beyond the
+        ghosts, found with the road's own rule (the lane and its connected lanes, margin 1 m).
+        """
+        front, rear = self.road.neighbour_vehicles(self, lane_index)
+        if front is not None and self._is_ghost(front):
+            front = self._nearest_leader_past_ghosts(lane_index)
+        return front, rear
+
+    def _is_ghost(self, other: RoadObject) -> bool:
+        """A background vehicle this one already overlaps (closer than OVERLAP_GAP)."""
+        return isinstance(other, TownVehicle) and self.lane_distance_to(other) < self.OVERLAP_GAP
+
+    def _nearest_leader_past_ghosts(self, lane_index: LaneIndex) -> RoadObject | None:
+        """Stock ``Road.neighbour_vehicles``' leader (connected lanes), ghosts skipped."""
+        network = self.road.network
+        s = scalar_lane(network.get_lane(lane_index)).local(*self.position.tolist())[0]
+        lanes = _connected_scalar_lanes(network, lane_index)
+        leader, s_leader = None, math.inf
+        for v in self.road.vehicles + self.road.objects:
+            if v is self or isinstance(v, Landmark):
+                continue
+            vx, vy = v.position.tolist()
+            for search_lane, offset in lanes:
+                s_v, lat_v = search_lane.local(vx, vy)
+                if not search_lane.on_lane(s_v, lat_v, margin=1.0):
+                    continue
+                s_v += offset
+                if s <= s_v <= s_leader and not self._is_ghost(v):
+                    leader, s_leader = v, s_v
+                break  # matched on this lane, as in the stock search
+        return leader
 
     def follow_road(self) -> None:
         """Stock ``follow_road``: at the end of the target lane, switch to the next one."""
@@ -309,6 +348,22 @@ class TownVehicle(IDMVehicle):
         elif speed < self.MIN_SPEED:
             acceleration = max(acceleration, 1.0 * (self.MIN_SPEED - speed))
         action["acceleration"] = acceleration
+
+
+class V1TownVehicle(TownVehicle):
+    """The background vehicle of the v1 study's world (WorldConfig.traffic = "v1").
+
+    Its leader is the road's nearest vehicle ahead, even a background vehicle that overlaps it;
+    IDM then ignores that ghost and runs on a free road, so it drives into a slow or stopped
+    ego standing beyond the ghost. Kept only to reproduce the v1 study's figures.
+    """
+
+    def neighbours(self, lane_index: LaneIndex) -> tuple[RoadObject | None, RoadObject | None]:
+        return self.road.neighbour_vehicles(self, lane_index)
+
+
+VEHICLE_CLASSES: dict[str, type[TownVehicle]] = {"v1": V1TownVehicle, "v2": TownVehicle}
+"""The background vehicle of each WorldConfig.traffic model."""
 
 
 # -- scalar helpers ------------------------------------------------------------------------------
@@ -589,6 +644,7 @@ def populate_traffic(
     count: int,
     np_random: Rng,
     keep_clear: Sequence[tuple[np.ndarray, float]] = (),
+    vehicle_cls: type[TownVehicle] = TownVehicle,
 ) -> list[TownVehicle]:
     """Place `count` TownVehicles at random over the map, append them to the road, return them.
 
@@ -626,7 +682,7 @@ def populate_traffic(
         route = extend_route(
             network, [(index[0], index[1], None)], np_random, TownVehicle.ROUTE_HORIZON
         )
-        vehicle = TownVehicle(
+        vehicle = vehicle_cls(
             road,
             slots.positions[i].copy(),
             heading=float(slots.headings[i]),
