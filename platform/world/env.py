@@ -7,7 +7,9 @@ paper's reward with every term reported in `info`.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -94,6 +96,8 @@ class DrivingEnv(AbstractEnv):
     route: RouteTracker
     route_lane: LaneIndex
     """The route lane the ego is on (see RouteTracker.locate)."""
+    last_observation: np.ndarray
+    """What the last reset or step returned (where a branch restored from a snapshot starts)."""
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}
 
@@ -146,6 +150,7 @@ class DrivingEnv(AbstractEnv):
         self._progress = 0.0
         self._step_progress = 0.0
         obs, info = self._observe(self._motion(prev_speed=self.ego.speed, prev_heading=None))
+        self.last_observation = obs
         return obs, info
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
@@ -173,7 +178,35 @@ class DrivingEnv(AbstractEnv):
         truncated = bool(not terminated and self.episode_step >= self.world.max_steps)
         info["success"] = truncated
         self.done = terminated or truncated
+        self.last_observation = obs
         return obs, info["reward"], terminated, truncated, info
+
+    # -- branching -----------------------------------------------------------------------------
+
+    def snapshot(self) -> WorldSnapshot:
+        """The whole mutable state of the world now: every vehicle (its lane, route, timers,
+        action), the road with the fast simulator's state, the one numpy generator that drives
+        every random choice of the world, the ego's route and every counter. Restoring it and
+        stepping with the same actions replays the same trajectory bit for bit. A policy's own
+        state (its generator, an exploration policy's noise) is the caller's to branch."""
+        return WorldSnapshot(self.world, self._copy_state(
+            {name: getattr(self, name) for name in _BRANCHED_STATE}))
+
+    def restore(self, snapshot: WorldSnapshot) -> None:
+        """Put the world back into `snapshot`'s state (a copy of it: restore as often as
+        needed); ValueError for a snapshot of another world configuration."""
+        if snapshot.world != self.world:
+            raise ValueError(f"restore: the snapshot is of {snapshot.world}, this env is "
+                             f"{self.world}")
+        for name, value in self._copy_state(snapshot.state).items():
+            setattr(self, name, value)
+
+    def _copy_state(self, state: dict[str, Any]) -> dict[str, Any]:
+        """A deep copy that shares the road network and its lanes (they never change)."""
+        network = self.network
+        memo: dict[int, Any] = {id(network): network}
+        memo.update((id(lane), lane) for lane in network.lanes_list())
+        return copy.deepcopy(state, memo)
 
     # -- scene ---------------------------------------------------------------------------------
 
@@ -345,6 +378,23 @@ class DrivingEnv(AbstractEnv):
             "lane_index": self.route_lane,
             **self.end_cause.info(),
         }
+
+
+_BRANCHED_STATE: tuple[str, ...] = (
+    "road", "ego", "controlled_vehicles", "route", "route_lane", "time", "steps",
+    "episode_step", "done", "_prev_action", "_progress", "_step_progress", "end_cause",
+    "front_vehicle", "_np_random", "last_observation",
+)
+"""DrivingEnv attributes that change while an episode runs (copied together, so that the road's
+generator stays the env's and the ego stays one of the road's vehicles)."""
+
+
+@dataclass(frozen=True)
+class WorldSnapshot:
+    """A DrivingEnv's state at one step (DrivingEnv.snapshot / restore)."""
+
+    world: WorldConfig
+    state: dict[str, Any]
 
 
 def with_overrides(config: WorldConfig, overrides: dict[str, Any]) -> WorldConfig:
