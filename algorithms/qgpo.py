@@ -104,6 +104,20 @@ class Config:
     energy: GuidanceNetConfig = field(default_factory=GuidanceNetConfig)
     """Energy f(s, a_t, t): 4×256 SiLU with a time embedding (official `GuidanceQt`)."""
 
+    def stage_updates(self, steps: int) -> list[tuple[str, str, int]]:
+        """(stage key, label, updates) of a run of `steps` updates, zero-update stages left
+        out: the behaviour model alone before `critic_start`, all three networks together
+        until `behavior_updates`, then Q and f with the behaviour frozen (the agent's `_due`;
+        updates past `behavior_updates` and before `critic_start` train nothing)."""
+        behaviour_end = steps if self.behavior_updates is None else min(self.behavior_updates,
+                                                                        steps)
+        critics_from = min(self.critic_start, steps)
+        stages = [("behaviour", "behaviour alone", min(behaviour_end, critics_from)),
+                  ("joint", "behaviour, Q, energy", max(0, behaviour_end - critics_from)),
+                  ("critic", "Q and energy, behaviour frozen",
+                   steps - max(behaviour_end, critics_from))]
+        return [stage for stage in stages if stage[2]]
+
 
 def support_value(q_support: torch.Tensor, q_beta: float) -> torch.Tensor:
     """In-support soft value Σ_k softmax_k(β_Q q_k) q_k, (B, K) -> (B,)."""

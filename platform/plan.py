@@ -2,11 +2,16 @@
 
 `didrive pipeline --preset P --plan` and `didrive sweep FILE --plan` print, for each stage,
 the work it will do (collection: episodes and env steps; training: updates per method or trial
-at its batch size; evaluation: episodes × steps per cell), its CPU-hours at the throughputs in
-`MEASURED_THROUGHPUT` (or in a file of figures that `didrive bench throughput` measured on the
-machine at hand: `--figures FILE`), and its wall time on this machine and on N nodes of each
-node type of a Ray cluster file (`sweeps/cluster.yaml`). Nothing starts: no Ray, no MLflow, no
-file written.
+at its batch size; evaluation: episodes × steps per cell), its CPU-hours at the measured
+throughputs (platform/figures.py: the built-in table `sweeps/figures/intel-xeon.json`, overlaid
+with the file committed for this CPU model or with `--figures FILE` that `didrive bench
+throughput` measured on the machine at hand), and its wall time on this machine and on N nodes
+of each node type of a Ray cluster file (`sweeps/cluster.yaml`). Nothing starts: no Ray, no
+MLflow, no file written.
+
+This module is the arithmetic only: the figures are files, each algorithm's config declares
+its training stages (`Config.stage_updates`), the sweep defines ASHA's rungs
+(`sweep.AshaConfig`) and collection time is collect/plan.py's model.
 
 Every rate is a measured figure with its source (the docs/notes file, the command that measured
 it, the machine). Where none was measured for a piece of work, the plan says "no measured
@@ -22,178 +27,36 @@ plan names it. How the stages spread over CPUs:
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
-from didrive.platform.collect.plan import SURVIVAL, CollectConfig, format_seconds
+from didrive.platform.collect.plan import (
+    SURVIVAL,
+    CollectConfig,
+    collect_rate,
+    collect_seconds,
+    expected_steps,
+    format_seconds,
+)
+from didrive.platform.figures import (
+    COLLECT_KEY,
+    SIMULATOR_KEY,
+    Figures,
+    built_in_figures,
+    per_worker_efficiency,
+)
 
-# -- the measured figures ------------------------------------------------------------------------
+if TYPE_CHECKING:
+    from didrive.platform.sweep import AshaConfig
 
-INTEL_AMX = "Intel Xeon (Sapphire Rapids) 2-core host with AMX, 2026-12-16"
-AMD_EPYC = "AMD EPYC 2-core host without AMX"
-UNRECORDED = "2-core development host of 2026-12-14 (the note does not name its CPU)"
+# -- the figures' keys and what they say about parallel work ----------------------------------
 
-
-@dataclass(frozen=True)
-class Throughput:
-    """A measured rate of one process on one CPU (one torch thread), and where it comes from."""
-
-    per_second: float
-    unit: str
-    """"env steps", "updates" or "decisions" (one decision: one policy + env step of one
-    episode)."""
-    source: str
-    """The docs/notes file and section."""
-    command: str
-    """The command that measured it."""
-    machine: str
-    note: str = ""
-
-
-_DATASET = "docs/notes/dataset.md, Throughput"
-_BENCH_COLLECT = ("didrive bench collect --json (12 episodes of <= 200 steps at 40 vehicles, "
-                  "6 per shard; idle, load 1.0-1.2)")
-_DD_SPEED = "docs/notes/didrive.md, Compiled training steps"
-_DD_SPEED_COMMAND = ("python /tmp/dd_speed.py (not a didrive bench command: eager and compiled "
-                     "interleaved in one process, median of 9 chunks of 3 updates)")
-_DD_BF16 = "docs/notes/didrive.md, bf16 mixed-precision training"
-_RUN6 = "docs/notes/baselines-q.md, Round 5 (run 6's all-algorithm table)"
-_RUN6_COMMAND = ("didrive bench train --data /tmp/pipe/run/dataset --steps 300 --speed-steps 5 "
-                 "--json (5 timed updates a cell, +-20 %)")
-_ROUND7 = "docs/notes/baselines-q.md, Round 7 (the bench at the end of this round)"
-_ROUND7_COMMAND = ("didrive bench train --data /tmp/pipe/run/dataset --steps 300 "
-                   "--speed-steps 0 --json (cross-check: 300 interleaved updates)")
-_OD_SPEED = "docs/notes/baselines-q.md, Round 6"
-_OD_SPEED_COMMAND = ("python /tmp/od_speed.py (not a didrive bench command: eager and compiled "
-                     "interleaved, 15 chunks of 10 updates)")
-_EVAL = "docs/notes/evaluation-pipeline.md, Evaluation (2026-12-16, a fresh machine, idle)"
-_BENCH_EVAL = ("didrive bench eval --json (16 episodes of <= 200 steps, town03 at 40 vehicles, "
-               "lockstep 4, untrained paper-size DiDrive)")
-EVAL_BENCH_STEPS = 200
-"""Steps per episode in `didrive bench eval` (its default `--max-steps`; nearly every episode
-runs to it): episodes/min × 200 / 60 = decisions/s."""
-
-
-def _ms(milliseconds: float) -> float:
-    return round(1000.0 / milliseconds, 2)
-
-
-def _per_min(episodes_per_min: float) -> float:
-    return round(episodes_per_min * EVAL_BENCH_STEPS / 60.0, 2)
-
-
-def _run6(value: float, note: str = "") -> Throughput:
-    return Throughput(value, "updates", _RUN6, _RUN6_COMMAND, INTEL_AMX, note)
-
-
-MEASURED_THROUGHPUT: dict[str, Throughput] = {
-    # collection and the simulator
-    "collect/1-worker": Throughput(456.6, "env steps", _DATASET, _BENCH_COLLECT, UNRECORDED,
-                                   "recorded episodes written to shards, 1 collector actor"),
-    "collect/2-workers": Throughput(787.5, "env steps", _DATASET, _BENCH_COLLECT, UNRECORDED,
-                                    "both actors together: 1.73x one, 86 % per worker"),
-    "simulator/40": Throughput(462.0, "env steps", _DATASET, _BENCH_COLLECT, UNRECORDED,
-                               "the bare env at 40 vehicles, no policy"),
-    # DiDrive (stage 1: behaviour pretraining of RHDif; stage 2: 3DICE, behaviour frozen)
-    "train/didrive/stage1/b1024/float32/eager": Throughput(
-        _ms(119.9), "updates", _DD_SPEED, _DD_SPEED_COMMAND, INTEL_AMX, "119.9 ms per update"),
-    "train/didrive/stage1/b1024/float32/compiled": Throughput(
-        _ms(107.3), "updates", _DD_SPEED, _DD_SPEED_COMMAND, INTEL_AMX, "107.3 ms per update"),
-    "train/didrive/stage2/b1024/float32/eager": Throughput(
-        _ms(259.4), "updates", _DD_SPEED, _DD_SPEED_COMMAND, INTEL_AMX, "259.4 ms per update"),
-    "train/didrive/stage2/b1024/float32/compiled": Throughput(
-        _ms(248.8), "updates", _DD_SPEED, _DD_SPEED_COMMAND, INTEL_AMX, "248.8 ms per update"),
-    "train/didrive/stage1/b256/float32/eager": Throughput(
-        _ms(38.5), "updates", _DD_SPEED, _DD_SPEED_COMMAND, INTEL_AMX,
-        "38.5 ms per update (issue 18's AMD EPYC host: 4,000 updates in 170 s, 23.5/s, "
-        "with other processes on the cores)"),
-    "train/didrive/stage1/b256/float32/compiled": Throughput(
-        _ms(31.1), "updates", _DD_SPEED, _DD_SPEED_COMMAND, INTEL_AMX, "31.1 ms per update"),
-    "train/didrive/stage2/b256/float32/eager": Throughput(
-        _ms(74.6), "updates", _DD_SPEED, _DD_SPEED_COMMAND, INTEL_AMX, "74.6 ms per update"),
-    "train/didrive/stage2/b256/float32/compiled": Throughput(
-        _ms(67.7), "updates", _DD_SPEED, _DD_SPEED_COMMAND, INTEL_AMX, "67.7 ms per update"),
-    "train/didrive/stage1/b1024/bfloat16/eager": Throughput(
-        7.71, "updates", _DD_BF16, "didrive bench policy --json (train_steps_per_s_bf16)",
-        INTEL_AMX, "mean of two runs, 7.75 and 7.67"),
-    "train/didrive/stage2/b1024/bfloat16/eager": Throughput(
-        6.84, "updates", _DD_BF16, "didrive bench policy --json (train_steps_per_s_bf16)",
-        INTEL_AMX, "mean of two runs, 7.30 and 6.38"),
-    "train/didrive/stage2/b256/bfloat16/eager": Throughput(
-        14.35, "updates", "docs/notes/didrive.md, Closed loop, bf16 against fp32",
-        "didrive train --algo didrive --precision bfloat16 batch_size=256 pretrain_steps=4000",
-        INTEL_AMX, "13.7-15.0 updates/s during the run"),
-    # the Q baselines and OptiDICE
-    "train/iql/b256/float32/eager": _run6(75.0),
-    "train/iql/b1024/float32/eager": _run6(22.6),
-    "train/iql/b1024/float32/compiled": _run6(25.6),
-    "train/iql/b256/bfloat16/eager": _run6(100.7),
-    "train/iql/b1024/bfloat16/eager": _run6(50.3),
-    "train/iql/b256/float32/compiled": Throughput(91.3, "updates", _ROUND7, _ROUND7_COMMAND,
-                                                  INTEL_AMX),
-    "train/cql/b256/float32/eager": _run6(6.76),
-    "train/cql/b1024/float32/eager": _run6(1.63),
-    "train/cql/b1024/float32/compiled": _run6(1.55),
-    "train/cql/b256/bfloat16/eager": _run6(12.1),
-    "train/cql/b1024/bfloat16/eager": _run6(3.38),
-    "train/cql/b256/float32/compiled": Throughput(7.2, "updates", _ROUND7, _ROUND7_COMMAND,
-                                                  INTEL_AMX),
-    "train/td3_bc/b256/float32/eager": _run6(75.4),
-    "train/td3_bc/b1024/float32/eager": _run6(28.2),
-    "train/td3_bc/b1024/float32/compiled": _run6(35.9),
-    "train/td3_bc/b256/bfloat16/eager": _run6(129.8),
-    "train/td3_bc/b1024/bfloat16/eager": _run6(55.9),
-    "train/td3_bc/b256/float32/compiled": Throughput(122.8, "updates", _ROUND7, _ROUND7_COMMAND,
-                                                     INTEL_AMX),
-    "train/optidice/b256/float32/eager": Throughput(_ms(16.44), "updates", _OD_SPEED,
-                                                    _OD_SPEED_COMMAND, INTEL_AMX, "16.44 ms"),
-    "train/optidice/b256/float32/compiled": Throughput(_ms(12.05), "updates", _OD_SPEED,
-                                                       _OD_SPEED_COMMAND, INTEL_AMX, "12.05 ms"),
-    "train/optidice/b512/float32/eager": Throughput(_ms(27.57), "updates", _OD_SPEED,
-                                                    _OD_SPEED_COMMAND, INTEL_AMX, "27.57 ms"),
-    "train/optidice/b512/float32/compiled": Throughput(_ms(21.94), "updates", _OD_SPEED,
-                                                       _OD_SPEED_COMMAND, INTEL_AMX, "21.94 ms"),
-    "train/optidice/b1024/float32/eager": _run6(15.0),
-    "train/optidice/b256/bfloat16/eager": _run6(71.6),
-    "train/optidice/b1024/bfloat16/eager": _run6(33.1),
-    # the diffusion baselines (eager only: their losses run the sampler)
-    "train/qgpo/joint/b256/float32/eager": _run6(
-        0.85, "default schedule: behaviour, Q and energy together, support re-sampled"),
-    "train/qgpo/joint/b1024/float32/eager": _run6(0.22),
-    "train/qgpo/joint/b256/bfloat16/eager": _run6(1.21),
-    "train/qgpo/joint/b1024/bfloat16/eager": _run6(0.32),
-    "train/qgpo/critic/b256/float32/eager": _run6(
-        7.68, "the qgpo_staged row: behaviour frozen, support actions prefilled"),
-    "train/qgpo/critic/b1024/float32/eager": _run6(1.90, "the qgpo_staged row"),
-    "train/diffusion_ql/b256/float32/eager": _run6(6.20),
-    "train/diffusion_ql/b1024/float32/eager": _run6(1.64),
-    "train/diffusion_ql/b256/bfloat16/eager": _run6(7.97),
-    "train/diffusion_ql/b1024/bfloat16/eager": _run6(2.79),
-    # closed-loop evaluation
-    "evaluate/didrive/lockstep4/float32/1-worker": Throughput(
-        _per_min(24.8), "decisions", _EVAL, _BENCH_EVAL, INTEL_AMX,
-        "24.8 episodes/min with 1 worker (22.8-25.7 in three runs)"),
-    "evaluate/didrive/lockstep4/float32/2-workers": Throughput(
-        _per_min(47.5), "decisions", _EVAL, _BENCH_EVAL, INTEL_AMX,
-        "47.5 episodes/min with 2 workers together (1.91x one)"),
-}
-"""Rates measured with one torch thread per process, by key: the built-in table, from the
-development hosts. Work with no entry here (or in `--figures`) is reported as "no measured
-figure", never guessed."""
-
-Figures = Mapping[str, Throughput]
-"""A table of measured rates by key (MEASURED_THROUGHPUT, or it overlaid with a file's)."""
-
-COLLECT_KEY = "collect/1-worker"
-COLLECT_PAIR_KEY = "collect/2-workers"
-SIMULATOR_KEY = "simulator/40"
 EVAL_LOCKSTEP = 4
 """The lockstep of the built-in evaluation figure (EVAL_KEY)."""
 
@@ -208,14 +71,9 @@ def evaluate_key(algo: str, lockstep: int, workers: int = 1) -> str:
 EVAL_KEY = evaluate_key("didrive", EVAL_LOCKSTEP)
 
 
-def per_worker_efficiency(figures: Figures, one: str, two: str) -> float:
-    """Share of one worker's rate each of two workers keeps (measured with 2 on 2 cores), at
-    most 1: a measured gain above it is the noise of short timings, not planned on."""
-    return min(1.0, figures[two].per_second / (2.0 * figures[one].per_second))
-
-
 def collect_efficiency(figures: Figures) -> float:
-    return per_worker_efficiency(figures, COLLECT_KEY, COLLECT_PAIR_KEY)
+    """Share of one collector's rate each of several keeps (collect/plan.py's model)."""
+    return collect_rate(figures).per_worker
 
 
 def eval_efficiency(figures: Figures, lockstep: int) -> float:
@@ -238,83 +96,6 @@ def train_efficiency(figures: Figures) -> float | None:
     if one in figures and two in figures:
         return per_worker_efficiency(figures, one, two)
     return None
-
-
-FIGURES_FORMAT = "didrive-throughput/1"
-"""The `format` of a figures file written by `didrive bench throughput --out`."""
-UNITS = ("env steps", "updates", "decisions")
-
-
-def figures_payload(figures: Mapping[str, Throughput], machine: str, command: str,
-                    measured_at: str) -> dict[str, Any]:
-    """A figures file's contents (`load_figures` reads it back)."""
-    return {"format": FIGURES_FORMAT, "machine": machine, "command": command,
-            "measured_at": measured_at,
-            "figures": {key: dataclasses.asdict(value) for key, value in figures.items()}}
-
-
-def load_figures(path: Path) -> dict[str, Throughput]:
-    """The figures of a `didrive bench throughput --out` file, checked: ValueError in one line
-    naming the file (and the key) for anything else."""
-    where = f"--figures {path}"
-    try:
-        raw = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{where}: no such file (write one with didrive bench throughput "
-                         "--out)") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise ValueError(f"{where}: not a readable JSON file ({error})") from None
-    if not isinstance(raw, dict) or raw.get("format") != FIGURES_FORMAT:
-        raise ValueError(f"{where}: not a figures file (format {FIGURES_FORMAT!r}, as didrive "
-                         "bench throughput --out writes)")
-    entries = raw.get("figures")
-    if not isinstance(entries, dict) or not entries:
-        raise ValueError(f"{where}: 'figures' must map keys to measured rates")
-    table = {}
-    names = {f.name for f in dataclasses.fields(Throughput)}
-    for key, entry in entries.items():
-        if not isinstance(entry, dict) or not {"per_second", "unit"} <= set(entry) \
-                or not set(entry) <= names:
-            raise ValueError(f"{where}: [{key}] must have per_second and unit (and only "
-                             f"{', '.join(sorted(names))})")
-        rate = entry["per_second"]
-        if isinstance(rate, bool) or not isinstance(rate, int | float) \
-                or not math.isfinite(rate) or rate <= 0:
-            raise ValueError(f"{where}: [{key}] per_second must be a number > 0, got {rate!r}")
-        if entry["unit"] not in UNITS:
-            raise ValueError(f"{where}: [{key}] unit must be one of {', '.join(UNITS)}, got "
-                             f"{entry['unit']!r}")
-        table[key] = Throughput(**{"source": str(path), "command": "", "machine": "",
-                                   **entry})
-    return table
-
-
-def committed_figures(machine: str) -> Path | None:
-    """The figures file shipped in `didrive.sweeps/figures` that was measured on this CPU
-    model (by `didrive bench throughput`), or None."""
-    import importlib.resources
-
-    from didrive.platform.provenance import cpu_model
-
-    folder = importlib.resources.files("didrive.sweeps") / "figures"
-    if not folder.is_dir():
-        return None
-    for entry in sorted(folder.iterdir(), key=lambda e: e.name):
-        if entry.name.endswith(".json"):
-            raw = json.loads(entry.read_text())
-            if cpu_model(str(raw.get("machine", ""))) == cpu_model(machine):
-                return Path(str(entry))
-    return None
-
-
-def figures_table(path: Path | None, machine: str = "") -> tuple[Figures, str]:
-    """The built-in table, overlaid with the figures of `path`, or without one of the file
-    committed for this machine's CPU model (`committed_figures`) where there is one."""
-    if path is None and machine:
-        path = committed_figures(machine)
-    if path is None:
-        return MEASURED_THROUGHPUT, ""
-    return {**MEASURED_THROUGHPUT, **load_figures(path)}, str(path)
 
 
 SWEEP_COLLECT_WORKERS = 2
@@ -455,7 +236,7 @@ class Plan:
     train: TrainStage
     evaluate: EvalStage | None
     notes: tuple[str, ...] = ()
-    figures: Figures = field(default_factory=lambda: MEASURED_THROUGHPUT)
+    figures: Figures = field(default_factory=built_in_figures)
     """The table every Work's figure comes from."""
     figures_source: str = ""
     """The file of `figures` measured by `didrive bench throughput` ("": the built-in table)."""
@@ -478,7 +259,7 @@ def collect_stage(figures: Figures, config: CollectConfig,
     SURVIVAL of that (collect/plan.py)."""
     shards = math.ceil(config.episodes / config.shard_episodes)
     at_most = config.episodes * config.max_steps
-    expected = round(at_most * SURVIVAL)
+    expected = expected_steps(config.episodes, config.max_steps)
     return CollectStage(config.to_dict(), shards, at_most, expected,
                         work(figures, "expected", expected, "env steps", COLLECT_KEY,
                              wants=COLLECT_KEY, note=f"at most {at_most:,} steps: "
@@ -486,20 +267,12 @@ def collect_stage(figures: Figures, config: CollectConfig,
                         workers)
 
 
-def didrive_split(steps: int, pretrain_steps: int, dice_enabled: bool) -> tuple[int, int]:
-    """(stage-1, stage-2) updates: behaviour pretraining first; row A (no 3DICE) never leaves
-    stage 1."""
-    first = steps if not dice_enabled else min(pretrain_steps, steps)
-    return first, steps - first
-
-
-def qgpo_split(steps: int, behavior_updates: int | None, critic_start: int) -> tuple[int, int, int]:
-    """(behaviour alone, all together, critics with the behaviour frozen) updates of QGPO."""
-    behaviour_end = steps if behavior_updates is None else min(behavior_updates, steps)
-    critics_from = min(critic_start, steps)
-    alone = min(behaviour_end, critics_from)
-    together = max(0, behaviour_end - critics_from)
-    return alone, together, steps - max(behaviour_end, critics_from)
+def stage_updates(config: Any, steps: int) -> list[tuple[str, str, int]]:
+    """(stage key, label, updates) of a run of `steps` updates, as the algorithm's config
+    declares them (`Config.stage_updates`); one stage ("", "updates", steps) where it declares
+    none."""
+    declared = getattr(config, "stage_updates", None)
+    return list(declared(steps)) if declared is not None else [("", "updates", steps)]
 
 
 def update_work(figures: Figures, algo: str, config: Any, steps: int, precision: str,
@@ -515,18 +288,7 @@ def update_work(figures: Figures, algo: str, config: Any, steps: int, precision:
                     kind=kind if key else "missing",
                     note="; ".join(n for n in (stand_in if key else "", note) if n))
 
-    if algo == "didrive":
-        first, second = didrive_split(steps, config.pretrain_steps, config.dice_enabled)
-        return [piece("stage1", "stage 1 (behaviour)", first),
-                piece("stage2", "stage 2 (3DICE)", second)][: 2 if second else 1]
-    if algo == "qgpo":
-        alone, together, critics = qgpo_split(steps, config.behavior_updates,
-                                              config.critic_start)
-        pieces = [piece("behaviour", "behaviour alone", alone),
-                  piece("joint", "behaviour, Q, energy", together),
-                  piece("critic", "Q and energy, behaviour frozen", critics)]
-        return [p for p in pieces if p.amount]
-    return [piece("", "updates", steps)]
+    return [piece(stage, label, amount) for stage, label, amount in stage_updates(config, steps)]
 
 
 def decision_work(figures: Figures, label: str, algo: str, decisions: int, lockstep: int,
@@ -595,13 +357,15 @@ def didrive_stand_in(algo: str, config: Any, acting: bool = False) -> str:
     return f"stand-in: the full paper-size model's figure (this one: {', '.join(changes)})"
 
 
-def pipeline_plan(preset: Any, figures: Figures = MEASURED_THROUGHPUT,
+def pipeline_plan(preset: Any, figures: Figures | None = None,
                   figures_source: str = "") -> Plan:
-    """The plan of a `didrive.platform.pipeline.PipelinePreset` at `figures`."""
+    """The plan of a `didrive.platform.pipeline.PipelinePreset` at `figures` (None: the
+    built-in table)."""
     from didrive.algorithms.config import with_overrides
     from didrive.algorithms.registry import make_config
     from didrive.platform.pipeline import method_train_config
 
+    figures = built_in_figures() if figures is None else figures
     jobs = []
     evaluations = []
     decisions = len(preset.eval_maps) * len(preset.eval_densities) * preset.eval_episodes \
@@ -624,20 +388,17 @@ def pipeline_plan(preset: Any, figures: Figures = MEASURED_THROUGHPUT,
                 TrainStage(tuple(jobs)), evaluate, figures=figures, figures_source=figures_source)
 
 
-def asha_reports(max_t: int, grace_period: int, reduction_factor: float, reports: int) -> float:
+def asha_reports(asha: AshaConfig, reports: int) -> float:
     """Expected reports per trial under ASHA: every trial reaches the first rung, 1/rf of them
-    each further rung (rungs grace, grace·rf, … below max_t), the rest run to the end; the
-    end is the trial's own last report if that comes before max_t."""
-    end = min(max_t, reports)
-    rungs = []
-    rung = grace_period
-    while rung < end:
-        rungs.append(rung)
-        rung = int(rung * reduction_factor)
+    each further rung (the sweep's `AshaConfig.rungs`, a rung at the first report at or past
+    it), the rest run to the end; the end is the trial's own last report if that comes before
+    max_t."""
+    end = min(asha.max_t, reports)
+    rungs = [rung for rung in map(math.ceil, asha.rungs()) if rung < end]
     milestones = [*rungs, end]
     expected = float(milestones[0])
     for k in range(1, len(milestones)):
-        expected += (milestones[k] - milestones[k - 1]) / reduction_factor**k
+        expected += (milestones[k] - milestones[k - 1]) / asha.reduction_factor**k
     return expected
 
 
@@ -653,17 +414,15 @@ def grid_label(points: Sequence[Mapping[str, Any]]) -> str:
     return ", ".join(parts)
 
 
-ASHA_DEFAULTS = {"max_t": 100, "grace_period": 1, "reduction_factor": 4}
-"""Ray Tune's ASHAScheduler defaults, for the keys a sweep file leaves out."""
-
-
-def sweep_plan(sweep: Any, figures: Figures = MEASURED_THROUGHPUT,
+def sweep_plan(sweep: Any, figures: Figures | None = None,
                figures_source: str = "") -> Plan:
-    """The plan of a `didrive.platform.sweep.Sweep` at `figures`: its trials (grid points ×
-    num_samples), each one CPU, and the dataset it collects (none when it names one)."""
-    from didrive.platform.sweep import algorithm_config
+    """The plan of a `didrive.platform.sweep.Sweep` at `figures` (None: the built-in table):
+    its trials (grid points × num_samples), each one CPU, and the dataset it collects (none
+    when it names one)."""
+    from didrive.platform.sweep import algorithm_config, asha_config
     from didrive.platform.train import TrainConfig
 
+    figures = built_in_figures() if figures is None else figures
     sampled = {key: next(iter(spec.values()))[0] for key, spec in sweep.search.items()}
     groups: dict[tuple[str, tuple[Work, ...]], list[dict[str, Any]]] = {}
     for point in sweep.trials():
@@ -675,17 +434,16 @@ def sweep_plan(sweep: Any, figures: Figures = MEASURED_THROUGHPUT,
     jobs = [Job(grid_label(points), detail, items, len(points) * sweep.num_samples)
             for (detail, items), points in groups.items()]
     early, early_note = None, ""
-    if sweep.scheduler and "asha" in sweep.scheduler:
-        options = {**ASHA_DEFAULTS, **(sweep.scheduler["asha"] or {})}
+    asha = asha_config(sweep)
+    if asha is not None:
         train = TrainConfig(algo=sweep.algo, data="dataset", out="out", **sweep.train)
         reports = periodic_evaluations(train.steps, train.eval_every)
-        expected = asha_reports(int(options["max_t"]), int(options["grace_period"]),
-                                float(options["reduction_factor"]), reports)
+        expected = asha_reports(asha, reports)
         early = expected / reports if reports else None
-        early_note = (f"ASHA (max_t {options['max_t']}, grace {options['grace_period']}, "
-                      f"reduction {options['reduction_factor']}) on {reports} reports per "
+        early_note = (f"ASHA (max_t {asha.max_t}, grace {asha.grace_period}, "
+                      f"reduction {asha.reduction_factor}) on {reports} reports per "
                       f"trial: {expected:.1f} expected if each rung keeps 1/"
-                      f"{options['reduction_factor']} (asynchronous, so approximate)")
+                      f"{asha.reduction_factor} (asynchronous, so approximate)")
     collect = None
     notes: list[str] = []
     if "collect" in sweep.data:
@@ -761,10 +519,10 @@ def efficiency(workers: int, per_worker: float) -> float:
 
 
 def collect_wall(stage: CollectStage, workers: int, per_worker: float) -> float:
-    """Shards are the unit: ceil(shards / workers) rounds of one shard's time."""
-    used = min(stage.workers or workers, stage.shards)
-    shard = (stage.work.cpu_seconds or 0.0) / stage.shards
-    return rounds(stage.shards, used) * shard / efficiency(used, per_worker)
+    """The collection's wall time on `workers` actors (a sweep's: its fixed count), by
+    collect/plan.py's model."""
+    return collect_seconds(stage.shards, stage.work.cpu_seconds or 0.0,
+                           stage.workers or workers, per_worker)
 
 
 def makespan(durations: Sequence[float], slots: int) -> float:

@@ -28,12 +28,13 @@ from __future__ import annotations
 import copy
 import itertools
 import json
+import math
 import os
 import shutil
 import tempfile
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +69,54 @@ SWEEP_STATE = "sweep.json"
 
 class SweepError(ValueError):
     """A sweep file that cannot run, with the file and the problem named."""
+
+
+@dataclass(frozen=True)
+class AshaConfig:
+    """A sweep file's `scheduler: {asha: {...}}`: Ray Tune's ASHAScheduler on
+    `training_iteration` (one per periodic evaluation report), one bracket. The defaults are
+    ASHAScheduler's own, passed to it explicitly, so the run and `--plan` read this one
+    definition."""
+
+    max_t: int = 100
+    """The report at which every trial still running ends."""
+    grace_period: int = 1
+    """The first rung: no trial is stopped before this report."""
+    reduction_factor: float = 4
+    """Rungs at grace_period · rf^k; each rung keeps the best 1/rf of the trials reaching it."""
+
+    def __post_init__(self) -> None:
+        if not 0 < self.grace_period <= self.max_t or not self.reduction_factor > 1:
+            raise ValueError("asha: needs 0 < grace_period <= max_t and reduction_factor > 1, "
+                             f"got {self}")
+
+    def rungs(self) -> list[float]:
+        """The reports where ASHA compares trials, ascending: grace_period · rf^k for k below
+        int(log_rf(max_t / grace_period)) + 1 (Ray's `_Bracket`, one bracket)."""
+        count = int(math.log(self.max_t / self.grace_period) / math.log(self.reduction_factor)
+                    + 1)
+        return [self.grace_period * self.reduction_factor**k for k in range(count)]
+
+
+def asha_config(sweep: Sweep) -> AshaConfig | None:
+    """The sweep's ASHA settings (None: no scheduler); SweepError for any other scheduler or
+    an unknown or invalid setting."""
+    if not sweep.scheduler:
+        return None
+    if not isinstance(sweep.scheduler, dict) or set(sweep.scheduler) != {"asha"}:
+        raise SweepError(f"{sweep.path}: scheduler: only `asha:` is supported")
+    options = dict(sweep.scheduler["asha"] or {})
+    unknown = sorted(set(options) - {f.name for f in fields(AshaConfig)})
+    if unknown:
+        raise SweepError(f"{sweep.path}: scheduler.asha: unknown setting(s) "
+                         f"{', '.join(unknown)} (max_t, grace_period, reduction_factor)")
+    try:
+        return AshaConfig(**options)
+    except ValueError as error:
+        raise SweepError(f"{sweep.path}: scheduler.{error}") from None
+    except TypeError:
+        raise SweepError(f"{sweep.path}: scheduler.asha: the settings must be numbers, got "
+                         f"{options}") from None
 
 
 @dataclass(frozen=True)
@@ -201,6 +250,7 @@ def _validate(sweep: Sweep) -> None:
                          f"got {sweep.train['compile']!r}")
     if "path" not in sweep.data and "collect" not in sweep.data:
         raise SweepError(f"{where}: data needs `path:` (a dataset) or `collect:` (settings)")
+    asha_config(sweep)
     if sweep.searcher == "optuna" and any(len(v) > 1 for v in sweep.grid.values()):
         raise SweepError(f"{where}: Optuna cannot search a grid; use searcher: random for grids")
     for key, spec in sweep.search.items():
@@ -463,14 +513,12 @@ def _searcher(sweep: Sweep) -> Any:
 
 
 def _scheduler(sweep: Sweep) -> Any:
-    if not sweep.scheduler:
+    asha = asha_config(sweep)
+    if asha is None:
         return None
-    if set(sweep.scheduler) != {"asha"}:
-        raise SweepError(f"{sweep.path}: scheduler: only `asha:` is supported")
     from ray.tune.schedulers import ASHAScheduler
 
-    options = dict(sweep.scheduler["asha"] or {})
-    return ASHAScheduler(time_attr="training_iteration", **options)
+    return ASHAScheduler(time_attr="training_iteration", **asdict(asha))
 
 
 def _dataset(sweep: Sweep, root: Path) -> Path:

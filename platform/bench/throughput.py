@@ -20,15 +20,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from didrive.platform.plan import (
+from didrive.platform.figures import (
     COLLECT_KEY,
     COLLECT_PAIR_KEY,
     SIMULATOR_KEY,
+    Throughput,
+    figures_payload,
+)
+from didrive.platform.plan import (
     TRAIN_PAIR_KEYS,
     Plan,
-    Throughput,
     evaluate_key,
-    figures_payload,
     train_efficiency,
 )
 

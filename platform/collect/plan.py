@@ -1,4 +1,5 @@
-"""The collection plan: what to collect, fixed before anything runs (no Ray, no I/O).
+"""The collection plan: what to collect, fixed before anything runs (no Ray, no I/O), and the
+time it takes (the one collection-time model: `estimate` here, `--plan` through platform/plan.py).
 
 Episode `i` has the seed `episode_seed(dataset_seed, i)`, a density chosen round-robin by id, and
 a policy label drawn by a seeded apportionment so that exactly `round(expert_fraction * N)`
@@ -17,6 +18,13 @@ from typing import Any
 
 import numpy as np
 
+from didrive.platform.figures import (
+    COLLECT_KEY,
+    COLLECT_PAIR_KEY,
+    Figures,
+    figures_table,
+    per_worker_efficiency,
+)
 from didrive.platform.world.config import MAP_NAMES, WorldConfig
 from didrive.platform.world.policies import (
     ExpertConfig,
@@ -252,20 +260,43 @@ def jsonable(value: Any) -> Any:
 
 
 # -- time estimate -------------------------------------------------------------------------------
+# The one model of collection time, for the collect command's estimate and for `--plan`: an
+# episode lasts SURVIVAL of the horizon; shards are the unit of work, ceil(shards / workers)
+# rounds of one shard's time; one collector actor runs at the measured `collect/1-worker` rate,
+# and two or more keep the measured two-worker share each (platform/figures.py).
 
-STEP_RATES: dict[int, float] = {5: 900.0, 10: 750.0, 20: 500.0, 40: 300.0, 60: 180.0}
-"""Policy + env steps per second of one worker by density, measured on the 2-core development
-machine (town03, expert and exploration alike, `didrive bench sim` / `bench collect`); densities
-in between are interpolated linearly, beyond the table the nearest end is used."""
 SURVIVAL = 0.97
 """Share of the horizon an average episode lasts (measured: 1.0 at 175 steps, 0.968 at 1000)."""
-SCALING = 0.9
-"""Per-worker efficiency assumed with several workers."""
 
 
-def step_rate(vehicles: int) -> float:
-    keys = sorted(STEP_RATES)
-    return float(np.interp(vehicles, keys, [STEP_RATES[k] for k in keys]))
+@dataclass(frozen=True)
+class CollectRate:
+    """One collector actor's measured env steps/s and the share of it each of several keeps."""
+
+    steps_per_second: float
+    per_worker: float
+    """At most 1; measured with 2 workers on 2 cores, assumed for more."""
+
+
+def collect_rate(figures: Figures) -> CollectRate:
+    """The collection figures of a table (platform/figures.py): 1 worker, and 2 for the share."""
+    return CollectRate(figures[COLLECT_KEY].per_second,
+                       per_worker_efficiency(figures, COLLECT_KEY, COLLECT_PAIR_KEY))
+
+
+def expected_steps(episodes: int, horizon: int) -> int:
+    """Env steps of `episodes` episodes that last SURVIVAL of the `horizon` on average."""
+    return round(episodes * horizon * SURVIVAL)
+
+
+def collect_seconds(shards: int, cpu_seconds: float, workers: int, per_worker: float) -> float:
+    """Wall time of `shards` of `cpu_seconds` together on `workers` collector actors: rounds of
+    one shard's time, each worker at `per_worker` of one's rate when two or more run."""
+    if shards <= 0:
+        return 0.0
+    used = min(workers, shards)
+    efficiency = 1.0 if used <= 1 else per_worker
+    return math.ceil(shards / max(1, used)) * (cpu_seconds / shards) / efficiency
 
 
 @dataclass(frozen=True)
@@ -277,17 +308,19 @@ class Estimate:
     seconds: float
 
 
-def estimate(shards: Sequence[ShardPlan], horizon: int, workers: int) -> Estimate:
-    """Expected steps and wall time of `shards`, from the constant STEP_RATES table."""
-    episodes = [e for shard in shards for e in shard.episodes]
-    worker_seconds = sum(horizon * SURVIVAL / step_rate(e.vehicles) for e in episodes)
-    parallel = max(1, min(workers, len(shards)))
-    efficiency = 1.0 if parallel == 1 else SCALING
-    return Estimate(
-        steps=round(len(episodes) * horizon * SURVIVAL),
-        max_steps=len(episodes) * horizon,
-        seconds=worker_seconds / (parallel * efficiency),
-    )
+def estimate(shards: Sequence[ShardPlan], horizon: int, workers: int,
+             rate: CollectRate | None = None) -> Estimate:
+    """Expected steps and wall time of `shards` on `workers` actors at `rate` (None: the
+    figures for this machine's CPU model, `figures_table`)."""
+    if rate is None:
+        from didrive.platform.provenance import machine
+
+        rate = collect_rate(figures_table(None, machine())[0])
+    episodes = sum(len(shard.episodes) for shard in shards)
+    steps = expected_steps(episodes, horizon)
+    return Estimate(steps=steps, max_steps=episodes * horizon,
+                    seconds=collect_seconds(len(shards), steps / rate.steps_per_second, workers,
+                                            rate.per_worker))
 
 
 def format_seconds(seconds: float) -> str:

@@ -132,14 +132,14 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
 def plan_pipeline(config: Any, args: argparse.Namespace) -> int:
     """`--plan`: the preset's work and cost, printed; nothing runs."""
     from didrive.platform import plan
+    from didrive.platform.figures import figures_table
     from didrive.platform.provenance import machine
 
     if args.workers < 1:
         raise ValueError(f"--workers: must be >= 1, got {args.workers}")
     targets, extra = plan.targets_for(Path(args.cluster), plan.parse_nodes(args.nodes),
                                       plan.local_target(args.workers))
-    figures, source = plan.figures_table(Path(args.figures) if args.figures else None,
-                                         machine())
+    figures, source = figures_table(Path(args.figures) if args.figures else None, machine())
     lines, payload = plan.present(plan.pipeline_plan(config, figures, source), targets, extra)
     print_plan(lines, payload, args.json)
     return 0

@@ -68,6 +68,7 @@ def plan_sweep(sweep: Any, args: argparse.Namespace) -> int:
 
     from didrive.platform import plan
     from didrive.platform.commands.pipeline import print_plan
+    from didrive.platform.figures import figures_table
     from didrive.platform.provenance import machine
 
     if args.max_concurrent is not None and args.max_concurrent < 1:
@@ -77,8 +78,7 @@ def plan_sweep(sweep: Any, args: argparse.Namespace) -> int:
                               min(cpus, args.max_concurrent or cpus))
     targets, extra = plan.targets_for(Path(args.cluster), plan.parse_nodes(args.nodes), local,
                                       args.max_concurrent)
-    figures, source = plan.figures_table(Path(args.figures) if args.figures else None,
-                                         machine())
+    figures, source = figures_table(Path(args.figures) if args.figures else None, machine())
     lines, payload = plan.present(plan.sweep_plan(sweep, figures, source), targets, extra)
     print_plan(lines, payload, args.json)
     return 0
