@@ -7,17 +7,32 @@ the commands against the promise of running nothing: no Ray, no files.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
 
 import pytest
+import yaml
 
+from didrive.algorithms import didrive, qgpo
 from didrive.platform import plan
 from didrive.platform.cli import main
-from didrive.platform.collect.plan import SURVIVAL
+from didrive.platform.collect.plan import SURVIVAL, CollectConfig, collect_rate, estimate, make_plan
+from didrive.platform.figures import (
+    BUILT_IN,
+    FIGURES_FORMAT,
+    Throughput,
+    built_in_figures,
+    committed_figures,
+    figures_payload,
+    figures_table,
+    load_figures,
+)
 from didrive.platform.pipeline import preset
-from didrive.platform.sweep import load_sweep
+from didrive.platform.sweep import AshaConfig, SweepError, asha_config, load_sweep
 
 REPO = Path(__file__).resolve().parents[1]
 SWEEPS = REPO / "sweeps"
@@ -26,7 +41,7 @@ SWEEP_FILES = sorted(p.name for p in SWEEPS.glob("*.yaml") if p.name != "cluster
 
 
 def rate(key: str) -> float:
-    return plan.MEASURED_THROUGHPUT[key].per_second
+    return built_in_figures()[key].per_second
 
 
 def test_smoke_preset_work_is_the_preset_counted_by_hand() -> None:
@@ -138,9 +153,11 @@ def test_a_sweep_plan_counts_its_trials(name: str, size: str, trials: int) -> No
 
 def test_asha_and_scheduling_by_hand() -> None:
     # rungs at 3, 6, 12 of 20 reports; each keeps half: 3 + 3/2 + 6/4 + 8/8
-    assert plan.asha_reports(20, 3, 2, 20) == pytest.approx(7.0)
-    assert plan.asha_reports(4, 1, 2, 4) == pytest.approx(1 + 1 / 2 + 2 / 4)
-    assert plan.asha_reports(20, 3, 2, 5) == pytest.approx(3 + 2 / 2)  # ends at its 5th
+    assert plan.asha_reports(AshaConfig(20, 3, 2), 20) == pytest.approx(7.0)
+    assert plan.asha_reports(AshaConfig(4, 1, 2), 4) == pytest.approx(1 + 1 / 2 + 2 / 4)
+    assert plan.asha_reports(AshaConfig(20, 3, 2), 5) == pytest.approx(3 + 2 / 2)  # its 5th
+    # a fractional rung (3 x 2.5 = 7.5) compares trials at the first report past it, the 8th
+    assert plan.asha_reports(AshaConfig(10, 3, 2.5), 10) == pytest.approx(3 + 5 / 2.5 + 2 / 6.25)
     three_dice = plan.sweep_plan(load_sweep(SWEEPS / "3dice.yaml"))
     assert three_dice.train.early_stopping == pytest.approx(7.0 / 20)
     assert plan.makespan([3, 3, 2, 2, 2], 2) == 7  # 3+2+2 beside 3+2
@@ -157,13 +174,56 @@ def test_every_sweep_file_plans(name: str, size: str) -> None:
     json.dumps(payload)
 
 
-def test_every_measured_figure_names_a_notes_file_and_a_machine() -> None:
-    for key, figure in plan.MEASURED_THROUGHPUT.items():
+def test_every_built_in_figure_names_a_notes_file_a_command_and_a_machine() -> None:
+    """The built-in table is sweeps/figures/intel-xeon.json: the development hosts' figures
+    from docs/notes, each with its section, command and machine (an Intel Xeon with AMX, or
+    the collection host whose CPU the note does not name), and the file says so."""
+    raw = json.loads((SWEEPS / "figures" / BUILT_IN).read_text())
+    assert "Intel Xeon" in raw["machine"] and "does not name" in raw["machine"]
+    table = built_in_figures()
+    assert len(table) == len(raw["figures"]) == 51
+    assert committed_figures(raw["machine"]) is None  # the base of every plan, not an overlay
+    for key, figure in table.items():
         assert figure.per_second > 0, key
         notes = REPO / figure.source.split(",")[0]
         assert notes.parent.name == "notes" and notes.is_file(), key
-        assert figure.machine in (plan.INTEL_AMX, plan.AMD_EPYC, plan.UNRECORDED), key
+        intel = figure.machine.startswith("Intel Xeon (Sapphire Rapids)")
+        assert intel or (key.startswith(("collect/", "simulator/"))
+                         and "does not name its CPU" in figure.machine), key
         assert figure.command, key
+
+
+PLANNED_CPU_HOURS = {
+    # (collect, train, evaluate) CPU-h of each preset's plan at the built-in table and at the
+    # AMD EPYC file, computed at caa8064 (before the built-in table became a file)
+    ("builtin", "small"): (0.007081325740984085, 0.08975895189389414, 0.01642529076906723),
+    ("builtin", "study"): (0.07081325740984085, 1.3487603486173312, 0.547509692302241),
+    ("builtin", "paper"): (0.7435392028033289, 411.2894224125786, 12.244740864554583),
+    ("amd", "small"): (0.009768378650553876, 0.11963247038826372, 0.03584819248296704),
+    ("amd", "study"): (0.09768378650553877, 2.07035399880305, 1.125724766392297),
+    ("amd", "paper"): (1.0256797583081572, 734.5647304244764, 27.902424767299763),
+}
+"""The same presets' wall time on this machine's row (2 workers), seconds, computed there too."""
+PLANNED_WALL = {("builtin", "small"): 286.402504, ("builtin", "study"): 3754.485944,
+                ("builtin", "paper"): 765235.199579, ("amd", "small"): 406.259537,
+                ("amd", "study"): 6369.095615, ("amd", "paper"): 1375515.363908}
+
+
+@pytest.mark.parametrize(("table", "name"), sorted(PLANNED_CPU_HOURS))
+def test_the_presets_plans_are_the_numbers_of_the_table_in_code(table: str, name: str) -> None:
+    """Moving the figures, the stage schedules, ASHA and the collection model out of the
+    planner changed no number: each preset's CPU-hours and wall time are those computed
+    before the move."""
+    machine = "AMD EPYC, 2 cores" if table == "amd" else "No Such CPU, 2 cores"
+    figures, source = figures_table(None, machine)
+    assert (source != "") == (table == "amd")
+    priced = plan.pipeline_plan(preset(name), figures, source)
+    _, payload = plan.present(priced, [plan.local_target(2)])
+    hours = payload["cpu_hours"]
+    assert (hours["collect"], hours["train"], hours["evaluate"]) == pytest.approx(
+        PLANNED_CPU_HOURS[(table, name)], rel=1e-12)
+    assert payload["wall_seconds"][0]["total"] == pytest.approx(PLANNED_WALL[(table, name)],
+                                                                abs=1e-6)
 
 
 def test_plan_flag_runs_nothing_and_writes_nothing(
@@ -185,7 +245,7 @@ def test_plan_flag_runs_nothing_and_writes_nothing(
     from didrive.platform.provenance import machine
 
     # the figures committed for this CPU model where there are some, else the built-in ones
-    figures, _ = plan.figures_table(None, machine())
+    figures, _ = figures_table(None, machine())
     assert payload["throughputs"]["collect/1-worker"]["per_second"] == figures[
         "collect/1-worker"].per_second
     assert any("no measured figure" in line for line in printed)
@@ -206,7 +266,7 @@ def test_json_without_plan_is_refused_in_one_line(capsys: pytest.CaptureFixture[
     assert "--json" in capsys.readouterr().err
 
 
-def hand_figures(keys: list[str]) -> dict[str, plan.Throughput]:
+def hand_figures(keys: list[str]) -> dict[str, Throughput]:
     """Round rates by kind of work: 100 updates/s, 50 decisions/s with 1 evaluator (80 with
     2), 400 env steps/s collected with 1 worker (600 with 2), 500 in the bare simulator."""
     rates = {"train": 100.0, "simulator": 500.0}
@@ -218,12 +278,12 @@ def hand_figures(keys: list[str]) -> dict[str, plan.Throughput]:
         two = key.endswith("2-workers")
         value = rates.get(kind) or {"evaluate": 80.0 if two else 50.0,
                                     "collect": 600.0 if two else 400.0}[kind]
-        table[key] = plan.Throughput(value, units[kind], "by hand", "test", "test machine")
+        table[key] = Throughput(value, units[kind], "by hand", "test", "test machine")
     return table
 
 
-def write_figures(path: Path, table: dict[str, plan.Throughput]) -> Path:
-    path.write_text(json.dumps(plan.figures_payload(table, "test machine", "test", "now")))
+def write_figures(path: Path, table: dict[str, Throughput]) -> Path:
+    path.write_text(json.dumps(figures_payload(table, "test machine", "test", "now")))
     return path
 
 
@@ -239,7 +299,7 @@ def test_a_figures_file_prices_every_piece_of_the_plan_it_was_measured_for(
     assert "train/td3_bc/b32/float32/eager" in keys  # the batch the built-in table lacks
     assert "evaluate/td3_bc/lockstep4/float32/2-workers" in keys
     path = write_figures(tmp_path / "figures.json", hand_figures(keys))
-    figures, source = plan.figures_table(path)
+    figures, source = figures_table(path)
     priced = plan.pipeline_plan(smoke, figures, source)
     assert plan.complete(priced.work)
     assert {item.figure for item in priced.work if item.amount} <= set(keys)
@@ -271,13 +331,13 @@ def test_a_figures_file_prices_every_piece_of_the_plan_it_was_measured_for(
     (None, "no such file"),
     ("{not json", "not a readable JSON file"),
     (json.dumps({"figures": {}}), "not a figures file"),
-    (json.dumps({"format": plan.FIGURES_FORMAT, "figures": {}}), "'figures' must map"),
-    (json.dumps({"format": plan.FIGURES_FORMAT, "figures": {
+    (json.dumps({"format": FIGURES_FORMAT, "figures": {}}), "'figures' must map"),
+    (json.dumps({"format": FIGURES_FORMAT, "figures": {
         "train/iql/b256/float32/eager": {"per_second": -1.0, "unit": "updates"}}}),
      r"\[train/iql/b256/float32/eager\] per_second must be a number > 0, got -1.0"),
-    (json.dumps({"format": plan.FIGURES_FORMAT, "figures": {
+    (json.dumps({"format": FIGURES_FORMAT, "figures": {
         "simulator/40": {"per_second": 3.0, "unit": "steps"}}}), "unit must be one of"),
-    (json.dumps({"format": plan.FIGURES_FORMAT, "figures": {
+    (json.dumps({"format": FIGURES_FORMAT, "figures": {
         "simulator/40": {"per_second": 3.0}}}), "must have per_second and unit"),
 ])
 def test_a_bad_figures_file_is_refused_in_one_line(
@@ -287,7 +347,7 @@ def test_a_bad_figures_file_is_refused_in_one_line(
     if contents is not None:
         path.write_text(contents)
     with pytest.raises(ValueError, match=message):
-        plan.load_figures(path)
+        load_figures(path)
     assert main(["pipeline", "--preset", "smoke", "--plan", "--figures", str(path)]) == 2
     error = capsys.readouterr().err.strip()
     assert error.startswith("didrive: error: --figures") and "\n" not in error, error
@@ -324,7 +384,7 @@ def test_bench_throughput_measures_what_the_plan_wants_and_the_plan_prices_with_
     assert set(payload["throughputs"]) <= set(keys)
 
 
-FIGURE_FILES = sorted((SWEEPS / "figures").glob("*.json"))
+FIGURE_FILES = sorted(p for p in (SWEEPS / "figures").glob("*.json") if p.name != BUILT_IN)
 
 
 @pytest.mark.parametrize("path", FIGURE_FILES, ids=[p.name for p in FIGURE_FILES])
@@ -333,17 +393,164 @@ def test_a_committed_figures_file_loads_and_prices_plans_on_its_cpu_model(path: 
     is what `--plan` uses on a machine of that CPU model (whatever its core count), and it
     prices the presets it was measured for completely."""
     raw = json.loads(path.read_text())
-    figures = plan.load_figures(path)
+    figures = load_figures(path)
     assert all(f.machine == raw["machine"] and f.command == raw["command"]
                for f in figures.values())
     from didrive.platform.provenance import cpu_model
 
     model = cpu_model(raw["machine"])
-    assert plan.committed_figures(f"{model}, 64 cores") == path
-    assert plan.committed_figures("Some Other CPU, 2 cores") is None
-    table, source = plan.figures_table(None, f"{model}, 8 cores")
+    assert committed_figures(f"{model}, 64 cores") == path
+    assert committed_figures("Some Other CPU, 2 cores") is None
+    table, source = figures_table(None, f"{model}, 8 cores")
     for name in ("study", "paper"):
         if f"--preset {name}" in raw["command"]:
             priced = plan.pipeline_plan(preset(name), table, source)
             assert all(item.kind != "lower bound" and item.figure for item in priced.work
                        if item.amount and item.wants in figures), name
+
+
+# -- what the planner asks others: stage schedules, ASHA, the collection model ------------------
+
+
+def stages_run(due: Any, steps: int) -> dict[str, int]:
+    """Updates per stage key as the agent's own schedule decides them, one update at a time."""
+    counts: dict[str, int] = {}
+    for step in range(steps):
+        key = due(step)
+        if key:
+            counts[key] = counts.get(key, 0) + 1
+    return counts
+
+
+@pytest.mark.parametrize("overrides", [
+    {}, {"pretrain_steps": 7}, {"pretrain_steps": 0}, {"pretrain_steps": 40},
+    {"dice_enabled": False}, {"dice_enabled": False, "pretrain_steps": 7},
+])
+def test_didrive_declares_the_stages_its_agent_runs(overrides: dict[str, Any]) -> None:
+    config = dataclasses.replace(didrive.Config(), **overrides)
+
+    def due(step: int) -> str:
+        stage = didrive.DiDrive.stage.fget(SimpleNamespace(config=config, updates=step))
+        return f"stage{stage}"
+
+    declared = config.stage_updates(20)
+    assert {key: amount for key, _, amount in declared} == stages_run(due, 20)
+    assert all(amount > 0 for *_, amount in declared)
+    labels = {"stage1": "stage 1 (behaviour)", "stage2": "stage 2 (3DICE)"}
+    assert all(label == labels[key] for key, label, _ in declared)
+
+
+@pytest.mark.parametrize("overrides", [
+    {}, {"behavior_updates": 8, "critic_start": 8}, {"behavior_updates": 12, "critic_start": 5},
+    {"behavior_updates": 4, "critic_start": 9}, {"critic_start": 30}, {"behavior_updates": 0},
+])
+def test_qgpo_declares_the_stages_its_agent_runs(overrides: dict[str, Any]) -> None:
+    """The stage of each update is what `_due` trains: the behaviour model alone, all three
+    together, or Q and f with the behaviour frozen (updates training nothing count nowhere)."""
+    config = dataclasses.replace(qgpo.Config(), **overrides)
+
+    def due(step: int) -> str:
+        behaviour, _, critics = qgpo.QGPO._due(SimpleNamespace(config=config, updates=step))
+        return {(True, False): "behaviour", (True, True): "joint",
+                (False, True): "critic"}.get((behaviour, critics), "")
+
+    declared = config.stage_updates(20)
+    assert {key: amount for key, _, amount in declared} == stages_run(due, 20)
+    assert all(amount > 0 for *_, amount in declared)
+
+
+def test_the_planner_prices_the_stages_a_config_declares() -> None:
+    """Whatever stages a config declares are the pieces of its training work, each at its
+    stage's figure; a config that declares none trains in one stage."""
+    table = {"train/toy/first/b8/float32/eager": Throughput(2.0, "updates", "s", "c", "m"),
+             "train/toy/b8/float32/eager": Throughput(4.0, "updates", "s", "c", "m")}
+
+    @dataclasses.dataclass(frozen=True)
+    class Staged:
+        batch_size: int = 8
+
+        def stage_updates(self, steps: int) -> list[tuple[str, str, int]]:
+            return [("first", "the first", 6), ("second", "the rest", steps - 6)]
+
+    @dataclasses.dataclass(frozen=True)
+    class Plain:
+        batch_size: int = 8
+
+    staged = plan.update_work(table, "toy", Staged(), 10, "float32", False)
+    assert [(w.label, w.amount, w.figure, w.cpu_seconds) for w in staged] == [
+        ("the first", 6, "train/toy/first/b8/float32/eager", 3.0),
+        ("the rest", 4, None, None)]
+    assert staged[1].wants == "train/toy/second/b8/float32/eager"
+    plain = plan.update_work(table, "toy", Plain(), 10, "float32", False)
+    assert [(w.label, w.amount, w.cpu_seconds) for w in plain] == [("updates", 10, 2.5)]
+
+
+@pytest.mark.parametrize("settings", [
+    {}, {"max_t": 20, "grace_period": 3, "reduction_factor": 2},
+    {"max_t": 4, "grace_period": 1, "reduction_factor": 2},
+    {"max_t": 81, "grace_period": 1, "reduction_factor": 3},
+    {"max_t": 10, "grace_period": 3, "reduction_factor": 2.5},
+])
+def test_asha_rungs_and_defaults_are_those_of_the_scheduler_the_sweep_builds(
+    tmp_path: Path, settings: dict[str, Any]
+) -> None:
+    """The sweep builds Ray's ASHAScheduler from `AshaConfig`, and the rungs the planner counts
+    are the scheduler's own (its one bracket's milestones)."""
+    from didrive.platform.sweep import _scheduler
+
+    path = tmp_path / "asha.yaml"
+    raw = yaml.safe_load((SWEEPS / "3dice.yaml").read_text())
+    raw["scheduler"] = {"asha": settings}
+    path.write_text(yaml.safe_dump(raw))
+    sweep = load_sweep(path)
+    asha = asha_config(sweep)
+    assert asha == AshaConfig(**settings)
+    scheduler = _scheduler(sweep)
+    (bracket,) = scheduler._brackets
+    assert sorted(milestone for milestone, _ in bracket._rungs) == pytest.approx(asha.rungs())
+    assert (scheduler._max_t, bracket.rf) == (asha.max_t, asha.reduction_factor)
+
+
+@pytest.mark.parametrize(("scheduler", "message"), [
+    ({"asha": {"max_t": 20, "brackets": 2}}, "unknown setting.s. brackets"),
+    ({"asha": {"max_t": 2, "grace_period": 3}}, "grace_period <= max_t"),
+    ({"asha": {"reduction_factor": 1}}, "reduction_factor > 1"),
+    ({"asha": {"max_t": "twenty"}}, "must be numbers"),
+    ({"hyperband": {}}, "only `asha:` is supported"),
+])
+def test_a_bad_asha_setting_is_refused_when_the_sweep_loads(
+    tmp_path: Path, scheduler: dict[str, Any], message: str
+) -> None:
+    path = tmp_path / "bad.yaml"
+    raw = yaml.safe_load((SWEEPS / "3dice.yaml").read_text())
+    raw["scheduler"] = scheduler
+    path.write_text(yaml.safe_dump(raw))
+    with pytest.raises(SweepError, match=message):
+        load_sweep(path)
+
+
+def test_the_collect_estimate_and_the_plan_are_one_collection_model() -> None:
+    """`collect`'s estimate and `--plan` agree on the steps and the wall time of a collection,
+    at the figures' rates, rounds of whole shards over the workers."""
+    config = CollectConfig(episodes=10, shard_episodes=3, max_steps=100, densities=(20,))
+    figures = built_in_figures()
+    rate = collect_rate(figures)
+    assert rate.steps_per_second == 456.6
+    assert rate.per_worker == pytest.approx(787.5 / (2 * 456.6))
+    stage = plan.collect_stage(figures, config)
+    shards = make_plan(config).shards
+    for workers in (1, 2, 3, 8):
+        left = estimate(shards, config.max_steps, workers, rate)
+        assert (left.steps, left.max_steps) == (stage.steps_expected, stage.steps_at_most)
+        assert left.seconds == pytest.approx(plan.collect_wall(stage, workers, rate.per_worker))
+    # 4 shards of 970 / 4 expected steps on 3 workers: 2 rounds, each worker at its share
+    by_hand = 2 * (970 / 456.6 / 4) / rate.per_worker
+    assert estimate(shards, 100, 3, rate).seconds == pytest.approx(by_hand)
+    assert estimate(shards, 100, 1, rate).seconds == pytest.approx(970 / 456.6)
+    assert estimate([], 100, 2, rate).seconds == 0.0
+    # without a rate: the figures for this machine's CPU model
+    from didrive.platform.provenance import machine
+
+    here = collect_rate(figures_table(None, machine())[0])
+    assert estimate(shards, 100, 2).seconds == pytest.approx(
+        estimate(shards, 100, 2, here).seconds)
