@@ -105,7 +105,10 @@ def asha_config(sweep: Sweep) -> AshaConfig | None:
         return None
     if not isinstance(sweep.scheduler, dict) or set(sweep.scheduler) != {"asha"}:
         raise SweepError(f"{sweep.path}: scheduler: only `asha:` is supported")
-    options = dict(sweep.scheduler["asha"] or {})
+    options = sweep.scheduler["asha"] or {}
+    if not isinstance(options, dict):
+        raise SweepError(f"{sweep.path}: scheduler.asha: expected a mapping of settings, got "
+                         f"{options!r}")
     unknown = sorted(set(options) - {f.name for f in fields(AshaConfig)})
     if unknown:
         raise SweepError(f"{sweep.path}: scheduler.asha: unknown setting(s) "

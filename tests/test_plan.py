@@ -517,6 +517,7 @@ def test_asha_rungs_and_defaults_are_those_of_the_scheduler_the_sweep_builds(
     ({"asha": {"reduction_factor": 1}}, "reduction_factor > 1"),
     ({"asha": {"max_t": "twenty"}}, "must be numbers"),
     ({"hyperband": {}}, "only `asha:` is supported"),
+    ({"asha": 20}, "expected a mapping"),
 ])
 def test_a_bad_asha_setting_is_refused_when_the_sweep_loads(
     tmp_path: Path, scheduler: dict[str, Any], message: str

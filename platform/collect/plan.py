@@ -1,5 +1,6 @@
 """The collection plan: what to collect, fixed before anything runs (no Ray, no I/O), and the
-time it takes (the one collection-time model: `estimate` here, `--plan` through platform/plan.py).
+time it takes at the measured figures (the one collection-time model: `estimate` here, `--plan`
+through platform/plan.py).
 
 Episode `i` has the seed `episode_seed(dataset_seed, i)`, a density chosen round-robin by id, and
 a policy label drawn by a seeded apportionment so that exactly `round(expert_fraction * N)`
@@ -310,8 +311,8 @@ class Estimate:
 
 def estimate(shards: Sequence[ShardPlan], horizon: int, workers: int,
              rate: CollectRate | None = None) -> Estimate:
-    """Expected steps and wall time of `shards` on `workers` actors at `rate` (None: the
-    figures for this machine's CPU model, `figures_table`)."""
+    """Expected steps and wall time of `shards` on `workers` actors at `rate` (None: read the
+    figures files for this machine's CPU model, `figures_table`)."""
     if rate is None:
         from didrive.platform.provenance import machine
 
