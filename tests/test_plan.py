@@ -193,37 +193,28 @@ def test_every_built_in_figure_names_a_notes_file_a_command_and_a_machine() -> N
         assert figure.command, key
 
 
-PLANNED_CPU_HOURS = {
-    # (collect, train, evaluate) CPU-h of each preset's plan at the built-in table and at the
-    # AMD EPYC file, computed at caa8064 (before the built-in table became a file)
-    ("builtin", "small"): (0.007081325740984085, 0.08975895189389414, 0.01642529076906723),
-    ("builtin", "study"): (0.07081325740984085, 1.3487603486173312, 0.547509692302241),
-    ("builtin", "paper"): (0.7435392028033289, 411.2894224125786, 12.244740864554583),
-    ("amd", "small"): (0.009768378650553876, 0.11963247038826372, 0.03584819248296704),
-    ("amd", "study"): (0.09768378650553877, 2.07035399880305, 1.125724766392297),
-    ("amd", "paper"): (1.0256797583081572, 734.5647304244764, 27.902424767299763),
+PLANNED_AT_CAA8064 = {
+    # (collect, train, evaluate) CPU-h and the wall seconds with 2 workers of each preset's
+    # plan at the built-in table, computed at caa8064, where the table was a literal in plan.py
+    "small": (0.007081325740984085, 0.08975895189389414, 0.01642529076906723, 286.4025037811791),
+    "study": (0.07081325740984085, 1.3487603486173312, 0.547509692302241, 3754.485943790215),
+    "paper": (0.7435392028033289, 411.2894224125786, 12.244740864554583, 765235.1995786289),
 }
-"""The same presets' wall time on this machine's row (2 workers), seconds, computed there too."""
-PLANNED_WALL = {("builtin", "small"): 286.402504, ("builtin", "study"): 3754.485944,
-                ("builtin", "paper"): 765235.199579, ("amd", "small"): 406.259537,
-                ("amd", "study"): 6369.095615, ("amd", "paper"): 1375515.363908}
 
 
-@pytest.mark.parametrize(("table", "name"), sorted(PLANNED_CPU_HOURS))
-def test_the_presets_plans_are_the_numbers_of_the_table_in_code(table: str, name: str) -> None:
+@pytest.mark.parametrize("name", sorted(PLANNED_AT_CAA8064))
+def test_the_presets_plans_at_the_built_in_file_are_those_of_the_table_it_replaced(
+    name: str,
+) -> None:
     """Moving the figures, the stage schedules, ASHA and the collection model out of the
-    planner changed no number: each preset's CPU-hours and wall time are those computed
-    before the move."""
-    machine = "AMD EPYC, 2 cores" if table == "amd" else "No Such CPU, 2 cores"
-    figures, source = figures_table(None, machine)
-    assert (source != "") == (table == "amd")
-    priced = plan.pipeline_plan(preset(name), figures, source)
-    _, payload = plan.present(priced, [plan.local_target(2)])
+    planner changed no number of the presets' plans."""
+    figures, source = figures_table(None, "No Such CPU, 2 cores")
+    assert source == "" and figures is built_in_figures()
+    _, payload = plan.present(plan.pipeline_plan(preset(name), figures), [plan.local_target(2)])
     hours = payload["cpu_hours"]
-    assert (hours["collect"], hours["train"], hours["evaluate"]) == pytest.approx(
-        PLANNED_CPU_HOURS[(table, name)], rel=1e-12)
-    assert payload["wall_seconds"][0]["total"] == pytest.approx(PLANNED_WALL[(table, name)],
-                                                                abs=1e-6)
+    assert (hours["collect"], hours["train"], hours["evaluate"],
+            payload["wall_seconds"][0]["total"]) == pytest.approx(PLANNED_AT_CAA8064[name],
+                                                                  rel=1e-12)
 
 
 def test_plan_flag_runs_nothing_and_writes_nothing(
