@@ -260,3 +260,16 @@ def test_reference_rows_score_the_expert_and_a_stopped_ego_in_both_worlds(tmp_pa
         assert path.parent.name in json.dumps(summary)  # the traffic model is recorded
     stopped = frames[3]
     assert (stopped["distance"] < 5.0).all()  # it braked to a stop at once
+
+
+def test_collection_takes_the_traffic_model_and_records_it() -> None:
+    """`didrive collect --traffic v1` recollects a dataset of the v1 world (every dataset before
+    the fix is one); the model is part of the manifest's record, so a resume cannot mix two."""
+    from didrive.platform.collect.plan import CollectConfig, manifest_config, world_config
+
+    v1 = CollectConfig(episodes=2, traffic="v1")
+    assert world_config(v1, 20).traffic == "v1"
+    assert manifest_config(v1)["world"]["traffic"] == "v1"
+    assert manifest_config(v1) != manifest_config(dataclasses.replace(v1, traffic="v2"))
+    with pytest.raises(ValueError, match="--traffic"):
+        CollectConfig(episodes=2, traffic="v3")

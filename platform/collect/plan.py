@@ -26,7 +26,7 @@ from didrive.platform.figures import (
     figures_table,
     per_worker_efficiency,
 )
-from didrive.platform.world.config import MAP_NAMES, WorldConfig
+from didrive.platform.world.config import MAP_NAMES, TRAFFIC_MODELS, WorldConfig
 from didrive.platform.world.policies import (
     ExpertConfig,
     ExplorationConfig,
@@ -59,6 +59,9 @@ class CollectConfig:
     """Episodes per shard file (the unit of work, retry and resume)."""
     max_steps: int = 1000
     """Truncation horizon in policy steps (WorldConfig.max_steps); truncation sets `timeouts`."""
+    traffic: str = "v2"
+    """Background traffic model (WorldConfig.traffic): v1 recollects a dataset of the v1 world,
+    where traffic could drive into a slow ego; datasets collected before 2026-12-23 are v1."""
 
     def __post_init__(self) -> None:
         validate_collect_config(self)
@@ -104,6 +107,9 @@ def validate_collect_config(config: CollectConfig) -> None:
         raise ValueError(f"--shard-episodes: must be an integer > 0, got {config.shard_episodes!r}")
     if not is_int(config.max_steps) or config.max_steps <= 0:
         raise ValueError(f"--max-steps: must be an integer > 0, got {config.max_steps!r}")
+    if config.traffic not in TRAFFIC_MODELS:
+        raise ValueError(f"--traffic: unknown model {config.traffic!r}; choose one of "
+                         f"{list(TRAFFIC_MODELS)}")
 
 
 PRESETS: dict[str, CollectConfig] = {
@@ -235,7 +241,8 @@ def make_plan(config: CollectConfig) -> CollectionPlan:
 
 
 def world_config(config: CollectConfig, vehicles: int) -> WorldConfig:
-    return WorldConfig(map=config.map, vehicles=vehicles, max_steps=config.max_steps)
+    return WorldConfig(map=config.map, vehicles=vehicles, max_steps=config.max_steps,
+                       traffic=config.traffic)
 
 
 def manifest_config(config: CollectConfig) -> dict[str, Any]:

@@ -18,6 +18,7 @@ OVERRIDES: dict[str, str] = {
     "expert_fraction": "expert_fraction",
     "shard_episodes": "shard_episodes",
     "max_steps": "max_steps",
+    "traffic": "traffic",
 }
 """CLI argument -> CollectConfig field; a flag given on the command line overrides the preset."""
 
@@ -136,6 +137,8 @@ def register(commands: Any, bench: Any) -> None:
     collect.add_argument("--expert-fraction", type=float, help="expert share (default 0.8)")
     collect.add_argument("--shard-episodes", type=int, help="episodes per shard (default 50)")
     collect.add_argument("--max-steps", type=int, help="episode horizon (default 1000)")
+    collect.add_argument("--traffic", help="background traffic model: v2 (default) or v1, the "
+                         "world datasets before 2026-12-23 were collected in")
     collect.add_argument("--workers", type=int, help="collector actors (default: CPU count)")
     collect.add_argument("--address", help="existing Ray cluster (default: start a local Ray)")
     collect.add_argument("--resume", action="store_true", help="finish an interrupted --out")
