@@ -6,7 +6,9 @@ stays constant over a 1000-step episode. Background vehicles never collide with 
 priority rules, two streams meeting at a merge or crossing would otherwise pile up for good.
 For the same reason a background vehicle does not brake for another background vehicle that
 already overlaps it (they pass through each other until they separate), which rules out the
-deadlock of two vehicles each seeing the other as its leader.
+deadlock of two vehicles each seeing the other as its leader; it brakes instead for the nearest
+vehicle beyond such a ghost, so that a ghost never hides a slow or stopped ego from it
+(`TownVehicle.neighbours`, docs/notes/traffic.md).
 """
 
 from __future__ import annotations
