@@ -14,13 +14,20 @@ nothing is invented: a cell without measured episodes reads "—" and the table 
   w/o RGSE), and a side-by-side episode video of two checkpoints on the same seed.
 
 With several training seeds per method, a cell is the mean over seeds of each seed's mean.
+
+Power: every cell states n (episodes × seeds); every paired difference against DiDrive states
+its minimum detectable difference at 80 % power, two-sided alpha 0.05, from its own variance
+(`metrics.TwoLevelVariance`), and is bold only where it excludes 0 on at least
+`metrics.MIN_EFFECTIVE_PAIRS` effective pairs; a comparison on fewer is marked † and the report
+says why. A column's best is bold only where every cell of the column has that many episodes.
+`--detect-success` / `--detect-return` add the pairs each comparison would need.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,6 +37,13 @@ import polars as pl
 
 from didrive.platform.ablation import FULL_MODEL, ROWS
 from didrive.platform.evaluate.driver import EPISODES_NAME, SUMMARY_NAME
+from didrive.platform.evaluate.metrics import (
+    DEFAULT_POWER,
+    MIN_EFFECTIVE_PAIRS,
+    PowerSpec,
+    pairs_needed,
+    significant,
+)
 
 METHODS: dict[str, str] = {
     "iql": "IQL",
@@ -109,7 +123,14 @@ def load_results(paths: Sequence[Path]) -> pl.DataFrame:
 class Cell:
     mean: float
     episodes: int
+    """Over all its seeds."""
     seeds: int
+
+    @property
+    def n(self) -> str:
+        """'episodes × seeds' (episodes per seed where every seed ran as many)."""
+        per_seed, left = divmod(self.episodes, max(self.seeds, 1))
+        return f"{per_seed} × {self.seeds}" if not left else f"{self.episodes} / {self.seeds}"
 
 
 def _mean(values: pl.Series) -> float:
@@ -146,9 +167,17 @@ class Table:
     densities: tuple[int, ...]
     cells: dict[tuple[str, int, str], Cell]
 
+    def column(self, vehicles: int, metric: str) -> list[Cell]:
+        return [c for (k, v, m), c in self.cells.items() if v == vehicles and m == metric
+                and k in dict(self.rows)]
+
+    def enough(self, vehicles: int, metric: str) -> bool:
+        """Every measured cell of the column has at least MIN_EFFECTIVE_PAIRS episodes: only
+        then is its best value marked (a best of two-episode cells is not a result)."""
+        return all(c.episodes >= MIN_EFFECTIVE_PAIRS for c in self.column(vehicles, metric))
+
     def best(self, vehicles: int, metric: str) -> float:
-        values = [c.mean for (k, v, m), c in self.cells.items() if v == vehicles and m == metric
-                  and k in dict(self.rows)]
+        values = [c.mean for c in self.column(vehicles, metric)]
         return max(values) if values else math.nan
 
     def text(self, key: str, vehicles: int, metric: str) -> tuple[str, bool]:
@@ -157,7 +186,13 @@ class Table:
             return MISSING, False
         text = f"{cell.mean:.0%}" if metric == "success" else (
             f"{cell.mean:.2f}" if metric == "return" else f"{cell.mean:.0f}")
-        return text, cell.mean == self.best(vehicles, metric)
+        return text, self.enough(vehicles, metric) and cell.mean == self.best(vehicles, metric)
+
+    def n(self, key: str, vehicles: int) -> str:
+        """The row's n at this density (its columns share their episodes)."""
+        found = [self.cells[(key, vehicles, m)] for m, _ in COLUMNS
+                 if (key, vehicles, m) in self.cells]
+        return found[0].n if found else MISSING
 
     @property
     def has_missing(self) -> bool:
@@ -165,7 +200,8 @@ class Table:
                    for m, _ in COLUMNS)
 
     def markdown(self) -> str:
-        header = ["Method"] + [f"{name} @{v}" for v in self.densities for _, name in COLUMNS]
+        header = ["Method"] + [f"{name} @{v}" for v in self.densities
+                               for name in (*(name for _, name in COLUMNS), "n")]
         lines = [f"**{self.title}**", "", "| " + " | ".join(header) + " |",
                  "|" + "---|" * len(header)]
         for key, name in self.rows:
@@ -174,17 +210,19 @@ class Table:
                 for metric, _ in COLUMNS:
                     text, bold = self.text(key, v, metric)
                     values.append(f"**{text}**" if bold else text)
+                values.append(self.n(key, v))
             lines.append(f"| {name} | " + " | ".join(values) + " |")
         lines.append("")
         lines.append(self._footer())
         return "\n".join(lines) + "\n"
 
     def latex(self) -> str:
-        spec = "l" + "ccc" * len(self.densities)
+        spec = "l" + "cccc" * len(self.densities)
         groups = " & ".join(
-            rf"\multicolumn{{3}}{{c}}{{{v} vehicles}}" for v in self.densities
+            rf"\multicolumn{{4}}{{c}}{{{v} vehicles}}" for v in self.densities
         )
-        names = " & ".join(name.replace("%", r"\%") for _ in self.densities for _, name in COLUMNS)
+        names = " & ".join(name.replace("%", r"\%") for _ in self.densities
+                           for name in (*(name for _, name in COLUMNS), "n"))
         lines = [rf"% {self.title}", rf"\begin{{tabular}}{{{spec}}}", r"\toprule",
                  rf"Method & {groups} \\", rf" & {names} \\", r"\midrule"]
         for key, name in self.rows:
@@ -194,6 +232,7 @@ class Table:
                     text, bold = self.text(key, v, metric)
                     text = text.replace("%", r"\%").replace(MISSING, "--")
                     values.append(rf"\textbf{{{text}}}" if bold else text)
+                values.append(self.n(key, v).replace("×", r"$\times$").replace(MISSING, "--"))
             lines.append(f"{name} & " + " & ".join(values) + r" \\")
         lines += [r"\bottomrule", r"\end{tabular}", f"% {self._footer()}"]
         return "\n".join(lines) + "\n"
@@ -202,7 +241,12 @@ class Table:
         counts = sorted({(c.episodes, c.seeds) for c in self.cells.values()})
         measured = ", ".join(f"{e} episodes / {s} seed(s)" for e, s in counts) or "nothing"
         note = f" {MISSING}: not measured." if self.has_missing else ""
-        return f"Cells measured over: {measured}.{note}"
+        few = sorted({v for (_, v, m) in self.cells if not self.enough(v, m)})
+        bold = (f" Nothing bold at {'/'.join(map(str, few))} vehicles: a cell there has fewer "
+                f"than {MIN_EFFECTIVE_PAIRS} episodes, too few for its best to be a result "
+                "(see the paired differences)." if few else
+                " Bold: the best of its column (not a test: see the paired differences).")
+        return f"Cells measured over: {measured}; n: episodes × seeds.{note}{bold}"
 
 
 def paper_tables(rows: pl.DataFrame, densities: Sequence[int] = (20, 40, 60)) -> dict[str, Table]:
@@ -228,15 +272,47 @@ def _format(metric: str, value: float) -> str:
 
 
 def _interval(metric: str, stats: dict[str, float], signed: bool = False) -> str:
+    """'mean [low, high]' in the metric's display units, signed for a difference."""
     mean = _format(metric, stats["mean"])
     if mean == MISSING:
         return MISSING
     if signed and not mean.startswith("-"):
         mean = "+" + mean
     low, high = _format(metric, stats["ci_low"]), _format(metric, stats["ci_high"])
-    resolved = signed and (stats["ci_low"] > 0 or stats["ci_high"] < 0)
-    text = f"{mean} [{low}, {high}]"
-    return f"**{text}**" if resolved else text
+    return f"{mean} [{low}, {high}]"
+
+
+def _difference(metric: str, stats: dict[str, Any]) -> str:
+    """A paired difference: bold where `significant`, † where too few pairs to mean anything."""
+    text = _interval(metric, stats, signed=True)
+    if text == MISSING:
+        return text
+    if significant(stats):
+        return f"**{text}**"
+    return text if stats["trusted"] else f"{text} †"
+
+
+def _pairs(entry: dict[str, Any]) -> str:
+    """A comparison's 'pairs × seeds' (its seeds: those the differences were paired over)."""
+    seeds = int(entry["success"].get("seeds", 1))
+    per_seed, left = divmod(int(entry["pairs"]), seeds)
+    return f"{per_seed} × {seeds}" if not left else f"{entry['pairs']} / {seeds}"
+
+
+def untrusted_reason(key: str, entry: dict[str, Any], metrics: Sequence[str]) -> str:
+    """Why a comparison's intervals of `metrics` are not results, in words, naming any that
+    excludes 0."""
+    stats = entry[metrics[0]]
+    effective = stats["effective_pairs"]
+    count = f"{effective:.0f} effective" if not math.isnan(effective) else "no variance"
+    excluding = [f"Δ {METRIC_LABELS[m]} {_interval(m, entry[m], signed=True)}" for m in metrics
+                 if entry[m]["ci_low"] > 0 or entry[m]["ci_high"] < 0]
+    shown = (f" Not bold although it excludes 0: {'; '.join(excluding)}." if excluding else "")
+    return (f"† {display_name(key)}: {entry['pairs']} pairs over "
+            f"{int(stats.get('seeds', 1))} training seed(s) ({count}), fewer than "
+            f"{MIN_EFFECTIVE_PAIRS}: not a result. On so few pairs a 95 % bootstrap interval "
+            "covers the true difference far less often than 95 % (about 60 % at 2 pairs) and "
+            f"the variance behind the MDD is itself a guess.{shown}")
 
 
 def cell_stats(rows: pl.DataFrame, metric: str, seed: int = 0) -> dict[str, float]:
@@ -247,47 +323,113 @@ def cell_stats(rows: pl.DataFrame, metric: str, seed: int = 0) -> dict[str, floa
     return seeded_stats(rows[metric].cast(pl.Float64).to_numpy(), seeds, seed)
 
 
+DELTA_METRICS: tuple[str, ...] = ("success", "return")
+"""The paired differences shown in the interval tables (aggregates.json has all of
+INTERVAL_METRICS)."""
+
+
 def interval_tables(rows: pl.DataFrame) -> str:
     """Per map and density: every method's metrics with 95 % intervals (over training seeds
-    and episodes), and its paired difference against DiDrive on the same episodes and seeds;
-    a difference whose interval excludes 0 is in bold."""
+    and episodes) and n, and its paired difference against DiDrive on the same episodes and
+    seeds with its minimum detectable difference; a difference is bold only where it excludes
+    0 on enough pairs (`metrics.significant`)."""
     from didrive.platform.evaluate.metrics import paired_difference
 
     keys = ordered_keys(rows)
     names = [METRIC_LABELS[m] for m in INTERVAL_METRICS]
+    spec = DEFAULT_POWER
     lines = ["## Intervals and paired differences", "",
              "Rates in %; mean [95 % bootstrap interval], the interval over training seeds and "
-             "episodes within them. Δ: the method minus DiDrive on the same episodes and "
-             "training seeds (— where they share none); **bold**: an interval that "
-             "excludes 0.", ""]
+             "episodes within them; n: episodes × training seeds. Δ: the method minus DiDrive "
+             "on the same episodes and training seeds (— where they share none), over "
+             "'pairs × seeds'. MDD: the smallest true difference that comparison detects with "
+             f"{spec.power:.0%} power at two-sided α {spec.alpha:g}, from its own variance: "
+             "(z_(1-α/2) + z_power) · sqrt(sd_seeds² / S + sd² / (S m)), sd the SD of the "
+             "per-episode differences within seeds, sd_seeds the SD between seeds (0 with one "
+             "seed), S seeds of m pairs (success in points). **Bold**: an interval that "
+             f"excludes 0 on at least {MIN_EFFECTIVE_PAIRS} effective pairs (pairs / design "
+             "effect of the seeds); †: fewer, not a result, never bold (why: below each "
+             "table).", ""]
     for (map_name, vehicles), cell in rows.sort("map", "vehicles").group_by(
             ["map", "vehicles"], maintain_order=True):
         reference = cell.filter(pl.col("table_key") == REFERENCE)
         lines += [f"**{map_name}, {vehicles} vehicles**", "",
-                  "| Method | episodes × seeds | " + " | ".join(names)
-                  + " | Δ success vs DiDrive | Δ return vs DiDrive |",
-                  "|" + "---|" * (len(names) + 4)]
+                  "| Method | n | " + " | ".join(names) + " | pairs | Δ success vs DiDrive "
+                  "| MDD success | Δ return vs DiDrive | MDD return |",
+                  "|" + "---|" * (len(names) + 7)]
+        reasons = []
         for key in keys:
             subset = cell.filter(pl.col("table_key") == key)
             if subset.is_empty():
                 continue
             stats = {m: cell_stats(subset, m) for m in INTERVAL_METRICS}
             seeds = stats["success"]["seeds"]
-            counts = f"{stats['success']['n'] // max(seeds, 1)} × {seeds}"
+            counts = Cell(math.nan, stats["success"]["n"], seeds).n
             values = [_interval(m, stats[m]) for m in INTERVAL_METRICS]
-            deltas = [MISSING, MISSING]  # DiDrive itself, or no episode in common with it
+            deltas = [MISSING] * 5  # DiDrive itself, or no episode in common with it
             if key != REFERENCE and not reference.is_empty():
                 try:
-                    (entry,) = paired_difference(subset, reference, ("success", "return"))
+                    (entry,) = paired_difference(subset, reference, DELTA_METRICS, spec=spec)
                 except ValueError:
                     entry = None
                 if entry is not None:
-                    deltas = [_interval("success", entry["success"], signed=True),
-                              _interval("return", entry["return"], signed=True)]
+                    deltas = [_pairs(entry)]
+                    for metric in DELTA_METRICS:
+                        deltas += [_difference(metric, entry[metric]),
+                                   _format(metric, entry[metric]["mdd"])]
+                    few = [m for m in DELTA_METRICS if not entry[m]["trusted"]]
+                    if few:
+                        reasons.append(untrusted_reason(key, entry, few))
             lines.append(f"| {display_name(key)} | {counts} | " + " | ".join(values + deltas)
                          + " |")
-        lines.append("")
+        lines += ["", *(f"{reason}\n" for reason in reasons)] if reasons else [""]
     return "\n".join(lines)
+
+
+def _needed(target: float, stats: dict[str, Any], spec: PowerSpec) -> str:
+    """'m × S' pairs at the comparison's own seed count, or why there is no such m."""
+    seeds = int(stats.get("seeds", 1))
+    if math.isnan(stats["sd"]):
+        return MISSING
+    needed = pairs_needed(target, stats["sd"], stats["sd_seeds"], seeds, spec)
+    if needed is None:
+        return f"not with {seeds} seeds (seed SD {stats['sd_seeds']:.3g})"
+    return f"{needed:,} × {seeds}"
+
+
+DETECT_NAME = "detect.md"
+"""The pairs-needed section alone (`--detect-*`), also in tables.md."""
+
+
+def detect_lines(rows: pl.DataFrame, targets: Mapping[str, float],
+                 spec: PowerSpec = DEFAULT_POWER) -> list[str]:
+    """Per comparison against DiDrive: the pairs per seed (per cell) at which each target
+    difference becomes its MDD (`metrics.pairs_needed`), from the comparison's own variance
+    components, at its own number of training seeds."""
+    metrics = tuple(targets)
+    header = " | ".join(f"{METRIC_LABELS[m]} ±{_format(m, d)}: sd, pairs" for m, d in
+                        targets.items())
+    lines = ["## Pairs needed to detect a difference", "",
+             f"Paired episodes per training seed and cell at which each difference is the "
+             f"minimum detectable one ({spec.power:.0%} power, two-sided α {spec.alpha:g}), "
+             "from each comparison's observed variance (sd within seeds / between seeds) at "
+             "its own number of seeds: m = sd² / (S (Δ / z)² - sd_seeds²), z = "
+             f"{spec.z:.3f}. A variance from few pairs is itself uncertain.", "",
+             f"| Map | vehicles | Method | pairs now | {header} |",
+             "|" + "---|" * (4 + len(metrics))]
+    paired = paired_against_reference(rows, metrics)
+    if not paired:
+        return [*lines[:2], "No comparison against DiDrive: no DiDrive rows, or none paired.", ""]
+    for entry in paired:
+        cells = []
+        for metric, target in targets.items():
+            stats = entry[metric]
+            seeds_sd = f" / {stats['sd_seeds']:.3g}" if stats.get("seeds", 1) > 1 else ""
+            cells.append(f"{stats['sd']:.3g}{seeds_sd}, {_needed(target, stats, spec)}")
+        lines.append(f"| {entry['map']} | {entry['vehicles']} | "
+                     f"{display_name(str(entry['method']))} | {_pairs(entry)} | "
+                     + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 def end_cause_table(rows: pl.DataFrame) -> pl.DataFrame:
@@ -319,21 +461,22 @@ def end_cause_tables(rows: pl.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def paired_against_reference(rows: pl.DataFrame) -> list[dict[str, object]]:
-    """Every method's paired difference against DiDrive per (map, vehicles), for
-    aggregates.json."""
+def paired_against_reference(rows: pl.DataFrame, metrics: Sequence[str] = INTERVAL_METRICS
+                             ) -> list[dict[str, Any]]:
+    """Every method's paired difference against DiDrive per (map, vehicles), with its power
+    (aggregates.json)."""
     from didrive.platform.evaluate.metrics import paired_difference
 
     reference = rows.filter(pl.col("table_key") == REFERENCE)
     if reference.is_empty():
         return []
-    out: list[dict[str, object]] = []
+    out: list[dict[str, Any]] = []
     for key in ordered_keys(rows):
         subset = rows.filter(pl.col("table_key") == key)
         if key == REFERENCE:
             continue
         try:
-            entries = paired_difference(subset, reference, INTERVAL_METRICS)
+            entries = paired_difference(subset, reference, metrics)
         except ValueError:
             continue  # no episode in common: not a paired comparison
         out += [{"method": key, "reference": REFERENCE, **entry} for entry in entries]
@@ -353,7 +496,14 @@ def write_aggregates(rows: pl.DataFrame, out: Path) -> Path:
     methods = several.filter(pl.col("seeds") > 1)["method"].to_list()
     if methods:
         document["over_seeds"] = across_seeds(seeded.filter(pl.col("method").is_in(methods)))
+    spec = DEFAULT_POWER
     document["paired_vs_didrive"] = paired_against_reference(rows)
+    document["power"] = {
+        "alpha": spec.alpha, "power": spec.power, "z": spec.z,
+        "min_effective_pairs": MIN_EFFECTIVE_PAIRS,
+        "mdd": "(z_(1-alpha/2) + z_power) * sqrt(sd_seeds^2 / S + sd^2 / S^2 * sum_s 1/m_s)",
+        "trusted": f"effective pairs = pairs / design effect >= {MIN_EFFECTIVE_PAIRS}",
+    }
     document["end_causes"] = end_cause_table(rows).to_dicts()
     path = out / "aggregates.json"
     path.write_text(json.dumps(json_safe(document), indent=2))
@@ -497,8 +647,10 @@ def write_report(
     out: Path,
     runs: Sequence[Path] = (),
     panel_vehicles: int = 60,
+    detect: Mapping[str, float] | None = None,
 ) -> list[Path]:
-    """Tables (Markdown + LaTeX) and figures under `out`; returns the files written."""
+    """Tables (Markdown + LaTeX) and figures under `out`; returns the files written. `detect`
+    (metric -> difference, success as a rate) adds the pairs each comparison would need."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = load_results(results)
@@ -511,6 +663,11 @@ def write_report(
         markdown.append(table.markdown())
     markdown.append(interval_tables(rows))
     markdown.append(end_cause_tables(rows))
+    if detect:
+        section = "\n".join(detect_lines(rows, detect))
+        markdown.append(section)
+        (out / DETECT_NAME).write_text(section)
+        written.append(out / DETECT_NAME)
     (out / "tables.md").write_text("\n".join(markdown))
     written.append(out / "tables.md")
     written.append(write_aggregates(rows, out))

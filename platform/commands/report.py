@@ -1,4 +1,5 @@
-"""`didrive report RESULTS... --out DIR [--runs RUN...] [--video CKPT_A CKPT_B]`."""
+"""`didrive report RESULTS... --out DIR [--runs RUN...] [--video CKPT_A CKPT_B]
+[--detect-success 0.10] [--detect-return R]`."""
 
 from __future__ import annotations
 
@@ -21,6 +22,12 @@ def register(commands: Any, bench: Any) -> None:
     report.add_argument("--runs", nargs="*", default=[], help="training run dirs (curves)")
     report.add_argument("--panel-vehicles", type=int, default=60,
                         help="density of the CMCM/RGSE diagnostic panels (paper: complex, 60)")
+    report.add_argument("--detect-success", type=float, metavar="POINTS",
+                        help="print the paired episodes each comparison against DiDrive would "
+                        "need for this success difference to be its minimum detectable one "
+                        "(80 %% power, two-sided alpha 0.05), e.g. 0.10 for 10 points")
+    report.add_argument("--detect-return", type=float, metavar="RETURN",
+                        help="the same for a return difference, in return units")
     report.add_argument("--video", nargs=2, metavar=("CKPT_A", "CKPT_B"),
                         help="side-by-side GIF of two checkpoints on the same episode seed")
     report.add_argument("--video-map", default="town03")
@@ -42,12 +49,30 @@ def cmd_report(args: argparse.Namespace) -> int:
                                         args.experiment, out / "mlflow-results")
     if not results:
         raise ValueError("report: give evaluation directories or --experiment NAME")
-    written = write_report(results, out, [Path(p) for p in args.runs], args.panel_vehicles)
+    detect = detect_targets(args)
+    written = write_report(results, out, [Path(p) for p in args.runs], args.panel_vehicles,
+                           detect)
+    if detect:
+        from didrive.platform.report import DETECT_NAME
+
+        print((out / DETECT_NAME).read_text())
     if args.video:
         written.append(side_by_side(args, out))
     for path in written:
         print(f"wrote {path}")
     return 0
+
+
+def detect_targets(args: argparse.Namespace) -> dict[str, float]:
+    """{metric: difference} of `--detect-success` / `--detect-return`; each must be > 0."""
+    targets = {metric: value for metric, value in (("success", args.detect_success),
+                                                    ("return", args.detect_return))
+               if value is not None}
+    for metric, value in targets.items():
+        if value <= 0 or (metric == "success" and value > 1):
+            rate = " and <= 1 (a rate: 0.10 is 10 points)" if metric == "success" else ""
+            raise ValueError(f"--detect-{metric}: a difference > 0{rate}, got {value:g}")
+    return targets
 
 
 def download_evaluations(uri: str, experiment: str, target: Path) -> list[Path]:

@@ -5,12 +5,19 @@ mean and a percentile bootstrap interval over episodes (seeded, so a report is r
 When rows carry several training seeds (`train_seed`), `across_seeds` summarises the per-seed
 means instead: the mean over seeds with a bootstrap interval over seeds, and the interquartile
 mean (rliable's IQM) of the episode returns pooled over seeds.
+
+Power (`PowerSpec`, `two_level_variance`, `minimum_detectable_difference`, `pairs_needed`):
+the normal-approximation arithmetic of a paired comparison at two-sided alpha 0.05 and 80 %
+power, with the training seeds as a second level of variance. The report and the planner both
+call these; the reasoning and the study's numbers are in docs/notes/evaluation-power.md.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
+from statistics import NormalDist
 from typing import Any
 
 import numpy as np
@@ -123,6 +130,151 @@ def iqm(values: np.ndarray) -> float:
     return float(middle.mean())
 
 
+# -- power ----------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PowerSpec:
+    """The test a minimum detectable difference refers to: two-sided level `alpha`, `power`."""
+
+    alpha: float = 0.05
+    power: float = 0.8
+
+    @property
+    def z(self) -> float:
+        """z_(1 - alpha/2) + z_(power): 1.960 + 0.842 = 2.802 at the defaults."""
+        normal = NormalDist()
+        return normal.inv_cdf(1 - self.alpha / 2) + normal.inv_cdf(self.power)
+
+
+DEFAULT_POWER = PowerSpec()
+"""Two-sided alpha 0.05, 80 % power: what every report and plan states."""
+
+
+MIN_EFFECTIVE_PAIRS = 30
+"""Below this many effective pairs (`TwoLevelVariance.effective_pairs`) an interval is not a
+result: it is never bold and never called significant. Why 30: the percentile bootstrap of a
+mean is, to first order, mean ± z s sqrt((n - 1)/n) / sqrt(n), whose true coverage for normal
+data is 2 F_t(n-1)(1.96 sqrt((n - 1)/n)) - 1: 60 % at n = 2, 90 % at 10, 93.6 % at 30 (a
+nominal 95 % interval). Binary outcomes make small n worse still: two pairs that agree give a
+zero-width interval."""
+
+
+@dataclass(frozen=True)
+class TwoLevelVariance:
+    """Variance components of per-episode values (paired differences) nested in training
+    seeds, x_(s,e) = mu + a_s + e_(s,e), Var(a_s) = sd_seeds², Var(e_(s,e)) = sd²; the mean
+    is the mean over the S seeds of each seed's mean of its m_s episodes."""
+
+    sd: float
+    """Within seeds: the pooled SD of the episodes around their seed's mean."""
+    sd_seeds: float
+    """Between seeds (method of moments); 0 with one seed, where it cannot be estimated and
+    the comparison is one of these checkpoints, not of the method."""
+    episodes: tuple[int, ...]
+    """m_s per seed."""
+
+    @property
+    def seeds(self) -> int:
+        return len(self.episodes)
+
+    @property
+    def pairs(self) -> int:
+        return sum(self.episodes)
+
+    @property
+    def variance_of_mean(self) -> float:
+        """Var(mean of seed means) = sd_seeds² / S + sd² / S² · sum_s 1 / m_s, which is
+        sd_seeds² / S + sd² / (S m) with m episodes per seed."""
+        if self.pairs < 2 or math.isnan(self.sd):
+            return math.nan
+        inverse = sum(1 / m for m in self.episodes)
+        return self.sd_seeds**2 / self.seeds + self.sd**2 * inverse / self.seeds**2
+
+    @property
+    def design_effect(self) -> float:
+        """DEFF = Var(mean of seed means) / ((sd² + sd_seeds²) / N), N = sum_s m_s: with m
+        episodes per seed 1 + (m - 1) rho, rho = sd_seeds² / (sd² + sd_seeds²) (Kish). 1 where
+        nothing varies."""
+        total = self.sd**2 + self.sd_seeds**2
+        if math.isnan(self.variance_of_mean):
+            return math.nan
+        return 1.0 if total == 0 else self.variance_of_mean / (total / self.pairs)
+
+    @property
+    def effective_pairs(self) -> float:
+        """N / DEFF: the independent pairs whose plain mean would be as precise."""
+        deff = self.design_effect
+        return math.nan if math.isnan(deff) else self.pairs / deff
+
+    @property
+    def trusted(self) -> bool:
+        """At least MIN_EFFECTIVE_PAIRS effective pairs: an interval that means something."""
+        return bool(self.effective_pairs >= MIN_EFFECTIVE_PAIRS)
+
+    def mdd(self, spec: PowerSpec = DEFAULT_POWER) -> float:
+        """`minimum_detectable_difference` of this comparison."""
+        return minimum_detectable_difference(self.variance_of_mean, spec)
+
+
+def two_level_variance(values: np.ndarray, groups: np.ndarray) -> TwoLevelVariance:
+    """Estimate the components of `TwoLevelVariance` (one-way random effects, unbalanced):
+    sd² = sum_s (m_s - 1) s_s² / sum_s (m_s - 1), the pooled within-seed variance; sd_seeds² =
+    max(0, Var_s(seed means) - sd² · mean_s(1 / m_s)), the seed means' variance less what
+    their own episodes put in it. Non-finite values are dropped."""
+    per_seed = seed_means(values, groups)
+    counts = tuple(len(v) for v in per_seed)
+    freedom = sum(m - 1 for m in counts)
+    within = (sum(float(np.var(v, ddof=1)) * (len(v) - 1) for v in per_seed if len(v) > 1)
+              / freedom) if freedom else math.nan
+    if len(per_seed) < 2:
+        return TwoLevelVariance(math.sqrt(within), 0.0, counts)
+    between = float(np.var([v.mean() for v in per_seed], ddof=1))
+    if math.isnan(within):  # one episode per seed: all the spread is the seeds'
+        return TwoLevelVariance(0.0, math.sqrt(between), counts)
+    own = within * float(np.mean([1 / m for m in counts]))
+    return TwoLevelVariance(math.sqrt(within), math.sqrt(max(0.0, between - own)), counts)
+
+
+def minimum_detectable_difference(variance_of_mean: float,
+                                  spec: PowerSpec = DEFAULT_POWER) -> float:
+    """The true difference a two-sided z-test at level alpha detects with probability `power`:
+    MDD = (z_(1 - alpha/2) + z_(power)) · sqrt(Var(mean difference)); one seed of n pairs of
+    SD sd: 2.802 sd / sqrt(n)."""
+    return spec.z * math.sqrt(variance_of_mean) if variance_of_mean >= 0 else math.nan
+
+
+def pairs_needed(difference: float, sd: float, sd_seeds: float = 0.0, seeds: int = 1,
+                 spec: PowerSpec = DEFAULT_POWER) -> int | None:
+    """Episodes per seed (per cell) at which the MDD is `difference`: solve
+    sd_seeds² / S + sd² / (S m) = (difference / z)² for m, m = sd² / (S (difference / z)² -
+    sd_seeds²), rounded up; None where S seeds cannot get there (S (difference / z)² <=
+    sd_seeds²: more episodes per seed never average the seeds' own spread away). One seed and
+    sd_seeds 0: n = (z sd / difference)², e.g. sd 0.665, 10 points: 348."""
+    if difference <= 0 or seeds < 1:
+        raise ValueError(f"pairs_needed: difference > 0 and seeds >= 1, got {difference}, "
+                         f"{seeds}")
+    room = seeds * (difference / spec.z) ** 2 - sd_seeds**2
+    if room <= 0:
+        return None
+    return max(1, math.ceil(sd**2 / room))
+
+
+def power_fields(variance: TwoLevelVariance, spec: PowerSpec = DEFAULT_POWER) -> dict[str, Any]:
+    """A comparison's power as JSON-ready fields beside its interval."""
+    return {"sd": variance.sd, "sd_seeds": variance.sd_seeds,
+            "design_effect": variance.design_effect,
+            "effective_pairs": variance.effective_pairs, "mdd": variance.mdd(spec),
+            "alpha": spec.alpha, "power": spec.power, "trusted": variance.trusted}
+
+
+def significant(stats: dict[str, Any]) -> bool:
+    """A difference whose interval excludes 0 and rests on enough pairs to mean it
+    (`MIN_EFFECTIVE_PAIRS`)."""
+    excludes = stats["ci_low"] > 0 or stats["ci_high"] < 0
+    return bool(stats.get("trusted", False) and excludes)
+
+
 def _stats(values: np.ndarray, seed: int) -> dict[str, float]:
     finite = values[np.isfinite(values)]
     low, high = bootstrap_ci(values, seed)
@@ -177,13 +329,14 @@ SEED_KEY = "train_seed"
 
 def paired_difference(
     rows: pl.DataFrame, reference: pl.DataFrame, metrics: Sequence[str] = ("success", "return"),
-    by: Sequence[str] = ("map", "vehicles"), seed: int = 0,
+    by: Sequence[str] = ("map", "vehicles"), seed: int = 0, spec: PowerSpec = DEFAULT_POWER,
 ) -> list[dict[str, Any]]:
     """Per group: the mean of `rows` minus `reference` over the episodes both ran (paired by
     PAIR_KEYS, and by training seed where both carry several), with a bootstrap interval over
-    those differences (`seeded_stats`: over seeds, then episodes). An interval that excludes 0
-    is a difference these episodes resolve; pairing removes the episode-to-episode variance
-    that two independent means would carry."""
+    those differences (`seeded_stats`: over seeds, then episodes) and its power
+    (`power_fields`: the variance components of the differences, the minimum detectable
+    difference, whether there are enough pairs to trust the interval). An interval that
+    excludes 0 on enough pairs (`significant`) is a difference these episodes resolve."""
     seeded = all(SEED_KEY in frame.columns and frame[SEED_KEY].drop_nulls().n_unique() > 1
                  for frame in (rows, reference))
     keys = [*PAIR_KEYS, SEED_KEY] if seeded else list(PAIR_KEYS)
@@ -200,8 +353,9 @@ def paired_difference(
         for metric in metrics:
             diff = (group[metric].cast(pl.Float64)
                     - group[f"{metric}_reference"].cast(pl.Float64)).to_numpy()
-            entry[metric] = (seeded_stats(diff, group[SEED_KEY].to_numpy(), seed) if seeded
-                             else _stats(diff, seed))
+            seeds = group[SEED_KEY].to_numpy() if seeded else np.zeros(len(diff))
+            stats = seeded_stats(diff, seeds, seed) if seeded else _stats(diff, seed)
+            entry[metric] = {**stats, **power_fields(two_level_variance(diff, seeds), spec)}
         out.append(entry)
     return out
 
