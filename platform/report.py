@@ -42,6 +42,7 @@ from didrive.platform.evaluate.metrics import (
     MIN_EFFECTIVE_PAIRS,
     PowerSpec,
     pairs_needed,
+    seeds_needed,
     significant,
 )
 
@@ -263,10 +264,14 @@ def paper_tables(rows: pl.DataFrame, densities: Sequence[int] = (20, 40, 60)) ->
     }
 
 
+RATES: tuple[str, ...] = ("success", "collision", "offroad")
+"""Metrics shown in % (their differences in points)."""
+
+
 def _format(metric: str, value: float) -> str:
     if math.isnan(value):
         return MISSING
-    if metric in ("success", "collision", "offroad"):
+    if metric in RATES:
         return f"{100 * value:.0f}"
     return f"{value:.0f}"
 
@@ -302,17 +307,28 @@ def _pairs(entry: dict[str, Any]) -> str:
 def untrusted_reason(key: str, entry: dict[str, Any], metrics: Sequence[str]) -> str:
     """Why a comparison's intervals of `metrics` are not results, in words, naming any that
     excludes 0."""
-    stats = entry[metrics[0]]
-    effective = stats["effective_pairs"]
-    count = f"{effective:.0f} effective" if not math.isnan(effective) else "no variance"
+    parts = []
+    for metric in metrics:
+        stats = entry[metric]
+        effective = stats["effective_pairs"]
+        if math.isnan(effective):
+            parts.append(f"{METRIC_LABELS[metric]}: too few pairs to estimate a variance")
+        elif stats["design_effect"] > 1.5:
+            parts.append(f"{METRIC_LABELS[metric]}: the training seeds disagree (SD "
+                         f"{_format(metric, stats['sd_seeds'])} between seeds against "
+                         f"{_format(metric, stats['sd'])} per episode), a design effect of "
+                         f"{stats['design_effect']:.1f}, so {entry['pairs']} pairs weigh as "
+                         f"{effective:.0f} independent ones")
+        else:
+            parts.append(f"{METRIC_LABELS[metric]}: {effective:.0f} effective pairs")
     excluding = [f"Δ {METRIC_LABELS[m]} {_interval(m, entry[m], signed=True)}" for m in metrics
                  if entry[m]["ci_low"] > 0 or entry[m]["ci_high"] < 0]
-    shown = (f" Not bold although it excludes 0: {'; '.join(excluding)}." if excluding else "")
-    return (f"† {display_name(key)}: {entry['pairs']} pairs over "
-            f"{int(stats.get('seeds', 1))} training seed(s) ({count}), fewer than "
-            f"{MIN_EFFECTIVE_PAIRS}: not a result. On so few pairs a 95 % bootstrap interval "
-            "covers the true difference far less often than 95 % (about 60 % at 2 pairs) and "
-            f"the variance behind the MDD is itself a guess.{shown}")
+    shown = f" Not bold although it excludes 0: {'; '.join(excluding)}." if excluding else ""
+    return (f"† {display_name(key)} ({_pairs(entry)} pairs × seeds): {'; '.join(parts)}. "
+            f"Fewer than {MIN_EFFECTIVE_PAIRS} effective pairs is not a result: a 95 % "
+            "bootstrap interval on so few covers the true difference far less often than 95 % "
+            "(about 60 % on 2 pairs, 90 % on 10), and the variance behind the MDD is itself a "
+            f"guess.{shown}")
 
 
 def cell_stats(rows: pl.DataFrame, metric: str, seed: int = 0) -> dict[str, float]:
@@ -343,7 +359,8 @@ def interval_tables(rows: pl.DataFrame) -> str:
              "episodes within them; n: episodes × training seeds. Δ: the method minus DiDrive "
              "on the same episodes and training seeds (— where they share none), over "
              "'pairs × seeds'. MDD: the smallest true difference that comparison detects with "
-             f"{spec.power:.0%} power at two-sided α {spec.alpha:g}, from its own variance: "
+             f"{spec.power * 100:.0f} % power at two-sided α {spec.alpha:g}, from its own "
+             "variance: "
              "(z_(1-α/2) + z_power) · sqrt(sd_seeds² / S + sd² / (S m)), sd the SD of the "
              "per-episode differences within seeds, sd_seeds the SD between seeds (0 with one "
              "seed), S seeds of m pairs (success in points). **Bold**: an interval that "
@@ -393,7 +410,7 @@ def _needed(target: float, stats: dict[str, Any], spec: PowerSpec) -> str:
         return MISSING
     needed = pairs_needed(target, stats["sd"], stats["sd_seeds"], seeds, spec)
     if needed is None:
-        return f"not with {seeds} seeds (seed SD {stats['sd_seeds']:.3g})"
+        return f"none at {seeds} seeds: at least {seeds_needed(target, stats['sd_seeds'], spec)}"
     return f"{needed:,} × {seeds}"
 
 
@@ -407,11 +424,12 @@ def detect_lines(rows: pl.DataFrame, targets: Mapping[str, float],
     difference becomes its MDD (`metrics.pairs_needed`), from the comparison's own variance
     components, at its own number of training seeds."""
     metrics = tuple(targets)
-    header = " | ".join(f"{METRIC_LABELS[m]} ±{_format(m, d)}: sd, pairs" for m, d in
-                        targets.items())
+    header = " | ".join(f"Δ {m} {_format(m, d)}{' pts' if m in RATES else ''}: sd, pairs"
+                        for m, d in targets.items())
     lines = ["## Pairs needed to detect a difference", "",
-             f"Paired episodes per training seed and cell at which each difference is the "
-             f"minimum detectable one ({spec.power:.0%} power, two-sided α {spec.alpha:g}), "
+             "Paired episodes per training seed and cell at which each difference is the "
+             f"minimum detectable one ({spec.power * 100:.0f} % power, two-sided α "
+             f"{spec.alpha:g}), "
              "from each comparison's observed variance (sd within seeds / between seeds) at "
              "its own number of seeds: m = sd² / (S (Δ / z)² - sd_seeds²), z = "
              f"{spec.z:.3f}. A variance from few pairs is itself uncertain.", "",
@@ -425,7 +443,7 @@ def detect_lines(rows: pl.DataFrame, targets: Mapping[str, float],
         for metric, target in targets.items():
             stats = entry[metric]
             seeds_sd = f" / {stats['sd_seeds']:.3g}" if stats.get("seeds", 1) > 1 else ""
-            cells.append(f"{stats['sd']:.3g}{seeds_sd}, {_needed(target, stats, spec)}")
+            cells.append(f"{stats['sd']:.3g}{seeds_sd}: {_needed(target, stats, spec)}")
         lines.append(f"| {entry['map']} | {entry['vehicles']} | "
                      f"{display_name(str(entry['method']))} | {_pairs(entry)} | "
                      + " | ".join(cells) + " |")

@@ -260,6 +260,12 @@ def pairs_needed(difference: float, sd: float, sd_seeds: float = 0.0, seeds: int
     return max(1, math.ceil(sd**2 / room))
 
 
+def seeds_needed(difference: float, sd_seeds: float, spec: PowerSpec = DEFAULT_POWER) -> int:
+    """The fewest training seeds at which `pairs_needed` has an answer: S > sd_seeds² (z /
+    difference)² (with infinitely many pairs per seed, the seeds' own spread is left)."""
+    return math.floor(sd_seeds**2 * (spec.z / difference) ** 2) + 1
+
+
 def power_fields(variance: TwoLevelVariance, spec: PowerSpec = DEFAULT_POWER) -> dict[str, Any]:
     """A comparison's power as JSON-ready fields beside its interval."""
     return {"sd": variance.sd, "sd_seeds": variance.sd_seeds,
