@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -69,8 +70,40 @@ def register(commands: Any, bench: Any) -> None:
     add_device_argument(pipeline, "training and learned policies' evaluation")
     add_stall_argument(pipeline)
     add_plan_arguments(pipeline)
+    add_sizing_arguments(pipeline)
     add_tracking_arguments(pipeline)
     pipeline.set_defaults(func=cmd_pipeline)
+
+
+def add_sizing_arguments(parser: argparse.ArgumentParser) -> None:
+    """`--detect-success`, `--detect-return`, `--detect-from` (with --plan: size the evaluation)."""
+    parser.add_argument("--detect-success", type=float, metavar="POINTS",
+                        help="with --plan: the episodes per cell at which this paired success "
+                        "difference against DiDrive is detectable (80 %% power, two-sided "
+                        "alpha 0.05), e.g. 0.10 for 10 points")
+    parser.add_argument("--detect-return", type=float, metavar="RETURN",
+                        help="with --plan: the same for a return difference, in return units")
+    parser.add_argument("--detect-from", nargs="+", metavar="RESULTS",
+                        help="with --detect-*: the variance of the paired differences in these "
+                        "evaluation directories (default: the study's, as the notes state it)")
+
+
+def sizings(args: argparse.Namespace, current_episodes: int) -> list[Any]:
+    """The `plan.Sizing` of each `--detect-*` given; refuses them without --plan."""
+    from didrive.platform import plan
+    from didrive.platform.commands.report import detect_targets
+
+    targets = detect_targets(args)
+    if args.detect_from and not targets:
+        raise ValueError("--detect-from: goes with --detect-success or --detect-return")
+    if targets and not args.plan:
+        raise ValueError("--detect-*: goes with --plan (it sizes the evaluation of a plan)")
+    out = []
+    for metric, difference in targets.items():
+        variance = (plan.variance_from_results([Path(p) for p in args.detect_from], metric)
+                    if args.detect_from else plan.NOTES_VARIANCE[metric])
+        out.append(plan.size_evaluation(difference, variance, current_episodes))
+    return out
 
 
 def stage_errors() -> tuple[type[Exception], ...]:
@@ -107,8 +140,9 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
         config = dataclasses.replace(config, compile=args.compile)
     if args.seed is not None:
         config = dataclasses.replace(config, seed=args.seed)
+    sized = sizings(args, config.eval_episodes)
     if args.plan:
-        return plan_pipeline(config, args)
+        return plan_pipeline(config, args, sized)
     tracking = tracking_from_args(args)
     if not tracking.enabled:
         raise ValueError("pipeline: tracking is part of the main job; drop --no-tracking")
@@ -129,8 +163,9 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
     return 0
 
 
-def plan_pipeline(config: Any, args: argparse.Namespace) -> int:
-    """`--plan`: the preset's work and cost, printed; nothing runs."""
+def plan_pipeline(config: Any, args: argparse.Namespace, sized: Sequence[Any] = ()) -> int:
+    """`--plan`: the preset's work and cost, printed, with the evaluation sized to each
+    `--detect-*` difference; nothing runs."""
     from didrive.platform import plan
     from didrive.platform.figures import figures_table
     from didrive.platform.provenance import machine
@@ -141,5 +176,16 @@ def plan_pipeline(config: Any, args: argparse.Namespace) -> int:
                                       plan.local_target(args.workers))
     figures, source = figures_table(Path(args.figures) if args.figures else None, machine())
     lines, payload = plan.present(plan.pipeline_plan(config, figures, source), targets, extra)
+
+    def evaluate_hours(episodes: int) -> str:
+        sized_plan = plan.pipeline_plan(dataclasses.replace(config, eval_episodes=episodes),
+                                        figures, source)
+        assert sized_plan.evaluate is not None
+        return plan.cpu_hours([i for j in sized_plan.evaluate.jobs for i in j.work])
+
+    for sizing in sized:
+        lines += plan.sizing_lines(sizing, evaluate_hours)
+    if sized:
+        payload["sizing"] = [dataclasses.asdict(sizing) for sizing in sized]
     print_plan(lines, payload, args.json)
     return 0

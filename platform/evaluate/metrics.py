@@ -268,10 +268,24 @@ def seeds_needed(difference: float, sd_seeds: float, spec: PowerSpec = DEFAULT_P
 
 def power_fields(variance: TwoLevelVariance, spec: PowerSpec = DEFAULT_POWER) -> dict[str, Any]:
     """A comparison's power as JSON-ready fields beside its interval."""
-    return {"sd": variance.sd, "sd_seeds": variance.sd_seeds,
+    return {"sd": variance.sd, "sd_seeds": variance.sd_seeds, "seeds": variance.seeds,
             "design_effect": variance.design_effect,
             "effective_pairs": variance.effective_pairs, "mdd": variance.mdd(spec),
             "alpha": spec.alpha, "power": spec.power, "trusted": variance.trusted}
+
+
+def pooled_components(comparisons: Sequence[dict[str, Any]]) -> tuple[float, float]:
+    """(sd, sd_seeds) pooled over comparisons' `power_fields` (with their n pairs and seeds):
+    sd² = sum (n - S) sd_c² / sum (n - S), sd_seeds² = sum (S - 1) sd_seeds_c² / sum (S - 1),
+    each weighted by its degrees of freedom; sd_seeds 0 where no comparison has two seeds."""
+    finite = [c for c in comparisons if math.isfinite(c["sd"])]
+    within = sum((c["n"] - c["seeds"]) * c["sd"] ** 2 for c in finite)
+    freedom = sum(c["n"] - c["seeds"] for c in finite)
+    between = sum((c["seeds"] - 1) * c["sd_seeds"] ** 2 for c in finite)
+    seed_freedom = sum(c["seeds"] - 1 for c in finite)
+    if freedom <= 0:
+        raise ValueError("pooled_components: no comparison with a within-seed variance")
+    return math.sqrt(within / freedom), math.sqrt(between / seed_freedom) if seed_freedom else 0.0
 
 
 def significant(stats: dict[str, Any]) -> bool:
