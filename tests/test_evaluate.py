@@ -192,7 +192,11 @@ def test_paired_difference_pairs_episodes_by_their_seeds() -> None:
     reference = rows.with_columns(pl.col("return") - 5.0, pl.lit(False).alias("success"))
     (entry,) = paired_difference(rows, reference.reverse())
     assert entry["pairs"] == 3
-    assert entry["return"] == {"mean": 5.0, "ci_low": 5.0, "ci_high": 5.0, "n": 3}
+    assert {k: entry["return"][k] for k in ("mean", "ci_low", "ci_high", "n")} == {
+        "mean": 5.0, "ci_low": 5.0, "ci_high": 5.0, "n": 3}
+    # every difference 5: no variance, an MDD of 0, but 3 pairs are not a result
+    assert entry["return"]["sd"] == 0.0 and entry["return"]["mdd"] == 0.0
+    assert not entry["return"]["trusted"]
     assert entry["success"]["mean"] == pytest.approx(2 / 3)
     assert entry["success"]["ci_low"] <= 2 / 3 <= entry["success"]["ci_high"]
     with pytest.raises(ValueError, match="no episode in common"):
@@ -283,3 +287,121 @@ def test_bench_steering_compares_rows_a_and_e_on_paired_episodes(
     assert "2 episodes read back, not timed" in read_back["lines"][1]
     with pytest.raises(ValueError, match="needs a DiDrive checkpoint with 3DICE"):
         run_steering_bench(checkpoint, episodes=1)
+
+
+Z = 1.959964 + 0.841621
+"""z_0.975 + z_0.8, from a normal table."""
+
+
+def test_mdd_and_pairs_needed_match_the_hand_computation() -> None:
+    """MDD = (z_0.975 + z_0.8) sd / sqrt(n); the notes' SD 0.665 needs 348 pairs for 10 points
+    and about 1,400 for 5; 5 seeds at a seed SD of 0.05 need 115 each (the notes' 5 x 115)."""
+    from didrive.platform.evaluate.metrics import (
+        DEFAULT_POWER,
+        PowerSpec,
+        minimum_detectable_difference,
+        pairs_needed,
+        seeds_needed,
+    )
+
+    assert DEFAULT_POWER.z == pytest.approx(Z, abs=1e-5)
+    assert minimum_detectable_difference(0.665**2 / 348) == pytest.approx(Z * 0.665 / 348**0.5)
+    assert minimum_detectable_difference(0.665**2 / 348) < 0.10 < minimum_detectable_difference(
+        0.665**2 / 347)
+    assert pairs_needed(0.10, 0.665) == math.ceil((Z * 0.665 / 0.10) ** 2) == 348
+    assert pairs_needed(0.05, 0.665) == 1389
+    # sd_seeds² / S + sd² / (S m) = (0.1 / z)²  =>  m = 0.665² / (5 (0.1 / z)² - 0.05²)
+    assert pairs_needed(0.10, 0.665, 0.05, 5) == math.ceil(
+        0.665**2 / (5 * (0.10 / Z) ** 2 - 0.05**2)) == 115
+    # a seed SD of 0.1: 10 points need more than 0.1² (z / 0.1)² = 7.8 seeds, whatever the pairs
+    assert seeds_needed(0.10, 0.1) == 8
+    assert pairs_needed(0.10, 0.665, 0.1, 7) is None
+    assert pairs_needed(0.10, 0.665, 0.1, 8) is not None
+    # a stricter test needs more pairs
+    assert pairs_needed(0.10, 0.665, spec=PowerSpec(alpha=0.01, power=0.9)) > 348
+    with pytest.raises(ValueError, match="difference > 0"):
+        pairs_needed(0.0, 0.665)
+
+
+def test_a_true_difference_of_one_mdd_is_detected_four_times_in_five() -> None:
+    """Simulated paired experiments whose true difference is the MDD reject 0 at alpha 0.05 in
+    about 80 % of them; at half the MDD in far fewer."""
+    from didrive.platform.evaluate.metrics import minimum_detectable_difference
+
+    rng = np.random.default_rng(0)
+    pairs, experiments, sd = 100, 4000, 1.0
+    mdd = minimum_detectable_difference(sd**2 / pairs)
+    for shift, low, high in ((mdd, 0.77, 0.83), (mdd / 2, 0.22, 0.34)):
+        draws = rng.normal(shift, sd, size=(experiments, pairs))
+        z = draws.mean(axis=1) / (draws.std(axis=1, ddof=1) / math.sqrt(pairs))
+        assert low < float(np.mean(np.abs(z) > 1.959964)) < high
+
+
+def test_two_level_variance_and_design_effect_by_hand() -> None:
+    """Seeds [0, 1, 2, 3] and [2, 3, 4, 5]: within 5/3, seed means 1.5 and 3.5 (variance 2),
+    sd_seeds² = 2 - (5/3) / 4 = 19/12; Var(mean) = sd_seeds² / 2 + sd² / (2 · 4) = 1 (= the
+    seed means' variance / S, balanced); DEFF = 1 / ((5/3 + 19/12) / 8) = 1 + 3 rho."""
+    from didrive.platform.evaluate.metrics import DEFAULT_POWER, two_level_variance
+
+    values = np.array([0.0, 1, 2, 3, 2, 3, 4, 5])
+    variance = two_level_variance(values, np.repeat([0, 1], 4))
+    assert variance.sd == pytest.approx(math.sqrt(5 / 3))
+    assert variance.sd_seeds == pytest.approx(math.sqrt(19 / 12))
+    assert (variance.seeds, variance.pairs) == (2, 8)
+    assert variance.variance_of_mean == pytest.approx(1.0)
+    rho = (19 / 12) / (5 / 3 + 19 / 12)
+    assert variance.design_effect == pytest.approx(1 + 3 * rho)
+    assert variance.effective_pairs == pytest.approx(8 / (1 + 3 * rho))
+    assert variance.mdd() == pytest.approx(DEFAULT_POWER.z)
+    assert not variance.trusted
+    # one seed: the plain variance of the mean, no seed level
+    one = two_level_variance(values[:4], np.zeros(4))
+    assert one.sd_seeds == 0.0 and one.variance_of_mean == pytest.approx((5 / 3) / 4)
+    # seeds that agree better than their episodes do: sd_seeds clipped at 0, DEFF 1
+    agree = two_level_variance(np.array([0.0, 4, 0, 4]), np.array([0, 0, 1, 1]))
+    assert agree.sd_seeds == 0.0 and agree.design_effect == pytest.approx(1.0)
+
+
+def test_paired_difference_trusts_an_interval_on_enough_pairs_only() -> None:
+    """400 pairs with a true 20-point success difference: trusted, MDD about 2.8 sd / 20,
+    significant; the first 10 of them: the same kind of interval, not trusted, not
+    significant; three seeds that disagree: the design effect shrinks 300 pairs below 30."""
+    from didrive.platform.evaluate.metrics import (
+        MIN_EFFECTIVE_PAIRS,
+        paired_difference,
+        significant,
+    )
+
+    rng = np.random.default_rng(1)
+    n = 400
+    rows = pl.DataFrame({"map": ["town03"] * n, "vehicles": [60] * n, "episode_id": range(n),
+                         "seed": range(n), "success": rng.random(n) < 0.7,
+                         "return": rng.normal(0, 1, n)})
+    reference = rows.with_columns(success=pl.Series(rng.random(n) < 0.5))
+    (entry,) = paired_difference(rows, reference)
+    diff = (rows["success"].cast(float) - reference["success"].cast(float)).to_numpy()
+    assert entry["success"]["sd"] == pytest.approx(diff.std(ddof=1))
+    assert entry["success"]["mdd"] == pytest.approx(Z * diff.std(ddof=1) / 20, rel=1e-5)
+    assert entry["success"]["trusted"] and significant(entry["success"])
+    few = rows.head(10)
+    (small,) = paired_difference(few, reference.head(10).with_columns(success=pl.lit(False)))
+    assert small["success"]["ci_low"] > 0  # excludes 0 ...
+    assert not small["success"]["trusted"] and not significant(small["success"])  # ... on 10
+    seeded = pl.concat([rows.head(100).with_columns(train_seed=pl.lit(s)) for s in range(3)])
+    shift = pl.col("train_seed").cast(pl.Float64) * 5.0  # seeds 0, 5, 10 better
+    (spread,) = paired_difference(seeded, seeded.with_columns(pl.col("return") - shift - 1.0))
+    assert spread["return"]["seeds"] == 3 and spread["return"]["ci_low"] > 0
+    assert spread["return"]["effective_pairs"] < MIN_EFFECTIVE_PAIRS
+    assert not significant(spread["return"])
+
+
+def test_pooled_components_weigh_comparisons_by_their_degrees_of_freedom() -> None:
+    from didrive.platform.evaluate.metrics import pooled_components
+
+    sd, sd_seeds = pooled_components([
+        {"sd": 1.0, "sd_seeds": 0.0, "n": 11, "seeds": 1},
+        {"sd": 2.0, "sd_seeds": 0.5, "n": 23, "seeds": 3},
+        {"sd": math.nan, "sd_seeds": 0.0, "n": 1, "seeds": 1},
+    ])
+    assert sd == pytest.approx(math.sqrt((10 * 1 + 20 * 4) / 30))
+    assert sd_seeds == pytest.approx(0.5)
