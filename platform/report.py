@@ -324,7 +324,9 @@ def untrusted_reason(key: str, entry: dict[str, Any], metrics: Sequence[str]) ->
     excluding = [f"Δ {METRIC_LABELS[m]} {_interval(m, entry[m], signed=True)}" for m in metrics
                  if entry[m]["ci_low"] > 0 or entry[m]["ci_high"] < 0]
     shown = f" Not bold although it excludes 0: {'; '.join(excluding)}." if excluding else ""
-    return (f"† {display_name(key)} ({_pairs(entry)} pairs × seeds): {'; '.join(parts)}. "
+    seeds = int(entry[metrics[0]].get("seeds", 1))
+    return (f"† {display_name(key)} ({entry['pairs']} pairs, {seeds} training "
+            f"seed{'s' if seeds > 1 else ''}): {'; '.join(parts)}. "
             f"Fewer than {MIN_EFFECTIVE_PAIRS} effective pairs is not a result: a 95 % "
             "bootstrap interval on so few covers the true difference far less often than 95 % "
             "(about 60 % on 2 pairs, 90 % on 10), and the variance behind the MDD is itself a "
@@ -408,6 +410,8 @@ def _needed(target: float, stats: dict[str, Any], spec: PowerSpec) -> str:
     seeds = int(stats.get("seeds", 1))
     if math.isnan(stats["sd"]):
         return MISSING
+    if stats["sd"] == 0 and stats["sd_seeds"] == 0:
+        return "no variance in these pairs"
     needed = pairs_needed(target, stats["sd"], stats["sd_seeds"], seeds, spec)
     if needed is None:
         return f"none at {seeds} seeds: at least {seeds_needed(target, stats['sd_seeds'], spec)}"

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
+import polars as pl
 import pytest
 
 from didrive.algorithms.registry import make_config
@@ -45,16 +47,20 @@ def test_tables_show_measured_cells_bold_best_and_dashes(results: dict[str, Path
     td3_line = next(line for line in table1.splitlines() if line.startswith("| TD3-BC"))
     iql_line = next(line for line in table1.splitlines() if line.startswith("| IQL"))
     cql_line = next(line for line in table1.splitlines() if line.startswith("| CQL"))
-    # 20 vehicles measured, 40/60 not: 3 measured + 6 missing cells per measured method.
-    assert td3_line.count("—") == 6 and iql_line.count("—") == 6
-    assert cql_line.count("—") == 9
-    assert "**" in td3_line + iql_line  # the best of each measured column is bold
+    # 20 vehicles measured, 40/60 not: 3 measured cells and n + 6 missing cells and 2 n each.
+    assert td3_line.count("—") == 8 and iql_line.count("—") == 8
+    assert cql_line.count("—") == 12
+    assert "| 2 × 1 |" in td3_line and "| 2 × 1 |" in iql_line  # n: episodes × seeds
+    # two-episode cells: no best is marked, and the footer says why
+    assert "**" not in td3_line + iql_line
+    assert "Nothing bold at 20 vehicles: a cell there has fewer than 30 episodes" in table1
     assert "not measured" in table1
     assert "Cells measured over: 2 episodes / 1 seed(s)" in table1
     table2 = tables.split("**Table 2")[1].split("**Table 3")[0]
-    assert sum(line.count("—") for line in table2.splitlines() if line.startswith("| ")) == 7 * 9
+    assert sum(line.count("—") for line in table2.splitlines() if line.startswith("| ")) == 7 * 12
     latex = (tmp_path / "r" / "table1_town03.tex").read_text()
-    assert r"\textbf" in latex and r"\begin{tabular}" in latex
+    assert r"\textbf" not in latex and r"\begin{tabular}" in latex
+    assert r"2 $\times$ 1" in latex
     import json
 
     aggregates = json.loads((tmp_path / "r" / "aggregates.json").read_text())
@@ -165,3 +171,106 @@ def test_a_method_with_no_episode_in_common_with_didrive_has_no_paired_differenc
     table = interval_tables(rows)
     iql = next(line for line in table.splitlines() if line.startswith("| IQL"))
     assert iql.endswith("| — | — |") and "100 [100, 100]" in iql  # its collisions, in %
+
+
+def as_didrive(source: Path, target: Path, shifts: tuple[float, ...]) -> Path:
+    """`source`'s episodes relabelled as DiDrive (row E), episode i's return moved by
+    shifts[i]."""
+    from didrive.platform.evaluate.driver import EPISODES_NAME, SUMMARY_NAME
+
+    target.mkdir(parents=True)
+    rows = pl.read_parquet(source / EPISODES_NAME).sort("episode_id")
+    rows = rows.with_columns(pl.col("return") + pl.Series(shifts),
+                             algorithm=pl.lit("didrive"), ablation_row=pl.lit("E"))
+    rows.write_parquet(target / EPISODES_NAME)
+    (target / SUMMARY_NAME).write_text((source / SUMMARY_NAME).read_text())
+    return target
+
+
+def test_a_report_on_too_few_episodes_bolds_nothing_and_says_why(
+        results: dict[str, Path], tmp_path: Path, capsys) -> None:
+    """The README's main job: 2 episodes per cell, return differences of -122 and -164 (the
+    README's `Δ return -143 [-164, -122]`, an interval that excludes 0). Nothing is bold
+    anywhere in the tables, the difference is marked † and the report says, in words, why it
+    is not a result; the comparison states its MDD; --detect-return prints the pairs it would
+    need, by the formula."""
+    import json
+
+    didrive = as_didrive(results["td3_bc"], tmp_path / "didrive", (122.0, 164.0))
+    assert main(["report", str(results["td3_bc"]), str(didrive), "--out", str(tmp_path / "r"),
+                 "--panel-vehicles", "20", "--detect-success", "0.10",
+                 "--detect-return", "20"]) == 0
+    tables = (tmp_path / "r" / "tables.md").read_text()
+    rows = [line for line in tables.splitlines() if line.startswith("| ")]
+    assert rows and not any("**" in line for line in rows)
+    intervals = tables.split("## Intervals and paired differences")[1].split("## What ended")[0]
+    td3 = next(line for line in intervals.splitlines() if line.startswith("| TD3-BC"))
+    assert "| 2 × 1 |" in td3 and "-143 [-164, -122] †" in td3
+    reason = next(line for line in intervals.splitlines() if line.startswith("† TD3-BC"))
+    assert "fewer than 30 effective pairs is not a result" in reason.lower()
+    assert "Not bold although it excludes 0: Δ episode return -143 [-164, -122]" in reason
+    # MDD = (z_0.975 + z_0.8) sd / sqrt(2), sd = 42 / sqrt(2) = 29.7: 59
+    z = 1.959964 + 0.841621
+    sd = 42 / 2**0.5
+    assert td3.split("|")[-2].strip() == f"{z * sd / 2**0.5:.0f}" == "59"
+    aggregates = json.loads((tmp_path / "r" / "aggregates.json").read_text())
+    (paired,) = aggregates["paired_vs_didrive"]
+    assert paired["return"]["mdd"] == pytest.approx(z * sd / 2**0.5, rel=1e-5)
+    assert not paired["return"]["trusted"] and paired["return"]["effective_pairs"] == 2
+    assert aggregates["power"]["min_effective_pairs"] == 30
+    printed = capsys.readouterr().out
+    assert "## Pairs needed to detect a difference" in printed
+    detect = next(line for line in printed.splitlines() if line.startswith("| town03 | 20"))
+    # 20 return units: n = ceil((z sd / 20)²) = ceil(17.3) = 18
+    assert detect.endswith(f"| {sd:.3g}: 18 × 1 |") and math.ceil((z * sd / 20) ** 2) == 18
+
+
+def synthetic(pairs: int, effect: float, seeds: int = 1, seed_shift: float = 0.0
+              ) -> pl.DataFrame:
+    """IQL and DiDrive on the same `pairs` episodes per training seed: success 0.5 + effect
+    against 0.5, returns N(0, 100) shifted by `seed_shift` × seed for IQL."""
+    import numpy as np
+    import polars as pl
+
+    rng = np.random.default_rng(7)
+    frames = []
+    for key, rate in (("iql", 0.5 + effect), ("didrive", 0.5)):
+        for train_seed in range(seeds):
+            frames.append(pl.DataFrame({
+                "table_key": key, "map": "town03", "vehicles": 60, "episode_id": range(pairs),
+                "seed": range(pairs), "train_seed": train_seed,
+                "success": (rng.random(pairs) < rate).astype(float),
+                "return": rng.normal(seed_shift * train_seed if key == "iql" else 0, 100, pairs),
+                "distance": 1.0, "collision": 0.0, "offroad": 0.0}))
+    return pl.concat(frames)
+
+
+def test_enough_pairs_with_a_real_difference_are_bold() -> None:
+    """400 pairs, a true 25-point success difference: bold, no †, an MDD of about 2.8 SD /
+    sqrt(400) beside it; the same comparison on 6 pairs is not bold and says why."""
+    from didrive.platform.report import interval_tables
+
+    table = interval_tables(synthetic(400, 0.25))
+    iql = next(line for line in table.splitlines() if line.startswith("| IQL"))
+    cells = [c.strip() for c in iql.split("|")]
+    assert cells[8] == "400 × 1"
+    assert cells[9].startswith("**+") and "†" not in iql  # Δ success, bold
+    assert 8 <= int(cells[10]) <= 11  # MDD in points: 2.8 · ~0.7 / 20 ≈ 10
+    assert "† IQL" not in table
+    few = interval_tables(synthetic(6, 0.25))
+    iql = next(line for line in few.splitlines() if line.startswith("| IQL"))
+    assert "**" not in iql and "†" in iql
+    assert "† IQL (6 pairs, 1 training seed): success rate: 6 effective pairs" in few
+
+
+def test_seeds_that_disagree_are_not_a_result_however_many_pairs() -> None:
+    """3 seeds × 200 pairs whose return differences move by 300 per seed: the seeded interval
+    excludes 0 but the design effect leaves fewer than 30 effective pairs; the reason names
+    the seeds."""
+    from didrive.platform.report import interval_tables
+
+    table = interval_tables(synthetic(200, 0.0, seeds=3, seed_shift=300.0))
+    iql = next(line for line in table.splitlines() if line.startswith("| IQL"))
+    assert "| 200 × 3 |" in iql and "**" not in iql
+    reason = next(line for line in table.splitlines() if line.startswith("† IQL"))
+    assert "episode return: the training seeds disagree" in reason
