@@ -546,3 +546,55 @@ def test_the_collect_estimate_and_the_plan_are_one_collection_model() -> None:
     here = collect_rate(figures_table(None, machine())[0])
     assert estimate(shards, 100, 2).seconds == pytest.approx(
         estimate(shards, 100, 2, here).seconds)
+
+
+def test_the_planner_sizes_an_evaluation_to_a_detectable_difference(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`--detect-success 0.10` at the notes' SD 0.665 (between seeds 0.03): 348 episodes per
+    cell for one seed's checkpoints, m = 0.665² / (S (0.1 / z)² - 0.03²) per seed over S
+    seeds, by the same formula as the report's; from given results, their pooled SD; without
+    --plan, refused."""
+    import numpy as np
+    import polars as pl
+
+    from didrive.platform.evaluate.driver import EPISODES_NAME, SUMMARY_NAME
+
+    z = 1.959964 + 0.841621
+    assert main(["pipeline", "--preset", "smoke", "--plan", "--json", "--cluster", str(CLUSTER),
+                 "--detect-success", "0.10"]) == 0
+    printed = capsys.readouterr().out.strip().splitlines()
+    (sizing,) = json.loads(printed[-1])["sizing"]
+    assert sizing["checkpoints"] == math.ceil((z * 0.665 / 0.10) ** 2) == 348
+    by_seeds = dict(map(tuple, sizing["per_seeds"]))
+    for seeds in (1, 3, 5, 10):
+        assert by_seeds[seeds] == math.ceil(0.665**2 / (seeds * (0.10 / z) ** 2 - 0.03**2))
+    assert by_seeds[5] == 81 and sizing["current_episodes"] == 1
+    assert sizing["current_mdd"] == pytest.approx(z * 0.665)
+    assert any(line.startswith("  episodes per cell: 348 for one seed's checkpoints")
+               for line in printed)
+
+    # a variance read from results: DiDrive and IQL on 50 paired episodes, return
+    # differences of known SD
+    rng = np.random.default_rng(3)
+    differences = rng.normal(30.0, 250.0, 50)
+    for algo, returns in (("didrive", np.zeros(50)), ("iql", differences)):
+        target = tmp_path / algo
+        target.mkdir()
+        pl.DataFrame({"algorithm": algo, "ablation_row": "E" if algo == "didrive" else None,
+                      "map": "town03", "vehicles": 60, "episode_id": range(50),
+                      "seed": range(50), "train_seed": 0, "success": 1.0,
+                      "return": returns}).write_parquet(target / EPISODES_NAME)
+        (target / SUMMARY_NAME).write_text("{}")
+    assert main(["pipeline", "--preset", "smoke", "--plan", "--json", "--cluster", str(CLUSTER),
+                 "--detect-return", "100", "--detect-from", str(tmp_path / "didrive"),
+                 str(tmp_path / "iql")]) == 0
+    (sizing,) = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["sizing"]
+    sd = float(differences.std(ddof=1))
+    assert sizing["variance"]["sd"] == pytest.approx(sd)
+    assert sizing["checkpoints"] == math.ceil((z * sd / 100) ** 2)
+
+    assert main(["pipeline", "--preset", "smoke", "--detect-success", "0.10"]) == 2
+    assert "goes with --plan" in capsys.readouterr().err
+    assert main(["pipeline", "--preset", "smoke", "--plan", "--detect-success", "10"]) == 2
+    assert "a rate: 0.10 is 10 points" in capsys.readouterr().err
