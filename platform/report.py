@@ -190,10 +190,11 @@ class Table:
         return text, self.enough(vehicles, metric) and cell.mean == self.best(vehicles, metric)
 
     def n(self, key: str, vehicles: int) -> str:
-        """The row's n at this density (its columns share their episodes)."""
+        """The row's n at this density (its columns share their episodes); blank where its
+        cells say they were not measured."""
         found = [self.cells[(key, vehicles, m)] for m, _ in COLUMNS
                  if (key, vehicles, m) in self.cells]
-        return found[0].n if found else MISSING
+        return found[0].n if found else ""
 
     @property
     def has_missing(self) -> bool:
@@ -233,7 +234,7 @@ class Table:
                     text, bold = self.text(key, v, metric)
                     text = text.replace("%", r"\%").replace(MISSING, "--")
                     values.append(rf"\textbf{{{text}}}" if bold else text)
-                values.append(self.n(key, v).replace("×", r"$\times$").replace(MISSING, "--"))
+                values.append(self.n(key, v).replace("×", r"$\times$"))
             lines.append(f"{name} & " + " & ".join(values) + r" \\")
         lines += [r"\bottomrule", r"\end{tabular}", f"% {self._footer()}"]
         return "\n".join(lines) + "\n"

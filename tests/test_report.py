@@ -47,9 +47,9 @@ def test_tables_show_measured_cells_bold_best_and_dashes(results: dict[str, Path
     td3_line = next(line for line in table1.splitlines() if line.startswith("| TD3-BC"))
     iql_line = next(line for line in table1.splitlines() if line.startswith("| IQL"))
     cql_line = next(line for line in table1.splitlines() if line.startswith("| CQL"))
-    # 20 vehicles measured, 40/60 not: 3 measured cells and n + 6 missing cells and 2 n each.
-    assert td3_line.count("—") == 8 and iql_line.count("—") == 8
-    assert cql_line.count("—") == 12
+    # 20 vehicles measured, 40/60 not: 3 measured cells and n + 6 missing cells, blank n.
+    assert td3_line.count("—") == 6 and iql_line.count("—") == 6
+    assert cql_line.count("—") == 9 and cql_line.count("|  |") == 3
     assert "| 2 × 1 |" in td3_line and "| 2 × 1 |" in iql_line  # n: episodes × seeds
     # two-episode cells: no best is marked, and the footer says why
     assert "**" not in td3_line + iql_line
@@ -57,7 +57,7 @@ def test_tables_show_measured_cells_bold_best_and_dashes(results: dict[str, Path
     assert "not measured" in table1
     assert "Cells measured over: 2 episodes / 1 seed(s)" in table1
     table2 = tables.split("**Table 2")[1].split("**Table 3")[0]
-    assert sum(line.count("—") for line in table2.splitlines() if line.startswith("| ")) == 7 * 12
+    assert sum(line.count("—") for line in table2.splitlines() if line.startswith("| ")) == 7 * 9
     latex = (tmp_path / "r" / "table1_town03.tex").read_text()
     assert r"\textbf" not in latex and r"\begin{tabular}" in latex
     assert r"2 $\times$ 1" in latex
