@@ -300,7 +300,8 @@ def _difference(metric: str, stats: dict[str, Any]) -> str:
 
 def _pairs(entry: dict[str, Any]) -> str:
     """A comparison's 'pairs × seeds' (its seeds: those the differences were paired over)."""
-    seeds = int(entry["success"].get("seeds", 1))
+    stats = next(value for value in entry.values() if isinstance(value, dict))
+    seeds = int(stats.get("seeds", 1))
     per_seed, left = divmod(int(entry["pairs"]), seeds)
     return f"{per_seed} × {seeds}" if not left else f"{entry['pairs']} / {seeds}"
 

@@ -248,7 +248,7 @@ def synthetic(pairs: int, effect: float, seeds: int = 1, seed_shift: float = 0.0
 def test_enough_pairs_with_a_real_difference_are_bold() -> None:
     """400 pairs, a true 25-point success difference: bold, no †, an MDD of about 2.8 SD /
     sqrt(400) beside it; the same comparison on 6 pairs is not bold and says why."""
-    from didrive.platform.report import interval_tables
+    from didrive.platform.report import detect_lines, interval_tables
 
     table = interval_tables(synthetic(400, 0.25))
     iql = next(line for line in table.splitlines() if line.startswith("| IQL"))
@@ -257,6 +257,11 @@ def test_enough_pairs_with_a_real_difference_are_bold() -> None:
     assert cells[9].startswith("**+") and "†" not in iql  # Δ success, bold
     assert 8 <= int(cells[10]) <= 11  # MDD in points: 2.8 · ~0.7 / 20 ≈ 10
     assert "† IQL" not in table
+    (line,) = [x for x in detect_lines(synthetic(400, 0.25), {"return": 10.0})
+               if x.startswith("| town03")]  # return alone: 2.8² · 141² / 10² ≈ 1,560 pairs
+    assert line.startswith("| town03 | 60 | IQL | 400 × 1 |")
+    needed = int(line.split(": ")[-1].split(" × ")[0].replace(",", ""))
+    assert 1300 < needed < 1800
     few = interval_tables(synthetic(6, 0.25))
     iql = next(line for line in few.splitlines() if line.startswith("| IQL"))
     assert "**" not in iql and "†" in iql
