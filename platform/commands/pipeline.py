@@ -77,7 +77,7 @@ def register(commands: Any, bench: Any) -> None:
 
 def add_sizing_arguments(parser: argparse.ArgumentParser) -> None:
     """`--detect-success`, `--detect-return`, `--detect-from` (with --plan: size the evaluation)."""
-    parser.add_argument("--detect-success", type=float, metavar="POINTS",
+    parser.add_argument("--detect-success", type=float, metavar="RATE",
                         help="with --plan: the episodes per cell at which this paired success "
                         "difference against DiDrive is detectable (80 %% power, two-sided "
                         "alpha 0.05), e.g. 0.10 for 10 points")

@@ -22,7 +22,7 @@ def register(commands: Any, bench: Any) -> None:
     report.add_argument("--runs", nargs="*", default=[], help="training run dirs (curves)")
     report.add_argument("--panel-vehicles", type=int, default=60,
                         help="density of the CMCM/RGSE diagnostic panels (paper: complex, 60)")
-    report.add_argument("--detect-success", type=float, metavar="POINTS",
+    report.add_argument("--detect-success", type=float, metavar="RATE",
                         help="print the paired episodes each comparison against DiDrive would "
                         "need for this success difference to be its minimum detectable one "
                         "(80 %% power, two-sided alpha 0.05), e.g. 0.10 for 10 points")
