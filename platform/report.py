@@ -420,6 +420,11 @@ def _needed(target: float, stats: dict[str, Any], spec: PowerSpec) -> str:
     return f"{needed:,} × {seeds}"
 
 
+def _sd(value: float) -> str:
+    """An SD in its metric's units: 3 significant digits, whole numbers from 100 on."""
+    return f"{value:,.0f}" if abs(value) >= 100 else f"{value:.3g}"
+
+
 DETECT_NAME = "detect.md"
 """The pairs-needed section alone (`--detect-*`), also in tables.md."""
 
@@ -448,8 +453,8 @@ def detect_lines(rows: pl.DataFrame, targets: Mapping[str, float],
         cells = []
         for metric, target in targets.items():
             stats = entry[metric]
-            seeds_sd = f" / {stats['sd_seeds']:.3g}" if stats.get("seeds", 1) > 1 else ""
-            cells.append(f"{stats['sd']:.3g}{seeds_sd}: {_needed(target, stats, spec)}")
+            seeds_sd = f" / {_sd(stats['sd_seeds'])}" if stats.get("seeds", 1) > 1 else ""
+            cells.append(f"{_sd(stats['sd'])}{seeds_sd}: {_needed(target, stats, spec)}")
         lines.append(f"| {entry['map']} | {entry['vehicles']} | "
                      f"{display_name(str(entry['method']))} | {_pairs(entry)} | "
                      + " | ".join(cells) + " |")
