@@ -24,6 +24,7 @@ from didrive.algorithms.registry import (
     algorithm_module,
     make_algorithm,
     make_config,
+    moved_overrides,
 )
 
 FORMAT = "didrive-checkpoint"
@@ -137,7 +138,7 @@ def load_checkpoint(
             path, f"stored config or spec does not fit this code: {error}"
         ) from None
     if overrides:
-        config = with_overrides(config, list(overrides))
+        config = with_overrides(config, moved_overrides(name, list(overrides)))
     if expect_layout is not None:
         wanted = {key: tuple(span) for key, span in expect_layout.items()}
         if dict(spec.layout) != wanted:

@@ -34,24 +34,16 @@ the ablation row A (behaviour diffusion only: no critics, value or guidance are 
 
 from __future__ import annotations
 
-import copy
+import functools
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
-from didrive.algorithms.base import (
-    AgentBase,
-    Batch,
-    Spec,
-    adam,
-    scalars,
-)
-from didrive.algorithms.compiling import compile_graph
+from didrive.algorithms.base import AgentBase, Batch, Spec, adam, scalars
 from didrive.algorithms.diffusion import (
     Diffusion,
     DiffusionConfig,
@@ -59,13 +51,15 @@ from didrive.algorithms.diffusion import (
     GuidanceNetConfig,
     repeat_rows,
 )
-from didrive.algorithms.nets import (
-    CriticEnsemble,
-    MLPConfig,
-    ValueNet,
-    cast_tensors,
-    frozen_copy,
+from didrive.algorithms.fast import (
+    ActingConfig,
+    FastPolicy,
+    Score,
+    candidate_q,
+    closed_form_applies,
+    guidance_gradient,
 )
+from didrive.algorithms.nets import CriticEnsemble, MLPConfig, ValueNet, frozen_copy
 from didrive.algorithms.rhdif import CMCMConfig, RGSEConfig, RHDif, RHDifConfig
 from didrive.algorithms.step import Losses, Stage
 
@@ -79,6 +73,10 @@ LEGACY_DEFAULTS: dict[str, str] = {"selection": "mean", "dice_units": "absolute"
 """What a stored config written before these settings existed (2d853c5 and earlier) meant by
 leaving them out: `load_checkpoint` fills them in, so an old checkpoint acts as it did.
 (`guidance.action_repeat` needs no entry: GuidanceNetConfig's own default is the old input.)"""
+MOVED_KEYS: dict[str, str] = {"inference_dtype": "acting.inference_dtype",
+                              "inference_compile": "acting.inference_compile"}
+"""Settings that moved into a section, old name -> new dotted name: a stored config or an
+override under the old name means the same (`didrive evaluate ... inference_dtype=bfloat16`)."""
 STEERING = ("guidance_shift", "guidance_q_gain", "selection_changed", "selection_shift",
             "candidate_w_ess")
 """Per-state diagnostics of `DiDrive.steering`: whether 3DICE acts."""
@@ -86,7 +84,8 @@ STEERING = ("guidance_shift", "guidance_q_gain", "selection_changed", "selection
 
 @dataclass(frozen=True)
 class Config:
-    """DiDrive hyperparameters; the paper's values where it gives them, else named sources."""
+    """DiDrive hyperparameters; the paper's values where it gives them, else named sources.
+    What each of our choices measured: docs/notes/didrive.md."""
 
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     """VP schedule, K = 15 steps (paper); sampler="ddim", sample_steps ≤ 5: the fast option."""
@@ -103,11 +102,9 @@ class Config:
             action_repeat=32,
         )
     )
-    """g(s, a_t, t): SiLU MLP (Diffusion-DICE 4×256; 3×256 here for the latency budget; other
-    activations and LayerNorm act through autograd's ∇g, `guidance_gradient`). The
+    """g(s, a_t, t): SiLU MLP (Diffusion-DICE 4×256; 3×256 here for the latency budget). The
     noisy action enters as 32 copies, the critics' treatment (ours; 1 is the references'
-    plain input): on the 8-mode bandit one guided sample reached mode 4 in 0.38 of draws
-    instead of 0.26 after 200 3DICE updates (docs/notes/didrive.md)."""
+    plain input), so that g fits its dependence on the action, not the state's noise."""
     dice_enabled: bool = True
     """False: ablation row A, behaviour diffusion only (no critics, value, guidance)."""
     batch_size: int = 1024
@@ -130,16 +127,12 @@ class Config:
     """K candidates per state at decision time (paper's inference_sample: 32)."""
     selection: Selection = "first"
     """How a decision picks among its K guided candidates: "mean", the argmax of the M-critic
-    mean Q (the paper's Selection equation; the paper preset and Table 3's sweep set it);
-    "min", of the ensemble minimum; "lcb", of mean − selection_k · std over the members (a
-    candidate the critics disagree on is one they extrapolate to); "first", the first guided
-    sample, no critic (the guidance alone steers; the same candidates as the other rules, so
-    they can be compared decision by decision). Default "first", by the closed-loop
-    measurement (`didrive bench steering`, docs/notes/didrive.md): after 8,000 3DICE updates
-    every critic rule drove off the road in 60-83 % of 1000-step episodes at 60 vehicles (SR
-    0-13 % against row A's 67-77 %), because the critics' spread over a state's candidates
-    (0.023) was below their own disagreement (0.032) and the argmax turned that noise into a
-    steady lean to steering and throttle."""
+    mean Q (the paper's Selection equation; the paper preset sets it); "min", of the ensemble
+    minimum; "lcb", of mean − selection_k · std over the members (a candidate the critics
+    disagree on is one they extrapolate to); "first", the first guided sample, no critic (the
+    guidance alone steers). All four choose among the same candidates. Default "first":
+    closed loop, the critics' spread over a state's candidates was below their own
+    disagreement, and their argmax drove off the road (`didrive bench steering`)."""
     selection_k: float = 1.0
     """k of the "lcb" rule (ours)."""
     steering_probe_every: int = 10
@@ -152,17 +145,14 @@ class Config:
     dice_units: Literal["relative", "absolute"] = "relative"
     """What α and λ_v are measured in. "absolute": Q units, the paper's equations as written
     (Diffusion-DICE's α = 0.5 assumes rewards normalised to about 1 a step and converged
-    critics). "relative" (ours, TD3-BC's device): α multiplies and λ_v divides a running mean
-    |Q̃| (`QScale`), so y = (Q̃ − Ṽ)/(α mean|Q̃|) is the advantage as a share of the value:
-    w, c_clip and the V² pull mean the same whatever the reward scale and while the critics
-    are still growing towards their fixed point. Measured: with absolute α = 0.5 the density
-    ratio stayed within ±10 % of 1 for the first 3,000 3DICE updates on our world's data at
-    either reward scale, and guided samples were the behaviour samples (docs/notes/didrive.md,
-    "Calibration")."""
+    critics). "relative" (ours, TD3-BC's device): α multiplies and λ_v divides the minibatch's
+    mean |Q̃| (`q_scale`), so y = (Q̃ − Ṽ)/(α mean|Q̃|) is the advantage as a share of the
+    value: w, c_clip and the V² pull mean the same whatever the reward scale and while the
+    critics are still growing towards their fixed point."""
     alpha: float = 0.05
-    """α, strength of the dual constraint: a share of mean |Q̃| (dice_units="relative"; ours,
-    chosen by the calibration in docs/notes/didrive.md) or Q units ("absolute";
-    Diffusion-DICE uses 0.5). An action whose advantage is −α of the value gets w = e⁻¹."""
+    """α, strength of the dual constraint: a share of mean |Q̃| (dice_units="relative"; ours)
+    or Q units ("absolute"; Diffusion-DICE uses 0.5). An action whose advantage is −α of the
+    value gets w = e⁻¹."""
     c_clip: float = 10.0
     """c_clip, upper clip of f* in the value loss (not given in the paper; our choice)."""
     lambda_v: float = 1e-3
@@ -183,32 +173,15 @@ class Config:
     "initial" = episode starts (Batch.initial_observations), as in DICE theory."""
     guidance_scale: float = 1.0
     """s in ε̂ = ε − s √(1 − ᾱ_t) ∇g (paper's score identity: 1; Diffusion-DICE tunes 1–4)."""
-    inference_dtype: Literal["float32", "bfloat16"] = "float32"
-    """dtype of the networks inside `act` (the fused sampler's weights are cast once per set of
-    weights; noise, the DDPM update and the returned actions stay float32). bfloat16 pays off
-    for batched decisions (lockstep evaluation) on CPUs with AMX, and is slower for one state
-    (docs/notes/didrive.md). An acting setting, not a training one:
-    `didrive evaluate ... inference_dtype=bfloat16`."""
-    inference_compile: bool = False
-    """Run each decision (encode, the K-step loop, the selection) as one torch.compile
-    (Inductor) graph: the same noise draws and, to float rounding, the same actions as the eager
-    fused loop, faster per decision (docs/notes/didrive.md). Batches are padded to a power of
-    two (`compiled_batch`), one static graph each, compiled by its first decision (tens of
-    seconds, a few with a warm Inductor cache; evaluation compiles outside its timed
-    decisions). Needs a C++ compiler. An acting
-    setting, like inference_dtype."""
     guidance_copies: int = 4
     """Noised copies of each dataset action in the IGL loss (Diffusion-DICE uses several)."""
     critic_action_repeat: int = 32
     """The action enters each critic as this many copies next to the 307-dim state (1: the
-    plain [s, a] concatenation of Diffusion-DICE). With one copy the 2 action inputs sit next
-    to 307 normalised state inputs, and since Adam moves every weight by about the same step,
-    the critics fit the reward through the (per-sample unique) state far faster than through
-    the action: on the 8-mode bandit they memorise it (train loss 0.003 after 1600 updates)
-    while Q at the mode centres stays nearly linear in a (0.41 vs 0.44 for true 0.2 vs 1.0).
-    r copies = a fixed linear embedding that gives the action r times the step and √r times
-    the initial scale; 32 measured as sharp as critics without state noise (notes). Inference
-    folds the copies into one (act, H) weight, so decisions cost the same."""
+    plain [s, a] concatenation of Diffusion-DICE). Adam moves every weight by about the same
+    step, so with one copy the critics fit the reward through the state far faster than
+    through the 2 action inputs; r copies are a fixed linear embedding that gives the action
+    r times the step and √r times the initial scale. Decisions fold the copies into one
+    weight, so they cost the same."""
     q_aggregate: Literal["mean", "min"] = "mean"
     """How Q̃ combines the target ensemble in the value loss and w (the paper selects by the
     mean; "min" is the pessimistic alternative)."""
@@ -216,6 +189,8 @@ class Config:
     """Keep training RHDif in stage 2 (False: frozen prior, as Diffusion-DICE)."""
     grad_clip: float | None = None
     """Gradient-norm clip for every optimiser (None: off)."""
+    acting: ActingConfig = field(default_factory=ActingConfig)
+    """How `act` computes a decision (dtype, compilation), not which: `didrive.algorithms.fast`."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.eta < 1.0:
@@ -230,10 +205,19 @@ class Config:
             raise ValueError(f"selection must be mean, min, lcb or first, got {self.selection!r}")
         if self.steering_probe_every < 1:
             raise ValueError("steering_probe_every must be >= 1")
-        if self.inference_compile and not closed_form_applies(self.guidance.net):
+        if self.acting.inference_compile and not closed_form_applies(self.guidance.net):
             raise ValueError("inference_compile: the compiled decision needs the closed-form "
                              "∇g (guidance.net with SiLU and no LayerNorm); this guidance "
                              "net acts through autograd, uncompiled")
+
+    def stage_updates(self, steps: int) -> list[tuple[str, str, int]]:
+        """(stage key, label, updates) of `steps` training updates, stages without updates
+        left out: behaviour pretraining for `pretrain_steps` (all of them without 3DICE: row A
+        never leaves stage 1), then 3DICE."""
+        first = steps if not self.dice_enabled else min(self.pretrain_steps, steps)
+        stages = [("stage1", "stage 1 (behaviour)", first), ("stage2", "stage 2 (3DICE)",
+                                                              steps - first)]
+        return [stage for stage in stages if stage[2]]
 
 
 # -- pure loss functions -------------------------------------------------------------------------
@@ -299,8 +283,8 @@ class QScale(nn.Module):
     """A running mean |Q̃| (over minibatches, PPI decay η), kept for acting: `steering` measures
     w with the scale training used, where a decision has no minibatch of its own. Training
     itself divides by the minibatch's mean |Q̃| (`q_scale`), as TD3-BC does: a running value
-    lags critics that are still growing (measured 0.5 of the batch's value after 500 3DICE
-    updates with η = 0.995). 0 until the first stage-2 update. A buffer, so checkpoints keep it."""
+    lags critics that are still growing. 0 until the first stage-2 update. A buffer, so
+    checkpoints keep it."""
 
     value: torch.Tensor
 
@@ -315,6 +299,8 @@ class QScale(nn.Module):
                              else decay * self.value + (1.0 - decay) * batch_value)
 
 
+
+
 SCALE_FLOOR = 1e-3
 """Lower bound of mean |Q̃| as a scale (critics still near zero at the start of stage 2)."""
 
@@ -324,116 +310,10 @@ def q_scale(q_tilde: torch.Tensor) -> torch.Tensor:
     return q_tilde.abs().mean().clamp_min(SCALE_FLOOR)
 
 
-# -- fast inference pieces -----------------------------------------------------------------------
-
-
-def closed_form_applies(net: MLPConfig) -> bool:
-    """Whether `GuidanceGradient` covers a guidance network of this shape (SiLU, no LayerNorm);
-    any other acts through `AutogradGuidanceGradient`."""
-    return net.activation == "silu" and not net.layer_norm
-
-
-def guidance_gradient(
-    net: GuidanceNet, config: MLPConfig, obs_dim: int, steps: int
-) -> GuidanceGradient | AutogradGuidanceGradient:
-    """∇_a g for sampling: the closed form where it applies, else autograd (same values)."""
-    if closed_form_applies(config):
-        return GuidanceGradient(net, obs_dim, steps)
-    return AutogradGuidanceGradient(net)
-
-
-class AutogradGuidanceGradient:
-    """∇_a g(s, a_t, t) of any GuidanceNet through autograd, with `GuidanceGradient`'s
-    interface: the plain form, for the networks the closed form does not cover. It runs in
-    float32 whatever the acting dtype and also inside `torch.inference_mode()` (it leaves it
-    for the gradient)."""
-
-    def __init__(self, net: GuidanceNet) -> None:
-        self.net = net
-
-    def to(self, dtype: torch.dtype) -> AutogradGuidanceGradient:
-        del dtype  # the inputs are cast to float32 instead
-        return self
-
-    def state_rows(self, states: torch.Tensor, repeats: int) -> torch.Tensor:
-        """The normalised states (B, obs), each repeated `repeats` times: (B·r, obs)."""
-        return repeat_rows(states, repeats)
-
-    def __call__(
-        self, noisy: torch.Tensor, t: int | torch.Tensor, state_rows: torch.Tensor
-    ) -> torch.Tensor:
-        """∇_a g for a_t (N, act) at step t (an int, or (N,) indices), states (N, obs)."""
-        steps = (torch.full((noisy.shape[0],), t, device=noisy.device) if isinstance(t, int)
-                 else t)
-        with torch.inference_mode(False), torch.enable_grad():
-            probe = noisy.float().clone().requires_grad_(True)
-            energy = self.net(state_rows.float().clone(), probe, steps.clone()).sum()
-            (grad,) = torch.autograd.grad(energy, probe)
-        return grad.to(noisy.dtype)
-
-
-class GuidanceGradient:
-    """∇_a g(s, a_t, t) of a GuidanceNet in closed form, no autograd (works in inference_mode).
-
-    g's first layer is W [s; a; emb(t)] + b: `state_rows` computes W_s s + b once per decision
-    and the W_t emb(t) rows of all K steps are tabulated once per set of weights. A step then
-    costs the action-side matmul, the hidden layers and their transposed products: the forward
-    keeps each layer's pre-activation z, and the backward applies δ ⊙ SiLU'(z) with
-    `aten.silu_backward` (the kernel autograd uses), one op per layer.
-    """
-
-    def __init__(self, net: GuidanceNet, obs_dim: int, steps: int) -> None:
-        layers = [m for m in net.net if isinstance(m, nn.Linear)]
-        first, *hidden, head = layers
-        time_dim = net.time.proj[-1].out_features
-        obs, act_in = obs_dim, first.in_features - time_dim - obs_dim
-        weight = first.weight
-        self.state_weight = weight[:, :obs].t()
-        self.first_bias = first.bias
-        # (H, act), for the last product; with r action copies W [a, …, a] = (Σ_k W_k) a.
-        self.action_weight = weight[:, obs : obs + act_in].unflatten(
-            1, (net.action_repeat, -1)).sum(1)
-        self.action_weight_t = self.action_weight.t().contiguous()
-        self.time_part = F.linear(net.time(torch.arange(steps, device=weight.device)),
-                                  weight[:, obs + act_in :])
-        self.forward_weights = [(layer.bias, layer.weight.t().contiguous()) for layer in hidden]
-        self.backward_weights = [layer.weight for layer in hidden]
-        self.head = head.weight  # (1, H) = ∂g / ∂(last hidden activation)
-
-    def to(self, dtype: torch.dtype) -> GuidanceGradient:
-        """A copy whose tensors are `dtype` (inputs must then be `dtype` too)."""
-        return cast_tensors(self, dtype)
-
-    def state_rows(self, states: torch.Tensor, repeats: int) -> torch.Tensor:
-        """W_s s + b for normalised states (B, obs), each repeated `repeats` times: (B·r, H)."""
-        return repeat_rows(torch.addmm(self.first_bias, states, self.state_weight), repeats)
-
-    def __call__(
-        self, noisy: torch.Tensor, t: int | torch.Tensor, state_rows: torch.Tensor
-    ) -> torch.Tensor:
-        """∇_a g for a_t (N, act) at step t (an int, or (N,) indices), state rows (N, H)."""
-        z = torch.addmm(state_rows + self.time_part[t], noisy, self.action_weight_t)
-        pre_activations = [z]
-        for bias, weight in self.forward_weights:
-            z = torch.addmm(bias, F.silu(z), weight)
-            pre_activations.append(z)
-        delta = self.head.expand_as(z)
-        for index in range(len(pre_activations) - 1, -1, -1):
-            delta = torch.ops.aten.silu_backward(delta, pre_activations[index])
-            weight = self.backward_weights[index - 1] if index else self.action_weight
-            delta = delta @ weight
-        return delta
-
-
-def critic_action_weight(critic: CriticEnsemble, obs_dim: int, act_dim: int) -> torch.Tensor:
-    """Layer 1's action columns with the r action copies summed: [a, …, a] W = a Σ_k W_k."""
-    weight = critic.action_columns(obs_dim)  # (M, r·act, H)
-    return weight.unflatten(1, (-1, act_dim)).sum(1) if weight.shape[1] != act_dim else weight
-
-
 def candidate_scores(q: torch.Tensor, rule: Selection, k: float) -> torch.Tensor:
-    """Score of each candidate from the M critics' Q (M, N) -> (N,): the ensemble mean (the
-    paper), the ensemble minimum, or the lower confidence bound mean − k · std over members."""
+    """Paper eq. Selection: the score of each candidate from the M critics' Q (M, N) -> (N,):
+    the ensemble mean (the paper), the ensemble minimum, or the lower confidence bound
+    mean − k · std over the members."""
     if rule == "min":
         return q.amin(0)
     if rule == "lcb":
@@ -441,161 +321,11 @@ def candidate_scores(q: torch.Tensor, rule: Selection, k: float) -> torch.Tensor
     return q.mean(0)
 
 
-def select_candidates(
-    critic: CriticEnsemble, states: torch.Tensor, candidates: torch.Tensor, count: int,
-    rule: Selection = "mean", k: float = 1.0, action_weight: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The best of each state's `count` candidates by `candidate_scores` (state side once).
-
-    states (B, obs) normalised, candidates (B·count, act) -> the chosen (B, act) and their
-    indices (B,), through `CriticEnsemble.forward_repeated` with layer 1's action weight
-    `critic_action_weight` (the action copies summed; pass it to reuse it across decisions).
-    Runs in the critic's dtype and returns the given candidates.
-    """
-    dtype = critic.dtype
-    if action_weight is None:
-        action_weight = critic_action_weight(critic, states.shape[1], candidates.shape[1])
-    q = critic.forward_repeated(states.to(dtype), candidates.to(dtype), action_weight)
-    best = candidate_scores(q, rule, k).view(-1, count).argmax(1)  # q is float32
-    rows = torch.arange(len(best), device=best.device)
-    chosen = candidates.view(-1, count, candidates.shape[1])[rows, best]
-    return chosen, best
-
-
 def effective_sample_share(weights: torch.Tensor, dim: int = -1) -> torch.Tensor:
     """ESS / N = (Σ w)² / (N Σ w²) along `dim`: 1 when all weights are equal (reweighting is
     inert), 1/N when one sample carries all the weight."""
     n = weights.shape[dim]
     return weights.sum(dim).pow(2) / (n * weights.pow(2).sum(dim)).clamp_min(1e-30)
-
-
-class FastPolicy:
-    """Everything `act` needs that depends only on the weights, built once per set of weights.
-
-    The reverse-diffusion loop is fused: per step one call of the tabulated denoiser, one of
-    the guidance gradient (`guidance_gradient`: closed form for a SiLU net without LayerNorm,
-    autograd for any other) and the DDPM (or DDIM) update with precomputed coefficients.
-    The noise is drawn first (`draw_noise`): the same draws from the same generator, in the
-    same order, as `Diffusion.sample`; `DiDrive.act_reference` is the unfused path it must
-    equal (tested). `decide`, a function of the observations and that noise only, is what
-    `inference_compile` hands to torch.compile (static shapes: a dynamic-shape graph was much
-    slower, docs/notes/didrive.md).
-    """
-
-    def __init__(self, agent: DiDrive) -> None:
-        cfg = agent.config
-        self.diffusion = agent.diffusion
-        self.normalizer = agent.normalizer
-        steps = agent.diffusion.steps
-        self.denoiser = agent.nets["denoiser"].sampler(steps)
-        self.dice = cfg.dice_enabled
-        self.count = cfg.candidates if self.dice else 1
-        self.selection, self.selection_k = cfg.selection, cfg.selection_k
-        self.guidance = (guidance_gradient(agent.nets["guidance_ema"], cfg.guidance.net,
-                                           agent.spec.obs_dim, steps) if self.dice else None)
-        self.critic = agent.nets["critic"] if self.dice else None
-        self.critic_action_weight = (
-            critic_action_weight(self.critic, agent.spec.obs_dim, agent.spec.act_dim)
-            if self.critic is not None else None)
-        self.dtype = getattr(torch, cfg.inference_dtype)
-        if self.dtype != torch.float32:  # encode stays float32: once per state, not per step
-            self.denoiser = self.denoiser.to(self.dtype)
-            self.guidance = self.guidance.to(self.dtype) if self.guidance is not None else None
-            if self.critic is not None:
-                self.critic = copy.deepcopy(self.critic).to(self.dtype)
-            if self.critic_action_weight is not None:
-                self.critic_action_weight = self.critic_action_weight.to(self.dtype)
-        self.compiled = compiled(self.decide) if cfg.inference_compile else None
-
-    def __call__(
-        self, observations: torch.Tensor, guidance_scale: float, generator: torch.Generator,
-        select: bool,
-    ) -> torch.Tensor:
-        states = observations.shape[0]
-        noise = [z.to(observations.device) for z in self.draw_noise(states * self.count,
-                                                                     generator)]
-        if self.compiled is None:
-            return self.decide(observations, noise, guidance_scale, select)
-        # The padding rows (copies of the last state, zero noise) are decided independently of
-        # the real ones and dropped. An inference tensor either way (`act` runs in
-        # inference_mode): the graph's guards check the dispatch keys.
-        padded = compiled_batch(states)
-        if not observations.is_inference():
-            observations = observations.clone()
-        if padded != states:
-            observations = torch.cat([observations,
-                                      observations[-1:].expand(padded - states, -1)])
-            noise = [torch.cat([z, z.new_zeros(((padded - states) * self.count, z.shape[1]))])
-                     for z in noise]
-        actions = self.compiled(observations, noise, guidance_scale, select)
-        return actions[: states * (1 if select and self.critic is not None else self.count)]
-
-    def draw_noise(self, rows: int, generator: torch.Generator) -> list[torch.Tensor]:
-        """x_K, then (DDPM) the noise of each step above 0: Diffusion.sample's draws, in order."""
-        ddpm = self.diffusion.config.sampler != "ddim"
-        draws = self.diffusion.steps if ddpm else 1
-        return [torch.randn((rows, self.diffusion.act_dim), generator=generator)
-                for _ in range(draws)]
-
-    def decide(
-        self, observations: torch.Tensor, noise: list[torch.Tensor], guidance_scale: float,
-        select: bool,
-    ) -> torch.Tensor:
-        """Raw observations (B, obs) and `draw_noise`'s tensors -> actions (B, act), or all
-        B·count candidates without `select`."""
-        count, dtype = self.count, self.dtype
-        states = self.normalizer(observations)
-        rows = self.denoiser.rows(self.denoiser.encode(observations).to(dtype), count)
-        guidance = self.guidance if guidance_scale != 0.0 else None
-        state_rows = (guidance.state_rows(states.to(dtype), count)
-                      if guidance is not None else None)
-        x = noise[0]
-        alphas, betas, alpha_bars = self.diffusion.schedule
-        clip = self.diffusion.config.clip_denoised
-        ddim = self.diffusion.config.sampler == "ddim"
-        visits = self.diffusion.ddim_steps() if ddim else range(self.diffusion.steps - 1, -1, -1)
-        for i, step in enumerate(visits):
-            ab = alpha_bars[step]
-            sigma = math.sqrt(1.0 - ab)
-            x_in = x.to(dtype)  # x itself when float32
-            eps = self.denoiser.step(x_in, step, rows).float()
-            if guidance is not None and state_rows is not None:  # both or neither
-                eps = eps.sub_(guidance(x_in, step, state_rows).float(),
-                               alpha=guidance_scale * sigma)
-            x0 = torch.sub(x, eps, alpha=sigma).mul_(1.0 / math.sqrt(ab))
-            if clip:
-                x0 = x0.clamp_(-1.0, 1.0)
-            if ddim:
-                ab_prev = alpha_bars[visits[i + 1]] if i + 1 < len(visits) else 1.0
-                eps = torch.sub(x, x0, alpha=math.sqrt(ab)).mul_(1.0 / sigma)
-                x = x0.mul_(math.sqrt(ab_prev)).add_(eps, alpha=math.sqrt(1.0 - ab_prev))
-                continue
-            ab_prev = alpha_bars[step - 1] if step > 0 else 1.0
-            beta = betas[step]
-            mean = x0.mul_(beta * math.sqrt(ab_prev) / (1 - ab)).add_(
-                x, alpha=(1 - ab_prev) * math.sqrt(alphas[step]) / (1 - ab))
-            if step > 0:
-                mean = mean.add_(noise[len(visits) - step],
-                                 alpha=math.sqrt(beta * (1 - ab_prev) / (1 - ab)))
-            x = mean
-        actions = x.clamp_(-1.0, 1.0)  # x is the loop's own tensor, not noise[0]
-        if self.critic is None or not select:
-            return actions
-        if self.selection == "first":
-            return actions.view(-1, count, actions.shape[1])[:, 0]
-        return select_candidates(self.critic, states, actions, count, self.selection,
-                                 self.selection_k, self.critic_action_weight)[0]
-
-
-def compiled_batch(states: int) -> int:
-    """The batch a compiled decision of `states` states runs at: the next power of two, one
-    static graph each, so a shrinking lockstep group needs a few graphs, not one per size."""
-    return 1 << max(states - 1, 0).bit_length()
-
-
-def compiled(decide: Callable[..., torch.Tensor]) -> Callable[..., torch.Tensor]:
-    """torch.compile (Inductor) of a whole decision (`compile_graph`)."""
-    return compile_graph(decide, "inference_compile=true")
 
 
 # -- the agent -----------------------------------------------------------------------------------
@@ -612,9 +342,7 @@ class DiDrive(AgentBase):
         self.nets["denoiser"] = denoiser
         self.nets["diffusion"] = self.diffusion
         self.optimizers["behaviour"] = adam(denoiser.parameters(), config.behaviour_lr)
-        self._inference: tuple[tuple[int, ...], FastPolicy] | None = None
-        self._submodules: tuple[tuple[int, ...], list[nn.Module]] | None = None
-        self._warm: set[tuple[int, int]] = set()  # (config, batch) pairs `warm_up` compiled
+        self._fast: FastPolicy | None = None  # `act`'s sampler, dropped by `weights_changed`
         self._diagnose_calls = 0
         if config.dice_enabled:
             critic = CriticEnsemble(spec.obs_dim, spec.act_dim * config.critic_action_repeat,
@@ -637,7 +365,18 @@ class DiDrive(AgentBase):
         nets = state.get("nets")
         if self.config.dice_enabled and nets is not None and "q_scale.value" not in nets:
             state = {**state, "nets": {**nets, "q_scale.value": torch.tensor(0.0)}}
+        self.weights_changed()
         super().load_state_dict(state)
+
+    def to(self, device: torch.device | str) -> None:
+        self.weights_changed()
+        super().to(device)
+
+    def weights_changed(self) -> None:
+        """Drop the fused sampler, which holds copies derived from the weights; the next
+        decision builds it again. `update`, `load_state_dict` and `to` call it; so must any
+        code that writes the weights by hand."""
+        self._fast = None
 
     @property
     def stage(self) -> int:
@@ -648,6 +387,7 @@ class DiDrive(AgentBase):
     # -- training ----------------------------------------------------------------------------
 
     def update(self, batch: Batch) -> dict[str, float]:
+        self.weights_changed()
         if self.stage == 1:
             losses, extra = self.optimise(self._behaviour_stage(batch))
         else:
@@ -768,7 +508,7 @@ class DiDrive(AgentBase):
 
     @torch.inference_mode()
     def act(self, observations: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
-        """Guided reverse diffusion, `candidates` per state, argmax of the ensemble-mean Q.
+        """Guided reverse diffusion, `candidates` per state, the selection rule's pick.
 
         `deterministic` is accepted for the protocol: the sampler's noise comes from the agent's
         seeded generator, so a seed fixes the actions either way. Without 3DICE: one sample.
@@ -780,13 +520,57 @@ class DiDrive(AgentBase):
         self, observations: torch.Tensor, guidance_scale: float, select: bool = True
     ) -> torch.Tensor:
         """act() with an explicit guidance scale; select=False returns all candidates (B·K, act).
+        Computed by the fused sampler (`didrive.algorithms.fast`), equal to `act_reference`."""
+        return self._policy()(observations, guidance_scale, self.generator, select)
 
-        Runs the fused `FastPolicy`, rebuilt only when a weight or buffer it reads may have
-        changed: after any update (the fused Adam kernel writes the weights without bumping
-        their version counters), and after any other in-place write (EMA, load_state_dict,
-        direct writes), which bumps a tensor's version counter.
-        """
-        return self._fast_policy()(observations, guidance_scale, self.generator, select)
+    @torch.no_grad()
+    def act_reference(
+        self, observations: torch.Tensor, guidance_scale: float | None = None, select: bool = True
+    ) -> torch.Tensor:
+        """The decision as the paper writes it, which `act` must equal: RHDif's context once
+        per state, `Diffusion.sample` guided by autograd's ∇g̃, the selection rule over the
+        critics on the full (s, a) input."""
+        cfg = self.config
+        scale = cfg.guidance_scale if guidance_scale is None else guidance_scale
+        count = cfg.candidates if cfg.dice_enabled else 1
+        denoiser = self.nets["denoiser"]
+        context = repeat_rows(denoiser.encode(observations), count)
+        if not cfg.dice_enabled:
+            return self.diffusion.sample(denoiser, context, generator=self.generator)
+        states = repeat_rows(self.normalizer(observations), count)
+        guidance = self.nets["guidance_ema"]
+        actions = self.diffusion.sample(
+            denoiser, context, generator=self.generator,
+            guidance=lambda a, t: guidance(states, a, t), guidance_scale=scale,
+        )
+        if not select:
+            return actions
+        grouped = actions.view(-1, count, actions.shape[1])
+        if cfg.selection == "first":
+            return grouped[:, 0]
+        q = self.nets["critic"](states, critic_actions(actions, cfg.critic_action_repeat))
+        best = candidate_scores(q, cfg.selection, cfg.selection_k).view(-1, count).argmax(1)
+        return grouped[torch.arange(len(best), device=best.device), best]
+
+    def _policy(self) -> FastPolicy:
+        """The fused sampler of the current weights and config, built on first use."""
+        if self._fast is None or self._fast.config is not self.config:
+            self._fast = FastPolicy(self.config, self.spec, self.nets, self._score())
+        return self._fast
+
+    def _score(self) -> Score | None:
+        """The selection rule as a function of the critics' Q; None for "first" (no critic)."""
+        cfg = self.config
+        if cfg.selection == "first":
+            return None
+        return functools.partial(candidate_scores, rule=cfg.selection, k=cfg.selection_k)
+
+    def warm_up(self, states: int) -> None:
+        """With `acting.inference_compile`, compile the graph a batch of `states` runs in,
+        outside the timed decisions of an evaluation (`FastPolicy.warm_up`): the generator is
+        left as it was, so the decisions that follow are unchanged."""
+        with torch.inference_mode():
+            self._policy().warm_up(states, self.generator)
 
     @torch.inference_mode()
     def steering(self, observations: torch.Tensor, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -806,28 +590,23 @@ class DiDrive(AgentBase):
         cfg = self.config
         if not cfg.dice_enabled:
             return {}
-        policy = self._fast_policy()
+        policy = self._policy()
         batch, count = observations.shape[0], cfg.candidates
-        noise = [z.to(observations.device)
-                 for z in policy.draw_noise(batch * count, torch.Generator().manual_seed(seed))]
+        noise = policy.draw_noise(batch * count, torch.Generator().manual_seed(seed),
+                                  observations.device)
         guided = policy.decide(observations, noise, cfg.guidance_scale, select=False)
         unguided = policy.decide(observations, noise, 0.0, select=False)
         states = self.normalizer(observations)
-        critic, target = self.nets["critic"], self.nets["critic_target"]
-        obs_dim, act_dim = self.spec.obs_dim, self.spec.act_dim
-        weight = critic_action_weight(critic, obs_dim, act_dim)
-        q_guided = critic.forward_repeated(states, guided, weight)
-        q_unguided = critic.forward_repeated(states, unguided, weight)
+        q_guided = candidate_q(self.nets["critic"], states, guided)
+        q_unguided = candidate_q(self.nets["critic"], states, unguided)
         if cfg.selection == "first":
             best = torch.zeros(batch, dtype=torch.long, device=guided.device)
         else:
             best = candidate_scores(q_guided, cfg.selection, cfg.selection_k).view(
                 batch, count).argmax(1)
-        grouped = guided.view(batch, count, act_dim)
+        grouped = guided.view(batch, count, -1)
         chosen = grouped[torch.arange(batch, device=best.device), best]
-        q_behaviour = target.forward_repeated(
-            states, unguided, critic_action_weight(target, obs_dim, act_dim))
-        q_tilde = self._aggregate(q_behaviour)
+        q_tilde = self._aggregate(candidate_q(self.nets["critic_target"], states, unguided))
         advantage = q_tilde - repeat_rows(self.nets["value_ema"](states), count)
         trained = self.nets["q_scale"].value
         alpha = self._dice_weights(trained if bool(trained > 0) else q_scale(q_tilde))[0]
@@ -847,74 +626,6 @@ class DiDrive(AgentBase):
         if self.stage == 1:
             return {}
         return {name: float(value.mean()) for name, value in self.steering(observations).items()}
-
-    def _fast_policy(self) -> FastPolicy:
-        key = self._inference_key()
-        if self._inference is None or self._inference[0] != key:
-            self._inference = (key, FastPolicy(self))
-        return self._inference[1]
-
-    def warm_up(self, states: int) -> None:
-        """With `inference_compile`, compile the graph a batch of `states` runs in (one
-        decision on zero observations) and leave the generator as it was, so that the decisions
-        that follow are unchanged. Evaluation calls it outside its timed decisions. A no-op
-        without compilation or when that graph is compiled already."""
-        if not self.config.inference_compile:
-            return
-        batch = compiled_batch(states)
-        if (id(self.config), batch) in self._warm:
-            return
-        saved = self.generator.get_state()
-        self.act(torch.zeros(batch, self.spec.obs_dim, device=self.device))
-        self.generator.set_state(saved)
-        self._warm.add((id(self.config), batch))
-
-    def _inference_key(self) -> tuple[int, ...]:
-        """What `FastPolicy` depends on: the update count, the config, the modules and the
-        identity and version counter of each of their tensors. The submodule list is cached
-        per set of top-level modules (walking `parameters()` at every decision was a visible
-        share of its cost)."""
-        modules = [self.normalizer, self.nets["denoiser"]]
-        if self.config.dice_enabled:
-            modules += [self.nets["guidance_ema"], self.nets["critic"]]
-        ids = tuple(id(module) for module in modules)
-        if self._submodules is None or self._submodules[0] != ids:
-            self._submodules = (ids, [sub for module in modules for sub in module.modules()])
-        key = [self.updates, id(self.config), *ids]
-        for sub in self._submodules[1]:
-            for tensor in (*sub._parameters.values(), *sub._buffers.values()):
-                if tensor is not None:
-                    key += (id(tensor), tensor._version)
-        return tuple(key)
-
-    @torch.no_grad()
-    def act_reference(
-        self, observations: torch.Tensor, guidance_scale: float | None = None, select: bool = True
-    ) -> torch.Tensor:
-        """The unfused decision `act` must equal: RHDif.forward with the time embedding every
-        step, `Diffusion.sample` with autograd for ∇g, the critics on the full (s, a) input."""
-        cfg = self.config
-        scale = cfg.guidance_scale if guidance_scale is None else guidance_scale
-        count = cfg.candidates if cfg.dice_enabled else 1
-        denoiser = self.nets["denoiser"]
-        context = repeat_rows(denoiser.encode(observations), count)
-        if not cfg.dice_enabled:
-            return self.diffusion.sample(denoiser, context, generator=self.generator)
-        states = repeat_rows(self.normalizer(observations), count)
-        guidance = self.nets["guidance_ema"]
-        actions = self.diffusion.sample(
-            denoiser, context, generator=self.generator,
-            guidance=lambda a, t: guidance(states, a, t), guidance_scale=scale,
-        )
-        if not select:
-            return actions
-        grouped = actions.view(-1, count, actions.shape[1])
-        if cfg.selection == "first":
-            return grouped[:, 0]
-        critic_in = critic_actions(actions, cfg.critic_action_repeat)
-        q = self.nets["critic"](states, critic_in)
-        best = candidate_scores(q, cfg.selection, cfg.selection_k).view(-1, count).argmax(1)
-        return grouped[torch.arange(len(best), device=best.device), best]
 
     # -- diagnostics -------------------------------------------------------------------------
 

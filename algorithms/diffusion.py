@@ -13,7 +13,7 @@ or DDIM (deterministic, η = 0) over a strided subset of the same steps, as a fa
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
@@ -93,13 +93,11 @@ class Diffusion(nn.Module):
     def steps(self) -> int:
         return self.config.steps
 
-    @property
-    def schedule(self) -> tuple[list[float], list[float], list[float]]:
-        """(α_k, β_k, ᾱ_k) for k = 0..K−1: the Python floats the samplers use (for fused loops)."""
-        return self._alphas, self._betas, self._alpha_bars
-
-    def ddim_steps(self) -> list[int]:
-        """The step indices the DDIM sampler visits, K−1 down to 0 (`sample_steps` of them)."""
+    def visits(self) -> list[int]:
+        """The step indices the sampler visits, K−1 down to 0: all K for DDPM, `sample_steps`
+        of them (strided) for DDIM."""
+        if self.config.sampler != "ddim":
+            return list(range(self.steps - 1, -1, -1))
         count = self.config.sample_steps or self.steps
         return torch.linspace(self.steps - 1, 0, count).round().long().tolist()
 
@@ -169,53 +167,69 @@ class Diffusion(nn.Module):
         """
         steering: Guidance | _GradientOnly | None = (
             _GradientOnly(guidance_grad) if guidance_grad is not None else guidance)
-        n = context.shape[0]
-        device = context.device
-        x = torch.randn((n, self.act_dim), generator=generator, dtype=torch.float32).to(device)
-        if self.config.sampler == "ddim":
-            return self._ddim(denoiser, context, x, steering, guidance_scale)
-        for step in reversed(range(self.steps)):
+        n, device = context.shape[0], context.device
+        noise = [z.to(device) for z in self.sampling_noise(n, generator)]
+
+        def eps(x: torch.Tensor, step: int) -> torch.Tensor:
             t = torch.full((n,), step, dtype=torch.long, device=device)
-            eps = self._guided_eps(denoiser, x, t, context, steering, guidance_scale, step)
-            x0 = self._predict_x0(x, eps, step)
-            ab = self._alpha_bars[step]
-            ab_prev = self._alpha_bars[step - 1] if step > 0 else 1.0
-            beta = self._betas[step]
-            mean = (
-                beta * math.sqrt(ab_prev) / (1 - ab) * x0
-                + (1 - ab_prev) * math.sqrt(self._alphas[step]) / (1 - ab) * x
-            )
-            if step > 0:
-                std = math.sqrt(beta * (1 - ab_prev) / (1 - ab))
-                noise = torch.randn(x.shape, generator=generator, dtype=x.dtype).to(device)
-                x = mean + std * noise
-            else:
-                x = mean
-        return x.clamp(-1.0, 1.0)
+            return self._guided_eps(denoiser, x, t, context, steering, guidance_scale, step)
 
-    def _ddim(
-        self,
-        denoiser: Denoiser,
-        context: torch.Tensor,
-        x: torch.Tensor,
-        guidance: Guidance | _GradientOnly | None,
-        guidance_scale: float,
+        return self.denoise(noise, eps)
+
+    def sampling_noise(
+        self, rows: int, generator: torch.Generator | None = None
+    ) -> list[torch.Tensor]:
+        """Every draw of one reverse chain, in order: x_K ~ N(0, I), then (DDPM) the noise of
+        each step above 0. Drawn up front, so a chain is a pure function of them (`denoise`)."""
+        draws = self.steps if self.config.sampler != "ddim" else 1
+        return [torch.randn((rows, self.act_dim), generator=generator, dtype=torch.float32)
+                for _ in range(draws)]
+
+    def denoise(
+        self, noise: Sequence[torch.Tensor], eps: Callable[[torch.Tensor, int], torch.Tensor]
     ) -> torch.Tensor:
-        schedule = self.ddim_steps()
-        for i, step in enumerate(schedule):
-            t = torch.full((x.shape[0],), step, dtype=torch.long, device=x.device)
-            eps = self._guided_eps(denoiser, x, t, context, guidance, guidance_scale, step)
-            x0 = self._predict_x0(x, eps, step)
-            ab = self._alpha_bars[step]
-            eps = (x - math.sqrt(ab) * x0) / math.sqrt(1 - ab)
-            ab_prev = self._alpha_bars[schedule[i + 1]] if i + 1 < len(schedule) else 1.0
-            x = math.sqrt(ab_prev) * x0 + math.sqrt(1 - ab_prev) * eps
+        """The reverse chain from `sampling_noise`'s draws: at each visited step, ε̂ =
+        eps(a_t, step) (the denoiser, guided or not) and `reverse_step`; clipped to the box."""
+        x = noise[0]
+        visits = self.visits()
+        for i, step in enumerate(visits):
+            to = visits[i + 1] if i + 1 < len(visits) else -1
+            z = noise[i + 1] if self.config.sampler != "ddim" and step > 0 else None
+            x = self.reverse_step(x, eps(x, step), step, to, z)
         return x.clamp(-1.0, 1.0)
 
-    def _predict_x0(self, x: torch.Tensor, eps: torch.Tensor, step: int) -> torch.Tensor:
+    def reverse_step(
+        self, x: torch.Tensor, eps: torch.Tensor, step: int, to: int,
+        noise: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """a_t at `step` -> a at step `to` (−1: a_0) given the predicted noise ε̂.
+
+        â_0 = (a_t − √(1 − ᾱ_t) ε̂) / √ᾱ_t, clipped with `clip_denoised`. DDPM: the posterior
+        mean β_t √ᾱ_{t−1} / (1 − ᾱ_t) â_0 + (1 − ᾱ_{t−1}) √α_t / (1 − ᾱ_t) a_t, plus
+        √(β_t (1 − ᾱ_{t−1}) / (1 − ᾱ_t)) z where `noise` z is given (every step above 0).
+        DDIM (η = 0): √ᾱ_to â_0 + √(1 − ᾱ_to) ε, ε re-derived from â_0. The in-place ops act on
+        fresh tensors whose values no backward needs, so the step stays differentiable.
+        """
         ab = self._alpha_bars[step]
-        x0 = (x - math.sqrt(1 - ab) * eps) / math.sqrt(ab)
-        return x0.clamp(-1.0, 1.0) if self.config.clip_denoised else x0
+        ab_prev = self._alpha_bars[to] if to >= 0 else 1.0
+        x0 = torch.sub(x, eps, alpha=math.sqrt(1.0 - ab)).mul_(1.0 / math.sqrt(ab))
+        if self.config.clip_denoised:
+            x0 = x0.clamp(-1.0, 1.0)
+        if self.config.sampler == "ddim":
+            eps = torch.sub(x, x0, alpha=math.sqrt(ab)).mul_(1.0 / math.sqrt(1.0 - ab))
+            return x0.mul_(math.sqrt(ab_prev)).add_(eps, alpha=math.sqrt(1.0 - ab_prev))
+        beta = self._betas[step]
+        mean = x0.mul_(beta * math.sqrt(ab_prev) / (1.0 - ab)).add_(
+            x, alpha=(1.0 - ab_prev) * math.sqrt(self._alphas[step]) / (1.0 - ab))
+        if noise is None:
+            return mean
+        return mean.add_(noise, alpha=math.sqrt(beta * (1.0 - ab_prev) / (1.0 - ab)))
+
+    def guide(
+        self, eps: torch.Tensor, grad: torch.Tensor, step: int, scale: float
+    ) -> torch.Tensor:
+        """Classifier guidance: ε̂ = ε − scale · √(1 − ᾱ_t) · ∇_a g."""
+        return torch.sub(eps, grad, alpha=scale * math.sqrt(1.0 - self._alpha_bars[step]))
 
     def _guided_eps(
         self,
@@ -231,11 +245,11 @@ class Diffusion(nn.Module):
         if guidance is None or scale == 0.0:
             return eps
         if isinstance(guidance, _GradientOnly):
-            return eps - scale * math.sqrt(1 - self._alpha_bars[step]) * guidance.grad(x, t)
+            return self.guide(eps, guidance.grad(x, t), step, scale)
         with torch.inference_mode(False), torch.enable_grad():  # also when acting in it
             probe = x.detach().clone().requires_grad_(True)
             (grad,) = torch.autograd.grad(guidance(probe, t.clone()).sum(), probe)
-        return eps - scale * math.sqrt(1 - self._alpha_bars[step]) * grad
+        return self.guide(eps, grad, step, scale)
 
 
 @dataclass(frozen=True)

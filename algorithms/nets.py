@@ -16,7 +16,7 @@ import itertools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, TypeVar, cast
+from typing import Literal, cast
 
 import torch
 import torch.nn.functional as F
@@ -355,23 +355,3 @@ def clip_grad(parameters: Sequence[nn.Parameter] | nn.Module, max_norm: float | 
     if max_norm is None:
         return 0.0
     return float(torch.nn.utils.clip_grad_norm_(params, max_norm))
-
-
-_T = TypeVar("_T")
-
-
-def cast_tensors(holder: _T, dtype: torch.dtype, keep: tuple[str, ...] = ()) -> _T:
-    """A shallow copy of an object of gathered weights with every floating tensor attribute
-    (also inside tuples and lists) cast to `dtype`; attributes named in `keep` are shared."""
-
-    def cast(value: Any) -> Any:
-        if isinstance(value, torch.Tensor) and value.is_floating_point():
-            return value.to(dtype)
-        if isinstance(value, tuple | list):
-            return type(value)(cast(item) for item in value)
-        return value
-
-    clone = object.__new__(type(holder))
-    clone.__dict__.update({name: value if name in keep else cast(value)
-                           for name, value in vars(holder).items()})
-    return clone

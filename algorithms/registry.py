@@ -6,12 +6,12 @@ Modules are imported on demand, so asking for one algorithm never imports the ot
 from __future__ import annotations
 
 import importlib
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from types import ModuleType
 from typing import Any
 
 from didrive.algorithms.base import Algorithm, Spec
-from didrive.algorithms.config import from_dict, with_overrides
+from didrive.algorithms.config import ConfigError, from_dict, with_overrides
 
 ALGORITHM_NAMES: tuple[str, ...] = (
     "didrive",
@@ -50,9 +50,43 @@ def make_config(
     raw: Mapping[str, Any] | None = None,
     overrides: list[str] | Mapping[str, Any] | None = None,
 ) -> Any:
-    """Defaults, then a nested mapping (a YAML file), then dotted overrides; validated."""
-    config = from_dict(config_class(name), dict(raw or {}))
-    return with_overrides(config, overrides) if overrides else config
+    """Defaults, then a nested mapping (a YAML file), then dotted overrides; validated. Old
+    names of moved settings are read where they live now (`with_moved_keys`)."""
+    config = from_dict(config_class(name), with_moved_keys(name, raw or {}))
+    return with_overrides(config, moved_overrides(name, overrides)) if overrides else config
+
+
+def with_moved_keys(name: str, raw: Mapping[str, Any]) -> dict[str, Any]:
+    """A nested config mapping with the top-level keys the algorithm has moved into a section
+    (its module's `MOVED_KEYS`, old name -> new dotted name) put there: a stored config
+    written before the move still builds."""
+    out = dict(raw)
+    for old, new in getattr(algorithm_module(name), "MOVED_KEYS", {}).items():
+        if old not in out:
+            continue
+        *sections, leaf = new.split(".")
+        node = out
+        for section in sections:
+            node[section] = dict(node.get(section) or {})
+            node = node[section]
+        if leaf in node:
+            raise ConfigError(f"{old} and {new} both given; {old} is the old name of {new}")
+        node[leaf] = out.pop(old)
+    return out
+
+
+def moved_overrides(
+    name: str, overrides: Iterable[str] | Mapping[str, Any]
+) -> list[str] | dict[str, Any]:
+    """Dotted overrides with the old names of moved settings (`with_moved_keys`) renamed."""
+    moved: Mapping[str, str] = getattr(algorithm_module(name), "MOVED_KEYS", {})
+    if isinstance(overrides, Mapping):
+        return {moved.get(key, key): value for key, value in overrides.items()}
+    renamed = []
+    for pair in overrides:
+        key, sep, value = pair.partition("=")
+        renamed.append(f"{moved.get(key.strip(), key)}{sep}{value}")
+    return renamed
 
 
 def make_algorithm(

@@ -8,9 +8,11 @@ Reduced widths and step counts throughout (the paper-size networks are exercised
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,22 +21,29 @@ from toy_tasks import multimodal_bandit, nearest_mode
 from training_state import assert_same_training_state
 
 from didrive.algorithms.base import NonFiniteLossError, Spec
-from didrive.algorithms.config import with_overrides
+from didrive.algorithms.checkpoint import load_checkpoint, save_checkpoint
+from didrive.algorithms.config import ConfigError, to_dict, with_overrides
 from didrive.algorithms.didrive import (
     STEERING,
-    AutogradGuidanceGradient,
     Config,
     DiDrive,
-    GuidanceGradient,
+    candidate_scores,
     critic_actions,
-    guidance_gradient,
     guidance_loss,
     log_density_ratio,
-    select_candidates,
     soft_chi2_conjugate,
     value_loss,
 )
 from didrive.algorithms.diffusion import repeat_rows
+from didrive.algorithms.fast import (
+    ActingConfig,
+    AutogradGuidanceGradient,
+    FastDenoiser,
+    GuidanceGradient,
+    guidance_gradient,
+    select_candidates,
+)
+from didrive.algorithms.registry import make_config
 from didrive.algorithms.replay import Transitions
 from didrive.data.layout import MODALITIES
 
@@ -53,6 +62,7 @@ ROWS = {  # paper Table "ablation": (3DICE, RGSE, CMCM)
 }
 COMPILED = {"diffusion.steps": 5}
 """The compiled-decision tests' chain: compile time grows with the unrolled steps."""
+COMPILE = {"acting.inference_compile": True}
 RGSE_ONLY = ("risk_mlp", "type_embedding", "vehicle_encoder")
 CMCM_ONLY = ("attention", "context_gate", "latent_gate", "w_self")
 
@@ -103,7 +113,7 @@ def test_fast_paths_equal_the_reference_maths(guidance_repeat: int) -> None:
     noisy, t = torch.randn(12, 2), torch.randint(0, 15, (12,))
     with torch.no_grad():
         context = repeat_rows(denoiser.encode(obs), 4)
-        torch.testing.assert_close(denoiser.sampler(15)(noisy, t, context),
+        torch.testing.assert_close(FastDenoiser(denoiser, 15)(noisy, t, context),
                                    denoiser(noisy, t, context))
     probe = noisy.clone().requires_grad_(True)
     energy = agent.nets["guidance"](repeat_rows(states, 4), probe, t).sum()
@@ -118,8 +128,9 @@ def test_fast_paths_equal_the_reference_maths(guidance_repeat: int) -> None:
         scores = {"mean": q.mean(0), "min": q.amin(0), "lcb": q.mean(0) - 2.0 * q.std(0)}
         for rule, score in scores.items():
             index = score.view(3, 4).argmax(1)
+            score = functools.partial(candidate_scores, rule=rule, k=2.0)
             chosen, picked = select_candidates(agent.nets["critic"], states, candidates, 4,
-                                               rule, k=2.0)
+                                               score)
             torch.testing.assert_close(chosen, candidates.view(3, 4, 2)[torch.arange(3), index])
             assert picked.tolist() == index.tolist()
 
@@ -156,6 +167,34 @@ def test_fused_act_equals_the_reference_decision(overrides: dict) -> None:
     torch.testing.assert_close(fused, agent.act_reference(obs), atol=2e-5, rtol=0)
 
 
+def test_the_fused_sampler_is_rebuilt_when_the_weights_change() -> None:
+    """The agent drops its fused sampler on load_state_dict, `to` and `weights_changed` (and
+    every update, above), not by watching the tensors: after each, `act` decides as the
+    reference on the new weights does. The weight written by hand here reaches the sampler
+    only through a table derived from it (the denoiser's time side), so a sampler that was
+    kept would decide otherwise."""
+    torch.manual_seed(3)
+    agent = DiDrive(small_config(), toy_spec())
+    other = DiDrive(small_config(), toy_spec(), seed=5)
+    obs = 3 * torch.randn(4, 307)
+
+    def assert_acts_as_the_reference() -> None:
+        state = agent.generator.get_state()
+        fused = agent.act(obs)
+        agent.generator.set_state(state)
+        torch.testing.assert_close(fused, agent.act_reference(obs), atol=2e-5, rtol=0)
+
+    agent.act(obs)  # the sampler of the agent's own weights
+    agent.load_state_dict(other.state_dict())
+    assert_acts_as_the_reference()
+    bias = agent.nets["denoiser"].latent_in.bias
+    for changed in (agent.weights_changed, lambda: agent.to("cpu")):
+        with torch.no_grad():
+            bias.add_(0.5)
+        changed()
+        assert_acts_as_the_reference()
+
+
 def test_a_guidance_net_beyond_the_closed_form_trains_and_steers() -> None:
     """A guidance net with LayerNorm and GELU: 3DICE's stage 2 trains it, the ∇g diagnostic
     and the steering probe go through autograd's gradient (`guidance_gradient`), and a
@@ -172,7 +211,7 @@ def test_a_guidance_net_beyond_the_closed_form_trains_and_steers() -> None:
     assert steering["guidance_shift"].shape == (4,)
     assert bool((steering["guidance_shift"] > 0).all())
     with pytest.raises(ValueError, match="inference_compile: the compiled decision needs"):
-        small_config(**net, inference_compile=True)
+        small_config(**net, **COMPILE)
 
 
 @pytest.mark.parametrize("overrides", [{}, {"cmcm.enabled": False, "rgse.enabled": False}],
@@ -186,7 +225,7 @@ def test_bfloat16_inference_follows_the_float32_decision(overrides: dict) -> Non
     obs = 3 * torch.randn(4, 307)
     state = agent.generator.get_state()
     exact = agent.sample_actions(obs, 2.0, select=False)
-    agent.config = replace(agent.config, inference_dtype="bfloat16")
+    agent.config = replace(agent.config, acting=ActingConfig(inference_dtype="bfloat16"))
     agent.generator.set_state(state)
     half = agent.sample_actions(obs, 2.0, select=False)
     assert half.dtype == torch.float32 and half.shape == exact.shape
@@ -200,7 +239,47 @@ def test_bfloat16_inference_follows_the_float32_decision(overrides: dict) -> Non
     for row, action in zip(candidates.view(4, -1, 2), chosen, strict=True):
         assert (row == action).all(1).any()  # one of its own float32 candidates
     with pytest.raises(ValueError, match="inference_dtype"):
-        with_overrides(agent.config, {"inference_dtype": "float16"})
+        with_overrides(agent.config, {"acting.inference_dtype": "float16"})
+
+
+def test_acting_settings_keep_their_old_top_level_names(tmp_path: Path) -> None:
+    """The acting settings live in `Config.acting`; a stored config or an override under their
+    old top-level names (`didrive evaluate ... inference_dtype=bfloat16`) means the same, and a
+    checkpoint written with the old layout loads as it was saved."""
+    config = make_config("didrive", {"inference_dtype": "bfloat16"}, ["inference_compile=true"])
+    assert config.acting == ActingConfig(inference_dtype="bfloat16", inference_compile=True)
+    with pytest.raises(ConfigError, match="both given"):
+        make_config("didrive", {"inference_dtype": "bfloat16",
+                                "acting": {"inference_dtype": "float32"}})
+    agent = DiDrive(small_config(**{"acting.inference_dtype": "bfloat16"}), toy_spec())
+    path = save_checkpoint(tmp_path / "old.pt", agent, step=0)
+    payload = torch.load(path, weights_only=False)
+    payload["config"].update(payload["config"].pop("acting"))  # the layout up to caa8064
+    assert payload["config"]["inference_dtype"] == "bfloat16"
+    torch.save(payload, path)
+    assert load_checkpoint(path).algorithm.config == agent.config
+    exact = load_checkpoint(path, overrides=["inference_dtype=float32"]).algorithm
+    assert exact.config.acting == ActingConfig()
+    assert to_dict(exact.config)["acting"] == {"inference_dtype": "float32",
+                                               "inference_compile": False}
+
+
+def test_stage_updates_count_what_the_agent_trains_in_each_stage() -> None:
+    """`Config.stage_updates` (the planner's schedule) against the agent's own `stage` at each
+    update of the run: the same counts, the stages without updates left out."""
+    for dice, pretrain, steps in ((True, 3, 7), (True, 3, 2), (False, 3, 7), (True, 0, 4),
+                                  (True, 3, 0)):
+        agent = DiDrive(small_config(dice_enabled=dice, pretrain_steps=pretrain), toy_spec())
+        counts: dict[int, int] = {}
+        for updates in range(steps):
+            agent.updates = updates
+            counts[agent.stage] = counts.get(agent.stage, 0) + 1
+        labels = {1: "stage 1 (behaviour)", 2: "stage 2 (3DICE)"}
+        expected = [(f"stage{stage}", labels[stage], count)
+                    for stage, count in sorted(counts.items())]
+        assert agent.config.stage_updates(steps) == expected, (dice, pretrain, steps)
+    assert Config(pretrain_steps=100).stage_updates(250) == [
+        ("stage1", "stage 1 (behaviour)", 100), ("stage2", "stage 2 (3DICE)", 150)]
 
 
 @pytest.mark.slow
@@ -214,14 +293,14 @@ def test_compiled_decision_follows_the_eager_one_and_is_shared_by_agents() -> No
     obs = 3 * torch.randn(3, 307)
     state = agent.generator.get_state()
     eager = agent.act(obs)
-    twin = DiDrive(small_config(**COMPILED, inference_compile=True), toy_spec())
+    twin = DiDrive(small_config(**COMPILED, **COMPILE), toy_spec())
     twin.load_state_dict(agent.state_dict())
     twin.generator.set_state(state)
     compiled = twin.act(obs)
     assert compiled.shape == (3, 2)
     torch.testing.assert_close(compiled, eager, atol=2e-5, rtol=0)
     graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
-    other = DiDrive(small_config(**COMPILED, inference_compile=True), toy_spec(), seed=7)
+    other = DiDrive(small_config(**COMPILED, **COMPILE), toy_spec(), seed=7)
     assert not torch.equal(other.act(obs), compiled)
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs
 
@@ -236,8 +315,8 @@ def test_evaluation_compiles_before_the_clock_without_changing_the_episode() -> 
     from didrive.platform.evaluate.episode import LearnedPolicy
 
     torch.manual_seed(2)
-    agent = DiDrive(small_config(**COMPILED, inference_compile=True), toy_spec())
-    twin = DiDrive(small_config(**COMPILED, inference_compile=True), toy_spec())
+    agent = DiDrive(small_config(**COMPILED, **COMPILE), toy_spec())
+    twin = DiDrive(small_config(**COMPILED, **COMPILE), toy_spec())
     twin.load_state_dict(agent.state_dict())
     warmed, cold = LearnedPolicy(agent), LearnedPolicy(twin)
     warmed.warm_up(3)
@@ -259,7 +338,7 @@ def test_evaluation_compiles_before_the_clock_without_changing_the_episode() -> 
 def test_compiled_decision_without_a_compiler_is_refused(monkeypatch) -> None:
     monkeypatch.delenv("CXX", raising=False)
     monkeypatch.setattr("shutil.which", lambda name: None)
-    agent = DiDrive(small_config(inference_compile=True), toy_spec())
+    agent = DiDrive(small_config(**COMPILE), toy_spec())
     with pytest.raises(RuntimeError, match="C\\+\\+ compiler"):
         agent.act(torch.randn(2, 307))
 

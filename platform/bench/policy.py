@@ -4,10 +4,10 @@ Latency: one state per decision with the paper's settings (K = 15 denoising step
 candidates, 16 critics) and the default (paper-size) networks of `didrive.algorithms.didrive`;
 median and p90 over `repeats` decisions after a warm-up, for
 
-- `guided` (guided DDPM, 32 candidates, 16-critic argmax, `inference_compile=true`: the
+- `guided` (guided DDPM, 32 candidates, 16-critic argmax, `acting.inference_compile=true`: the
   whole decision as one torch.compile graph, compiled before timing) -> latency_ms_median,
-- `eager` (the same decision with the default `inference_compile=false`, the fused eager
-  loop),
+- `eager` (the same decision with the default `acting.inference_compile=false`, the fused
+  eager loop of `didrive.algorithms.fast.FastPolicy`),
 - `unguided` (eager, guidance scale 0, selection kept),
 - `ddim` (eager guided DDIM over 5 of the 15 steps, the fast-sampler option),
 - `naive` (`DiDrive.act_reference`, the unfused decision the fast path must equal: RHDif.forward
@@ -23,7 +23,7 @@ same maths) at the best rate this thread runs its dominant shape, (candidates, 2
 `floor_ratio` is the guided median over it (target at most FLOOR_TARGET).
 
 Batched: per-state time of one `act` call on BATCHED_STATES states, float32 against
-`inference_dtype=bfloat16` (interleaved).
+`acting.inference_dtype=bfloat16` (interleaved).
 
 Throughput: gradient steps per second at batch 1024 for stage 1 (RHDif behaviour loss) and
 stage 2 (3DICE: 16 critics, value, guidance with its noised copies), in float32 and in bf16
@@ -117,7 +117,8 @@ def run_policy_bench(
     ddim = DiDrive(with_overrides(PAPER_DECISION, {"diffusion.sampler": "ddim",
                                                    "diffusion.sample_steps": 5}), spec, seed=seed)
     compiled = DiDrive(with_overrides(PAPER_DECISION, {"pretrain_steps": 0,
-                                                 "inference_compile": True}), spec, seed=seed)
+                                                 "acting.inference_compile": True}), spec,
+                       seed=seed)
     compiled.load_state_dict(agent.state_dict())  # the same weights as the eager variants
     obs = _observations(1, generator)
     started = time.perf_counter()
@@ -135,7 +136,8 @@ def run_policy_bench(
     floor_ms, decision_gflop, gemm_gflops = matmul_floor_ms(agent, obs)
     floor_ratio = latency["guided"]["median"] / floor_ms
     half = DiDrive(with_overrides(PAPER_DECISION, {"pretrain_steps": 0,
-                                             "inference_dtype": "bfloat16"}), spec, seed=seed)
+                                             "acting.inference_dtype": "bfloat16"}), spec,
+                   seed=seed)
     many = _observations(BATCHED_STATES, generator)
     batched = {
         name: value["median"] / BATCHED_STATES
@@ -194,7 +196,7 @@ def run_policy_bench(
         f"{load:.2f} before, {load_after:.2f} after):",
         *(f"  {name:9s} median {v['median']:7.2f} ms   p90 {v['p90']:7.2f} ms   "
           f"min {v['min']:7.2f} ms" for name, v in latency.items()),
-        f"  (guided = inference_compile=true, compiled in {compile_s:.1f} s before timing; "
+        f"  (guided = acting.inference_compile=true, compiled in {compile_s:.1f} s before timing; "
         "the others run eagerly)",
         f"  target median <= 10 ms: {'met' if latency['guided']['median'] <= 10 else 'NOT met'}",
         f"  matmul floor {floor_ms:.2f} ms ({decision_gflop:.3f} GFLOP per decision at "
@@ -203,7 +205,7 @@ def run_policy_bench(
         f"{'met' if floor_ratio <= FLOOR_TARGET else 'NOT met'})",
         f"batched, {BATCHED_STATES} states per call (lockstep evaluation), per state: "
         + ", ".join(f"{name} {v:.2f} ms" for name, v in batched.items())
-        + " (inference_dtype)",
+        + " (acting.inference_dtype)",
         f"training at batch {report['batch_size']}: stage 1 {stage1_rate:.2f} steps/s, "
         f"stage 2 {stage2_rate:.2f} steps/s; bf16 mixed precision: stage 1 "
         f"{mixed['stage1']:.2f}, stage 2 {mixed['stage2']:.2f} steps/s",
