@@ -30,6 +30,9 @@ written; the default "relative" measures them against mean |Q̃|), `guidance.act
 (guided against unguided candidates from the same noise, ESS of w). `dice_enabled=False` is
 the ablation row A (behaviour diffusion only: no critics, value or guidance are built, and
 `act` returns one diffusion sample per state).
+
+`act_reference` is the decision written plainly; `act` computes the same decision with the
+fused sampler of `didrive.algorithms.fast`, whose settings are `Config.acting`.
 """
 
 from __future__ import annotations
@@ -387,7 +390,7 @@ class DiDrive(AgentBase):
     # -- training ----------------------------------------------------------------------------
 
     def update(self, batch: Batch) -> dict[str, float]:
-        self.weights_changed()
+        self.weights_changed()  # the steps below write the weights
         if self.stage == 1:
             losses, extra = self.optimise(self._behaviour_stage(batch))
         else:

@@ -88,6 +88,10 @@ class Diffusion(nn.Module):
         self._alphas = alphas.tolist()
         self._betas = betas.tolist()
         self._alpha_bars = alpha_bars.tolist()
+        # The steps the sampler visits, a Python list (no tensor op inside a compiled chain).
+        self._visits: list[int] = (
+            torch.linspace(k - 1, 0, config.sample_steps or k).round().long().tolist()
+            if config.sampler == "ddim" else list(range(k - 1, -1, -1)))
 
     @property
     def steps(self) -> int:
@@ -96,10 +100,7 @@ class Diffusion(nn.Module):
     def visits(self) -> list[int]:
         """The step indices the sampler visits, K−1 down to 0: all K for DDPM, `sample_steps`
         of them (strided) for DDIM."""
-        if self.config.sampler != "ddim":
-            return list(range(self.steps - 1, -1, -1))
-        count = self.config.sample_steps or self.steps
-        return torch.linspace(self.steps - 1, 0, count).round().long().tolist()
+        return list(self._visits)
 
     def perturb(
         self, actions: torch.Tensor, generator: torch.Generator | None = None
