@@ -209,9 +209,9 @@ class Config:
         if self.steering_probe_every < 1:
             raise ValueError("steering_probe_every must be >= 1")
         if self.acting.inference_compile and not closed_form_applies(self.guidance.net):
-            raise ValueError("inference_compile: the compiled decision needs the closed-form "
-                             "∇g (guidance.net with SiLU and no LayerNorm); this guidance "
-                             "net acts through autograd, uncompiled")
+            raise ValueError("acting.inference_compile: the compiled decision needs the "
+                             "closed-form ∇g (guidance.net with SiLU and no LayerNorm); this "
+                             "guidance net acts through autograd, uncompiled")
 
     def stage_updates(self, steps: int) -> list[tuple[str, str, int]]:
         """(stage key, label, updates) of `steps` training updates, stages without updates
@@ -300,8 +300,6 @@ class QScale(nn.Module):
         if math.isfinite(batch_value):
             self.value.copy_(torch.tensor(batch_value) if not bool(self.value > 0)
                              else decay * self.value + (1.0 - decay) * batch_value)
-
-
 
 
 SCALE_FLOOR = 1e-3

@@ -128,9 +128,9 @@ def test_fast_paths_equal_the_reference_maths(guidance_repeat: int) -> None:
         scores = {"mean": q.mean(0), "min": q.amin(0), "lcb": q.mean(0) - 2.0 * q.std(0)}
         for rule, score in scores.items():
             index = score.view(3, 4).argmax(1)
-            score = functools.partial(candidate_scores, rule=rule, k=2.0)
-            chosen, picked = select_candidates(agent.nets["critic"], states, candidates, 4,
-                                               score)
+            chosen, picked = select_candidates(
+                agent.nets["critic"], states, candidates, 4,
+                functools.partial(candidate_scores, rule=rule, k=2.0))
             torch.testing.assert_close(chosen, candidates.view(3, 4, 2)[torch.arange(3), index])
             assert picked.tolist() == index.tolist()
 
