@@ -1,7 +1,7 @@
 """torch.compile as this project uses it: one static-shape Inductor graph, after a check for
 the C++ compiler that Inductor's CPU kernels need. DiDrive's compiled decisions
-(`inference_compile`) and the compiled training steps (`algorithms/step.py`) both go through
-`compile_graph`."""
+(`acting.inference_compile`, `algorithms/fast/policy.py`) and the compiled training steps
+(`algorithms/step.py`) both go through `compile_graph`."""
 
 from __future__ import annotations
 
