@@ -214,15 +214,6 @@ class Config:
                              "guidance net acts through autograd, uncompiled")
 
     def stage_updates(self, steps: int) -> list[tuple[str, str, int]]:
-        """(stage key, label, updates) of `steps` training updates, stages without updates
-        left out: behaviour pretraining for `pretrain_steps` (all of them without 3DICE: row A
-        never leaves stage 1), then 3DICE."""
-        first = steps if not self.dice_enabled else min(self.pretrain_steps, steps)
-        stages = [("stage1", "stage 1 (behaviour)", first), ("stage2", "stage 2 (3DICE)",
-                                                              steps - first)]
-        return [stage for stage in stages if stage[2]]
-
-    def stage_updates(self, steps: int) -> list[tuple[str, str, int]]:
         """(stage key, label, updates) of a run of `steps` updates, zero-update stages left
         out: behaviour pretraining first (`pretrain_steps`), then 3DICE; without 3DICE (row A)
         a run never leaves stage 1."""
