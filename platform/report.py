@@ -385,7 +385,7 @@ def interval_tables(rows: pl.DataFrame) -> str:
                 continue
             stats = {m: cell_stats(subset, m) for m in INTERVAL_METRICS}
             seeds = stats["success"]["seeds"]
-            counts = Cell(math.nan, stats["success"]["n"], seeds).n
+            counts = Cell(math.nan, int(stats["success"]["n"]), int(seeds)).n
             values = [_interval(m, stats[m]) for m in INTERVAL_METRICS]
             deltas = [MISSING] * 5  # DiDrive itself, or no episode in common with it
             if key != REFERENCE and not reference.is_empty():
