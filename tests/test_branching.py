@@ -1,4 +1,5 @@
-"""Snapshots of the whole world: a state restored mid-episode replays the rest bit for bit."""
+"""Snapshots of the whole world (a state restored mid-episode replays the rest bit for bit) and
+the branched evaluation built on them."""
 
 from __future__ import annotations
 
@@ -8,8 +9,18 @@ import dataclasses
 import numpy as np
 import pytest
 
+from didrive.data.schema import END_CAUSES
+from didrive.platform.evaluate.branches import (
+    BranchConfig,
+    branch_points,
+    evaluate_branches_in_process,
+    run_branched_episode,
+)
+from didrive.platform.evaluate.driver import EvalConfig
+from didrive.platform.evaluate.episode import plan_episodes
+from didrive.platform.evaluate.metrics import paired_difference
 from didrive.platform.world.env import DrivingEnv
-from didrive.platform.world.policies import ExplorationPolicy
+from didrive.platform.world.policies import ExpertPolicy, ExplorationPolicy, StoppedPolicy
 
 SIMULATORS = {"fast": True, "stock": False}
 
@@ -76,3 +87,62 @@ def test_a_snapshot_of_another_world_is_refused() -> None:
     other = DrivingEnv(dataclasses.replace(env.world, vehicles=21))
     with pytest.raises(ValueError, match="snapshot"):
         other.restore(snapshot)
+
+
+# -- branched evaluation -------------------------------------------------------------------------
+
+PLAN = EvalConfig(maps=("town03",), densities=(20,), episodes=6, seed=3, max_steps=120)
+"""Six short episodes; the uniform random policy leaves the road in episodes 4 and 5."""
+
+
+def test_branch_rows_pair_across_methods_and_replay() -> None:
+    """Two policies branch from the same points of the reference's episodes (the seconds before
+    its failures and random steps), so their rows pair one to one; a rerun gives the same rows."""
+    config = BranchConfig(reference="uniform", random_points=2, horizon=30)
+    expert = evaluate_branches_in_process(ExpertPolicy(), "expert", PLAN, config)
+    stopped = evaluate_branches_in_process(StoppedPolicy(), "stopped", PLAN, config)
+    keys = ["episode_id", "seed", "start_step", "point"]
+    assert expert.select(keys).equals(stopped.select(keys))
+    assert expert.height >= 2
+    assert any(p.startswith("before_failure") for p in expert["point"])  # uniform fails early
+    again = evaluate_branches_in_process(ExpertPolicy(), "expert", PLAN, config)
+    timing = ["latency_ms_mean", "latency_ms_median", "latency_ms_p95", "policy_seconds",
+              "episode_seconds", "sim_seconds"]
+    assert expert.drop(timing).equals(again.drop(timing))
+    assert (stopped["distance"] < 5.0).all()  # from the branch on, the stopped ego stays put
+    assert set(expert["end_cause"]) <= set(END_CAUSES)
+    (paired,) = paired_difference(stopped, expert, ("success",))
+    assert paired["pairs"] == expert.height  # one pair per branch point, not a cross product
+
+
+def test_a_branch_starts_from_the_reference_state() -> None:
+    """The snapshot a branch restores is the reference's state after `start_step` steps."""
+    config = BranchConfig(reference="random", before_failure=(), random_points=1, horizon=5)
+    episode = plan_episodes(PLAN.seed, PLAN.maps, PLAN.densities, 1)[0]
+    (point,) = branch_points(PLAN.max_steps, False, episode, config, PLAN.max_steps, 0.1)
+    env = DrivingEnv(map="town03", vehicles=20, max_steps=PLAN.max_steps + config.horizon)
+    reference = ExplorationPolicy()
+    observation, _ = env.reset(seed=episode.seed)
+    reference.reset(env, episode.seed)
+    for _ in range(point.step):
+        observation = env.step(reference.act(observation, env))[0]
+    expected = np.array([v.position for v in env.road.vehicles])
+    rows = run_branched_episode(env, StoppedPolicy(), episode, config, PLAN.max_steps, "stopped")
+    assert [r["start_step"] for r in rows] == [point.step]
+    env.restore(_snapshot_at(env, episode, config, point.step))
+    assert np.array_equal(np.array([v.position for v in env.road.vehicles]), expected)
+
+
+def _snapshot_at(env: DrivingEnv, episode, config: BranchConfig, step: int):  # type: ignore[no-untyped-def]
+    from didrive.platform.evaluate.branches import _reference_run
+    from didrive.platform.world.policies import make_policy
+
+    return _reference_run(env, make_policy(config.reference), episode, PLAN.max_steps,
+                          (step,))[2][step]
+
+
+def test_bad_branch_settings_are_refused() -> None:
+    with pytest.raises(ValueError, match="horizon"):
+        BranchConfig(horizon=0)
+    with pytest.raises(ValueError, match=r"branches\.reference"):
+        BranchConfig(reference="nobody")

@@ -130,8 +130,9 @@ class LearnedPolicy:
 
 
 @dataclass
-class _EpisodeStats:
-    """Running sums of one episode's metrics (shared by the sequential and lockstep runners)."""
+class EpisodeStats:
+    """Running sums of one episode's metrics (shared by the sequential, lockstep and branch
+    runners)."""
 
     episode: EvalEpisode
     v_des: float
@@ -212,7 +213,7 @@ def run_eval_episode(
 ) -> dict[str, Any]:
     """Drive one episode to its end; returns the metrics row (plain values, Parquet-ready)."""
     _check_env(env, episode)
-    stats = _EpisodeStats(episode, env.world.reward.v_des)
+    stats = EpisodeStats(episode, env.world.reward.v_des)
     observation, info = env.reset(seed=episode.seed)
     policy.reset(env, episode.seed)
     diagnose = getattr(policy, "diagnose", None)
@@ -246,7 +247,7 @@ def run_eval_lockstep(
     """
     for env, episode in zip(envs, episodes, strict=True):
         _check_env(env, episode)
-    stats = [_EpisodeStats(e, env.world.reward.v_des) for env, e in zip(envs, episodes,
+    stats = [EpisodeStats(e, env.world.reward.v_des) for env, e in zip(envs, episodes,
                                                                         strict=True)]
     observations = [env.reset(seed=e.seed)[0] for env, e in zip(envs, episodes, strict=True)]
     policy.reset(envs[0], episodes[0].seed)

@@ -343,6 +343,8 @@ def across_seeds(rows: pl.DataFrame, seed: int = 0) -> list[dict[str, Any]]:
 
 
 PAIR_KEYS: tuple[str, ...] = ("map", "vehicles", "episode_id", "seed")
+BRANCH_KEY = "start_step"
+"""Branched evaluation's rows (evaluate/branches.py) pair by their branch point too."""
 """What identifies one episode across methods: the same keys are the same world seed."""
 SEED_KEY = "train_seed"
 
@@ -360,6 +362,8 @@ def paired_difference(
     seeded = all(SEED_KEY in frame.columns and frame[SEED_KEY].drop_nulls().n_unique() > 1
                  for frame in (rows, reference))
     keys = [*PAIR_KEYS, SEED_KEY] if seeded else list(PAIR_KEYS)
+    if all(BRANCH_KEY in frame.columns for frame in (rows, reference)):
+        keys.append(BRANCH_KEY)  # branch rows: one per point of an episode
     left = rows.select([*keys, *metrics])
     right = reference.select([*keys, *metrics])
     joined = left.join(right, on=keys, how="inner", suffix="_reference")

@@ -181,6 +181,11 @@ class DrivingEnv(AbstractEnv):
         self.last_observation = obs
         return obs, info["reward"], terminated, truncated, info
 
+    @property
+    def progress(self) -> float:
+        """Metres driven along the route since the episode's start."""
+        return self._progress
+
     # -- branching -----------------------------------------------------------------------------
 
     def snapshot(self) -> WorldSnapshot:
