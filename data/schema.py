@@ -7,7 +7,7 @@ per-episode index; this module is the single description both the writer and the
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import MISSING, dataclass, fields
 
 import numpy as np
 
@@ -53,33 +53,6 @@ INFO_ARRAYS: dict[str, tuple[str, tuple[int, ...]]] = {
 POLICY_NAMES: tuple[str, ...] = ("expert", "random")
 """Behaviour policies, stored in the episode index as their position in this tuple."""
 
-
-@dataclass(frozen=True)
-class EpisodeMeta:
-    """One row of the per-episode index (`episodes/` group, one array per field)."""
-
-    episode_id: int
-    seed: int
-    policy: str
-    map: str
-    vehicles: int
-    length: int
-    episode_return: float
-    success: bool
-    collision: bool
-    offroad: bool
-    distance: float
-    end_cause: str = "untyped"
-    """What ended the episode: one of END_CAUSES, or UNTYPED in shards written before causes
-    were recorded."""
-    impact_dx: float = math.nan
-    """The other vehicle's centre ahead of the ego's at impact, ego frame [m]; NaN without one."""
-    impact_dy: float = math.nan
-    impact_heading: float = math.nan
-    impact_ego_speed: float = math.nan
-    impact_other_speed: float = math.nan
-
-
 NONE = "none"
 """Ran to the horizon (or is still running)."""
 HIT_FROM_BEHIND = "hit_from_behind"
@@ -97,13 +70,35 @@ END_CAUSES: tuple[str, ...] = (
 UNTYPED = "untyped"
 """Only in shards written before causes were recorded; never produced by the world."""
 
+
+@dataclass(frozen=True)
+class EpisodeMeta:
+    """One row of the per-episode index (`episodes/` group, one array per field)."""
+
+    episode_id: int
+    seed: int
+    policy: str
+    map: str
+    vehicles: int
+    length: int
+    episode_return: float
+    success: bool
+    collision: bool
+    offroad: bool
+    distance: float
+    end_cause: str = UNTYPED
+    """What ended the episode: one of END_CAUSES, or UNTYPED in shards written before causes
+    were recorded."""
+    impact_dx: float = math.nan
+    """The other vehicle's centre ahead of the ego's at impact, ego frame [m]; NaN without one."""
+    impact_dy: float = math.nan
+    impact_heading: float = math.nan
+    impact_ego_speed: float = math.nan
+    impact_other_speed: float = math.nan
+
+
 OPTIONAL_EPISODE_FIELDS: dict[str, object] = {
-    "end_cause": UNTYPED,
-    "impact_dx": math.nan,
-    "impact_dy": math.nan,
-    "impact_heading": math.nan,
-    "impact_ego_speed": math.nan,
-    "impact_other_speed": math.nan,
+    f.name: f.default for f in fields(EpisodeMeta) if f.default is not MISSING
 }
 """Index fields added on 2026-12-23 (what ended the episode), and what a shard written before
 reads as: such a dataset stays readable, its episodes untyped."""
