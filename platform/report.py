@@ -41,6 +41,7 @@ from didrive.platform.evaluate.metrics import (
     DEFAULT_POWER,
     MIN_EFFECTIVE_PAIRS,
     PowerSpec,
+    canonical_order,
     pairs_needed,
     seeds_needed,
     significant,
@@ -371,7 +372,7 @@ def interval_tables(rows: pl.DataFrame) -> str:
              f"excludes 0 on at least {MIN_EFFECTIVE_PAIRS} effective pairs (pairs / design "
              "effect of the seeds); †: fewer, not a result, never bold (why: below each "
              "table).", ""]
-    for (map_name, vehicles), cell in rows.sort("map", "vehicles").group_by(
+    for (map_name, vehicles), cell in canonical_order(rows, ("map", "vehicles")).group_by(
             ["map", "vehicles"], maintain_order=True):
         reference = cell.filter(pl.col("table_key") == REFERENCE)
         lines += [f"**{map_name}, {vehicles} vehicles**", "",

@@ -247,6 +247,32 @@ def test_paired_difference_pairs_training_seeds_too() -> None:
     assert entry["return"]["ci_low"] == pytest.approx(1.0) and entry["return"]["ci_high"] == 9.0
 
 
+def test_intervals_do_not_depend_on_row_order_or_on_other_methods_rows() -> None:
+    """A bootstrap draws rows by position: the same episodes read in another order, or beside
+    another method's rows, must give the same intervals (they did not: adding the study's
+    reference rows moved IQL's success interval by a point)."""
+    from didrive.platform.evaluate.metrics import paired_difference
+
+    rng = np.random.default_rng(0)
+    n = 40
+
+    def rows(method: str, rate: float) -> pl.DataFrame:
+        return pl.DataFrame({
+            "method": [method] * 2 * n, "map": ["town03"] * 2 * n, "vehicles": [60] * 2 * n,
+            "episode_id": list(range(n)) * 2, "seed": list(range(100, 100 + n)) * 2,
+            "train_seed": [0] * n + [1] * n, "success": (rng.random(2 * n) < rate).tolist(),
+            "return": rng.normal(100.0, 30.0, 2 * n).tolist()})
+
+    iql, didrive, other = rows("iql", 0.7), rows("didrive", 0.6), rows("expert", 0.9)
+    shuffled = iql.sample(fraction=1.0, shuffle=True, seed=3)
+    assert summarize(iql) == summarize(shuffled)
+    alone = [s for s in summarize(iql) if s["method"] == "iql"]
+    beside = [s for s in summarize(pl.concat([other, shuffled, didrive])) if s["method"] == "iql"]
+    assert alone == beside
+    assert paired_difference(iql, didrive) == paired_difference(
+        shuffled, didrive.sample(fraction=1.0, shuffle=True, seed=4))
+
+
 def test_bench_steering_compares_rows_a_and_e_on_paired_episodes(
     driving_dataset: Path, checkpoint: Path, tmp_path: Path
 ) -> None:

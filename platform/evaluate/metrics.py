@@ -306,10 +306,19 @@ def _stats(values: np.ndarray, seed: int) -> dict[str, float]:
     }
 
 
+def canonical_order(rows: pl.DataFrame, by: Sequence[str]) -> pl.DataFrame:
+    """`rows` sorted by `by`, then by what identifies an episode (training seed, episode keys,
+    branch point, where present). A bootstrap draws rows by position, so its interval must not
+    depend on the order rows were read in, or on which other methods' rows came with them."""
+    identity = [k for k in (SEED_KEY, *PAIR_KEYS, BRANCH_KEY) if k in rows.columns
+                and k not in by]
+    return rows.sort([*by, *identity], nulls_last=True, maintain_order=True)
+
+
 def summarize(rows: pl.DataFrame, by: Sequence[str] = GROUP, seed: int = 0) -> list[dict[str, Any]]:
     """One summary per group: {group keys, episodes, <metric>: {mean, ci_low, ci_high, n}}."""
     out = []
-    for keys, group in rows.sort(list(by)).group_by(list(by), maintain_order=True):
+    for keys, group in canonical_order(rows, by).group_by(list(by), maintain_order=True):
         entry: dict[str, Any] = dict(zip(by, keys, strict=True))
         entry["episodes"] = group.height
         for metric in METRICS:
@@ -328,7 +337,8 @@ def across_seeds(rows: pl.DataFrame, seed: int = 0) -> list[dict[str, Any]]:
         [pl.col(m).cast(pl.Float64).mean() for m in METRICS if m in rows.columns]
     )
     out = []
-    for keys, group in per_seed.sort(list(GROUP)).group_by(list(GROUP), maintain_order=True):
+    for keys, group in canonical_order(per_seed, GROUP).group_by(list(GROUP),
+                                                                 maintain_order=True):
         entry: dict[str, Any] = dict(zip(GROUP, keys, strict=True))
         entry["seeds"] = group.height
         for metric in METRICS:
@@ -371,7 +381,7 @@ def paired_difference(
         raise ValueError("paired_difference: no episode in common (different evaluation "
                          "seeds, maps or densities?)")
     out = []
-    for group_keys, group in joined.sort(list(by)).group_by(list(by), maintain_order=True):
+    for group_keys, group in canonical_order(joined, by).group_by(list(by), maintain_order=True):
         entry: dict[str, Any] = dict(zip(by, group_keys, strict=True))
         entry["pairs"] = group.height
         for metric in metrics:
