@@ -24,8 +24,13 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from didrive.platform.evaluate.episode import EpisodeStats, EvalEpisode, EvalPlan, plan_episodes
-from didrive.platform.world.config import WorldConfig
+from didrive.platform.evaluate.episode import (
+    EnvPool,
+    EpisodeStats,
+    EvalEpisode,
+    EvalPlan,
+    plan_episodes,
+)
 from didrive.platform.world.env import DrivingEnv, WorldSnapshot
 from didrive.platform.world.policies import POLICIES, DrivingPolicy, make_policy
 
@@ -152,13 +157,9 @@ def _drive_branch(env: DrivingEnv, policy: DrivingPolicy, episode: EvalEpisode,
 def evaluate_branches_in_process(policy: DrivingPolicy, label: str, plan: EvalPlan,
                                  config: BranchConfig) -> pl.DataFrame:
     """Every planned episode's branch rows for one policy, in this process."""
-    envs: dict[tuple[str, int], DrivingEnv] = {}
+    pool = EnvPool(plan.max_steps + config.horizon, plan.traffic)  # a late branch: full horizon
     rows = []
     for episode in plan_episodes(plan.seed, plan.maps, plan.densities, plan.episodes):
-        key = (episode.map, episode.vehicles)
-        if key not in envs:
-            envs[key] = DrivingEnv(WorldConfig(
-                map=episode.map, vehicles=episode.vehicles, traffic=plan.traffic,
-                max_steps=plan.max_steps + config.horizon))
-        rows += run_branched_episode(envs[key], policy, episode, config, plan.max_steps, label)
+        env = pool.get(episode.map, episode.vehicles)
+        rows += run_branched_episode(env, policy, episode, config, plan.max_steps, label)
     return pl.DataFrame(rows)
