@@ -172,9 +172,9 @@ class DrivingEnv(AbstractEnv):
         motion = self._motion(prev_speed=prev_speed, prev_heading=prev_heading)
         obs, info = self._observe(motion)
         terminated = bool(info["crashed"] or info["offroad"])
-        if info["offroad"] and not self.end_cause.recorded:
+        if info["offroad"] and not self.end_cause.recorded:  # _observe read the cause before
             self.end_cause = collisions.offroad_cause(motion.speed)
-        info.update(self.end_cause.info())
+            info.update(self.end_cause.info())
         truncated = bool(not terminated and self.episode_step >= self.world.max_steps)
         info["success"] = truncated
         self.done = terminated or truncated
