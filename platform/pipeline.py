@@ -2,10 +2,10 @@
 
 Every stage is an MLflow run, a child of one `pipeline` parent run, and every stage writes its
 files under `out/`: `dataset/`, `train/<method>/`, `eval/<method>/`, `report/`. Training jobs
-run as Ray tasks (one CPU each) so that a cluster trains methods in parallel; evaluation uses
-the evaluator actors. A stage whose output is already complete is kept, so rerunning the same
-command after an interruption continues where it stopped (`collect --resume` semantics for
-the dataset, finished checkpoints and evaluations are not redone).
+run as Ray tasks (one CPU each, or `--threads`) so that a cluster trains methods in parallel;
+evaluation uses the evaluator actors. A stage whose output is already complete is kept, so
+rerunning the same command after an interruption continues where it stopped (`collect --resume`
+semantics for the dataset, finished checkpoints and evaluations are not redone).
 
 Presets: `small` runs a few thousand updates per method and a few evaluation episodes per cell
 in minutes: enough for every table and figure to hold measured numbers, not for paper-quality
@@ -54,6 +54,9 @@ class Method:
     """Dotted acting overrides of the checkpoint's config at evaluation (`checkpoint_of`)."""
     ablation_row: str | None = None
     """The Table 3 row these evaluations are (set where acting overrides make the row)."""
+    threads: int | None = None
+    """Torch threads of this method's training, and the CPUs its Ray task asks for (None: the
+    preset's `threads`)."""
 
     @property
     def trained(self) -> bool:
@@ -86,8 +89,17 @@ class PipelinePreset:
     """Compiled training steps (TrainConfig.compile) for the methods that have them
     (`registry.COMPILABLE`); the others train eager. Worth its compile time on long runs (the
     paper preset)."""
+    threads: int = 1
+    """Torch threads of every method's training (TrainConfig.threads) where the method sets
+    none; each training task asks Ray for that many CPUs."""
 
     def __post_init__(self) -> None:
+        if self.threads < 1:
+            raise ValueError(f"preset {self.name}: threads must be >= 1, got {self.threads}")
+        for method in self.methods:
+            if method.threads is not None and method.threads < 1:
+                raise ValueError(f"preset {self.name}: {method.label}'s threads must be >= 1, "
+                                 f"got {method.threads}")
         labels = [m.label for m in self.methods]
         if len(set(labels)) != len(labels):
             raise ValueError(f"preset {self.name}: method labels repeat: {labels}")
@@ -341,7 +353,7 @@ def run_pipeline(
     device = worker_device(device, address)  # one line before anything starts
     import ray
 
-    from didrive.platform.raycluster import init_ray
+    from didrive.platform.raycluster import check_cpus_fit, init_ray
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -352,12 +364,17 @@ def run_pipeline(
     stages: dict[str, float] = {}
     params = {"preset": config.name, "methods": ",".join(m.label for m in config.methods),
               "eval.episodes": config.eval_episodes, "collect.episodes": config.collect.episodes,
-              "train.precision": config.precision, "train.compile": config.compile}
+              "train.precision": config.precision, "train.compile": config.compile,
+              "train.threads": config.threads}
     with tracked_run(tracking, "pipeline", f"pipeline-{config.name}", params,
                      {"out": str(out)}) as parent:
         child = replace(tracking, parent_run_id=parent.run_id)
-        started_ray = init_ray(address, workers)
+        most_threads = max((method_threads(m, config) for m in config.methods if m.trained),
+                           default=1)
+        # a local Ray gets the CPUs the widest training task asks for (a cluster has its own)
+        started_ray = init_ray(address, max(workers, most_threads))
         try:
+            check_cpus_fit(most_threads, "--threads")
             t0 = time.perf_counter()
             dataset = _collect(config, out / "dataset", child, workers, address, say)
             stages["collect"] = time.perf_counter() - t0
@@ -434,9 +451,39 @@ def method_train_config(
         eval_every=eval_every, eval_episodes=preset.curve_episodes, eval_vehicles=40,
         eval_max_steps=200, precision=preset.precision,
         compile=preset.compile and algorithm_module(method.algo).ALGORITHM.compilable,
-        device=device,
+        device=device, threads=method_threads(method, preset),
         **scale,
     )
+
+
+def method_threads(method: Method, preset: PipelinePreset) -> int:
+    """The torch threads (and Ray CPUs) of `method`'s training job."""
+    return preset.threads if method.threads is None else method.threads
+
+
+def with_threads(preset: PipelinePreset, spec: str) -> PipelinePreset:
+    """`preset` with `--threads SPEC`: "N" for every method, "LABEL=N" for one, or both
+    comma-separated ("1,didrive=4"); ValueError naming --threads otherwise."""
+    labels = {m.label for m in preset.methods if m.trained}
+    default, per_label = preset.threads, {}
+    for part in filter(None, (p.strip() for p in spec.split(","))):
+        label, _, count = part.rpartition("=")
+        try:
+            value = int(count)
+        except ValueError:
+            raise ValueError(f"--threads: expected N or LABEL=N, got {part!r}") from None
+        if value < 1:
+            raise ValueError(f"--threads: must be >= 1, got {part!r}")
+        if not label:
+            default = value
+        elif label not in labels:
+            raise ValueError(f"--threads: {label!r} is not a trained method of preset "
+                             f"{preset.name} ({', '.join(sorted(labels))})")
+        else:
+            per_label[label] = value
+    methods = tuple(replace(m, threads=per_label[m.label]) if m.label in per_label
+                    else m for m in preset.methods)
+    return replace(preset, threads=default, methods=methods)
 
 
 def _train_one(
@@ -467,7 +514,7 @@ def _train_all(
 
     from didrive.platform.train import CHECKPOINT_NAME
 
-    task = ray.remote(num_cpus=1, num_gpus=gpu_share(device, 1), max_retries=1)(_train_one)
+    task = ray.remote(num_gpus=gpu_share(device, 1), max_retries=1)(_train_one)
     done: dict[str, Path] = {}
     jobs: list[Job] = []
     progress: dict[str, Progress] = {}
@@ -484,8 +531,9 @@ def _train_all(
         say(f"[2/4] train {method.label} ({method.algo}, {method.steps} updates)")
 
         def submit(attempt: int, method: Method = method) -> Any:
-            return task.remote(method, str(dataset), str(out / method.label), config, tracking,
-                               attempt, fault, device)
+            return task.options(num_cpus=method_threads(method, config)).remote(
+                method, str(dataset), str(out / method.label), config, tracking, attempt, fault,
+                device)
 
         jobs.append(Job(method.label, out / method.label, submit))
         progress[method.label] = Progress(method.steps)

@@ -19,7 +19,10 @@ figure" and leaves it out of the sums, which then read "≥". Where a figure of 
 configuration stands in (an ablation row's smaller nets, eager steps for compiled ones), the
 plan names it. How the stages spread over CPUs:
 - collection: shards over `--workers` collector actors (a sweep's own dataset: 2 workers);
-- training: one CPU per method (pipeline) or trial (sweep), longest first onto the free CPUs;
+- training: `threads` CPUs per method (pipeline) or trial (sweep), the run's torch threads
+  (`TrainConfig.threads`, one by default), longest first onto the CPUs free earliest. A run at
+  more threads than a figure was measured at is priced by `ThreadScaling` (Amdahl's law fitted to
+  the measured 1- and 2-thread figures) and named an extrapolation;
 - evaluation: the pipeline evaluates its methods one after another, each method's lockstep
   groups over `--workers` evaluator actors.
 """
@@ -102,23 +105,94 @@ SWEEP_COLLECT_WORKERS = 2
 """A sweep collects its own dataset on min(2, CPUs) workers (platform/sweep.py `_dataset`)."""
 
 
-def train_key(algo: str, stage: str, batch: int, precision: str, compiled: bool) -> str:
+def train_key(algo: str, stage: str, batch: int, precision: str, compiled: bool,
+              threads: int = 1) -> str:
+    """`train/<algo>[/<stage>]/b<batch>/<precision>/<eager|compiled>[/<T>-threads]`: one
+    thread has no suffix (every figure measured before threads were has none)."""
     stage_part = f"/{stage}" if stage else ""
-    return f"train/{algo}{stage_part}/b{batch}/{precision}/{'compiled' if compiled else 'eager'}"
+    threads_part = f"/{threads}-threads" if threads > 1 else ""
+    return (f"train/{algo}{stage_part}/b{batch}/{precision}/"
+            f"{'compiled' if compiled else 'eager'}{threads_part}")
+
+
+@dataclass(frozen=True)
+class ThreadScaling:
+    """Amdahl's law for one run's torch threads: speedup(T) = 1 / ((1 − p) + p / T), with the
+    parallel share p fitted to a measured pair, p = 2 (1 − r₁ / r₂) from the 1- and 2-thread
+    rates (clipped to [0, 1]). Beyond 2 threads it is an extrapolation: the matmuls of these
+    network sizes split into fewer useful pieces than a node has cores, and memory bandwidth is
+    shared, so the real gain is likely lower."""
+
+    parallel: float
+    source: str
+
+    def speedup(self, threads: int) -> float:
+        return 1.0 / ((1.0 - self.parallel) + self.parallel / threads)
+
+
+def parallel_share(one: float, two: float) -> float:
+    """p of ThreadScaling from a 1-thread and a 2-thread rate."""
+    return min(1.0, max(0.0, 2.0 * (1.0 - one / two)))
+
+
+def thread_scaling(figures: Figures, key: str) -> ThreadScaling:
+    """The scaling of the 1-thread figure `key`: fitted to its own 2-thread figure where the
+    table has one, else the median p over every training figure measured at 1 and 2 threads,
+    else none (p = 0: no gain assumed, and said)."""
+    own = f"{key}/2-threads"
+    if own in figures:
+        return ThreadScaling(parallel_share(figures[key].per_second, figures[own].per_second),
+                             f"[{key}] and [{own}]")
+    shares = sorted(parallel_share(figures[one].per_second, figures[f"{one}/2-threads"]
+                                   .per_second)
+                    for one in figures if one.startswith("train/")
+                    and not one.endswith("-threads") and f"{one}/2-threads" in figures)
+    if not shares:
+        return ThreadScaling(0.0, "no training figure measured at 2 threads: no gain assumed")
+    middle = len(shares) // 2
+    median = shares[middle] if len(shares) % 2 else (shares[middle - 1] + shares[middle]) / 2
+    return ThreadScaling(median, f"the median of {len(shares)} figures measured at 1 and 2 "
+                         "threads")
+
+
+@dataclass(frozen=True)
+class TrainingFigure:
+    """The figure a piece of training work is priced at: `key` (None: none), times `speedup`
+    where the run has more threads than the figure was measured at."""
+
+    key: str | None
+    note: str = ""
+    speedup: float = 1.0
+
+    @property
+    def extrapolated(self) -> bool:
+        return self.speedup != 1.0 or "extrapolation" in self.note
 
 
 def training_figure(
-    figures: Figures, algo: str, stage: str, batch: int, precision: str, compiled: bool
-) -> tuple[str | None, str]:
-    """The key of the figure for this training work and a note when it is not the exact one:
-    compiled work without a compiled figure takes the eager one (slower: an upper bound)."""
-    exact = train_key(algo, stage, batch, precision, compiled)
+    figures: Figures, algo: str, stage: str, batch: int, precision: str, compiled: bool,
+    threads: int = 1,
+) -> TrainingFigure:
+    """The figure for this training work, with a note when it is not the exact one: compiled
+    work without a compiled figure takes the eager one (slower: an upper bound); a run at T > 1
+    threads without a T-thread figure takes the 1-thread one scaled by `thread_scaling`."""
+    exact = train_key(algo, stage, batch, precision, compiled, threads)
     if exact in figures:
-        return exact, ""
+        return TrainingFigure(exact)
+    if threads > 1:
+        one = training_figure(figures, algo, stage, batch, precision, compiled)
+        if one.key is None:
+            return one
+        scaling = thread_scaling(figures, one.key)
+        speedup = scaling.speedup(threads)
+        note = (f"extrapolation: {threads} threads at {speedup:.2f} x the 1-thread figure "
+                f"(Amdahl, parallel share {scaling.parallel:.2f} from {scaling.source})")
+        return TrainingFigure(one.key, "; ".join(n for n in (one.note, note) if n), speedup)
     eager = train_key(algo, stage, batch, precision, False)
     if compiled and eager in figures:
-        return eager, "no compiled figure: the eager one (compiled steps measured 4-36 % faster)"
-    return None, ""
+        return TrainingFigure(eager, "no compiled figure: the eager one (compiled steps "
+                              "measured 4-36 % faster)")
+    return TrainingFigure(None)
 
 
 # -- the plan ------------------------------------------------------------------------------------
@@ -137,32 +211,45 @@ class Work:
     cpu_seconds: float | None
     kind: str
     """"measured" (its own figure), "stand-in" (another configuration's figure, see note),
-    "lower bound" (the figure covers part of the work) or "missing"."""
+    "extrapolated" (a figure at fewer threads, scaled: see note), "lower bound" (the figure
+    covers part of the work) or "missing"."""
     note: str = ""
     wants: str = ""
     """The key of this work's own figure, what `didrive bench throughput` measures for it
     ("" where the simulator's rate is all there is to measure)."""
+    cpus: int = 1
+    """CPUs the work holds while it runs (a training run's torch threads): `cpu_seconds` is
+    its wall seconds times these."""
+
+    @property
+    def seconds(self) -> float | None:
+        """Wall seconds of the work on its CPUs."""
+        return None if self.cpu_seconds is None else self.cpu_seconds / self.cpus
 
 
 def work(figures: Figures, label: str, amount: int, unit: str, figure: str | None, *,
-         wants: str = "", kind: str = "measured", note: str = "") -> Work:
-    """A Work with its CPU seconds: amount / rate, or None without a figure."""
+         wants: str = "", kind: str = "measured", note: str = "", speedup: float = 1.0,
+         cpus: int = 1) -> Work:
+    """A Work with its CPU seconds: amount / (rate × speedup) wall seconds on `cpus` CPUs, or
+    None without a figure."""
     if figure is None or amount == 0:
         return Work(label, amount, unit, None, None, 0.0 if amount == 0 else None,
-                    "measured" if amount == 0 else "missing", note, wants)
-    rate = figures[figure].per_second
-    return Work(label, amount, unit, figure, rate, amount / rate, kind, note, wants)
+                    "measured" if amount == 0 else "missing", note, wants, cpus)
+    rate = figures[figure].per_second * speedup
+    return Work(label, amount, unit, figure, rate, amount / rate * cpus, kind, note, wants, cpus)
 
 
 @dataclass(frozen=True)
 class Job:
-    """What one CPU runs as one task: a method's or a trial's training, a method's evaluation."""
+    """What one task runs: a method's or a trial's training, a method's evaluation."""
 
     label: str
     detail: str
     work: tuple[Work, ...]
     count: int = 1
     """Identical jobs (the sweep's trials of one configuration)."""
+    threads: int = 1
+    """CPUs the task holds (a training run's torch threads)."""
 
 
 def cpu_seconds(items: Sequence[Work]) -> float:
@@ -172,11 +259,12 @@ def cpu_seconds(items: Sequence[Work]) -> float:
 
 def complete(items: Sequence[Work]) -> bool:
     """True when every piece has a figure that is not a lower bound."""
-    return all(item.kind in ("measured", "stand-in") for item in items)
+    return all(item.kind in ("measured", "stand-in", "extrapolated") for item in items)
 
 
 def job_seconds(job: Job) -> float:
-    return cpu_seconds(job.work)
+    """The job's wall seconds on its CPUs (the work that has a figure)."""
+    return sum(item.seconds or 0.0 for item in job.work)
 
 
 @dataclass(frozen=True)
@@ -276,17 +364,20 @@ def stage_updates(config: Any, steps: int) -> list[tuple[str, str, int]]:
 
 
 def update_work(figures: Figures, algo: str, config: Any, steps: int, precision: str,
-                compiled: bool, stand_in: str = "") -> list[Work]:
-    """Each training stage of one run: its updates at the figure for (algo, stage, batch)."""
+                compiled: bool, stand_in: str = "", threads: int = 1) -> list[Work]:
+    """Each training stage of one run: its updates at the figure for (algo, stage, batch,
+    threads)."""
     batch = int(config.batch_size)
-    kind = "stand-in" if stand_in else "measured"
 
     def piece(stage: str, label: str, amount: int) -> Work:
-        key, note = training_figure(figures, algo, stage, batch, precision, compiled)
-        return work(figures, label, amount, "updates", key,
-                    wants=train_key(algo, stage, batch, precision, compiled),
-                    kind=kind if key else "missing",
-                    note="; ".join(n for n in (stand_in if key else "", note) if n))
+        figure = training_figure(figures, algo, stage, batch, precision, compiled, threads)
+        kind = ("missing" if figure.key is None else "extrapolated" if figure.extrapolated
+                else "stand-in" if stand_in else "measured")
+        return work(figures, label, amount, "updates", figure.key,
+                    wants=train_key(algo, stage, batch, precision, compiled, threads),
+                    kind=kind, speedup=figure.speedup, cpus=threads,
+                    note="; ".join(n for n in (stand_in if figure.key else "", figure.note)
+                                   if n))
 
     return [piece(stage, label, amount) for stage, label, amount in stage_updates(config, steps)]
 
@@ -315,22 +406,33 @@ def periodic_evaluations(steps: int, eval_every: int) -> int:
 
 def training_job(figures: Figures, label: str, algo: str, config: Any, train: Any,
                  count: int = 1) -> Job:
-    """One training run (a TrainConfig `train` and its algorithm `config`) as work on one CPU:
-    its updates per stage and its periodic closed-loop evaluations."""
+    """One training run (a TrainConfig `train` and its algorithm `config`) as work on its
+    `train.threads` CPUs: its updates per stage and its periodic closed-loop evaluations (at
+    the 1-thread decision figure, the run's CPUs held meanwhile)."""
     from didrive.platform.train import PERIODIC_EVAL_LOCKSTEP
 
     items = update_work(figures, algo, config, train.steps, train.precision, train.compile,
-                        didrive_stand_in(algo, config))
+                        didrive_stand_in(algo, config), train.threads)
     evaluations = periodic_evaluations(train.steps, train.eval_every)
     if evaluations:
         decisions = evaluations * train.eval_episodes * train.eval_max_steps
-        items.append(decision_work(
+        periodic = decision_work(
             figures, f"periodic evaluation ({evaluations} x {train.eval_episodes} episodes x <= "
             f"{train.eval_max_steps} steps)", algo, decisions, PERIODIC_EVAL_LOCKSTEP,
-            didrive_stand_in(algo, config, acting=True)))
+            didrive_stand_in(algo, config, acting=True))
+        items.append(held_on(periodic, train.threads))
     detail = (f"{algo}, {train.steps:,} updates, batch {config.batch_size}, {train.precision}"
-              f"{', compiled' if train.compile else ''}")
-    return Job(label, detail, tuple(items), count)
+              f"{', compiled' if train.compile else ''}"
+              f"{f', {train.threads} threads' if train.threads > 1 else ''}")
+    return Job(label, detail, tuple(items), count, train.threads)
+
+
+def held_on(item: Work, cpus: int) -> Work:
+    """`item` run while its task holds `cpus` CPUs: the same wall seconds, `cpus` times the
+    CPU seconds."""
+    if cpus == item.cpus or item.cpu_seconds is None:
+        return dataclasses.replace(item, cpus=cpus)
+    return dataclasses.replace(item, cpus=cpus, cpu_seconds=item.cpu_seconds / item.cpus * cpus)
 
 
 MEASURED_DIDRIVE = {"critics": 16, "candidates": 32, "diffusion steps": 15}
@@ -603,6 +705,8 @@ class Target:
     workers: int
     """Collector / evaluator actors (`--workers`)."""
     note: str = ""
+    max_runs: int | None = None
+    """Training runs at once at most (a sweep's --max-concurrent); None: as many as fit."""
 
 
 @dataclass(frozen=True)
@@ -635,26 +739,38 @@ def collect_wall(stage: CollectStage, workers: int, per_worker: float) -> float:
                            stage.workers or workers, per_worker)
 
 
-def makespan(durations: Sequence[float], slots: int) -> float:
-    """Longest job first onto the CPU free earliest (Ray's queue of 1-CPU tasks, near enough)."""
-    free = [0.0] * max(1, min(slots, len(durations)))
-    for duration in sorted(durations, reverse=True):
-        index = free.index(min(free))
-        free[index] += duration
+def makespan(durations: Sequence[float], slots: int, widths: Sequence[int] | None = None,
+             max_runs: int | None = None) -> float:
+    """Longest job first onto the CPUs free earliest (Ray's queue of tasks, near enough): a job
+    of width w (its CPUs, at most `slots`) starts when w CPUs and, under `max_runs`, a run slot
+    are free."""
+    widths = [1] * len(durations) if widths is None else list(widths)
+    free = [0.0] * max(1, slots)
+    runs = [0.0] * max(1, min(max_runs or len(durations), len(durations) or 1))
+    for duration, width in sorted(zip(durations, widths, strict=True), key=lambda j: -j[0]):
+        cpus = sorted(range(len(free)), key=free.__getitem__)[:min(width, len(free))]
+        run = runs.index(min(runs))
+        end = max(max(free[i] for i in cpus), runs[run]) + duration
+        for i in cpus:
+            free[i] = end
+        runs[run] = end
     return max(free, default=0.0)
 
 
-def train_wall(stage: TrainStage, slots: int,
-               per_process: float | None = None) -> tuple[float, float | None]:
-    """(every run to its end, with early stopping's expected share where there is one); each
-    run slowed to `per_process` of its alone rate when two or more run at once."""
+def train_wall(stage: TrainStage, slots: int, per_process: float | None = None,
+               max_runs: int | None = None) -> tuple[float, float | None]:
+    """(every run to its end, with early stopping's expected share where there is one) on
+    `slots` CPUs, each run holding its threads' CPUs; each run slowed to `per_process` of its
+    alone rate when two or more run at once."""
     runs = sum(job.count for job in stage.jobs)
-    slowdown = per_process if per_process and min(slots, runs) > 1 else 1.0
+    widths = [min(job.threads, max(1, slots)) for job in stage.jobs for _ in range(job.count)]
+    at_once = min(runs, max_runs or runs, max(1, slots) // max(1, min(widths, default=1)))
+    slowdown = per_process if per_process and at_once > 1 else 1.0
     durations = [job_seconds(job) / slowdown for job in stage.jobs for _ in range(job.count)]
-    full = makespan(durations, slots)
+    full = makespan(durations, slots, widths, max_runs)
     if stage.early_stopping is None:
         return full, None
-    expected = sum(durations) * stage.early_stopping
+    expected = sum(d * w for d, w in zip(durations, widths, strict=True)) * stage.early_stopping
     return full, max(expected / max(1, slots), max(durations, default=0.0))
 
 
@@ -671,7 +787,8 @@ def evaluate_wall(stage: EvalStage, workers: int, per_worker: float) -> float:
 def wall_time(plan: Plan, target: Target) -> WallTime:
     collect = (collect_wall(plan.collect, target.workers, collect_efficiency(plan.figures))
                if plan.collect else 0.0)
-    train, early = train_wall(plan.train, target.cpus, train_efficiency(plan.figures))
+    train, early = train_wall(plan.train, target.cpus, train_efficiency(plan.figures),
+                              target.max_runs)
     evaluate = (evaluate_wall(plan.evaluate, target.workers,
                               eval_efficiency(plan.figures, plan.evaluate.lockstep))
                 if plan.evaluate else 0.0)
@@ -684,7 +801,7 @@ GPU_NOTE = ("its CPUs only: no GPU throughput is measured yet (scripts/gpu-check
 
 def cluster_targets(types: Sequence[NodeType], nodes: Sequence[int],
                     max_concurrent: int | None = None) -> list[Target]:
-    """N nodes of each type, `--workers` = all their CPUs; trials capped at max_concurrent."""
+    """N nodes of each type, `--workers` = all their CPUs; runs capped at max_concurrent."""
     targets = []
     for node_type in types:
         counts = sorted({*nodes, node_type.max_workers} - {0})
@@ -697,7 +814,7 @@ def cluster_targets(types: Sequence[NodeType], nodes: Sequence[int],
             gpus = f", {node_type.gpus} GPU" if node_type.gpus else ""
             targets.append(Target(f"{count} x {node_type.name} ({node_type.instance_type}, "
                                   f"{node_type.cpus} CPU{gpus})",
-                                  min(cpus, max_concurrent or cpus), cpus, note))
+                                  cpus, cpus, note, max_concurrent))
     return targets
 
 
@@ -723,8 +840,9 @@ def _work_line(item: Work) -> str:
                 + (f" (didrive bench throughput measures [{item.wants}])" if item.wants else ""))
     bound = ">= " if item.kind == "lower bound" else ""
     note = f"; {item.note}" if item.note else ""
+    held = f" on {item.cpus} CPUs" if item.cpus > 1 else ""
     return (f"{item.label}: {item.amount:,} {item.unit} / {item.per_second:g} per s "
-            f"[{item.figure}] = {bound}{hours(item.cpu_seconds)} CPU-h{note}")
+            f"[{item.figure}] = {bound}{hours(item.cpu_seconds)} CPU-h{held}{note}")
 
 
 def collect_lines(stage: CollectStage) -> list[str]:
@@ -742,7 +860,11 @@ def collect_lines(stage: CollectStage) -> list[str]:
 
 def train_lines(train: TrainStage, per_trial: bool) -> list[str]:
     unit = "trials" if per_trial else "methods"
-    lines = [f"train: {train.runs} {unit}, one CPU each: {cpu_hours(train.work)}"]
+    threads = sorted({job.threads for job in train.jobs})
+    each = ("one CPU each" if threads in ([], [1]) else
+            f"{threads[0]} CPUs each (torch threads)" if len(threads) == 1 else
+            "the CPUs of their torch threads each")
+    lines = [f"train: {train.runs} {unit}, {each}: {cpu_hours(train.work)}"]
     for job in train.jobs:
         times = f"{job.count} x " if per_trial else ""
         lines.append(f"  {times}{job.label}: {job.detail}: {cpu_hours(job.work)}"
@@ -750,9 +872,11 @@ def train_lines(train: TrainStage, per_trial: bool) -> list[str]:
         lines += [f"    {_work_line(item)}" for item in job.work]
     longest = max(train.jobs, key=job_seconds, default=None)
     if longest is not None:
-        lines.append(f"  the longest run ({longest.label}: {hours(job_seconds(longest))} CPU-h) "
-                     f"is training's wall-time floor: more than {train.runs} CPUs cannot "
-                     "shorten it")
+        cpus = sum(job.threads * job.count for job in train.jobs)
+        lines.append(f"  the longest run ({longest.label}: {hours(job_seconds(longest))} h on "
+                     f"{longest.threads} CPU{'s' if longest.threads > 1 else ''}) is training's "
+                     f"wall-time floor: more than {cpus} CPUs cannot shorten it (more threads "
+                     "per run can: --threads)")
     if train.early_stopping is not None:
         lines.append(f"  early stopping: {train.early_stopping_note}: about "
                      f"{train.early_stopping:.0%} of the above, "
@@ -773,6 +897,8 @@ def evaluate_lines(stage: EvalStage) -> list[str]:
 def figures_used(plan: Plan) -> list[str]:
     """The keys of the figures the plan's sums and wall times use."""
     used = {item.figure for item in plan.work if item.figure}
+    used |= {f"{item.figure}/2-threads" for item in plan.work if item.kind == "extrapolated"
+             and f"{item.figure}/2-threads" in plan.figures}
     if train_efficiency(plan.figures) is not None:
         used |= set(TRAIN_PAIR_KEYS)
     return sorted(used)
@@ -811,13 +937,15 @@ def render(plan: Plan, walls: Sequence[WallTime], machine: str) -> list[str]:
                   f"{evaluation} per worker (measured with 2 workers on 2 cores, "
                   f"assumed for more); {training}",
                   ("  cluster rows pass --workers = all their CPUs" if plan.kind == "pipeline"
-                   else "  cluster rows run as many trials at once as CPUs (or --max-concurrent)")
+                   else "  cluster rows run as many trials at once as their threads' CPUs "
+                   "fit (or --max-concurrent)")
                   + "; a cloud vCPU is often a hyperthread and the figures come from 2-core "
                   "hosts: expect slower",
                   "  sums marked >= leave out work without a measured figure: the wall "
                   "times leave it out too", ""]
     lines += list(plan.notes)
-    lines.append("measured throughputs used (one process, one torch thread):")
+    lines.append("measured throughputs used (one process; one torch thread unless the key "
+                 "says -threads):")
     for key in figures_used(plan):
         figure = plan.figures[key]
         note = f"; {figure.note}" if figure.note else ""
@@ -848,13 +976,16 @@ def payload(plan: Plan, walls: Sequence[WallTime]) -> dict[str, Any]:
     }
 
 
-def local_target(workers: int, slots: int | None = None) -> Target:
+def local_target(workers: int, slots: int | None = None,
+                 max_runs: int | None = None) -> Target:
     """This machine: `workers` actors and `slots` Ray CPUs for training (default: `workers`,
-    the pipeline's local Ray)."""
+    the pipeline's local Ray), at most `max_runs` runs at once (a sweep's --max-concurrent)."""
     cores = os.cpu_count() or 1
     if slots is None:
         return Target(f"this machine ({cores} cores, --workers {workers})", workers, workers)
-    return Target(f"this machine ({cores} cores, {slots} trials at once)", slots, workers)
+    at_once = f", at most {max_runs} trials at once" if max_runs else ""
+    return Target(f"this machine ({cores} cores, {slots} CPUs for trials{at_once})", slots,
+                  workers, max_runs=max_runs)
 
 
 def targets_for(cluster: Path | None, nodes: Sequence[int], local: Target,

@@ -80,3 +80,13 @@ def gpu_share(device: str, workers: int) -> float:
     """The fraction of a GPU each of `workers` workers on `device` asks Ray for, so that they
     share one GPU: 0 on the CPU."""
     return 1.0 / max(workers, 1) if device == "cuda" else 0.0
+
+
+def check_cpus_fit(cpus: int, what: str) -> None:
+    """ValueError in one line when no alive node of the Ray cluster has `cpus` CPUs, which a
+    task asking for them would wait for forever (Ray places one task on one node)."""
+    largest = max((int(node["Resources"].get("CPU", 0)) for node in ray.nodes()
+                   if node.get("Alive")), default=0)
+    if cpus > largest:
+        raise ValueError(f"{what}: asks for {cpus} CPUs in one task; the largest node of this "
+                         f"Ray cluster has {largest}")

@@ -153,12 +153,14 @@ class Sweep:
 
 
 def trial_resources(sweep: Sweep) -> dict[str, float]:
-    """What each trial asks Ray for: one CPU, and `gpus_per_trial` GPUs when it trains on
-    CUDA (Ray then shows the trial only its GPUs, as cuda:0 and up)."""
+    """What each trial asks Ray for: the CPUs of its torch threads (`train.threads`, one by
+    default), and `gpus_per_trial` GPUs when it trains on CUDA (Ray then shows the trial only
+    its GPUs, as cuda:0 and up)."""
+    cpus = int(sweep.train.get("threads", 1))
     device = str(sweep.train.get("device", "auto")).strip().lower()
     if device.startswith("cuda"):
-        return {"cpu": 1, "gpu": sweep.gpus_per_trial}
-    return {"cpu": 1}
+        return {"cpu": cpus, "gpu": sweep.gpus_per_trial}
+    return {"cpu": cpus}
 
 
 def _merge(base: dict[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
@@ -248,6 +250,10 @@ def _validate(sweep: Sweep) -> None:
                          f"{sweep.stall_timeout}")
     if not 0 < sweep.gpus_per_trial <= 8:
         raise SweepError(f"{where}: gpus_per_trial must be in (0, 8], got {sweep.gpus_per_trial}")
+    threads = sweep.train.get("threads", 1)
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise SweepError(f"{where}: train.threads must be an integer >= 1 (each trial's torch "
+                         f"threads and Ray CPUs), got {threads!r}")
     if not isinstance(sweep.train.get("compile", False), bool):
         raise SweepError(f"{where}: train.compile must be true or false, "
                          f"got {sweep.train['compile']!r}")
@@ -416,7 +422,7 @@ def run_sweep(
     import ray
     from ray import tune
 
-    from didrive.platform.raycluster import init_ray
+    from didrive.platform.raycluster import check_cpus_fit, init_ray
 
     root = (Path(out) / sweep.name).resolve()
     root.mkdir(parents=True, exist_ok=True)
@@ -438,6 +444,7 @@ def run_sweep(
     os.environ.setdefault("TUNE_DISABLE_SIGINT_HANDLER", "1")
     started_ray = init_ray(address, os.cpu_count() or 1)
     try:
+        check_cpus_fit(int(trial_resources(sweep)["cpu"]), "train.threads")
         dataset = _dataset(sweep, root)
         parent_tracking = TrackingConfig(tracking.uri, tracking.experiment)
         with sweep_parent_run(parent_tracking, sweep, state, state_path) as parent:

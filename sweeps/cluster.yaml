@@ -60,7 +60,9 @@ available_node_types:
   cpu_worker:
     min_workers: 1
     max_workers: 4
-    # 16 vCPUs = 16 one-CPU trials (or collector/evaluator actors); `worker_node` is a custom
+    # 16 vCPUs = 16 one-CPU trials (or collector/evaluator actors), or 16/T training runs of
+    # T torch threads each (`didrive pipeline --threads`, a sweep's `train.threads`: a run asks
+    # Ray for as many CPUs as it has threads, all on one node); `worker_node` is a custom
     # resource a job can ask for to pin work to these machines.
     resources: {"CPU": 16, "worker_node": 1}
     node_config:

@@ -6,8 +6,11 @@ compiled; closed-loop decisions by algorithm and lockstep, with 1 and 2 evaluato
 collection with 1 and 2 collector actors and the bare simulator. This bench measures the keys
 one plan asks for with the benches' own code (`bench train`'s `speed`, `bench collect`, `bench
 eval`), each algorithm at its default config (the paper's sizes) as the built-in figures were,
-one torch thread per process, and writes a figures file that `--plan --figures FILE` prices
-with: a user measures the node type they would rent, then plans on it.
+and writes a figures file that `--plan --figures FILE` prices with: a user measures the node
+type they would rent, then plans on it. Training figures are measured at one torch thread and,
+with `--threads 1,2` (the default), at two as well (the `/2-threads` keys): the planner fits
+its thread-scaling model (`plan.ThreadScaling`) to the pairs. Evaluation and collection run one
+thread per actor.
 """
 
 from __future__ import annotations
@@ -35,7 +38,8 @@ from didrive.platform.plan import (
 )
 
 TRAIN_KEY = re.compile(r"train/(?P<algo>[a-z_0-9]+)(?:/(?P<stage>[a-z0-9]+))?/b(?P<batch>\d+)/"
-                       r"(?P<precision>float32|bfloat16)/(?P<mode>eager|compiled)")
+                       r"(?P<precision>float32|bfloat16)/(?P<mode>eager|compiled)"
+                       r"(?:/(?P<threads>\d+)-threads)?")
 EVALUATE_KEY = re.compile(r"evaluate/(?P<algo>[a-z_0-9]+)/lockstep(?P<lockstep>\d+)/float32/"
                           r"(?P<workers>1-worker|2-workers)")
 COLLECT_KEYS = (COLLECT_KEY, COLLECT_PAIR_KEY, SIMULATOR_KEY)
@@ -65,6 +69,7 @@ class TrainingCell:
     overrides: dict[str, Any]
     prefill_support: bool = False
     note: str = ""
+    threads: int = 1
 
 
 def training_inputs(path: Path) -> tuple[Any, Any]:
@@ -107,12 +112,22 @@ def training_cell(key: str) -> TrainingCell:
         raise ValueError(f"throughput: {algo} has no training stage {stage!r} ({key})")
     overrides, prefill, note = stages[(algo, stage)]
     return TrainingCell(algo, int(match["batch"]), match["precision"],
-                        match["mode"] == "compiled", overrides, prefill, note)
+                        match["mode"] == "compiled", overrides, prefill, note,
+                        int(match["threads"] or 1))
 
 
-def wanted_keys(plans: Sequence[Plan]) -> list[str]:
-    """The figures these plans want, training first, then evaluation, then collection."""
+def with_threads(key: str, threads: int) -> str:
+    """The training key `key` at `threads` torch threads (plan.train_key's suffix)."""
+    base = re.sub(r"/\d+-threads$", "", key)
+    return f"{base}/{threads}-threads" if threads > 1 else base
+
+
+def wanted_keys(plans: Sequence[Plan], threads: Sequence[int] = (1, 2)) -> list[str]:
+    """The figures these plans want, training first (each at every count of `threads`, and at
+    the plans' own), then evaluation, then collection."""
     wanted = {item.wants for plan in plans for item in plan.work if item.wants}
+    for key in [k for k in wanted if TRAIN_KEY.fullmatch(k)]:
+        wanted |= {with_threads(key, count) for count in threads}
     for key in list(wanted):
         match = EVALUATE_KEY.fullmatch(key)
         if match is not None:  # both worker counts: the pair gives the parallel efficiency
@@ -204,17 +219,23 @@ def measure_training(keys: Sequence[str], data: Path | None, steps: int,
 def _alone(keys: Sequence[str], path: Path, steps: int, log: Callable[[str], None],
            failures: Failures) -> dict[str, Throughput]:
     """Each training key's updates/s in this process, one after another."""
+    import torch
+
     figures = {}
     transitions, spec = training_inputs(path)
     for key in keys:
         cell = training_cell(key)
+        torch.set_num_threads(cell.threads)
         try:
             rate = cell_rate(cell, transitions, spec, steps)
         except Exception as error:
             failures.record([key], error, log)
             continue
-        note = "; ".join(n for n in (cell.note, f"{steps} timed updates after 2 warm-up "
-                                     "updates, default config") if n)
+        finally:
+            torch.set_num_threads(1)
+        threads = f"{cell.threads} torch threads" if cell.threads > 1 else ""
+        note = "; ".join(n for n in (cell.note, threads, f"{steps} timed updates after 2 "
+                                     "warm-up updates, default config") if n)
         figures[key] = Throughput(round(rate, 3), "updates", SOURCE, "", "", note)
         log(f"{key}: {rate:.3g} updates/s")
     return figures
@@ -298,7 +319,8 @@ def measure_collection(max_steps: int, log: Callable[[str], None],
 def run_throughput_bench(plans: Sequence[Plan], command: str, data: Path | None = None,
                          steps: int = 10, eval_steps: int = 200,
                          collect_steps: int = 200,
-                         log: Callable[[str], None] = print) -> dict[str, Any]:
+                         log: Callable[[str], None] = print,
+                         threads: Sequence[int] = (1, 2)) -> dict[str, Any]:
     """The figures file's contents for `plans` (see the module docstring), with `failed`: the
     figures that could not be measured and why."""
     import torch
@@ -309,8 +331,10 @@ def run_throughput_bench(plans: Sequence[Plan], command: str, data: Path | None 
                         ("--collect-steps", collect_steps)):
         if value < 1:
             raise ValueError(f"{name}: must be >= 1, got {value}")
+    if not threads or any(count < 1 for count in threads):
+        raise ValueError(f"--threads: counts must be >= 1, got {list(threads)}")
     torch.set_num_threads(1)
-    keys = wanted_keys(plans)
+    keys = wanted_keys(plans, threads)
     log(f"measuring {len(keys)} figures on {machine()}: {', '.join(keys)}")
     failures = Failures()
     figures = measure_training([k for k in keys if k.startswith("train/")], data, steps, log,

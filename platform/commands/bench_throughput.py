@@ -29,7 +29,8 @@ def cmd_bench_throughput(args: argparse.Namespace) -> int:
     log = (lambda line: print(line, file=sys.stderr)) if args.json else print
     payload = run_throughput_bench(plans, command, data=Path(args.data) if args.data else None,
                                    steps=args.steps, eval_steps=args.eval_steps,
-                                   collect_steps=args.collect_steps, log=log)
+                                   collect_steps=args.collect_steps, log=log,
+                                   threads=parse_threads(args.threads))
     if out is not None:
         out.write_text(json.dumps(payload, indent=1) + "\n")
         log(f"figures: {out} ({len(payload['figures'])}); plan with them: didrive pipeline "
@@ -43,6 +44,17 @@ def cmd_bench_throughput(args: argparse.Namespace) -> int:
     return 0
 
 
+def parse_threads(text: str) -> tuple[int, ...]:
+    """'1,2' -> (1, 2); ValueError naming --threads otherwise."""
+    try:
+        counts = tuple(sorted({int(part) for part in text.split(",") if part.strip()}))
+    except ValueError:
+        raise ValueError(f"--threads: expected comma-separated integers, got {text!r}") from None
+    if not counts or counts[0] < 1:
+        raise ValueError(f"--threads: every count must be >= 1, got {text!r}")
+    return counts
+
+
 def command_line(args: argparse.Namespace) -> str:
     """The command these arguments are, as a user would type it (for the figures' record)."""
     words = ["didrive", "bench", "throughput"]
@@ -52,7 +64,7 @@ def command_line(args: argparse.Namespace) -> str:
         if value:
             words += [flag, value]
     words += ["--steps", str(args.steps), "--eval-steps", str(args.eval_steps),
-              "--collect-steps", str(args.collect_steps)]
+              "--collect-steps", str(args.collect_steps), "--threads", args.threads]
     return shlex.join(words)
 
 
@@ -73,6 +85,9 @@ def register(commands: Any, bench: Any) -> None:
     kind.add_argument("--data", help="training dataset (default: collect a small one)")
     kind.add_argument("--steps", type=int, default=10,
                       help="timed updates per training figure (after 2 warm-up updates)")
+    kind.add_argument("--threads", default="1,2",
+                      help="torch thread counts each training figure is measured at (the "
+                      "planner fits its thread scaling to the 1- and 2-thread pairs)")
     kind.add_argument("--eval-steps", type=int, default=200,
                       help="steps per evaluation episode (2 lockstep groups per figure)")
     kind.add_argument("--collect-steps", type=int, default=200,

@@ -67,6 +67,11 @@ def register(commands: Any, bench: Any) -> None:
     pipeline.add_argument("--compile", action=argparse.BooleanOptionalAction,
                           help=f"compiled training steps for {', '.join(COMPILABLE)} "
                           "(default: the preset's; on for paper)")
+    pipeline.add_argument("--threads", metavar="N|LABEL=N,...",
+                          help="torch threads of each training run, the CPUs its Ray task asks "
+                          "for: N for every method, LABEL=N for one (e.g. 1,didrive=4; default "
+                          "the preset's, 1). The plan prices them from `didrive bench "
+                          "throughput` figures, extrapolated beyond 2 threads")
     add_device_argument(pipeline, "training and learned policies' evaluation")
     add_stall_argument(pipeline)
     add_plan_arguments(pipeline)
@@ -126,7 +131,7 @@ def add_stall_argument(parser: argparse.ArgumentParser) -> None:
 
 
 def cmd_pipeline(args: argparse.Namespace) -> int:
-    from didrive.platform.pipeline import preset, run_pipeline
+    from didrive.platform.pipeline import preset, run_pipeline, with_threads
     from didrive.platform.tracking import tracking_from_args
 
     if args.json and not args.plan:
@@ -140,6 +145,8 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
         config = dataclasses.replace(config, compile=args.compile)
     if args.seed is not None:
         config = dataclasses.replace(config, seed=args.seed)
+    if args.threads is not None:
+        config = with_threads(config, args.threads)
     sized = sizings(args, config.eval_episodes)
     if args.plan:
         return plan_pipeline(config, args, sized)

@@ -74,8 +74,7 @@ def plan_sweep(sweep: Any, args: argparse.Namespace) -> int:
     if args.max_concurrent is not None and args.max_concurrent < 1:
         raise ValueError(f"--max-concurrent: must be >= 1, got {args.max_concurrent}")
     cpus = os.cpu_count() or 1
-    local = plan.local_target(min(plan.SWEEP_COLLECT_WORKERS, cpus),
-                              min(cpus, args.max_concurrent or cpus))
+    local = plan.local_target(min(plan.SWEEP_COLLECT_WORKERS, cpus), cpus, args.max_concurrent)
     targets, extra = plan.targets_for(Path(args.cluster), plan.parse_nodes(args.nodes), local,
                                       args.max_concurrent)
     figures, source = figures_table(Path(args.figures) if args.figures else None, machine())

@@ -127,7 +127,8 @@ def train_flags() -> dict[str, str | None]:
         "log_every": None,
         "checkpoint_every": None,
         "keep_checkpoints": "step checkpoints kept on disk, the newest (0: all)",
-        "threads": "torch threads (1 is fastest here)",
+        "threads": "torch threads, the CPUs the run holds (didrive bench throughput "
+                   "measures 1 and 2: docs/notes/threads.md)",
         "precision": "bfloat16: mixed-precision training (bf16 matmuls, float32 weights)",
         "compile": f"each training step one torch.compile graph ({', '.join(COMPILABLE)}; same "
                    "maths, faster updates after a first-update compile)",
