@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from didrive.platform.ablation import FULL_MODEL, ROWS
+from didrive.platform.ablation import FULL_MODEL, ROWS, row_of
 from didrive.platform.evaluate.driver import EPISODES_NAME, SUMMARY_NAME
 from didrive.platform.evaluate.metrics import (
     DEFAULT_POWER,
@@ -88,6 +88,45 @@ def display_name(key: str) -> str:
     if key.startswith("didrive[") and key.endswith("]"):
         return f"DiDrive row {key[8:-1]}"
     return key
+
+
+WORLD_POLICY_KEYS: tuple[str, ...] = ("expert", "stopped", "random", "uniform")
+"""Reference rows' table keys (world policies), after the methods in the palette."""
+
+
+def method_colour(key: str) -> str:
+    """The one colour of a table key in every figure: the paper's methods, the ablation rows
+    and the world policies each hold a fixed place in matplotlib's tab20 palette; any other
+    key takes a place drawn from its name (crc32), the same in every report."""
+    import zlib
+
+    fixed = [*METHODS, *(f"didrive[{row}]" for row in ROWS if row != FULL_MODEL),
+             *WORLD_POLICY_KEYS]
+    index = fixed.index(key) if key in fixed else zlib.crc32(key.encode()) % 20
+    return f"tab20:{index}"
+
+
+def _rgb(colour: str) -> Any:
+    """`method_colour`'s name as a matplotlib colour."""
+    import matplotlib
+
+    palette, index = colour.split(":")
+    return matplotlib.colormaps[palette](int(index))
+
+
+def run_table_key(run: Path) -> str:
+    """The table key of a training run directory, from its config.yaml (an ablation row's
+    DiDrive is `didrive[X]`); its directory name where the config does not say."""
+    path = Path(run) / "config.yaml"
+    try:
+        import yaml
+
+        facts = yaml.safe_load(path.read_text())
+        algo = str(facts["train"]["algo"])
+        row = row_of(facts["algorithm"]) if algo == "didrive" else None
+    except (OSError, KeyError, TypeError, ValueError):
+        return Path(run).name
+    return algo if row in (None, FULL_MODEL) else f"didrive[{row}]"
 
 
 def ordered_keys(rows: pl.DataFrame) -> list[str]:
@@ -561,10 +600,12 @@ def learning_curves(run_dirs: Sequence[Path], out: Path) -> Path | None:
     from didrive.platform.evaluate.metrics import bootstrap_ci
 
     by_method: dict[str, list[list[dict[str, float]]]] = {}
+    keys: dict[str, str] = {}
     for run in run_dirs:
         points = _read_curve(Path(run))
         if points:
             by_method.setdefault(Path(run).name, []).append(points)
+            keys.setdefault(Path(run).name, run_table_key(Path(run)))
     if not by_method:
         return None
     figure, axes = plt.subplots(1, 2, figsize=(11, 4))
@@ -575,11 +616,12 @@ def learning_curves(run_dirs: Sequence[Path], out: Path) -> Path | None:
         for axis, (metric, _) in zip(axes, panels, strict=True):
             values = np.array([[next(p[metric] for p in pts if p["step"] == step)
                                 for step in steps] for pts in seeds], dtype=np.float64)
-            (line,) = axis.plot(steps, np.nanmean(values, axis=0), marker="o", label=name)
+            colour = _rgb(method_colour(keys[label]))
+            axis.plot(steps, np.nanmean(values, axis=0), marker="o", label=name, color=colour)
             if len(seeds) > 1:
                 bands = [bootstrap_ci(values[:, i]) for i in range(len(steps))]
                 axis.fill_between(steps, [b[0] for b in bands], [b[1] for b in bands],
-                                  color=line.get_color(), alpha=0.2)
+                                  color=colour, alpha=0.2)
     axes[0].set(title="total reward (periodic evaluation)", xlabel="update", ylabel="return")
     axes[1].set(title="lane deviation", xlabel="update", ylabel=panels[1][1])
     axes[0].legend(fontsize=8)
@@ -612,7 +654,7 @@ def _bars(axis: Any, rows: pl.DataFrame, keys: Sequence[str], metric: str) -> No
         lows.append(mean - stats["ci_low"] if measured else 0.0)
         highs.append(stats["ci_high"] - mean if measured else 0.0)
     axis.bar(labels, heights, yerr=[lows, highs], capsize=4,
-             color=[f"C{i}" for i in range(len(keys))])
+             color=[_rgb(method_colour(key)) for key in keys])
     axis.set_title(METRIC_LABELS.get(metric, metric), fontsize=9)
     axis.tick_params(axis="x", labelrotation=30, labelsize=7)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import polars as pl
 import pytest
@@ -279,3 +280,58 @@ def test_seeds_that_disagree_are_not_a_result_however_many_pairs() -> None:
     assert "| 200 × 3 |" in iql and "**" not in iql
     reason = next(line for line in table.splitlines() if line.startswith("† IQL"))
     assert "episode return: the training seeds disagree" in reason
+
+
+def test_a_method_keeps_its_colour_in_every_figure(tmp_path: Path) -> None:
+    """IQL is drawn in one colour whichever methods stand beside it, in the bars and in the
+    learning curves (a run directory's key comes from its config, an ablation row's too)."""
+    import json
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import yaml
+
+    from didrive.platform.report import _bars, _rgb, learning_curves, method_colour, run_table_key
+
+    rows = pl.DataFrame({"table_key": ["didrive", "iql", "cql"], "success": [1.0, 0.0, 1.0],
+                         "train_seed": [0, 0, 0]})
+
+    def bar_colours(keys: tuple[str, ...]) -> dict[str, tuple[float, ...]]:
+        figure, axis = plt.subplots()
+        _bars(axis, rows, keys, "success")
+        colours = {key: tuple(patch.get_facecolor()) for key, patch in
+                   zip(keys, axis.patches, strict=True)}
+        plt.close(figure)
+        return colours
+
+    alone, beside = bar_colours(("iql",)), bar_colours(("didrive", "cql", "iql"))
+    assert alone["iql"] == beside["iql"] != beside["didrive"]
+    assert len(set(beside.values())) == 3
+    runs = []
+    for name, algo, dice in (("iql", "iql", True), ("didrive-A", "didrive", False)):
+        run = tmp_path / name
+        run.mkdir()
+        algorithm = {"dice_enabled": dice} if algo == "didrive" else {}
+        (run / "config.yaml").write_text(yaml.safe_dump({"train": {"algo": algo},
+                                                         "algorithm": algorithm}))
+        (run / "metrics.jsonl").write_text(json.dumps(
+            {"step": 10, "eval/return": 1.0, "eval/lateral_deviation": 0.1}) + "\n")
+        runs.append(run)
+    assert run_table_key(runs[1]) == "didrive[A]"
+    drawn: list[Any] = []
+    original = plt.Axes.plot
+
+    def spy(self: Any, *args: Any, **kwargs: Any) -> Any:
+        drawn.append((kwargs.get("label"), kwargs.get("color")))
+        return original(self, *args, **kwargs)
+
+    plt.Axes.plot = spy  # type: ignore[method-assign]
+    try:
+        assert learning_curves(runs, tmp_path) is not None
+    finally:
+        plt.Axes.plot = original  # type: ignore[method-assign]
+    iql = {colour for label, colour in drawn if label.startswith("IQL")}
+    assert iql == {_rgb(method_colour("iql"))}
+    assert tuple(_rgb(method_colour("iql"))) == alone["iql"]
