@@ -128,7 +128,7 @@ def train_flags() -> dict[str, str | None]:
         "checkpoint_every": None,
         "keep_checkpoints": "step checkpoints kept on disk, the newest (0: all)",
         "threads": "torch threads, the CPUs the run holds (didrive bench throughput "
-                   "measures 1 and 2: docs/notes/threads.md)",
+                   "measures 1 and 2 for a plan)",
         "precision": "bfloat16: mixed-precision training (bf16 matmuls, float32 weights)",
         "compile": f"each training step one torch.compile graph ({', '.join(COMPILABLE)}; same "
                    "maths, faster updates after a first-update compile)",
