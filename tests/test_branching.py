@@ -142,7 +142,33 @@ def _snapshot_at(env: DrivingEnv, episode, config: BranchConfig, step: int):  # 
 
 
 def test_bad_branch_settings_are_refused() -> None:
-    with pytest.raises(ValueError, match="horizon"):
+    with pytest.raises(ValueError, match="--branch-horizon"):
         BranchConfig(horizon=0)
-    with pytest.raises(ValueError, match=r"branches\.reference"):
+    with pytest.raises(ValueError, match="--branch-reference"):
         BranchConfig(reference="nobody")
+    with pytest.raises(ValueError, match="no branch points"):
+        BranchConfig(before_failure=(), random_points=0)
+
+
+def test_a_group_file_is_kept_only_with_every_point_of_its_episodes() -> None:
+    """BranchRows.complete (what a resume keeps and what an actor must answer): the runner's
+    rows are complete; a dropped point, a moved one, another reference's rows or two episodes
+    swapped are not."""
+    from didrive.platform.evaluate.branches import BranchRows
+    from didrive.platform.evaluate.episode import EnvPool
+
+    config = BranchConfig(reference="uniform", random_points=2, horizon=10)
+    kind = BranchRows(config)
+    group = tuple(plan_episodes(PLAN.seed, PLAN.maps, PLAN.densities, PLAN.episodes)[3:6])
+    pool = EnvPool(PLAN.max_steps + kind.extra_steps())
+    rows = kind.run(pool, StoppedPolicy(), group, "stopped", PLAN.max_steps)
+    assert len({r["episode_id"] for r in rows}) >= 2 and kind.complete(rows, group, PLAN.max_steps)
+    assert any(r["point"].startswith("before_failure") for r in rows)
+    assert not kind.complete(rows[1:], group, PLAN.max_steps)
+    moved = [dict(rows[0], start_step=rows[0]["start_step"] + 1), *rows[1:]]
+    assert not kind.complete(moved, group, PLAN.max_steps)
+    other = [dict(r, reference="random") for r in rows]
+    assert not kind.complete(other, group, PLAN.max_steps)
+    first = [r for r in rows if r["episode_id"] == rows[0]["episode_id"]]
+    assert not kind.complete(rows[len(first):] + first, group, PLAN.max_steps)
+    assert not kind.complete(rows, group, PLAN.max_steps + 50)  # another horizon's points

@@ -1,6 +1,9 @@
 """`didrive evaluate (--checkpoint C | --policy NAME) [--map M,…] [--vehicles …] --out DIR
-[key=value …]`: the overrides change the checkpoint's config for acting only (settings that keep
-the weights, e.g. `diffusion.sampler=ddim diffusion.sample_steps=5`, `guidance_scale=2`)."""
+[--branches [--branch-reference P] [--branch-before S,…] [--branch-random N] [--branch-horizon
+T]] [key=value …]`: the overrides change the checkpoint's config for acting only (settings that
+keep the weights, e.g. `diffusion.sampler=ddim diffusion.sample_steps=5`, `guidance_scale=2`);
+`--branches` scores the method from branch points of a reference policy's episodes
+(evaluate/branches.py), one row per point."""
 
 from __future__ import annotations
 
@@ -54,8 +57,73 @@ def register(commands: Any, bench: Any) -> None:
     evaluate.add_argument("--json", action="store_true", help="add a JSON line with the summary")
     evaluate.add_argument("overrides", nargs="*", metavar="key=value",
                           help="checkpoint config changes for acting (e.g. diffusion.sampler=ddim)")
+    _add_branch_arguments(evaluate)
     add_tracking_arguments(evaluate)
     evaluate.set_defaults(func=cmd_evaluate)
+
+
+BRANCH_FLAGS: dict[str, str] = {
+    "reference": "--branch-reference",
+    "before_failure": "--branch-before",
+    "random_points": "--branch-random",
+    "horizon": "--branch-horizon",
+}
+"""BranchConfig's fields on the command line (their defaults are BranchConfig's)."""
+
+
+def _add_branch_arguments(parser: argparse.ArgumentParser) -> None:
+    from didrive.platform.evaluate.branches import BranchConfig
+
+    default = BranchConfig()
+    before = ",".join(f"{s:g}" for s in default.before_failure)
+    group = parser.add_argument_group(
+        "branched evaluation", "--branches: a reference policy drives each planned episode; "
+        "the method drives --branch-horizon steps from the world state at each branch point "
+        "(the seconds before each failure of the reference, and random steps drawn from the "
+        "episode seed). One row per point (start_step, point); the points depend only on "
+        "--seed, the episode and these settings, so rows of methods evaluated in separate "
+        "calls pair by (episode, start_step) in `didrive report`. --lockstep is the episodes "
+        "per work group.")
+    group.add_argument("--branches", action="store_true",
+                       help="evaluate from branch points instead of whole episodes")
+    group.add_argument("--branch-reference", metavar="POLICY",
+                       help=f"world policy that drives to the points (default "
+                       f"{default.reference})")
+    group.add_argument("--branch-before", metavar="SECONDS",
+                       help=f"comma-separated seconds before each failure of the reference "
+                       f"(default {before}; 'none': no such points)")
+    group.add_argument("--branch-random", metavar="N", type=int,
+                       help=f"random points per episode (default {default.random_points})")
+    group.add_argument("--branch-horizon", metavar="STEPS", type=int,
+                       help=f"steps driven from each point (default {default.horizon})")
+
+
+def branch_kind(args: argparse.Namespace) -> Any:
+    """`driver.EPISODES`, or `BranchRows` from the --branch-* flags (ValueError naming the flag:
+    a bad value, or a --branch-* flag without --branches)."""
+    from didrive.platform.evaluate.branches import BranchConfig, BranchRows
+    from didrive.platform.evaluate.driver import EPISODES
+
+    given = {name: getattr(args, flag[2:].replace("-", "_"))
+             for name, flag in BRANCH_FLAGS.items()}
+    given = {name: value for name, value in given.items() if value is not None}
+    if not args.branches:
+        if given:
+            raise ValueError(f"{', '.join(BRANCH_FLAGS[n] for n in given)}: only with --branches")
+        return EPISODES
+    if "before_failure" in given:
+        given["before_failure"] = _seconds(given["before_failure"])
+    return BranchRows(BranchConfig(**given))
+
+
+def _seconds(text: str) -> tuple[float, ...]:
+    if text.strip().lower() == "none":
+        return ()
+    try:
+        return tuple(float(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        raise ValueError(f"--branch-before: comma-separated seconds (or 'none'), got "
+                         f"{text!r}") from None
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -90,9 +158,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         from didrive.platform.raycluster import worker_device
 
         worker_device(args.device, args.address)  # one line before any run or actor starts
+    kind = branch_kind(args)
     out = Path(args.out)
     existing = existing_mode(args)
-    check_out(out, existing, eval_plan(source, config))  # before any run or episode starts
+    check_out(out, existing, eval_plan(source, config, kind))  # before any run or episode starts
     bar = None if args.no_progress else _bar(len(maps) * len(config.densities) * args.episodes)
     from didrive.platform.tracking import (
         maybe_tracked_run,
@@ -103,8 +172,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     params = {"eval.maps": ",".join(maps), "eval.densities": args.vehicles,
               "eval.episodes": args.episodes, "eval.seed": args.seed,
               "eval.max_steps": args.max_steps, "eval.workers": args.workers,
-              "eval.lockstep": args.lockstep, "eval.traffic": args.traffic}
+              "eval.lockstep": args.lockstep, "eval.traffic": args.traffic,
+              **{f"eval.{key}": value for key, value in kind.plan().items()}}
     tags = {"method": source.label, "map": ",".join(maps), "density": args.vehicles,
+            "rows": kind.name,
             **{k: v for k, v in source.meta.items() if k != "checkpoint"},
             "checkpoint": source.meta.get("checkpoint")}
     try:
@@ -119,6 +190,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 existing=existing,
                 group_timeout=args.group_timeout,
                 device=args.device,
+                kind=kind,
                 progress=None if bar is None else lambda done, total: bar.update(done - bar.n),
             )
             if run is not None:
@@ -144,8 +216,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         for entry in result.summary
     ]
     ran, kept = result.rows.height - result.kept, f" ({result.kept} kept)" if result.kept else ""
+    what = "branch points" if args.branches else "episodes"
     lines.append(
-        f"{result.rows.height} episodes{kept}: {ran} run in {result.seconds:.1f} s "
+        f"{result.rows.height} {what}{kept}: {ran} run in {result.seconds:.1f} s "
         f"({result.episodes_per_minute:.1f}/min); results in {args.out}"
     )
     emit(lines, {"summary": result.summary, "failures": result.failures}, args.json)

@@ -11,19 +11,27 @@ across methods by (episode, start_step).
 
 The snapshots are not stored: the world and a seeded reference policy are deterministic, so
 each evaluation replays the reference to its points (one pass to find its failure, one to take
-the snapshots; `DrivingEnv.snapshot`).
+the snapshots; `DrivingEnv.snapshot`). The points are a pure function of (evaluation seed,
+episode, BranchConfig, max steps), so two methods evaluated in two separate runs branch from
+identical states; each row records the reference's state at its point (`start_progress`,
+`start_observation_sha256`) so that this can be checked from the stored rows.
+
+`BranchRows` is the Ray driver's row kind for these rows (`driver.RowKind`, `didrive evaluate
+--branches`): a work group is one or more planned episodes with all their points.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 import polars as pl
 
+from didrive.platform.evaluate.driver import episode_keys, planned_keys
 from didrive.platform.evaluate.episode import (
     EnvPool,
     EpisodeStats,
@@ -31,6 +39,7 @@ from didrive.platform.evaluate.episode import (
     EvalPlan,
     plan_episodes,
 )
+from didrive.platform.world.config import WorldConfig
 from didrive.platform.world.env import DrivingEnv, WorldSnapshot
 from didrive.platform.world.policies import POLICIES, DrivingPolicy, make_policy
 
@@ -51,14 +60,17 @@ class BranchConfig:
 
     def __post_init__(self) -> None:
         if self.horizon < 1:
-            raise ValueError(f"branches.horizon: must be >= 1, got {self.horizon}")
+            raise ValueError(f"--branch-horizon: must be >= 1, got {self.horizon}")
         if self.random_points < 0:
-            raise ValueError(f"branches.random_points: must be >= 0, got {self.random_points}")
+            raise ValueError(f"--branch-random: must be >= 0, got {self.random_points}")
         if any(not math.isfinite(s) or s <= 0 for s in self.before_failure):
-            raise ValueError(f"branches.before_failure: seconds must be > 0, got "
+            raise ValueError(f"--branch-before: seconds must be > 0, got "
                              f"{list(self.before_failure)}")
+        if not self.before_failure and self.random_points == 0:
+            raise ValueError("--branch-before, --branch-random: no branch points (no seconds "
+                             "before a failure and 0 random points)")
         if self.reference not in POLICIES:
-            raise ValueError(f"branches.reference: unknown policy {self.reference!r}; choose "
+            raise ValueError(f"--branch-reference: unknown policy {self.reference!r}; choose "
                              f"one of {sorted(POLICIES)}")
 
 
@@ -127,8 +139,18 @@ def run_branched_episode(env: DrivingEnv, policy: DrivingPolicy, episode: EvalEp
     rows = []
     for point in points:
         env.restore(snapshots[point.step])
-        rows.append(_drive_branch(env, policy, episode, point, config, method))
+        start = {"reference_steps": length, "reference_failed": failed,
+                 "start_progress": float(env.progress),
+                 "start_observation_sha256": observation_digest(env.last_observation)}
+        rows.append({**_drive_branch(env, policy, episode, point, config, method), **start})
     return rows
+
+
+def observation_digest(observation: np.ndarray) -> str:
+    """sha256 of an observation's float64 bytes: the state a branch starts from, comparable
+    across separate evaluations."""
+    return hashlib.sha256(np.ascontiguousarray(observation, dtype=np.float64).tobytes()
+                          ).hexdigest()
 
 
 def _drive_branch(env: DrivingEnv, policy: DrivingPolicy, episode: EvalEpisode,
@@ -154,12 +176,76 @@ def _drive_branch(env: DrivingEnv, policy: DrivingPolicy, episode: EvalEpisode,
     return row
 
 
+@dataclass(frozen=True)
+class BranchRows:
+    """The driver's row kind (`driver.RowKind`) for branched evaluation: every branch point of
+    each episode of a group, episode by episode (a learned policy decides one state at a time:
+    each branch reseeds it, so rows do not depend on the grouping)."""
+
+    config: BranchConfig
+    name: str = "branches"
+
+    def plan(self) -> dict[str, Any]:
+        return {f"branches.{key}": value for key, value in asdict(self.config).items()}
+
+    def extra_steps(self) -> int:
+        return self.config.horizon  # a late branch drives its full horizon
+
+    def slots(self, config: EvalPlan) -> int:
+        del config
+        return 1
+
+    def group_steps(self, config: EvalPlan) -> int:
+        """Two reference passes and every point's horizon, per episode of a full group."""
+        points = len(self.config.before_failure) + self.config.random_points
+        per_episode = 2 * config.max_steps + points * self.config.horizon
+        return min(config.lockstep, config.episodes) * per_episode
+
+    def run(self, pool: EnvPool, policy: DrivingPolicy, group: tuple[EvalEpisode, ...],
+            method: str, max_steps: int) -> list[dict[str, Any]]:
+        return [row for episode in group
+                for row in run_branched_episode(pool.get(episode.map, episode.vehicles), policy,
+                                                episode, self.config, max_steps, method)]
+
+    def complete(self, rows: list[dict[str, Any]], group: tuple[EvalEpisode, ...],
+                 max_steps: int) -> bool:
+        """Whether `rows` are every point of the group's episodes, in order: each episode's
+        rows carry the reference's length and end, from which its points follow
+        (`branch_points`). An episode without rows had no point (a reference that failed in
+        its first steps); that cannot be told from rows, and is taken as such."""
+        by_episode: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
+        for row in rows:
+            by_episode.setdefault(episode_keys(row), []).append(row)
+        planned = [planned_keys(e) for e in group]
+        order = [key for key in planned if key in by_episode]
+        if list(by_episode) != order:
+            return False  # another episode's rows, or out of order
+        for episode in group:
+            got = by_episode.get(planned_keys(episode), [])
+            if got and not self._episode_complete(got, episode, max_steps):
+                return False
+        return True
+
+    def _episode_complete(self, rows: list[dict[str, Any]], episode: EvalEpisode,
+                          max_steps: int) -> bool:
+        facts = {(r.get("reference_steps"), r.get("reference_failed"), r.get("reference"))
+                 for r in rows}
+        if len(facts) != 1:
+            return False
+        ((length, failed, reference),) = facts
+        if reference != self.config.reference or not isinstance(length, int):
+            return False
+        dt = WorldConfig(map=episode.map, vehicles=episode.vehicles).dt
+        points = branch_points(length, bool(failed), episode, self.config, max_steps, dt)
+        return ([(r.get("start_step"), r.get("point")) for r in rows]
+                == [(p.step, p.kind) for p in points])
+
+
 def evaluate_branches_in_process(policy: DrivingPolicy, label: str, plan: EvalPlan,
                                  config: BranchConfig) -> pl.DataFrame:
-    """Every planned episode's branch rows for one policy, in this process."""
-    pool = EnvPool(plan.max_steps + config.horizon, plan.traffic)  # a late branch: full horizon
-    rows = []
-    for episode in plan_episodes(plan.seed, plan.maps, plan.densities, plan.episodes):
-        env = pool.get(episode.map, episode.vehicles)
-        rows += run_branched_episode(env, policy, episode, config, plan.max_steps, label)
-    return pl.DataFrame(rows)
+    """Every planned episode's branch rows for one policy, in this process (the Ray
+    evaluation's rows, `didrive evaluate --branches`)."""
+    kind = BranchRows(config)
+    pool = EnvPool(plan.max_steps + kind.extra_steps(), plan.traffic)
+    episodes = tuple(plan_episodes(plan.seed, plan.maps, plan.densities, plan.episodes))
+    return pl.DataFrame(kind.run(pool, policy, episodes, label, plan.max_steps))

@@ -13,6 +13,10 @@ With `out`, every finished group is written at once to `out/partial/` (one Parqu
 atomically, beside the plan they belong to), so a killed evaluation loses only the groups in
 flight: `existing="resume"` checks the plan, reruns only the missing groups and writes
 `episodes.parquet` + `summary.json` exactly as an unbroken run would.
+
+What a group's rows are is its `RowKind`: `EPISODES` (one row per planned episode, the default)
+or branched evaluation's `branches.BranchRows` (one row per branch point of each episode). The
+driver, the out folder, resume and the summary are the same for every kind.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import polars as pl
 import ray
@@ -37,6 +41,7 @@ from didrive.data.shards import stale_temporaries
 from didrive.platform.evaluate.episode import (
     EnvPool,
     EvalEpisode,
+    EvalPlan,
     LearnedPolicy,
     episode_groups,
     plan_episodes,
@@ -119,6 +124,84 @@ class EvalConfig:
         if self.traffic not in TRAFFIC_MODELS:
             raise ValueError(f"--traffic: unknown model {self.traffic!r}; choose from "
                              f"{list(TRAFFIC_MODELS)}")
+
+
+Group = tuple[EvalEpisode, ...]
+Rows = list[dict[str, Any]]
+
+
+class RowKind(Protocol):
+    """What one work group's rows are: how an actor makes them, what a kept group file must
+    hold, what the stored plan records. A new kind (scenario-suite instances) is one more class
+    with these members; the driver, resume and the out folder need no change."""
+
+    name: str
+    """'episodes', 'branches', ...: the summary's `rows`."""
+
+    def plan(self) -> dict[str, Any]:
+        """The kind's settings, flat, for the plan a resume must match (nothing for episodes,
+        so plans written before kinds existed still resume)."""
+        ...
+
+    def extra_steps(self) -> int:
+        """Steps an environment must allow beyond `EvalConfig.max_steps`."""
+        ...
+
+    def slots(self, config: EvalConfig) -> int:
+        """Environments per (map, density) an actor keeps (its lockstep width)."""
+        ...
+
+    def group_steps(self, config: EvalConfig) -> int:
+        """Environment steps of a full group at worst, for its timeout."""
+        ...
+
+    def run(self, pool: EnvPool, policy: DrivingPolicy, group: Group, method: str,
+            max_steps: int) -> Rows:
+        """The group's rows, driven in this process."""
+        ...
+
+    def complete(self, rows: Rows, group: Group, max_steps: int) -> bool:
+        """Whether `rows` are all of `group`'s rows, in order (a kept file, an actor's answer)."""
+        ...
+
+
+def episode_keys(row: dict[str, Any]) -> tuple[Any, ...]:
+    return row.get("map"), row.get("vehicles"), row.get("episode_id"), row.get("seed")
+
+
+def planned_keys(episode: EvalEpisode) -> tuple[Any, ...]:
+    return episode.map, episode.vehicles, episode.episode_id, episode.seed
+
+
+@dataclass(frozen=True)
+class EpisodeRows:
+    """One row per planned episode: a learned policy drives a group in lockstep."""
+
+    name: str = "episodes"
+
+    def plan(self) -> dict[str, Any]:
+        return {}
+
+    def extra_steps(self) -> int:
+        return 0
+
+    def slots(self, config: EvalConfig) -> int:
+        return min(config.lockstep, config.episodes)
+
+    def group_steps(self, config: EvalConfig) -> int:
+        return config.max_steps * self.slots(config)
+
+    def run(self, pool: EnvPool, policy: DrivingPolicy, group: Group, method: str,
+            max_steps: int) -> Rows:
+        del max_steps  # the pool's
+        return run_group(pool, policy, group, method)
+
+    def complete(self, rows: Rows, group: Group, max_steps: int) -> bool:
+        del max_steps
+        return [episode_keys(r) for r in rows] == [planned_keys(e) for e in group]
+
+
+EPISODES = EpisodeRows()
 
 
 @dataclass(frozen=True)
@@ -240,20 +323,21 @@ class EvalWorker:
     """Runs evaluation episode groups in one process (the Ray actor class, usable without Ray)."""
 
     def __init__(self, source: PolicySource, max_steps: int, device: str = "cpu",
-                 traffic: str = "v2") -> None:
+                 traffic: str = "v2", kind: RowKind = EPISODES) -> None:
         import torch
 
         torch.set_num_threads(1)
-        self.source = source
+        self.source, self.kind, self.max_steps = source, kind, max_steps
         self.policy = source.build(device)
-        self.pool = EnvPool(max_steps, traffic)
+        self.pool = EnvPool(max_steps + kind.extra_steps(), traffic)
 
     def run(self, group: Sequence[EvalEpisode], fault: EvalFault | None = None
             ) -> list[dict[str, Any]]:
         policy: Any = self.policy
         if fault is not None and any(e.episode_id == fault.episode_id for e in group):
             policy = _FaultyPolicy(self.policy, fault)
-        rows = run_group(self.pool, policy, group, self.source.label)
+        rows = self.kind.run(self.pool, policy, tuple(group), self.source.label,
+                             self.max_steps)
         for row in rows:
             row["pid"] = os.getpid()
         return rows
@@ -287,25 +371,30 @@ class EvalResult:
     actor."""
     out: Path | None = None
     kept: int = 0
-    """Episodes taken from an earlier, interrupted sitting (`existing="resume"`), not rerun."""
+    """Rows taken from an earlier, interrupted sitting (`existing="resume"`), not rerun."""
 
     @property
     def episodes_per_minute(self) -> float:
-        """This sitting's rate: the episodes it ran over its seconds."""
+        """This sitting's rate: the rows (episodes, branch points) it ran over its seconds."""
         ran = self.rows.height - self.kept
         return ran / self.seconds * 60 if self.seconds else 0.0
 
 
 Progress = Callable[[int, int], None]
-Group = tuple[EvalEpisode, ...]
-Rows = list[dict[str, Any]]
+"""(planned episodes done, planned episodes), after each finished group."""
 
 
-def default_group_timeout(config: EvalConfig) -> float:
+def default_group_timeout(config: EvalConfig, kind: RowKind = EPISODES) -> float:
     """Seconds one group may run before its actor is presumed stuck: a floor plus a generous
-    per-step cost for every episode step of a full group."""
-    group = min(config.lockstep, config.episodes)
-    return TIMEOUT_FLOOR_S + SECONDS_PER_EPISODE_STEP * config.max_steps * group
+    per-step cost for every environment step of a full group."""
+    return TIMEOUT_FLOOR_S + SECONDS_PER_EPISODE_STEP * kind.group_steps(config)
+
+
+def plan_groups(config: EvalPlan) -> list[Group]:
+    """The evaluation's work groups: `lockstep` consecutive episodes of one (map, density)."""
+    return episode_groups(
+        plan_episodes(config.seed, config.maps, config.densities, config.episodes),
+        config.lockstep)
 
 
 def evaluate(
@@ -320,8 +409,12 @@ def evaluate(
     existing: str = "resume",
     group_timeout: float | None = None,
     device: str = "cpu",
+    kind: RowKind = EPISODES,
 ) -> EvalResult:
     """Run every planned episode on `workers` Ray actors; write Parquet + summary if `out`.
+
+    `kind` says what an episode's rows are (`EPISODES`, or `branches.BranchRows`: a row per
+    branch point); it is part of the plan.
 
     `device` (auto, cpu, cuda: `raycluster.worker_device`) is where a learned policy's
     networks run; on a GPU the actors share it (each asks Ray for 1/workers of one). It is
@@ -336,24 +429,23 @@ def evaluate(
     if workers < 1:
         raise ValueError(f"--workers: must be >= 1, got {workers}")
     actor_device = "cpu" if source.world_policy is not None else worker_device(device, address)
-    timeout = default_group_timeout(config) if group_timeout is None else group_timeout
+    timeout = default_group_timeout(config, kind) if group_timeout is None else group_timeout
     if not timeout > 0:
         raise ValueError(f"--group-timeout: must be > 0, got {group_timeout!r}")
-    plan = eval_plan(source, config)
-    groups = episode_groups(
-        plan_episodes(config.seed, config.maps, config.densities, config.episodes),
-        config.lockstep)
+    plan = eval_plan(source, config, kind)
+    groups = plan_groups(config)
     done: dict[str, Rows] = {}
     if out is not None:
         out = Path(out)
         if check_out(out, existing, plan) == "finished":
             shutil.rmtree(out / PARTIAL_DIR, ignore_errors=True)  # killed before it was removed
             return stored_result(out)
-        done = prepare_partial(out, existing, plan, groups)
+        done = prepare_partial(out, existing, plan, groups, kind, config.max_steps)
     kept = sum(len(rows) for rows in done.values())
     todo = [group for group in groups if group_name(group) not in done]
-    sink = _Sink(out, progress, done, sum(len(group) for group in groups))
-    driver = _Driver(source, config, timeout, fault, sink, actor_device)
+    sink = _Sink(out, progress, done, sum(len(group) for group in groups),
+                 sum(len(group) for group in groups if group_name(group) in done))
+    driver = _Driver(source, config, timeout, fault, sink, actor_device, kind)
     if todo:
         started_ray = init_ray(address, workers)
         try:
@@ -366,7 +458,8 @@ def evaluate(
         raise EvaluateError(f"{len(driver.failed)} episode group(s) failed: "
                             + "; ".join(f"{k}: {v}" for k, v in driver.failed.items()) + where)
     rows = [row for group in groups for row in done[group_name(group)]]
-    result = finish(source, config, rows, driver.seconds, driver.failures, out, kept=kept)
+    result = finish(source, config, rows, driver.seconds, driver.failures, out, kept=kept,
+                    kind=kind)
     if out is not None:
         shutil.rmtree(out / PARTIAL_DIR, ignore_errors=True)  # episodes.parquet now holds them
     return result
@@ -375,9 +468,11 @@ def evaluate(
 # -- the output directory: plan, partial groups, refuse / resume / overwrite ---------------------
 
 
-def eval_plan(source: PolicySource, config: EvalConfig) -> dict[str, Any]:
+def eval_plan(source: PolicySource, config: EvalConfig, kind: RowKind = EPISODES
+              ) -> dict[str, Any]:
     """What a resume must continue, flat: the policy (the checkpoint's bytes by sha256, or the
-    world policy), its label, acting overrides and ablation row, and every EvalConfig field."""
+    world policy), its label, acting overrides and ablation row, every EvalConfig field, and
+    the row kind's settings (`RowKind.plan`)."""
     checkpoint = source.checkpoint
     return {
         "method": source.label,
@@ -386,6 +481,7 @@ def eval_plan(source: PolicySource, config: EvalConfig) -> dict[str, Any]:
         "overrides": list(source.overrides),
         "ablation_row": source.meta.get("ablation_row"),
         **json.loads(json.dumps(asdict(config))),
+        **json.loads(json.dumps(kind.plan())),
     }
 
 
@@ -449,13 +545,14 @@ def stored_result(out: Path) -> EvalResult:
                       kept=rows.height)
 
 
-def prepare_partial(out: Path, existing: str, plan: dict[str, Any],
-                    groups: Sequence[Group]) -> dict[str, Rows]:
+def prepare_partial(out: Path, existing: str, plan: dict[str, Any], groups: Sequence[Group],
+                    kind: RowKind = EPISODES, max_steps: int = 0) -> dict[str, Rows]:
     """Make `out/partial/` ready for this plan and return the finished groups found there.
 
     Overwrite (or nothing to resume): the evaluation's files are deleted and the plan recorded.
     Resume: temporaries of a killed write are deleted, and a group file is kept only if it
-    holds exactly its planned episodes (map, density, id, seed) in order; any other is redone."""
+    holds exactly its group's rows (`RowKind.complete`: for episodes, its planned episodes'
+    map, density, id and seed in order); any other is redone."""
     partial = out / PARTIAL_DIR
     if existing == "overwrite" or not (partial / PLAN_NAME).is_file():
         for path in (out / EPISODES_NAME, out / SUMMARY_NAME):
@@ -472,7 +569,7 @@ def prepare_partial(out: Path, existing: str, plan: dict[str, Any],
         if not path.is_file():
             continue
         rows = _read_group(path)
-        if rows is not None and _matches(rows, group):
+        if rows is not None and kind.complete(rows, group, max_steps):
             done[group_name(group)] = rows
         else:
             path.unlink()
@@ -486,12 +583,6 @@ def _read_group(path: Path) -> Rows | None:
         return None
 
 
-def _matches(rows: Rows, group: Group) -> bool:
-    """Whether `rows` are `group`'s episodes, in the group's order."""
-    got = [(r.get("map"), r.get("vehicles"), r.get("episode_id"), r.get("seed")) for r in rows]
-    return got == [(e.map, e.vehicles, e.episode_id, e.seed) for e in group]
-
-
 def save_group(out: Path, group: Group, rows: Rows) -> None:
     """One finished group's rows, atomically: a killed driver leaves whole files or none."""
     with atomic_path(out / PARTIAL_DIR / group_name(group)) as tmp:
@@ -503,23 +594,26 @@ def save_group(out: Path, group: Group, rows: Rows) -> None:
 
 @dataclass
 class _Sink:
-    """Where finished groups go: `done` by group name, `out/partial/`, the progress callback."""
+    """Where finished groups go: `done` by group name, `out/partial/`, the progress callback
+    (counting planned episodes: a branch group's rows are known only once it ran)."""
 
     out: Path | None
     progress: Progress | None
     done: dict[str, Rows]
     total: int
+    episodes_done: int = 0
 
     def __post_init__(self) -> None:
         if self.progress is not None and self.done:
-            self.progress(sum(len(rows) for rows in self.done.values()), self.total)
+            self.progress(self.episodes_done, self.total)
 
     def add(self, group: Group, rows: Rows) -> None:
         self.done[group_name(group)] = rows
+        self.episodes_done += len(group)
         if self.out is not None:
             save_group(self.out, group, rows)
         if self.progress is not None:
-            self.progress(sum(len(rows) for rows in self.done.values()), self.total)
+            self.progress(self.episodes_done, self.total)
 
 
 @dataclass
@@ -533,9 +627,10 @@ class _Driver:
     """Keeps the actors busy with groups; every wait is bounded by `timeout` (see module doc)."""
 
     def __init__(self, source: PolicySource, config: EvalConfig, timeout: float,
-                 fault: EvalFault | None, sink: _Sink, device: str = "cpu") -> None:
+                 fault: EvalFault | None, sink: _Sink, device: str = "cpu",
+                 kind: RowKind = EPISODES) -> None:
         self.source, self.config, self.timeout, self.fault = source, config, timeout, fault
-        self.sink, self.device = sink, device
+        self.sink, self.device, self.kind = sink, device, kind
         self.workers = 0
         self.seconds = 0.0
         """From every first actor ready to the last result."""
@@ -578,9 +673,8 @@ class _Driver:
         config = self.config
         share = gpu_share(self.device, self.workers)
         actor: Any = EvaluatorActor.options(num_gpus=share).remote(
-            self.source_ref, config.max_steps, self.device, config.traffic)
-        slots = min(config.lockstep, config.episodes)
-        ref = actor.warm_up.remote(config.maps, config.densities, slots)
+            self.source_ref, config.max_steps, self.device, config.traffic, self.kind)
+        ref = actor.warm_up.remote(config.maps, config.densities, self.kind.slots(config))
         self.starting[ref] = (actor, time.perf_counter() + self.start_timeout)
 
     def fill(self) -> None:
@@ -636,8 +730,9 @@ class _Driver:
         except RayActorError as error:
             self.retry(running, f"{type(error).__name__}: {_first_line(error)}")
             return
-        if not _matches(rows, running.group):
-            raise EvaluateError(f"{describe(running.group)}: the actor returned other episodes")
+        if not self.kind.complete(rows, running.group, self.config.max_steps):
+            raise EvaluateError(f"{describe(running.group)}: the actor returned other "
+                                f"{self.kind.name}")
         self.idle.append(running.actor)
         self.sink.add(running.group, rows)
 
@@ -661,6 +756,7 @@ def finish(
     failures: list[str],
     out: Path | None,
     kept: int = 0,
+    kind: RowKind = EPISODES,
 ) -> EvalResult:
     frame = pl.DataFrame(rows).with_columns(
         pl.lit(source.meta.get("algorithm", source.label), dtype=pl.String).alias("algorithm"),
@@ -680,13 +776,14 @@ def finish(
             "source": source.meta,
             "config": {**asdict(config), "maps": list(config.maps),
                        "densities": list(config.densities)},
+            "rows": kind.name,
             "episodes": frame.height,
             "seconds": seconds,
             "episodes_per_minute": result.episodes_per_minute,
             "policy_time_share": policy_seconds / max(float(frame["episode_seconds"].sum()), 1e-9),
             "failures": failures,
             "resumed_episodes": kept,
-            "plan": eval_plan(source, config),
+            "plan": eval_plan(source, config, kind),
             "git_revision": git_revision(),
             "package_versions": package_versions(),
             "summary": summary,
