@@ -38,6 +38,7 @@ import polars as pl
 from didrive.platform.ablation import FULL_MODEL, ROWS
 from didrive.platform.evaluate.driver import EPISODES_NAME, SUMMARY_NAME
 from didrive.platform.evaluate.metrics import (
+    BRANCH_KEY,
     DEFAULT_POWER,
     MIN_EFFECTIVE_PAIRS,
     PowerSpec,
@@ -109,6 +110,9 @@ def load_results(paths: Sequence[Path]) -> pl.DataFrame:
         frames.append(pl.read_parquet(episodes).with_columns(pl.lit(str(path)).alias("source")))
     if not frames:
         raise ValueError("report: no results given")
+    if len({BRANCH_KEY in frame.columns for frame in frames}) > 1:  # they would not pair
+        raise ValueError("report: some results are branched (evaluate --branches), some whole "
+                         "episodes; report them separately")
     rows = pl.concat(frames, how="diagonal_relaxed")
     key = (
         pl.when(pl.col("algorithm") != "didrive")

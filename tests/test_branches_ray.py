@@ -204,3 +204,18 @@ def test_branch_flags_without_branches_and_bad_numbers_are_refused(tmp_path: Pat
         main([*plain, "--branches", "--branch-random", "x"])
     assert exit_info.value.code == 2
     assert "--branch-random: invalid int value: 'x'" in capsys.readouterr().err
+
+
+def test_report_refuses_branch_and_episode_results_together(stopped: Path, tmp_path: Path,
+                                                            capsys) -> None:
+    """Branch rows and whole-episode rows do not pair (and mean different things): one line."""
+    from didrive.platform.evaluate.driver import finish
+    from didrive.platform.evaluate.episode import evaluate_in_process
+
+    source = PolicySource.from_world_policy("expert")
+    rows = evaluate_in_process(source.build(), source.label, PLAN).to_dicts()
+    finish(source, PLAN, rows, 1.0, [], tmp_path / "episodes")
+    assert main(["report", str(stopped), str(tmp_path / "episodes"), "--out",
+                 str(tmp_path / "report")]) == 2
+    err = capsys.readouterr().err
+    assert "some results are branched" in err and "Traceback" not in err
