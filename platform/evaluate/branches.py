@@ -10,11 +10,12 @@ reseeded per point, and passes a point when it neither collides nor leaves the r
 across methods by (episode, start_step).
 
 The snapshots are not stored: the world and a seeded reference policy are deterministic, so
-each evaluation replays the reference to its points (one pass to find its failure, one to take
-the snapshots; `DrivingEnv.snapshot`). The points are a pure function of (evaluation seed,
-episode, BranchConfig, max steps), so two methods evaluated in two separate runs branch from
-identical states; each row records the reference's state at its point (`start_progress`,
-`start_observation_sha256`) so that this can be checked from the stored rows.
+each evaluation replays the reference to its points (`DrivingEnv.snapshot`): one pass that
+snapshots the random points (drawn from the seed, known in advance) and finds the failure, and
+where it failed a second pass to the seconds before it. The points are a pure function of
+(evaluation seed, episode, BranchConfig, max steps), so two methods evaluated in two separate
+runs branch from identical states; each row records the reference's state at its point
+(`start_progress`, `start_observation_sha256`) so that this can be checked from the stored rows.
 
 `BranchRows` is the Ray driver's row kind for these rows (`driver.RowKind`, `didrive evaluate
 --branches`): a work group is one or more planned episodes with all their points.
@@ -91,25 +92,31 @@ def branch_points(length: int, failed: bool, episode: EvalEpisode, config: Branc
             step = length - round(seconds / dt)
             if step > 0:
                 points.setdefault(step, BranchPoint(step, f"before_failure_{seconds:g}s"))
-    rng = np.random.default_rng([episode.seed, 0xB4A7C4])
-    for step in rng.integers(1, max(max_steps, 2), size=config.random_points).tolist():
+    for step in random_steps(episode, config, max_steps):
         if step < length:
-            points.setdefault(int(step), BranchPoint(int(step), "random"))
+            points.setdefault(step, BranchPoint(step, "random"))
     return [points[step] for step in sorted(points)]
+
+
+def random_steps(episode: EvalEpisode, config: BranchConfig, max_steps: int) -> list[int]:
+    """The episode's random branch steps, drawn from its seed alone (known before the reference
+    drives; those it does not reach are dropped by `branch_points`)."""
+    rng = np.random.default_rng([episode.seed, 0xB4A7C4])
+    return [int(s) for s in rng.integers(1, max(max_steps, 2), size=config.random_points)]
 
 
 def _reference_run(env: DrivingEnv, reference: DrivingPolicy, episode: EvalEpisode,
                    max_steps: int, stops: tuple[int, ...] = ()) -> tuple[int, bool,
                                                                        dict[int, WorldSnapshot]]:
-    """Drive the reference from the episode's start: (steps driven, whether its last step
-    failed, a snapshot after each of `stops` steps)."""
+    """Drive the reference from the episode's start for at most `max_steps` steps, or until it
+    fails: (steps driven, whether its last step failed, a snapshot after each of `stops`
+    steps it reached)."""
     observation, _ = env.reset(seed=episode.seed)
     reference.reset(env, episode.seed)
     snapshots: dict[int, WorldSnapshot] = {}
     failed = False
     steps = 0
-    last = max(stops, default=max_steps)
-    while steps < min(max_steps, last):
+    while steps < max_steps:
         observation, _, terminated, _, _ = env.step(reference.act(observation, env))
         steps += 1
         if steps in stops:
@@ -129,13 +136,14 @@ def run_branched_episode(env: DrivingEnv, policy: DrivingPolicy, episode: EvalEp
     horizon). A row is the evaluation row of the branch (world/collisions.py's end cause
     included) plus `start_step` and `point`; its `distance` counts from the branch.
     """
-    reference = make_policy(config.reference)
-    length, failed, _ = _reference_run(env, reference, episode, max_steps)
+    length, failed, snapshots = _reference_run(env, make_policy(config.reference), episode,
+                                               max_steps, tuple(random_steps(episode, config,
+                                                                             max_steps)))
     points = branch_points(length, failed, episode, config, max_steps, env.world.dt)
-    if not points:
-        return []
-    _, _, snapshots = _reference_run(env, make_policy(config.reference), episode, max_steps,
-                                     tuple(p.step for p in points))
+    missing = tuple(p.step for p in points if p.step not in snapshots)
+    if missing:  # the seconds before its failure: known once it failed, driven to again
+        snapshots.update(_reference_run(env, make_policy(config.reference), episode,
+                                        max(missing), missing)[2])
     rows = []
     for point in points:
         env.restore(snapshots[point.step])
