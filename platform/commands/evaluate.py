@@ -10,13 +10,16 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from didrive.platform.commands import (
     add_device_argument,
     add_existing_arguments,
     existing_mode,
 )
+
+if TYPE_CHECKING:
+    from didrive.platform.evaluate.driver import RowKind
 
 
 def register(commands: Any, bench: Any) -> None:
@@ -98,7 +101,7 @@ def _add_branch_arguments(parser: argparse.ArgumentParser) -> None:
                        help=f"steps driven from each point (default {default.horizon})")
 
 
-def branch_kind(args: argparse.Namespace) -> Any:
+def branch_kind(args: argparse.Namespace) -> RowKind:
     """`driver.EPISODES`, or `BranchRows` from the --branch-* flags (ValueError naming the flag:
     a bad value, or a --branch-* flag without --branches)."""
     from didrive.platform.evaluate.branches import BranchConfig, BranchRows

@@ -135,8 +135,10 @@ class RowKind(Protocol):
     hold, what the stored plan records. A new kind (scenario-suite instances) is one more class
     with these members; the driver, resume and the out folder need no change."""
 
-    name: str
-    """'episodes', 'branches', ...: the summary's `rows`."""
+    @property
+    def name(self) -> str:
+        """'episodes', 'branches', ...: the summary's `rows`."""
+        ...
 
     def plan(self) -> dict[str, Any]:
         """The kind's settings, flat, for the plan a resume must match (nothing for episodes,
