@@ -58,16 +58,18 @@ def cli_plan(out: Path, policy: str = "stopped", *extra: str, horizon: int = 15,
             *extra]
 
 
-@pytest.fixture(scope="module")
-def ray_address() -> Iterator[str]:
-    """One local Ray for the module; evaluate() and the in-process CLI join it."""
-    init_ray(None, 2)
-    yield ray.get_runtime_context().gcs_address
-    ray.shutdown()
+@pytest.fixture(scope="module", autouse=True)
+def local_ray() -> Iterator[None]:
+    """One local Ray for the module, which every evaluation here joins instead of starting
+    its own (an actor start is seconds on this machine; a Ray start more)."""
+    started = init_ray(None, 2)
+    yield
+    if started:
+        ray.shutdown()
 
 
 @pytest.fixture(scope="module")
-def stopped(ray_address: str, tmp_path_factory: pytest.TempPathFactory) -> Path:
+def stopped(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The plan's branches for the stopped policy, by the CLI, unbroken."""
     out = tmp_path_factory.mktemp("stopped") / "ev"
     assert main(cli_plan(out)) == 0
@@ -116,6 +118,20 @@ def test_an_interrupted_branch_evaluation_resumes_to_the_unbroken_rows(
     assert comparable(pl.read_parquet(out / EPISODES_NAME)).equals(
         comparable(pl.read_parquet(stopped / EPISODES_NAME)))
     assert result.rows.filter(pl.col("episode_id") == 0)["pid"].to_list() == first["pid"].to_list()
+
+
+def test_an_actor_killed_mid_branch_is_replaced_and_its_rows_are_the_same(
+        stopped: Path, tmp_path: Path) -> None:
+    """The actor dies (os._exit) 5 decisions into a branch of episode 1: Ray restarts it with
+    the same row kind and retries the group; the rows equal the unbroken run's."""
+    from didrive.platform.evaluate.driver import EvalFault
+
+    marker = tmp_path / "died"
+    fault = EvalFault(episode_id=1, after_steps=5, marker=str(marker))
+    result = evaluate(PolicySource.from_world_policy("stopped"), PLAN, workers=1,
+                      out=tmp_path / "ev", kind=BranchRows(BRANCHES), fault=fault)
+    assert len(marker.read_text().splitlines()) == 1
+    assert comparable(result.rows).equals(comparable(pl.read_parquet(stopped / EPISODES_NAME)))
 
 
 def test_a_resume_with_other_branch_settings_or_rows_is_refused(stopped: Path, capsys) -> None:
