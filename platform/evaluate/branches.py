@@ -204,7 +204,8 @@ class BranchRows:
         return 1
 
     def group_steps(self, config: EvalPlan) -> int:
-        """Two reference passes and every point's horizon, per episode of a full group."""
+        """At most two reference passes and every point's horizon, per episode of a full
+        group."""
         points = len(self.config.before_failure) + self.config.random_points
         per_episode = 2 * config.max_steps + points * self.config.horizon
         return min(config.lockstep, config.episodes) * per_episode
@@ -219,8 +220,8 @@ class BranchRows:
                  max_steps: int) -> bool:
         """Whether `rows` are every point of the group's episodes, in order: each episode's
         rows carry the reference's length and end, from which its points follow
-        (`branch_points`). An episode without rows had no point (a reference that failed in
-        its first steps); that cannot be told from rows, and is taken as such."""
+        (`branch_points`). An episode without rows had no point (a reference that failed
+        before its first one); that cannot be told from rows, and is taken as such."""
         by_episode: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
         for row in rows:
             by_episode.setdefault(episode_keys(row), []).append(row)
