@@ -48,13 +48,15 @@ POINT_STATE = ("map", "vehicles", "episode_id", "seed", "start_step", "point",
 
 
 def cli_plan(out: Path, policy: str = "stopped", *extra: str, horizon: int = 15,
-             branches: bool = True) -> list[str]:
-    """PLAN (and BRANCHES, unless `branches` is False) on the command line."""
+             branches: bool = True, tracked: bool = False) -> list[str]:
+    """PLAN (and BRANCHES, unless `branches` is False) on the command line, untracked unless
+    `tracked`."""
     branch = ["--branches", "--branch-reference", "uniform", "--branch-before", "1,2",
               "--branch-random", "2", "--branch-horizon", str(horizon)] if branches else []
+    tracking = [] if tracked else ["--no-tracking"]
     return ["evaluate", "--policy", policy, "--map", "town03", "--vehicles", "20",
             "--episodes", "2", "--seed", "29", "--max-steps", "60", "--lockstep", "1",
-            "--workers", "1", *branch, "--out", str(out), "--no-tracking", "--no-progress",
+            "--workers", "1", *branch, "--out", str(out), *tracking, "--no-progress",
             *extra]
 
 
@@ -152,12 +154,23 @@ def test_a_resume_with_other_branch_settings_or_rows_is_refused(stopped: Path, c
 
 
 def test_two_methods_in_two_calls_branch_from_identical_states_and_pair(
-        stopped: Path, tmp_path: Path) -> None:
+        stopped: Path, tmp_path: Path, mlflow_store: str) -> None:
     """The expert, evaluated in another call, has the stopped policy's points exactly, with the
-    reference's progress and observation digest there; the rows pair one to one."""
+    reference's progress and observation digest there; the rows pair one to one. Its MLflow
+    run records the branch settings and the rows' kind beside the evaluation's artifacts."""
+    from mlflow import MlflowClient
+
     from didrive.platform.evaluate.metrics import paired_difference
 
-    assert main(cli_plan(tmp_path / "expert", "expert")) == 0
+    assert main(cli_plan(tmp_path / "expert", "expert", "--experiment", "branches-ray",
+                         tracked=True)) == 0
+    client = MlflowClient(tracking_uri=mlflow_store)
+    (run,) = client.search_runs([client.get_experiment_by_name("branches-ray").experiment_id])
+    assert run.info.status == "FINISHED" and run.data.tags["rows"] == "branches"
+    assert run.data.params["eval.branches.horizon"] == "15"
+    assert run.data.params["eval.branches.reference"] == "uniform"
+    assert {a.path for a in client.list_artifacts(run.info.run_id, "evaluation")} >= {
+        f"evaluation/{EPISODES_NAME}", f"evaluation/{SUMMARY_NAME}"}
     expert = pl.read_parquet(tmp_path / "expert" / EPISODES_NAME)
     still = pl.read_parquet(stopped / EPISODES_NAME)
     assert expert.select(POINT_STATE).equals(still.select(POINT_STATE))
