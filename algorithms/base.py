@@ -8,6 +8,7 @@ training, evaluation and after a checkpoint round trip, and models that need phy
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -155,6 +156,11 @@ class Algorithm(Protocol):
 
     def update(self, batch: Batch) -> dict[str, float]:
         """One gradient step; returns scalar diagnostics (losses first)."""
+        ...
+
+    def heldout_losses(self, batch: Batch, generator: torch.Generator) -> dict[str, float]:
+        """The losses and diagnostics `update` would compute on `batch` now, its noise drawn
+        from `generator`; no gradient, no step, no other state touched (`AgentBase`)."""
         ...
 
     def act(self, observations: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
@@ -403,6 +409,28 @@ class AgentBase:
             optimizer.load_state_dict(state["optimizers"][name])
         self.updates = int(state["updates"])
         self.generator.set_state(state["generator"])
+
+    def training_stages(self, batch: Batch, generator: torch.Generator) -> list[Stage]:
+        """The stages of the training step on `batch` at this point of the schedule (every
+        loss term the algorithm trains now, a delayed one included), with their random inputs
+        drawn from `generator`: what `update` optimises (with the agent's own generator) and
+        `heldout_losses` evaluates."""
+        raise NotImplementedError(f"{self.name}: no training_stages")
+
+    def heldout_losses(self, batch: Batch, generator: torch.Generator) -> dict[str, float]:
+        """Each stage of `training_stages(batch, generator)` evaluated at the current weights,
+        under `torch.no_grad()` and without a step: the same loss functions `update` trains,
+        on (validation) data it does not train on. The agent's generator, weights, optimisers
+        and caches are left as they were, so training with and without this call is the same
+        bit for bit. The batch's `rows` are dropped: per-row caches (QGPO's support actions)
+        index the training rows."""
+        batch = dataclasses.replace(batch, rows=None)
+        values: dict[str, torch.Tensor] = {}
+        with torch.no_grad():
+            for stage in self.training_stages(batch, generator):
+                losses, extra = stage.loss_function(*stage.inputs)
+                values |= losses | extra
+        return scalars(values)
 
     def training_state(self) -> dict[str, Any]:
         """None beyond the state dict for most algorithms."""

@@ -277,19 +277,24 @@ class CQL(AgentBase):
             extra["lagrange_alpha"] = log_alpha_prime.detach().exp()
         return losses, extra
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def training_stages(self, batch: Batch, generator: torch.Generator) -> list[Stage]:
+        """One stage of every loss, its policy, next-policy and uniform samples' noise drawn
+        from `generator`."""
         n, (size, act_dim) = self.config.n_actions, batch.actions.shape
-        noise = torch.randn((size, n + 1, act_dim), generator=self.generator).to(self.device)
-        next_noise = torch.randn((size, n + 1, act_dim), generator=self.generator).to(self.device)
-        uniform = torch.rand((size, n, act_dim), generator=self.generator).to(self.device)
+        noise = torch.randn((size, n + 1, act_dim), generator=generator).to(self.device)
+        next_noise = torch.randn((size, n + 1, act_dim), generator=generator).to(self.device)
+        uniform = torch.rand((size, n, act_dim), generator=generator).to(self.device)
         uniform = uniform * 2.0 - 1.0
-        losses, extra = self.optimise(Stage(
+        return [Stage(
             self.losses,
             (batch, noise, next_noise, uniform),
             tuple(self.optimizers),
             targets=[(self.critic_target, self.critic)],
             tau=self.config.tau,
-        ))
+        )]
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        losses, extra = self.optimise(*self.training_stages(batch, self.generator))
         self.updates += 1
         return scalars({**losses, **extra})
 

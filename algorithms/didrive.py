@@ -389,32 +389,39 @@ class DiDrive(AgentBase):
 
     def update(self, batch: Batch) -> dict[str, float]:
         self.weights_changed()  # the steps below write the weights
-        if self.stage == 1:
-            losses, extra = self.optimise(self._behaviour_stage(batch))
-        else:
-            cfg = self.config
-            guided = repeat_rows(batch.actions, cfg.guidance_copies)
-            t, noise = self.diffusion.draw(guided, self.generator)
-            nets = self.nets
-            stages = [Stage(
-                self.dice_losses, (batch, guided, t, noise),
-                ("critic", "value", "guidance"),
-                targets=[(nets["critic_target"], nets["critic"]),
-                         (nets["value_ema"], nets["value"]),
-                         (nets["guidance_ema"], nets["guidance"])],
-                tau=(cfg.tau, 1.0 - cfg.eta, 1.0 - cfg.eta),
-                max_grad_norm=cfg.grad_clip,
-            )]
-            if cfg.stage2_behaviour:
-                stages.append(self._behaviour_stage(batch))
-            losses, extra = self.optimise(*stages)
-            self.nets["q_scale"].track(float(extra["q_tilde_abs_mean"]), cfg.eta)
-            extra["guidance_grad_norm"] = self._guidance_grad_norm(batch, guided, t, noise)
+        stages = self.training_stages(batch, self.generator)
+        losses, extra = self.optimise(*stages)
+        if self.stage == 2:
+            self.nets["q_scale"].track(float(extra["q_tilde_abs_mean"]), self.config.eta)
+            extra["guidance_grad_norm"] = self._guidance_grad_norm(*stages[0].inputs)
         self.updates += 1
         return scalars({**losses, **extra})
 
-    def _behaviour_stage(self, batch: Batch) -> Stage:
-        t, noise = self.diffusion.draw(batch.actions, self.generator)
+    def training_stages(self, batch: Batch, generator: torch.Generator) -> list[Stage]:
+        """Stage 1: the behaviour stage. Stage 2: the 3DICE stage (critics, value, guidance
+        and their targets), then the behaviour stage where `stage2_behaviour`. Their (t, ε)
+        drawn from `generator`, in that order."""
+        if self.stage == 1:
+            return [self._behaviour_stage(batch, generator)]
+        cfg = self.config
+        guided = repeat_rows(batch.actions, cfg.guidance_copies)
+        t, noise = self.diffusion.draw(guided, generator)
+        nets = self.nets
+        stages = [Stage(
+            self.dice_losses, (batch, guided, t, noise),
+            ("critic", "value", "guidance"),
+            targets=[(nets["critic_target"], nets["critic"]),
+                     (nets["value_ema"], nets["value"]),
+                     (nets["guidance_ema"], nets["guidance"])],
+            tau=(cfg.tau, 1.0 - cfg.eta, 1.0 - cfg.eta),
+            max_grad_norm=cfg.grad_clip,
+        )]
+        if cfg.stage2_behaviour:
+            stages.append(self._behaviour_stage(batch, generator))
+        return stages
+
+    def _behaviour_stage(self, batch: Batch, generator: torch.Generator) -> Stage:
+        t, noise = self.diffusion.draw(batch.actions, generator)
         return Stage(self.behaviour_losses, (batch, t, noise), ("behaviour",),
                      max_grad_norm=self.config.grad_clip)
 

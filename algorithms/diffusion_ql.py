@@ -35,6 +35,7 @@ from didrive.algorithms.diffusion import (
     repeat_rows,
 )
 from didrive.algorithms.nets import CriticEnsemble, MLPConfig, clip_grad, ema_update, frozen_copy
+from didrive.algorithms.step import Losses, Stage
 
 Selection = Literal["argmax", "softmax"]
 
@@ -116,31 +117,59 @@ class DiffusionQL(AgentBase):
     def _actor_parameters(self) -> list[torch.nn.Parameter]:
         return [p for p in self.actor.parameters() if p.requires_grad]
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def critic_losses(self, batch: Batch, generator: torch.Generator) -> Losses:
+        """The twin critics' TD loss, a' sampled from the EMA actor with `generator`."""
         cfg = self.config
         with self.autocast():
             obs = self.normalizer(batch.observations)
             next_obs = self.normalizer(batch.next_observations)
-
             with torch.no_grad():
-                next_actions = self.diffusion.sample(self.actor_ema, next_obs,
-                                                     generator=self.generator)
+                next_actions = self.diffusion.sample(self.actor_ema, next_obs, generator=generator)
                 next_q = self.critic_target(next_obs, next_actions).min(0).values
                 targets = batch.rewards + cfg.gamma * (1.0 - batch.dones) * next_q
             q_data = self.critic(obs, batch.actions)
-            loss_critic = critic_loss(q_data, targets)
+            loss = critic_loss(q_data, targets)
+        return {"critic_loss": loss}, {"q_mean": q_data.detach().mean(),
+                                       "target_q_mean": targets.mean()}
+
+    def actor_losses(self, batch: Batch, generator: torch.Generator) -> Losses:
+        """BC diffusion loss plus η times the normalised Q of a reverse chain sampled with
+        `generator` (gradients through the whole chain), against the current critics."""
+        with self.autocast():
+            obs = self.normalizer(batch.observations)
+            bc = self.diffusion.loss(self.actor, batch.actions, obs, generator).mean()
+            new_actions = self.diffusion.sample(self.actor, obs, generator=generator)
+            first = int(torch.randint(0, 2, (), generator=generator))
+            ql = q_term(self.critic(obs, new_actions), first)
+            loss = actor_loss(bc, ql, self.config.eta)
+        return {"actor_loss": loss}, {"bc_loss": bc.detach(), "q_loss": ql.detach()}
+
+    def training_stages(self, batch: Batch, generator: torch.Generator) -> list[Stage]:
+        """The critic stage, then the actor stage against the stepped critics. Their loss
+        functions draw from `generator` as they run (Diffusion-QL trains eager only), and
+        `update` steps them by hand for the gradient norms it reports; the actor's EMA every
+        `ema_every` updates is not part of a stage."""
+        cfg = self.config
+        return [
+            Stage(self.critic_losses, (batch, generator), ("critic",),
+                  targets=[(self.critic_target, self.critic)], tau=cfg.tau,
+                  max_grad_norm=cfg.grad_norm),
+            Stage(self.actor_losses, (batch, generator), ("actor",),
+                  max_grad_norm=cfg.grad_norm),
+        ]
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        cfg = self.config
+        critic_losses, critic_extra = self.critic_losses(batch, self.generator)
+        loss_critic = critic_losses["critic_loss"]
         check_finite({"critic_loss": loss_critic.detach()}, self.updates)
         self.optimizers["critic"].zero_grad(set_to_none=True)
         loss_critic.backward()
         critic_norm = clip_grad(self.critic, cfg.grad_norm)
         self.optimizers["critic"].step()
 
-        with self.autocast():
-            bc = self.diffusion.loss(self.actor, batch.actions, obs, self.generator).mean()
-            new_actions = self.diffusion.sample(self.actor, obs, generator=self.generator)
-            first = int(torch.randint(0, 2, (), generator=self.generator))
-            ql = q_term(self.critic(obs, new_actions), first)
-            loss_actor = actor_loss(bc, ql, cfg.eta)
+        actor_losses, actor_extra = self.actor_losses(batch, self.generator)
+        loss_actor = actor_losses["actor_loss"]
         check_finite({"actor_loss": loss_actor.detach()}, self.updates)
         self.optimizers["actor"].zero_grad(set_to_none=True)
         loss_actor.backward()
@@ -154,10 +183,10 @@ class DiffusionQL(AgentBase):
         return scalars({
             "critic_loss": loss_critic.detach(),
             "actor_loss": loss_actor.detach(),
-            "bc_loss": bc.detach(),
-            "q_loss": ql.detach(),
-            "q_mean": q_data.detach().mean(),
-            "target_q_mean": targets.mean(),
+            "bc_loss": actor_extra["bc_loss"],
+            "q_loss": actor_extra["q_loss"],
+            "q_mean": critic_extra["q_mean"],
+            "target_q_mean": critic_extra["target_q_mean"],
             "critic_grad_norm": critic_norm,
             "actor_grad_norm": actor_norm,
         })

@@ -170,18 +170,23 @@ class IQL(AgentBase):
             }
         return losses, {"v_mean": v.detach().mean(), "target_q_mean": target_q.mean()}
 
+    def training_stages(self, batch: Batch, generator: torch.Generator) -> list[Stage]:
+        """One stage: all three losses (IQL draws no noise, so `generator` is unused)."""
+        del generator
+        return [Stage(
+            self.losses,
+            (batch,),
+            ("critic", "value", "actor"),
+            targets=[(self.critic_target, self.critic)],
+            tau=self.config.tau,
+        )]
+
     def update(self, batch: Batch) -> dict[str, float]:
         config = self.config
         self.optimizers["actor"].param_groups[0]["lr"] = cosine_lr(
             config.actor_lr, self.updates, config.actor_lr_cosine_steps
         )
-        losses, extra = self.optimise(Stage(
-            self.losses,
-            (batch,),
-            ("critic", "value", "actor"),
-            targets=[(self.critic_target, self.critic)],
-            tau=config.tau,
-        ))
+        losses, extra = self.optimise(*self.training_stages(batch, self.generator))
         self.updates += 1
         return scalars({**losses, **extra})
 

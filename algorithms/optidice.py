@@ -253,13 +253,16 @@ class OptiDICE(AgentBase):
             "entropy_coeff": coeff.detach(),
         }
 
-    def update(self, batch: Batch) -> dict[str, float]:
-        noise = torch.randn(batch.actions.shape, generator=self.generator).to(self.device)
+    def training_stages(self, batch: Batch, generator: torch.Generator) -> list[Stage]:
+        """One stage: the DICE losses, with the policy's from `warmup_updates` on (before, they
+        are diagnostics); the policy's noise from `generator`."""
+        noise = torch.randn(batch.actions.shape, generator=generator).to(self.device)
         if self.updates >= self.config.warmup_updates:
-            stage = Stage(self.all_losses, (batch, noise), ("value", "e", "actor"))
-        else:
-            stage = Stage(self.dice_losses, (batch, noise), ("value", "e"))
-        losses, extra = self.optimise(stage)
+            return [Stage(self.all_losses, (batch, noise), ("value", "e", "actor"))]
+        return [Stage(self.dice_losses, (batch, noise), ("value", "e"))]
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        losses, extra = self.optimise(*self.training_stages(batch, self.generator))
         self.updates += 1
         return scalars({**losses, **extra})
 

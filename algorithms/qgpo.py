@@ -44,7 +44,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from didrive.algorithms.base import AgentBase, Batch, Spec, adam, check_finite, scalars
+from didrive.algorithms.base import AgentBase, Batch, Spec, adam, scalars
 from didrive.algorithms.diffusion import (
     Diffusion,
     DiffusionConfig,
@@ -54,8 +54,9 @@ from didrive.algorithms.diffusion import (
     MLPDenoiserConfig,
     repeat_rows,
 )
-from didrive.algorithms.nets import CriticEnsemble, MLPConfig, ema_update, frozen_copy
+from didrive.algorithms.nets import CriticEnsemble, MLPConfig, frozen_copy
 from didrive.algorithms.replay import Transitions
+from didrive.algorithms.step import Losses, Stage
 
 
 @dataclass(frozen=True)
@@ -135,6 +136,12 @@ def contrastive_energy_loss(
     """CEP: −E_s Σ_k softmax_k(β Q(s, a_k)) log softmax_k f(s, a_k,t, t); both (B, K)."""
     labels = F.softmax(beta * q_support, dim=1)
     return -(labels * F.log_softmax(energies, dim=1)).sum(1).mean()
+
+
+def _merged(step: Losses) -> dict[str, torch.Tensor]:
+    """A stage's losses and diagnostics in one dict, losses first."""
+    losses, extra = step
+    return losses | extra
 
 
 class SupportCache:
@@ -229,10 +236,14 @@ class QGPO(AgentBase):
         return behavior, q, critics
 
     @torch.no_grad()
-    def support(self, observations: torch.Tensor) -> torch.Tensor:
-        """K behaviour samples per state, (N, obs) raw -> (N·K, act), rows grouped by state."""
+    def support(
+        self, observations: torch.Tensor, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """K behaviour samples per state, (N, obs) raw -> (N·K, act), rows grouped by state,
+        drawn from `generator` (the agent's when None)."""
         context = repeat_rows(self.behavior.encode(observations), self.config.support_actions)
-        return self.diffusion.sample(self.behavior, context, generator=self.generator)
+        return self.diffusion.sample(self.behavior, context,
+                                     generator=self.generator if generator is None else generator)
 
     def _caching(self, batch: Batch) -> bool:
         """Support comes from the cache once the behaviour model is frozen (and rows are known)."""
@@ -241,7 +252,7 @@ class QGPO(AgentBase):
         return cfg.cache_support and frozen and batch.rows is not None
 
     def _cached_support(
-        self, batch: Batch, live: torch.Tensor
+        self, batch: Batch, live: torch.Tensor, generator: torch.Generator
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Support at s for every row and at s' for the `live` rows, drawing uncached rows."""
         assert batch.rows is not None
@@ -249,14 +260,15 @@ class QGPO(AgentBase):
         new_rows, positions = cache.missing(batch.rows)
         if len(new_rows):
             self._draw_support(new_rows, batch.observations[positions],
-                               batch.next_observations[positions])
+                               batch.next_observations[positions], generator)
         at_s = cache.lookup(batch.rows, 0).to(self.device)
         return at_s, cache.lookup(batch.rows[live.cpu()], 1).to(self.device)
 
     def _draw_support(
-        self, rows: torch.Tensor, observations: torch.Tensor, next_observations: torch.Tensor
+        self, rows: torch.Tensor, observations: torch.Tensor, next_observations: torch.Tensor,
+        generator: torch.Generator | None = None,
     ) -> None:
-        drawn = self.support(torch.cat([observations, next_observations]))
+        drawn = self.support(torch.cat([observations, next_observations]), generator)
         self.support_cache.store(rows, *drawn.chunk(2))
 
     @torch.no_grad()
@@ -277,69 +289,100 @@ class QGPO(AgentBase):
                 drawn += len(new_rows)
         return drawn
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def behavior_losses(self, batch: Batch, t: torch.Tensor, noise: torch.Tensor) -> Losses:
+        """The behaviour model's ε-matching loss at the drawn steps and noise (`Diffusion.draw`)."""
+        with self.autocast():
+            context = self.behavior.encode(batch.observations)
+            loss = self.diffusion.loss_with(self.behavior, batch.actions, context, t, noise)
+        return {"behavior_loss": loss.mean()}, {}
+
+    def critic_losses(
+        self, batch: Batch, live: torch.Tensor, support_next: torch.Tensor
+    ) -> Losses:
+        """Q's TD loss towards the in-support soft value of the support at s' (`live`: the
+        non-terminal rows, the only ones whose targets use it)."""
         cfg, k = self.config, self.config.support_actions
+        with self.autocast():
+            with torch.no_grad():
+                next_obs = self.normalizer(batch.next_observations[live])
+                q_next = self.critic_target.forward_repeated(next_obs, support_next)
+                q_next = q_next.min(0).values.view(-1, k)
+                q_beta = cfg.beta if cfg.q_beta is None else cfg.q_beta
+                next_value = torch.zeros_like(batch.rewards)
+                next_value[live] = support_value(q_next, q_beta)
+                targets = batch.rewards + cfg.gamma * (1.0 - batch.dones) * next_value
+            q_data = self.critic(self.normalizer(batch.observations), batch.actions)
+            loss = critic_loss(q_data, targets)
+        return {"critic_loss": loss}, {"q_mean": q_data.detach().mean()}
+
+    def energy_losses(
+        self, batch: Batch, support_s: torch.Tensor, q_support: torch.Tensor, t: torch.Tensor,
+        noise: torch.Tensor,
+    ) -> Losses:
+        """CEP on the support at s, noised at one step t per state, labelled by the target Q."""
+        cfg, k, size = self.config, self.config.support_actions, batch.size
+        with self.autocast():
+            t_rep = repeat_rows(t.to(self.device), k)
+            noisy = (
+                self.diffusion.sqrt_alpha_bars[t_rep, None] * support_s
+                + self.diffusion.sqrt_one_minus_alpha_bars[t_rep, None] * noise
+            )
+            obs = repeat_rows(self.normalizer(batch.observations), k)
+            energies = self.energy(obs, noisy, t_rep).view(size, k)
+            loss = contrastive_energy_loss(energies, q_support, cfg.beta)
+        return {"energy_loss": loss}, {"support_q_std": q_support.std(1).mean()}
+
+    def training_stages(self, batch: Batch, generator: torch.Generator) -> list[Stage]:
+        """The stages due now (`_due`): behaviour, then Q and the energy on support drawn from
+        `generator` (`update` draws that support after stepping the behaviour model)."""
         behavior_due, q_due, energy_due = self._due()
-        out: dict[str, torch.Tensor | float] = {}
-        if behavior_due:
-            with self.autocast():
-                context = self.behavior.encode(batch.observations)
-                loss_b = self.diffusion.loss(self.behavior, batch.actions, context, self.generator)
-                loss_b = loss_b.mean()
-            check_finite({"behavior_loss": loss_b.detach()}, self.updates)
-            self.optimizers["behavior"].zero_grad(set_to_none=True)
-            loss_b.backward()
-            self.optimizers["behavior"].step()
-            out["behavior_loss"] = loss_b.detach()
+        stages = [self._behavior_stage(batch, generator)] if behavior_due else []
         if q_due or energy_due:
-            with self.autocast():
-                size = batch.size
-                obs = self.normalizer(batch.observations)
-                # s' support only where it is used: for Q targets, and of non-terminal rows.
-                live = (batch.dones < 1.0).nonzero().squeeze(1) if q_due else batch.dones[:0].long()
-                next_obs = batch.next_observations[live]
-                if self._caching(batch):
-                    support_s, support_next = self._cached_support(batch, live)
-                else:
-                    support = self.support(torch.cat([batch.observations, next_obs]))
-                    support_s, support_next = support.split([size * k, live.numel() * k])
-                with torch.no_grad():
-                    q_support = self.critic_target.forward_repeated(obs, support_s)
-                    q_support = q_support.min(0).values.view(size, k)
+            stages += self._critic_stages(batch, generator, q_due, energy_due)
+        return stages
+
+    def _behavior_stage(self, batch: Batch, generator: torch.Generator) -> Stage:
+        t, noise = self.diffusion.draw(batch.actions, generator)
+        return Stage(self.behavior_losses, (batch, t, noise), ("behavior",))
+
+    def _critic_stages(
+        self, batch: Batch, generator: torch.Generator, q_due: bool, energy_due: bool
+    ) -> list[Stage]:
+        """Q's and the energy's stages with their support (cached or drawn from `generator`),
+        the energy's labels from the target Q before Q's step, and the energy's (t, ε)."""
+        cfg, k, size = self.config, self.config.support_actions, batch.size
+        with self.autocast():
+            # s' support only where it is used: for Q targets, and of non-terminal rows.
+            live = (batch.dones < 1.0).nonzero().squeeze(1) if q_due else batch.dones[:0].long()
+            if self._caching(batch):
+                support_s, support_next = self._cached_support(batch, live, generator)
+            else:
+                support = self.support(
+                    torch.cat([batch.observations, batch.next_observations[live]]), generator)
+                support_s, support_next = support.split([size * k, live.numel() * k])
+            with torch.no_grad():
+                q_support = self.critic_target.forward_repeated(
+                    self.normalizer(batch.observations), support_s)
+                q_support = q_support.min(0).values.view(size, k)
+        stages = []
         if q_due:
-            with self.autocast():
-                with torch.no_grad():
-                    q_next = self.critic_target.forward_repeated(self.normalizer(next_obs),
-                                                                 support_next)
-                    q_next = q_next.min(0).values.view(-1, k)
-                    q_beta = cfg.beta if cfg.q_beta is None else cfg.q_beta
-                    next_value = torch.zeros_like(batch.rewards)
-                    next_value[live] = support_value(q_next, q_beta)
-                    targets = batch.rewards + cfg.gamma * (1.0 - batch.dones) * next_value
-                q_data = self.critic(obs, batch.actions)
-                loss_q = critic_loss(q_data, targets)
-            check_finite({"critic_loss": loss_q.detach()}, self.updates)
-            self.optimizers["critic"].zero_grad(set_to_none=True)
-            loss_q.backward()
-            self.optimizers["critic"].step()
-            ema_update(self.critic_target, self.critic, 1.0 - cfg.tau)
-            out.update(critic_loss=loss_q.detach(), q_mean=q_data.detach().mean())
+            stages.append(Stage(self.critic_losses, (batch, live, support_next), ("critic",),
+                                targets=[(self.critic_target, self.critic)], tau=cfg.tau))
         if energy_due:
-            with self.autocast():
-                t = torch.randint(0, self.diffusion.steps, (size,), generator=self.generator)
-                t_rep = repeat_rows(t.to(self.device), k)
-                noise = torch.randn(support_s.shape, generator=self.generator).to(self.device)
-                noisy = (
-                    self.diffusion.sqrt_alpha_bars[t_rep, None] * support_s
-                    + self.diffusion.sqrt_one_minus_alpha_bars[t_rep, None] * noise
-                )
-                energies = self.energy(repeat_rows(obs, k), noisy, t_rep).view(size, k)
-                loss_f = contrastive_energy_loss(energies, q_support, cfg.beta)
-            check_finite({"energy_loss": loss_f.detach()}, self.updates)
-            self.optimizers["energy"].zero_grad(set_to_none=True)
-            loss_f.backward()
-            self.optimizers["energy"].step()
-            out.update(energy_loss=loss_f.detach(), support_q_std=q_support.std(1).mean())
+            t = torch.randint(0, self.diffusion.steps, (size,), generator=generator)
+            noise = torch.randn(support_s.shape, generator=generator).to(self.device)
+            stages.append(Stage(self.energy_losses, (batch, support_s, q_support, t, noise),
+                                ("energy",)))
+        return stages
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        behavior_due, q_due, energy_due = self._due()
+        out: dict[str, torch.Tensor] = {}
+        if behavior_due:
+            out |= _merged(self.optimise(self._behavior_stage(batch, self.generator)))
+        if q_due or energy_due:  # on support from the behaviour model just stepped
+            for stage in self._critic_stages(batch, self.generator, q_due, energy_due):
+                out |= _merged(self.optimise(stage))
         self.updates += 1
         return scalars(out)
 

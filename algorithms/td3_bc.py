@@ -133,19 +133,25 @@ class TD3BC(AgentBase):
             loss, lmbda = actor_loss(q_pi, policy_actions, batch.actions, self.config.alpha)
         return {"actor_loss": loss}, {"lambda": lmbda}
 
-    def update(self, batch: Batch) -> dict[str, float]:
-        config = self.config
-        noise = torch.randn(batch.actions.shape, generator=self.generator).to(self.device)
-        stages = [Stage(self.critic_losses, (batch, noise), ("critic",))]
-        if (self.updates + 1) % config.policy_delay == 0:  # delayed actor and target updates
-            stages.append(Stage(
+    def training_stages(self, batch: Batch, generator: torch.Generator) -> list[Stage]:
+        """The critic stage (its smoothing noise ε from `generator`), then the actor and
+        target stage, which `update` runs every `policy_delay` updates only."""
+        noise = torch.randn(batch.actions.shape, generator=generator).to(self.device)
+        return [
+            Stage(self.critic_losses, (batch, noise), ("critic",)),
+            Stage(
                 self.actor_losses,
                 (batch,),
                 ("actor",),
                 targets=[(self.critic_target, self.critic), (self.actor_target, self.actor)],
-                tau=config.tau,
-            ))
-        losses, extra = self.optimise(*stages)
+                tau=self.config.tau,
+            ),
+        ]
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        critic, actor = self.training_stages(batch, self.generator)
+        delayed = (self.updates + 1) % self.config.policy_delay == 0  # actor and targets
+        losses, extra = self.optimise(*((critic, actor) if delayed else (critic,)))
         self.updates += 1
         return scalars({**losses, **extra})
 

@@ -103,11 +103,14 @@ class OfflineDataset:
     def validation_mask(self) -> np.ndarray:
         return ~self.train_mask
 
+    def episodes_in(self, split: Split) -> np.ndarray:
+        """Per episode (index order): True for the episodes of one split."""
+        in_train = self.train_mask[self.episodes[EPISODE_START]]
+        return in_train if split == "train" else ~in_train
+
     def split_episode_ids(self, split: Split) -> np.ndarray:
         """Sorted episode ids of one split."""
-        starts = self.episodes[EPISODE_START]
-        in_train = self.train_mask[starts]
-        return self.episodes["episode_id"][in_train if split == "train" else ~in_train]
+        return self.episodes["episode_id"][self.episodes_in(split)]
 
     def rows(self, split: Split) -> np.ndarray:
         """Row indices of one split (for sampling minibatches)."""

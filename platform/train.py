@@ -7,7 +7,8 @@ gradient steps and writes, under `out/`:
 - `config.yaml`: the resolved training and algorithm configs, the seed, git revision, dataset
   fingerprint and package versions;
 - `metrics.jsonl`: one JSON line per `log_every` updates (the window's mean of every scalar the
-  algorithm returns, plus `step` and `updates_per_s`);
+  algorithm returns, plus `step` and `updates_per_s`, and every `eval_loss_every` updates the
+  same losses on held-out validation transitions as `heldout/<name>`);
 - `checkpoints/step_<N>.pt` every `checkpoint_every` updates and `checkpoint.pt` at the end.
 
 A NaN/inf loss stops training with `NonFiniteLossError`; the checkpoints already written (the
@@ -19,6 +20,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
@@ -30,6 +32,7 @@ import yaml
 
 from didrive.algorithms.base import (
     Algorithm,
+    Batch,
     NonFiniteLossError,
     Spec,
     check_optimizer,
@@ -47,16 +50,18 @@ from didrive.algorithms.registry import (
 from didrive.algorithms.replay import Transitions
 from didrive.data.atomic import write_text_atomic
 from didrive.data.layout import layout_table
-from didrive.data.loader import OfflineDataset, load_dataset
+from didrive.data.loader import OfflineDataset, Split, load_dataset
 from didrive.data.schema import EPISODE_START
 from didrive.platform.provenance import dataset_fingerprint, git_revision, package_versions
 
 CHECKPOINT_NAME = "checkpoint.pt"
 METRICS_NAME = "metrics.jsonl"
 EXISTING_MODES = ("refuse", "resume", "overwrite")
-RESUME_FREE = ("progress", "existing", "out", "data", "keep_checkpoints", "device")
+RESUME_FREE = ("progress", "existing", "out", "data", "keep_checkpoints", "device",
+               "eval_loss_every", "eval_loss_samples")
 """TrainConfig fields a resume may change: they change nothing that is computed (the data
-itself is compared by its fingerprint; another device changes floating-point rounding only)."""
+itself is compared by its fingerprint; another device changes floating-point rounding only;
+held-out losses are measured beside training and change no weight)."""
 
 
 class RunDirError(ValueError):
@@ -124,6 +129,16 @@ class TrainConfig:
     eval_vehicles: int = 40
     eval_max_steps: int = 1000
     eval_seed: int = 0
+    eval_loss_every: int = 100
+    """Held-out losses every N updates (0: never): the losses and diagnostics the algorithm
+    trains (`Algorithm.heldout_losses`), on validation transitions it never trains on, as
+    `heldout/<name>` in the metrics line (and so in MLflow) at or after each multiple of N, and
+    in the last line. Without gradients or steps, with a generator of their own: training is
+    the same bit for bit with them on or off."""
+    eval_loss_samples: int = 1024
+    """Validation transitions the held-out losses are computed on, drawn once (the same ones,
+    and the same noise, at every evaluation), in minibatches of the algorithm's batch size
+    (rounded up to whole minibatches)."""
     existing: str = "refuse"
     """When `out` already holds a run: "refuse" (one line, nothing touched), "resume" (continue
     from its latest step checkpoint exactly as if never stopped) or "overwrite" (its files
@@ -138,7 +153,7 @@ class TrainConfig:
         if self.algo not in ALGORITHM_NAMES:
             names = ", ".join(ALGORITHM_NAMES)
             raise ValueError(f"--algo: unknown algorithm {self.algo!r}; choose one of {names}")
-        for name in ("steps", "log_every", "checkpoint_every", "threads"):
+        for name in ("steps", "log_every", "checkpoint_every", "threads", "eval_loss_samples"):
             value = getattr(self, name)
             if value < 1:
                 raise ValueError(f"{name.replace('_', '-')}: must be >= 1, got {value}")
@@ -149,6 +164,9 @@ class TrainConfig:
             raise ValueError(f"compile: {self.algo}'s update has no compiled form (these have "
                              f"one: {', '.join(COMPILABLE)}); train it without --compile")
         check_reward_scale(self.reward_scale)
+        if self.eval_loss_every < 0:
+            raise ValueError(f"eval-loss-every: must be >= 0 (0: no held-out losses), got "
+                             f"{self.eval_loss_every}")
         if self.eval_every < 0 or self.eval_every % self.log_every:
             raise ValueError(
                 f"eval-every: must be 0 or a multiple of log-every ({self.log_every}), "
@@ -189,8 +207,7 @@ def resolve_reward_scale(setting: float | str, dataset: OfflineDataset) -> float
     check_reward_scale(setting)
     if not isinstance(setting, str):
         return float(setting)
-    starts = dataset.episodes[EPISODE_START]
-    in_train = dataset.train_mask[starts]
+    in_train = dataset.episodes_in("train")
     returns = dataset.episodes["episode_return"][in_train]
     spread = float(returns.max() - returns.min()) if len(returns) else 0.0
     if not spread > 0:
@@ -208,13 +225,12 @@ def next_state_rows(dataset: OfflineDataset, rows: np.ndarray) -> np.ndarray:
     return np.where(last, -1 - episode, rows + 1)
 
 
-def training_data(dataset: OfflineDataset, reward_scale: float) -> tuple[Transitions, Spec]:
-    """Transitions of the training split and the Spec with its normalisation statistics."""
-    rows = dataset.rows("train")
-    if len(rows) == 0:
-        raise ValueError(f"{dataset.source}: the training split is empty")
-    starts = dataset.episodes[EPISODE_START][dataset.train_mask[dataset.episodes[EPISODE_START]]]
-    transitions = Transitions.from_state_table(
+def split_transitions(dataset: OfflineDataset, split: Split, reward_scale: float) -> Transitions:
+    """Transitions of one split (non-empty), its episode starts as initial states, rewards
+    times `reward_scale`."""
+    rows = dataset.rows(split)
+    starts = dataset.episodes[EPISODE_START][dataset.episodes_in(split)]
+    return Transitions.from_state_table(
         dataset.observations,  # in place: the only copy of the observations in the process
         dataset.final_observations,
         rows,
@@ -225,6 +241,13 @@ def training_data(dataset: OfflineDataset, reward_scale: float) -> tuple[Transit
         initial_rows=starts,
         reward_scale=reward_scale,
     )
+
+
+def training_data(dataset: OfflineDataset, reward_scale: float) -> tuple[Transitions, Spec]:
+    """Transitions of the training split and the Spec with its normalisation statistics."""
+    if len(dataset.rows("train")) == 0:
+        raise ValueError(f"{dataset.source}: the training split is empty")
+    transitions = split_transitions(dataset, "train", reward_scale)
     norm = dataset.normalization
     spec = Spec(
         obs_dim=dataset.observations.shape[1],
@@ -292,6 +315,8 @@ def train(
         hooks = [periodic_evaluation(config), *hooks]
     if hasattr(algorithm, "training_diagnostics"):
         hooks = [probe_diagnostics(transitions, config.seed), *hooks]
+    if config.eval_loss_every:
+        hooks = [*heldout_hooks(config, dataset, reward_scale, batch_size, device), *hooks]
     with open(out / METRICS_NAME, "a" if start else "w") as metrics_file:
         try:
             for step in range(start + 1, config.steps + 1):
@@ -363,6 +388,61 @@ def probe_diagnostics(transitions: Transitions, seed: int) -> Hook:
         return out
 
     return hook
+
+
+HELDOUT_PREFIX = "heldout/"
+
+
+def heldout_batches(
+    validation: Transitions, samples: int, batch_size: int, seed: int
+) -> list[Batch]:
+    """The validation minibatches of the held-out losses: ceil(samples / batch_size) of
+    `batch_size` transitions, drawn once from a generator of their own (the training
+    sampler's stream is unchanged)."""
+    generator = torch.Generator().manual_seed(seed + 3)
+    return [validation.sample(batch_size, generator) for _ in range(-(-samples // batch_size))]
+
+
+def heldout_due(step: int, config: TrainConfig) -> bool:
+    """Whether the metrics line of `step` carries held-out losses: a multiple of
+    `eval_loss_every` falls among the updates since the log step before it, or it is the last
+    line. A function of the step alone, so a resumed run evaluates where an uninterrupted one
+    does."""
+    every = config.eval_loss_every
+    previous = (step - 1) // config.log_every * config.log_every
+    return bool(every) and (step // every > previous // every or step == config.steps)
+
+
+def heldout_hooks(
+    config: TrainConfig, dataset: OfflineDataset, reward_scale: float, batch_size: int,
+    device: torch.device,
+) -> list[Hook]:
+    """The hook logging `heldout/<name>`: the mean over `heldout_batches` of the algorithm's
+    `heldout_losses`, their noise from a generator seeded afresh at every evaluation (the
+    same draws each time, so a curve moves with the weights only). No hook, and one warning,
+    where the dataset has no validation episodes (`validation_fraction`)."""
+    if len(dataset.rows("validation")) == 0:
+        warnings.warn(
+            f"eval-loss-every: no held-out losses: {dataset.source} has no validation episodes "
+            f"at validation_fraction={config.validation_fraction} (too few episodes per "
+            "behaviour policy); raise it, or pass --eval-loss-every 0", stacklevel=2)
+        return []
+    validation = split_transitions(dataset, "validation", reward_scale)
+    batches = [batch.to(device) for batch in heldout_batches(
+        validation, config.eval_loss_samples, batch_size, config.seed)]
+
+    def hook(step: int, algorithm: Algorithm, line: dict[str, float]) -> dict[str, float] | None:
+        del line
+        if not heldout_due(step, config):
+            return None
+        generator = torch.Generator().manual_seed(config.seed + 4)
+        totals: dict[str, float] = {}
+        for batch in batches:
+            for name, value in algorithm.heldout_losses(batch, generator).items():
+                totals[name] = totals.get(name, 0.0) + value
+        return {HELDOUT_PREFIX + name: total / len(batches) for name, total in totals.items()}
+
+    return [hook]
 
 
 PERIODIC_EVAL_LOCKSTEP = 4

@@ -140,6 +140,8 @@ def train_flags() -> dict[str, str | None]:
         "eval_vehicles": None,
         "eval_max_steps": None,
         "eval_seed": None,
+        "eval_loss_every": "held-out (validation) losses every N updates, heldout/* (0: never)",
+        "eval_loss_samples": "validation transitions of the held-out losses",
     }
 
 
