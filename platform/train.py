@@ -7,8 +7,9 @@ gradient steps and writes, under `out/`:
 - `config.yaml`: the resolved training and algorithm configs, the seed, git revision, dataset
   fingerprint and package versions;
 - `metrics.jsonl`: one JSON line per `log_every` updates (the window's mean of every scalar the
-  algorithm returns, plus `step` and `updates_per_s`, and every `eval_loss_every` updates the
-  same losses on held-out validation transitions as `heldout/<name>`);
+  algorithm returns, over the updates that returned it, plus `step` and `updates_per_s`, and
+  every `eval_loss_every` updates the same losses on validation transitions as
+  `heldout/<name>`);
 - `checkpoints/step_<N>.pt` every `checkpoint_every` updates and `checkpoint.pt` at the end.
 
 A NaN/inf loss stops training with `NonFiniteLossError`; the checkpoints already written (the
@@ -309,6 +310,7 @@ def train(
     result = TrainResult(out=out, steps=start, checkpoint=None)
     started = time.perf_counter()
     window: dict[str, float] = {}
+    reported: dict[str, int] = {}  # updates in the window that returned each metric
     window_start = started
     progress = _progress(config, start)
     if config.eval_every:  # first, so that later hooks (MLflow, Tune) see the eval/* metrics
@@ -323,17 +325,21 @@ def train(
                 metrics = algorithm.update(transitions.sample(batch_size, sampler))
                 for name, value in metrics.items():
                     window[name] = window.get(name, 0.0) + value
+                    reported[name] = reported.get(name, 0) + 1
                 if step % config.log_every == 0 or step == config.steps:
                     count = step - max(start, (step - 1) // config.log_every * config.log_every)
                     now = time.perf_counter()
-                    line = {name: total / count for name, total in window.items()}
+                    # each over the updates that reported it (TD3-BC's delayed actor_loss: every
+                    # other one; a stage's losses: its updates in a window across the change)
+                    line = {name: total / reported[name] for name, total in window.items()}
                     line["updates_per_s"] = count / max(now - window_start, 1e-9)
                     for hook in hooks:
                         line.update(hook(step, algorithm, line) or {})
                     metrics_file.write(json.dumps({"step": step, **_finite(line)}) + "\n")
                     metrics_file.flush()
                     result.final_metrics = line
-                    window, window_start = {}, time.perf_counter()  # evaluation time excluded
+                    window, reported = {}, {}
+                    window_start = time.perf_counter()  # evaluation time excluded
                 if step % config.checkpoint_every == 0 and step != config.steps:
                     require_finite_weights(algorithm, step)
                     save_checkpoint(out / "checkpoints" / f"step_{step}.pt", algorithm, step,

@@ -224,3 +224,22 @@ def test_validation_batches_hold_validation_transitions_only(driving_dataset: Pa
         assert isinstance(batch, Batch)
         matches = (batch.observations[:, None, :] == train_states[None]).all(-1).any(-1)
         assert not bool(matches.any())
+
+
+def test_a_delayed_loss_is_averaged_over_the_updates_that_report_it(
+    driving_dataset: Path, tmp_path: Path
+) -> None:
+    """TD3-BC reports actor_loss every other update: a window of two holds one, and its line
+    shows that one value (not half of it), as the held-out actor_loss beside it is read."""
+    lines = {}
+    for log_every in (1, 2):
+        out = tmp_path / f"log{log_every}"
+        train(TrainConfig(algo="td3_bc", data=str(driving_dataset), out=str(out), steps=4,
+                          log_every=log_every, eval_loss_every=0, progress=False),
+              make_config("td3_bc", {"batch_size": 32}))
+        lines[log_every] = {line["step"]: line for line in _lines(out)}
+    assert "actor_loss" not in lines[1][1]
+    for step in (2, 4):
+        assert lines[2][step]["actor_loss"] == lines[1][step]["actor_loss"]
+        critic = (lines[1][step - 1]["critic_loss"] + lines[1][step]["critic_loss"]) / 2
+        assert lines[2][step]["critic_loss"] == pytest.approx(critic, rel=1e-12)
