@@ -102,9 +102,10 @@ def _counting_support(agent: QGPO) -> list[int]:
     calls: list[int] = []
     draw = agent.support
 
-    def counted(observations: torch.Tensor) -> torch.Tensor:
+    def counted(observations: torch.Tensor, generator: torch.Generator | None = None
+                ) -> torch.Tensor:
         calls.append(len(observations))
-        return draw(observations)
+        return draw(observations, generator)
 
     agent.support = counted  # type: ignore[method-assign]
     return calls
