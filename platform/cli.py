@@ -183,6 +183,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "bench_device",
     "bench_throughput",
     "bench_allocator",
+    "bench_suite",
 )
 """Modules of didrive.platform.commands whose register(commands, bench) adds subcommands."""
 

@@ -22,7 +22,7 @@ from highway_env.utils import wrap_to_pi
 from highway_env.vehicle.kinematics import Vehicle
 
 from didrive.data.layout import OBS_DIM, ROUTE_WAYPOINTS
-from didrive.platform.world import collisions, maps, traffic
+from didrive.platform.world import collisions, maps, scenarios, traffic
 from didrive.platform.world.config import WorldConfig
 from didrive.platform.world.fast_road import FastRoad, FastRoadNetwork
 from didrive.platform.world.lidar import ego_lidar, ego_lidar_reference
@@ -112,6 +112,12 @@ class DrivingEnv(AbstractEnv):
         self.end_cause = collisions.EndCause()
         """What ended the episode (collisions.NONE while it runs or when it ran to the end)."""
         self.front_vehicle = FrontVehicle(gap=0.0, closing_speed=0.0)
+        self.scenario: scenarios.ScenarioSpec | None = None
+        """The staged scenario of this episode (reset(options={"scenario": spec})), or None."""
+        self.scenario_cleared = False
+        """Whether the ego has passed the staged scenario's clear point (latched)."""
+        self.max_episode_steps = self.world.max_steps
+        """This episode's horizon: the world's, or the staged scenario's."""
         # AbstractEnv.__init__ calls reset(), which builds the scene: ego, route and route lane
         # exist from here on.
         super().__init__(config=self._highway_config(), render_mode=render_mode)
@@ -138,9 +144,15 @@ class DrivingEnv(AbstractEnv):
     def reset(
         self, *, seed: int | None = None, options: dict | None = None
     ) -> tuple[np.ndarray, dict]:
-        gym.Env.reset(self, seed=seed)
-        if options:
-            raise ValueError(f"options: not supported, got {sorted(options)}")
+        """A new episode: a random scene drawn from `seed`, or the staged scenario
+        `options={"scenario": spec}` (a scenarios.ScenarioSpec for this env's map; its own seed
+        draws the background traffic and route beyond the fixed part, so `seed` must be None,
+        and its horizon replaces WorldConfig.max_steps for the episode)."""
+        scenario = self._scenario_option(seed, options)
+        gym.Env.reset(self, seed=seed if scenario is None else scenario.seed)
+        self.scenario = scenario
+        self.scenario_cleared = False
+        self.max_episode_steps = self.world.max_steps if scenario is None else scenario.horizon
         self.time = self.steps = 0
         self.episode_step = 0
         self.done = False
@@ -150,8 +162,38 @@ class DrivingEnv(AbstractEnv):
         self._progress = 0.0
         self._step_progress = 0.0
         obs, info = self._observe(self._motion(prev_speed=self.ego.speed, prev_heading=None))
+        self._mark_scenario(info)
         self.last_observation = obs
         return obs, info
+
+    def _scenario_option(self, seed: int | None, options: dict | None
+                         ) -> scenarios.ScenarioSpec | None:
+        if not options:
+            return None
+        unknown = sorted(set(options) - {"scenario"})
+        if unknown:
+            raise ValueError(f"options: unknown key(s) {unknown}; the only option is 'scenario'")
+        spec = options["scenario"]
+        if not isinstance(spec, scenarios.ScenarioSpec):
+            raise ValueError(f"options['scenario']: expected a ScenarioSpec, got "
+                             f"{type(spec).__name__}")
+        if spec.map != self.world.map:
+            raise ValueError(f"options['scenario']: a {spec.map} scenario, this env's map is "
+                             f"{self.world.map}")
+        if seed is not None:
+            raise ValueError("seed: a staged scenario carries its own seed (ScenarioSpec.seed); "
+                             f"pass seed=None, got {seed}")
+        scenarios.validate_on_network(spec, self.network)
+        return spec
+
+    def _mark_scenario(self, info: dict) -> None:
+        """Latch whether the ego passed the scenario's clear point; report it in `info`."""
+        if self.scenario is None:
+            return
+        if not self.scenario_cleared:
+            self.scenario_cleared = scenarios.passed_clear_point(
+                self.scenario, self.network, self.ego.position, self.ego.lane_index)
+        info["scenario_cleared"] = self.scenario_cleared
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
         action = validate_action(action)
@@ -175,8 +217,9 @@ class DrivingEnv(AbstractEnv):
         if info["offroad"] and not self.end_cause.recorded:  # _observe read the cause before
             self.end_cause = collisions.offroad_cause(motion.speed)
             info.update(self.end_cause.info())
-        truncated = bool(not terminated and self.episode_step >= self.world.max_steps)
+        truncated = bool(not terminated and self.episode_step >= self.max_episode_steps)
         info["success"] = truncated
+        self._mark_scenario(info)
         self.done = terminated or truncated
         self.last_observation = obs
         return obs, info["reward"], terminated, truncated, info
@@ -230,6 +273,9 @@ class DrivingEnv(AbstractEnv):
             record_history=False,
             neighbour_vehicles_connected_lanes=True,
         )
+        if self.scenario is not None:
+            self._stage(self.scenario)
+            return
         start_lane, longitudinal = maps.start_pose(self.network, self.np_random)
         lane = self.network.get_lane(start_lane)
         speed = float(self.np_random.uniform(0.5, 0.9) * self.world.reward.v_des)
@@ -247,6 +293,27 @@ class DrivingEnv(AbstractEnv):
             keep_clear=[(self.ego.position.copy(), EGO_CLEARANCE)],
             vehicle_cls=traffic.VEHICLE_CLASSES[self.world.traffic],
         )
+
+    def _stage(self, spec: scenarios.ScenarioSpec) -> None:
+        """The scenario's scene: the ego on its fixed route, the staged vehicles, then the
+        background traffic (clear of the ego and of the conflict point) drawn from the seed."""
+        start = spec.route[0]
+        lane = self.network.get_lane(start)
+        self.ego = EgoVehicle(self.road, lane.position(spec.ego_position, 0.0),
+                              lane.heading_at(spec.ego_position), spec.ego_speed)
+        self.road.vehicles.append(self.ego)
+        self.controlled_vehicles = [self.ego]
+        route = maps.plan_route(self.network, start, self.np_random, ROUTE_PLAN_LENGTH,
+                                fixed=spec.route[1:])
+        self.route = RouteTracker(self.network, route)
+        for staged in spec.vehicles:
+            self.road.vehicles.append(scenarios.staged_vehicle(self.road, staged))
+        keep_clear = [(self.ego.position.copy(), EGO_CLEARANCE),
+                      (scenarios.conflict_position(spec, self.network), spec.background_clearance)]
+        traffic.populate_traffic(
+            self.road, spec.background, self.np_random, keep_clear=keep_clear,
+            vehicle_cls=traffic.VEHICLE_CLASSES[self.world.traffic],
+            target_speeds=spec.background_speeds)
 
     def _keep_route(self) -> None:
         """Follow the ego along its route; replan from wherever it is when it leaves the route."""
@@ -388,7 +455,8 @@ class DrivingEnv(AbstractEnv):
 _BRANCHED_STATE: tuple[str, ...] = (
     "road", "ego", "controlled_vehicles", "route", "route_lane", "time", "steps",
     "episode_step", "done", "_prev_action", "_progress", "_step_progress", "end_cause",
-    "front_vehicle", "_np_random", "last_observation",
+    "front_vehicle", "_np_random", "last_observation", "scenario", "scenario_cleared",
+    "max_episode_steps",
 )
 """DrivingEnv attributes that change while an episode runs (copied together, so that the road's
 generator stays the env's and the ego stays one of the road's vehicles)."""

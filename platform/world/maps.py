@@ -361,17 +361,38 @@ def route_length(network: RoadNetwork, route: Sequence[LaneIndex]) -> float:
     return float(sum(network.get_lane(index).length for index in route))
 
 
+def validate_route(network: RoadNetwork, route: Sequence[LaneIndex]) -> list[LaneIndex]:
+    """`route` as lane indices, checked: every lane exists and every road continues the one
+    before it (its start node is the previous road's end node); ValueError naming the step."""
+    checked: list[LaneIndex] = []
+    for step, index in enumerate(route):
+        start, end, lane_id = index
+        lanes = network.graph.get(start, {}).get(end)
+        if lanes is None or not 0 <= int(lane_id) < len(lanes):
+            raise ValueError(f"route[{step}]: no lane {tuple(index)} on this map")
+        if checked and checked[-1][1] != start:
+            raise ValueError(f"route[{step}]: road {start}->{end} does not continue "
+                             f"{checked[-1][0]}->{checked[-1][1]}")
+        checked.append((start, end, int(lane_id)))
+    return checked
+
+
 def plan_route(
-    network: RoadNetwork, start: LaneIndex, np_random: Rng, min_length: float
+    network: RoadNetwork,
+    start: LaneIndex,
+    np_random: Rng,
+    min_length: float,
+    fixed: Sequence[LaneIndex] = (),
 ) -> list[LaneIndex]:
     """A random route from `start` of at least `min_length` metres, choosing uniformly at forks.
 
-    The lane id is kept across a join whenever that lane continues (it always does on these
-    maps); otherwise the first continuing lane is taken, so every step of the route is drivable.
+    The route follows `fixed` (lanes that continue `start`, see validate_route) first, then
+    chooses at random. The lane id is kept across a join whenever that lane continues (it always
+    does on these maps); otherwise the first continuing lane is taken, so every step of the
+    route is drivable.
     """
-    start = (start[0], start[1], int(start[2]))
-    route = [start]
-    length = network.get_lane(start).length
+    route = validate_route(network, [start, *fixed])
+    length = route_length(network, route)
     while length < min_length:
         options = successors(network, route[-1])
         if not options:
@@ -489,4 +510,5 @@ __all__ = [
     "route_length",
     "start_pose",
     "successors",
+    "validate_route",
 ]

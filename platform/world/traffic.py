@@ -368,6 +368,64 @@ VEHICLE_CLASSES: dict[str, type[TownVehicle]] = {"v1": V1TownVehicle, "v2": Town
 """The background vehicle of each WorldConfig.traffic model."""
 
 
+@dataclass(frozen=True)
+class Script:
+    """What a staged vehicle of a scenario does besides driving IDM (scenarios.StagedVehicle).
+
+    Braking: in each window (brake_at, resume_at) of `brakes` [s after the start] it decelerates
+    at least at `brake_decel` [m/s^2] down to a standstill and holds there; outside them it
+    drives IDM. A vehicle standing still from the start has speed 0 and a window from 0.
+    Cut-in: once its centre is `cut_in_gap` metres ahead of the ego's along their common road,
+    it changes into lane `cut_in_lane` of that road and takes `cut_in_speed` as its target speed.
+    """
+
+    brakes: tuple[tuple[float, float], ...] = ()
+    brake_decel: float = 5.0
+    cut_in_lane: int | None = None
+    cut_in_gap: float = 0.0
+    cut_in_speed: float = 0.0
+
+
+class ScriptedVehicle(TownVehicle):
+    """A v2 background vehicle that keeps its lane and follows its Script on its own clock."""
+
+    def __init__(self, road: Road, position: Vector, heading: float, speed: float,
+                 target_lane_index: LaneIndex, target_speed: float, route: Route,
+                 script: Script) -> None:
+        super().__init__(road, position, heading, speed, target_lane_index, target_speed, route,
+                         enable_lane_change=False)
+        self.script = script
+        self.clock = 0.0
+        """Seconds since the scenario started (advanced in `step`)."""
+        self.cut_in_done = False
+
+    def act(self, action: dict | str | None = None) -> None:
+        if self.crashed:
+            return
+        if self.script.cut_in_lane is not None and not self.cut_in_done:
+            self._maybe_cut_in()
+        super().act()
+        if any(start <= self.clock < end for start, end in self.script.brakes):
+            self.action["acceleration"] = min(self.action["acceleration"],
+                                              -self.script.brake_decel)
+
+    def _maybe_cut_in(self) -> None:
+        ego = next((v for v in self.road.vehicles if not isinstance(v, TownVehicle)), None)
+        if ego is None or tuple(ego.lane_index[:2]) != tuple(self.lane_index[:2]):
+            return
+        lane = scalar_lane(self.lane)
+        lead = lane.local(*self.position.tolist())[0] - lane.local(*ego.position.tolist())[0]
+        if lead >= self.script.cut_in_gap:
+            self.target_lane_index = (self.lane_index[0], self.lane_index[1],
+                                      self.script.cut_in_lane)
+            self.target_speed = self.script.cut_in_speed
+            self.cut_in_done = True
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        self.clock += dt
+
+
 # -- scalar helpers ------------------------------------------------------------------------------
 
 _PI = math.pi
@@ -647,8 +705,12 @@ def populate_traffic(
     np_random: Rng,
     keep_clear: Sequence[tuple[np.ndarray, float]] = (),
     vehicle_cls: type[TownVehicle] = TownVehicle,
+    target_speeds: tuple[float, float] = TownVehicle.TARGET_SPEED_RANGE,
 ) -> list[TownVehicle]:
     """Place `count` TownVehicles at random over the map, append them to the road, return them.
+
+    Target speeds are uniform in `target_speeds` [m/s] (a staged scenario widens the range to get
+    closing traffic; the default is the world's).
 
     Start slots every CANDIDATE_STEP metres on every lane are visited in a random order and taken
     when no vehicle already on the road or placed here shares the corridor within MIN_SPACING,
@@ -676,7 +738,7 @@ def populate_traffic(
         placed_headings.append(float(slots.headings[i]))
     if len(chosen) < count:
         raise ValueError(f"vehicles: only {len(chosen)} of {count} fit the map with the spacing")
-    low, high = TownVehicle.TARGET_SPEED_RANGE
+    low, high = target_speeds
     vehicles = []
     for i in chosen:
         index = slots.lanes[i]
