@@ -124,20 +124,28 @@ def test_the_pass_rule() -> None:
     assert not short.passed and short.time_to_failure == pytest.approx(15.0)
 
 
-EXPERT_BEATS_EXPLORATION_INSTANCES = 5
+EXPERT_BEATS_EXPLORATION: list[tuple[str, str, int]] = [
+    ("merge", "town03", 5), ("roundabout", "town03", 5), ("crossing", "town05", 5),
+    ("braking_leader", "town05", 6), ("cut_in", "town03", 5), ("stopped_vehicle", "town03", 5),
+]
+"""(family, map, first instances) per family: the map and the fewest leading instances of the
+calibration (docs/notes/suite.md, 20 per cell) where the exploration policy fails at least once.
+A regression check, not the calibration: it fails when the expert stops passing them or the
+family stops depending on the policy."""
 
 
-@pytest.mark.parametrize("family", list(scenarios.FAMILIES))
-def test_the_expert_passes_more_instances_than_the_exploration_policy(family: str) -> None:
-    """Per family, on its first map, the first few instances (docs/notes/suite.md has the
-    calibration on 20 per cell)."""
-    map_name = scenarios.FAMILIES[family].maps[-1]
-    specs = [scenarios.build_instance(family, map_name, i)
-             for i in range(EXPERT_BEATS_EXPLORATION_INSTANCES)]
+@pytest.mark.parametrize(("family", "map_name", "instances"), EXPERT_BEATS_EXPLORATION)
+def test_the_expert_passes_more_instances_than_the_exploration_policy(
+        family: str, map_name: str, instances: int) -> None:
+    specs = [scenarios.build_instance(family, map_name, i) for i in range(instances)]
     rates = {rate.policy: rate.pass_rate
              for rate in pass_rates(run_suite(ExpertPolicy, specs)
                                     + run_suite(ExplorationPolicy, specs))}
     assert rates["expert"] > rates["random"], rates
+
+
+def test_every_family_has_an_expert_versus_exploration_check() -> None:
+    assert {family for family, _, _ in EXPERT_BEATS_EXPLORATION} == set(scenarios.FAMILIES)
 
 
 @pytest.mark.parametrize(("change", "message"), [

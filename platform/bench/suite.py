@@ -8,6 +8,7 @@ exploration policy fails at least EXPLORATION_FAIL_TARGET of them (docs/notes/su
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from typing import Any
@@ -63,4 +64,10 @@ def run_suite_bench(suite: str = "safety-v1", instances: int | None = None,
     for key, counts in causes.items():
         lines.append(f"failures {key}: {counts}")
     return {"lines": lines, "suite": suite, "cells": cells, "failures": causes,
-            "seconds": seconds, "rows": [row.to_dict() for row in rows]}
+            "seconds": seconds, "rows": [_json_row(row.to_dict()) for row in rows]}
+
+
+def _json_row(row: dict[str, Any]) -> dict[str, Any]:
+    """A row with NaN (no failure) written as null, which JSON has."""
+    return {key: None if isinstance(value, float) and math.isnan(value) else value
+            for key, value in row.items()}

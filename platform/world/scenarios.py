@@ -34,6 +34,9 @@ STOP_AND_GO_CYCLES = 3
 """Hard stops of the braking leader within an instance."""
 CLOSING_SPEEDS: tuple[float, float] = (3.5, 8.0)
 """Background target speeds [m/s] where a family needs closing traffic (the world's: 4-6.5)."""
+MERGE_CLEARANCE = 110.0
+"""Background vehicles start this far [m] from a merge node: the staged platoon is the merge's
+traffic, and the ring behind it is free for about 10 s (the expert accepts only long gaps)."""
 
 
 @dataclass(frozen=True)
@@ -321,7 +324,8 @@ def _start_lane(map_name: str, route: tuple[LaneIndex, ...], position: float
 
 def _junction_spec(family: str, map_name: str, instance: int, seed: int,
                    rng: np.random.Generator, junction: _Junction, stream_count: int,
-                   stream_gaps: tuple[float, float], horizon: int) -> ScenarioSpec:
+                   stream_gaps: tuple[float, float], horizon: int,
+                   background_clearance: float) -> ScenarioSpec:
     """The ego `d` metres before a merge node, a platoon on the other branch's lane of the same
     id arriving at the node around the ego's own arrival time."""
     lane_id = int(rng.integers(maps.LANES_PER_ROAD))
@@ -339,20 +343,20 @@ def _junction_spec(family: str, map_name: str, instance: int, seed: int,
         ego_position=start, ego_speed=ego_speed, vehicles=tuple(stream),
         background=int(rng.integers(8, 16)), background_speeds=CLOSING_SPEEDS,
         horizon=horizon, conflict_at=start + distance, clear_at=start + distance + 10.0,
-        background_clearance=50.0)
+        background_clearance=background_clearance)
 
 
 def _merge(map_name: str, instance: int, seed: int, rng: np.random.Generator) -> ScenarioSpec:
     return _junction_spec("merge", map_name, instance, seed, rng, _MERGES[map_name],
                           stream_count=int(rng.integers(2, 4)), stream_gaps=(10.0, 16.0),
-                          horizon=200)
+                          horizon=200, background_clearance=MERGE_CLEARANCE)
 
 
 def _roundabout(map_name: str, instance: int, seed: int, rng: np.random.Generator
                 ) -> ScenarioSpec:
     return _junction_spec("roundabout", map_name, instance, seed, rng, _ROUNDABOUT,
                           stream_count=int(rng.integers(3, 6)), stream_gaps=(8.0, 14.0),
-                          horizon=200)
+                          horizon=200, background_clearance=50.0)
 
 
 def _crossing(map_name: str, instance: int, seed: int, rng: np.random.Generator
