@@ -393,8 +393,8 @@ def _following(map_name: str, rng: np.random.Generator
 
 def _braking_leader(map_name: str, instance: int, seed: int, rng: np.random.Generator
                     ) -> ScenarioSpec:
-    """A leader a short gap ahead brakes hard to a stop, stands, drives on, and does it again
-    (stop and go)."""
+    """Stop and go: a leader a short gap ahead brakes hard to a stop, stands, drives on, and
+    does it STOP_AND_GO_CYCLES times; the ego starts faster than the leader."""
     route, _, start = _following(map_name, rng)
     speed = _uniform(rng, 4.0, 5.5)
     ego_speed = speed + _uniform(rng, 0.5, 1.5)
@@ -457,7 +457,7 @@ FAMILIES: dict[str, Family] = {
         Family("roundabout", ("town03",), "roundabout entry ahead of circulating cars",
                _roundabout),
         Family("crossing", ("town05",), "unsignalled crossing with crossing traffic", _crossing),
-        Family("braking_leader", MAP_NAMES, "a close leader brakes hard to a stop",
+        Family("braking_leader", MAP_NAMES, "a close leader brakes hard to a stop, 3 times",
                _braking_leader),
         Family("cut_in", MAP_NAMES, "a faster car cuts in ahead and slows", _cut_in),
         Family("stopped_vehicle", MAP_NAMES, "a car stands in lane, then drives off",
