@@ -132,10 +132,11 @@ class Config:
     """How a decision picks among its K guided candidates: "mean", the argmax of the M-critic
     mean Q (the paper's Selection equation; the paper preset sets it); "min", of the ensemble
     minimum; "lcb", of mean − selection_k · std over the members (a candidate the critics
-    disagree on is one they extrapolate to); "first", the first guided sample, no critic (the
-    guidance alone steers). All four choose among the same candidates. Default "first":
-    closed loop, the critics' spread over a state's candidates was below their own
-    disagreement, and their argmax drove off the road (`didrive bench steering`)."""
+    disagree on is one they extrapolate to); "first", one guided sample, no critic (the
+    guidance alone steers). The first of K i.i.d. samples is distributed as one sample, so
+    "first" draws only one (`decision_candidates`): the same policy at 1/K of the sampling.
+    Default "first": closed loop, the critics' spread over a state's candidates was below
+    their own disagreement, and their argmax drove off the road (`didrive bench steering`)."""
     selection_k: float = 1.0
     """k of the "lcb" rule (ours)."""
     steering_probe_every: int = 10
@@ -212,6 +213,13 @@ class Config:
             raise ValueError("acting.inference_compile: the compiled decision needs the "
                              "closed-form ∇g (guidance.net with SiLU and no LayerNorm); this "
                              "guidance net acts through autograd, uncompiled")
+
+    def decision_candidates(self, select: bool = True) -> int:
+        """Candidates a decision samples per state: K where a rule chooses among them (or all
+        are asked for, `select=False`), one without 3DICE or under "first"."""
+        if not self.dice_enabled or (select and self.selection == "first"):
+            return 1
+        return self.candidates
 
     def stage_updates(self, steps: int) -> list[tuple[str, str, int]]:
         """(stage key, label, updates) of a run of `steps` updates, zero-update stages left
@@ -540,7 +548,7 @@ class DiDrive(AgentBase):
         critics on the full (s, a) input."""
         cfg = self.config
         scale = cfg.guidance_scale if guidance_scale is None else guidance_scale
-        count = cfg.candidates if cfg.dice_enabled else 1
+        count = cfg.decision_candidates(select)
         denoiser = self.nets["denoiser"]
         context = repeat_rows(denoiser.encode(observations), count)
         if not cfg.dice_enabled:
@@ -551,11 +559,9 @@ class DiDrive(AgentBase):
             denoiser, context, generator=self.generator,
             guidance=lambda a, t: guidance(states, a, t), guidance_scale=scale,
         )
-        if not select:
+        if not select or count == 1:
             return actions
         grouped = actions.view(-1, count, actions.shape[1])
-        if cfg.selection == "first":
-            return grouped[:, 0]
         q = self.nets["critic"](states, critic_actions(actions, cfg.critic_action_repeat))
         best = candidate_scores(q, cfg.selection, cfg.selection_k).view(-1, count).argmax(1)
         return grouped[torch.arange(len(best), device=best.device), best]

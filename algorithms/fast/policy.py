@@ -48,7 +48,6 @@ class FastPolicy:
         self.normalizer = nets["normalizer"]
         steps = self.diffusion.steps
         self.denoiser = FastDenoiser(cast(RHDif, nets["denoiser"]), steps)
-        self.count = config.candidates if config.dice_enabled else 1
         self.guidance = (guidance_gradient(cast(GuidanceNet, nets["guidance_ema"]),
                                            config.guidance.net, spec.obs_dim, steps)
                          if config.dice_enabled else None)
@@ -84,8 +83,8 @@ class FastPolicy:
         self, observations: torch.Tensor, guidance_scale: float, generator: torch.Generator,
         select: bool,
     ) -> torch.Tensor:
-        states = observations.shape[0]
-        noise = self.draw_noise(states * self.count, generator, observations.device)
+        states, count = observations.shape[0], self.config.decision_candidates(select)
+        noise = self.draw_noise(states * count, generator, observations.device)
         if self.compiled is None:
             return self.decide(observations, noise, guidance_scale, select)
         # The padding rows (copies of the last state, zero noise) are decided independently of
@@ -97,10 +96,10 @@ class FastPolicy:
         if padded != states:
             observations = torch.cat([observations,
                                       observations[-1:].expand(padded - states, -1)])
-            noise = [torch.cat([z, z.new_zeros(((padded - states) * self.count, z.shape[1]))])
+            noise = [torch.cat([z, z.new_zeros(((padded - states) * count, z.shape[1]))])
                      for z in noise]
         actions = self.compiled(observations, noise, guidance_scale, select)
-        return actions[: states if select else states * self.count]
+        return actions[: states if select else states * count]
 
     def draw_noise(self, rows: int, generator: torch.Generator,
                    device: torch.device) -> list[torch.Tensor]:
@@ -113,7 +112,8 @@ class FastPolicy:
     ) -> torch.Tensor:
         """Raw observations (B, obs) and `draw_noise`'s tensors -> actions (B, act), or all
         B·count candidates without `select` (the same for one candidate per state)."""
-        count, dtype, diffusion = self.count, self.dtype, self.diffusion
+        count = self.config.decision_candidates(select)
+        dtype, diffusion = self.dtype, self.diffusion
         states = self.normalizer(observations)
         rows = self.denoiser.rows(self.denoiser.encode(observations).to(dtype), count)
         guidance = self.guidance if guidance_scale != 0.0 else None
@@ -131,8 +131,7 @@ class FastPolicy:
         actions = diffusion.denoise(noise, eps)
         if not select or count == 1:
             return actions
-        if self.critic is None or self.score is None:
-            return actions.view(-1, count, actions.shape[1])[:, 0]
+        assert self.critic is not None and self.score is not None  # a rule that picks: K > 1
         return select_candidates(self.critic, states, actions, count, self.score,
                                  self.critic_action_weight)[0]
 
