@@ -10,6 +10,9 @@ Paper section "Risk-Aware Hierarchical Diffusion". Two modules condition the noi
   learnable type embedding is added to every token (Z_ctx); the risk vector
   r_risk = [v, |Δd_lat|, d_front, Δv] (layout.RISK_INPUTS) gives the per-modality, per-channel
   gate W_risk = σ(MLP(r_risk)) + c_base (eq. risk_weight) and Z̃_ctx = Z_ctx ⊙ W_risk.
+  `rgse.risk_input="conflict_ttc"` appends the urgency u = s / (s + TTC_conflict) of the
+  conflict TTC (`didrive.data.layout.conflict_ttc`, which also sees crossing and merging
+  traffic; s = `ttc_scale`) to r_risk; the paper's four inputs are the default.
 - CMCM (cross-modal contextual modulator): multi-head self-attention over the tokens (C → C'),
   the channel–spatial gate Φ(X) = X ⊙ σ(M_channel(X)) ⊙ σ(M_spatial(Pool(X))) (eq. cmcm_gate)
   on both C' and the noisy-action latent Y, and the fusion (eq. cmcm_fusion)
@@ -33,7 +36,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -41,7 +44,7 @@ from torch import nn
 
 from didrive.algorithms.base import Spec
 from didrive.algorithms.nets import SinusoidalEmbedding
-from didrive.data.layout import MODALITIES, RISK_INPUTS
+from didrive.data.layout import MODALITIES, RISK_INPUTS, conflict_ttc
 
 Normalize = Callable[[torch.Tensor], torch.Tensor]
 
@@ -66,6 +69,26 @@ class RGSEConfig:
     """c_base, the base activation of W_risk (paper: 0.5, also in its risk-gate metric)."""
     risk_hidden: int = 64
     """Hidden width of the risk MLP F_mlp (our choice; not in the paper)."""
+    risk_input: Literal["paper", "conflict_ttc"] = "paper"
+    """r_risk: "paper" = [v, |Δd_lat|, d_front, Δv]; "conflict_ttc" appends the conflict TTC's
+    urgency s / (s + TTC) (our addition, docs/notes/risk.md: d_front and Δv see only the
+    leader on the route, not a crossing or merging vehicle). Only F_mlp's input width changes."""
+    ttc_scale: float = 2.5
+    """s [s] of the urgency s / (s + TTC): 1 at contact, 0.5 at the paper's 2.5 s
+    near-collision margin, ~0.02 at the 100 s cap (a bounded input with no dataset statistics)."""
+
+    def __post_init__(self) -> None:
+        if self.risk_input not in ("paper", "conflict_ttc"):
+            raise ValueError(f"rgse.risk_input: must be 'paper' or 'conflict_ttc', got "
+                             f"{self.risk_input!r}")
+        if self.ttc_scale <= 0:
+            raise ValueError(f"rgse.ttc_scale: must be > 0, got {self.ttc_scale}")
+
+
+def ttc_urgency(observations: torch.Tensor, scale: float) -> torch.Tensor:
+    """(B, obs) raw observations -> (B, 1) urgency s / (s + conflict TTC) in (0, 1]."""
+    ttc = conflict_ttc(observations)
+    return (scale / (scale + ttc)).unsqueeze(-1)
 
 
 @dataclass(frozen=True)
@@ -162,8 +185,9 @@ class RGSE(nn.Module):
             raise ValueError("RGSE: the vehicles block must hold (dx, dy, dvx, dvy) per vehicle")
         self.vehicle_encoder = _two_layer(4, width)
         self.type_embedding = nn.Parameter(0.02 * torch.randn(len(MODALITIES), width))
+        extra = 1 if config.risk_input == "conflict_ttc" else 0
         self.risk_mlp = nn.Sequential(
-            Dense(len(RISK_INPUTS), config.risk_hidden),
+            Dense(len(RISK_INPUTS) + extra, config.risk_hidden),
             nn.SiLU(),
             Dense(config.risk_hidden, len(MODALITIES) * width),
         )
@@ -186,6 +210,8 @@ class RGSE(nn.Module):
         for column in self.abs_column:
             index = self.risk_index[column]
             risk[:, column] = raw[:, index].abs() / std[index]
+        if self.config.risk_input == "conflict_ttc":
+            risk = torch.cat([risk, ttc_urgency(raw, self.config.ttc_scale)], -1)
         risk_gate = torch.sigmoid(self.risk_mlp(risk)).unflatten(-1, z_ctx.shape[1:])
         w_risk = risk_gate + self.config.c_base
         return z_ctx * w_risk, w_risk

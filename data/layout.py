@@ -7,6 +7,9 @@ and risk diagnostics slice observations by name through it, never by magic numbe
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
 
 LIDAR_RAYS = 120
 """LiDAR rays, ray 0 along the ego heading, counter-clockwise in the ego frame."""
@@ -99,3 +102,72 @@ def layout_table() -> dict[str, list[int]]:
 
 
 assert OBS_DIM == 307, OBS_DIM
+
+
+# -- conflict-aware time to collision ----------------------------------------------------------
+
+TTC_MAX = 100.0
+"""Time to collision reported when nothing closes in [s] (finite so datasets hold no inf); the
+cap of the front-vehicle TTC (`platform/world/observation.py`) and of `conflict_ttc`."""
+CONFLICT_AXES: tuple[float, float] = (5.0, 3.0)
+"""Semi-axes (longitudinal a, lateral b) [m] of the ego-frame collision ellipse of
+`conflict_ttc`: a = one car length (two 5 m cars nose to tail touch at 5 m between centres);
+b = 3 m lies between the 2 m at which two parallel 2 m wide cars touch side by side and the
+3.5 m at which a perpendicular car's nose reaches the ego's side, and below the 4 m between
+neighbouring lane centres, so that traffic passing in the next lane never warns."""
+
+
+def _namespace(values: Any) -> Any:
+    """numpy for numpy input, torch for a tensor (imported only when a tensor is passed, so
+    this module stays importable without torch)."""
+    if isinstance(values, np.ndarray):
+        return np
+    import torch
+
+    if isinstance(values, torch.Tensor):
+        return torch
+    raise ValueError(f"conflict_ttc: observations must be a numpy array or a torch tensor, "
+                     f"got {type(values).__name__}")
+
+
+def conflict_ttc(observations: Any, axes: tuple[float, float] = CONFLICT_AXES) -> Any:
+    """Constant-velocity time [s] until any listed vehicle enters the ego's collision ellipse.
+
+    (..., OBS_DIM) observations (numpy or torch, any batch shape) -> (...) times, capped at
+    TTC_MAX. For each vehicle of the "vehicles" block, p = (dx / a, dy / b) and
+    w = (dvx / a, dvy / b) (ego frame, relative velocity, `CONFLICT_AXES`); the first t >= 0 with
+    |p + w t| <= 1 solves A t² + 2 B t + C = 0, A = w·w, B = p·w, C = p·p − 1:
+    t = 0 when C <= 0 (already inside), none when B >= 0 (not closing) or B² − A C < 0 (passes
+    outside), else t = C / (−B + √(B² − A C)) (the smaller root, written without dividing by
+    A, which vanishes for a vehicle that moves with the ego). The TTC is the minimum over the
+    vehicles. Why this and not the front vehicle's gap / Δv: a crossing or merging vehicle is
+    never "ahead on the route" until it is in the ego's lane, so the front TTC stays at its cap
+    until the impact; a closest approach of the two straight-line extrapolations sees it as
+    soon as it is listed (within 50 m), from the observation alone, so datasets, evaluation and
+    RGSE read the same number. Limits: constant velocity (a braking or turning vehicle, and
+    every vehicle on a curve, is extrapolated along its tangent), an ellipse in place of two
+    oriented boxes, and only the nearest `NEAREST_VEHICLES`. Empty slots (range, 0, 0, 0) move
+    with the ego and never warn.
+    """
+    xp = _namespace(observations)
+    if observations.shape[-1] != OBS_DIM:
+        raise ValueError(f"conflict_ttc: observations must end in {OBS_DIM} values, got shape "
+                         f"{tuple(observations.shape)}")
+    long_axis, lat_axis = axes
+    if long_axis <= 0 or lat_axis <= 0:
+        raise ValueError(f"conflict_ttc: axes must be > 0, got {axes}")
+    block = OBS_BLOCKS["vehicles"]
+    vehicles = observations[..., block.start : block.stop]
+    vehicles = vehicles.reshape(*vehicles.shape[:-1], NEAREST_VEHICLES, 4)
+    px, py = vehicles[..., 0] / long_axis, vehicles[..., 1] / lat_axis
+    wx, wy = vehicles[..., 2] / long_axis, vehicles[..., 3] / lat_axis
+    a = wx * wx + wy * wy
+    b = px * wx + py * wy
+    c = px * px + py * py - 1.0
+    discriminant = b * b - a * c
+    closing = (b < 0) & (discriminant >= 0)
+    root = xp.sqrt(xp.where(closing, discriminant, xp.zeros_like(discriminant)))
+    safe = xp.where(closing, root - b, xp.ones_like(b))  # −B + √·, > 0 where closing
+    entry = xp.where(closing, c / safe, xp.full_like(c, TTC_MAX))
+    times = xp.where(c <= 0, xp.zeros_like(c), entry)
+    return xp.amin(xp.clip(times, 0.0, TTC_MAX), -1)

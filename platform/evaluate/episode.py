@@ -21,7 +21,13 @@ import torch
 
 from didrive.algorithms.base import Algorithm
 from didrive.algorithms.didrive import STEERING
-from didrive.platform.evaluate.risk import cosine, step_risk
+from didrive.platform.evaluate.risk import (
+    TTC_THRESHOLD,
+    check_risk_ttc,
+    cosine,
+    step_risk,
+    warned_before_collision,
+)
 from didrive.platform.world.collisions import IMPACT_KEYS
 from didrive.platform.world.config import MAP_NAMES, WorldConfig
 from didrive.platform.world.env import DrivingEnv
@@ -132,14 +138,31 @@ class LearnedPolicy:
 @dataclass
 class EpisodeStats:
     """Running sums of one episode's metrics (shared by the sequential, lockstep and branch
-    runners)."""
+    runners).
+
+    `add` gets the observation the policy acted in and the info of the state the step led to,
+    so the conflict TTC (from the observation) of step k and the front TTC (`info["ttc"]`) of
+    step k - 1 describe the same state: the warning before a collision reads the states before
+    the impact from both (`warning`).
+    """
 
     episode: EvalEpisode
     v_des: float
+    dt: float = WorldConfig().dt
+    """Seconds per step (the world's policy period): the length of the warning window in steps."""
+    risk_ttc: str = "front"
+    """The TTC of r_veh and the high-risk metrics (risk.RISK_TTCS); the rows carry both TTCs'
+    near-collision and warning shares whichever it is."""
     total: float = 0.0
     steps: int = 0
     lateral: float = 0.0
     near_steps: int = 0
+    """Steps with the paper's front TTC < 2.5 s (`ttc_below_2_5_rate`, whatever `risk_ttc`)."""
+    conflict_near_steps: int = 0
+    front_ttcs: list[float] = field(default_factory=list)
+    """info["ttc"] per step: the states after each step, the last one the episode's end."""
+    conflict_ttcs: list[float] = field(default_factory=list)
+    """The conflict TTC per step: the states each step started from."""
     sim_seconds: float = 0.0
     policy_seconds: float = 0.0
     high_risk_throttle: list[float] = field(default_factory=list)
@@ -151,13 +174,19 @@ class EpisodeStats:
     """DiDrive's per-decision steering diagnostics (NaN where not probed)."""
     info: dict[str, Any] = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        check_risk_ttc(self.risk_ttc)
+
     def add(self, observation: np.ndarray, reward: float, info: dict[str, Any],
             diagnostics: dict[str, np.ndarray] | None) -> None:
-        risk = step_risk(observation, info, self.v_des)
+        risk = step_risk(observation, info, self.v_des, self.risk_ttc)
         self.total += reward
         self.steps += 1
         self.lateral += float(info["lateral_deviation"])
-        self.near_steps += int(risk.near_collision)
+        self.near_steps += int(risk.front_ttc < TTC_THRESHOLD)
+        self.conflict_near_steps += int(risk.conflict_ttc < TTC_THRESHOLD)
+        self.front_ttcs.append(risk.front_ttc)
+        self.conflict_ttcs.append(risk.conflict_ttc)
         if risk.high_risk:
             self.high_risk_throttle.append(float(info["throttle"]))
         if diagnostics is not None:
@@ -167,6 +196,16 @@ class EpisodeStats:
                 if name in diagnostics:
                     values.append(float(diagnostics[name]))
         self.info = info
+
+    def warning(self, ttc: str) -> float | None:
+        """1.0 if the episode ended in a collision that the TTC `ttc` warned of in the
+        WARNING_WINDOW before it, 0.0 if it did not warn, None without a collision. The states
+        before the impact: every conflict reading, and all front readings but the last (the
+        impact's own state)."""
+        if not bool(self.info.get("crashed", False)):
+            return None
+        readings = self.front_ttcs[:-1] if check_risk_ttc(ttc) == "front" else self.conflict_ttcs
+        return float(warned_before_collision(readings, self.dt))
 
     def row(self, method: str, policy: str, seconds: float, group: int) -> dict[str, Any]:
         latencies = np.asarray(self.latencies or [math.nan]) * 1000.0
@@ -187,6 +226,10 @@ class EpisodeStats:
             **{key: info[key] for key in IMPACT_KEYS},  # what ended it: world/collisions.py
             "mean_lateral_deviation": self.lateral / steps,
             "ttc_below_2_5_rate": self.near_steps / steps,
+            "conflict_ttc_below_2_5_rate": self.conflict_near_steps / steps,
+            "collision_warned_front": self.warning("front"),
+            "collision_warned_conflict": self.warning("conflict"),
+            "risk_ttc": self.risk_ttc,
             "high_risk_steps": len(self.high_risk_throttle),
             "high_risk_throttle_mean": _mean(self.high_risk_throttle),
             "risk_gate_activation": _mean(self.gate_values),
@@ -209,11 +252,12 @@ def _check_env(env: DrivingEnv, episode: EvalEpisode) -> None:
 
 
 def run_eval_episode(
-    env: DrivingEnv, policy: DrivingPolicy, episode: EvalEpisode, method: str
+    env: DrivingEnv, policy: DrivingPolicy, episode: EvalEpisode, method: str,
+    risk_ttc: str = "front",
 ) -> dict[str, Any]:
     """Drive one episode to its end; returns the metrics row (plain values, Parquet-ready)."""
     _check_env(env, episode)
-    stats = EpisodeStats(episode, env.world.reward.v_des)
+    stats = EpisodeStats(episode, env.world.reward.v_des, env.world.dt, risk_ttc)
     observation, info = env.reset(seed=episode.seed)
     policy.reset(env, episode.seed)
     diagnose = getattr(policy, "diagnose", None)
@@ -235,7 +279,7 @@ def run_eval_episode(
 
 def run_eval_lockstep(
     envs: Sequence[DrivingEnv], policy: Any, episodes: Sequence[EvalEpisode],
-    method: str,
+    method: str, risk_ttc: str = "front",
 ) -> list[dict[str, Any]]:
     """Several episodes side by side, one batched decision per step for all still running.
 
@@ -247,8 +291,8 @@ def run_eval_lockstep(
     """
     for env, episode in zip(envs, episodes, strict=True):
         _check_env(env, episode)
-    stats = [EpisodeStats(e, env.world.reward.v_des) for env, e in zip(envs, episodes,
-                                                                        strict=True)]
+    stats = [EpisodeStats(e, env.world.reward.v_des, env.world.dt, risk_ttc)
+             for env, e in zip(envs, episodes, strict=True)]
     observations = [env.reset(seed=e.seed)[0] for env, e in zip(envs, episodes, strict=True)]
     policy.reset(envs[0], episodes[0].seed)
     running = list(range(len(envs)))
@@ -322,22 +366,26 @@ class EnvPool:
 
 
 def run_group(
-    pool: EnvPool, policy: DrivingPolicy, group: Sequence[EvalEpisode], method: str
+    pool: EnvPool, policy: DrivingPolicy, group: Sequence[EvalEpisode], method: str,
+    risk_ttc: str = "front",
 ) -> list[dict[str, Any]]:
-    """A learned policy drives a group in lockstep; other policies run it episode by episode."""
+    """A learned policy drives a group in lockstep; other policies run it episode by episode.
+    `risk_ttc`: the TTC of the high-risk metrics (risk.RISK_TTCS)."""
     if callable(getattr(policy, "act_many", None)) and len(group) > 1:
         envs = [pool.get(e.map, e.vehicles, slot) for slot, e in enumerate(group)]
-        return run_eval_lockstep(envs, policy, group, method)  # warms up per batch size
+        return run_eval_lockstep(envs, policy, group, method, risk_ttc)  # warms up per batch
     warm_up(policy, 1)  # before the timed decisions of one state at a time
-    return [run_eval_episode(pool.get(e.map, e.vehicles), policy, e, method) for e in group]
+    return [run_eval_episode(pool.get(e.map, e.vehicles), policy, e, method, risk_ttc)
+            for e in group]
 
 
 def evaluate_in_process(
-    policy: DrivingPolicy, label: str, config: EvalPlan
+    policy: DrivingPolicy, label: str, config: EvalPlan, risk_ttc: str = "front"
 ) -> pl.DataFrame:
     """The same episodes and groups as the Ray evaluation, in this process (no Ray)."""
+    check_risk_ttc(risk_ttc)
     pool = EnvPool(config.max_steps, config.traffic)
     episodes = plan_episodes(config.seed, config.maps, config.densities, config.episodes)
     rows = [row for group in episode_groups(episodes, config.lockstep)
-            for row in run_group(pool, policy, group, label)]
+            for row in run_group(pool, policy, group, label, risk_ttc)]
     return pl.DataFrame(rows)

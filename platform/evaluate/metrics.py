@@ -34,13 +34,18 @@ METRICS: tuple[str, ...] = (
     "offroad",
     "mean_lateral_deviation",
     "ttc_below_2_5_rate",
+    "conflict_ttc_below_2_5_rate",
+    "collision_warned_front",
+    "collision_warned_conflict",
     "high_risk_throttle_mean",
     "risk_gate_activation",
     "risk_attention_alignment",
     *STEERING,
     "latency_ms_median",
 )
-"""Aggregated quantities; booleans become rates (success rate = mean of `success`)."""
+"""Aggregated quantities; booleans become rates (success rate = mean of `success`). The
+`collision_warned_*` columns are null without a collision, so their mean is the share of
+collisions that TTC warned of in the 3 s before them (evaluate/risk.py)."""
 GROUP: tuple[str, ...] = ("method", "map", "vehicles")
 BOOTSTRAP_SAMPLES = 2000
 CONFIDENCE = 0.95

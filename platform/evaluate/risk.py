@@ -16,17 +16,26 @@ the order of `didrive.data.layout.MODALITIES`. The composite environmental risk 
 high-risk definition integrates front distance, lane deviation and LiDAR obstacles; we take
 the largest of the three (any one of them alone can make a state dangerous), so a step is
 high-risk when TTC < 2.5 s or max(1 − d_front / 20, r_lane, r_lidar) > 0.5.
+
+Which TTC (`RISK_TTCS`): "front", the paper's, the gap to the leader on the ego's route over
+the difference of scalar speeds (`info["ttc"]`, the default); or "conflict",
+`didrive.data.layout.conflict_ttc` of the step's observation, a constant-velocity closest
+approach of every listed vehicle that also sees merging and crossing traffic (the front TTC
+reads its cap until a crosser is already in the ego's lane). Both are computed every step (see
+`StepRisk`); the setting picks the one r_veh and the high-risk test use. docs/notes/risk.md
+has the definition, the reasons and the warning shares of both.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from didrive.data.layout import MODALITIES, OBS_BLOCKS, ego_index
+from didrive.data.layout import MODALITIES, OBS_BLOCKS, conflict_ttc, ego_index
 
 TTC_THRESHOLD = 2.5
 """Seconds; the paper's near-collision margin."""
@@ -36,6 +45,10 @@ FRONT_SAFE_GAP = 20.0
 LIDAR_SAFE_DISTANCE = 10.0
 HALF_LANE = 2.0
 WAYPOINT_LOOKAHEAD = 3.0
+RISK_TTCS: tuple[str, ...] = ("front", "conflict")
+"""The TTCs the risk metrics can use: the paper's front-vehicle TTC, or the conflict TTC."""
+WARNING_WINDOW = 3.0
+"""Seconds before a collision in which a TTC < TTC_THRESHOLD reading counts as a warning."""
 
 assert MODALITIES == ("ego", "lane", "lidar", "vehicles", "waypoints"), MODALITIES
 
@@ -47,11 +60,24 @@ class StepRisk:
     composite: float
     high_risk: bool
     near_collision: bool
-    """TTC < 2.5 s."""
+    """The selected TTC < 2.5 s."""
+    front_ttc: float
+    """The paper's front-vehicle TTC [s] (`info["ttc"]`)."""
+    conflict_ttc: float
+    """`didrive.data.layout.conflict_ttc` of the observation [s]."""
 
 
-def modality_risks(observation: np.ndarray, info: dict[str, Any], v_des: float) -> np.ndarray:
-    """(5,) raw rule-based risks in [0, 1] (before normalisation)."""
+def check_risk_ttc(risk_ttc: str) -> str:
+    """`risk_ttc` if it names one of RISK_TTCS; ValueError naming the setting otherwise."""
+    if risk_ttc not in RISK_TTCS:
+        raise ValueError(f"risk_ttc: must be one of {list(RISK_TTCS)}, got {risk_ttc!r}")
+    return risk_ttc
+
+
+def modality_risks(observation: np.ndarray, info: dict[str, Any], v_des: float,
+                   ttc: float | None = None) -> np.ndarray:
+    """(5,) raw rule-based risks in [0, 1] (before normalisation); `ttc` [s] defaults to the
+    paper's front-vehicle TTC, `info["ttc"]`."""
     speed = float(info["speed"])
     r_ego = max(
         max(speed - v_des, 0.0) / v_des,
@@ -60,7 +86,7 @@ def modality_risks(observation: np.ndarray, info: dict[str, Any], v_des: float) 
     )
     r_lane = float(info["lateral_deviation"]) / HALF_LANE
     r_lidar = 1.0 - float(info["min_lidar"]) / LIDAR_SAFE_DISTANCE
-    ttc = float(info["ttc"])
+    ttc = float(info["ttc"]) if ttc is None else ttc
     r_veh = max(1.0 - float(info["d_front"]) / FRONT_SAFE_GAP, TTC_THRESHOLD / max(ttc, 1e-3))
     r_wp = _waypoint_angle(observation) / (math.pi / 4)
     return np.clip(np.array([r_ego, r_lane, r_lidar, r_veh, r_wp]), 0.0, 1.0)
@@ -76,13 +102,30 @@ def _waypoint_angle(observation: np.ndarray) -> float:
     return abs(math.atan2(float(y), float(x)))
 
 
-def step_risk(observation: np.ndarray, info: dict[str, Any], v_des: float) -> StepRisk:
-    raw = modality_risks(observation, info, v_des)
+def step_risk(observation: np.ndarray, info: dict[str, Any], v_des: float,
+              risk_ttc: str = "front") -> StepRisk:
+    """The step's risks, with r_veh and the high-risk test on the TTC `risk_ttc` selects."""
+    front_ttc = float(info["ttc"])
+    conflict = float(conflict_ttc(np.asarray(observation)))
+    ttc = front_ttc if check_risk_ttc(risk_ttc) == "front" else conflict
+    raw = modality_risks(observation, info, v_des, ttc)
     r_true = raw / (raw.sum() + EPSILON)
     front = max(0.0, 1.0 - float(info["d_front"]) / FRONT_SAFE_GAP)
     composite = max(front, raw[1], raw[2])
-    near = float(info["ttc"]) < TTC_THRESHOLD
-    return StepRisk(r_true, float(composite), bool(near or composite > COMPOSITE_THRESHOLD), near)
+    near = ttc < TTC_THRESHOLD
+    return StepRisk(r_true, float(composite), bool(near or composite > COMPOSITE_THRESHOLD), near,
+                    front_ttc, conflict)
+
+
+def warned_before_collision(ttcs: Sequence[float], dt: float,
+                            window: float = WARNING_WINDOW) -> bool:
+    """Whether any of the TTC readings of the states strictly before a collision, oldest first
+    and one per step of `dt` seconds, read < TTC_THRESHOLD within `window` seconds of it (the
+    last `window / dt` readings; the state of the impact itself is not a warning)."""
+    if dt <= 0:
+        raise ValueError(f"dt: must be > 0, got {dt}")
+    steps = round(window / dt)
+    return bool(steps > 0 and any(t < TTC_THRESHOLD for t in list(ttcs)[-steps:]))
 
 
 def cosine(a: np.ndarray, b: np.ndarray) -> float:
