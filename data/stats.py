@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from didrive.data.layout import conflict_ttc
 from didrive.data.loader import shard_paths
 from didrive.data.schema import EPISODE_FIELDS
 from didrive.data.shards import open_shard, read_index, require
@@ -263,3 +264,19 @@ def histogram_png(path: Path | DatasetStats, out: Path) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(out, dpi=100)
     return out
+
+
+def conflict_ttcs(path: Path, chunk: int = 65536) -> np.ndarray:
+    """The conflict TTC [s] of every stored step (`layout.conflict_ttc` of its observation), in
+    manifest and step order, for a dataset directory or a single shard: what a near-miss count
+    reads (TTC < 2.5 s, docs/notes/risk.md). Observations are read `chunk` rows at a time, so a
+    shard is never held in memory whole."""
+    if chunk < 1:
+        raise ValueError(f"chunk: must be >= 1, got {chunk}")
+    parts = []
+    for shard in shard_paths(Path(path)):
+        with open_shard(shard) as file:
+            observations = require(file, "observations", shard)
+            for start in range(0, len(observations), chunk):
+                parts.append(conflict_ttc(observations[start : start + chunk]))
+    return np.concatenate(parts) if parts else np.zeros(0, dtype=np.float32)

@@ -28,7 +28,7 @@ from didrive.data.layout import (
     conflict_ttc,
 )
 from didrive.platform.evaluate.episode import EpisodeStats, EvalEpisode
-from didrive.platform.evaluate.metrics import summarize
+from didrive.platform.evaluate.metrics import across_seeds, summarize
 from didrive.platform.evaluate.risk import (
     TTC_THRESHOLD,
     step_risk,
@@ -167,23 +167,29 @@ def test_a_warning_counts_only_inside_the_window_and_before_the_impact() -> None
         warned_before_collision(quiet, 0.0)
 
 
-def _row(collision: bool, warned_front: bool, warned_conflict: bool) -> dict:
-    def warned(flag: bool) -> float | None:
-        return float(flag) if collision else None
+def _row(collision: bool, warned_front: bool, warned_conflict: bool, seed: int = 0) -> dict:
+    def warned(flag: bool) -> float:
+        return float(flag) if collision else math.nan
 
-    return {"method": "m", "map": "town05", "vehicles": 60, "return": 0.0,
+    return {"method": "m", "map": "town05", "vehicles": 60, "return": 0.0, "train_seed": seed,
             "collision": collision, "collision_warned_front": warned(warned_front),
             "collision_warned_conflict": warned(warned_conflict)}
 
 
 def test_the_warning_share_is_over_collision_episodes_only() -> None:
-    rows = pl.DataFrame([_row(False, False, False)] * 6 + [_row(True, False, True)] * 3
+    # more than polars' 100 inferred rows without a collision before the first one
+    rows = pl.DataFrame([_row(False, False, False)] * 120 + [_row(True, False, True)] * 3
                         + [_row(True, False, False)])
     (entry,) = summarize(rows)
-    assert entry["collision"]["mean"] == pytest.approx(0.4)
+    assert entry["collision"]["mean"] == pytest.approx(4 / 124)
     assert entry["collision_warned_front"]["mean"] == 0.0
     assert entry["collision_warned_conflict"]["mean"] == pytest.approx(0.75)
     assert entry["collision_warned_conflict"]["n"] == 4
+    # over training seeds: each seed's share over its own collisions (seed 1: 1 of 2)
+    seeded = pl.DataFrame([*rows.to_dicts(), _row(False, False, False, 1),
+                           _row(True, False, True, 1), _row(True, False, False, 1)])
+    (over_seeds,) = across_seeds(seeded)
+    assert over_seeds["collision_warned_conflict"]["mean"] == pytest.approx((0.75 + 0.5) / 2)
 
 
 def test_the_risk_setting_picks_the_ttc_of_the_high_risk_test() -> None:
@@ -289,3 +295,14 @@ def test_only_the_conflict_input_lets_a_crosser_move_the_risk_gate(
     crossing = torch.as_tensor(observation((20.0, -20.0, -8.0, 8.0)))  # ~2 s from a conflict
     gates = agent.diagnose(torch.stack([calm, crossing]))["risk_gate_activation"]
     assert bool(gates[0] != gates[1]) == (risk_input == "conflict_ttc")
+
+
+def test_data_stats_reads_the_conflict_ttc_of_every_stored_step(driving_dataset) -> None:
+    from didrive.data.loader import load_dataset
+    from didrive.data.stats import conflict_ttcs
+
+    observations = load_dataset(driving_dataset).observations
+    ttcs = conflict_ttcs(driving_dataset, chunk=7)  # chunks that straddle nothing in particular
+    assert ttcs.shape == (len(observations),)
+    np.testing.assert_array_equal(ttcs, conflict_ttc(np.asarray(observations)))
+    assert (ttcs < TTC_MAX).any(), "real traffic closes in on the ego somewhere"

@@ -197,13 +197,14 @@ class EpisodeStats:
                     values.append(float(diagnostics[name]))
         self.info = info
 
-    def warning(self, ttc: str) -> float | None:
+    def warning(self, ttc: str) -> float:
         """1.0 if the episode ended in a collision that the TTC `ttc` warned of in the
-        WARNING_WINDOW before it, 0.0 if it did not warn, None without a collision. The states
-        before the impact: every conflict reading, and all front readings but the last (the
-        impact's own state)."""
+        WARNING_WINDOW before it, 0.0 if it did not warn, NaN without a collision (undefined,
+        like a mean over no high-risk step; NaN rather than None so that a column whose first
+        rows have no collision keeps its float type). The states before the impact: every
+        conflict reading, and all front readings but the last (the impact's own state)."""
         if not bool(self.info.get("crashed", False)):
-            return None
+            return math.nan
         readings = self.front_ttcs[:-1] if check_risk_ttc(ttc) == "front" else self.conflict_ttcs
         return float(warned_before_collision(readings, self.dt))
 

@@ -44,8 +44,9 @@ METRICS: tuple[str, ...] = (
     "latency_ms_median",
 )
 """Aggregated quantities; booleans become rates (success rate = mean of `success`). The
-`collision_warned_*` columns are null without a collision, so their mean is the share of
-collisions that TTC warned of in the 3 s before them (evaluate/risk.py)."""
+`collision_warned_*` columns are NaN without a collision, and NaN is dropped everywhere
+(undefined for that episode), so their mean is the share of collisions that TTC warned of in
+the 3 s before them (evaluate/risk.py)."""
 GROUP: tuple[str, ...] = ("method", "map", "vehicles")
 BOOTSTRAP_SAMPLES = 2000
 CONFIDENCE = 0.95
@@ -338,8 +339,8 @@ def across_seeds(rows: pl.DataFrame, seed: int = 0) -> list[dict[str, Any]]:
     """Per (method, map, vehicles): the mean over training seeds of each seed's mean."""
     if "train_seed" not in rows.columns:
         raise ValueError("rows carry no train_seed column: evaluate several seeds first")
-    per_seed = rows.group_by([*GROUP, "train_seed"]).agg(
-        [pl.col(m).cast(pl.Float64).mean() for m in METRICS if m in rows.columns]
+    per_seed = rows.group_by([*GROUP, "train_seed"]).agg(  # NaN: undefined, as in summarize
+        [pl.col(m).cast(pl.Float64).fill_nan(None).mean() for m in METRICS if m in rows.columns]
     )
     out = []
     for keys, group in canonical_order(per_seed, GROUP).group_by(list(GROUP),
