@@ -73,6 +73,8 @@ METRIC_LABELS: dict[str, str] = {
     "conflict_ttc_below_2_5_rate": "share of steps with conflict TTC < 2.5 s",
     "collision_warned_front": "collisions warned by TTC < 2.5 s in the 3 s before",
     "collision_warned_conflict": "collisions warned by conflict TTC < 2.5 s in the 3 s before",
+    "warning_lead_front": "seconds from the TTC warning to the collision",
+    "warning_lead_conflict": "seconds from the conflict TTC warning to the collision",
     "high_risk_throttle_mean": "throttle in high-risk states",
     "risk_gate_activation": "risk gate activation",
     "risk_attention_alignment": "risk attention alignment",

@@ -32,7 +32,7 @@ from didrive.platform.evaluate.metrics import across_seeds, summarize
 from didrive.platform.evaluate.risk import (
     TTC_THRESHOLD,
     step_risk,
-    warned_before_collision,
+    warning_lead,
 )
 from didrive.platform.world import traffic
 from didrive.platform.world.env import DrivingEnv
@@ -150,6 +150,8 @@ def test_the_conflict_ttc_warns_of_a_staged_crossing_collision_the_front_ttc_mis
     row = stats.row("expert", "expert", 0.0, 1)
     assert row["collision"]
     assert (row["collision_warned_front"], row["collision_warned_conflict"]) == (0.0, 1.0)
+    assert math.isnan(row["warning_lead_front"])
+    assert row["warning_lead_conflict"] == pytest.approx(lead)
     assert row["ttc_below_2_5_rate"] == 0.0 < row["conflict_ttc_below_2_5_rate"]
 
 
@@ -159,12 +161,13 @@ def test_the_conflict_ttc_warns_of_a_staged_crossing_collision_the_front_ttc_mis
 def test_a_warning_counts_only_inside_the_window_and_before_the_impact() -> None:
     dt = 0.1
     quiet = [TTC_MAX] * 40
-    assert not warned_before_collision(quiet, dt)
-    assert warned_before_collision([*quiet, 2.0, *[TTC_MAX] * 29], dt)  # 3.0 s before
-    assert not warned_before_collision([*quiet, 2.0, *[TTC_MAX] * 30], dt)  # 3.1 s before
-    assert not warned_before_collision([*quiet, 2.5], dt)  # not below the threshold
+    assert math.isnan(warning_lead(quiet, dt))
+    assert warning_lead([*quiet, 2.0, *[TTC_MAX] * 29], dt) == pytest.approx(3.0)  # 3.0 s before
+    assert math.isnan(warning_lead([*quiet, 2.0, *[TTC_MAX] * 30], dt))  # 3.1 s before
+    assert math.isnan(warning_lead([*quiet, 2.5], dt))  # not below the threshold
+    assert warning_lead([*quiet, 1.0, TTC_MAX, 0.5], dt) == pytest.approx(0.3)  # the first one
     with pytest.raises(ValueError, match="dt"):
-        warned_before_collision(quiet, 0.0)
+        warning_lead(quiet, 0.0)
 
 
 def _row(collision: bool, warned_front: bool, warned_conflict: bool, seed: int = 0) -> dict:

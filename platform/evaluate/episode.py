@@ -26,7 +26,7 @@ from didrive.platform.evaluate.risk import (
     check_risk_ttc,
     cosine,
     step_risk,
-    warned_before_collision,
+    warning_lead,
 )
 from didrive.platform.world.collisions import IMPACT_KEYS
 from didrive.platform.world.config import MAP_NAMES, WorldConfig
@@ -197,16 +197,24 @@ class EpisodeStats:
                     values.append(float(diagnostics[name]))
         self.info = info
 
+    def warning_lead(self, ttc: str) -> float:
+        """Seconds before the collision that ended the episode of the first warning of the TTC
+        `ttc` (< 2.5 s) in the WARNING_WINDOW before it (risk.warning_lead); NaN without a
+        collision or without a warning. The states before the impact: every conflict reading,
+        and all front readings but the last (the impact's own state)."""
+        if not bool(self.info.get("crashed", False)):
+            return math.nan
+        readings = self.front_ttcs[:-1] if check_risk_ttc(ttc) == "front" else self.conflict_ttcs
+        return warning_lead(readings, self.dt)
+
     def warning(self, ttc: str) -> float:
         """1.0 if the episode ended in a collision that the TTC `ttc` warned of in the
         WARNING_WINDOW before it, 0.0 if it did not warn, NaN without a collision (undefined,
         like a mean over no high-risk step; NaN rather than None so that a column whose first
-        rows have no collision keeps its float type). The states before the impact: every
-        conflict reading, and all front readings but the last (the impact's own state)."""
+        rows have no collision keeps its float type)."""
         if not bool(self.info.get("crashed", False)):
             return math.nan
-        readings = self.front_ttcs[:-1] if check_risk_ttc(ttc) == "front" else self.conflict_ttcs
-        return float(warned_before_collision(readings, self.dt))
+        return float(math.isfinite(self.warning_lead(ttc)))
 
     def row(self, method: str, policy: str, seconds: float, group: int) -> dict[str, Any]:
         latencies = np.asarray(self.latencies or [math.nan]) * 1000.0
@@ -230,6 +238,8 @@ class EpisodeStats:
             "conflict_ttc_below_2_5_rate": self.conflict_near_steps / steps,
             "collision_warned_front": self.warning("front"),
             "collision_warned_conflict": self.warning("conflict"),
+            "warning_lead_front": self.warning_lead("front"),
+            "warning_lead_conflict": self.warning_lead("conflict"),
             "risk_ttc": self.risk_ttc,
             "high_risk_steps": len(self.high_risk_throttle),
             "high_risk_throttle_mean": _mean(self.high_risk_throttle),

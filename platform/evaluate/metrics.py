@@ -37,6 +37,8 @@ METRICS: tuple[str, ...] = (
     "conflict_ttc_below_2_5_rate",
     "collision_warned_front",
     "collision_warned_conflict",
+    "warning_lead_front",
+    "warning_lead_conflict",
     "high_risk_throttle_mean",
     "risk_gate_activation",
     "risk_attention_alignment",
@@ -46,7 +48,8 @@ METRICS: tuple[str, ...] = (
 """Aggregated quantities; booleans become rates (success rate = mean of `success`). The
 `collision_warned_*` columns are NaN without a collision, and NaN is dropped everywhere
 (undefined for that episode), so their mean is the share of collisions that TTC warned of in
-the 3 s before them (evaluate/risk.py)."""
+the 3 s before them (evaluate/risk.py); `warning_lead_*`, NaN also without a warning, is how
+many seconds before the impact the warned ones were first warned of."""
 GROUP: tuple[str, ...] = ("method", "map", "vehicles")
 BOOTSTRAP_SAMPLES = 2000
 CONFIDENCE = 0.95

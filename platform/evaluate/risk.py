@@ -117,15 +117,17 @@ def step_risk(observation: np.ndarray, info: dict[str, Any], v_des: float,
                     front_ttc, conflict)
 
 
-def warned_before_collision(ttcs: Sequence[float], dt: float,
-                            window: float = WARNING_WINDOW) -> bool:
-    """Whether any of the TTC readings of the states strictly before a collision, oldest first
-    and one per step of `dt` seconds, read < TTC_THRESHOLD within `window` seconds of it (the
-    last `window / dt` readings; the state of the impact itself is not a warning)."""
+def warning_lead(ttcs: Sequence[float], dt: float, window: float = WARNING_WINDOW) -> float:
+    """Seconds before a collision of the first TTC < TTC_THRESHOLD reading within `window`
+    seconds of it; NaN when none reads so (no warning). `ttcs`: the readings of the states
+    strictly before the impact, oldest first, one per step of `dt` seconds (the last one is
+    `dt` before the impact; the impact's own state is no warning)."""
     if dt <= 0:
         raise ValueError(f"dt: must be > 0, got {dt}")
     steps = round(window / dt)
-    return bool(steps > 0 and any(t < TTC_THRESHOLD for t in list(ttcs)[-steps:]))
+    recent = list(ttcs)[-steps:] if steps > 0 else []
+    first = next((k for k, ttc in enumerate(recent) if ttc < TTC_THRESHOLD), None)
+    return math.nan if first is None else (len(recent) - first) * dt
 
 
 def cosine(a: np.ndarray, b: np.ndarray) -> float:
