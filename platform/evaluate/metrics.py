@@ -34,13 +34,22 @@ METRICS: tuple[str, ...] = (
     "offroad",
     "mean_lateral_deviation",
     "ttc_below_2_5_rate",
+    "conflict_ttc_below_2_5_rate",
+    "collision_warned_front",
+    "collision_warned_conflict",
+    "warning_lead_front",
+    "warning_lead_conflict",
     "high_risk_throttle_mean",
     "risk_gate_activation",
     "risk_attention_alignment",
     *STEERING,
     "latency_ms_median",
 )
-"""Aggregated quantities; booleans become rates (success rate = mean of `success`)."""
+"""Aggregated quantities; booleans become rates (success rate = mean of `success`). The
+`collision_warned_*` columns are NaN without a collision, and NaN is dropped everywhere
+(undefined for that episode), so their mean is the share of collisions that TTC warned of in
+the 3 s before them (evaluate/risk.py); `warning_lead_*`, NaN also without a warning, is how
+many seconds before the impact the warned ones were first warned of."""
 GROUP: tuple[str, ...] = ("method", "map", "vehicles")
 BOOTSTRAP_SAMPLES = 2000
 CONFIDENCE = 0.95
@@ -333,8 +342,8 @@ def across_seeds(rows: pl.DataFrame, seed: int = 0) -> list[dict[str, Any]]:
     """Per (method, map, vehicles): the mean over training seeds of each seed's mean."""
     if "train_seed" not in rows.columns:
         raise ValueError("rows carry no train_seed column: evaluate several seeds first")
-    per_seed = rows.group_by([*GROUP, "train_seed"]).agg(
-        [pl.col(m).cast(pl.Float64).mean() for m in METRICS if m in rows.columns]
+    per_seed = rows.group_by([*GROUP, "train_seed"]).agg(  # NaN: undefined, as in summarize
+        [pl.col(m).cast(pl.Float64).fill_nan(None).mean() for m in METRICS if m in rows.columns]
     )
     out = []
     for keys, group in canonical_order(per_seed, GROUP).group_by(list(GROUP),
