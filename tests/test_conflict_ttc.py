@@ -36,7 +36,6 @@ from didrive.platform.evaluate.risk import (
 )
 from didrive.platform.world import traffic
 from didrive.platform.world.env import DrivingEnv
-from didrive.platform.world.observation import TTC_MAX as FRONT_TTC_MAX
 from didrive.platform.world.policies import make_policy
 
 RANGE = 50.0
@@ -54,10 +53,6 @@ def observation(*vehicles: tuple[float, float, float, float]) -> np.ndarray:
 
 
 # -- the formula --------------------------------------------------------------------------------
-
-
-def test_the_cap_is_the_front_ttcs() -> None:
-    assert TTC_MAX == FRONT_TTC_MAX
 
 
 def test_head_on_closing_enters_the_ellipse_one_car_length_out() -> None:

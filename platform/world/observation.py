@@ -24,10 +24,8 @@ from didrive.data.layout import (
     OBS_BLOCKS,
     OBS_DIM,
     ROUTE_WAYPOINTS,
+    TTC_MAX,
 )
-
-TTC_MAX = 100.0
-"""Time-to-collision reported when nothing closes in [s] (finite so datasets hold no inf)."""
 
 LidarFn = Callable[..., np.ndarray]
 
