@@ -109,6 +109,9 @@ assert OBS_DIM == 307, OBS_DIM
 TTC_MAX = 100.0
 """Time to collision reported when nothing closes in [s] (finite so datasets hold no inf); the
 cap of the front-vehicle TTC (`platform/world/observation.py`) and of `conflict_ttc`."""
+TTC_THRESHOLD = 2.5
+"""Seconds; the paper's near-collision margin: a step with a TTC below it is a near miss (the
+evaluation's risk metrics, `didrive data stats`)."""
 CONFLICT_AXES: tuple[float, float] = (5.0, 3.0)
 """Semi-axes (longitudinal a, lateral b) [m] of the ego-frame collision ellipse of
 `conflict_ttc`: a = one car length (two 5 m cars nose to tail touch at 5 m between centres);

@@ -1,8 +1,11 @@
 """Dataset statistics with polars: what the mix holds and how heavy the reward's tail is.
 
-Only the episode index and three per-step arrays (`rewards`, `infos/r_collision`,
-`infos/r_offroad`) are read, so this runs on the paper-scale dataset in seconds. A "penalty
-event" is a step whose collision or off-road term is non-zero (the −100 the reward adds).
+Only the episode index, three per-step arrays (`rewards`, `infos/r_collision`,
+`infos/r_offroad`) and the observations' vehicles block are read, in chunks. A "penalty event"
+is a step whose collision or off-road term is non-zero (the −100 the reward adds); a "near miss"
+a step whose conflict-aware TTC (`layout.conflict_ttc`, docs/notes/risk.md) is below
+`layout.TTC_THRESHOLD`: the risky transitions 3DICE is built to reweight, counted whether or not
+they end in a penalty.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from didrive.data.layout import conflict_ttc
+from didrive.data.layout import TTC_THRESHOLD, conflict_ttc
 from didrive.data.loader import shard_paths
 from didrive.data.schema import EPISODE_FIELDS
 from didrive.data.shards import open_shard, read_index, require
@@ -30,13 +33,15 @@ class DatasetStats:
     episodes: pl.DataFrame
     """One row per episode: the index fields plus `penalty_events`."""
     step_rewards: pl.DataFrame
-    """One row per step: `policy`, `reward`, `penalty_event`."""
+    """One row per step: `policy`, `reward`, `penalty_event`, `near_miss`."""
     by_policy: pl.DataFrame
     by_density: pl.DataFrame
     by_policy_density: pl.DataFrame
     distributions: pl.DataFrame
     """Per (quantity, policy): count, mean, std, min, q01 … q99, max."""
     heavy_tail: dict[str, float]
+    risk_rates: pl.DataFrame
+    """Per policy: penalty steps, near misses and collision / off-road endings per 1,000 steps."""
     end_causes: pl.DataFrame
     """Per (policy, end_cause): episodes, share of the policy's episodes, and the mean relative
     position and speeds at impact ("untyped": shards written before causes were recorded)."""
@@ -51,6 +56,7 @@ class DatasetStats:
             "by_policy_density": self.by_policy_density.to_dicts(),
             "distributions": self.distributions.to_dicts(),
             "heavy_tail": self.heavy_tail,
+            "risk_rates": self.risk_rates.to_dicts(),
             "end_causes": self.end_causes.to_dicts(),
         }
 
@@ -70,6 +76,7 @@ def dataset_stats(path: Path) -> DatasetStats:
         by_policy_density=group_table(episodes, ["policy", "vehicles"]),
         distributions=distribution_table(episodes, steps),
         heavy_tail=heavy_tail(episodes, steps),
+        risk_rates=risk_rate_table(episodes, steps),
         end_causes=end_cause_table(episodes),
     )
 
@@ -94,6 +101,7 @@ def _read(path: Path) -> tuple[pl.DataFrame, pl.DataFrame]:
                     "policy": np.repeat(index["policy"], lengths).tolist(),
                     "reward": rewards.astype(np.float64),
                     "penalty_event": penalty,
+                    "near_miss": shard_conflict_ttcs(shard) < TTC_THRESHOLD,
                 }
             )
         )
@@ -103,6 +111,31 @@ def _read(path: Path) -> tuple[pl.DataFrame, pl.DataFrame]:
 IMPACT_COLUMNS: tuple[str, ...] = (
     "impact_dx", "impact_dy", "impact_ego_speed", "impact_other_speed",
 )
+
+
+PER_STEPS = 1000
+"""The risk rates' unit: per this many steps."""
+
+
+def risk_rate_table(episodes: pl.DataFrame, steps: pl.DataFrame) -> pl.DataFrame:
+    """Per policy and overall: steps, then penalty steps, near-miss steps and episodes ending
+    in a collision or off the road, each per 1,000 steps."""
+    events = steps.group_by("policy").agg(
+        steps=pl.len(), penalty_steps=pl.col("penalty_event").sum(),
+        near_miss_steps=pl.col("near_miss").sum())
+    endings = episodes.group_by("policy").agg(
+        collisions=pl.col("collision").sum(), offroads=pl.col("offroad").sum())
+    table = events.join(endings, on="policy").sort("policy")
+    table = pl.concat([table, table.select(pl.lit("all").alias("policy"),
+                                           pl.exclude("policy").sum())], how="vertical_relaxed")
+    per = PER_STEPS / pl.col("steps")
+    return table.select(
+        "policy", "steps",
+        penalty_steps_per_1000=pl.col("penalty_steps") * per,
+        near_misses_per_1000=pl.col("near_miss_steps") * per,
+        collisions_per_1000=pl.col("collisions") * per,
+        offroads_per_1000=pl.col("offroads") * per,
+    )
 
 
 def end_cause_table(episodes: pl.DataFrame) -> pl.DataFrame:
@@ -181,9 +214,12 @@ def heavy_tail(episodes: pl.DataFrame, steps: pl.DataFrame) -> dict[str, float]:
     def share(column: str) -> float:
         return float(episodes[column].to_numpy().mean())
 
+    near = steps["near_miss"].to_numpy()
     return {
         "penalty_event_steps": float(events.sum()),
         "penalty_event_step_share": float(events.mean()),
+        "near_miss_steps": float(near.sum()),
+        "near_miss_step_share": float(near.mean()),
         "collision_episode_share": share("collision"),
         "offroad_episode_share": share("offroad"),
         "success_episode_share": share("success"),
@@ -236,6 +272,9 @@ def render_text(stats: DatasetStats) -> str:
         "heavy tail:",
         *(f"  {key}: {_fmt(value)}" for key, value in stats.heavy_tail.items()),
         "",
+        f"risk per {PER_STEPS:,} steps (near miss: conflict TTC < {TTC_THRESHOLD:g} s):",
+        *table_lines(stats.risk_rates),
+        "",
         "what ended the episodes (impact: the other vehicle in the ego's frame, speeds in m/s):",
         *table_lines(stats.end_causes),
     ]
@@ -271,12 +310,17 @@ def conflict_ttcs(path: Path, chunk: int = 65536) -> np.ndarray:
     manifest and step order, for a dataset directory or a single shard: what a near-miss count
     reads (TTC < 2.5 s, docs/notes/risk.md). Observations are read `chunk` rows at a time, so a
     shard is never held in memory whole."""
+    parts = [shard_conflict_ttcs(shard, chunk) for shard in shard_paths(Path(path))]
+    return np.concatenate(parts) if parts else np.zeros(0, dtype=np.float32)
+
+
+def shard_conflict_ttcs(shard: Path, chunk: int = 65536) -> np.ndarray:
+    """`conflict_ttcs` of one shard."""
     if chunk < 1:
         raise ValueError(f"chunk: must be >= 1, got {chunk}")
     parts = []
-    for shard in shard_paths(Path(path)):
-        with open_shard(shard) as file:
-            observations = require(file, "observations", shard)
-            for start in range(0, len(observations), chunk):
-                parts.append(conflict_ttc(observations[start : start + chunk]))
+    with open_shard(shard) as file:
+        observations = require(file, "observations", shard)
+        for start in range(0, len(observations), chunk):
+            parts.append(conflict_ttc(observations[start : start + chunk]))
     return np.concatenate(parts) if parts else np.zeros(0, dtype=np.float32)

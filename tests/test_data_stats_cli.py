@@ -170,3 +170,37 @@ def test_cli_stats(dataset: Path, tmp_path: Path, monkeypatch, capsys) -> None:
     assert any(line.startswith("per policy") for line in lines) and png.is_file()
     assert run_cli(monkeypatch, "data", "stats", str(tmp_path / "nothing")) == 1
     assert "didrive: error:" in capsys.readouterr().err
+
+
+def test_near_misses_and_risk_rates_per_1000_steps(tmp_path: Path) -> None:
+    """A near miss is a step whose conflict TTC is below 2.5 s: a head-on vehicle 10 m ahead
+    closing at 10 m/s (TTC 0.5 s) is one, a vehicle 30 m ahead at 5 m/s (TTC 5 s) and the
+    empty slots are not. Rates are per 1,000 steps, per policy and overall."""
+    from didrive.data.layout import NEAREST_VEHICLES, OBS_BLOCKS
+
+    block = OBS_BLOCKS["vehicles"]
+    empty = np.tile([50.0, 0.0, 0.0, 0.0], NEAREST_VEHICLES)
+    records = []
+    for i, row in enumerate(PLAN):
+        record = hand_built(i, *row)
+        observations = record.arrays["observations"]
+        observations[:, block.start : block.stop] = empty
+        if row[0] == "random":  # two near misses and one far vehicle per random episode
+            observations[0, block.start : block.start + 4] = [10.0, 0.0, -10.0, 0.0]
+            observations[1, block.start : block.start + 4] = [0.0, 9.0, 0.0, -9.0]
+            observations[2, block.start : block.start + 4] = [30.0, 0.0, -5.0, 0.0]
+        records.append(record)
+    directory = tmp_path / "ds"
+    directory.mkdir()
+    entries = [ShardEntry.from_summary(write_shard(directory / "s0.h5", records, {}))]
+    write_manifest(directory, DatasetManifest(SCHEMA_VERSION, 0, 4, {}, entries))
+    stats = dataset_stats(directory)
+    rates = {row["policy"]: row for row in stats.risk_rates.to_dicts()}
+    assert stats.heavy_tail["near_miss_steps"] == 4
+    assert rates["random"]["near_misses_per_1000"] == pytest.approx(1000 * 4 / 14)
+    assert rates["expert"]["near_misses_per_1000"] == 0.0
+    assert rates["expert"]["collisions_per_1000"] == pytest.approx(1000 * 1 / 15)
+    assert rates["random"]["offroads_per_1000"] == pytest.approx(1000 * 1 / 14)
+    assert rates["all"]["steps"] == 29
+    assert rates["all"]["penalty_steps_per_1000"] == pytest.approx(1000 * 2 / 29)
+    assert "risk per 1,000 steps" in stats.to_text()

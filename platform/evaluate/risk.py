@@ -35,10 +35,14 @@ from typing import Any
 
 import numpy as np
 
-from didrive.data.layout import MODALITIES, OBS_BLOCKS, conflict_ttc, ego_index
+from didrive.data.layout import (
+    MODALITIES,
+    OBS_BLOCKS,
+    TTC_THRESHOLD,
+    conflict_ttc,
+    ego_index,
+)
 
-TTC_THRESHOLD = 2.5
-"""Seconds; the paper's near-collision margin."""
 COMPOSITE_THRESHOLD = 0.5
 EPSILON = 1e-6
 FRONT_SAFE_GAP = 20.0
