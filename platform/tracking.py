@@ -186,6 +186,24 @@ def experiment_for(client: Any, tracking: TrackingConfig) -> str:
     return str(experiment.experiment_id)
 
 
+UI_ADDRESS = "http://127.0.0.1:5000"
+"""Where `mlflow ui` serves by default."""
+
+
+def dashboard_line(tracking: TrackingConfig, ui: str = UI_ADDRESS) -> str:
+    """How to see the runs: the `mlflow ui` command for this store and the URL of the
+    experiment's runs table. MLflow 3.18 opens an experiment's page on its GenAI "traces" view
+    whatever its tags say; `#/experiments/<id>/runs` is the runs table (tried in a browser
+    while filing issue 29)."""
+    from mlflow import MlflowClient
+
+    uri = tracking.resolved_uri()
+    experiment = MlflowClient(tracking_uri=uri).get_experiment_by_name(tracking.experiment)
+    where = (f"{ui}/#/experiments/{experiment.experiment_id}/runs" if experiment is not None
+             else f"{ui} (experiment {tracking.experiment!r} has no runs yet)")
+    return f"dashboard: .venv/bin/mlflow ui --backend-store-uri {uri}  then open {where}"
+
+
 @contextmanager
 def tracked_run(
     tracking: TrackingConfig,

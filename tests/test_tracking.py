@@ -154,3 +154,16 @@ def test_experiments_open_on_their_runs_table(mlflow_store: str) -> None:
         tags = client.get_experiment_by_name(name).tags
         assert tags[EXPERIMENT_KIND[0]] == EXPERIMENT_KIND[1]
     assert client.get_experiment(older).tags[EXPERIMENT_KIND[0]] == "custom_model_development"
+
+
+def test_the_dashboard_line_names_the_store_and_the_runs_table(mlflow_store: str) -> None:
+    from didrive.platform.tracking import dashboard_line
+
+    tracking = TrackingConfig(mlflow_store, "t-dashboard")
+    assert "has no runs yet" in dashboard_line(tracking)
+    with tracked_run(tracking, "train", "run"):
+        pass
+    experiment = MlflowClient(mlflow_store).get_experiment_by_name("t-dashboard")
+    line = dashboard_line(tracking)
+    assert f"--backend-store-uri {mlflow_store}" in line
+    assert line.endswith(f"http://127.0.0.1:5000/#/experiments/{experiment.experiment_id}/runs")
