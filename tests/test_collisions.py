@@ -32,9 +32,10 @@ def _straight_lane(env: DrivingEnv, length: float = 80.0) -> tuple:
     raise AssertionError("no straight lane that long")
 
 
-def _staged(map_name: str, fast: bool, ego_s: float, ego_speed: float) -> tuple[DrivingEnv, tuple]:
+def _staged(map_name: str, fast: bool, ego_s: float, ego_speed: float,
+            max_steps: int = 300) -> tuple[DrivingEnv, tuple]:
     """An env whose ego stands on a long straight lane at `ego_s`, with no background traffic."""
-    env = DrivingEnv(map=map_name, vehicles=1, fast=fast, max_steps=300)
+    env = DrivingEnv(map=map_name, vehicles=1, fast=fast, max_steps=max_steps)
     env.reset(seed=0)
     index, lane = _straight_lane(env)
     ego = env.ego
@@ -193,8 +194,7 @@ def test_driving_off_the_road_is_typed_offroad() -> None:
 
 
 def test_an_episode_run_to_its_end_has_no_cause() -> None:
-    env, _ = _staged("town03", True, ego_s=60.0, ego_speed=0.0)
-    env.world = dataclasses.replace(env.world, max_steps=5)
+    env, _ = _staged("town03", True, ego_s=60.0, ego_speed=0.0, max_steps=5)
     info = _drive(env, [-1.0, 0.0], 10)
     assert info["success"] and info["end_cause"] == collisions.NONE
 
