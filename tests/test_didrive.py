@@ -221,7 +221,8 @@ def test_bfloat16_inference_follows_the_float32_decision(overrides: dict) -> Non
     within bf16 rounding of the float32 ones (measured max |Δ| ≈ 0.02 at the paper's sizes),
     float32 actions; a changed config rebuilds the cached sampler."""
     torch.manual_seed(1)
-    agent = DiDrive(small_config(**overrides), toy_spec())
+    # a rule that chooses among the K candidates ("first" draws one: its own test below)
+    agent = DiDrive(replace(small_config(**overrides), selection="mean"), toy_spec())
     obs = 3 * torch.randn(4, 307)
     state = agent.generator.get_state()
     exact = agent.sample_actions(obs, 2.0, select=False)
@@ -634,3 +635,28 @@ def test_bench_policy_reports_every_figure(capsys) -> None:
         report["matmul_gflop_per_decision"] / report["gemm_gflop_per_s"] * 1e3, rel=1e-2)
     assert report["floor_ratio"] == pytest.approx(
         report["latency_ms_median"] / report["matmul_floor_ms"], rel=1e-2)
+
+
+def test_selection_first_draws_one_candidate_distributed_as_the_first_of_k() -> None:
+    """Under "first" a decision samples one guided candidate (`decision_candidates`), the
+    fused sampler and the reference alike; asked for all (select=False) it still draws K. The
+    first of K i.i.d. draws and a single draw are the same distribution: over many states from
+    one observation, their means and SDs agree within sampling error."""
+    torch.manual_seed(2)
+    agent = DiDrive(small_config(), toy_spec())
+    assert agent.config.selection == "first"
+    assert agent.config.decision_candidates() == 1
+    assert agent.config.decision_candidates(select=False) == agent.config.candidates
+    obs = 3 * torch.randn(1, 307).expand(512, -1).contiguous()
+    state = agent.generator.get_state()
+    one = agent.act(obs)
+    agent.generator.set_state(state)
+    reference = agent.act_reference(obs)
+    torch.testing.assert_close(one, reference, atol=1e-5, rtol=0)
+    count = agent.config.candidates
+    first_of_k = agent.sample_actions(obs, agent.config.guidance_scale,
+                                      select=False).view(512, count, 2)[:, 0]
+    assert one.shape == first_of_k.shape == (512, 2)
+    standard_error = first_of_k.std(0) / 512**0.5
+    assert ((one.mean(0) - first_of_k.mean(0)).abs() < 5 * standard_error * 2**0.5 + 1e-3).all()
+    assert ((one.std(0) / first_of_k.std(0).clamp_min(1e-6) - 1).abs() < 0.25).all()
