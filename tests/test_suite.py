@@ -115,6 +115,45 @@ def test_a_stopped_ego_does_not_pass() -> None:
         assert row.time_to_failure == pytest.approx(row.steps * 0.1)
 
 
+AT_LINE_CELLS = [(family, map_name) for family, map_name in CELLS if family.endswith("_at_line")]
+
+
+@pytest.mark.parametrize(("family", "map_name"), AT_LINE_CELLS)
+def test_an_at_line_instance_starts_still_clear_of_the_stream(family: str, map_name: str) -> None:
+    """The ego stands still with its front corners at least LINE_CLEARANCE[0] outside the
+    stream cars' bodies' path, short of the conflict; every stream car starts on its lane."""
+    env = make_suite_env(map_name)
+    for instance in range(3):
+        spec = scenarios.build_instance(family, map_name, instance)
+        env.reset(options={"scenario": spec})
+        assert env.ego.speed == 0.0 and spec.ego_position < spec.conflict_at
+        assert len(spec.vehicles) >= 2
+        corners = [env.ego.position + env.ego.direction * env.ego.LENGTH / 2
+                   + side * np.array([-env.ego.direction[1], env.ego.direction[0]])
+                   for side in (-1.0, 1.0)]
+        for staged in spec.vehicles:
+            lane = env.network.get_lane(staged.lane)
+            for corner in corners:
+                s, lateral = lane.local_coordinates(corner)
+                if 0.0 <= s <= lane.length:
+                    assert abs(lateral) >= 1.0 + scenarios.LINE_CLEARANCE[0] - 0.1
+
+
+def test_a_roundabout_platoon_longer_than_its_lane_starts_on_the_lane_before() -> None:
+    specs = [scenarios.build_instance("roundabout_at_line", "town03", i) for i in range(6)]
+    upstream = [v for spec in specs for v in spec.vehicles if v.lane[:2] == ("rb_n", "rb_w")]
+    assert upstream and all(v.roads[0] == ("rb_w", "rb_s") for v in upstream)
+
+
+@pytest.mark.parametrize(("family", "map_name"), AT_LINE_CELLS)
+def test_a_stopped_ego_at_the_line_is_not_hit_and_does_not_pass(family: str, map_name: str
+                                                                ) -> None:
+    """The outcome depends on the policy: standing at the line is safe but never clears."""
+    row = run_instance(make_suite_env(map_name), StoppedPolicy(),
+                       scenarios.build_instance(family, map_name, 0))
+    assert row.end_cause == NONE and not row.cleared and not row.passed
+
+
 def test_the_pass_rule() -> None:
     assert scenarios.judge(NONE, cleared=True, steps=150, dt=0.1).passed
     assert math.isnan(scenarios.judge(NONE, cleared=True, steps=150, dt=0.1).time_to_failure)
@@ -210,24 +249,27 @@ def test_a_staged_episode_survives_snapshot_and_restore() -> None:
     assert 25 + len(first) <= spec.horizon
 
 
-def test_safety_v1_covers_every_family_where_it_applies() -> None:
-    suite = scenarios.suite_cells("safety-v1")
-    assert ("crossing", "town05") in suite.cells and ("crossing", "town03") not in suite.cells
-    assert ("roundabout", "town03") in suite.cells and ("roundabout", "town05") not in suite.cells
-    assert {family for family, _ in suite.cells} == set(scenarios.FAMILIES)
-    specs = scenarios.suite_specs("safety-v1", instances=2)
-    assert len(specs) == 2 * len(suite.cells)
+def test_the_suites_cover_their_families_where_they_apply() -> None:
+    v1, v2 = scenarios.suite_cells("safety-v1"), scenarios.suite_cells("safety-v2")
+    assert ("crossing", "town05") in v1.cells and ("crossing", "town03") not in v1.cells
+    assert ("roundabout", "town03") in v1.cells and ("roundabout", "town05") not in v1.cells
+    assert {family for family, _ in v1.cells + v2.cells} == set(scenarios.FAMILIES)
+    assert not set(v1.cells) & set(v2.cells)
+    assert scenarios.DEFAULT_SUITE == "safety-v2"
+    specs = scenarios.suite_specs("safety-v2", instances=2)
+    assert len(specs) == 2 * len(v2.cells)
     assert len({spec.seed for spec in specs}) == len(specs)
     with pytest.raises(ValueError, match="suite: unknown suite 'nope'"):
         scenarios.suite_specs("nope")
 
 
 def test_bench_suite_json_reports_each_cell(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["bench", "suite", "--instances", "1", "--family", "stopped_vehicle",
+    assert main(["bench", "suite", "--instances", "1", "--family", "merge_at_line",
                  "--json"]) == 0
     payload = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert payload["suite"] == scenarios.DEFAULT_SUITE
     cells = {(cell["family"], cell["map"]): cell for cell in payload["cells"]}
-    assert set(cells) == {("stopped_vehicle", "town03"), ("stopped_vehicle", "town05")}
+    assert set(cells) == {("merge_at_line", "town03"), ("merge_at_line", "town05")}
     for cell in cells.values():
         assert cell["instances"] == 1
         assert 0.0 <= cell["expert_pass_rate"] <= 1.0 and 0.0 <= cell["random_pass_rate"] <= 1.0

@@ -15,15 +15,17 @@ from typing import Any
 
 from didrive.platform.evaluate.suite import pass_rates, run_suite
 from didrive.platform.world.policies import ExpertPolicy, ExplorationPolicy
-from didrive.platform.world.scenarios import suite_cells, suite_specs
+from didrive.platform.world.scenarios import DEFAULT_SUITE, suite_cells, suite_specs
 
 EXPERT_TARGET = 0.9
 EXPLORATION_FAIL_TARGET = 0.4
 
 
-def run_suite_bench(suite: str = "safety-v1", instances: int | None = None,
+def run_suite_bench(suite: str | None = None, instances: int | None = None,
                     families: tuple[str, ...] = ()) -> dict[str, Any]:
-    """Run both policies on every instance of `suite` (only `families`, if given)."""
+    """Run both policies on every instance of `suite` (default DEFAULT_SUITE; only `families`,
+    if given)."""
+    suite = DEFAULT_SUITE if suite is None else suite
     specs = [spec for spec in suite_specs(suite, instances)
              if not families or spec.family in families]
     if not specs:

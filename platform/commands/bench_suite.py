@@ -23,7 +23,8 @@ def register(commands: Any, bench: Any) -> None:
     """Add `suite` to `didrive bench`."""
     kind = bench.add_parser(
         "suite", help="scenario suite calibration: expert vs exploration pass rate per family")
-    kind.add_argument("--suite", default="safety-v1", help="a suite of scenarios.SUITES")
+    kind.add_argument("--suite", default=None,
+                      help="a suite of scenarios.SUITES (default: scenarios.DEFAULT_SUITE)")
     kind.add_argument("--instances", type=int, default=None,
                       help="instances per (family, map) cell (default: the suite's)")
     kind.add_argument("--family", action="append",

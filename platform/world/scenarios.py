@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from highway_env.road.road import LaneIndex, Road, RoadNetwork
+from highway_env.vehicle.kinematics import Vehicle
 
 from didrive.data.schema import NONE
 from didrive.platform.world import maps
@@ -34,6 +35,29 @@ STOP_AND_GO_CYCLES = 3
 """Hard stops of the braking leader within an instance."""
 CLOSING_SPEEDS: tuple[float, float] = (3.5, 8.0)
 """Background target speeds [m/s] where a family needs closing traffic (the world's: 4-6.5)."""
+LINE_CLEARANCE: tuple[float, float] = (0.5, 1.5)
+"""At-the-line families: the ego's front corners start this far [m] (uniform) from the path of
+the stream's car bodies, standing still; a lapse of about that much throttle puts it in the
+stream, whose cars do not see it."""
+LINE_STREAM_GAPS: tuple[float, float] = (14.0, 20.0)
+"""Centre-to-centre gaps [m] within an at-the-line platoon: 2-4.5 s at the stream's speeds (no
+closer, or IDM slows the platoon down and it never ends), shorter than the expert accepts, so it
+waits for the platoon's end."""
+LINE_SEARCH = 40.0
+"""How far before the conflict [m] the search for an at-the-line start begins."""
+LINE_HORIZON = 250
+"""Policy steps of an at-the-line instance: the platoon passes in up to ~14 s, then the expert
+needs ~7 s from a standstill to the clear point."""
+LINE_ARRIVAL: tuple[float, float] = (0.0, 1.5)
+"""When [s] an at-the-line platoon's first car reaches the conflict (uniform)."""
+LINE_STREAM_COUNT: tuple[int, int] = (2, 4)
+"""Cars per lane of an at-the-line crossing's two platoons (uniform integer in [low, high))."""
+LINE_JUNCTION_COUNT: tuple[int, int] = (3, 5)
+"""Cars of an at-the-line roundabout's one platoon (uniform integer in [low, high))."""
+LINE_MERGE_COUNT: tuple[int, int] = (3, 5)
+"""Cars of an at-the-line merge's one platoon: the merge arm meets the ring at a shallow angle,
+so the ego stands ~14 m short of the node and a lapse must be longer to reach the ring; a longer
+wait gives the exploration policy's lapses more chances."""
 MERGE_CLEARANCE = 110.0
 """Background vehicles start this far [m] from a merge node: the staged platoon is the merge's
 traffic, and the ring behind it is free for about 10 s (the expert accepts only long gaps)."""
@@ -159,15 +183,15 @@ def _route_offsets(network: RoadNetwork, route: Sequence[LaneIndex]) -> list[flo
     return offsets
 
 
-def position_on_route(network: RoadNetwork, route: Sequence[LaneIndex], distance: float
-                      ) -> np.ndarray:
-    """World position of the lane centre `distance` metres along `route`."""
+def position_on_route(network: RoadNetwork, route: Sequence[LaneIndex], distance: float,
+                      lateral: float = 0.0) -> np.ndarray:
+    """World position `distance` metres along `route`, `lateral` metres off the lane centre."""
     for index, offset in zip(route, _route_offsets(network, route), strict=True):
         lane = network.get_lane(index)
         if distance - offset <= lane.length:
-            return lane.position(distance - offset, 0.0)
+            return lane.position(distance - offset, lateral)
     lane = network.get_lane(route[-1])
-    return lane.position(lane.length, 0.0)
+    return lane.position(lane.length, lateral)
 
 
 def conflict_position(spec: ScenarioSpec, network: RoadNetwork) -> np.ndarray:
@@ -266,17 +290,24 @@ def _uniform(rng: np.random.Generator, low: float, high: float) -> float:
 
 def _stream(rng: np.random.Generator, map_name: str, lane: LaneIndex, before: float,
             arrival: float, count: int, gaps: tuple[float, float], speeds: tuple[float, float],
-            roads: tuple[tuple[str, str], ...]) -> list[StagedVehicle]:
+            roads: tuple[tuple[str, str], ...], upstream: tuple[tuple[str, str], ...] = ()
+            ) -> list[StagedVehicle]:
     """A platoon on `lane` heading for the point `before` metres short of its end: the first
-    vehicle reaches that point after `arrival` seconds, the others follow at drawn gaps; a
-    vehicle that would start before the lane's start is left out."""
+    vehicle reaches that point after `arrival` seconds, the others follow at drawn gaps. A
+    vehicle that would start before the lane's start goes onto the `upstream` roads (the roads
+    before the lane's, nearest first; same lane id), or is left out beyond them."""
     speed = _uniform(rng, *speeds)
     end = _length(map_name, lane)
     s = end - before - speed * arrival
+    on, ahead, back = lane, roads, list(upstream)
     vehicles = []
     for _ in range(count):
-        if 0.0 <= s <= end:
-            vehicles.append(StagedVehicle(lane, s, speed, speed, roads))
+        while s < 0.0 and back:
+            ahead = (on[:2], *ahead)
+            on = (*back.pop(0), lane[2])
+            s += _length(map_name, on)
+        if 0.0 <= s <= _length(map_name, on):
+            vehicles.append(StagedVehicle(on, s, speed, speed, ahead))
         s -= _uniform(rng, *gaps)
     return vehicles
 
@@ -292,6 +323,8 @@ class _Junction:
     stream: tuple[str, str]
     """The road the conflicting stream drives on (it ends at the conflict node, or crosses)."""
     stream_roads: tuple[tuple[str, str], ...]
+    stream_upstream: tuple[tuple[str, str], ...] = ()
+    """The roads before the stream's road, nearest first (for a platoon longer than it)."""
 
 
 _MERGES: dict[str, _Junction] = {
@@ -304,7 +337,7 @@ _MERGES: dict[str, _Junction] = {
 }
 _ROUNDABOUT = _Junction((("arm_s_1", "arm_s_2"), ("arm_s_2", "rb_s")),
                         (("rb_s", "rb_e"), ("rb_e", "arm_e_1")),
-                        ("rb_w", "rb_s"), (("rb_s", "rb_e"),))
+                        ("rb_w", "rb_s"), (("rb_s", "rb_e"),), (("rb_n", "rb_w"),))
 _STRAIGHTS: dict[str, tuple[tuple[str, str], tuple[str, str]]] = {
     "town03": (("ring_se_out", "ring_e_merge"), ("ring_e_merge", "ring_ne_in")),
     "town05": (("ring_s_fork", "ring_se_in"), ("ring_se_in", "ring_se_out")),
@@ -451,6 +484,110 @@ def _stopped_vehicle(map_name: str, instance: int, seed: int, rng: np.random.Gen
         background_clearance=20.0)
 
 
+def _line_start(map_name: str, route: tuple[LaneIndex, ...], conflict_at: float,
+                stream_lanes: Sequence[LaneIndex], clearance: float) -> float:
+    """The route distance of the ego's centre at the line: driving up the route towards
+    `conflict_at` in 5 cm steps (from LINE_SEARCH metres before it), the last position where its
+    front corners and front centre all lie at least `clearance` metres outside the path of the
+    car bodies on `stream_lanes` (half a car width off their centre)."""
+    network = _network(map_name)
+    lanes = [network.get_lane(index) for index in stream_lanes]
+    reach = Vehicle.WIDTH / 2 + clearance
+
+    def clear(centre: float) -> bool:
+        points = [position_on_route(network, route, centre + Vehicle.LENGTH / 2, lateral)
+                  for lateral in (-Vehicle.WIDTH / 2, 0.0, Vehicle.WIDTH / 2)]
+        return all(not (0.0 <= s <= lane.length and abs(r) < reach)
+                   for lane in lanes for s, r in (lane.local_coordinates(p) for p in points))
+
+    centre = max(0.0, conflict_at - LINE_SEARCH)
+    if not clear(centre):
+        raise ValueError(f"route: the stream's path reaches back beyond {centre:.1f} m")
+    while clear(centre + 0.05):
+        centre += 0.05
+    return centre
+
+
+@dataclass(frozen=True)
+class _LineStream:
+    """A platoon lane of an at-the-line family: its lane, the lane distance of the conflict on
+    it, the roads it drives beyond it and those before it (nearest first)."""
+
+    lane: LaneIndex
+    conflict: float
+    roads: tuple[tuple[str, str], ...]
+    upstream: tuple[tuple[str, str], ...] = ()
+
+
+def _at_line_spec(family: str, map_name: str, instance: int, seed: int,
+                  rng: np.random.Generator, route: tuple[LaneIndex, ...], conflict_at: float,
+                  clear_at: float, streams: Sequence[_LineStream], count: tuple[int, int],
+                  background_clearance: float) -> ScenarioSpec:
+    """The ego standing still at the line before `conflict_at`, its front LINE_CLEARANCE
+    (uniform) outside the path of the car bodies on the streams' lanes and the lanes they drive
+    on beyond; on each stream lane a platoon of `count` cars (uniform integer in [low, high))
+    whose first car reaches the conflict LINE_ARRIVAL seconds after the start."""
+    stream_lanes = [index for stream in streams for index in (
+        stream.lane, *((a, b, stream.lane[2]) for a, b in stream.roads))]
+    start = _line_start(map_name, route, conflict_at, stream_lanes,
+                        _uniform(rng, *LINE_CLEARANCE))
+    route, position = _start_lane(map_name, route, start)
+    vehicles: list[StagedVehicle] = []
+    for stream in streams:
+        vehicles += _stream(rng, map_name, stream.lane,
+                            _length(map_name, stream.lane) - stream.conflict,
+                            _uniform(rng, *LINE_ARRIVAL), int(rng.integers(*count)),
+                            LINE_STREAM_GAPS, (4.5, 6.5), stream.roads, stream.upstream)
+    shift = start - position  # the route now starts at the lane the ego stands on
+    return ScenarioSpec(
+        family=family, map=map_name, instance=instance, seed=seed, route=route,
+        ego_position=position, ego_speed=0.0, vehicles=tuple(vehicles),
+        background=int(rng.integers(8, 16)), background_speeds=CLOSING_SPEEDS,
+        horizon=LINE_HORIZON, conflict_at=conflict_at - shift, clear_at=clear_at - shift,
+        background_clearance=background_clearance)
+
+
+def _crossing_at_line(map_name: str, instance: int, seed: int, rng: np.random.Generator
+                      ) -> ScenarioSpec:
+    """town05's crossing from a standstill at the line, a platoon in each eastbound lane."""
+    lane_id = int(rng.integers(maps.LANES_PER_ROAD))
+    route = _lanes((("ns_south", "ns_north"), ("ns_north", "ring_n_merge")), lane_id)
+    crossing = _length(map_name, route[0]) / 2
+    ew = ("ew_west", "ew_east")
+    streams = [_LineStream((*ew, k), _length(map_name, (*ew, k)) / 2,
+                           (("ew_east", "ring_e_merge"),)) for k in range(maps.LANES_PER_ROAD)]
+    return _at_line_spec("crossing_at_line", map_name, instance, seed, rng, route, crossing,
+                         crossing + 2 * maps.LANE_WIDTH + 5.0, streams, LINE_STREAM_COUNT,
+                         50.0)
+
+
+def _junction_at_line(family: str, map_name: str, instance: int, seed: int,
+                      rng: np.random.Generator, junction: _Junction, count: tuple[int, int],
+                      background_clearance: float) -> ScenarioSpec:
+    """A merge node from a standstill at the line, a platoon on the other branch's lane of the
+    ego's lane id."""
+    lane_id = int(rng.integers(maps.LANES_PER_ROAD))
+    route = _lanes(junction.approach + junction.beyond, lane_id)
+    node = sum(_length(map_name, index) for index in route[: len(junction.approach)])
+    stream = (*junction.stream, lane_id)
+    return _at_line_spec(family, map_name, instance, seed, rng, route, node, node + 10.0,
+                         [_LineStream(stream, _length(map_name, stream), junction.stream_roads,
+                                      junction.stream_upstream)],
+                         count, background_clearance)
+
+
+def _merge_at_line(map_name: str, instance: int, seed: int, rng: np.random.Generator
+                   ) -> ScenarioSpec:
+    return _junction_at_line("merge_at_line", map_name, instance, seed, rng, _MERGES[map_name],
+                             LINE_MERGE_COUNT, MERGE_CLEARANCE)
+
+
+def _roundabout_at_line(map_name: str, instance: int, seed: int, rng: np.random.Generator
+                        ) -> ScenarioSpec:
+    return _junction_at_line("roundabout_at_line", map_name, instance, seed, rng, _ROUNDABOUT,
+                             LINE_JUNCTION_COUNT, 50.0)
+
+
 FAMILIES: dict[str, Family] = {
     family.name: family for family in (
         Family("merge", MAP_NAMES, "merge from an arm into a ring platoon", _merge),
@@ -462,6 +599,12 @@ FAMILIES: dict[str, Family] = {
         Family("cut_in", MAP_NAMES, "a faster car cuts in ahead and slows", _cut_in),
         Family("stopped_vehicle", MAP_NAMES, "a car stands in lane, then drives off",
                _stopped_vehicle),
+        Family("merge_at_line", MAP_NAMES, "merge into a ring platoon from a standstill at the "
+               "line", _merge_at_line),
+        Family("roundabout_at_line", ("town03",), "roundabout entry from a standstill at the "
+               "line", _roundabout_at_line),
+        Family("crossing_at_line", ("town05",), "unsignalled crossing from a standstill at the "
+               "line, a platoon in each lane", _crossing_at_line),
     )
 }
 """Every scenario family by name, with the maps it runs on (town03 has the roundabout, town05
@@ -485,9 +628,15 @@ def _every_cell(families: Sequence[str]) -> tuple[tuple[str, str], ...]:
 
 
 SUITES: dict[str, Suite] = {
-    "safety-v1": Suite("safety-v1", _every_cell(list(FAMILIES)), 20),
+    "safety-v1": Suite("safety-v1", _every_cell(
+        ["merge", "roundabout", "crossing", "braking_leader", "cut_in", "stopped_vehicle"]), 20),
+    "safety-v2": Suite("safety-v2", _every_cell(
+        ["merge_at_line", "roundabout_at_line", "crossing_at_line"]), 20),
 }
-"""Named suites: safety-v1 runs every family on every map it applies to, 20 instances each."""
+"""Named suites, 20 instances per cell, every family on every map it applies to. safety-v1: the
+first six families (no cell discriminates, docs/notes/suite.md); safety-v2: the at-the-line
+families, the calibrated suite."""
+DEFAULT_SUITE = "safety-v2"
 
 
 def suite_cells(name: str) -> Suite:
