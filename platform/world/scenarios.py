@@ -8,6 +8,10 @@ traffic, so an instance replays bit for bit. A family builder `build(map, instan
 parameter from the instance seed (`instance_seed`); the families, the maps each runs on and the
 parameter ranges are in `FAMILIES` and docs/notes/suite.md.
 
+The at-the-line families (`*_at_line`, the suite safety-v2) start the ego standing still just
+outside the path of a passing platoon that does not see it: a careful driver waits for the
+platoon's end, a lapse of throttle while waiting is a collision.
+
 The pass rule (`judge`): an instance passes when the ego neither collides nor leaves the road
 within the horizon *and* drives past the clear point along its fixed route (a distance beyond
 the conflict), so an ego that stops short for the whole instance fails. The time to the first
@@ -39,6 +43,10 @@ LINE_CLEARANCE: tuple[float, float] = (0.5, 1.5)
 """At-the-line families: the ego's front corners start this far [m] (uniform) from the path of
 the stream's car bodies, standing still; a lapse of about that much throttle puts it in the
 stream, whose cars do not see it."""
+LINE_MERGE_CLEARANCE: tuple[float, float] = (0.25, 0.75)
+"""LINE_CLEARANCE of the at-the-line merge: the arm meets the ring at a shallow angle, so a lapse
+must carry the ego further to reach the ring; its centre still stays 3.4-4.0 m from the ring
+lane's centre, outside the ring cars' 3 m neighbour search (they never see it, never yield)."""
 LINE_STREAM_GAPS: tuple[float, float] = (14.0, 20.0)
 """Centre-to-centre gaps [m] within an at-the-line platoon: 2-4.5 s at the stream's speeds (no
 closer, or IDM slows the platoon down and it never ends), shorter than the expert accepts, so it
@@ -53,11 +61,8 @@ LINE_ARRIVAL: tuple[float, float] = (0.0, 1.5)
 LINE_STREAM_COUNT: tuple[int, int] = (2, 4)
 """Cars per lane of an at-the-line crossing's two platoons (uniform integer in [low, high))."""
 LINE_JUNCTION_COUNT: tuple[int, int] = (3, 5)
-"""Cars of an at-the-line roundabout's one platoon (uniform integer in [low, high))."""
-LINE_MERGE_COUNT: tuple[int, int] = (3, 5)
-"""Cars of an at-the-line merge's one platoon: the merge arm meets the ring at a shallow angle,
-so the ego stands ~14 m short of the node and a lapse must be longer to reach the ring; a longer
-wait gives the exploration policy's lapses more chances."""
+"""Cars of an at-the-line merge's or roundabout's one platoon (uniform integer in [low, high));
+one more and the expert, starting after the platoon, runs out of horizon."""
 MERGE_CLEARANCE = 110.0
 """Background vehicles start this far [m] from a merge node: the staged platoon is the merge's
 traffic, and the ring behind it is free for about 10 s (the expert accepts only long gaps)."""
@@ -522,15 +527,16 @@ class _LineStream:
 def _at_line_spec(family: str, map_name: str, instance: int, seed: int,
                   rng: np.random.Generator, route: tuple[LaneIndex, ...], conflict_at: float,
                   clear_at: float, streams: Sequence[_LineStream], count: tuple[int, int],
-                  background_clearance: float) -> ScenarioSpec:
-    """The ego standing still at the line before `conflict_at`, its front LINE_CLEARANCE
+                  background_clearance: float,
+                  clearance: tuple[float, float] = LINE_CLEARANCE) -> ScenarioSpec:
+    """The ego standing still at the line before `conflict_at`, its front `clearance`
     (uniform) outside the path of the car bodies on the streams' lanes and the lanes they drive
     on beyond; on each stream lane a platoon of `count` cars (uniform integer in [low, high))
     whose first car reaches the conflict LINE_ARRIVAL seconds after the start."""
     stream_lanes = [index for stream in streams for index in (
         stream.lane, *((a, b, stream.lane[2]) for a, b in stream.roads))]
     start = _line_start(map_name, route, conflict_at, stream_lanes,
-                        _uniform(rng, *LINE_CLEARANCE))
+                        _uniform(rng, *clearance))
     route, position = _start_lane(map_name, route, start)
     vehicles: list[StagedVehicle] = []
     for stream in streams:
@@ -562,8 +568,8 @@ def _crossing_at_line(map_name: str, instance: int, seed: int, rng: np.random.Ge
 
 
 def _junction_at_line(family: str, map_name: str, instance: int, seed: int,
-                      rng: np.random.Generator, junction: _Junction, count: tuple[int, int],
-                      background_clearance: float) -> ScenarioSpec:
+                      rng: np.random.Generator, junction: _Junction, background_clearance: float,
+                      clearance: tuple[float, float] = LINE_CLEARANCE) -> ScenarioSpec:
     """A merge node from a standstill at the line, a platoon on the other branch's lane of the
     ego's lane id."""
     lane_id = int(rng.integers(maps.LANES_PER_ROAD))
@@ -573,19 +579,19 @@ def _junction_at_line(family: str, map_name: str, instance: int, seed: int,
     return _at_line_spec(family, map_name, instance, seed, rng, route, node, node + 10.0,
                          [_LineStream(stream, _length(map_name, stream), junction.stream_roads,
                                       junction.stream_upstream)],
-                         count, background_clearance)
+                         LINE_JUNCTION_COUNT, background_clearance, clearance)
 
 
 def _merge_at_line(map_name: str, instance: int, seed: int, rng: np.random.Generator
                    ) -> ScenarioSpec:
     return _junction_at_line("merge_at_line", map_name, instance, seed, rng, _MERGES[map_name],
-                             LINE_MERGE_COUNT, MERGE_CLEARANCE)
+                             MERGE_CLEARANCE, LINE_MERGE_CLEARANCE)
 
 
 def _roundabout_at_line(map_name: str, instance: int, seed: int, rng: np.random.Generator
                         ) -> ScenarioSpec:
     return _junction_at_line("roundabout_at_line", map_name, instance, seed, rng, _ROUNDABOUT,
-                             LINE_JUNCTION_COUNT, 50.0)
+                             50.0)
 
 
 FAMILIES: dict[str, Family] = {
@@ -633,9 +639,9 @@ SUITES: dict[str, Suite] = {
     "safety-v2": Suite("safety-v2", _every_cell(
         ["merge_at_line", "roundabout_at_line", "crossing_at_line"]), 20),
 }
-"""Named suites, 20 instances per cell, every family on every map it applies to. safety-v1: the
-first six families (no cell discriminates, docs/notes/suite.md); safety-v2: the at-the-line
-families, the calibrated suite."""
+"""Named suites, 20 instances per cell, every family on every map it runs on. safety-v1: the
+first six families (no cell meets both calibration bars); safety-v2: the at-the-line families,
+every cell of which meets both (docs/notes/suite.md)."""
 DEFAULT_SUITE = "safety-v2"
 
 
