@@ -172,7 +172,7 @@ EXPERT_BEATS_EXPLORATION: list[tuple[str, str, tuple[int, ...]]] = [
     ("merge", "town03", tuple(range(5))), ("roundabout", "town03", (1,)),
     ("crossing", "town05", (4,)), ("braking_leader", "town05", (5,)), ("cut_in", "town03", (0,)),
     ("stopped_vehicle", "town03", (0,)), ("merge_at_line", "town03", (0, 1)),
-    ("roundabout_at_line", "town03", (0, 1)), ("crossing_at_line", "town05", (0, 1)),
+    ("roundabout_at_line", "town03", (0, 1)), ("crossing_at_line", "town05", (2, 3)),
 ]
 """(family, map, instances) per family: a few instances of the calibration (docs/notes/suite.md,
 20 per cell) where the exploration policy fails at least once and the expert passes more (the

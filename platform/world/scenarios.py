@@ -64,8 +64,9 @@ LINE_JUNCTION_COUNT: tuple[int, int] = (3, 5)
 """Cars of an at-the-line merge's or roundabout's one platoon (uniform integer in [low, high));
 one more and the expert, starting after the platoon, runs out of horizon."""
 MERGE_CLEARANCE = 110.0
-"""Background vehicles start this far [m] from a merge node: the staged platoon is the merge's
-traffic, and the ring behind it is free for about 10 s (the expert accepts only long gaps)."""
+"""Background vehicles start this far [m] from a merge node (and from the at-the-line crossing):
+the staged platoon is the conflict's traffic, and the road behind it is free for about 10 s (the
+expert accepts only long gaps)."""
 
 
 @dataclass(frozen=True)
@@ -564,7 +565,7 @@ def _crossing_at_line(map_name: str, instance: int, seed: int, rng: np.random.Ge
                            (("ew_east", "ring_e_merge"),)) for k in range(maps.LANES_PER_ROAD)]
     return _at_line_spec("crossing_at_line", map_name, instance, seed, rng, route, crossing,
                          crossing + 2 * maps.LANE_WIDTH + 5.0, streams, LINE_STREAM_COUNT,
-                         50.0)
+                         MERGE_CLEARANCE)
 
 
 def _junction_at_line(family: str, map_name: str, instance: int, seed: int,
