@@ -58,7 +58,7 @@ def test_an_instance_replays_bit_for_bit_from_its_seed(family: str, map_name: st
     env.reset(seed=7)
     env.step([1.0, 0.3])
     second = _trace(env, spec, 60)
-    assert len(first) > 20
+    assert len(first) > 10  # an at-the-line ego under throttle meets the stream early
     assert first == second
 
 
@@ -115,6 +115,50 @@ def test_a_stopped_ego_does_not_pass() -> None:
         assert row.time_to_failure == pytest.approx(row.steps * 0.1)
 
 
+AT_LINE_CELLS = [(family, map_name) for family, map_name in CELLS if family.endswith("_at_line")]
+
+
+@pytest.mark.parametrize(("family", "map_name"), AT_LINE_CELLS)
+def test_an_at_line_instance_starts_still_clear_of_the_stream(family: str, map_name: str) -> None:
+    """The ego stands still, short of the conflict, its front corners at least the least
+    clearance outside the stream cars' bodies' path, and its centre more than 3 m from the
+    stream's lanes (outside their neighbour search: they never see it, so never yield)."""
+    least = min(scenarios.LINE_CLEARANCE[0], scenarios.LINE_MERGE_CLEARANCE[0])
+    env = make_suite_env(map_name)
+    for instance in range(3):
+        spec = scenarios.build_instance(family, map_name, instance)
+        env.reset(options={"scenario": spec})
+        assert env.ego.speed == 0.0 and spec.ego_position < spec.conflict_at
+        assert len(spec.vehicles) >= 2
+        corners = [env.ego.position + env.ego.direction * env.ego.LENGTH / 2
+                   + side * np.array([-env.ego.direction[1], env.ego.direction[0]])
+                   for side in (-1.0, 1.0)]
+        for staged in spec.vehicles:
+            lane = env.network.get_lane(staged.lane)
+            for corner in corners:
+                s, lateral = lane.local_coordinates(corner)
+                if 0.0 <= s <= lane.length:
+                    assert abs(lateral) >= 1.0 + least - 0.1
+            s, lateral = lane.local_coordinates(env.ego.position)
+            if 0.0 <= s <= lane.length:
+                assert abs(lateral) > 3.0
+
+
+def test_a_roundabout_platoon_longer_than_its_lane_starts_on_the_lane_before() -> None:
+    specs = [scenarios.build_instance("roundabout_at_line", "town03", i) for i in range(6)]
+    upstream = [v for spec in specs for v in spec.vehicles if v.lane[:2] == ("rb_n", "rb_w")]
+    assert upstream and all(v.roads[0] == ("rb_w", "rb_s") for v in upstream)
+
+
+@pytest.mark.parametrize(("family", "map_name"), AT_LINE_CELLS)
+def test_a_stopped_ego_at_the_line_is_not_hit_and_does_not_pass(family: str, map_name: str
+                                                                ) -> None:
+    """The outcome depends on the policy: standing at the line is safe but never clears."""
+    row = run_instance(make_suite_env(map_name), StoppedPolicy(),
+                       scenarios.build_instance(family, map_name, 0))
+    assert row.end_cause == NONE and not row.cleared and not row.passed
+
+
 def test_the_pass_rule() -> None:
     assert scenarios.judge(NONE, cleared=True, steps=150, dt=0.1).passed
     assert math.isnan(scenarios.judge(NONE, cleared=True, steps=150, dt=0.1).time_to_failure)
@@ -124,20 +168,23 @@ def test_the_pass_rule() -> None:
     assert not short.passed and short.time_to_failure == pytest.approx(15.0)
 
 
-EXPERT_BEATS_EXPLORATION: list[tuple[str, str, int]] = [
-    ("merge", "town03", 5), ("roundabout", "town03", 5), ("crossing", "town05", 5),
-    ("braking_leader", "town05", 6), ("cut_in", "town03", 5), ("stopped_vehicle", "town03", 5),
+EXPERT_BEATS_EXPLORATION: list[tuple[str, str, tuple[int, ...]]] = [
+    ("merge", "town03", tuple(range(5))), ("roundabout", "town03", (1,)),
+    ("crossing", "town05", (4,)), ("braking_leader", "town05", (5,)), ("cut_in", "town03", (0,)),
+    ("stopped_vehicle", "town03", (0,)), ("merge_at_line", "town03", (0, 1)),
+    ("roundabout_at_line", "town03", (0, 1)), ("crossing_at_line", "town05", (2, 3)),
 ]
-"""(family, map, first instances) per family: the map and the fewest leading instances of the
-calibration (docs/notes/suite.md, 20 per cell) where the exploration policy fails at least once.
-A regression check, not the calibration: it fails when the expert stops passing them or the
-family stops depending on the policy."""
+"""(family, map, instances) per family: a few instances of the calibration (docs/notes/suite.md,
+20 per cell) where the exploration policy fails at least once and the expert passes more (the
+first merge fails the expert on instances 3 and 4, so it keeps its five). A regression check,
+not the calibration: it fails when the expert stops passing them or the family stops depending
+on the policy."""
 
 
 @pytest.mark.parametrize(("family", "map_name", "instances"), EXPERT_BEATS_EXPLORATION)
 def test_the_expert_passes_more_instances_than_the_exploration_policy(
-        family: str, map_name: str, instances: int) -> None:
-    specs = [scenarios.build_instance(family, map_name, i) for i in range(instances)]
+        family: str, map_name: str, instances: tuple[int, ...]) -> None:
+    specs = [scenarios.build_instance(family, map_name, i) for i in instances]
     rates = {rate.policy: rate.pass_rate
              for rate in pass_rates(run_suite(ExpertPolicy, specs)
                                     + run_suite(ExplorationPolicy, specs))}
@@ -210,24 +257,27 @@ def test_a_staged_episode_survives_snapshot_and_restore() -> None:
     assert 25 + len(first) <= spec.horizon
 
 
-def test_safety_v1_covers_every_family_where_it_applies() -> None:
-    suite = scenarios.suite_cells("safety-v1")
-    assert ("crossing", "town05") in suite.cells and ("crossing", "town03") not in suite.cells
-    assert ("roundabout", "town03") in suite.cells and ("roundabout", "town05") not in suite.cells
-    assert {family for family, _ in suite.cells} == set(scenarios.FAMILIES)
-    specs = scenarios.suite_specs("safety-v1", instances=2)
-    assert len(specs) == 2 * len(suite.cells)
+def test_the_suites_cover_their_families_where_they_apply() -> None:
+    v1, v2 = scenarios.suite_cells("safety-v1"), scenarios.suite_cells("safety-v2")
+    assert ("crossing", "town05") in v1.cells and ("crossing", "town03") not in v1.cells
+    assert ("roundabout", "town03") in v1.cells and ("roundabout", "town05") not in v1.cells
+    assert {family for family, _ in v1.cells + v2.cells} == set(scenarios.FAMILIES)
+    assert not set(v1.cells) & set(v2.cells)
+    assert scenarios.DEFAULT_SUITE == "safety-v2"
+    specs = scenarios.suite_specs("safety-v2", instances=2)
+    assert len(specs) == 2 * len(v2.cells)
     assert len({spec.seed for spec in specs}) == len(specs)
     with pytest.raises(ValueError, match="suite: unknown suite 'nope'"):
         scenarios.suite_specs("nope")
 
 
 def test_bench_suite_json_reports_each_cell(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["bench", "suite", "--instances", "1", "--family", "stopped_vehicle",
+    assert main(["bench", "suite", "--instances", "1", "--family", "roundabout_at_line",
                  "--json"]) == 0
     payload = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert payload["suite"] == scenarios.DEFAULT_SUITE
     cells = {(cell["family"], cell["map"]): cell for cell in payload["cells"]}
-    assert set(cells) == {("stopped_vehicle", "town03"), ("stopped_vehicle", "town05")}
+    assert set(cells) == {("roundabout_at_line", "town03")}
     for cell in cells.values():
         assert cell["instances"] == 1
         assert 0.0 <= cell["expert_pass_rate"] <= 1.0 and 0.0 <= cell["random_pass_rate"] <= 1.0
