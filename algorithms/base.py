@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol, runtime_checkable
 
@@ -19,6 +19,7 @@ import torch
 from torch import nn
 
 from didrive.algorithms.compiling import check_compiler
+from didrive.algorithms.reducer import Reducer
 from didrive.algorithms.step import CompiledStep, Losses, Stage, adam_settings, eager_step
 from didrive.data.layout import layout_table
 
@@ -178,6 +179,21 @@ class Algorithm(Protocol):
 
     def load_training_state(self, state: Mapping[str, Any]) -> None: ...
 
+    def _optimise_sharded(self, stages: Sequence[Stage]) -> Losses:
+        """`optimise` as one of the reducer's workers: each stage on this worker's slice of
+        the full-batch inputs, its gradients averaged before each step; the losses checked and
+        returned, like the diagnostics, as their mean over the workers (for means, the
+        whole-batch value; for a shard's std, max or min, the workers' average of it)."""
+        reducer = self.reducer
+        shards = [dataclasses.replace(stage, inputs=reducer.shard_stage_inputs(stage.inputs))
+                  for stage in stages]
+        with reducer.sharded():
+            losses, extra = eager_step(
+                shards, self.optimizers,
+                lambda losses: check_finite(reducer.mean_values(losses), self.updates),
+                reducer.all_reduce_grads)
+            return reducer.mean_values(losses), reducer.mean_values(extra)
+
     def set_precision(self, precision: str) -> None:
         """"float32" or "bfloat16" mixed-precision training (`AgentBase.autocast`)."""
         ...
@@ -282,6 +298,9 @@ class AgentBase:
     """
 
     name: str = ""
+    data_parallel: bool = False
+    """Whether every whole-batch statistic of the update goes through `self.reducer`, so that
+    N data-parallel workers train as one process on the whole minibatch (`set_reducer`)."""
     compilable: bool = False
     """Whether `update` trains through `self.optimise`, so that `set_compile(True)` can make
     each of its steps one compiled graph."""
@@ -298,6 +317,9 @@ class AgentBase:
         self.precision: Precision = "float32"
         self.compile = False
         self._steps: dict[str, CompiledStep] = {}
+        self.reducer = Reducer()
+        """Whole-batch statistics and the gradient average (`didrive.algorithms.reducer`): the
+        identity in one process; the platform sets a group's for data-parallel training."""
         self.device = torch.device("cpu")
         """Where the networks, optimiser state and minibatches live (`to`); the generator
         stays on the CPU (`didrive.algorithms.devices`)."""
@@ -349,6 +371,18 @@ class AgentBase:
         for optimizer in self.optimizers.values():
             adam_settings(optimizer)
 
+    def set_reducer(self, reducer: Reducer) -> None:
+        """Train as one of `reducer.world` data-parallel workers from the next update on (the
+        platform's launcher, `didrive.platform.distributed`). Eager steps only, and only for
+        algorithms whose whole-batch statistics all go through `self.reducer`."""
+        if reducer.world > 1 and not self.data_parallel:
+            raise ValueError(f"data-parallel: {self.name}'s whole-batch statistics are not yet "
+                             f"routed through the reducer; train it with data_parallel=1")
+        if reducer.world > 1 and self.compile:
+            raise ValueError("data-parallel: compiled steps have no gradient all-reduce; "
+                             "train with compile off")
+        self.reducer = reducer
+
     def optimise(self, *stages: Stage) -> Losses:
         """One training step, its stages in order. A stage: `loss_function(*inputs)` (a pure
         function of its minibatch and tensors: random draws happen before), one backward pass
@@ -360,6 +394,8 @@ class AgentBase:
         or any after it. Eager by default; with `set_compile(True)` all the stages are one
         compiled graph per sequence of loss functions.
         """
+        if self.reducer.world > 1:
+            return self._optimise_sharded(stages)
         if not self.compile:
             return eager_step(stages, self.optimizers,
                               lambda losses: check_finite(losses, self.updates))
@@ -370,6 +406,21 @@ class AgentBase:
         if not bool(finite):
             check_finite(losses, self.updates)
         return losses, extra
+
+    def _optimise_sharded(self, stages: Sequence[Stage]) -> Losses:
+        """`optimise` as one of the reducer's workers: each stage on this worker's slice of
+        the full-batch inputs, its gradients averaged before each step; the losses checked and
+        returned, like the diagnostics, as their mean over the workers (for means, the
+        whole-batch value; for a shard's std, max or min, the workers' average of it)."""
+        reducer = self.reducer
+        shards = [dataclasses.replace(stage, inputs=reducer.shard_stage_inputs(stage.inputs))
+                  for stage in stages]
+        with reducer.sharded():
+            losses, extra = eager_step(
+                shards, self.optimizers,
+                lambda losses: check_finite(reducer.mean_values(losses), self.updates),
+                reducer.all_reduce_grads)
+            return reducer.mean_values(losses), reducer.mean_values(extra)
 
     def set_precision(self, precision: str) -> None:
         """Train in "float32" or "bfloat16" mixed precision from the next update on."""

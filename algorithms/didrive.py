@@ -63,6 +63,7 @@ from didrive.algorithms.fast import (
     guidance_gradient,
 )
 from didrive.algorithms.nets import CriticEnsemble, MLPConfig, ValueNet, frozen_copy
+from didrive.algorithms.reducer import IDENTITY, Reducer
 from didrive.algorithms.rhdif import CMCMConfig, RGSEConfig, RHDif, RHDifConfig
 from didrive.algorithms.step import Losses, Stage
 
@@ -275,11 +276,13 @@ def safe_exp(z: torch.Tensor) -> torch.Tensor:
 
 
 def guidance_loss(
-    g: torch.Tensor, log_w: torch.Tensor, *, lambda_var: float, lambda_mean: float
+    g: torch.Tensor, log_w: torch.Tensor, *, lambda_var: float, lambda_mean: float,
+    reducer: Reducer = IDENTITY,
 ) -> torch.Tensor:
-    """Paper eq. dual_loss_smooth: E[w e^{−g} + g] + λ_var Var(g) + λ_mean |E g|, overflow-safe."""
+    """Paper eq. dual_loss_smooth: E[w e^{−g} + g] + λ_var Var(g) + λ_mean |E g|, overflow-safe.
+    Var(g) and E g are the whole minibatch's (`reducer`: across data-parallel workers)."""
     igl = (safe_exp(log_w - g) + g).mean()
-    return igl + lambda_var * g.var() + lambda_mean * g.mean().abs()
+    return igl + lambda_var * reducer.var(g) + lambda_mean * reducer.mean(g).abs()
 
 
 class QScale(nn.Module):
@@ -306,9 +309,10 @@ SCALE_FLOOR = 1e-3
 """Lower bound of mean |Q̃| as a scale (critics still near zero at the start of stage 2)."""
 
 
-def q_scale(q_tilde: torch.Tensor) -> torch.Tensor:
-    """mean |Q̃| over the pairs at hand (detached by the caller), floored."""
-    return q_tilde.abs().mean().clamp_min(SCALE_FLOOR)
+def q_scale(q_tilde: torch.Tensor, reducer: Reducer = IDENTITY) -> torch.Tensor:
+    """mean |Q̃| over the pairs at hand (detached by the caller), floored; in training over the
+    whole minibatch (`reducer`: across data-parallel workers)."""
+    return reducer.mean(q_tilde.abs()).clamp_min(SCALE_FLOOR)
 
 
 def candidate_scores(q: torch.Tensor, rule: Selection, k: float) -> torch.Tensor:
@@ -335,6 +339,7 @@ def effective_sample_share(weights: torch.Tensor, dim: int = -1) -> torch.Tensor
 class DiDrive(AgentBase):
     name = "didrive"
     compilable = True
+    data_parallel = True
 
     def __init__(self, config: Config, spec: Spec, seed: int = 0) -> None:
         super().__init__(config, spec, seed)
@@ -453,7 +458,7 @@ class DiDrive(AgentBase):
                 q_tilde = self._aggregate(q_target)
                 v_tilde = nets["value_ema"](states)
                 advantage = q_tilde - v_tilde
-                alpha, lambda_v = self._dice_weights(q_scale(q_tilde))
+                alpha, lambda_v = self._dice_weights(q_scale(q_tilde, self.reducer))
                 log_w = log_density_ratio(advantage / alpha, cfg.w_max)
             q = nets["critic"](states, critic_in)
             q_loss = critic_loss(q, td_target)
@@ -470,7 +475,7 @@ class DiDrive(AgentBase):
             noisy = self.diffusion.perturb_with(guided, t, noise)
             g = nets["guidance"](repeat_rows(states, copies), noisy, t)
             g_loss = guidance_loss(g, repeat_rows(log_w, copies), lambda_var=cfg.lambda_var,
-                                   lambda_mean=cfg.lambda_mean)
+                                   lambda_mean=cfg.lambda_mean, reducer=self.reducer)
 
         w = log_w.exp()
         losses = {"critic_loss": q_loss, "value_loss": v_loss, "guidance_loss": g_loss}

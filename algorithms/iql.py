@@ -126,6 +126,7 @@ def cosine_lr(base: float, step: int, total: int) -> float:
 class IQL(AgentBase):
     name = "iql"
     compilable = True
+    data_parallel = True  # every loss a per-sample mean: no whole-batch statistic
 
     def __init__(self, config: Config, spec: Spec, seed: int = 0) -> None:
         super().__init__(config, spec, seed)

@@ -76,8 +76,11 @@ def eager_step(
     stages: Sequence[Stage],
     optimizers: Mapping[str, torch.optim.Optimizer],
     check: Callable[[Mapping[str, torch.Tensor]], None],
+    average_grads: Callable[[Sequence[torch.Tensor]], None] | None = None,
 ) -> Losses:
-    """The stages through autograd and torch.optim; `check` raises before a stage steps."""
+    """The stages through autograd and torch.optim; `check` raises before a stage steps.
+    `average_grads` (data-parallel training, `reducer.Reducer.all_reduce_grads`) averages each
+    stage's gradients over the workers after its backward pass, before clipping and stepping."""
     losses: dict[str, torch.Tensor] = {}
     extra: dict[str, torch.Tensor] = {}
     for stage in stages:
@@ -87,6 +90,9 @@ def eager_step(
         for optimizer in chosen:
             optimizer.zero_grad(set_to_none=True)
         sum(stage_losses.values()).backward()  # type: ignore[union-attr]
+        if average_grads is not None:
+            average_grads([param for optimizer in chosen
+                           for param in optimized_parameters(optimizer)])
         for optimizer in chosen:
             clip_grad(optimized_parameters(optimizer), stage.max_grad_norm)
             optimizer.step()

@@ -28,6 +28,7 @@ from didrive.algorithms.nets import (
     MLPConfig,
     frozen_copy,
 )
+from didrive.algorithms.reducer import IDENTITY, Reducer
 from didrive.algorithms.step import Stage
 
 
@@ -74,16 +75,19 @@ def critic_loss(q: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
 
 
 def actor_loss(
-    q_pi: torch.Tensor, policy_actions: torch.Tensor, actions: torch.Tensor, alpha: float
+    q_pi: torch.Tensor, policy_actions: torch.Tensor, actions: torch.Tensor, alpha: float,
+    reducer: Reducer = IDENTITY,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """-λ E[Q] + E[(π(s) - a)²] with λ = α / E|Q| held constant; returns (loss, λ)."""
-    lmbda = alpha / q_pi.abs().mean().detach()
+    """-λ E[Q] + E[(π(s) - a)²] with λ = α / E|Q| held constant; returns (loss, λ). E|Q| is
+    the whole minibatch's (`reducer`: across data-parallel workers)."""
+    lmbda = alpha / reducer.mean(q_pi.abs()).detach()
     return -lmbda * q_pi.mean() + (policy_actions - actions).pow(2).mean(), lmbda
 
 
 class TD3BC(AgentBase):
     name = "td3_bc"
     compilable = True
+    data_parallel = True
 
     def __init__(self, config: Config, spec: Spec, seed: int = 0) -> None:
         super().__init__(config, spec, seed)
@@ -130,7 +134,8 @@ class TD3BC(AgentBase):
             obs = self.normalizer(batch.observations)
             policy_actions = self.actor(obs)
             q_pi = self.critic.member_q(0, obs, policy_actions, detach_weights=True)
-            loss, lmbda = actor_loss(q_pi, policy_actions, batch.actions, self.config.alpha)
+            loss, lmbda = actor_loss(q_pi, policy_actions, batch.actions, self.config.alpha,
+                                     self.reducer)
         return {"actor_loss": loss}, {"lambda": lmbda}
 
     def training_stages(self, batch: Batch, generator: torch.Generator) -> list[Stage]:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -42,6 +43,7 @@ from didrive.algorithms.base import (
 from didrive.algorithms.checkpoint import save_checkpoint
 from didrive.algorithms.config import to_dict
 from didrive.algorithms.devices import check_device_name, resolve_device
+from didrive.algorithms.reducer import Reducer
 from didrive.algorithms.registry import (
     ALGORITHM_NAMES,
     COMPILABLE,
@@ -100,7 +102,13 @@ class TrainConfig:
     """Step checkpoints kept on disk, the newest ones (0: every one). A resume needs only the
     newest; jobs that checkpoint often keep 2 (a kill while writing leaves the one before)."""
     threads: int = 1
-    """torch intra-op threads; one is fastest for these network sizes on a shared CPU."""
+    """torch intra-op threads; one is fastest for these network sizes on a shared CPU. With
+    data_parallel > 1: each worker's threads (and the CPUs it holds)."""
+    data_parallel: int = 1
+    """Workers one run trains on (Ray Train, `didrive.platform.distributed`): each computes
+    the gradient of its equal slice of every minibatch, averaged before each optimiser step,
+    so N workers train as one process on the whole batch up to float rounding. The same run
+    directory, metrics.jsonl, MLflow run and checkpoints as one process; CPUs, eager steps."""
     precision: str = "float32"
     """"float32", or "bfloat16" mixed precision (`AgentBase.autocast`: matmuls in bf16, weights,
     optimiser state and losses float32). On a CPU with bf16 matrix units (AMX) it trains
@@ -154,7 +162,8 @@ class TrainConfig:
         if self.algo not in ALGORITHM_NAMES:
             names = ", ".join(ALGORITHM_NAMES)
             raise ValueError(f"--algo: unknown algorithm {self.algo!r}; choose one of {names}")
-        for name in ("steps", "log_every", "checkpoint_every", "threads", "eval_loss_samples"):
+        for name in ("steps", "log_every", "checkpoint_every", "threads", "eval_loss_samples",
+                     "data_parallel"):
             value = getattr(self, name)
             if value < 1:
                 raise ValueError(f"{name.replace('_', '-')}: must be >= 1, got {value}")
@@ -278,13 +287,27 @@ def train(
     hooks: Sequence[Hook] = (),
     dataset: OfflineDataset | None = None,
     on_start: Callable[[int], None] | None = None,
+    reducer: Reducer | None = None,
 ) -> TrainResult:
     """Train one algorithm; raises NonFiniteLossError (after keeping the checkpoints so far).
-    `on_start(step)` is told the update it continues after (0: a fresh run) before the first."""
+    `on_start(step)` is told the update it continues after (0: a fresh run) before the first.
+
+    With `config.data_parallel` > 1 and no `reducer`, the run goes to Ray Train
+    (`distributed.train_data_parallel`), whose workers call this with their group's
+    `reducer`: rank 0 writes the run's files and runs the hooks, the others write nothing."""
+    if reducer is None and config.data_parallel > 1:
+        from didrive.platform.distributed import train_data_parallel
+
+        if dataset is not None or on_start is not None:
+            raise ValueError("data-parallel: each worker loads the dataset itself; pass no "
+                             "dataset or on_start")
+        return train_data_parallel(config, algorithm_config, hooks=hooks)
+    lead = reducer is None or reducer.rank == 0
     torch.set_num_threads(config.threads)
     out = Path(config.out)
     device = resolve_device(config.device)
-    check_run_dir(config)  # before the dataset is loaded: a refusal costs nothing
+    if lead:
+        check_run_dir(config)  # before the dataset is loaded: a refusal costs nothing
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
     if dataset is None:
         dataset = load_dataset(
@@ -295,31 +318,36 @@ def train(
     algorithm = make_algorithm(config.algo, spec, algorithm_config, seed=config.seed,
                                precision=config.precision, compile=config.compile,
                                optimizer=config.optimizer, weight_decay=config.weight_decay)
+    if reducer is not None:
+        algorithm.set_reducer(reducer)  # type: ignore[attr-defined]
     facts = run_facts(config, algorithm_config)
     facts["reward_scale_applied"] = reward_scale
     batch_size = int(algorithm_config.batch_size)
     sampler = torch.Generator().manual_seed(config.seed + 1)
-    start = prepare_run_dir(config, facts, algorithm, sampler)  # a resume loads on the CPU
+    start = prepare_run_dir(config, facts, algorithm, sampler, lead)  # loads on the CPU
     algorithm.to(device)
     transitions = transitions.placed(device)
     if on_start is not None:
         on_start(start)
     if start == config.steps:  # a resume of a finished run: nothing left to do
         return TrainResult(out=out, steps=start, checkpoint=out / CHECKPOINT_NAME)
-    write_text_atomic(out / CONFIG_NAME, yaml.safe_dump(facts, sort_keys=False))
+    if lead:
+        write_text_atomic(out / CONFIG_NAME, yaml.safe_dump(facts, sort_keys=False))
+    else:
+        hooks = []  # rank 0 runs them (the metrics they log are the group's)
     result = TrainResult(out=out, steps=start, checkpoint=None)
     started = time.perf_counter()
     window: dict[str, float] = {}
     reported: dict[str, int] = {}  # updates in the window that returned each metric
     window_start = started
     progress = _progress(config, start)
-    if config.eval_every:  # first, so that later hooks (MLflow, Tune) see the eval/* metrics
+    if config.eval_every and lead:  # first, so that later hooks (MLflow, Tune) see eval/*
         hooks = [periodic_evaluation(config), *hooks]
-    if hasattr(algorithm, "training_diagnostics"):
+    if hasattr(algorithm, "training_diagnostics") and lead:
         hooks = [probe_diagnostics(transitions, config.seed), *hooks]
-    if config.eval_loss_every:
+    if config.eval_loss_every and lead:
         hooks = [*heldout_hooks(config, dataset, reward_scale, batch_size, device), *hooks]
-    with open(out / METRICS_NAME, "a" if start else "w") as metrics_file:
+    with open(out / METRICS_NAME if lead else os.devnull, "a" if start else "w") as metrics_file:
         try:
             for step in range(start + 1, config.steps + 1):
                 metrics = algorithm.update(transitions.sample(batch_size, sampler))
@@ -340,7 +368,7 @@ def train(
                     result.final_metrics = line
                     window, reported = {}, {}
                     window_start = time.perf_counter()  # evaluation time excluded
-                if step % config.checkpoint_every == 0 and step != config.steps:
+                if step % config.checkpoint_every == 0 and step != config.steps and lead:
                     require_finite_weights(algorithm, step)
                     save_checkpoint(out / "checkpoints" / f"step_{step}.pt", algorithm, step,
                                     facts, trainer=trainer_state(algorithm, sampler))
@@ -357,7 +385,8 @@ def train(
                 progress.close()
             result.seconds = time.perf_counter() - started
     require_finite_weights(algorithm, result.steps)
-    result.checkpoint = save_checkpoint(out / CHECKPOINT_NAME, algorithm, result.steps, facts)
+    if lead:
+        result.checkpoint = save_checkpoint(out / CHECKPOINT_NAME, algorithm, result.steps, facts)
     return result
 
 
@@ -515,6 +544,10 @@ def train_tracked(
     """
     if tracking is None or not tracking.enabled:
         return train(config, algorithm_config, hooks=hooks)
+    if config.data_parallel > 1:
+        from didrive.platform.distributed import check_ready
+
+        check_ready(config, algorithm_config)  # before an MLflow run is opened
     from didrive.platform.ablation import row_of
     from didrive.platform.tracking import metrics_hook, tracked_run, train_params
 
@@ -539,8 +572,14 @@ def train_tracked(
                 if step:
                     run.set_tags({"resumed_from_step": step})
 
-            result = train(config, algorithm_config, hooks=[metrics_hook(run), *hooks],
-                           on_start=tag_resumed)
+            if config.data_parallel > 1:  # rank 0 reopens the run and logs to it
+                from didrive.platform.distributed import TrackedRunRef, train_data_parallel
+
+                ref = TrackedRunRef(tracking.resolved_uri(), run.run_id, run.experiment_id)
+                result = train_data_parallel(config, algorithm_config, hooks=hooks, tracked=ref)
+            else:
+                result = train(config, algorithm_config, hooks=[metrics_hook(run), *hooks],
+                               on_start=tag_resumed)
             result.run_id = run.run_id
         finally:
             run.log_artifact(out / CONFIG_NAME)
@@ -663,15 +702,17 @@ def check_run_dir(config: TrainConfig) -> None:
 
 
 def prepare_run_dir(config: TrainConfig, facts: dict[str, Any], algorithm: Algorithm,
-                    sampler: torch.Generator) -> int:
+                    sampler: torch.Generator, lead: bool = True) -> int:
     """Apply `config.existing` to the run directory; returns the update to continue after (0:
     a fresh run). A resume loads the latest readable step checkpoint (weights, optimisers,
-    targets, step, RNGs, sampler) and cuts metrics.jsonl back to the lines it had written."""
+    targets, step, RNGs, sampler) and cuts metrics.jsonl back to the lines it had written.
+    A data-parallel worker other than rank 0 (`lead` False) reads and never writes."""
     from didrive.algorithms.checkpoint import CheckpointError, read_checkpoint
 
     out = Path(config.out)
-    check_run_dir(config)
-    if config.existing == "refuse":
+    if lead:
+        check_run_dir(config)
+    if config.existing == "refuse" or (config.existing == "overwrite" and not lead):
         return 0
     if config.existing == "overwrite":
         for path in run_files(out):
@@ -682,7 +723,8 @@ def prepare_run_dir(config: TrainConfig, facts: dict[str, Any], algorithm: Algor
         try:
             payload = read_checkpoint(final)
         except CheckpointError:
-            final.unlink()  # damaged: the resume writes it again from the step checkpoints
+            if lead:
+                final.unlink()  # damaged: the resume writes it again from the step checkpoints
         else:
             check_same_run(payload.get("meta", {}), facts, final)
             if int(payload["step"]) == config.steps:
@@ -705,7 +747,8 @@ def prepare_run_dir(config: TrainConfig, facts: dict[str, Any], algorithm: Algor
             raise RunDirError(f"resume: {path} does not fit {config.algo} with these "
                               f"settings: {str(error).splitlines()[0]}") from None
         restore_trainer_state(payload["trainer"], algorithm, sampler)
-        keep_metrics_until(out / METRICS_NAME, step)
+        if lead:
+            keep_metrics_until(out / METRICS_NAME, step)
         return step
     raise RunDirError(f"resume: no checkpoint to resume in {out / 'checkpoints'} (a run "
                       "writes one every --checkpoint-every updates)")

@@ -128,7 +128,11 @@ def train_flags() -> dict[str, str | None]:
         "checkpoint_every": None,
         "keep_checkpoints": "step checkpoints kept on disk, the newest (0: all)",
         "threads": "torch threads, the CPUs the run holds (didrive bench throughput "
-                   "measures 1 and 2 for a plan)",
+                   "measures 1 and 2 for a plan); with --data-parallel, each worker's",
+        "data_parallel": "train this one run as N data-parallel workers on Ray Train (each "
+                         "the gradient of 1/N of every minibatch, averaged; one run directory "
+                         "and MLflow run); not --workers, which elsewhere counts independent "
+                         "episode actors",
         "precision": "bfloat16: mixed-precision training (bf16 matmuls, float32 weights)",
         "compile": f"each training step one torch.compile graph ({', '.join(COMPILABLE)}; same "
                    "maths, faster updates after a first-update compile)",
