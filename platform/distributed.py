@@ -20,7 +20,7 @@ import dataclasses
 import json
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -110,9 +110,6 @@ def train_data_parallel(
     """`train` as `config.data_parallel` workers; the hooks run on rank 0 (they travel to it
     pickled). Raises what a worker raised when the restarts are spent. `reducer_type`: the
     workers' reducer (a test passes one whose statistics stay local, to show they matter)."""
-    from ray.train import FailureConfig, RunConfig, ScalingConfig
-    from ray.train.torch import TorchConfig, TorchTrainer
-
     check_ready(config, algorithm_config)
     out = Path(config.out).resolve()
     if config.existing == "overwrite":
@@ -121,20 +118,32 @@ def train_data_parallel(
     payload = {"config": dataclasses.replace(config, out=str(out)),
                "algorithm_config": algorithm_config, "hooks": list(hooks), "tracked": tracked,
                "reducer_type": reducer_type}
+    started = time.perf_counter()
+    run_workers(_worker, payload, config.data_parallel, config.threads, out / RAY_TRAIN_DIR,
+                restarts)
+    return finished_run(out, time.perf_counter() - started)
+
+
+def run_workers(loop: Callable[[dict[str, Any]], None], payload: dict[str, Any], workers: int,
+                threads: int, storage: Path, restarts: int = 0) -> None:
+    """`loop(payload)` on `workers` Ray Train workers of `threads` CPUs each, in one gloo
+    process group (torch.distributed is initialised when `loop` starts); the group started
+    again up to `restarts` times after a worker fails, then what it raised is raised here."""
+    from ray.train import FailureConfig, RunConfig, ScalingConfig
+    from ray.train.torch import TorchConfig, TorchTrainer
+
     trainer = TorchTrainer(
-        _worker,
+        loop,
         train_loop_config=payload,
         torch_config=TorchConfig(backend="gloo"),
-        scaling_config=ScalingConfig(num_workers=config.data_parallel, use_gpu=False,
-                                     resources_per_worker={"CPU": config.threads}),
-        run_config=RunConfig(storage_path=str(out / RAY_TRAIN_DIR), name="run",
+        scaling_config=ScalingConfig(num_workers=workers, use_gpu=False,
+                                     resources_per_worker={"CPU": threads}),
+        run_config=RunConfig(storage_path=str(storage), name="run",
                              failure_config=FailureConfig(max_failures=restarts)),
     )
-    started = time.perf_counter()
     outcome = trainer.fit()
     if outcome.error is not None:
         raise outcome.error
-    return finished_run(out, time.perf_counter() - started)
 
 
 def finished_run(out: Path, seconds: float) -> TrainResult:

@@ -42,13 +42,14 @@ import math
 import os
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from didrive.algorithms.reducer import GroupReducer
 from didrive.algorithms.registry import (
     ALGORITHM_NAMES,
     algorithm_module,
@@ -442,3 +443,100 @@ def run_train_bench(
         "steps_per_s_bf16": table_bf16,
         "steps_per_s_compiled": table_compiled,
     }
+
+
+# -- data-parallel training (TrainConfig.data_parallel) -----------------------------------------
+
+DATA_PARALLEL_SIDES: tuple[tuple[int, int], ...] = ((1, 1), (1, 2), (2, 1))
+"""(workers, threads each) of `data_parallel_bench`: one process on one and on two threads,
+two data-parallel workers of one thread each."""
+
+
+class TimedReducer(GroupReducer):
+    """A `GroupReducer` that adds the wall time of its collectives (the all-reduces, waiting
+    for the other worker included) to `seconds`."""
+
+    def __init__(self, rank: int, world: int) -> None:
+        super().__init__(rank, world)
+        self.seconds = 0.0
+
+    def _average(self, value: torch.Tensor) -> torch.Tensor:
+        started = time.perf_counter()
+        try:
+            return super()._average(value)
+        finally:
+            self.seconds += time.perf_counter() - started
+
+    def all_reduce_grads(self, params: Sequence[torch.Tensor]) -> None:
+        started = time.perf_counter()
+        try:
+            super().all_reduce_grads(params)
+        finally:
+            self.seconds += time.perf_counter() - started
+
+
+def _timed_updates(payload: dict[str, Any]) -> None:
+    """One side's worker: DiDrive from the seed, straight into stage 2, `warmup` updates, then
+    `steps` timed; rank 0 writes {updates_per_s, all_reduce_share} to payload["out"]."""
+    import json
+
+    rank, world = 0, 1
+    if payload["workers"] > 1:
+        import ray.train
+
+        context = ray.train.get_context()
+        rank, world = context.get_world_rank(), context.get_world_size()
+    torch.set_num_threads(payload["threads"])
+    dataset = load_dataset(Path(payload["data"]), 0.1, 0, next_observations=False)
+    transitions, spec = training_data(dataset, REWARD_SCALE)
+    config = make_config("didrive", {"batch_size": payload["batch_size"], "pretrain_steps": 0})
+    agent = make_algorithm("didrive", spec, config, seed=0)
+    timed = TimedReducer(rank, world) if world > 1 else None
+    if timed is not None:
+        agent.set_reducer(timed)  # type: ignore[attr-defined]
+    generator = torch.Generator().manual_seed(1)
+    for _ in range(payload["warmup"]):
+        agent.update(transitions.sample(payload["batch_size"], generator))
+    if timed is not None:
+        timed.seconds = 0.0
+    started = time.perf_counter()
+    for _ in range(payload["steps"]):
+        agent.update(transitions.sample(payload["batch_size"], generator))
+    seconds = time.perf_counter() - started
+    if rank == 0:
+        reduced = timed.seconds if timed is not None else 0.0
+        Path(payload["out"]).write_text(json.dumps(
+            {"updates_per_s": payload["steps"] / seconds, "all_reduce_share": reduced / seconds}))
+
+
+def data_parallel_bench(data: Path | None, batch_size: int = 1024, steps: int = 10,
+                        warmup: int = 2) -> list[dict[str, Any]]:
+    """Updates/s of DiDrive stage 2 (default networks) at `batch_size` for each of
+    DATA_PARALLEL_SIDES, in this one process (one worker) or on Ray Train workers, with the
+    share of each update's wall time spent in all-reduces; the 1-minute load average before
+    and after each side. Figures in docs/notes/data-parallel.md."""
+    import json
+
+    from didrive.platform.distributed import run_workers
+    from didrive.platform.raycluster import init_ray
+
+    rows = []
+    with dataset_path(data) as path, tempfile.TemporaryDirectory() as tmp:
+        init_ray(None, os.cpu_count() or 1)
+        for workers, threads in DATA_PARALLEL_SIDES:
+            out = Path(tmp) / f"{workers}x{threads}.json"
+            payload = {"data": str(path), "batch_size": batch_size, "steps": steps,
+                       "warmup": warmup, "workers": workers, "threads": threads,
+                       "out": str(out)}
+            load_before = os.getloadavg()[0]
+            if workers == 1:
+                previous = torch.get_num_threads()
+                try:
+                    _timed_updates(payload)
+                finally:
+                    torch.set_num_threads(previous)
+            else:
+                run_workers(_timed_updates, payload, workers, threads, Path(tmp) / "ray")
+            rows.append({"workers": workers, "threads": threads, **json.loads(out.read_text()),
+                         "load_before": load_before, "load_after": os.getloadavg()[0]})
+    return rows
