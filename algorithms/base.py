@@ -179,21 +179,6 @@ class Algorithm(Protocol):
 
     def load_training_state(self, state: Mapping[str, Any]) -> None: ...
 
-    def _optimise_sharded(self, stages: Sequence[Stage]) -> Losses:
-        """`optimise` as one of the reducer's workers: each stage on this worker's slice of
-        the full-batch inputs, its gradients averaged before each step; the losses checked and
-        returned, like the diagnostics, as their mean over the workers (for means, the
-        whole-batch value; for a shard's std, max or min, the workers' average of it)."""
-        reducer = self.reducer
-        shards = [dataclasses.replace(stage, inputs=reducer.shard_stage_inputs(stage.inputs))
-                  for stage in stages]
-        with reducer.sharded():
-            losses, extra = eager_step(
-                shards, self.optimizers,
-                lambda losses: check_finite(reducer.mean_values(losses), self.updates),
-                reducer.all_reduce_grads)
-            return reducer.mean_values(losses), reducer.mean_values(extra)
-
     def set_precision(self, precision: str) -> None:
         """"float32" or "bfloat16" mixed-precision training (`AgentBase.autocast`)."""
         ...
