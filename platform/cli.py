@@ -12,34 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from didrive.platform.allocator import keep_freed_memory
-
-DEFAULT_DENSITIES = "20,40,60"
-
-
-def parse_densities(text: str) -> list[int]:
-    """'20,40,60' -> [20, 40, 60]; ValueError naming --vehicles for anything else."""
-    try:
-        values = [int(part) for part in text.split(",") if part.strip()]
-    except ValueError:
-        raise ValueError(f"--vehicles: expected comma-separated integers, got {text!r}") from None
-    if not values or any(value <= 0 for value in values):
-        raise ValueError(f"--vehicles: every density must be > 0, got {text!r}")
-    return values
-
-
-def emit(lines: Sequence[str], payload: dict[str, Any], as_json: bool) -> None:
-    """Human-readable lines, then (with --json) the payload as the last line."""
-    for line in lines:
-        print(line)
-    if as_json:
-        print(json.dumps(payload, sort_keys=True))
-
-
-def emit_report(report: dict[str, Any], as_json: bool) -> None:
-    """A bench report {"lines": [...], **payload}: its lines, then (with --json) the payload."""
-    payload = dict(report)
-    emit(payload.pop("lines"), payload, as_json)
-
+from didrive.platform.commands import DEFAULT_DENSITIES, emit, parse_densities
 
 # -- subcommands ---------------------------------------------------------------------------------
 

@@ -11,7 +11,7 @@ from typing import Any
 
 def cmd_bench_allocator(args: argparse.Namespace) -> int:
     from didrive.platform.bench.allocator import DEFAULT_CELLS, run_allocator_bench
-    from didrive.platform.cli import emit_report
+    from didrive.platform.commands import emit_report
 
     cells = dict(cell_argument(text) for text in args.cell) if args.cell else DEFAULT_CELLS
     log = (lambda line: print(line, file=sys.stderr)) if args.json else print

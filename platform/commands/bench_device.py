@@ -11,7 +11,7 @@ from typing import Any
 def cmd_bench_device(args: argparse.Namespace) -> int:
     from didrive.algorithms.registry import ALGORITHM_NAMES
     from didrive.platform.bench.device import run_device_bench
-    from didrive.platform.cli import emit_report
+    from didrive.platform.commands import emit_report
     from didrive.platform.commands.bench_train import parse_batch_sizes
 
     algorithms = tuple(a.strip() for a in args.algorithms.split(",") if a.strip())

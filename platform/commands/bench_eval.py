@@ -19,7 +19,7 @@ def cmd_bench_eval(args: argparse.Namespace) -> int:
         lockstep=args.lockstep,
         overrides=tuple(args.overrides),
     )
-    from didrive.platform.cli import emit_report
+    from didrive.platform.commands import emit_report
 
     emit_report(report, args.json)
     return 0

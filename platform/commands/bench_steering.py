@@ -9,8 +9,7 @@ from typing import Any
 
 def cmd_bench_steering(args: argparse.Namespace) -> int:
     from didrive.platform.bench.steering import run_steering_bench
-    from didrive.platform.cli import emit_report, parse_densities
-    from didrive.platform.commands import existing_mode
+    from didrive.platform.commands import emit_report, existing_mode, parse_densities
 
     if not args.out and (args.resume or args.overwrite):
         raise ValueError("--resume / --overwrite: go with --out")

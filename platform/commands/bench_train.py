@@ -33,7 +33,7 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
         seed=args.seed,
         bf16=args.bf16,
     )
-    from didrive.platform.cli import emit_report
+    from didrive.platform.commands import emit_report
 
     emit_report(report, args.json)
     return 0

@@ -113,7 +113,7 @@ def cmd_bench_collect(args: argparse.Namespace) -> int:
         shard_episodes=args.shard_episodes,
         repeats=args.repeats,
     )
-    from didrive.platform.cli import emit_report
+    from didrive.platform.commands import emit_report
 
     emit_report(report, args.json)
     return 0

@@ -39,7 +39,7 @@ def fail(message: str) -> int:
 
 def cmd_validate(args: argparse.Namespace) -> int:
     from didrive.data.validate import validate_dataset
-    from didrive.platform.cli import emit
+    from didrive.platform.commands import emit
 
     try:
         report = validate_dataset(args.path)
@@ -71,7 +71,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 def cmd_stats(args: argparse.Namespace) -> int:
     from didrive.data.errors import DatasetError
     from didrive.data.stats import dataset_stats, histogram_png
-    from didrive.platform.cli import emit
+    from didrive.platform.commands import emit
 
     try:
         stats = dataset_stats(args.path)

@@ -130,7 +130,7 @@ def _seconds(text: str) -> tuple[float, ...]:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from didrive.platform.cli import emit, parse_densities
+    from didrive.platform.commands import emit, parse_densities
     from didrive.platform.evaluate.driver import (
         EvalConfig,
         EvaluateError,

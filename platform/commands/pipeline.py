@@ -34,7 +34,7 @@ def add_plan_arguments(parser: Any) -> None:
 
 
 def print_plan(lines: list[str], payload: dict[str, Any], as_json: bool) -> None:
-    from didrive.platform.cli import emit
+    from didrive.platform.commands import emit
 
     emit(lines, payload, as_json)
 
