@@ -90,25 +90,11 @@ def dataset_path(data: Path | None) -> Iterator[Path]:
     if data is not None:
         yield Path(data)
         return
-    from didrive.data.manifest import ShardEntry, write_manifest
-    from didrive.platform.collect import (
-        CollectConfig,
-        ShardCollector,
-        ShardTask,
-        make_plan,
-        new_manifest,
-        shard_attrs,
-    )
+    from didrive.platform.collect import CollectConfig, collect_in_process
 
     with tempfile.TemporaryDirectory(prefix="didrive-bench-train-") as tmp:
-        out = Path(tmp) / "ds"
-        out.mkdir()
         config = CollectConfig(episodes=12, densities=(20,), shard_episodes=6, max_steps=200)
-        collector, entries = ShardCollector(), []
-        for shard in make_plan(config).shards:
-            s = collector.collect_shard(ShardTask(shard, config, str(out), shard_attrs(config)))
-            entries.append(ShardEntry(s["name"], s["episode_ids"], s["steps"], s["sha256"]))
-        write_manifest(out, new_manifest(config, entries))
+        out = collect_in_process(config, Path(tmp) / "ds")
         yield out
 
 

@@ -12,7 +12,6 @@ The names below are the package's public API; import them from `didrive.platform
 
 from didrive.data.manifest import MANIFEST_NAME
 from didrive.platform.collect.driver import (
-    COLLECT_PACKAGES,
     DEFAULT_MAX_RESTARTS,
     DEFAULT_MAX_TASK_RETRIES,
     CollectError,
@@ -25,9 +24,7 @@ from didrive.platform.collect.driver import (
     ShardTimeoutError,
     check_plan,
     collect,
-    new_manifest,
     prepare_output,
-    shard_attrs,
 )
 from didrive.platform.collect.plan import (
     PRESETS,
@@ -47,12 +44,15 @@ from didrive.platform.collect.plan import (
     world_config,
 )
 from didrive.platform.collect.recorder import (
+    COLLECT_PACKAGES,
     EpisodeBuffers,
     FaultInjection,
     ShardCollector,
     ShardTask,
     collect_in_process,
+    new_manifest,
     record_episode,
+    shard_attrs,
 )
 
 __all__ = [

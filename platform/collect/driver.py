@@ -27,7 +27,7 @@ from __future__ import annotations
 import contextlib
 import time
 import uuid
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,9 +45,6 @@ from didrive.data.manifest import (
     verify_shard,
     write_manifest,
 )
-from didrive.data.schema import (
-    SCHEMA_VERSION,
-)
 from didrive.data.shards import is_shard_name, shard_summary, stale_temporaries
 from didrive.platform.collect.plan import (
     CollectConfig,
@@ -60,8 +57,14 @@ from didrive.platform.collect.plan import (
     make_plan,
     manifest_config,
 )
-from didrive.platform.collect.recorder import FaultInjection, ShardCollector, ShardTask
-from didrive.platform.provenance import git_revision, package_versions
+from didrive.platform.collect.recorder import (
+    FaultInjection,
+    ShardCollector,
+    ShardTask,
+    new_manifest,
+    shard_attrs,
+)
+from didrive.platform.faults import planned
 from didrive.platform.raycluster import init_ray
 
 DEFAULT_MAX_RESTARTS = 2
@@ -150,8 +153,6 @@ class RunOptions:
     start_timeout: float = 300.0
     """Seconds the collectors may take to start (import, build their worlds) before the run
     stops with an error instead of waiting on a cluster that cannot place them."""
-    fault: FaultInjection | None = None
-    """Tests only; see FaultInjection."""
 
     def __post_init__(self) -> None:
         if not is_int(self.workers) or self.workers <= 0:
@@ -190,30 +191,6 @@ class CollectResult:
     @property
     def steps_per_s(self) -> float:
         return self.steps / self.seconds if self.seconds else 0.0
-
-
-COLLECT_PACKAGES = ("didrive", "numpy", "gymnasium", "highway-env", "h5py", "ray")
-"""Versions stored with every shard (the simulator stack and the writer)."""
-
-
-def shard_attrs(config: CollectConfig) -> dict[str, Any]:
-    world = manifest_config(config)["world"]
-    return {
-        "env_config": world,
-        "package_versions": package_versions(COLLECT_PACKAGES),
-        "git_revision": git_revision(),
-        "dataset_seed": config.seed,
-    }
-
-
-def new_manifest(config: CollectConfig, entries: Iterable[ShardEntry]) -> DatasetManifest:
-    return DatasetManifest(
-        schema_version=SCHEMA_VERSION,
-        dataset_seed=config.seed,
-        requested_episodes=config.episodes,
-        config=manifest_config(config),
-        shards=sorted(entries, key=lambda entry: entry.name),
-    )
 
 
 def check_plan(manifest: DatasetManifest, config: CollectConfig, out: Path) -> None:
@@ -429,6 +406,7 @@ class _Driver:
     ) -> None:
         self.config, self.out, self.options, self.result = plan.config, out, options, result
         self.attrs = shard_attrs(plan.config)
+        self.fault = planned(FaultInjection)  # tests only: platform/faults.py
         self.entries = dict(kept)
         self.queue = list(todo)
         self.attempts: dict[int, int] = {}
@@ -493,7 +471,7 @@ class _Driver:
 
     def submit(self, shard: ShardPlan, actor: Any) -> None:
         self.attempts[shard.index] = self.attempts.get(shard.index, 0) + 1
-        task = ShardTask(shard, self.config, str(self.out), self.attrs, self.options.fault)
+        task = ShardTask(shard, self.config, str(self.out), self.attrs, self.fault)
         ref = actor.collect_shard.remote(task)
         self.pending[ref] = (actor, shard)
         self.submitted[ref] = time.perf_counter()

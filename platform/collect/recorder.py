@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -16,12 +17,16 @@ import numpy as np
 
 from didrive.data.layout import OBS_DIM
 from didrive.data.manifest import (
+    DatasetManifest,
+    ShardEntry,
     file_sha256,
+    write_manifest,
 )
 from didrive.data.schema import (
     ACTION_DIM,
     INFO_ARRAYS,
     POLICY_NAMES,
+    SCHEMA_VERSION,
     EpisodeMeta,
     EpisodeRecord,
 )
@@ -30,9 +35,12 @@ from didrive.platform.collect.plan import (
     CollectConfig,
     EpisodePlan,
     ShardPlan,
+    make_plan,
+    manifest_config,
     policy_seed,
     world_config,
 )
+from didrive.platform.provenance import git_revision, package_versions
 from didrive.platform.world.collisions import IMPACT_KEYS
 from didrive.platform.world.config import WorldConfig
 from didrive.platform.world.env import DrivingEnv
@@ -133,12 +141,39 @@ def record_episode(
     return EpisodeRecord(meta=meta, arrays=arrays, infos=infos)
 
 
+# -- what every shard and the manifest record ------------------------------------------------
+
+
+COLLECT_PACKAGES = ("didrive", "numpy", "gymnasium", "highway-env", "h5py", "ray")
+"""Versions stored with every shard (the simulator stack and the writer)."""
+
+
+def shard_attrs(config: CollectConfig) -> dict[str, Any]:
+    world = manifest_config(config)["world"]
+    return {
+        "env_config": world,
+        "package_versions": package_versions(COLLECT_PACKAGES),
+        "git_revision": git_revision(),
+        "dataset_seed": config.seed,
+    }
+
+
+def new_manifest(config: CollectConfig, entries: Iterable[ShardEntry]) -> DatasetManifest:
+    return DatasetManifest(
+        schema_version=SCHEMA_VERSION,
+        dataset_seed=config.seed,
+        requested_episodes=config.episodes,
+        config=manifest_config(config),
+        shards=sorted(entries, key=lambda entry: entry.name),
+    )
+
+
 # -- one shard, on whichever process runs it -----------------------------------------------------
 
 
 @dataclass(frozen=True)
 class FaultInjection:
-    """Tests only: the collector running shard `shard_index` fails once.
+    """Tests only (`faults.inject`): the collector running shard `shard_index` fails once.
 
     It fails after the first episode whose end brings the shard to >= `after_steps` steps, before
     the shard is written, and only if `marker` does not exist yet (it creates it first), so the
@@ -262,10 +297,6 @@ def collect_in_process(config: CollectConfig, out: Path) -> Path:
 
     For tests and benchmarks that need a real dataset quickly; `collect()` is the real thing.
     """
-    from didrive.data.manifest import ShardEntry, write_manifest
-    from didrive.platform.collect.driver import new_manifest, shard_attrs
-    from didrive.platform.collect.plan import make_plan
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     collector, entries = ShardCollector(), []
