@@ -219,9 +219,9 @@ def exit_when_stalled(run_dir: Path, stall_seconds: float = STALL_SECONDS) -> It
 
 @dataclass(frozen=True)
 class TrainFault:
-    """Test hook: the job `label`'s task hangs (sleeps `hang_seconds`) at its first metrics
-    line at or past `at_step`, the first `times` times (counted as lines appended to
-    `marker`)."""
+    """Test hook (`faults.inject`): the job `label`'s task hangs (sleeps `hang_seconds`) at its
+    first metrics line at or past `at_step`, the first `times` times (counted as lines appended
+    to `marker`)."""
 
     label: str
     at_step: int

@@ -27,6 +27,7 @@ from typing import Any
 
 from didrive.platform.ablation import ROWS
 from didrive.platform.ablation import overrides as ablation_overrides
+from didrive.platform.faults import planned
 from didrive.platform.jobs import STALL_SECONDS, Job, JobWatch, TrainFault, mark_started
 from didrive.platform.raycluster import gpu_share
 from didrive.platform.tracking import (
@@ -341,11 +342,10 @@ def run_pipeline(
     address: str | None = None,
     say: Say = print,
     stall_seconds: float = STALL_SECONDS,
-    fault: TrainFault | None = None,
     device: str = "cpu",
 ) -> PipelineResult:
     """Run (or continue) the whole study; returns where the tables are. A training job silent
-    for `stall_seconds` is cancelled and resumed (`jobs`); `fault` is a test hook. `device`
+    for `stall_seconds` is cancelled and resumed (`jobs`). `device`
     (`raycluster.worker_device`): where training jobs and evaluator actors run; on a GPU each
     training job asks Ray for a whole one and the evaluator actors share one."""
     from didrive.platform.raycluster import worker_device
@@ -380,7 +380,7 @@ def run_pipeline(
             stages["collect"] = time.perf_counter() - t0
             t0 = time.perf_counter()
             checkpoints = _train_all(config, dataset, out / "train", child, say, stall_seconds,
-                                     fault, device)
+                                     device)
             stages["train"] = time.perf_counter() - t0
             t0 = time.perf_counter()
             evaluations = _evaluate_all(config, checkpoints, out / "eval", child, workers,
@@ -506,7 +506,7 @@ def _train_one(
 
 def _train_all(
     config: PipelinePreset, dataset: Path, out: Path, tracking: TrackingConfig, say: Say,
-    stall_seconds: float = STALL_SECONDS, fault: TrainFault | None = None, device: str = "cpu",
+    stall_seconds: float = STALL_SECONDS, device: str = "cpu",
 ) -> dict[str, Path]:
     """Each trained method's final checkpoint: kept where finished, else trained by a Ray task
     under a bounded wait (`jobs.JobWatch`)."""
@@ -515,6 +515,7 @@ def _train_all(
     from didrive.platform.train import CHECKPOINT_NAME
 
     task = ray.remote(num_gpus=gpu_share(device, 1), max_retries=1)(_train_one)
+    fault = planned(TrainFault)  # tests only: platform/faults.py
     done: dict[str, Path] = {}
     jobs: list[Job] = []
     progress: dict[str, Progress] = {}

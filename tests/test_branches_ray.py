@@ -127,11 +127,13 @@ def test_an_actor_killed_mid_branch_is_replaced_and_its_rows_are_the_same(
     """The actor dies (os._exit) 5 decisions into a branch of episode 1: Ray restarts it with
     the same row kind and retries the group; the rows equal the unbroken run's."""
     from didrive.platform.evaluate.driver import EvalFault
+    from didrive.platform.faults import inject
 
     marker = tmp_path / "died"
     fault = EvalFault(episode_id=1, after_steps=5, marker=str(marker))
-    result = evaluate(PolicySource.from_world_policy("stopped"), PLAN, workers=1,
-                      out=tmp_path / "ev", kind=BranchRows(BRANCHES), fault=fault)
+    with inject(fault):
+        result = evaluate(PolicySource.from_world_policy("stopped"), PLAN, workers=1,
+                          out=tmp_path / "ev", kind=BranchRows(BRANCHES))
     assert len(marker.read_text().splitlines()) == 1
     assert comparable(result.rows).equals(comparable(pl.read_parquet(stopped / EPISODES_NAME)))
 

@@ -44,6 +44,7 @@ from didrive.platform.collect import (
     record_episode,
     world_config,
 )
+from didrive.platform.faults import inject
 from didrive.platform.world.env import DrivingEnv
 from didrive.platform.world.policies import make_policy
 
@@ -285,7 +286,8 @@ def test_actor_killed_mid_shard_is_restarted_and_its_shard_redone(
 ) -> None:
     out, marker = tmp_path / "data", tmp_path / "fault"
     fault = FaultInjection(shard_index=2, after_steps=1, marker=str(marker))
-    result = collect(PLAN, out, RunOptions(workers=2, progress=False, fault=fault))
+    with inject(fault):
+        result = collect(PLAN, out, RunOptions(workers=2, progress=False))
     assert marker.exists(), "the collector did not die"
     assert result.failures == []  # Ray restarted the actor and retried the task itself
     assert_same_as_reference(out, reference)
@@ -296,8 +298,9 @@ def test_actor_gone_for_good_is_replaced_by_the_driver(
 ) -> None:
     out, marker = tmp_path / "data", tmp_path / "fault"
     fault = FaultInjection(shard_index=0, after_steps=1, marker=str(marker))
-    options = RunOptions(workers=2, progress=False, fault=fault, max_restarts=0, max_task_retries=0)
-    result = collect(PLAN, out, options)
+    options = RunOptions(workers=2, progress=False, max_restarts=0, max_task_retries=0)
+    with inject(fault):
+        result = collect(PLAN, out, options)
     assert marker.exists()
     assert len(result.failures) == 1 and "shard 0" in result.failures[0]
     assert_same_as_reference(out, reference)
@@ -308,9 +311,10 @@ def test_stuck_actor_is_killed_after_the_shard_timeout_and_its_shard_redone(
 ) -> None:
     out, marker = tmp_path / "data", tmp_path / "fault"
     fault = FaultInjection(shard_index=1, after_steps=1, marker=str(marker), hang=True)
-    options = RunOptions(workers=2, progress=False, fault=fault, shard_timeout=20.0)
+    options = RunOptions(workers=2, progress=False, shard_timeout=20.0)
     started = time.monotonic()
-    result = collect(PLAN, out, options)
+    with inject(fault):
+        result = collect(PLAN, out, options)
     assert marker.exists(), "the collector never hung"
     assert time.monotonic() - started < 120  # not the hour the stuck actor sleeps
     assert len(result.failures) == 1 and "shard 1" in result.failures[0]

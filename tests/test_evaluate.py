@@ -28,6 +28,7 @@ from didrive.platform.evaluate.episode import (
 )
 from didrive.platform.evaluate.metrics import bootstrap_ci, iqm, summarize
 from didrive.platform.evaluate.risk import cosine, step_risk
+from didrive.platform.faults import inject
 from didrive.platform.train import TrainConfig, train
 
 TIMING = ("latency_ms_mean", "latency_ms_median", "latency_ms_p95", "episode_seconds",
@@ -123,8 +124,8 @@ def test_ray_actors_match_in_process_and_survive_a_killed_actor(
     source = PolicySource.from_checkpoint(checkpoint, label="td3_bc")
     expected = evaluate_in_process(source.build(), "td3_bc", SMALL)
     marker = tmp_path / "died"
-    result = evaluate(source, SMALL, workers=2, out=tmp_path / "ev",
-                      fault=EvalFault(episode_id=1, after_steps=15, marker=str(marker)))
+    with inject(EvalFault(episode_id=1, after_steps=15, marker=str(marker))):
+        result = evaluate(source, SMALL, workers=2, out=tmp_path / "ev")
     assert marker.exists()
     rows = pl.read_parquet(tmp_path / "ev" / EPISODES_NAME)
     keys = rows.select("map", "vehicles", "episode_id").rows()

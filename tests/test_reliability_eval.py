@@ -38,6 +38,7 @@ from didrive.platform.evaluate.driver import (
     group_name,
 )
 from didrive.platform.evaluate.episode import episode_groups, plan_episodes
+from didrive.platform.faults import inject
 from didrive.platform.raycluster import init_ray
 
 REPO = Path(__file__).resolve().parents[1]
@@ -102,8 +103,8 @@ def test_a_hung_group_is_abandoned_its_actor_killed_and_the_group_rerun(
     marker = tmp_path / "hung"
     fault = EvalFault(episode_id=5, after_steps=10, marker=str(marker), hang=True)
     started = time.monotonic()
-    result = evaluate(EXPERT, PLAN, workers=2, out=tmp_path / "ev", fault=fault,
-                      group_timeout=TIMEOUT)
+    with inject(fault):
+        result = evaluate(EXPERT, PLAN, workers=2, out=tmp_path / "ev", group_timeout=TIMEOUT)
     elapsed = time.monotonic() - started
     (line,) = marker.read_text().splitlines()
     assert result.failures == [f"town03/20 episodes [4, 5] attempt 1: no result after "
@@ -131,14 +132,16 @@ def test_a_group_that_keeps_hanging_is_reported_by_its_episodes_and_a_resume_fin
     fault = EvalFault(episode_id=5, after_steps=10, marker=str(marker), hang=True,
                       times=MAX_GROUP_ATTEMPTS)
     with pytest.raises(EvaluateError, match=r"1 episode group\(s\) failed: town03/20 episodes "
-                       rf"\[4, 5\]: no result after 10 s, {MAX_GROUP_ATTEMPTS} attempts"):
-        evaluate(EXPERT, PLAN, workers=2, out=out, fault=fault, group_timeout=TIMEOUT)
+                       rf"\[4, 5\]: no result after 10 s, {MAX_GROUP_ATTEMPTS} attempts"), \
+            inject(fault):
+        evaluate(EXPERT, PLAN, workers=2, out=out, group_timeout=TIMEOUT)
     assert len(marker.read_text().splitlines()) == MAX_GROUP_ATTEMPTS
     kept = sorted(p.name for p in (out / PARTIAL_DIR).glob("*.parquet"))
     assert kept == sorted(group_name(g) for g in GROUPS if g[0].episode_id != 4)
     assert not (out / EPISODES_NAME).exists() and not (out / SUMMARY_NAME).exists()
 
-    result = evaluate(EXPERT, PLAN, workers=2, out=out, fault=fault, group_timeout=TIMEOUT)
+    with inject(fault):
+        result = evaluate(EXPERT, PLAN, workers=2, out=out, group_timeout=TIMEOUT)
     assert result.kept == PLAN.episodes - 2 and result.failures == []
     assert comparable(out).equals(comparable(reference))
 

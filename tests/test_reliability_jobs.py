@@ -14,6 +14,7 @@ import pytest
 import ray
 from mlflow import MlflowClient
 
+from didrive.platform.faults import inject
 from didrive.platform.jobs import Job, JobWatch, StalledJobError, TrainFault, mark_started
 from didrive.platform.pipeline import Method, _train_all, preset
 from didrive.platform.raycluster import init_ray
@@ -44,8 +45,9 @@ def test_a_hung_training_job_is_cancelled_and_resumes_from_its_checkpoint(
     with tracked_run(TrackingConfig(uri, "jobs"), "pipeline", "parent") as parent:
         tracking = TrackingConfig(uri, "jobs", parent_run_id=parent.run_id)
         started = time.monotonic()
-        done = _train_all(config, driving_dataset, tmp_path / "train", tracking, said.append,
-                          stall_seconds=20.0, fault=fault)
+        with inject(fault):
+            done = _train_all(config, driving_dataset, tmp_path / "train", tracking,
+                              said.append, stall_seconds=20.0)
         elapsed = time.monotonic() - started
     assert marker.read_text().split() == ["100"]  # it hung once
     assert elapsed < 150, "the hung attempt was waited out"

@@ -49,6 +49,7 @@ from didrive.platform.evaluate.episode import (
     warm_up,
 )
 from didrive.platform.evaluate.metrics import summarize
+from didrive.platform.faults import planned
 from didrive.platform.provenance import git_revision, package_versions
 from didrive.platform.raycluster import gpu_share, init_ray, worker_device
 from didrive.platform.world.config import MAP_NAMES, TRAFFIC_MODELS
@@ -270,10 +271,10 @@ def _train_facts(meta: dict[str, Any]) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class EvalFault:
-    """Test hook: the actor running `episode_id` fails after `after_steps` decisions, the first
-    `times` times (counted as lines appended to `marker` before it fails). `hang=False` exits
-    the process (a dead actor); `hang=True` sleeps for an hour instead (a stuck actor: only the
-    group timeout sees it)."""
+    """Test hook (`faults.inject`): the actor running `episode_id` fails after `after_steps`
+    decisions, the first `times` times (counted as lines appended to `marker` before it fails).
+    `hang=False` exits the process (a dead actor); `hang=True` sleeps for an hour instead (a
+    stuck actor: only the group timeout sees it)."""
 
     episode_id: int
     after_steps: int
@@ -406,7 +407,6 @@ def evaluate(
     workers: int = 2,
     address: str | None = None,
     out: Path | None = None,
-    fault: EvalFault | None = None,
     progress: Progress | None = None,
     existing: str = "resume",
     group_timeout: float | None = None,
@@ -447,6 +447,7 @@ def evaluate(
     todo = [group for group in groups if group_name(group) not in done]
     sink = _Sink(out, progress, done, sum(len(group) for group in groups),
                  sum(len(group) for group in groups if group_name(group) in done))
+    fault = planned(EvalFault)  # tests only: platform/faults.py
     driver = _Driver(source, config, timeout, fault, sink, actor_device, kind)
     if todo:
         started_ray = init_ray(address, workers)
