@@ -11,16 +11,24 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from didrive.data.layout import OBS_DIM, layout_table
 from didrive.platform.allocator import keep_freed_memory
 from didrive.platform.commands import DEFAULT_DENSITIES, emit, parse_densities
+from didrive.platform.tracking import sigterm_raises
+from didrive.platform.world import ENV_IDS
+from didrive.platform.world.config import MAP_NAMES, WorldConfig
+from didrive.platform.world.env import DrivingEnv
+from didrive.platform.world.maps import map_info
+from didrive.platform.world.policies import ExpertPolicy, make_policy
+
+# Lazy for `didrive --help` (docs/notes/architecture-imports.md): bench.sim, world.rollout,
+# world.video.
 
 # -- subcommands ---------------------------------------------------------------------------------
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """Main job until the pipeline lands: the expert on both maps, a summary and a video each."""
-    from didrive.platform.world.config import MAP_NAMES, WorldConfig
-    from didrive.platform.world.policies import ExpertPolicy
     from didrive.platform.world.video import record_episode
 
     out = Path(args.out)
@@ -46,9 +54,6 @@ def expert_report(
     maps: list[str], densities: list[int], episodes: int, seed: int
 ) -> dict[str, Any]:
     """Run the expert for `episodes` per (map, density); print a line per cell as it goes."""
-    from didrive.platform.world.config import WorldConfig
-    from didrive.platform.world.env import DrivingEnv
-    from didrive.platform.world.policies import ExpertPolicy
     from didrive.platform.world.rollout import run_episode
 
     results: list[dict[str, Any]] = []
@@ -86,8 +91,6 @@ def summarise(map_name: str, vehicles: int, summaries: list) -> dict[str, Any]:
 
 
 def cmd_video(args: argparse.Namespace) -> int:
-    from didrive.platform.world.config import WorldConfig
-    from didrive.platform.world.policies import make_policy
     from didrive.platform.world.video import record_episode
 
     summary = record_episode(
@@ -102,11 +105,6 @@ def cmd_video(args: argparse.Namespace) -> int:
 
 
 def cmd_world_info(args: argparse.Namespace) -> int:
-    from didrive.data.layout import OBS_DIM, layout_table
-    from didrive.platform.world import ENV_IDS
-    from didrive.platform.world.config import WorldConfig
-    from didrive.platform.world.maps import map_info
-
     payload = {
         "env_ids": ENV_IDS,
         "observation_dim": OBS_DIM,
@@ -225,7 +223,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     func: Callable[[argparse.Namespace], int] = args.func
-    from didrive.platform.tracking import sigterm_raises
 
     try:
         with sigterm_raises():  # a preempted node's SIGTERM unwinds like Ctrl-C

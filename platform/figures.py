@@ -22,6 +22,8 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from didrive.platform.provenance import cpu_model
+
 FIGURES_FORMAT = "didrive-throughput/1"
 """The `format` of a figures file (`didrive bench throughput --out` writes it)."""
 UNITS = ("env steps", "updates", "decisions")
@@ -120,8 +122,6 @@ def committed_figures(machine: str) -> Path | None:
     """The figures file shipped in `didrive.sweeps/figures` that was measured on this CPU
     model (by `didrive bench throughput`), or None. The built-in table is not one of them: it
     is the base of every plan."""
-    from didrive.platform.provenance import cpu_model
-
     folder = figures_folder()
     if not folder.is_dir():
         return None

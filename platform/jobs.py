@@ -31,6 +31,9 @@ from typing import Any
 
 from didrive.data.atomic import write_text_atomic
 
+# Lazy (docs/notes/architecture-imports.md): ray, which the stall watch of a training process does
+# not need.
+
 STARTED_NAME = "task.json"
 """Written by a job's task as it starts: attempt, host, process id, time."""
 STALL_SECONDS = 1800.0

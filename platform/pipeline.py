@@ -18,6 +18,7 @@ Their measured wall times are in docs/notes/study.md.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Callable
@@ -25,17 +26,25 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from didrive.platform.ablation import ROWS
+import ray
+
+from didrive.algorithms.config import flatten
+from didrive.platform.ablation import ROW_A_ACTING, ROWS
 from didrive.platform.ablation import overrides as ablation_overrides
 from didrive.platform.faults import planned
 from didrive.platform.jobs import STALL_SECONDS, Job, JobWatch, TrainFault, mark_started
-from didrive.platform.raycluster import gpu_share
+from didrive.platform.provenance import dataset_fingerprint
+from didrive.platform.raycluster import check_cpus_fit, gpu_share, init_ray, worker_device
 from didrive.platform.tracking import (
     TrackingConfig,
     end_running_children,
     run_status,
+    summary_metrics,
     tracked_run,
 )
+
+# Lazy so that `--plan` and sweep/plan imports stay light (docs/notes/architecture-imports.md):
+# torch (train, registry, checkpoint), highway-env (collect), polars (evaluate.driver, report).
 
 
 @dataclass(frozen=True)
@@ -191,7 +200,6 @@ def _study() -> PipelinePreset:
     protocol at this machine's scale. Equal updates for every trained method; row A read off
     DiDrive's checkpoint; 30 paired episodes per cell, 1,000 steps, both maps at 60 vehicles;
     evaluation seed 1000, unseen by the issue-18 runs that chose DiDrive's defaults."""
-    from didrive.platform.ablation import ROW_A_ACTING
     from didrive.platform.collect import CollectConfig
 
     didrive = {"batch_size": 256, "pretrain_steps": 4_000, "critics": 16, "candidates": 32}
@@ -224,7 +232,6 @@ def _study() -> PipelinePreset:
 def _smoke() -> PipelinePreset:
     """Seconds, for tests: every stage runs for real on a handful of steps, row A read off
     DiDrive's checkpoint included."""
-    from didrive.platform.ablation import ROW_A_ACTING
     from didrive.platform.collect import CollectConfig
 
     return PipelinePreset(
@@ -317,8 +324,6 @@ class Progress:
 
 def last_metrics(run_dir: Path) -> dict[str, Any] | None:
     """The last complete line of a running training's metrics.jsonl (None before the first)."""
-    import json
-
     from didrive.platform.train import METRICS_NAME
 
     path = run_dir / METRICS_NAME
@@ -348,12 +353,7 @@ def run_pipeline(
     for `stall_seconds` is cancelled and resumed (`jobs`). `device`
     (`raycluster.worker_device`): where training jobs and evaluator actors run; on a GPU each
     training job asks Ray for a whole one and the evaluator actors share one."""
-    from didrive.platform.raycluster import worker_device
-
     device = worker_device(device, address)  # one line before anything starts
-    import ray
-
-    from didrive.platform.raycluster import check_cpus_fit, init_ray
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -407,9 +407,7 @@ def _collect(
     config: PipelinePreset, out: Path, tracking: TrackingConfig, workers: int,
     address: str | None, say: Say,
 ) -> Path:
-    from didrive.algorithms.config import flatten
     from didrive.platform.collect import RunOptions, collect
-    from didrive.platform.provenance import dataset_fingerprint
 
     resume = (out / "manifest.json").exists()
     say(f"[1/4] collect {config.collect.episodes} episodes into {out}"
@@ -510,8 +508,6 @@ def _train_all(
 ) -> dict[str, Path]:
     """Each trained method's final checkpoint: kept where finished, else trained by a Ray task
     under a bounded wait (`jobs.JobWatch`)."""
-    import ray
-
     from didrive.platform.train import CHECKPOINT_NAME
 
     task = ray.remote(num_gpus=gpu_share(device, 1), max_retries=1)(_train_one)
@@ -598,7 +594,6 @@ def _evaluate_all(
         PolicySource,
         evaluate,
     )
-    from didrive.platform.tracking import summary_metrics
 
     plan = EvalConfig(maps=config.eval_maps, densities=config.eval_densities,
                       episodes=config.eval_episodes, seed=config.eval_seed,
@@ -636,8 +631,6 @@ def finished_evaluation(target: Path) -> bool:
     """Whether an evaluation directory holds a readable summary and as many readable episode
     rows as the summary counts (checked, not trusted for being there). Anything less is
     evaluated again: `evaluate` resumes its kept groups and refuses another plan."""
-    import json
-
     import polars as pl
 
     from didrive.platform.evaluate.driver import EPISODES_NAME, SUMMARY_NAME

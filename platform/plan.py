@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Any
 
 import yaml
 
+from didrive.algorithms.config import with_overrides
 from didrive.platform.collect.plan import (
     SURVIVAL,
     CollectConfig,
@@ -54,9 +55,14 @@ from didrive.platform.figures import (
     built_in_figures,
     per_worker_efficiency,
 )
+from didrive.platform.provenance import machine
+from didrive.platform.sweep import algorithm_config, asha_config
 
 if TYPE_CHECKING:
     from didrive.platform.sweep import AshaConfig
+
+# Lazy so that `--plan` stays light (docs/notes/architecture-imports.md): torch (train, registry),
+# polars (metrics, report), ray (pipeline).
 
 # -- the figures' keys and what they say about parallel work ----------------------------------
 
@@ -463,7 +469,6 @@ def pipeline_plan(preset: Any, figures: Figures | None = None,
                   figures_source: str = "") -> Plan:
     """The plan of a `didrive.platform.pipeline.PipelinePreset` at `figures` (None: the
     built-in table)."""
-    from didrive.algorithms.config import with_overrides
     from didrive.algorithms.registry import make_config
     from didrive.platform.pipeline import method_train_config
 
@@ -521,7 +526,6 @@ def sweep_plan(sweep: Any, figures: Figures | None = None,
     """The plan of a `didrive.platform.sweep.Sweep` at `figures` (None: the built-in table):
     its trials (grid points × num_samples), each one CPU, and the dataset it collects (none
     when it names one)."""
-    from didrive.platform.sweep import algorithm_config, asha_config
     from didrive.platform.train import TrainConfig
 
     figures = built_in_figures() if figures is None else figures
@@ -1014,8 +1018,6 @@ def parse_nodes(text: str) -> list[int]:
 def present(plan: Plan, targets: Sequence[Target],
             extra: Sequence[str] = ()) -> tuple[list[str], dict[str, Any]]:
     """The plan's lines (with `extra` lines after the header) and its JSON payload."""
-    from didrive.platform.provenance import machine
-
     walls = [wall_time(plan, target) for target in targets]
     lines = render(plan, walls, machine())
     return [*lines[:3], *extra, *lines[3:]], payload(plan, walls)

@@ -7,6 +7,7 @@ metadata, MLflow tags), so a result can always be traced to the code and data th
 from __future__ import annotations
 
 import hashlib
+import os
 import subprocess
 from importlib import metadata
 from pathlib import Path
@@ -87,8 +88,6 @@ def cpu_has_amx() -> bool:
 def machine() -> str:
     """The CPU model and core count, for benchmark reports (speeds differ between the Intel
     hosts with AMX and the AMD hosts without); "unknown" where /proc/cpuinfo is not readable."""
-    import os
-
     lines = _cpuinfo()
     if lines is None:
         return "unknown"

@@ -15,6 +15,8 @@ import ray
 
 from didrive.platform.allocator import MALLOC_ENV
 
+# Lazy (docs/notes/architecture-imports.md): torch (algorithms.devices), for the CPU-only checks.
+
 WORKER_ENV = {"PYGAME_HIDE_SUPPORT_PROMPT": "1", "OMP_NUM_THREADS": "1", **MALLOC_ENV}
 """Every worker's environment; MALLOC_ENV keeps freed tensor memory mapped (allocator.py)."""
 

@@ -15,7 +15,10 @@ from typing import Any
 
 import yaml
 
+from didrive.platform.sweep import load_sweep, run_sweep
 from didrive.platform.tracking import TrackingConfig
+
+# Lazy (docs/notes/architecture-imports.md): mlflow, torch (train, registry).
 
 
 def rerun_run(run_id: str, out: Path, tracking: TrackingConfig) -> tuple[str, Path]:
@@ -59,8 +62,6 @@ def parse_slice(text: str) -> dict[str, Any]:
 def rerun_slice(
     path: Path, only: str, size: str, out: Path, tracking: TrackingConfig, address: str | None
 ) -> Any:
-    from didrive.platform.sweep import load_sweep, run_sweep
-
     sweep = load_sweep(path, size)
     wanted = parse_slice(only)
     unknown = sorted(set(wanted) - set(sweep.grid))

@@ -27,11 +27,20 @@ from typing import Any
 import yaml
 
 from didrive.data.atomic import write_json_atomic
-from didrive.platform.evaluate.driver import EPISODES_NAME, SUMMARY_NAME
+from didrive.platform.evaluate.driver import (
+    EPISODES_NAME,
+    SUMMARY_NAME,
+    EvalConfig,
+    PolicySource,
+    evaluate,
+)
 from didrive.platform.jobs import STALL_SECONDS
 from didrive.platform.pipeline import LOG_NAME, PipelinePreset, Say, preset, run_pipeline
+from didrive.platform.provenance import machine
+from didrive.platform.report import write_report
 from didrive.platform.tracking import TrackingConfig
 from didrive.platform.train import CONFIG_NAME, METRICS_NAME
+from didrive.platform.world.config import TRAFFIC_MODELS
 
 STUDY_PRESET = "study"
 KEPT_FILES: dict[str, tuple[str, ...]] = {
@@ -69,8 +78,6 @@ def stage_seconds(log: Path) -> dict[str, float]:
 
 def export_seed(run: Path, into: Path, command: str) -> Path:
     """Copy one pipeline run's summaries into `into` with its provenance; returns `into`."""
-    from didrive.platform.provenance import machine
-
     log = run / LOG_NAME
     if not log.is_file():
         raise ValueError(f"{run}: no {LOG_NAME} (not a pipeline run directory)")
@@ -120,9 +127,6 @@ def run_reference_rows(results: Path, *, workers: int = 2, address: str | None =
     """The reference policies on the study's evaluation episodes (`study`'s, default the
     study preset's) in every traffic model (v1: the world the v1 study ran in; v2: the fixed
     one), into `results/reference/<traffic>/<policy>/`; an interrupted run resumes."""
-    from didrive.platform.evaluate.driver import EvalConfig, PolicySource, evaluate
-    from didrive.platform.world.config import TRAFFIC_MODELS
-
     study = study or preset(STUDY_PRESET)
     written = []
     for traffic in TRAFFIC_MODELS:
@@ -157,8 +161,6 @@ def report_command(results: Path) -> str:
 
 def rebuild_report(results: Path) -> list[Path]:
     """`didrive report` over every exported seed, into `results/report`."""
-    from didrive.platform.report import write_report
-
     seeds = exported_seeds(results)
     if not seeds:
         raise ValueError(f"{results}: no exported seed (seed*/{PROVENANCE_NAME})")

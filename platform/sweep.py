@@ -40,7 +40,10 @@ from typing import Any
 
 import yaml
 
+from didrive.algorithms.config import flatten
 from didrive.data.atomic import write_json_atomic
+from didrive.platform.ablation import ROWS
+from didrive.platform.ablation import overrides as ablation_overrides
 from didrive.platform.jobs import STALL_SECONDS, exit_when_stalled
 from didrive.platform.tracking import (
     TrackedRun,
@@ -50,6 +53,9 @@ from didrive.platform.tracking import (
     run_status,
     tracked_run,
 )
+
+# Lazy so that loading or planning a sweep stays light (docs/notes/architecture-imports.md): torch
+# (train, registry), ray and Ray Tune, mlflow, highway-env (collect).
 
 SPECIAL_KEYS = ("algo", "row", "seed", "map", "vehicles")
 SET_BY_TRIAL = ("algo", "data", "out", "seed", "progress", "existing", "eval_map",
@@ -223,7 +229,6 @@ def _validate(sweep: Sweep) -> None:
     from didrive.algorithms.base import check_precision
     from didrive.algorithms.devices import check_device_name
     from didrive.algorithms.registry import ALGORITHM_NAMES
-    from didrive.platform.ablation import ROWS
 
     where = str(sweep.path)
     if sweep.mode not in ("max", "min"):
@@ -289,7 +294,6 @@ def _example(spec: dict[str, list[Any]]) -> Any:
 def algorithm_config(sweep: Sweep, point: Mapping[str, Any], sampled: Mapping[str, Any]) -> Any:
     """The resolved algorithm config of one trial: overrides, ablation row, grid, search."""
     from didrive.algorithms.registry import make_config
-    from didrive.platform.ablation import overrides as ablation_overrides
 
     algo = str(point.get("algo", sweep.algo))
     dotted: dict[str, Any] = dict(sweep.overrides.get(algo, {}))
@@ -556,8 +560,6 @@ def sweep_parent_run(
     re-opened. Either way it ends with the status of how the sweep ended (`ending_run`)."""
     from mlflow import MlflowClient
 
-    from didrive.algorithms.config import flatten
-
     if not state.get("parent_run_id"):
         params = flatten({"sweep": {k: v for k, v in sweep.raw.items() if k != "description"}})
         tags = {"sweep": sweep.name, "sweep_file": str(sweep.path)}
@@ -599,8 +601,6 @@ def check_plan(state: dict[str, Any], sweep: Sweep, state_path: Path) -> None:
     """SweepError naming the first field where this sweep differs from the recorded plan.
 
     A sweep.json from before plans were recorded has nothing to compare and is continued."""
-    from didrive.algorithms.config import flatten
-
     if "plan" not in state:
         return
     recorded, current = flatten(state["plan"]), flatten(sweep_plan(sweep))

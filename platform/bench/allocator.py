@@ -26,6 +26,9 @@ from pathlib import Path
 from typing import Any
 
 from didrive.platform.allocator import MALLOC_ENV
+from didrive.platform.provenance import machine
+
+# Lazy (docs/notes/architecture-imports.md): torch and the benchmarks it runs in child processes.
 
 DEFAULT_CELLS: dict[str, int] = {
     "train/didrive/stage1/b1024/float32/eager": 12,
@@ -87,7 +90,6 @@ def run_allocator_bench(data: Path | None, rounds: int, cells: dict[str, int],
                         log: Callable[[str], None] = print) -> dict[str, Any]:
     """Lines for people and the figures for --json (see the module docstring)."""
     from didrive.platform.bench.train import dataset_path
-    from didrive.platform.provenance import machine
 
     if rounds < 2:
         raise ValueError(f"allocator: --rounds {rounds}: at least 2 (the order alternates)")

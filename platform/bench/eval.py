@@ -14,16 +14,15 @@ from typing import Any
 
 import polars as pl
 
+from didrive.algorithms.base import Spec
+from didrive.algorithms.checkpoint import save_checkpoint
+from didrive.algorithms.registry import make_algorithm, make_config
+from didrive.data.layout import OBS_DIM
 from didrive.platform.evaluate.driver import EvalConfig, PolicySource, evaluate
 
 
 def default_checkpoint(directory: Path) -> Path:
     """An untrained paper-size DiDrive saved as a checkpoint (weights do not change timing)."""
-    from didrive.algorithms.base import Spec
-    from didrive.algorithms.checkpoint import save_checkpoint
-    from didrive.algorithms.registry import make_algorithm, make_config
-    from didrive.data.layout import OBS_DIM
-
     # the paper's decision: 32 guided candidates and the critics' argmax
     algorithm = make_algorithm("didrive", Spec(OBS_DIM, 2),
                                make_config("didrive", {"selection": "mean"}))

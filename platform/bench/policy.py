@@ -45,6 +45,7 @@ from didrive.algorithms.config import with_overrides
 from didrive.algorithms.didrive import Config, DiDrive
 from didrive.algorithms.replay import Transitions
 from didrive.data.layout import OBS_DIM, RISK_INPUTS
+from didrive.platform.bench.train import gemm_rate, matmul_flops
 
 BATCHED_STATES = 16
 """States per call of the batched measurement (a lockstep evaluation group)."""
@@ -84,8 +85,6 @@ FLOOR_TARGET = 2.0
 def matmul_floor_ms(agent: DiDrive, obs: torch.Tensor) -> tuple[float, float, float]:
     """(floor in ms, matmul GFLOP per decision, GFLOP/s of the dominant shape) of one
     decision of `agent` on `obs`."""
-    from didrive.platform.bench.train import gemm_rate, matmul_flops
-
     flops = matmul_flops(lambda: agent.act(obs), calls=1)
     rate = gemm_rate(agent.config.candidates)
     return flops / (rate * 1e9) * 1e3, flops / 1e9, rate

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from didrive.algorithms.checkpoint import read_checkpoint
 from didrive.algorithms.didrive import STEERING
 from didrive.platform.ablation import ROW_A_ACTING
 from didrive.platform.evaluate.driver import (
@@ -36,6 +37,8 @@ from didrive.platform.evaluate.driver import (
 from didrive.platform.evaluate.metrics import paired_difference, summarize
 from didrive.platform.provenance import git_revision, machine
 from didrive.platform.raycluster import init_ray
+
+# Lazy (docs/notes/architecture-imports.md): ray.
 
 RULES = ("mean", "lcb", "min", "first")
 
@@ -63,8 +66,6 @@ def variants(rules: tuple[str, ...], scales: tuple[float | None, ...]) -> list[V
 
 def check_checkpoint(path: Path) -> dict[str, Any]:
     """The checkpoint's config, refusing what this comparison cannot read as rows A and E."""
-    from didrive.algorithms.checkpoint import read_checkpoint
-
     payload = read_checkpoint(path)
     config = payload["config"]
     if payload["algorithm"] != "didrive" or not config.get("dice_enabled", True):

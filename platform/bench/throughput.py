@@ -16,6 +16,7 @@ thread per actor.
 from __future__ import annotations
 
 import datetime
+import multiprocessing
 import re
 import tempfile
 from collections.abc import Callable, Sequence
@@ -23,6 +24,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from didrive.data.layout import OBS_DIM
+from didrive.data.loader import load_dataset
+from didrive.platform.allocator import keep_freed_memory
 from didrive.platform.figures import (
     COLLECT_KEY,
     COLLECT_PAIR_KEY,
@@ -36,6 +40,9 @@ from didrive.platform.plan import (
     evaluate_key,
     train_efficiency,
 )
+from didrive.platform.provenance import machine
+
+# Lazy (docs/notes/architecture-imports.md): torch and ray, per measured cell.
 
 TRAIN_KEY = re.compile(r"train/(?P<algo>[a-z_0-9]+)(?:/(?P<stage>[a-z0-9]+))?/b(?P<batch>\d+)/"
                        r"(?P<precision>float32|bfloat16)/(?P<mode>eager|compiled)"
@@ -74,7 +81,6 @@ class TrainingCell:
 
 def training_inputs(path: Path) -> tuple[Any, Any]:
     """(transitions, spec) of the dataset at `path`, as `bench train` trains on it."""
-    from didrive.data.loader import load_dataset
     from didrive.platform.bench.train import REWARD_SCALE
     from didrive.platform.train import training_data
 
@@ -155,8 +161,6 @@ def _side_by_side(cell: TrainingCell, path: str, steps: int, start: Any, rates: 
     """One training process of `measure_side_by_side`: set up, wait for the others, time."""
     import torch
 
-    from didrive.platform.allocator import keep_freed_memory
-
     keep_freed_memory()  # as the didrive command runs
     torch.set_num_threads(1)
     transitions, spec = training_inputs(Path(path))
@@ -168,8 +172,6 @@ def measure_side_by_side(key: str, path: Path, steps: int, log: Callable[[str], 
                          ) -> dict[str, Throughput]:
     """`key`'s cell in one fresh process, then in two at once (started together), on this
     machine's cores: TRAIN_PAIR_KEYS (the second is the two processes' summed rate)."""
-    import multiprocessing
-
     context = multiprocessing.get_context("spawn")
     cell = training_cell(key)
     figures = {}
@@ -246,7 +248,6 @@ def untrained_checkpoint(algo: str, directory: Path) -> Path:
     from didrive.algorithms.base import Spec
     from didrive.algorithms.checkpoint import save_checkpoint
     from didrive.algorithms.registry import make_algorithm
-    from didrive.data.layout import OBS_DIM
     from didrive.platform.bench.eval import default_checkpoint
 
     if algo == "didrive":
@@ -324,8 +325,6 @@ def run_throughput_bench(plans: Sequence[Plan], command: str, data: Path | None 
     """The figures file's contents for `plans` (see the module docstring), with `failed`: the
     figures that could not be measured and why."""
     import torch
-
-    from didrive.platform.provenance import machine
 
     for name, value in (("--steps", steps), ("--eval-steps", eval_steps),
                         ("--collect-steps", collect_steps)):

@@ -48,6 +48,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from didrive.algorithms.registry import (
     ALGORITHM_NAMES,
@@ -56,8 +57,12 @@ from didrive.algorithms.registry import (
     make_config,
 )
 from didrive.algorithms.replay import Transitions
+from didrive.data.export import to_d3rlpy
 from didrive.data.loader import load_dataset
+from didrive.platform.provenance import cpu_has_amx
 from didrive.platform.train import training_data
+
+# Lazy (docs/notes/architecture-imports.md): d3rlpy (optional), collect (Ray, highway-env).
 
 REWARD_SCALE = 0.05
 CPU = torch.device("cpu")
@@ -232,8 +237,6 @@ def matmul_flops(step: Callable[[], None], calls: int = 2) -> float:
     """Matmul FLOPs per call of `step`, forward and backward, averaged over `calls` calls (TD3-BC
     updates its actor every second step): torch's FlopCounterMode counts mm/addmm/bmm/baddbmm,
     2 per multiply-add; elementwise work and optimiser steps are not counted."""
-    from torch.utils.flop_counter import FlopCounterMode
-
     counter = FlopCounterMode(display=False)
     with counter:
         for _ in range(calls):
@@ -308,9 +311,6 @@ def run_train_bench(
     """Lines for people and the figures for --json (see the module docstring). `bf16`: time
     bf16 mixed precision too; None: where the CPU has AMX (`cpu_has_amx`), since elsewhere it
     runs at about a tenth of float32's rate and would take most of the bench's time."""
-    from didrive.data.export import to_d3rlpy
-    from didrive.platform.provenance import cpu_has_amx
-
     if bf16 is None:
         bf16 = cpu_has_amx()
 

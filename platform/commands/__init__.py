@@ -1,8 +1,10 @@
 """Subcommand groups of the `didrive` CLI, one module per domain.
 
 Each module defines `register(commands, bench)`, adding its subcommands to the top-level parser
-and its benchmarks under `didrive bench`; heavy imports stay inside the command functions so that
-`didrive --help` is fast. cli.py lists the modules in COMMAND_MODULES.
+and its benchmarks under `didrive bench`; cli.py lists the modules in COMMAND_MODULES and loads
+them. The helpers the commands share live here, never in cli.py (test_layering: no module imports
+the module that loads it). Imports sit at the top, except the few whose cost `didrive --help`
+measurably pays (docs/notes/architecture-imports.md); each module names those once.
 """
 
 from __future__ import annotations
@@ -10,6 +12,8 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from typing import Any
+
+from didrive.algorithms.devices import DEVICE_CHOICES
 
 DEFAULT_DENSITIES = "20,40,60"
 
@@ -54,8 +58,6 @@ def existing_mode(args: Any) -> str:
 
 
 def device_help(what: str) -> str:
-    from didrive.algorithms.devices import DEVICE_CHOICES
-
     return (f"where {what} runs: {DEVICE_CHOICES} (auto: the first CUDA device where there is "
             "one, else the CPU)")
 

@@ -8,11 +8,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from didrive.algorithms.registry import ALGORITHM_NAMES
+from didrive.platform.bench.allocator import DEFAULT_CELLS, run_allocator_bench
+from didrive.platform.commands import emit_report
+
+# Lazy for `didrive --help` (docs/notes/architecture-imports.md): bench.throughput.
+
 
 def cmd_bench_allocator(args: argparse.Namespace) -> int:
-    from didrive.platform.bench.allocator import DEFAULT_CELLS, run_allocator_bench
-    from didrive.platform.commands import emit_report
-
     cells = dict(cell_argument(text) for text in args.cell) if args.cell else DEFAULT_CELLS
     log = (lambda line: print(line, file=sys.stderr)) if args.json else print
     report = run_allocator_bench(Path(args.data) if args.data else None, args.rounds, cells,
@@ -23,7 +26,6 @@ def cmd_bench_allocator(args: argparse.Namespace) -> int:
 
 def cell_argument(text: str) -> tuple[str, int]:
     """KEY=UPDATES, KEY a `bench throughput` training figure (train/iql/b256/float32/eager)."""
-    from didrive.algorithms.registry import ALGORITHM_NAMES
     from didrive.platform.bench.throughput import training_cell
 
     key, _, updates = text.partition("=")

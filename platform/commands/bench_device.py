@@ -7,12 +7,15 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from didrive.algorithms.registry import ALGORITHM_NAMES
+from didrive.platform.commands import emit_report
+from didrive.platform.commands.bench_train import parse_batch_sizes
+
+# Lazy for `didrive --help` (docs/notes/architecture-imports.md): bench.device.
+
 
 def cmd_bench_device(args: argparse.Namespace) -> int:
-    from didrive.algorithms.registry import ALGORITHM_NAMES
     from didrive.platform.bench.device import run_device_bench
-    from didrive.platform.commands import emit_report
-    from didrive.platform.commands.bench_train import parse_batch_sizes
 
     algorithms = tuple(a.strip() for a in args.algorithms.split(",") if a.strip())
     unknown = sorted(set(algorithms) - set(ALGORITHM_NAMES))
@@ -29,8 +32,6 @@ def cmd_bench_device(args: argparse.Namespace) -> int:
 
 def register(commands: Any, bench: Any) -> None:
     """Add `device` to `didrive bench`."""
-    from didrive.algorithms.registry import ALGORITHM_NAMES
-
     del commands
     kind = bench.add_parser(
         "device", help="every algorithm on --device against the CPU (same seed, same "

@@ -6,10 +6,11 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from didrive.platform.bench.eval import run_eval_bench
+from didrive.platform.commands import emit_report
+
 
 def cmd_bench_eval(args: argparse.Namespace) -> int:
-    from didrive.platform.bench.eval import run_eval_bench
-
     report = run_eval_bench(
         checkpoint=Path(args.checkpoint) if args.checkpoint else None,
         episodes=args.episodes,
@@ -19,7 +20,6 @@ def cmd_bench_eval(args: argparse.Namespace) -> int:
         lockstep=args.lockstep,
         overrides=tuple(args.overrides),
     )
-    from didrive.platform.commands import emit_report
 
     emit_report(report, args.json)
     return 0

@@ -6,10 +6,18 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from didrive.platform.commands import (
+    add_existing_arguments,
+    emit_report,
+    existing_mode,
+    parse_densities,
+)
+
+# Lazy for `didrive --help` (docs/notes/architecture-imports.md): bench.steering.
+
 
 def cmd_bench_steering(args: argparse.Namespace) -> int:
     from didrive.platform.bench.steering import run_steering_bench
-    from didrive.platform.commands import emit_report, existing_mode, parse_densities
 
     if not args.out and (args.resume or args.overwrite):
         raise ValueError("--resume / --overwrite: go with --out")
@@ -36,8 +44,6 @@ def cmd_bench_steering(args: argparse.Namespace) -> int:
 
 def register(commands: Any, bench: Any) -> None:
     """Add `steering` to `didrive bench`."""
-    from didrive.platform.commands import add_existing_arguments
-
     del commands
     kind = bench.add_parser(
         "steering", help="does 3DICE change the closed loop: row A vs row E, paired episodes")

@@ -10,6 +10,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
+# Lazy for `didrive --help` (docs/notes/architecture-imports.md): bench.throughput, pipeline, plan,
+# sweep.
+
 
 def cmd_bench_throughput(args: argparse.Namespace) -> int:
     from didrive.platform.bench.throughput import run_throughput_bench

@@ -6,6 +6,10 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from didrive.platform.commands import emit_report
+
+# Lazy for `didrive --help` (docs/notes/architecture-imports.md): bench.train.
+
 
 def parse_batch_sizes(text: str) -> tuple[int, ...]:
     """'256,1024' -> (256, 1024); ValueError naming --batch-sizes for anything else."""
@@ -33,7 +37,6 @@ def cmd_bench_train(args: argparse.Namespace) -> int:
         seed=args.seed,
         bf16=args.bf16,
     )
-    from didrive.platform.commands import emit_report
 
     emit_report(report, args.json)
     return 0

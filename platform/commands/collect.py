@@ -9,6 +9,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from didrive.algorithms.config import flatten
+from didrive.platform.commands import emit_report
+from didrive.platform.provenance import dataset_fingerprint
+from didrive.platform.tracking import add_tracking_arguments, maybe_tracked_run, tracking_from_args
+
+# Lazy for `didrive --help` (docs/notes/architecture-imports.md): collect (Ray), bench.collect.
+
 PRESET_NAMES = ("tiny", "paper")
 OVERRIDES: dict[str, str] = {
     "map": "map",
@@ -61,8 +68,6 @@ def cmd_collect(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         shard_timeout=args.shard_timeout,
     )
-    from didrive.algorithms.config import flatten
-    from didrive.platform.tracking import maybe_tracked_run, tracking_from_args
 
     out = Path(args.out)
     params = flatten({"collect": config.to_dict(), "run": {"workers": workers,
@@ -74,8 +79,6 @@ def cmd_collect(args: argparse.Namespace) -> int:
                                params, tags) as run:
             result = collect(config, out, options)
             if run is not None:
-                from didrive.platform.provenance import dataset_fingerprint
-
                 run.set_tags({"dataset_fingerprint": dataset_fingerprint(out)})
                 run.log_metrics({"episodes": result.manifest.total_episodes,
                                  "steps": result.manifest.total_steps,
@@ -113,7 +116,6 @@ def cmd_bench_collect(args: argparse.Namespace) -> int:
         shard_episodes=args.shard_episodes,
         repeats=args.repeats,
     )
-    from didrive.platform.commands import emit_report
 
     emit_report(report, args.json)
     return 0
@@ -149,7 +151,6 @@ def register(commands: Any, bench: Any) -> None:
         default=None,
         help="seconds before a shard's actor is presumed stuck, killed and the shard redone",
     )
-    from didrive.platform.tracking import add_tracking_arguments
 
     add_tracking_arguments(collect)
     collect.set_defaults(func=cmd_collect)

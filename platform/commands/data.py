@@ -10,6 +10,11 @@ import argparse
 import sys
 from typing import Any
 
+from didrive.data.errors import DatasetError
+from didrive.platform.commands import emit
+
+# Lazy for `didrive --help` (docs/notes/architecture-imports.md): data.validate, data.stats.
+
 
 def register(commands: Any, bench: Any) -> None:
     """Add the `data` command group (no benchmarks)."""
@@ -39,7 +44,6 @@ def fail(message: str) -> int:
 
 def cmd_validate(args: argparse.Namespace) -> int:
     from didrive.data.validate import validate_dataset
-    from didrive.platform.commands import emit
 
     try:
         report = validate_dataset(args.path)
@@ -69,9 +73,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 
 def cmd_stats(args: argparse.Namespace) -> int:
-    from didrive.data.errors import DatasetError
     from didrive.data.stats import dataset_stats, histogram_png
-    from didrive.platform.commands import emit
 
     try:
         stats = dataset_stats(args.path)

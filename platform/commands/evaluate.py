@@ -12,10 +12,31 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from tqdm import tqdm
+
 from didrive.platform.commands import (
     add_device_argument,
     add_existing_arguments,
+    emit,
     existing_mode,
+    parse_densities,
+)
+from didrive.platform.evaluate.branches import BranchConfig, BranchRows
+from didrive.platform.evaluate.driver import (
+    EPISODES,
+    EvalConfig,
+    EvaluateError,
+    PolicySource,
+    check_out,
+    eval_plan,
+    evaluate,
+)
+from didrive.platform.raycluster import worker_device
+from didrive.platform.tracking import (
+    add_tracking_arguments,
+    maybe_tracked_run,
+    summary_metrics,
+    tracking_from_args,
 )
 
 if TYPE_CHECKING:
@@ -24,8 +45,6 @@ if TYPE_CHECKING:
 
 def register(commands: Any, bench: Any) -> None:
     """Add `evaluate`."""
-    from didrive.platform.tracking import add_tracking_arguments
-
     del bench
     evaluate = commands.add_parser(
         "evaluate", help="closed-loop evaluation on Ray evaluator actors (Parquet + summary)"
@@ -75,8 +94,6 @@ BRANCH_FLAGS: dict[str, str] = {
 
 
 def _add_branch_arguments(parser: argparse.ArgumentParser) -> None:
-    from didrive.platform.evaluate.branches import BranchConfig
-
     default = BranchConfig()
     before = ",".join(f"{s:g}" for s in default.before_failure)
     group = parser.add_argument_group(
@@ -104,9 +121,6 @@ def _add_branch_arguments(parser: argparse.ArgumentParser) -> None:
 def branch_kind(args: argparse.Namespace) -> RowKind:
     """`driver.EPISODES`, or `BranchRows` from the --branch-* flags (ValueError naming the flag:
     a bad value, or a --branch-* flag without --branches)."""
-    from didrive.platform.evaluate.branches import BranchConfig, BranchRows
-    from didrive.platform.evaluate.driver import EPISODES
-
     given = {name: getattr(args, flag[2:].replace("-", "_"))
              for name, flag in BRANCH_FLAGS.items()}
     given = {name: value for name, value in given.items() if value is not None}
@@ -130,16 +144,6 @@ def _seconds(text: str) -> tuple[float, ...]:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from didrive.platform.commands import emit, parse_densities
-    from didrive.platform.evaluate.driver import (
-        EvalConfig,
-        EvaluateError,
-        PolicySource,
-        check_out,
-        eval_plan,
-        evaluate,
-    )
-
     maps = tuple(part.strip() for part in args.map.split(",") if part.strip())
     config = EvalConfig(
         maps=maps,
@@ -158,19 +162,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     else:
         source = PolicySource.from_world_policy(args.policy, args.label)
     if source.world_policy is None:
-        from didrive.platform.raycluster import worker_device
-
         worker_device(args.device, args.address)  # one line before any run or actor starts
     kind = branch_kind(args)
     out = Path(args.out)
     existing = existing_mode(args)
     check_out(out, existing, eval_plan(source, config, kind))  # before any run or episode starts
     bar = None if args.no_progress else _bar(len(maps) * len(config.densities) * args.episodes)
-    from didrive.platform.tracking import (
-        maybe_tracked_run,
-        summary_metrics,
-        tracking_from_args,
-    )
 
     params = {"eval.maps": ",".join(maps), "eval.densities": args.vehicles,
               "eval.episodes": args.episodes, "eval.seed": args.seed,
@@ -229,6 +226,4 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _bar(total: int) -> Any:
-    from tqdm import tqdm
-
     return tqdm(total=total, desc="evaluate", unit="ep", mininterval=1.0)

@@ -10,6 +10,18 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from didrive.algorithms.base import PRECISIONS
+from didrive.algorithms.registry import COMPILABLE
+from didrive.platform.commands import add_device_argument, emit
+from didrive.platform.commands.report import detect_targets
+from didrive.platform.evaluate.driver import EvaluateError
+from didrive.platform.figures import figures_table
+from didrive.platform.jobs import STALL_SECONDS, StalledJobError
+from didrive.platform.provenance import machine
+from didrive.platform.tracking import add_tracking_arguments, tracking_from_args
+
+# Lazy for `didrive --help` (docs/notes/architecture-imports.md): pipeline, plan, collect.
+
 DEFAULT_CLUSTER = "sweeps/cluster.yaml"
 DEFAULT_NODES = "1,4,16"
 
@@ -34,18 +46,11 @@ def add_plan_arguments(parser: Any) -> None:
 
 
 def print_plan(lines: list[str], payload: dict[str, Any], as_json: bool) -> None:
-    from didrive.platform.commands import emit
-
     emit(lines, payload, as_json)
 
 
 def register(commands: Any, bench: Any) -> None:
     """Add `pipeline`."""
-    from didrive.algorithms.base import PRECISIONS
-    from didrive.algorithms.registry import COMPILABLE
-    from didrive.platform.commands import add_device_argument
-    from didrive.platform.tracking import add_tracking_arguments
-
     del bench
     pipeline = commands.add_parser(
         "pipeline",
@@ -96,7 +101,6 @@ def add_sizing_arguments(parser: argparse.ArgumentParser) -> None:
 def sizings(args: argparse.Namespace, current_episodes: int) -> list[Any]:
     """The `plan.Sizing` of each `--detect-*` given; refuses them without --plan."""
     from didrive.platform import plan
-    from didrive.platform.commands.report import detect_targets
 
     targets = detect_targets(args)
     if args.detect_from and not targets:
@@ -114,16 +118,12 @@ def sizings(args: argparse.Namespace, current_episodes: int) -> list[Any]:
 def stage_errors() -> tuple[type[Exception], ...]:
     """The errors a stage stops the pipeline with, each a whole sentence for the user."""
     from didrive.platform.collect.driver import CollectError, ShardTimeoutError
-    from didrive.platform.evaluate.driver import EvaluateError
-    from didrive.platform.jobs import StalledJobError
 
     return CollectError, ShardTimeoutError, EvaluateError, StalledJobError
 
 
 def add_stall_argument(parser: argparse.ArgumentParser) -> None:
     """`--stall-timeout`: the bound on a started training job's silence (`platform.jobs`)."""
-    from didrive.platform.jobs import STALL_SECONDS
-
     parser.add_argument("--stall-timeout", type=float, default=STALL_SECONDS, metavar="SECONDS",
                         help="a started training job that writes no metrics line or checkpoint "
                         "for this long is cancelled and resumed from its latest checkpoint "
@@ -132,7 +132,6 @@ def add_stall_argument(parser: argparse.ArgumentParser) -> None:
 
 def cmd_pipeline(args: argparse.Namespace) -> int:
     from didrive.platform.pipeline import preset, run_pipeline, with_threads
-    from didrive.platform.tracking import tracking_from_args
 
     if args.json and not args.plan:
         raise ValueError("--json: goes with --plan (the pipeline prints its tables)")
@@ -174,8 +173,6 @@ def plan_pipeline(config: Any, args: argparse.Namespace, sized: Sequence[Any] = 
     """`--plan`: the preset's work and cost, printed, with the evaluation sized to each
     `--detect-*` difference; nothing runs."""
     from didrive.platform import plan
-    from didrive.platform.figures import figures_table
-    from didrive.platform.provenance import machine
 
     if args.workers < 1:
         raise ValueError(f"--workers: must be >= 1, got {args.workers}")

@@ -7,6 +7,12 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from didrive.platform.evaluate.driver import PolicySource
+from didrive.platform.tracking import resolve_tracking_uri
+from didrive.platform.world.config import WorldConfig
+
+# Lazy for `didrive --help` (docs/notes/architecture-imports.md): report, world.video, mlflow.
+
 
 def register(commands: Any, bench: Any) -> None:
     """Add `report`."""
@@ -43,8 +49,6 @@ def cmd_report(args: argparse.Namespace) -> int:
     out = Path(args.out)
     results = [Path(p) for p in args.results]
     if args.experiment:
-        from didrive.platform.tracking import resolve_tracking_uri
-
         results += download_evaluations(resolve_tracking_uri(args.tracking_uri),
                                         args.experiment, out / "mlflow-results")
     if not results:
@@ -99,8 +103,6 @@ def download_evaluations(uri: str, experiment: str, target: Path) -> list[Path]:
 
 
 def side_by_side(args: argparse.Namespace, out: Path) -> Path:
-    from didrive.platform.evaluate.driver import PolicySource
-    from didrive.platform.world.config import WorldConfig
     from didrive.platform.world.video import record_side_by_side
 
     sources = [PolicySource.from_checkpoint(Path(p)) for p in args.video]

@@ -7,16 +7,18 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from didrive.platform.commands import add_device_argument
+from didrive.platform.commands.pipeline import add_stall_argument, stage_errors
+from didrive.platform.tracking import add_tracking_arguments, tracking_from_args
+
+# Lazy for `didrive --help` (docs/notes/architecture-imports.md): study.
+
 DEFAULT_RUNS = "runs/study"
 DEFAULT_RESULTS = "docs/results/study"
 
 
 def register(commands: Any, bench: Any) -> None:
     """Add `study`."""
-    from didrive.platform.commands import add_device_argument
-    from didrive.platform.commands.pipeline import add_stall_argument
-    from didrive.platform.tracking import add_tracking_arguments
-
     del bench
     study = commands.add_parser(
         "study",
@@ -42,9 +44,7 @@ def register(commands: Any, bench: Any) -> None:
 
 
 def cmd_study(args: argparse.Namespace) -> int:
-    from didrive.platform.commands.pipeline import stage_errors
     from didrive.platform.study import rebuild_report, run_reference_rows, run_study_seed
-    from didrive.platform.tracking import tracking_from_args
 
     if args.reference:
         try:

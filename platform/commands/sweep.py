@@ -4,16 +4,21 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import Any
 
+from didrive.platform.commands.pipeline import add_plan_arguments, print_plan
+from didrive.platform.figures import figures_table
+from didrive.platform.provenance import machine
+from didrive.platform.tracking import add_tracking_arguments, tracking_from_args
+
+# Lazy for `didrive --help` (docs/notes/architecture-imports.md): sweep, rerun, plan.
+
 
 def register(commands: Any, bench: Any) -> None:
     """Add `sweep` and `rerun`."""
-    from didrive.platform.commands.pipeline import add_plan_arguments
-    from didrive.platform.tracking import add_tracking_arguments
-
     del bench
     sweep = commands.add_parser("sweep", help="a Ray Tune sweep from a YAML file (sweeps/*.yaml)")
     sweep.add_argument("file", help="sweep file, e.g. sweeps/ablation.yaml")
@@ -39,7 +44,6 @@ def register(commands: Any, bench: Any) -> None:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from didrive.platform.sweep import load_sweep, run_sweep
-    from didrive.platform.tracking import tracking_from_args
 
     if args.json and not args.plan:
         raise ValueError("--json: goes with --plan")
@@ -64,12 +68,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 def plan_sweep(sweep: Any, args: argparse.Namespace) -> int:
     """`--plan`: the sweep's trials, their work and cost, printed; nothing runs."""
-    import os
-
     from didrive.platform import plan
-    from didrive.platform.commands.pipeline import print_plan
-    from didrive.platform.figures import figures_table
-    from didrive.platform.provenance import machine
 
     if args.max_concurrent is not None and args.max_concurrent < 1:
         raise ValueError(f"--max-concurrent: must be >= 1, got {args.max_concurrent}")
@@ -85,7 +84,6 @@ def plan_sweep(sweep: Any, args: argparse.Namespace) -> int:
 
 def cmd_rerun(args: argparse.Namespace) -> int:
     from didrive.platform.rerun import rerun_run, rerun_slice
-    from didrive.platform.tracking import tracking_from_args
 
     tracking = tracking_from_args(args)
     if args.sweep:

@@ -7,19 +7,24 @@ run's config.yaml whose `algorithm:` section is used), then dotted `key=value` o
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 from typing import Any
 
+import yaml
+
+from didrive.algorithms.base import OPTIMIZERS, PRECISIONS, NonFiniteLossError
+from didrive.algorithms.config import to_dict
+from didrive.algorithms.registry import ALGORITHM_NAMES, COMPILABLE, make_config
 from didrive.platform.commands import add_existing_arguments, device_help, existing_mode
+from didrive.platform.tracking import add_tracking_arguments, tracking_from_args
+from didrive.platform.train import RETURN_RANGE, TrainConfig, train_tracked
 
 
 def register(commands: Any, bench: Any) -> None:
     """Add `train` (no benchmarks)."""
     del bench
-    from didrive.algorithms.base import OPTIMIZERS, PRECISIONS
-    from didrive.algorithms.registry import ALGORITHM_NAMES
-    from didrive.platform.tracking import add_tracking_arguments
 
     train = commands.add_parser(
         "train", help="train an offline RL algorithm on a dataset (checkpoints, metrics.jsonl)"
@@ -44,10 +49,6 @@ def register(commands: Any, bench: Any) -> None:
 
 
 def algorithm_config(args: argparse.Namespace) -> Any:
-    import yaml
-
-    from didrive.algorithms.registry import make_config
-
     raw: dict[str, Any] = {}
     if args.config:
         path = Path(args.config)
@@ -66,19 +67,12 @@ def algorithm_config(args: argparse.Namespace) -> Any:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    import yaml
-
-    from didrive.algorithms.base import NonFiniteLossError
-    from didrive.algorithms.config import to_dict
-
     config = algorithm_config(args)
     if args.print_config:
         print(yaml.safe_dump(to_dict(config), sort_keys=False), end="")
         return 0
     if not args.data or not args.out:
         raise ValueError("train: --data and --out are required (unless --print-config)")
-    from didrive.platform.tracking import tracking_from_args
-    from didrive.platform.train import TrainConfig, train_tracked
 
     run = TrainConfig(algo=args.algo, data=args.data, out=args.out,
                       progress=not args.no_progress, existing=existing_mode(args),
@@ -116,8 +110,6 @@ first, --no-progress and --resume / --overwrite say the others differently."""
 def train_flags() -> dict[str, str | None]:
     """Every other TrainConfig field, as `--field-name`, with its help (None: the name says it;
     tests/test_cli.py checks that no field is left out)."""
-    from didrive.algorithms.registry import COMPILABLE
-
     return {
         "steps": "gradient updates in total",
         "seed": None,
@@ -150,10 +142,6 @@ def add_train_config_arguments(
 ) -> None:
     """`--field-name` for each TrainConfig field in `helps`, its type and default taken from the
     dataclass (a bool field is an on/off switch), so the CLI cannot drift from the config."""
-    import dataclasses
-
-    from didrive.platform.train import TrainConfig
-
     defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
     for name, text in helps.items():
         default = defaults[name]
@@ -169,8 +157,6 @@ def add_train_config_arguments(
 
 def reward_scale_arg(text: str) -> float | str:
     """A number, or the name of a scale resolved from the dataset."""
-    from didrive.platform.train import RETURN_RANGE
-
     if text.replace("-", "_") == RETURN_RANGE:
         return RETURN_RANGE
     try:

@@ -34,10 +34,14 @@ from typing import Any, Protocol
 
 import polars as pl
 import ray
+import torch
 from ray.exceptions import RayActorError, RayTaskError
 
+from didrive.algorithms.checkpoint import load_checkpoint, read_checkpoint
+from didrive.algorithms.devices import resolve_device
 from didrive.data.atomic import atomic_path, write_json_atomic
 from didrive.data.shards import stale_temporaries
+from didrive.platform.ablation import row_of
 from didrive.platform.evaluate.episode import (
     EnvPool,
     EvalEpisode,
@@ -225,9 +229,6 @@ class PolicySource:
     ) -> PolicySource:
         """Validates the file (and the overrides, by loading it once) before anything is
         shipped anywhere."""
-        from didrive.algorithms.checkpoint import load_checkpoint, read_checkpoint
-        from didrive.platform.ablation import row_of
-
         payload = read_checkpoint(path)
         name = payload["algorithm"]
         if overrides:
@@ -249,8 +250,6 @@ class PolicySource:
         """The policy, a learned one with its networks on `device`."""
         if self.world_policy is not None:
             return make_policy(self.world_policy)
-        from didrive.algorithms.checkpoint import load_checkpoint
-        from didrive.algorithms.devices import resolve_device
 
         assert self.checkpoint is not None
         with tempfile.TemporaryDirectory() as tmp:
@@ -327,8 +326,6 @@ class EvalWorker:
 
     def __init__(self, source: PolicySource, max_steps: int, device: str = "cpu",
                  traffic: str = "v2", kind: RowKind = EPISODES) -> None:
-        import torch
-
         torch.set_num_threads(1)
         self.source, self.kind, self.max_steps = source, kind, max_steps
         self.policy = source.build(device)
