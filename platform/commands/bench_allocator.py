@@ -9,13 +9,14 @@ from pathlib import Path
 from typing import Any
 
 from didrive.algorithms.registry import ALGORITHM_NAMES
-from didrive.platform.bench.allocator import DEFAULT_CELLS, run_allocator_bench
 from didrive.platform.commands import emit_report
 
-# Lazy for `didrive --help` (docs/notes/architecture-imports.md): bench.throughput.
+# Lazy for `didrive --help` (docs/notes/architecture-imports.md): bench.allocator, bench.throughput.
 
 
 def cmd_bench_allocator(args: argparse.Namespace) -> int:
+    from didrive.platform.bench.allocator import DEFAULT_CELLS, run_allocator_bench
+
     cells = dict(cell_argument(text) for text in args.cell) if args.cell else DEFAULT_CELLS
     log = (lambda line: print(line, file=sys.stderr)) if args.json else print
     report = run_allocator_bench(Path(args.data) if args.data else None, args.rounds, cells,

@@ -6,11 +6,14 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from didrive.platform.bench.eval import run_eval_bench
 from didrive.platform.commands import emit_report
+
+# Lazy for `didrive --help` (docs/notes/architecture-imports.md): bench.eval.
 
 
 def cmd_bench_eval(args: argparse.Namespace) -> int:
+    from didrive.platform.bench.eval import run_eval_bench
+
     report = run_eval_bench(
         checkpoint=Path(args.checkpoint) if args.checkpoint else None,
         episodes=args.episodes,

@@ -5,13 +5,15 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from didrive.platform.bench.policy import run_policy_bench
 from didrive.platform.commands import emit_report
+
+# Lazy for `didrive --help` (docs/notes/architecture-imports.md): bench.policy.
 
 
 def cmd_bench_policy(args: argparse.Namespace) -> int:
-    report = run_policy_bench(repeats=args.repeats, train_steps=args.train_steps, seed=args.seed)
+    from didrive.platform.bench.policy import run_policy_bench
 
+    report = run_policy_bench(repeats=args.repeats, train_steps=args.train_steps, seed=args.seed)
     emit_report(report, args.json)
     return 0
 
