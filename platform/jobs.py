@@ -31,6 +31,9 @@ from typing import Any
 
 from didrive.data.atomic import write_text_atomic
 
+# Lazy (docs/notes/architecture-imports.md): ray, which the stall watch of a training process does
+# not need.
+
 STARTED_NAME = "task.json"
 """Written by a job's task as it starts: attempt, host, process id, time."""
 STALL_SECONDS = 1800.0
@@ -219,9 +222,9 @@ def exit_when_stalled(run_dir: Path, stall_seconds: float = STALL_SECONDS) -> It
 
 @dataclass(frozen=True)
 class TrainFault:
-    """Test hook: the job `label`'s task hangs (sleeps `hang_seconds`) at its first metrics
-    line at or past `at_step`, the first `times` times (counted as lines appended to
-    `marker`)."""
+    """Test hook (`faults.inject`): the job `label`'s task hangs (sleeps `hang_seconds`) at its
+    first metrics line at or past `at_step`, the first `times` times (counted as lines appended
+    to `marker`)."""
 
     label: str
     at_step: int

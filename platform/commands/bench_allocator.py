@@ -8,10 +8,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from didrive.algorithms.registry import ALGORITHM_NAMES
+from didrive.platform.commands import emit_report
+
+# Lazy for `didrive --help` (docs/notes/architecture-imports.md): bench.allocator, bench.throughput.
+
 
 def cmd_bench_allocator(args: argparse.Namespace) -> int:
     from didrive.platform.bench.allocator import DEFAULT_CELLS, run_allocator_bench
-    from didrive.platform.cli import emit_report
 
     cells = dict(cell_argument(text) for text in args.cell) if args.cell else DEFAULT_CELLS
     log = (lambda line: print(line, file=sys.stderr)) if args.json else print
@@ -23,7 +27,6 @@ def cmd_bench_allocator(args: argparse.Namespace) -> int:
 
 def cell_argument(text: str) -> tuple[str, int]:
     """KEY=UPDATES, KEY a `bench throughput` training figure (train/iql/b256/float32/eager)."""
-    from didrive.algorithms.registry import ALGORITHM_NAMES
     from didrive.platform.bench.throughput import training_cell
 
     key, _, updates = text.partition("=")

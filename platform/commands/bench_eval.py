@@ -6,6 +6,10 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from didrive.platform.commands import emit_report
+
+# Lazy for `didrive --help` (docs/notes/architecture-imports.md): bench.eval.
+
 
 def cmd_bench_eval(args: argparse.Namespace) -> int:
     from didrive.platform.bench.eval import run_eval_bench
@@ -19,7 +23,6 @@ def cmd_bench_eval(args: argparse.Namespace) -> int:
         lockstep=args.lockstep,
         overrides=tuple(args.overrides),
     )
-    from didrive.platform.cli import emit_report
 
     emit_report(report, args.json)
     return 0

@@ -34,10 +34,14 @@ from typing import Any, Protocol
 
 import polars as pl
 import ray
+import torch
 from ray.exceptions import RayActorError, RayTaskError
 
+from didrive.algorithms.checkpoint import load_checkpoint, read_checkpoint
+from didrive.algorithms.devices import resolve_device
 from didrive.data.atomic import atomic_path, write_json_atomic
 from didrive.data.shards import stale_temporaries
+from didrive.platform.ablation import row_of
 from didrive.platform.evaluate.episode import (
     EnvPool,
     EvalEpisode,
@@ -49,6 +53,7 @@ from didrive.platform.evaluate.episode import (
     warm_up,
 )
 from didrive.platform.evaluate.metrics import summarize
+from didrive.platform.faults import planned
 from didrive.platform.provenance import git_revision, package_versions
 from didrive.platform.raycluster import gpu_share, init_ray, worker_device
 from didrive.platform.world.config import MAP_NAMES, TRAFFIC_MODELS
@@ -224,9 +229,6 @@ class PolicySource:
     ) -> PolicySource:
         """Validates the file (and the overrides, by loading it once) before anything is
         shipped anywhere."""
-        from didrive.algorithms.checkpoint import load_checkpoint, read_checkpoint
-        from didrive.platform.ablation import row_of
-
         payload = read_checkpoint(path)
         name = payload["algorithm"]
         if overrides:
@@ -248,8 +250,6 @@ class PolicySource:
         """The policy, a learned one with its networks on `device`."""
         if self.world_policy is not None:
             return make_policy(self.world_policy)
-        from didrive.algorithms.checkpoint import load_checkpoint
-        from didrive.algorithms.devices import resolve_device
 
         assert self.checkpoint is not None
         with tempfile.TemporaryDirectory() as tmp:
@@ -270,10 +270,10 @@ def _train_facts(meta: dict[str, Any]) -> dict[str, Any]:
 
 @dataclass(frozen=True)
 class EvalFault:
-    """Test hook: the actor running `episode_id` fails after `after_steps` decisions, the first
-    `times` times (counted as lines appended to `marker` before it fails). `hang=False` exits
-    the process (a dead actor); `hang=True` sleeps for an hour instead (a stuck actor: only the
-    group timeout sees it)."""
+    """Test hook (`faults.inject`): the actor running `episode_id` fails after `after_steps`
+    decisions, the first `times` times (counted as lines appended to `marker` before it fails).
+    `hang=False` exits the process (a dead actor); `hang=True` sleeps for an hour instead (a
+    stuck actor: only the group timeout sees it)."""
 
     episode_id: int
     after_steps: int
@@ -326,8 +326,6 @@ class EvalWorker:
 
     def __init__(self, source: PolicySource, max_steps: int, device: str = "cpu",
                  traffic: str = "v2", kind: RowKind = EPISODES) -> None:
-        import torch
-
         torch.set_num_threads(1)
         self.source, self.kind, self.max_steps = source, kind, max_steps
         self.policy = source.build(device)
@@ -406,7 +404,6 @@ def evaluate(
     workers: int = 2,
     address: str | None = None,
     out: Path | None = None,
-    fault: EvalFault | None = None,
     progress: Progress | None = None,
     existing: str = "resume",
     group_timeout: float | None = None,
@@ -447,6 +444,7 @@ def evaluate(
     todo = [group for group in groups if group_name(group) not in done]
     sink = _Sink(out, progress, done, sum(len(group) for group in groups),
                  sum(len(group) for group in groups if group_name(group) in done))
+    fault = planned(EvalFault)  # tests only: platform/faults.py
     driver = _Driver(source, config, timeout, fault, sink, actor_device, kind)
     if todo:
         started_ray = init_ray(address, workers)
