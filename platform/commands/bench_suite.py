@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from didrive.platform.commands import emit_report
+
 
 def cmd_bench_suite(args: argparse.Namespace) -> int:
     from didrive.platform.bench.suite import run_suite_bench
@@ -13,8 +15,6 @@ def cmd_bench_suite(args: argparse.Namespace) -> int:
                              families=tuple(args.family or ()))
     if not args.rows:
         report.pop("rows")
-    from didrive.platform.cli import emit_report
-
     emit_report(report, args.json)
     return 0
 
