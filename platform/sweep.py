@@ -259,6 +259,12 @@ def _validate(sweep: Sweep) -> None:
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         raise SweepError(f"{where}: train.threads must be an integer >= 1 (each trial's torch "
                          f"threads and Ray CPUs), got {threads!r}")
+    if sweep.train.get("data_parallel", 1) != 1:
+        # a trial's Ray Train workers would need their own CPUs beside the trial's, and Tune's
+        # reports from inside rank 0 are untested: refused until both are built and tested
+        raise SweepError(f"{where}: train.data_parallel: sweeps run each trial in one process "
+                         f"(got {sweep.train['data_parallel']!r}); use train.threads, or "
+                         "didrive train --data-parallel N for one run")
     if not isinstance(sweep.train.get("compile", False), bool):
         raise SweepError(f"{where}: train.compile must be true or false, "
                          f"got {sweep.train['compile']!r}")

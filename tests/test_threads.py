@@ -117,6 +117,11 @@ def test_a_sweep_trial_asks_for_its_threads_and_a_bad_count_is_refused(tmp_path:
     path.write_text(yaml.safe_dump(raw))
     with pytest.raises(SweepError, match=r"train\.threads must be an integer >= 1"):
         load_sweep(path)
+    raw["train"]["threads"] = 1
+    raw["train"]["data_parallel"] = 2
+    path.write_text(yaml.safe_dump(raw))
+    with pytest.raises(SweepError, match=r"train\.data_parallel: sweeps run each trial in one"):
+        load_sweep(path)
 
 
 def test_bench_throughput_measures_every_training_figure_at_one_and_two_threads() -> None:
