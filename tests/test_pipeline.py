@@ -29,6 +29,7 @@ def test_pipeline_smoke_runs_every_stage_tracked_and_continues(
     printed = capsys.readouterr().out
     assert "Table 1: training map (town03)" in printed
     assert "mlflow ui --backend-store-uri" in printed
+    assert "http://127.0.0.1:5000/#/experiments/" in printed  # the runs table, not traces
     tables = (out / "report" / "tables.md").read_text()
     didrive = next(line for line in tables.splitlines() if line.startswith("| DiDrive"))
     assert didrive.count("—") == 6  # 20 vehicles measured, 40/60 not in the smoke preset

@@ -18,7 +18,7 @@ from didrive.platform.evaluate.driver import EvaluateError
 from didrive.platform.figures import figures_table
 from didrive.platform.jobs import STALL_SECONDS, StalledJobError
 from didrive.platform.provenance import machine
-from didrive.platform.tracking import add_tracking_arguments, tracking_from_args
+from didrive.platform.tracking import add_tracking_arguments, dashboard_line, tracking_from_args
 
 # Lazy for `didrive --help` (docs/notes/architecture-imports.md): pipeline, plan, collect.
 
@@ -164,8 +164,8 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
     stages = ", ".join(f"{k} {v:.0f} s" for k, v in result.stage_seconds.items())
     print(f"pipeline {config.name} finished in {result.seconds / 60:.1f} min ({stages})")
     print(f"report: {result.tables.parent}")
-    print(f"MLflow: parent run {result.run_id} in experiment {tracking.experiment!r}; open the "
-          f"dashboard with  mlflow ui --backend-store-uri {tracking.resolved_uri()}")
+    print(f"MLflow: parent run {result.run_id} in experiment {tracking.experiment!r}")
+    print(dashboard_line(tracking))
     return 0
 
 

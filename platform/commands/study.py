@@ -9,7 +9,7 @@ from typing import Any
 
 from didrive.platform.commands import add_device_argument
 from didrive.platform.commands.pipeline import add_stall_argument, stage_errors
-from didrive.platform.tracking import add_tracking_arguments, tracking_from_args
+from didrive.platform.tracking import add_tracking_arguments, dashboard_line, tracking_from_args
 
 # Lazy for `didrive --help` (docs/notes/architecture-imports.md): study.
 
@@ -70,4 +70,5 @@ def cmd_study(args: argparse.Namespace) -> int:
         return 1
     for path in written:
         print(f"wrote {path}")
+    print(dashboard_line(tracking))
     return 0
