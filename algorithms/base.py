@@ -398,7 +398,8 @@ class AgentBase:
         returned, like the diagnostics, as their mean over the workers (for means, the
         whole-batch value; for a shard's std, max or min, the workers' average of it)."""
         reducer = self.reducer
-        shards = [dataclasses.replace(stage, inputs=reducer.shard_stage_inputs(stage.inputs))
+        shards = [dataclasses.replace(stage,
+                                      inputs=reducer.shard_stage_inputs(stage.inputs, Batch))
                   for stage in stages]
         with reducer.sharded():
             losses, extra = eager_step(

@@ -53,8 +53,10 @@ class Reducer:
         """Average `params`' gradients over the workers (nothing to do in one process)."""
         del params
 
-    def shard_stage_inputs(self, inputs: tuple[Any, ...]) -> tuple[Any, ...]:
-        """A stage's inputs as this worker's slice (one process: all of them)."""
+    def shard_stage_inputs(self, inputs: tuple[Any, ...], batch_type: type) -> tuple[Any, ...]:
+        """A stage's inputs as this worker's slice (one process: all of them); `batch_type`
+        is the minibatch class (`base.Batch`, passed in: base imports this module)."""
+        del batch_type
         return inputs
 
     @contextlib.contextmanager
@@ -138,13 +140,11 @@ class GroupReducer(Reducer):
             grad.copy_(flat[offset:offset + grad.numel()].view_as(grad))
             offset += grad.numel()
 
-    def shard_stage_inputs(self, inputs: tuple[Any, ...]) -> tuple[Any, ...]:
-        """Each Batch, and each tensor whose rows are k per transition (the drawn noise and
-        diffusion steps; `repeat_rows` keeps a transition's k copies together), cut to this
-        worker's contiguous share of the transitions."""
-        from didrive.algorithms.base import Batch  # base imports this module
-
-        sizes = {item.size for item in inputs if isinstance(item, Batch)}
+    def shard_stage_inputs(self, inputs: tuple[Any, ...], batch_type: type) -> tuple[Any, ...]:
+        """Each minibatch (`batch_type`), and each tensor whose rows are k per transition (the
+        drawn noise and diffusion steps; `repeat_rows` keeps a transition's k copies together),
+        cut to this worker's contiguous share of the transitions."""
+        sizes = {item.size for item in inputs if isinstance(item, batch_type)}
         if len(sizes) != 1:
             raise ValueError(f"data-parallel: a stage needs exactly one minibatch size among "
                              f"its inputs, found {sorted(sizes)}")
@@ -152,13 +152,11 @@ class GroupReducer(Reducer):
         if size % self.world:
             raise ValueError(f"data-parallel: batch size {size} does not divide into "
                              f"{self.world} workers")
-        return tuple(self._shard(item, size) for item in inputs)
+        return tuple(self._shard(item, size, batch_type) for item in inputs)
 
-    def _shard(self, item: Any, size: int) -> Any:
-        from didrive.algorithms.base import Batch
-
+    def _shard(self, item: Any, size: int, batch_type: type) -> Any:
         share = size // self.world
-        if isinstance(item, Batch):
+        if isinstance(item, batch_type):
             return shard_batch(item, self.rank * share, share)
         if isinstance(item, torch.Tensor) and item.dim() and item.shape[0] % size == 0:
             per = item.shape[0] // size

@@ -372,7 +372,16 @@ def run_trial(params: dict[str, Any], sweep: Sweep, dataset: str, root: str,
     # first: train_tracked runs its MLflow hook before these hooks.
     with exit_when_stalled(out, sweep.stall_timeout):  # Tune waits on a hung trial forever
         train_tracked(train, algorithm_config(sweep, point, sampled), tracking,
-                      hooks=[report], tags=tags)
+                      hooks=[report], tags=tags, name=trial_run_name(sweep, point, sampled))
+
+
+def trial_run_name(sweep: Sweep, point: Mapping[str, Any], sampled: Mapping[str, Any]) -> str:
+    """A trial's MLflow run name: the sweep, then its grid point and searched values
+    (`row=E seed=0 eta=0.3`), so that trials tell apart in the dashboard's compare view."""
+    values = {**point, **sampled}
+    shown = " ".join(f"{key}={value:.4g}" if isinstance(value, float) else f"{key}={value}"
+                     for key, value in values.items())
+    return f"{sweep.name} {shown}".strip()
 
 
 def latest_step(out: Path) -> int:

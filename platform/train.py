@@ -536,8 +536,10 @@ def train_tracked(
     *,
     hooks: Sequence[Hook] = (),
     tags: dict[str, Any] | None = None,
+    name: str | None = None,
 ) -> TrainResult:
-    """`train` as an MLflow run (params, per-step metrics, config/metrics/checkpoint artifacts).
+    """`train` as an MLflow run (params, per-step metrics, config/metrics/checkpoint artifacts),
+    named `name` (default train-<algo>-seed<seed>).
 
     `tracking` is a `didrive.platform.tracking.TrackingConfig` (None or disabled: untracked).
     The artifacts written so far are uploaded even when training fails; the run is then FAILED.
@@ -562,7 +564,7 @@ def train_tracked(
         "run_dir": config.out,
         **(tags or {}),
     }
-    name = f"train-{config.algo}-seed{config.seed}"
+    name = name or f"train-{config.algo}-seed{config.seed}"
     out = Path(config.out)
     with tracked_run(tracking, "train", name, train_params(facts), run_tags) as run:
         try:

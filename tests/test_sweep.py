@@ -81,6 +81,8 @@ def test_smoke_ablation_sweep_logs_children_and_reruns(tmp_path: Path, capsys) -
     assert parent.info.status == "FINISHED" and "best/eval/return" in parent.data.metrics
     trials = _children(uri, "sw", parent.info.run_id)
     assert sorted(r.data.tags["ablation_row"] for r in trials) == ["A", "E"]
+    names = {r.data.tags["ablation_row"]: r.info.run_name for r in trials}
+    assert "row=A" in names["A"] and "row=E" in names["E"]  # told apart in the compare view
     assert all(r.info.status == "FINISHED" and r.data.tags["ray_node_id"] for r in trials)
     assert all("eval/return" in r.data.metrics for r in trials)
     row_a = next(r for r in trials if r.data.tags["ablation_row"] == "A")
