@@ -102,8 +102,10 @@ class TrainConfig:
     """Step checkpoints kept on disk, the newest ones (0: every one). A resume needs only the
     newest; jobs that checkpoint often keep 2 (a kill while writing leaves the one before)."""
     threads: int = 1
-    """torch intra-op threads; one is fastest for these network sizes on a shared CPU. With
-    data_parallel > 1: each worker's threads (and the CPUs it holds)."""
+    """torch intra-op threads, and the CPUs the run holds (the pipeline's and a sweep's Ray
+    requests follow it). Large batches gain from two (DiDrive's stage 2 at batch 1024:
+    docs/notes/data-parallel.md); `didrive bench throughput` measures 1 and 2 for a plan. With
+    data_parallel > 1: each worker's threads."""
     data_parallel: int = 1
     """Workers one run trains on (Ray Train, `didrive.platform.distributed`): each computes
     the gradient of its equal slice of every minibatch, averaged before each optimiser step,
