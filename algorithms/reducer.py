@@ -53,7 +53,7 @@ class Reducer:
         """Average `params`' gradients over the workers (nothing to do in one process)."""
         del params
 
-    def shard_stage_inputs(self, inputs: tuple[Any, ...], batch_type: type) -> tuple[Any, ...]:
+    def shard_stage_inputs(self, inputs: tuple[Any, ...], batch_type: type[Any]) -> tuple[Any, ...]:
         """A stage's inputs as this worker's slice (one process: all of them); `batch_type`
         is the minibatch class (`base.Batch`, passed in: base imports this module)."""
         del batch_type
@@ -140,7 +140,7 @@ class GroupReducer(Reducer):
             grad.copy_(flat[offset:offset + grad.numel()].view_as(grad))
             offset += grad.numel()
 
-    def shard_stage_inputs(self, inputs: tuple[Any, ...], batch_type: type) -> tuple[Any, ...]:
+    def shard_stage_inputs(self, inputs: tuple[Any, ...], batch_type: type[Any]) -> tuple[Any, ...]:
         """Each minibatch (`batch_type`), and each tensor whose rows are k per transition (the
         drawn noise and diffusion steps; `repeat_rows` keeps a transition's k copies together),
         cut to this worker's contiguous share of the transitions."""
@@ -154,7 +154,7 @@ class GroupReducer(Reducer):
                              f"{self.world} workers")
         return tuple(self._shard(item, size, batch_type) for item in inputs)
 
-    def _shard(self, item: Any, size: int, batch_type: type) -> Any:
+    def _shard(self, item: Any, size: int, batch_type: type[Any]) -> Any:
         share = size // self.world
         if isinstance(item, batch_type):
             return shard_batch(item, self.rank * share, share)
