@@ -169,10 +169,9 @@ class TrainingFigure:
     key: str | None
     note: str = ""
     speedup: float = 1.0
-
-    @property
-    def extrapolated(self) -> bool:
-        return self.speedup != 1.0 or "extrapolation" in self.note
+    extrapolated: bool = False
+    """A figure at fewer threads than the run's, scaled by `speedup` (which may be 1: no
+    measured gain to fit)."""
 
 
 def training_figure(
@@ -193,7 +192,8 @@ def training_figure(
         speedup = scaling.speedup(threads)
         note = (f"extrapolation: {threads} threads at {speedup:.2f} x the 1-thread figure "
                 f"(Amdahl, parallel share {scaling.parallel:.2f} from {scaling.source})")
-        return TrainingFigure(one.key, "; ".join(n for n in (one.note, note) if n), speedup)
+        return TrainingFigure(one.key, "; ".join(n for n in (one.note, note) if n), speedup,
+                              extrapolated=True)
     eager = train_key(algo, stage, batch, precision, False)
     if compiled and eager in figures:
         return TrainingFigure(eager, "no compiled figure: the eager one (compiled steps "
