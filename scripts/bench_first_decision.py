@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from collections.abc import Callable
 
 import torch
 
@@ -21,9 +22,9 @@ from didrive.algorithms.registry import make_algorithm, make_config
 from didrive.data.layout import OBS_DIM
 
 
-def seconds(call: object) -> float:
+def seconds(call: Callable[[], object]) -> float:
     start = time.perf_counter()
-    call()  # type: ignore[operator]
+    call()
     return time.perf_counter() - start
 
 
@@ -37,8 +38,12 @@ def main() -> None:
     assert agent.config.selection == "first" and agent.config.candidates == 32
     obs = torch.randn(args.batch, OBS_DIM)
     scale = agent.config.guidance_scale
-    all_k = lambda: agent.sample_actions(obs, scale, select=False)  # noqa: E731
-    one = lambda: agent.act(obs)  # noqa: E731
+    def all_k() -> object:
+        return agent.sample_actions(obs, scale, select=False)
+
+    def one() -> object:
+        return agent.act(obs)
+
     with torch.inference_mode():
         all_k(), one()
         before = [seconds(all_k) for _ in range(args.repeats)]
