@@ -95,13 +95,17 @@ class EpisodeMeta:
     impact_heading: float = math.nan
     impact_ego_speed: float = math.nan
     impact_other_speed: float = math.nan
+    scenario: str = ""
+    """The scenario family of a staged episode (collection's `scenario_fraction`), "" for a
+    random scene."""
 
 
 OPTIONAL_EPISODE_FIELDS: dict[str, object] = {
     f.name: f.default for f in fields(EpisodeMeta) if f.default is not MISSING
 }
-"""Index fields added on 2026-12-23 (what ended the episode), and what a shard written before
-reads as: such a dataset stays readable, its episodes untyped."""
+"""Index fields added since the format's first shards (2026-12-23: what ended the episode;
+2026-12-24: the staged scenario), and what a shard written before reads as: such a dataset
+stays readable, its episodes untyped and unstaged."""
 
 EPISODE_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(EpisodeMeta))
 
@@ -123,6 +127,7 @@ EPISODE_DTYPES: dict[str, str] = {
     "impact_heading": "float64",
     "impact_ego_speed": "float64",
     "impact_other_speed": "float64",
+    "scenario": "S",  # ASCII bytes, like map
 }
 """On-disk dtype of each `episodes/<field>` array."""
 

@@ -246,7 +246,7 @@ def require(file: h5py.File, key: str, path: Path) -> h5py.Dataset:
 
 
 def read_index(path: Path) -> dict[str, np.ndarray]:
-    """The episode index, decoded: `policy` and `map` as str arrays, plus `start`."""
+    """The episode index, decoded: `policy` and the text fields as str arrays, plus `start`."""
     path = Path(path)
     with open_shard(path) as file:
         raw = {}
@@ -275,7 +275,7 @@ def read_index(path: Path) -> dict[str, np.ndarray]:
         if field not in raw:
             raw[field] = np.full(count, default, dtype=object if isinstance(default, str)
                                  else EPISODE_DTYPES[field])
-    for field in ("map", "end_cause"):
+    for field in (f for f in EPISODE_FIELDS if EPISODE_DTYPES[f] == "S"):  # map, end_cause...
         raw[field] = np.array([_text(v) for v in raw[field]], dtype=object)
     return raw
 

@@ -42,6 +42,8 @@ class DatasetStats:
     heavy_tail: dict[str, float]
     risk_rates: pl.DataFrame
     """Per policy: penalty steps, near misses and collision / off-road endings per 1,000 steps."""
+    scene_rates: pl.DataFrame
+    """The same per scene: each staged scenario family, and RANDOM_SCENE."""
     end_causes: pl.DataFrame
     """Per (policy, end_cause): episodes, share of the policy's episodes, and the mean relative
     position and speeds at impact ("untyped": shards written before causes were recorded)."""
@@ -57,6 +59,7 @@ class DatasetStats:
             "distributions": self.distributions.to_dicts(),
             "heavy_tail": self.heavy_tail,
             "risk_rates": self.risk_rates.to_dicts(),
+            "scene_rates": self.scene_rates.to_dicts(),
             "end_causes": self.end_causes.to_dicts(),
         }
 
@@ -77,6 +80,7 @@ def dataset_stats(path: Path) -> DatasetStats:
         distributions=distribution_table(episodes, steps),
         heavy_tail=heavy_tail(episodes, steps),
         risk_rates=risk_rate_table(episodes, steps),
+        scene_rates=risk_rate_table(episodes, steps, "scene"),
         end_causes=end_cause_table(episodes),
     )
 
@@ -94,11 +98,14 @@ def _read(path: Path) -> tuple[pl.DataFrame, pl.DataFrame]:
         starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
         events = np.add.reduceat(penalty.astype(np.int64), starts) if len(rewards) else lengths * 0
         frame = pl.DataFrame({field: index[field].tolist() for field in EPISODE_FIELDS})
-        frames.append(frame.with_columns(penalty_events=pl.Series(events.tolist())))
+        scenes = [scenario or RANDOM_SCENE for scenario in frame["scenario"]]
+        frames.append(frame.with_columns(penalty_events=pl.Series(events.tolist()),
+                                         scene=pl.Series(scenes, dtype=pl.String)))
         steps.append(
             pl.DataFrame(
                 {
                     "policy": np.repeat(index["policy"], lengths).tolist(),
+                    "scene": np.repeat(np.asarray(scenes, dtype=object), lengths).tolist(),
                     "reward": rewards.astype(np.float64),
                     "penalty_event": penalty,
                     "near_miss": shard_conflict_ttcs(shard) < TTC_THRESHOLD,
@@ -117,20 +124,25 @@ PER_STEPS = 1000
 """The risk rates' unit: per this many steps."""
 
 
-def risk_rate_table(episodes: pl.DataFrame, steps: pl.DataFrame) -> pl.DataFrame:
-    """Per policy and overall: steps, then penalty steps, near-miss steps and episodes ending
-    in a collision or off the road, each per 1,000 steps."""
-    events = steps.group_by("policy").agg(
+RANDOM_SCENE = "random_scene"
+"""The scene of an episode that started from a random scene (not a staged scenario)."""
+
+
+def risk_rate_table(episodes: pl.DataFrame, steps: pl.DataFrame, by: str = "policy"
+                    ) -> pl.DataFrame:
+    """Per `by` value (policy, or scene) and overall: steps, then penalty steps, near-miss steps
+    and episodes ending in a collision or off the road, each per 1,000 steps."""
+    events = steps.group_by(by).agg(
         steps=pl.len(), penalty_steps=pl.col("penalty_event").sum(),
         near_miss_steps=pl.col("near_miss").sum())
-    endings = episodes.group_by("policy").agg(
+    endings = episodes.group_by(by).agg(
         collisions=pl.col("collision").sum(), offroads=pl.col("offroad").sum())
-    table = events.join(endings, on="policy").sort("policy")
-    table = pl.concat([table, table.select(pl.lit("all").alias("policy"),
-                                           pl.exclude("policy").sum())], how="vertical_relaxed")
+    table = events.join(endings, on=by).sort(by)
+    table = pl.concat([table, table.select(pl.lit("all").alias(by), pl.exclude(by).sum())],
+                      how="vertical_relaxed")
     per = PER_STEPS / pl.col("steps")
     return table.select(
-        "policy", "steps",
+        by, "steps",
         penalty_steps_per_1000=pl.col("penalty_steps") * per,
         near_misses_per_1000=pl.col("near_miss_steps") * per,
         collisions_per_1000=pl.col("collisions") * per,
@@ -274,6 +286,8 @@ def render_text(stats: DatasetStats) -> str:
         "",
         f"risk per {PER_STEPS:,} steps (near miss: conflict TTC < {TTC_THRESHOLD:g} s):",
         *table_lines(stats.risk_rates),
+        *(["", "risk per scene (staged scenario families and random scenes):",
+           *table_lines(stats.scene_rates)] if stats.scene_rates.height > 2 else []),
         "",
         "what ended the episodes (impact: the other vehicle in the ego's frame, speeds in m/s):",
         *table_lines(stats.end_causes),

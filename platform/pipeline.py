@@ -42,6 +42,7 @@ from didrive.platform.tracking import (
     summary_metrics,
     tracked_run,
 )
+from didrive.platform.world.scenarios import SUITES
 
 # Lazy so that `--plan` and sweep/plan imports stay light (docs/notes/architecture-imports.md):
 # torch (train, registry, checkpoint), highway-env (collect), polars (evaluate.driver, report).
@@ -87,6 +88,11 @@ class PipelinePreset:
     """Evaluation seed: the same episodes for every method and training seed (paired)."""
     eval_lockstep: int = 4
     """EvalConfig.lockstep of the final evaluations."""
+    eval_suite: str | None = None
+    """A scenario suite (world/scenarios.py SUITES) every method is also evaluated on after
+    the random episodes, `eval_suite_instances` instances per cell, into `eval-suite/<label>`
+    and its own report, `report-suite/` (None: random episodes only)."""
+    eval_suite_instances: int = 20
     log_every: int = 100
     eval_every: int = 0
     curve_episodes: int = 1
@@ -106,6 +112,9 @@ class PipelinePreset:
     def __post_init__(self) -> None:
         if self.threads < 1:
             raise ValueError(f"preset {self.name}: threads must be >= 1, got {self.threads}")
+        if self.eval_suite is not None and self.eval_suite not in SUITES:
+            raise ValueError(f"preset {self.name}: eval_suite {self.eval_suite!r} is not one of "
+                             f"{', '.join(SUITES)}")
         for method in self.methods:
             if method.threads is not None and method.threads < 1:
                 raise ValueError(f"preset {self.name}: {method.label}'s threads must be >= 1, "
@@ -247,6 +256,8 @@ def _smoke() -> PipelinePreset:
         eval_densities=(20,),
         eval_episodes=1,
         eval_max_steps=25,
+        eval_suite="safety-v2",
+        eval_suite_instances=1,
         log_every=10,
         eval_every=0,
     )
@@ -277,6 +288,8 @@ class PipelineResult:
 
 Say = Callable[[str], None]
 LOG_NAME = "pipeline.log"
+SUITE_EVAL_DIR = "eval-suite"
+SUITE_REPORT_DIR = "report-suite"
 """Every line the pipeline says, time-stamped, appended under `out/` (progress included)."""
 PROGRESS_SECONDS = 60.0
 """How often a long stage says how far it is."""
@@ -386,6 +399,13 @@ def run_pipeline(
             evaluations = _evaluate_all(config, checkpoints, out / "eval", child, workers,
                                         address, say, device)
             stages["evaluate"] = time.perf_counter() - t0
+            suite_evaluations = []
+            if config.eval_suite is not None:
+                t0 = time.perf_counter()
+                suite_evaluations = _evaluate_all(config, checkpoints, out / SUITE_EVAL_DIR,
+                                                  child, workers, address, say, device,
+                                                  suite=config.eval_suite)
+                stages["evaluate_suite"] = time.perf_counter() - t0
         except BaseException as error:  # the stages' runs in Ray tasks cannot end their own
             end_running_children(child, parent.run_id, run_status(error), "interrupted",
                                  f"the pipeline stopped: {type(error).__name__}")
@@ -398,6 +418,8 @@ def run_pipeline(
                                        if m.trained],
                          out / "report", child, say)
         stages["report"] = time.perf_counter() - t0
+        if suite_evaluations:
+            _report(suite_evaluations, [], out / SUITE_REPORT_DIR, child, say)
         parent.log_metrics({f"seconds/{k}": v for k, v in stages.items()}, step=0)
         parent.log_artifact(tables)
     return PipelineResult(out, tables, parent.run_id, time.perf_counter() - started, stages)
@@ -412,7 +434,8 @@ def _collect(
     resume = (out / "manifest.json").exists()
     say(f"[1/4] collect {config.collect.episodes} episodes into {out}"
         + (" (resuming)" if resume else ""))
-    options = RunOptions(workers=workers, address=address, resume=resume, progress=False,
+    options = RunOptions(workers=workers, address=address,
+                         existing="resume" if resume else "refuse", progress=False,
                          on_shard=episode_progress("[1/4] collect", say))
     with tracked_run(tracking, "collect", "collect", flatten({"collect": config.collect.to_dict()}),
                      {"map": config.collect.map, "dataset": str(out)}) as run:
@@ -586,18 +609,28 @@ def training_progress(out: Path, running: list[str], progress: dict[str, Progres
 
 def _evaluate_all(
     config: PipelinePreset, checkpoints: dict[str, Path], out: Path, tracking: TrackingConfig,
-    workers: int, address: str | None, say: Say, device: str = "cpu",
+    workers: int, address: str | None, say: Say, device: str = "cpu", suite: str | None = None,
 ) -> list[Path]:
+    """Every method on the preset's random episodes, or on the scenario suite `suite`."""
     from didrive.platform.evaluate.driver import (
+        EPISODES,
         SUMMARY_NAME,
         EvalConfig,
         PolicySource,
+        RowKind,
         evaluate,
     )
+    from didrive.platform.evaluate.suite import SUITE_ENV_VEHICLES, SuiteRows
 
+    kind: RowKind = EPISODES
     plan = EvalConfig(maps=config.eval_maps, densities=config.eval_densities,
                       episodes=config.eval_episodes, seed=config.eval_seed,
                       max_steps=config.eval_max_steps, lockstep=config.eval_lockstep)
+    what = "episodes"
+    if suite is not None:
+        kind, what = SuiteRows(suite), f"{suite} instances"
+        plan = replace(plan, densities=(SUITE_ENV_VEHICLES,),
+                       episodes=config.eval_suite_instances)
     directories = []
     for method in config.methods:
         label, checkpoint = method.label, checkpoints[method.label]
@@ -609,19 +642,22 @@ def _evaluate_all(
         damaged = (target / SUMMARY_NAME).exists()  # finished once, unreadable now
         if damaged:
             say(f"[3/4] evaluate {label}: {target} is damaged; evaluating it again")
-        cells = len(plan.maps) * len(plan.densities)
-        say(f"[3/4] evaluate {label}: {cells} cells x {plan.episodes} episodes")
+        cells = {(e.map, e.vehicles, e.scenario.family if e.scenario else None)
+                 for group in kind.groups(plan) for e in group}
+        say(f"[3/4] evaluate {label}: {len(cells)} cells x {plan.episodes} {what}")
         source = PolicySource.from_checkpoint(checkpoint, label, method.acting)
         if method.ablation_row is not None:
             source = replace(source, meta={**source.meta, "ablation_row": method.ablation_row})
         tags = {"method": label, **{k: v for k, v in source.meta.items() if k != "checkpoint"}}
         with tracked_run(tracking, "evaluate", f"evaluate-{label}",
                          {"eval.episodes": plan.episodes, "eval.max_steps": plan.max_steps,
-                          "eval.seed": plan.seed, "eval.lockstep": plan.lockstep},
-                         tags) as run:
+                          "eval.seed": plan.seed, "eval.lockstep": plan.lockstep,
+                          **{f"eval.{k}": v for k, v in kind.plan().items()}},
+                         {**tags, "rows": kind.name}) as run:  # report --rows
             result = evaluate(source, plan, workers=workers, address=address, out=target,
                               progress=episode_progress(f"[3/4] evaluate {label}", say),
-                              existing="overwrite" if damaged else "resume", device=device)
+                              existing="overwrite" if damaged else "resume", device=device,
+                              kind=kind)
             run.log_metrics(summary_metrics(result.summary), step=0)
             run.log_artifacts(target, "evaluation")
     return directories

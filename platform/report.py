@@ -21,6 +21,11 @@ its minimum detectable difference at 80 % power, two-sided alpha 0.05, from its 
 `metrics.MIN_EFFECTIVE_PAIRS` effective pairs; a comparison on fewer is marked † and the report
 says why. A column's best is bold only where every cell of the column has that many episodes.
 `--detect-success` / `--detect-return` add the pairs each comparison would need.
+
+A scenario suite's results (`didrive evaluate --suite`, rows with a `family`) are reported per
+(family, map) cell and over the whole suite instead of per (map, vehicles): the interval table
+(pass rate = success), what ended the instances and the aggregates; Tables 1-3, the panels and
+the comparison figure are about random episodes at densities and are not drawn for them.
 """
 
 from __future__ import annotations
@@ -85,6 +90,35 @@ INTERVAL_METRICS: tuple[str, ...] = ("success", "return", "distance", "collision
 """The columns of the interval tables and the paired differences."""
 REFERENCE = "didrive"
 """The table key every other method is compared with, pair by pair."""
+SUITE_KEY = "family"
+"""The column a scenario suite's rows carry (evaluate/suite.py)."""
+WHOLE_SUITE = "all"
+"""The family and map of the pooled cell: every instance of the suite."""
+
+
+def is_suite(rows: pl.DataFrame) -> bool:
+    return SUITE_KEY in rows.columns
+
+
+def cell_keys(rows: pl.DataFrame) -> tuple[str, str]:
+    """What a table cell is: (family, map) for a suite's rows, else (map, vehicles)."""
+    return (SUITE_KEY, "map") if is_suite(rows) else ("map", "vehicles")
+
+
+def with_whole_suite(rows: pl.DataFrame) -> pl.DataFrame:
+    """A suite's rows, and again as one pooled cell (family and map WHOLE_SUITE: its instances
+    pair on their suite-wide episode ids); other rows unchanged."""
+    if not is_suite(rows):
+        return rows
+    pooled = rows.with_columns(pl.lit(WHOLE_SUITE).alias(SUITE_KEY), pl.lit(WHOLE_SUITE)
+                               .alias("map"))
+    return pl.concat([rows, pooled], how="diagonal_relaxed")
+
+
+def cell_title(keys: tuple[str, str], values: Sequence[Any]) -> str:
+    if keys[0] != SUITE_KEY:
+        return f"{values[0]}, {values[1]} vehicles"
+    return "the whole suite" if values[0] == WHOLE_SUITE else f"{values[0]}, {values[1]}"
 
 
 def display_name(key: str) -> str:
@@ -157,6 +191,9 @@ def load_results(paths: Sequence[Path]) -> pl.DataFrame:
     if len({BRANCH_KEY in frame.columns for frame in frames}) > 1:  # they would not pair
         raise ValueError("report: some results are branched (evaluate --branches), some whole "
                          "episodes; report them separately")
+    if len({SUITE_KEY in frame.columns for frame in frames}) > 1:
+        raise ValueError("report: some results are a scenario suite's (evaluate --suite), some "
+                         "random episodes; report them separately")
     rows = pl.concat(frames, how="diagonal_relaxed")
     key = (
         pl.when(pl.col("algorithm") != "didrive")
@@ -404,7 +441,7 @@ def interval_tables(rows: pl.DataFrame) -> str:
     0 on enough pairs (`metrics.significant`)."""
     from didrive.platform.evaluate.metrics import paired_difference
 
-    keys = ordered_keys(rows)
+    methods = ordered_keys(rows)
     names = [METRIC_LABELS[m] for m in INTERVAL_METRICS]
     spec = DEFAULT_POWER
     lines = ["## Intervals and paired differences", "",
@@ -420,15 +457,16 @@ def interval_tables(rows: pl.DataFrame) -> str:
              f"excludes 0 on at least {MIN_EFFECTIVE_PAIRS} effective pairs (pairs / design "
              "effect of the seeds); †: fewer, not a result, never bold (why: below each "
              "table).", ""]
-    for (map_name, vehicles), cell in canonical_order(rows, ("map", "vehicles")).group_by(
-            ["map", "vehicles"], maintain_order=True):
+    keys = cell_keys(rows)
+    for values, cell in canonical_order(with_whole_suite(rows), keys).group_by(
+            list(keys), maintain_order=True):
         reference = cell.filter(pl.col("table_key") == REFERENCE)
-        lines += [f"**{map_name}, {vehicles} vehicles**", "",
+        lines += [f"**{cell_title(keys, values)}**", "",
                   "| Method | n | " + " | ".join(names) + " | pairs | Δ success vs DiDrive "
                   "| MDD success | Δ return vs DiDrive | MDD return |",
                   "|" + "---|" * (len(names) + 7)]
         reasons = []
-        for key in keys:
+        for key in methods:
             subset = cell.filter(pl.col("table_key") == key)
             if subset.is_empty():
                 continue
@@ -493,7 +531,8 @@ def detect_lines(rows: pl.DataFrame, targets: Mapping[str, float],
              "from each comparison's observed variance (sd within seeds / between seeds) at "
              "its own number of seeds: m = sd² / (S (Δ / z)² - sd_seeds²), z = "
              f"{spec.z:.3f}. A variance from few pairs is itself uncertain.", "",
-             f"| Map | vehicles | Method | pairs now | {header} |",
+             f"| {' | '.join(k.capitalize() for k in cell_keys(rows))} | Method | pairs now | "
+             f"{header} |",
              "|" + "---|" * (4 + len(metrics))]
     paired = paired_against_reference(rows, metrics)
     if not paired:
@@ -504,7 +543,7 @@ def detect_lines(rows: pl.DataFrame, targets: Mapping[str, float],
             stats = entry[metric]
             seeds_sd = f" / {_sd(stats['sd_seeds'])}" if stats.get("seeds", 1) > 1 else ""
             cells.append(f"{_sd(stats['sd'])}{seeds_sd}: {_needed(target, stats, spec)}")
-        lines.append(f"| {entry['map']} | {entry['vehicles']} | "
+        lines.append(f"| {' | '.join(str(entry[k]) for k in cell_keys(rows))} | "
                      f"{display_name(str(entry['method']))} | {_pairs(entry)} | "
                      + " | ".join(cells) + " |")
     return [*lines, ""]
@@ -541,10 +580,11 @@ def end_cause_tables(rows: pl.DataFrame) -> str:
 
 def paired_against_reference(rows: pl.DataFrame, metrics: Sequence[str] = INTERVAL_METRICS
                              ) -> list[dict[str, Any]]:
-    """Every method's paired difference against DiDrive per (map, vehicles), with its power
-    (aggregates.json)."""
+    """Every method's paired difference against DiDrive per cell (`cell_keys`: map and vehicles,
+    or a suite's family and map, and the whole suite), with its power (aggregates.json)."""
     from didrive.platform.evaluate.metrics import paired_difference
 
+    rows = with_whole_suite(rows)
     reference = rows.filter(pl.col("table_key") == REFERENCE)
     if reference.is_empty():
         return []
@@ -554,7 +594,7 @@ def paired_against_reference(rows: pl.DataFrame, metrics: Sequence[str] = INTERV
         if key == REFERENCE:
             continue
         try:
-            entries = paired_difference(subset, reference, metrics)
+            entries = paired_difference(subset, reference, metrics, by=cell_keys(rows))
         except ValueError:
             continue  # no episode in common: not a paired comparison
         out += [{"method": key, "reference": REFERENCE, **entry} for entry in entries]
@@ -568,7 +608,8 @@ def write_aggregates(rows: pl.DataFrame, out: Path) -> Path:
     from didrive.platform.evaluate.metrics import across_seeds, summarize
 
     keyed = rows.with_columns(pl.col("table_key").alias("method"))
-    document: dict[str, object] = {"over_episodes": summarize(keyed)}
+    document: dict[str, object] = {
+        "over_episodes": summarize(with_whole_suite(keyed), by=("method", *cell_keys(rows)))}
     seeded = keyed.filter(pl.col("train_seed").is_not_null())
     several = seeded.group_by("method").agg(pl.col("train_seed").n_unique().alias("seeds"))
     methods = several.filter(pl.col("seeds") > 1)["method"].to_list()
@@ -738,7 +779,8 @@ def write_report(
     densities = tuple(sorted(set(rows["vehicles"].to_list()) | {20, 40, 60}))
     written = []
     markdown = []
-    for name, table in paper_tables(rows, densities).items():
+    tables = {} if is_suite(rows) else paper_tables(rows, densities)
+    for name, table in tables.items():
         (out / f"{name}.tex").write_text(table.latex())
         written.append(out / f"{name}.tex")
         markdown.append(table.markdown())
@@ -755,6 +797,8 @@ def write_report(
     curve = learning_curves(runs, out)
     if curve is not None:
         written.append(curve)
+    if is_suite(rows):
+        return written
     written += diagnostic_panels(rows, out, panel_vehicles)
     comparison = comparison_figure(rows, out)
     if comparison is not None:

@@ -238,6 +238,9 @@ def _validate(sweep: Sweep) -> None:
     if not sweep.train.get("eval_every"):
         raise SweepError(f"{where}: train.eval_every must be set: trials report the metric "
                          f"{sweep.metric!r} from periodic evaluation")
+    if sweep.metric.startswith("suite/") and not sweep.train.get("eval_suite"):
+        raise SweepError(f"{where}: metric {sweep.metric!r} needs train.eval_suite (the "
+                         "scenario suite the periodic evaluation scores)")
     unknown = sorted(set(sweep.train) - set(train_fields()))
     if unknown:
         raise SweepError(f"{where}: train: unknown field(s) {', '.join(unknown)}")
@@ -561,8 +564,8 @@ def _dataset(sweep: Sweep, root: Path) -> Path:
 
     target = root / "dataset"
     config = CollectConfig.from_dict(dict(sweep.data["collect"]))
-    resume = (target / "manifest.json").exists()
-    collect(config, target, RunOptions(workers=min(2, os.cpu_count() or 1), resume=resume,
+    existing = "resume" if (target / "manifest.json").exists() else "refuse"
+    collect(config, target, RunOptions(workers=min(2, os.cpu_count() or 1), existing=existing,
                                        progress=False))
     return target
 

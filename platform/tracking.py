@@ -318,12 +318,13 @@ def metrics_hook(run: TrackedRun) -> Any:
 
 
 def summary_metrics(summary: list[dict[str, Any]]) -> dict[str, float]:
-    """Evaluation summary -> `<map>/<vehicles>/<quantity>` metrics (means)."""
+    """Evaluation summary -> `<map>/<vehicles>/<quantity>` metrics (means); a suite's
+    `<map>/<family>/<quantity>`."""
     names = {"success": "success_rate", "return": "avg_reward", "distance": "avg_distance",
              "collision": "collision_rate", "offroad": "offroad_rate"}
     out: dict[str, float] = {}
     for entry in summary:
-        prefix = f"{entry['map']}/{entry['vehicles']}"
+        prefix = f"{entry['map']}/{entry['family'] if 'family' in entry else entry['vehicles']}"
         for key, value in entry.items():
             if isinstance(value, dict) and "mean" in value and value["mean"] is not None:
                 out[f"{prefix}/{names.get(key, key)}"] = float(value["mean"])

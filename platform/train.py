@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import polars as pl
 import torch
 import yaml
 
@@ -56,10 +57,10 @@ from didrive.data.layout import layout_table
 from didrive.data.loader import OfflineDataset, Split, load_dataset
 from didrive.data.schema import EPISODE_START
 from didrive.platform.provenance import dataset_fingerprint, git_revision, package_versions
+from didrive.platform.runfolder import RunFolderError, check_existing, check_same_plan, claim
 
 CHECKPOINT_NAME = "checkpoint.pt"
 METRICS_NAME = "metrics.jsonl"
-EXISTING_MODES = ("refuse", "resume", "overwrite")
 RESUME_FREE = ("progress", "existing", "out", "data", "keep_checkpoints", "device",
                "eval_loss_every", "eval_loss_samples")
 """TrainConfig fields a resume may change: they change nothing that is computed (the data
@@ -67,8 +68,8 @@ itself is compared by its fingerprint; another device changes floating-point rou
 held-out losses are measured beside training and change no weight)."""
 
 
-class RunDirError(ValueError):
-    """A run directory that this training may not start in or resume from, named."""
+RunDirError = RunFolderError
+"""A run directory that this training may not start in or resume from (runfolder.py)."""
 CONFIG_NAME = "config.yaml"
 
 Hook = Callable[[int, Algorithm, dict[str, float]], dict[str, float] | None]
@@ -138,6 +139,12 @@ class TrainConfig:
     eval_episodes: int = 2
     eval_map: str = "town03"
     eval_vehicles: int = 40
+    eval_suite: str | None = None
+    """A scenario suite (world/scenarios.py SUITES, e.g. "safety-v2") scored at every periodic
+    evaluation besides the random episodes: `eval_suite_instances` instances of each of its
+    cells, logged as `suite/*` (the pass rate with its binomial standard error), the metric
+    sweeps rank on (random episodes barely rank: docs/notes/evaluation-power.md)."""
+    eval_suite_instances: int = 5
     eval_max_steps: int = 1000
     eval_seed: int = 0
     eval_loss_every: int = 100
@@ -158,9 +165,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.keep_checkpoints < 0:
             raise ValueError(f"keep_checkpoints: must be >= 0, got {self.keep_checkpoints}")
-        if self.existing not in EXISTING_MODES:
-            raise ValueError(f"existing: one of {', '.join(EXISTING_MODES)}, got "
-                             f"{self.existing!r}")
+        check_existing(self.existing)
         if self.algo not in ALGORITHM_NAMES:
             names = ", ".join(ALGORITHM_NAMES)
             raise ValueError(f"--algo: unknown algorithm {self.algo!r}; choose one of {names}")
@@ -179,6 +184,9 @@ class TrainConfig:
         if self.eval_loss_every < 0:
             raise ValueError(f"eval-loss-every: must be >= 0 (0: no held-out losses), got "
                              f"{self.eval_loss_every}")
+        if self.eval_suite_instances < 1:
+            raise ValueError(f"eval-suite-instances: must be >= 1, got "
+                             f"{self.eval_suite_instances}")
         if self.eval_every < 0 or self.eval_every % self.log_every:
             raise ValueError(
                 f"eval-every: must be 0 or a multiple of log-every ({self.log_every}), "
@@ -400,7 +408,18 @@ EVAL_METRICS: dict[str, str] = {
     "eval/offroad_rate": "offroad",
     "eval/lateral_deviation": "mean_lateral_deviation",
 }
-"""Metric name in metrics.jsonl (and MLflow) -> column of the evaluation rows (episode mean)."""
+"""Metric name in metrics.jsonl (and MLflow) -> column of the evaluation rows (episode mean);
+`eval/success_rate_se` beside them is its binomial standard error."""
+SUITE_METRICS: dict[str, str] = {
+    "suite/pass_rate": "success",
+    "suite/cleared_rate": "cleared",
+    "suite/collision_rate": "collision",
+    "suite/offroad_rate": "offroad",
+    "suite/return": "return",
+}
+"""The same for the scenario suite's instances (`TrainConfig.eval_suite`): `suite/pass_rate`
+is the share of instances passed, `suite/pass_rate_se` its binomial standard error, and
+`suite/time_to_failure` the mean seconds to the failure of the instances that failed."""
 
 
 PROBE_STATES = 64
@@ -487,16 +506,21 @@ PERIODIC_EVAL_LOCKSTEP = 4
 
 
 def periodic_evaluation(config: TrainConfig) -> Hook:
-    """A hook running `eval_episodes` closed-loop episodes in-process every `eval_every` steps.
+    """A hook running `eval_episodes` closed-loop episodes in-process every `eval_every` steps,
+    and the `eval_suite`'s instances where one is set.
 
-    The same seeds at every evaluation (paired over training time), so a curve's changes come
-    from the policy, not from the episodes drawn.
+    The same seeds and instances at every evaluation (paired over training time), so a curve's
+    changes come from the policy, not from the episodes drawn.
     """
     from didrive.platform.evaluate.episode import LearnedPolicy, evaluate_in_process
+    from didrive.platform.evaluate.suite import evaluate_suite_in_process
     from didrive.platform.world.config import MAP_NAMES
+    from didrive.platform.world.scenarios import suite_cells
 
     if config.eval_map not in MAP_NAMES:
         raise ValueError(f"eval-map: unknown map {config.eval_map!r}; choose one of {MAP_NAMES}")
+    if config.eval_suite is not None:
+        suite_cells(config.eval_suite)  # ValueError naming the suites
 
     @dataclass(frozen=True)
     class _Plan:
@@ -514,12 +538,40 @@ def periodic_evaluation(config: TrainConfig) -> Hook:
             return None
         generator = getattr(algorithm, "generator", None)
         saved = generator.get_state() if generator is not None else None
-        rows = evaluate_in_process(LearnedPolicy(algorithm), config.algo, _Plan())
+        policy = LearnedPolicy(algorithm)
+        rows = evaluate_in_process(policy, config.algo, _Plan())
+        metrics = {**means(rows, EVAL_METRICS),
+                   "eval/success_rate_se": binomial_se(rows["success"])}
+        if config.eval_suite is not None:
+            suite = evaluate_suite_in_process(policy, config.algo, config.eval_suite,
+                                              config.eval_suite_instances,
+                                              PERIODIC_EVAL_LOCKSTEP)
+            failed = suite.filter(~pl.col("success"))["time_to_failure"]
+            metrics.update(means(suite, SUITE_METRICS),
+                           **{"suite/pass_rate_se": binomial_se(suite["success"]),
+                              "suite/time_to_failure": series_mean(failed)})
         if generator is not None:  # evaluation reseeds the sampler; training must not notice
             generator.set_state(saved)
-        return {name: float(rows[col].cast(float).mean()) for name, col in EVAL_METRICS.items()}
+        return metrics
 
     return hook
+
+
+def series_mean(values: pl.Series) -> float:
+    """The mean as a float; NaN where there is nothing to average."""
+    mean = values.cast(pl.Float64).mean()
+    return float(mean) if isinstance(mean, int | float) else math.nan
+
+
+def means(rows: pl.DataFrame, metrics: dict[str, str]) -> dict[str, float]:
+    """Metric name -> the mean of its column over `rows`."""
+    return {name: series_mean(rows[column]) for name, column in metrics.items()}
+
+
+def binomial_se(outcomes: pl.Series) -> float:
+    """sqrt(p (1 - p) / n) of a boolean column: the standard error of its rate."""
+    n, p = len(outcomes), series_mean(outcomes)
+    return math.sqrt(p * (1 - p) / n) if n else math.nan
 
 
 def require_finite_weights(algorithm: Algorithm, step: int) -> None:
@@ -681,25 +733,18 @@ def _comparable(facts: dict[str, Any]) -> dict[str, Any]:
 
 
 def check_same_run(stored: dict[str, Any], facts: dict[str, Any], path: Path) -> None:
-    """Refuse to continue a run under other settings, naming the first field that differs."""
+    """Refuse to continue a run under other settings, naming the fields that differ."""
     # A field added to TrainConfig after the stored run was trained: that run had its default.
     defaults = {f.name: f.default for f in fields(TrainConfig) if f.default is not MISSING}
     stored = {**stored, "train": {**defaults, **stored["train"]}}
-    old, new = _comparable(stored), _comparable(facts)
-    for key in sorted(set(old) | set(new)):
-        if old.get(key) != new.get(key):
-            raise RunDirError(f"resume: {path} was trained with {key}={old.get(key)!r}, this "
-                              f"run has {new.get(key)!r}; resume with the same settings, or "
-                              "start over with --overwrite")
+    check_same_plan(path, "a run", _comparable(stored), _comparable(facts))
 
 
 def check_run_dir(config: TrainConfig) -> None:
     """The refusals that need no dataset: a run in the way of a fresh one, nothing to resume."""
     out = Path(config.out)
     earlier = run_files(out)
-    if config.existing == "refuse" and earlier:
-        raise RunDirError(f"train: {out} already holds a run ({earlier[0].name}); pass "
-                          "--resume to continue it or --overwrite to start over")
+    claim(out, config.existing, earlier[0].name if earlier else None, "train", "a run")
     if config.existing == "resume" and not resumable(out):
         raise RunDirError(f"resume: no checkpoint to resume in {out / 'checkpoints'} (a run "
                           "writes one every --checkpoint-every updates)")

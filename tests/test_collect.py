@@ -409,27 +409,36 @@ def test_resume_keeps_unlisted_complete_shards_and_drops_partial_ones(
     (out / "shard-00004.h5").write_bytes((out / "shard-00004.h5").read_bytes()[:5000])
     (out / "shard-00005.h5").unlink()
     (out / ".shard-00005.h5.123.abcd.tmp").write_bytes(b"partial")
-    kept = prepare_output(make_plan(PLAN), out, resume=True)
+    kept = prepare_output(make_plan(PLAN), out, existing="resume")
     assert sorted(kept) == [0, 1, 2, 3]
     assert kept[3].sha256 == manifest.shards[3].sha256
     assert not (out / "shard-00004.h5").exists() and not list(out.glob(".*.tmp"))
-    result = collect(PLAN, out, RunOptions(workers=2, progress=False, resume=True))
+    result = collect(PLAN, out, RunOptions(workers=2, progress=False, existing="resume"))
     assert sorted(result.shards_written) == [4, 5] and result.shards_kept == [0, 1, 2, 3]
     assert digests(out) == reference
 
 
-def test_resume_refuses_another_plan_and_a_dataset_needs_resume(
+def test_resume_refuses_another_plan_and_a_dataset_needs_resume_or_overwrite(
     reference: dict[str, str], tmp_path: Path
 ) -> None:
+    """The run-folder policy (runfolder.py) on a dataset: refused without a mode, a resume under
+    another plan refused naming both fields, a resume of the same plan keeps every shard, an
+    overwrite deletes the dataset's files only and collects the other plan afresh."""
     out = tmp_path / "data"
     collect(PLAN, out, QUIET)
-    with pytest.raises(ValueError, match="already holds a dataset; pass --resume"):
+    with pytest.raises(ValueError, match=r"already holds a dataset \(manifest.json\); pass "
+                       "--resume to finish it or --overwrite"):
         collect(PLAN, out, QUIET)
     other = CollectConfig(**{**PLAN.to_dict(), "seed": 8, "episodes": 14})
-    with pytest.raises(PlanMismatchError, match=r"seed 7 != 8; episodes 12 != 14"):
-        collect(other, out, RunOptions(progress=False, resume=True))
-    finished = collect(PLAN, out, RunOptions(progress=False, resume=True))
+    with pytest.raises(PlanMismatchError, match=r"episodes = 12, this one has 14; seed = 7, "
+                       "this one has 8; resume"):
+        collect(other, out, RunOptions(progress=False, existing="resume"))
+    finished = collect(PLAN, out, RunOptions(progress=False, existing="resume"))
     assert finished.shards_written == [] and len(finished.shards_kept) == 6
+    (out / "notes.txt").write_text("the user's own file")
+    fresh = collect(other, out, RunOptions(progress=False, existing="overwrite"))
+    assert fresh.shards_kept == [] and fresh.manifest.dataset_seed == 8
+    assert (out / "notes.txt").read_text() == "the user's own file"
 
 
 # -- the command line ----------------------------------------------------------------------------

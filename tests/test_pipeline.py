@@ -44,7 +44,16 @@ def test_pipeline_smoke_runs_every_stage_tracked_and_continues(
     assert len(parents) == 1 and parents[0].info.status == "FINISHED"
     children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parents[0].info.run_id]
     kinds = sorted(r.data.tags["kind"] for r in children)
-    assert kinds == ["collect", "evaluate", "evaluate", "evaluate", "report", "train", "train"]
+    assert kinds == ["collect", *["evaluate"] * 6, "report", "report", "train", "train"]
+    suite_runs = [r for r in children if r.data.tags.get("rows") == "suite"]
+    assert len(suite_runs) == 3 and all(r.data.params["eval.suite"] == "safety-v2"
+                                        for r in suite_runs)
+    # The scenario suite: every method on one instance of each cell, reported apart.
+    suite_tables = (out / "report-suite" / "tables.md").read_text()
+    assert "**the whole suite**" in suite_tables and "**merge_at_line, town03**" in suite_tables
+    suite_rows = pl.read_parquet(out / "eval-suite" / "didrive" / "episodes.parquet")
+    assert suite_rows.height == 4 and set(suite_rows["family"]) == {
+        "merge_at_line", "roundabout_at_line", "crossing_at_line"}
     assert all(r.info.status == "FINISHED" for r in runs)
     train_run = next(r for r in children
                      if r.data.tags["kind"] == "train" and r.data.tags["algorithm"] == "didrive")

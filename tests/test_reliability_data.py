@@ -129,7 +129,7 @@ def test_collect_resume_recollects_a_changed_shard(
     before = read_manifest(dataset)
     damage(dataset / "shard-00001.h5")
     lines: list[str] = []
-    result = collect(CONFIG, dataset, RunOptions(workers=1, resume=True, progress=False),
+    result = collect(CONFIG, dataset, RunOptions(workers=1, existing="resume", progress=False),
                      log=lines.append)
     assert result.shards_kept == [0] and result.shards_written == [1]
     assert any("shard-00001.h5 differs from its sha256" in line for line in lines), lines

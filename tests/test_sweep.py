@@ -56,6 +56,10 @@ def test_bad_sweep_files_are_refused(tmp_path: Path) -> None:
                    "overrides: {didrive: {etaa: 0.9}}\n")
     with pytest.raises(SweepError, match="etaa"):
         load_sweep(bad)
+    bad.write_text("name: x\nmetric: suite/pass_rate\ndata: {path: /nope}\n"
+                   "train: {steps: 10, eval_every: 5}\n")
+    with pytest.raises(SweepError, match=r"metric 'suite/pass_rate' needs train\.eval_suite"):
+        load_sweep(bad)
     with pytest.raises(SweepError, match="no size 'huge'"):
         load_sweep(SWEEPS / "ablation.yaml", "huge")
     bad.write_text("name: x\ndata: {path: /nope}\n"
@@ -78,13 +82,15 @@ def test_smoke_ablation_sweep_logs_children_and_reruns(tmp_path: Path, capsys) -
     experiment = client.get_experiment_by_name("sw")
     (parent,) = [r for r in client.search_runs([experiment.experiment_id])
                  if r.data.tags["kind"] == "sweep"]
-    assert parent.info.status == "FINISHED" and "best/eval/return" in parent.data.metrics
+    assert parent.info.status == "FINISHED" and "best/suite/pass_rate" in parent.data.metrics
     trials = _children(uri, "sw", parent.info.run_id)
     assert sorted(r.data.tags["ablation_row"] for r in trials) == ["A", "E"]
     names = {r.data.tags["ablation_row"]: r.info.run_name for r in trials}
     assert "row=A" in names["A"] and "row=E" in names["E"]  # told apart in the compare view
     assert all(r.info.status == "FINISHED" and r.data.tags["ray_node_id"] for r in trials)
-    assert all("eval/return" in r.data.metrics for r in trials)
+    assert all("eval/return" in r.data.metrics for r in trials)  # random episodes, logged
+    assert all(0 <= r.data.metrics["suite/pass_rate"] <= 1  # the metric it ranked on, its SE
+               and "suite/pass_rate_se" in r.data.metrics for r in trials)
     row_a = next(r for r in trials if r.data.tags["ablation_row"] == "A")
     assert row_a.data.params["algorithm.dice_enabled"] == "False"
 

@@ -249,5 +249,5 @@ def test_a_run_stored_before_a_train_field_existed_resumes_with_that_fields_defa
     check_same_run(stored, facts, tmp_path)
     other = copy.deepcopy(facts)
     other["train"]["optimizer"] = "adamw"
-    with pytest.raises(RunDirError, match=r"train\.optimizer='adam', this run has 'adamw'"):
+    with pytest.raises(RunDirError, match=r"train\.optimizer = 'adam', this one has 'adamw'"):
         check_same_run(stored, other, tmp_path)

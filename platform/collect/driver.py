@@ -12,7 +12,7 @@ shard and writes it itself with `write_shard` (temporary file + `os.replace`): a
 retries after the actor died, or that the driver resubmits, rewrites the same bytes under the
 same name, never a second copy. The driver keeps W actors busy, waits with `ray.wait`, replaces a
 dead actor and resubmits its shard, and rewrites the manifest atomically after every completed
-shard; a killed driver leaves only complete shards, which `resume=True` keeps.
+shard; a killed driver leaves only complete shards, which `existing="resume"` keeps.
 
 Ray lives here and in the CLI; `didrive.data` (the format) knows nothing about it.
 
@@ -66,6 +66,7 @@ from didrive.platform.collect.recorder import (
 )
 from didrive.platform.faults import planned
 from didrive.platform.raycluster import init_ray
+from didrive.platform.runfolder import RunFolderError, check_existing, check_same_plan, claim
 
 DEFAULT_MAX_RESTARTS = 2
 DEFAULT_MAX_TASK_RETRIES = 2
@@ -111,8 +112,8 @@ class ShardTimeoutError(RuntimeError):
     """A shard ran longer than RunOptions.shard_timeout (its actor is presumed stuck)."""
 
 
-class PlanMismatchError(ValueError):
-    """The output directory holds a dataset of a different plan."""
+PlanMismatchError = RunFolderError
+"""The output directory holds a dataset of a different plan (runfolder.py)."""
 
 
 def default_shard_timeout(config: CollectConfig) -> float:
@@ -131,8 +132,9 @@ class RunOptions:
     address: str | None = None
     """Ray cluster to join ('auto', 'ray://host:10001', 'host:6379'); None starts a local Ray
     with `workers` CPUs. On several nodes `out` must be storage every node sees (NFS)."""
-    resume: bool = False
-    """Keep the complete shards already in `out` and collect the rest."""
+    existing: str = "refuse"
+    """When `out` already holds a dataset (runfolder.py): "refuse", "resume" (keep its complete
+    shards and collect the rest) or "overwrite" (its manifest and shards deleted first)."""
     progress: bool = True
     """Show a tqdm bar of episodes and steps (stderr)."""
     on_shard: Callable[[int, int], None] | None = None
@@ -155,6 +157,7 @@ class RunOptions:
     stops with an error instead of waiting on a cluster that cannot place them."""
 
     def __post_init__(self) -> None:
+        check_existing(self.existing)
         if not is_int(self.workers) or self.workers <= 0:
             raise ValueError(f"--workers: must be an integer > 0, got {self.workers!r}")
         if self.max_shard_attempts <= 0:
@@ -195,51 +198,34 @@ class CollectResult:
 
 def check_plan(manifest: DatasetManifest, config: CollectConfig, out: Path) -> None:
     """PlanMismatchError naming what differs between `out`'s manifest and this plan."""
-    expected = manifest_config(config)
-    differences = []
-    if manifest.dataset_seed != config.seed:
-        differences.append(f"seed {manifest.dataset_seed} != {config.seed}")
-    if manifest.requested_episodes != config.episodes:
-        differences.append(f"episodes {manifest.requested_episodes} != {config.episodes}")
-    recorded = jsonable(manifest.config)
-    keys = sorted(set(recorded) | set(expected))
-    differences += [
-        f"{key} {recorded.get(key)!r} != {expected.get(key)!r}"
-        for key in keys
-        if key not in ("seed", "episodes") and recorded.get(key) != expected.get(key)
-    ]
-    if differences:
-        raise PlanMismatchError(
-            f"--resume: {out} holds a dataset of a different plan ({'; '.join(differences)}); "
-            "use the original settings or a new --out"
-        )
+    recorded = {**jsonable(manifest.config), "seed": manifest.dataset_seed,
+                "episodes": manifest.requested_episodes}
+    planned = {**manifest_config(config), "seed": config.seed, "episodes": config.episodes}
+    check_same_plan(out, "a dataset", recorded, planned)
 
 
 def prepare_output(
-    plan: CollectionPlan, out: Path, resume: bool, log: Callable[[str], None] | None = None
+    plan: CollectionPlan, out: Path, existing: str, log: Callable[[str], None] | None = None
 ) -> dict[int, ShardEntry]:
-    """Check `out` against the plan and return the complete shards to keep, by index.
+    """Apply `existing` to `out` (runfolder.py) and return the complete shards to keep, by index.
 
-    A directory with a dataset needs `resume`; with it, leftover temporary files are deleted,
-    shards listed in the manifest are kept if their bytes match the manifest's sha256, and shard
-    files written after the last manifest update are kept if shard_summary reads them with the
-    planned episode ids. Anything else under a planned shard name (a shard changed after
-    collection included) is deleted and redone; `log` hears about each changed one.
+    A directory with a dataset is refused, or its manifest and shards deleted ("overwrite"), or
+    resumed: leftover temporary files are deleted, shards listed in the manifest are kept if
+    their bytes match the manifest's sha256, and shard files written after the last manifest
+    update are kept if shard_summary reads them with the planned episode ids. Anything else
+    under a planned shard name (a shard changed after collection included) is deleted and
+    redone; `log` hears about each changed one.
     """
     config = plan.config
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out: {out} is a file, not a directory")
+    found = _dataset_file(out) if out.is_dir() else None
+    decision = claim(out, existing, found, "collect", "a dataset")
     out.mkdir(parents=True, exist_ok=True)
-    has_dataset = (out / MANIFEST_NAME).exists() or any(
-        p.is_file() and is_shard_name(p.name) for p in out.iterdir()
-    )
-    if not has_dataset:
+    if decision == "overwrite":
+        for path in _dataset_files(out):
+            path.unlink()
+    if decision != "resume":
         _delete_temporaries(out)
         return {}
-    if not resume:
-        raise ValueError(
-            f"--out: {out} already holds a dataset; pass --resume to finish it or pick a new --out"
-        )
     manifest = _read_manifest_for_resume(out)
     check_plan(manifest, config, out)
     _delete_temporaries(out)
@@ -260,6 +246,18 @@ def prepare_output(
             else:
                 kept[shard.index] = found
     return kept
+
+
+def _dataset_files(out: Path) -> list[Path]:
+    """The files of a dataset in `out`: its manifest and its shards (nothing else there)."""
+    shards = sorted(p for p in out.iterdir() if p.is_file() and is_shard_name(p.name))
+    return [p for p in (out / MANIFEST_NAME,) if p.is_file()] + shards
+
+
+def _dataset_file(out: Path) -> str | None:
+    """The name of the first file that shows `out` holds a dataset, or None."""
+    files = _dataset_files(out)
+    return files[0].name if files else None
 
 
 def _read_manifest_for_resume(out: Path) -> DatasetManifest:
@@ -365,7 +363,7 @@ def collect(
     options = options or RunOptions()
     out = Path(out)
     plan = make_plan(config)
-    kept = prepare_output(plan, out, options.resume, log)
+    kept = prepare_output(plan, out, options.existing, log)
     manifest = new_manifest(config, kept.values())
     write_manifest(out, manifest)
     result = CollectResult(out=out, manifest=manifest, shards_kept=sorted(kept))

@@ -31,12 +31,24 @@ from didrive.platform.world.policies import (
     ExpertConfig,
     ExplorationConfig,
 )
+from didrive.platform.world.scenarios import (
+    DEFAULT_SUITE,
+    ScenarioSpec,
+    build_instance,
+    suite_cells,
+)
 
 SHARD_SUFFIX = ".h5"
 POLICY_STREAM = 1
 """SeedSequence key separating a policy's random stream from the environment's."""
 MIX_STREAM = 2
 """SeedSequence key of the permutation that assigns policy labels."""
+SCENARIO_STREAM = 3
+"""SeedSequence key of the permutation that picks the staged episodes."""
+COLLECTION_INSTANCES = 10**9
+"""First suite instance a collection stages, so that a dataset never holds the instances an
+evaluation runs (0, 1, ... per cell); a dataset of seed s stages COLLECTION_INSTANCES + s * 10^6
++ k for its k-th staged episode of a cell."""
 
 # -- the plan ------------------------------------------------------------------------------------
 
@@ -62,13 +74,29 @@ class CollectConfig:
     traffic: str = "v2"
     """Background traffic model (WorldConfig.traffic): v1 recollects a dataset of the v1 world,
     where traffic could drive into a slow ego; datasets collected before 2026-12-23 are v1."""
+    background_speeds: tuple[float, float] | None = None
+    """Range of the background vehicles' target speeds in the random scenes
+    (WorldConfig.background_speeds; None: the world's 4-6.5 m/s)."""
+    scenario_fraction: float = 0.0
+    """Share of episodes staged from `scenario_suite`'s families on `map` instead of a random
+    scene (exactly round(fraction * episodes), picked by a seeded permutation; the cells in
+    turn). Their instances are never an evaluation's (COLLECTION_INSTANCES)."""
+    scenario_suite: str = DEFAULT_SUITE
 
     def __post_init__(self) -> None:
         validate_collect_config(self)
 
     def to_dict(self) -> dict[str, Any]:
+        """The fields; the heavy-tail settings only where they are set, so that a dataset of
+        before they existed records (and resumes) as it did."""
         values = asdict(self)
         values["densities"] = list(self.densities)
+        if self.background_speeds is None:
+            del values["background_speeds"]
+        else:
+            values["background_speeds"] = list(self.background_speeds)
+        if not self.scenario_fraction:
+            del values["scenario_fraction"], values["scenario_suite"]
         return values
 
     @classmethod
@@ -77,8 +105,9 @@ class CollectConfig:
         if unknown:
             raise ValueError(f"CollectConfig: unknown field(s) {sorted(unknown)}")
         values = dict(values)
-        if "densities" in values:
-            values["densities"] = tuple(values["densities"])
+        for name in ("densities", "background_speeds"):
+            if values.get(name) is not None:
+                values[name] = tuple(values[name])
         return cls(**values)
 
 
@@ -110,6 +139,33 @@ def validate_collect_config(config: CollectConfig) -> None:
     if config.traffic not in TRAFFIC_MODELS:
         raise ValueError(f"--traffic: unknown model {config.traffic!r}; choose one of "
                          f"{list(TRAFFIC_MODELS)}")
+    try:
+        WorldConfig(map=config.map, background_speeds=config.background_speeds)
+    except ValueError as error:  # background_speeds: named as its flag
+        raise ValueError(f"--background-speeds: {str(error).split(': ', 1)[1]}") from None
+    fraction = config.scenario_fraction
+    if not (isinstance(fraction, float | int) and math.isfinite(fraction) and 0 <= fraction <= 1):
+        raise ValueError(f"--scenario-fraction: must be in [0, 1], got {fraction!r}")
+    if fraction:
+        cells = scenario_cells(config)
+        if not cells:
+            raise ValueError(f"--scenario-suite: {config.scenario_suite!r} has no family on "
+                             f"{config.map}")
+        horizon = max(build_instance(f, config.map, COLLECTION_INSTANCES).horizon
+                      for f in cells)
+        if config.max_steps < horizon:
+            raise ValueError(f"--max-steps: staged episodes run up to {horizon} steps; "
+                             f"{config.max_steps} cannot hold them")
+
+
+def scenario_cells(config: CollectConfig) -> list[str]:
+    """The families of `scenario_suite` on the dataset's map (ValueError for an unknown
+    suite)."""
+    try:
+        cells = suite_cells(config.scenario_suite).cells
+    except ValueError as error:
+        raise ValueError(f"--scenario-suite: {str(error).split(': ', 1)[1]}") from None
+    return [family for family, map_name in cells if map_name == config.map]
 
 
 PRESETS: dict[str, CollectConfig] = {
@@ -146,6 +202,9 @@ class EpisodePlan:
     """Environment seed (EpisodeMeta.seed); the policy gets policy_seed(seed)."""
     policy: str
     vehicles: int
+    scenario: ScenarioSpec | None = None
+    """The staged instance (`CollectConfig.scenario_fraction`; its seed is `seed`), or None for
+    a random scene."""
 
 
 @dataclass(frozen=True)
@@ -220,15 +279,32 @@ def assign_policies(config: CollectConfig) -> list[str]:
     return labels
 
 
+def staged_instances(config: CollectConfig) -> dict[int, ScenarioSpec]:
+    """Episode id -> its staged instance: round(scenario_fraction * episodes) ids picked by a
+    seeded permutation, in id order the suite's cells on the map in turn."""
+    count = round_half_up(config.scenario_fraction * config.episodes)
+    if not count:
+        return {}
+    rng = np.random.default_rng(np.random.SeedSequence([config.seed, SCENARIO_STREAM]))
+    ids = sorted(int(i) for i in rng.permutation(config.episodes)[:count])
+    families = scenario_cells(config)
+    first = COLLECTION_INSTANCES + (config.seed % 10**6) * 10**6
+    return {episode_id: build_instance(families[k % len(families)], config.map,
+                                       first + k // len(families))
+            for k, episode_id in enumerate(ids)}
+
+
 def make_plan(config: CollectConfig) -> CollectionPlan:
     """The deterministic plan of a dataset (no I/O, no randomness beyond the seeds)."""
     labels = assign_policies(config)
+    staged = staged_instances(config)
     episodes = [
         EpisodePlan(
             episode_id=i,
-            seed=episode_seed(config.seed, i),
+            seed=staged[i].seed if i in staged else episode_seed(config.seed, i),
             policy=labels[i],
             vehicles=config.densities[i % len(config.densities)],
+            scenario=staged.get(i),
         )
         for i in range(config.episodes)
     ]
@@ -242,7 +318,7 @@ def make_plan(config: CollectConfig) -> CollectionPlan:
 
 def world_config(config: CollectConfig, vehicles: int) -> WorldConfig:
     return WorldConfig(map=config.map, vehicles=vehicles, max_steps=config.max_steps,
-                       traffic=config.traffic)
+                       traffic=config.traffic, background_speeds=config.background_speeds)
 
 
 def manifest_config(config: CollectConfig) -> dict[str, Any]:

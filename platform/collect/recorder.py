@@ -101,7 +101,8 @@ def record_episode(
         buffers = EpisodeBuffers(horizon)
     obs_buf, actions, rewards = buffers.obs, buffers.actions, buffers.rewards
     info_items = buffers.info_items
-    obs, info = env.reset(seed=episode.seed)
+    obs, info = (env.reset(seed=episode.seed) if episode.scenario is None
+                 else env.reset(options={"scenario": episode.scenario}))
     policy.reset(env, policy_seed(episode.seed))
     obs_buf[0] = obs
     total = 0.0
@@ -137,6 +138,7 @@ def record_episode(
         offroad=bool(info["offroad"]),
         distance=float(info["progress"]),
         **{key: info[key] for key in IMPACT_KEYS},  # what ended it: world/collisions.py
+        scenario="" if episode.scenario is None else episode.scenario.family,
     )
     return EpisodeRecord(meta=meta, arrays=arrays, infos=infos)
 

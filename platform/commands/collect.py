@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from didrive.algorithms.config import flatten
-from didrive.platform.commands import emit_report
+from didrive.platform.commands import add_existing_arguments, emit_report, existing_mode
 from didrive.platform.provenance import dataset_fingerprint
 from didrive.platform.tracking import add_tracking_arguments, maybe_tracked_run, tracking_from_args
 
@@ -26,6 +26,9 @@ OVERRIDES: dict[str, str] = {
     "shard_episodes": "shard_episodes",
     "max_steps": "max_steps",
     "traffic": "traffic",
+    "background_speeds": "background_speeds",
+    "scenario_fraction": "scenario_fraction",
+    "scenario_suite": "scenario_suite",
 }
 """CLI argument -> CollectConfig field; a flag given on the command line overrides the preset."""
 
@@ -41,6 +44,21 @@ def parse_density_list(text: str) -> tuple[int, ...]:
     return values
 
 
+def parse_speed_range(text: str) -> tuple[float, float]:
+    """'2,12' -> (2.0, 12.0); ValueError naming --background-speeds for anything else (the
+    range itself is checked by CollectConfig)."""
+    try:
+        low, high = (float(part) for part in text.split(","))
+    except ValueError:
+        raise ValueError(f"--background-speeds: expected LOW,HIGH in m/s, got {text!r}") from None
+    return low, high
+
+
+PARSERS: dict[str, Any] = {"vehicles": parse_density_list,
+                           "background_speeds": parse_speed_range}
+"""CLI argument -> its text's parser (the others arrive typed by argparse)."""
+
+
 def resolve_config(args: argparse.Namespace) -> Any:
     """The CollectConfig of a `collect` command line: the preset (if any) plus explicit flags."""
     from didrive.platform.collect import PRESETS, CollectConfig
@@ -51,7 +69,8 @@ def resolve_config(args: argparse.Namespace) -> Any:
     for argument, field in OVERRIDES.items():
         value = getattr(args, argument)
         if value is not None:
-            values[field] = parse_density_list(value) if argument == "vehicles" else value
+            parse = PARSERS.get(argument)
+            values[field] = parse(value) if parse else value
     base = PRESETS[args.preset] if args.preset else CollectConfig()
     return dataclasses.replace(base, **values)
 
@@ -64,14 +83,14 @@ def cmd_collect(args: argparse.Namespace) -> int:
     options = RunOptions(
         workers=workers,
         address=args.address,
-        resume=args.resume,
+        existing=existing_mode(args),
         progress=not args.no_progress,
         shard_timeout=args.shard_timeout,
     )
 
     out = Path(args.out)
     params = flatten({"collect": config.to_dict(), "run": {"workers": workers,
-                                                           "resume": args.resume}})
+                                                           "existing": options.existing}})
     tags = {"map": config.map, "density": ",".join(map(str, config.densities)),
             "seed": config.seed, "dataset": str(out)}
     try:
@@ -141,9 +160,20 @@ def register(commands: Any, bench: Any) -> None:
     collect.add_argument("--max-steps", type=int, help="episode horizon (default 1000)")
     collect.add_argument("--traffic", help="background traffic model: v2 (default) or v1, the "
                          "world datasets before 2026-12-23 were collected in")
+    collect.add_argument("--background-speeds", metavar="LOW,HIGH",
+                         help="background target speeds drawn uniformly in this range [m/s] "
+                         "(default the world's 4,6.5: traffic at about the ego's pace; wider "
+                         "gives closing and slow traffic, a heavier-tailed dataset)")
+    collect.add_argument("--scenario-fraction", type=float,
+                         help="share of episodes staged from --scenario-suite's families on "
+                         "--map instead of a random scene (default 0; instances no evaluation "
+                         "runs)")
+    collect.add_argument("--scenario-suite", help="the suite staged episodes come from "
+                         "(default safety-v2)")
     collect.add_argument("--workers", type=int, help="collector actors (default: CPU count)")
     collect.add_argument("--address", help="existing Ray cluster (default: start a local Ray)")
-    collect.add_argument("--resume", action="store_true", help="finish an interrupted --out")
+    add_existing_arguments(collect, "finish an interrupted --out: keep its complete shards "
+                           "(same plan) and collect the rest", "dataset")
     collect.add_argument("--no-progress", action="store_true", help="no progress bar")
     collect.add_argument(
         "--shard-timeout",

@@ -1,9 +1,10 @@
 """`didrive evaluate (--checkpoint C | --policy NAME) [--map M,…] [--vehicles …] --out DIR
 [--branches [--branch-reference P] [--branch-before S,…] [--branch-random N] [--branch-horizon
-T]] [key=value …]`: the overrides change the checkpoint's config for acting only (settings that
-keep the weights, e.g. `diffusion.sampler=ddim diffusion.sample_steps=5`, `guidance_scale=2`);
-`--branches` scores the method from branch points of a reference policy's episodes
-(evaluate/branches.py), one row per point."""
+T] | --suite [NAME]] [key=value …]`: the overrides change the checkpoint's config for acting
+only (settings that keep the weights, e.g. `diffusion.sampler=ddim diffusion.sample_steps=5`,
+`guidance_scale=2`); `--branches` scores the method from branch points of a reference policy's
+episodes (evaluate/branches.py), one row per point; `--suite` on a scenario suite's staged
+instances (evaluate/suite.py), one row per instance."""
 
 from __future__ import annotations
 
@@ -31,6 +32,8 @@ from didrive.platform.evaluate.driver import (
     eval_plan,
     evaluate,
 )
+from didrive.platform.evaluate.risk import RISK_TTCS
+from didrive.platform.evaluate.suite import SUITE_ENV_VEHICLES, SuiteRows
 from didrive.platform.raycluster import worker_device
 from didrive.platform.tracking import (
     add_tracking_arguments,
@@ -38,6 +41,7 @@ from didrive.platform.tracking import (
     summary_metrics,
     tracking_from_args,
 )
+from didrive.platform.world.scenarios import DEFAULT_SUITE, SUITES, suite_cells
 
 if TYPE_CHECKING:
     from didrive.platform.evaluate.driver import RowKind
@@ -55,8 +59,11 @@ def register(commands: Any, bench: Any) -> None:
                         "stopped)")
     evaluate.add_argument("--label", help="method name in results (default: the algorithm)")
     evaluate.add_argument("--map", default="town03,town05", help="comma-separated maps")
-    evaluate.add_argument("--vehicles", default="20,40,60", help="comma-separated densities")
-    evaluate.add_argument("--episodes", type=int, default=100, help="per map and density")
+    evaluate.add_argument("--vehicles", help=f"comma-separated densities (default "
+                          f"{DEFAULT_DENSITIES}; not with --suite)")
+    evaluate.add_argument("--episodes", type=int,
+                          help=f"per map and density (default {DEFAULT_EPISODES}); with "
+                          "--suite, instances per family and map (default the suite's)")
     evaluate.add_argument("--workers", type=int, default=2)
     evaluate.add_argument("--address", help="an existing Ray cluster (default: local Ray)")
     evaluate.add_argument("--seed", type=int, default=0, help="evaluation seed (paired episodes)")
@@ -66,6 +73,11 @@ def register(commands: Any, bench: Any) -> None:
     evaluate.add_argument("--traffic", default="v2",
                           help="background traffic model: v2 (default) or v1, the world of the "
                           "v1 study, where traffic could drive into a slow ego")
+    evaluate.add_argument("--risk-ttc", default=EvalConfig.risk_ttc, choices=RISK_TTCS,
+                          help="the TTC of the high-risk metrics: front (the paper's, the "
+                          "leader on the route) or conflict (any vehicle's predicted closest "
+                          "approach, crossings and merges included); rows carry both TTCs' "
+                          "near-collision and warning shares either way")
     evaluate.add_argument("--out", required=True)
     add_existing_arguments(evaluate, "finish the evaluation in --out: rerun only the episode "
                            "groups it has not kept (same settings; the result equals an "
@@ -80,6 +92,12 @@ def register(commands: Any, bench: Any) -> None:
     evaluate.add_argument("overrides", nargs="*", metavar="key=value",
                           help="checkpoint config changes for acting (e.g. diffusion.sampler=ddim)")
     _add_branch_arguments(evaluate)
+    evaluate.add_argument_group("scenario suite").add_argument(
+        "--suite", nargs="?", const=DEFAULT_SUITE, metavar="NAME",
+        help=f"evaluate on a suite's staged instances instead of random episodes (default "
+        f"{DEFAULT_SUITE}; one of {', '.join(SUITES)}): one row per instance, `success` its "
+        "pass (no collision or off-road, the conflict cleared), summarised per family and "
+        "map; --map selects the cells, --episodes the instances per cell")
     add_tracking_arguments(evaluate)
     evaluate.set_defaults(func=cmd_evaluate)
 
@@ -118,16 +136,28 @@ def _add_branch_arguments(parser: argparse.ArgumentParser) -> None:
                        help=f"steps driven from each point (default {default.horizon})")
 
 
-def branch_kind(args: argparse.Namespace) -> RowKind:
-    """`driver.EPISODES`, or `BranchRows` from the --branch-* flags (ValueError naming the flag:
-    a bad value, or a --branch-* flag without --branches)."""
+DEFAULT_DENSITIES = "20,40,60"
+DEFAULT_EPISODES = 100
+
+
+def row_kind(args: argparse.Namespace) -> RowKind:
+    """`driver.EPISODES`, `SuiteRows` for --suite, or `BranchRows` from the --branch-* flags
+    (ValueError naming the flag: a bad value, a --branch-* flag without --branches, --suite
+    with --branches or --vehicles)."""
     given = {name: getattr(args, flag[2:].replace("-", "_"))
              for name, flag in BRANCH_FLAGS.items()}
     given = {name: value for name, value in given.items() if value is not None}
+    if args.suite is not None:
+        if args.branches:
+            raise ValueError("--suite, --branches: one or the other (a suite's instances are "
+                             "short staged episodes already)")
+        if args.vehicles is not None:
+            raise ValueError("--vehicles: not with --suite (each instance places its own "
+                             "background traffic)")
     if not args.branches:
         if given:
             raise ValueError(f"{', '.join(BRANCH_FLAGS[n] for n in given)}: only with --branches")
-        return EPISODES
+        return EPISODES if args.suite is None else SuiteRows(args.suite)
     if "before_failure" in given:
         given["before_failure"] = _seconds(given["before_failure"])
     return BranchRows(BranchConfig(**given))
@@ -145,14 +175,20 @@ def _seconds(text: str) -> tuple[float, ...]:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     maps = tuple(part.strip() for part in args.map.split(",") if part.strip())
+    kind = row_kind(args)
+    suite = kind if isinstance(kind, SuiteRows) else None
+    densities = (f"{SUITE_ENV_VEHICLES}" if suite else args.vehicles) or DEFAULT_DENSITIES
+    episodes = args.episodes or (suite_cells(suite.suite).instances if suite
+                                 else DEFAULT_EPISODES)
     config = EvalConfig(
         maps=maps,
-        densities=tuple(parse_densities(args.vehicles)),
-        episodes=args.episodes,
+        densities=tuple(parse_densities(densities)),
+        episodes=episodes,
         seed=args.seed,
         max_steps=args.max_steps,
         lockstep=args.lockstep,
         traffic=args.traffic,
+        risk_ttc=args.risk_ttc,
     )
     if args.checkpoint:
         source = PolicySource.from_checkpoint(Path(args.checkpoint), args.label, args.overrides)
@@ -163,18 +199,18 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         source = PolicySource.from_world_policy(args.policy, args.label)
     if source.world_policy is None:
         worker_device(args.device, args.address)  # one line before any run or actor starts
-    kind = branch_kind(args)
     out = Path(args.out)
     existing = existing_mode(args)
     check_out(out, existing, eval_plan(source, config, kind))  # before any run or episode starts
-    bar = None if args.no_progress else _bar(len(maps) * len(config.densities) * args.episodes)
+    bar = None if args.no_progress else _bar(sum(len(g) for g in kind.groups(config)))
 
-    params = {"eval.maps": ",".join(maps), "eval.densities": args.vehicles,
-              "eval.episodes": args.episodes, "eval.seed": args.seed,
+    params = {"eval.maps": ",".join(maps), "eval.densities": densities,
+              "eval.episodes": episodes, "eval.seed": args.seed,
               "eval.max_steps": args.max_steps, "eval.workers": args.workers,
               "eval.lockstep": args.lockstep, "eval.traffic": args.traffic,
+              "eval.risk_ttc": args.risk_ttc,
               **{f"eval.{key}": value for key, value in kind.plan().items()}}
-    tags = {"method": source.label, "map": ",".join(maps), "density": args.vehicles,
+    tags = {"method": source.label, "map": ",".join(maps), "density": densities,
             "rows": kind.name,
             **{k: v for k, v in source.meta.items() if k != "checkpoint"},
             "checkpoint": source.meta.get("checkpoint")}
@@ -208,15 +244,16 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         if bar is not None:
             bar.close()
     lines = [
-        f"{entry['method']} {entry['map']} {entry['vehicles']} vehicles: "
-        f"SR {entry['success']['mean']:.0%} "
+        f"{entry['method']} {entry['map']} "
+        + (f"{entry['family']}: pass" if suite else f"{entry['vehicles']} vehicles: SR")
+        + f" {entry['success']['mean']:.0%} "
         f"[{entry['success']['ci_low']:.0%}, {entry['success']['ci_high']:.0%}], "
         f"reward {entry['return']['mean']:.1f}, distance {entry['distance']['mean']:.0f} m, "
         f"collision {entry['collision']['mean']:.0%}, off-road {entry['offroad']['mean']:.0%}"
         for entry in result.summary
     ]
     ran, kept = result.rows.height - result.kept, f" ({result.kept} kept)" if result.kept else ""
-    what = "branch points" if args.branches else "episodes"
+    what = {"branches": "branch points", "suite": "instances"}.get(kind.name, "episodes")
     lines.append(
         f"{result.rows.height} {what}{kept}: {ran} run in {result.seconds:.1f} s "
         f"({result.episodes_per_minute:.1f}/min); results in {args.out}"

@@ -24,6 +24,9 @@ def register(commands: Any, bench: Any) -> None:
     report.add_argument("--experiment", help="build from the evaluate runs of this MLflow "
                         "experiment instead (their logged evaluation artifacts)")
     report.add_argument("--tracking-uri", help="MLflow store for --experiment")
+    report.add_argument("--rows", default="episodes", choices=ROW_KINDS,
+                        help="with --experiment: which evaluate runs (random episodes, branch "
+                        "points or a scenario suite's instances; they are reported apart)")
     report.add_argument("--out", required=True)
     report.add_argument("--runs", nargs="*", default=[], help="training run dirs (curves)")
     report.add_argument("--panel-vehicles", type=int, default=60,
@@ -50,7 +53,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     results = [Path(p) for p in args.results]
     if args.experiment:
         results += download_evaluations(resolve_tracking_uri(args.tracking_uri),
-                                        args.experiment, out / "mlflow-results")
+                                        args.experiment, out / "mlflow-results", args.rows)
     if not results:
         raise ValueError("report: give evaluation directories or --experiment NAME")
     detect = detect_targets(args)
@@ -79,8 +82,14 @@ def detect_targets(args: argparse.Namespace) -> dict[str, float]:
     return targets
 
 
-def download_evaluations(uri: str, experiment: str, target: Path) -> list[Path]:
-    """Every FINISHED evaluate run's `evaluation/` artifacts, one directory per run."""
+ROW_KINDS = ("episodes", "branches", "suite")
+"""The evaluate runs' `rows` tags (a run logged before the tag existed holds episodes)."""
+
+
+def download_evaluations(uri: str, experiment: str, target: Path, rows: str = "episodes"
+                         ) -> list[Path]:
+    """Every FINISHED evaluate run's `evaluation/` artifacts whose rows are `rows`, one
+    directory per run."""
     from mlflow import MlflowClient
 
     client = MlflowClient(tracking_uri=uri)
@@ -91,10 +100,11 @@ def download_evaluations(uri: str, experiment: str, target: Path) -> list[Path]:
         [found.experiment_id],
         filter_string="tags.kind = 'evaluate' and attributes.status = 'FINISHED'",
     )
-    if not runs:
-        raise ValueError(f"--experiment {experiment!r}: no finished evaluate runs")
+    chosen = [run for run in runs if run.data.tags.get("rows", "episodes") == rows]
+    if not chosen:
+        raise ValueError(f"--experiment {experiment!r}: no finished evaluate runs of {rows}")
     out = []
-    for run in runs:
+    for run in chosen:
         local = target / run.info.run_id
         local.mkdir(parents=True, exist_ok=True)
         client.download_artifacts(run.info.run_id, "evaluation", str(local))

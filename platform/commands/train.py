@@ -20,6 +20,7 @@ from didrive.algorithms.registry import ALGORITHM_NAMES, COMPILABLE, make_config
 from didrive.platform.commands import add_existing_arguments, device_help, existing_mode
 from didrive.platform.tracking import add_tracking_arguments, tracking_from_args
 from didrive.platform.train import RETURN_RANGE, TrainConfig, train_tracked
+from didrive.platform.world.scenarios import SUITES
 
 
 def register(commands: Any, bench: Any) -> None:
@@ -33,9 +34,10 @@ def register(commands: Any, bench: Any) -> None:
     train.add_argument("--data", help="dataset directory (manifest.json) or one .h5 shard")
     train.add_argument("--out", help="run directory (config.yaml, metrics.jsonl, checkpoints)")
     train.add_argument("--config", help="YAML file with algorithm settings")
-    choices = {"precision": PRECISIONS, "optimizer": tuple(OPTIMIZERS)}
+    choices = {"precision": PRECISIONS, "optimizer": tuple(OPTIMIZERS),
+               "eval_suite": tuple(SUITES)}
     add_train_config_arguments(train, train_flags(), choices=choices,
-                               types={"reward_scale": reward_scale_arg})
+                               types={"reward_scale": reward_scale_arg, "eval_suite": str})
     add_existing_arguments(train, "continue the run in --out from its latest step checkpoint "
                            "(the same command otherwise; the result equals an uninterrupted "
                            "run)", "run")
@@ -137,6 +139,9 @@ def train_flags() -> dict[str, str | None]:
         "eval_vehicles": None,
         "eval_max_steps": None,
         "eval_seed": None,
+        "eval_suite": "also score a scenario suite's instances at every evaluation (suite/* "
+                      "curves: the pass rate and its standard error)",
+        "eval_suite_instances": "instances per family and map of --eval-suite",
         "eval_loss_every": "held-out (validation) losses every N updates, heldout/* (0: never)",
         "eval_loss_samples": "validation transitions of the held-out losses",
     }

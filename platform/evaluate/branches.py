@@ -32,7 +32,14 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from didrive.platform.evaluate.driver import episode_keys, planned_keys
+from didrive.platform.evaluate.driver import (
+    EvalConfig,
+    Group,
+    episode_keys,
+    every_env,
+    plan_groups,
+    planned_keys,
+)
 from didrive.platform.evaluate.episode import (
     EnvPool,
     EpisodeStats,
@@ -40,6 +47,7 @@ from didrive.platform.evaluate.episode import (
     EvalPlan,
     plan_episodes,
 )
+from didrive.platform.evaluate.metrics import GROUP
 from didrive.platform.world.config import WorldConfig
 from didrive.platform.world.env import DrivingEnv, WorldSnapshot
 from didrive.platform.world.policies import POLICIES, DrivingPolicy, make_policy
@@ -128,8 +136,8 @@ def _reference_run(env: DrivingEnv, reference: DrivingPolicy, episode: EvalEpiso
 
 
 def run_branched_episode(env: DrivingEnv, policy: DrivingPolicy, episode: EvalEpisode,
-                         config: BranchConfig, max_steps: int, method: str
-                         ) -> list[dict[str, Any]]:
+                         config: BranchConfig, max_steps: int, method: str,
+                         risk_ttc: str = "front") -> list[dict[str, Any]]:
     """One episode's branch rows: the reference finds the points, `policy` drives from each.
 
     `env` must allow `max_steps + config.horizon` steps (a late branch drives its full
@@ -150,7 +158,8 @@ def run_branched_episode(env: DrivingEnv, policy: DrivingPolicy, episode: EvalEp
         start = {"reference_steps": length, "reference_failed": failed,
                  "start_progress": float(env.progress),
                  "start_observation_sha256": observation_digest(env.last_observation)}
-        rows.append({**_drive_branch(env, policy, episode, point, config, method), **start})
+        rows.append({**_drive_branch(env, policy, episode, point, config, method, risk_ttc),
+                     **start})
     return rows
 
 
@@ -162,8 +171,9 @@ def observation_digest(observation: np.ndarray) -> str:
 
 
 def _drive_branch(env: DrivingEnv, policy: DrivingPolicy, episode: EvalEpisode,
-                  point: BranchPoint, config: BranchConfig, method: str) -> dict[str, Any]:
-    stats = EpisodeStats(episode, env.world.reward.v_des)
+                  point: BranchPoint, config: BranchConfig, method: str, risk_ttc: str
+                  ) -> dict[str, Any]:
+    stats = EpisodeStats(episode, env.world.reward.v_des, env.world.dt, risk_ttc)
     start_progress = env.progress
     observation = env.last_observation
     policy.reset(env, int(np.random.SeedSequence([episode.seed, point.step]).generate_state(1)[0]))
@@ -192,6 +202,13 @@ class BranchRows:
 
     config: BranchConfig
     name: str = "branches"
+    summary_by: tuple[str, ...] = GROUP
+
+    def groups(self, config: EvalConfig) -> list[Group]:
+        return plan_groups(config)
+
+    def envs(self, config: EvalConfig) -> tuple[tuple[str, int], ...]:
+        return every_env(config)
 
     def plan(self) -> dict[str, Any]:
         return {f"branches.{key}": value for key, value in asdict(self.config).items()}
@@ -211,10 +228,11 @@ class BranchRows:
         return min(config.lockstep, config.episodes) * per_episode
 
     def run(self, pool: EnvPool, policy: DrivingPolicy, group: tuple[EvalEpisode, ...],
-            method: str, max_steps: int) -> list[dict[str, Any]]:
+            method: str, config: EvalConfig) -> list[dict[str, Any]]:
         return [row for episode in group
                 for row in run_branched_episode(pool.get(episode.map, episode.vehicles), policy,
-                                                episode, self.config, max_steps, method)]
+                                                episode, self.config, config.max_steps, method,
+                                                config.risk_ttc)]
 
     def complete(self, rows: list[dict[str, Any]], group: tuple[EvalEpisode, ...],
                  max_steps: int) -> bool:
@@ -250,11 +268,11 @@ class BranchRows:
                 == [(p.step, p.kind) for p in points])
 
 
-def evaluate_branches_in_process(policy: DrivingPolicy, label: str, plan: EvalPlan,
+def evaluate_branches_in_process(policy: DrivingPolicy, label: str, plan: EvalConfig,
                                  config: BranchConfig) -> pl.DataFrame:
     """Every planned episode's branch rows for one policy, in this process (the Ray
     evaluation's rows, `didrive evaluate --branches`)."""
     kind = BranchRows(config)
     pool = EnvPool(plan.max_steps + kind.extra_steps(), plan.traffic)
     episodes = tuple(plan_episodes(plan.seed, plan.maps, plan.densities, plan.episodes))
-    return pl.DataFrame(kind.run(pool, policy, episodes, label, plan.max_steps))
+    return pl.DataFrame(kind.run(pool, policy, episodes, label, plan))

@@ -14,9 +14,10 @@ atomically, beside the plan they belong to), so a killed evaluation loses only t
 flight: `existing="resume"` checks the plan, reruns only the missing groups and writes
 `episodes.parquet` + `summary.json` exactly as an unbroken run would.
 
-What a group's rows are is its `RowKind`: `EPISODES` (one row per planned episode, the default)
-or branched evaluation's `branches.BranchRows` (one row per branch point of each episode). The
-driver, the out folder, resume and the summary are the same for every kind.
+What a group's rows are is its `RowKind`: `EPISODES` (one row per planned episode, the default),
+branched evaluation's `branches.BranchRows` (one row per branch point of each episode) or a
+scenario suite's `suite.SuiteRows` (one row per staged instance). The driver, the out folder,
+resume and the summary are the same for every kind.
 """
 
 from __future__ import annotations
@@ -52,10 +53,12 @@ from didrive.platform.evaluate.episode import (
     run_group,
     warm_up,
 )
-from didrive.platform.evaluate.metrics import summarize
+from didrive.platform.evaluate.metrics import GROUP, summarize
+from didrive.platform.evaluate.risk import RISK_TTCS
 from didrive.platform.faults import planned
 from didrive.platform.provenance import git_revision, package_versions
 from didrive.platform.raycluster import gpu_share, init_ray, worker_device
+from didrive.platform.runfolder import RunFolderError, check_same_plan, claim
 from didrive.platform.world.config import MAP_NAMES, TRAFFIC_MODELS
 from didrive.platform.world.env import DrivingEnv
 from didrive.platform.world.policies import POLICIES, DrivingPolicy, make_policy
@@ -69,7 +72,6 @@ MAX_TASK_RETRIES = 2
 MAX_GROUP_ATTEMPTS = 3
 """Submissions of one episode group (each after its actor died or hung, to a fresh actor)
 before it is reported failed."""
-EXISTING_MODES = ("refuse", "resume", "overwrite")
 TIMEOUT_FLOOR_S = 120.0
 """Part of every group timeout (a compile when a lockstep group shrinks, Ray's restart of an
 actor that died mid-group), and the least time an actor may take to start (imports, weights,
@@ -87,8 +89,8 @@ class EvaluateError(RuntimeError):
     """An evaluation that cannot complete (an episode that raises, an actor that keeps dying)."""
 
 
-class EvalDirError(ValueError):
-    """An output directory this evaluation may not write into or resume, named in one line."""
+EvalDirError = RunFolderError
+"""An output directory this evaluation may not write into or resume (runfolder.py)."""
 
 
 def _first_line(error: BaseException) -> str:
@@ -113,6 +115,10 @@ class EvalConfig:
     Rows depend on the grouping, so it is part of the evaluation config like the seed."""
     traffic: str = "v2"
     """The world's background traffic model (WorldConfig.traffic; v1 reproduces the v1 study)."""
+    risk_ttc: str = "front"
+    """The TTC of the rows' high-risk metrics (risk.RISK_TTCS: the paper's front-vehicle TTC,
+    or the conflict TTC that sees crossing and merging traffic); the rows carry both TTCs'
+    near-collision and warning shares whichever it is."""
 
     def __post_init__(self) -> None:
         unknown = [m for m in self.maps if m not in MAP_NAMES]
@@ -126,6 +132,8 @@ class EvalConfig:
             raise ValueError(f"--max-steps: must be >= 1, got {self.max_steps}")
         if self.lockstep < 1:
             raise ValueError(f"--lockstep: must be >= 1, got {self.lockstep}")
+        if self.risk_ttc not in RISK_TTCS:
+            raise ValueError(f"--risk-ttc: one of {list(RISK_TTCS)}, got {self.risk_ttc!r}")
         if self.traffic not in TRAFFIC_MODELS:
             raise ValueError(f"--traffic: unknown model {self.traffic!r}; choose from "
                              f"{list(TRAFFIC_MODELS)}")
@@ -136,13 +144,27 @@ Rows = list[dict[str, Any]]
 
 
 class RowKind(Protocol):
-    """What one work group's rows are: how an actor makes them, what a kept group file must
-    hold, what the stored plan records. A new kind (scenario-suite instances) is one more class
-    with these members; the driver, resume and the out folder need no change."""
+    """What one work group's rows are: which groups there are, how an actor makes their rows,
+    what a kept group file must hold, what the stored plan records. A new kind is one more
+    class with these members; the driver, resume and the out folder need no change."""
 
     @property
     def name(self) -> str:
-        """'episodes', 'branches', ...: the summary's `rows`."""
+        """'episodes', 'branches', 'suite': the summary's `rows`."""
+        ...
+
+    @property
+    def summary_by(self) -> tuple[str, ...]:
+        """The row columns the summary groups by (metrics.summarize)."""
+        ...
+
+    def groups(self, config: EvalConfig) -> list[Group]:
+        """The evaluation's work groups, in plan order (each group's items have distinct
+        `group_name`s)."""
+        ...
+
+    def envs(self, config: EvalConfig) -> tuple[tuple[str, int], ...]:
+        """The (map, vehicles) environments an actor builds before timing starts."""
         ...
 
     def plan(self) -> dict[str, Any]:
@@ -163,7 +185,7 @@ class RowKind(Protocol):
         ...
 
     def run(self, pool: EnvPool, policy: DrivingPolicy, group: Group, method: str,
-            max_steps: int) -> Rows:
+            config: EvalConfig) -> Rows:
         """The group's rows, driven in this process."""
         ...
 
@@ -185,6 +207,13 @@ class EpisodeRows:
     """One row per planned episode: a learned policy drives a group in lockstep."""
 
     name: str = "episodes"
+    summary_by: tuple[str, ...] = GROUP
+
+    def groups(self, config: EvalConfig) -> list[Group]:
+        return plan_groups(config)
+
+    def envs(self, config: EvalConfig) -> tuple[tuple[str, int], ...]:
+        return every_env(config)
 
     def plan(self) -> dict[str, Any]:
         return {}
@@ -199,9 +228,8 @@ class EpisodeRows:
         return config.max_steps * self.slots(config)
 
     def run(self, pool: EnvPool, policy: DrivingPolicy, group: Group, method: str,
-            max_steps: int) -> Rows:
-        del max_steps  # the pool's
-        return run_group(pool, policy, group, method)
+            config: EvalConfig) -> Rows:
+        return run_group(pool, policy, group, method, config.risk_ttc)
 
     def complete(self, rows: Rows, group: Group, max_steps: int) -> bool:
         del max_steps
@@ -324,20 +352,19 @@ class _FaultyPolicy:
 class EvalWorker:
     """Runs evaluation episode groups in one process (the Ray actor class, usable without Ray)."""
 
-    def __init__(self, source: PolicySource, max_steps: int, device: str = "cpu",
-                 traffic: str = "v2", kind: RowKind = EPISODES) -> None:
+    def __init__(self, source: PolicySource, config: EvalConfig, device: str = "cpu",
+                 kind: RowKind = EPISODES) -> None:
         torch.set_num_threads(1)
-        self.source, self.kind, self.max_steps = source, kind, max_steps
+        self.source, self.kind, self.config = source, kind, config
         self.policy = source.build(device)
-        self.pool = EnvPool(max_steps + kind.extra_steps(), traffic)
+        self.pool = EnvPool(config.max_steps + kind.extra_steps(), config.traffic)
 
     def run(self, group: Sequence[EvalEpisode], fault: EvalFault | None = None
             ) -> list[dict[str, Any]]:
         policy: Any = self.policy
         if fault is not None and any(e.episode_id == fault.episode_id for e in group):
             policy = _FaultyPolicy(self.policy, fault)
-        rows = self.kind.run(self.pool, policy, tuple(group), self.source.label,
-                             self.max_steps)
+        rows = self.kind.run(self.pool, policy, tuple(group), self.source.label, self.config)
         for row in rows:
             row["pid"] = os.getpid()
         return rows
@@ -345,13 +372,13 @@ class EvalWorker:
     def pid(self) -> int:
         return os.getpid()
 
-    def warm_up(self, maps: Sequence[str], densities: Sequence[int], slots: int) -> int:
-        """Build every environment this actor may need and compile a compiled policy for
-        groups of `slots` (so timing starts with ready actors)."""
-        for map_name in maps:
-            for vehicles in densities:
-                for slot in range(slots):
-                    self.pool.get(map_name, vehicles, slot)
+    def warm_up(self, envs: Sequence[tuple[str, int]], slots: int) -> int:
+        """Build every (map, vehicles) environment this actor may need, `slots` of each, and
+        compile a compiled policy for groups of `slots` (so timing starts with ready
+        actors)."""
+        for map_name, vehicles in envs:
+            for slot in range(slots):
+                self.pool.get(map_name, vehicles, slot)
         warm_up(self.policy, slots)
         return os.getpid()
 
@@ -397,6 +424,11 @@ def plan_groups(config: EvalPlan) -> list[Group]:
         config.lockstep)
 
 
+def every_env(config: EvalPlan) -> tuple[tuple[str, int], ...]:
+    """Every (map, density) of the plan."""
+    return tuple((m, v) for m in config.maps for v in config.densities)
+
+
 def evaluate(
     source: PolicySource,
     config: EvalConfig,
@@ -432,7 +464,7 @@ def evaluate(
     if not timeout > 0:
         raise ValueError(f"--group-timeout: must be > 0, got {group_timeout!r}")
     plan = eval_plan(source, config, kind)
-    groups = plan_groups(config)
+    groups = kind.groups(config)
     done: dict[str, Rows] = {}
     if out is not None:
         out = Path(out)
@@ -472,15 +504,19 @@ def eval_plan(source: PolicySource, config: EvalConfig, kind: RowKind = EPISODES
               ) -> dict[str, Any]:
     """What a resume must continue, flat: the policy (the checkpoint's bytes by sha256, or the
     world policy), its label, acting overrides and ablation row, every EvalConfig field, and
-    the row kind's settings (`RowKind.plan`)."""
+    the row kind's settings (`RowKind.plan`). `risk_ttc` is left out at its default, so that
+    evaluations recorded before it existed still resume and still count as finished."""
     checkpoint = source.checkpoint
+    settings = json.loads(json.dumps(asdict(config)))
+    if settings["risk_ttc"] == EvalConfig.risk_ttc:
+        del settings["risk_ttc"]
     return {
         "method": source.label,
         "checkpoint_sha256": None if checkpoint is None else hashlib.sha256(checkpoint).hexdigest(),
         "world_policy": source.world_policy,
         "overrides": list(source.overrides),
         "ablation_row": source.meta.get("ablation_row"),
-        **json.loads(json.dumps(asdict(config))),
+        **settings,
         **json.loads(json.dumps(kind.plan())),
     }
 
@@ -513,27 +549,18 @@ def _stored_plan(out: Path) -> tuple[str, dict[str, Any] | None] | None:
 
 def check_out(out: Path, existing: str, plan: dict[str, Any]) -> str:
     """What `out` holds for this evaluation: "empty", "partial" or "finished"; EvalDirError if
-    `existing` forbids going on (one line: the file, or the first plan field that differs)."""
-    if existing not in EXISTING_MODES:
-        raise ValueError(f"existing: one of {', '.join(EXISTING_MODES)}, got {existing!r}")
-    if out.exists() and not out.is_dir():
-        raise EvalDirError(f"--out: {out} is a file, not a directory")
+    `existing` forbids going on (runfolder.claim: one line, the file or the plan fields that
+    differ)."""
     stored = _stored_plan(out) if out.is_dir() else None
-    if stored is None or existing == "overwrite":
+    decision = claim(out, existing, None if stored is None else stored[0], "evaluate",
+                     "an evaluation")
+    if stored is None or decision == "overwrite":
         return "empty"
     name, recorded = stored
-    if existing == "refuse":
-        raise EvalDirError(f"evaluate: {out} already holds an evaluation ({name}); pass --resume "
-                           "to finish it or --overwrite to start over")
     if recorded is None:
         raise EvalDirError(f"--resume: {out / name} records no readable evaluation plan; start "
                            "over with --overwrite")
-    for key in sorted(set(recorded) | set(plan)):
-        if recorded.get(key) != plan.get(key):
-            raise EvalDirError(f"--resume: {out} holds an evaluation with {key} = "
-                               f"{recorded.get(key, '(unset)')!r}, this one has "
-                               f"{plan.get(key, '(unset)')!r}; resume with the same settings, "
-                               "or start over with --overwrite")
+    check_same_plan(out, "an evaluation", recorded, plan)
     return "finished" if name == SUMMARY_NAME else "partial"
 
 
@@ -673,8 +700,8 @@ class _Driver:
         config = self.config
         share = gpu_share(self.device, self.workers)
         actor: Any = EvaluatorActor.options(num_gpus=share).remote(
-            self.source_ref, config.max_steps, self.device, config.traffic, self.kind)
-        ref = actor.warm_up.remote(config.maps, config.densities, self.kind.slots(config))
+            self.source_ref, config, self.device, self.kind)
+        ref = actor.warm_up.remote(self.kind.envs(config), self.kind.slots(config))
         self.starting[ref] = (actor, time.perf_counter() + self.start_timeout)
 
     def fill(self) -> None:
@@ -763,7 +790,7 @@ def finish(
         pl.lit(source.meta.get("ablation_row"), dtype=pl.String).alias("ablation_row"),
         pl.lit(source.meta.get("train_seed"), dtype=pl.Int64).alias("train_seed"),
     )
-    summary = summarize(frame, seed=config.seed)
+    summary = summarize(frame, by=kind.summary_by, seed=config.seed)
     result = EvalResult(frame, summary, seconds, failures, out, kept)
     if out is not None:
         out = Path(out)

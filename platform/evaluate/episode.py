@@ -32,16 +32,19 @@ from didrive.platform.world.collisions import IMPACT_KEYS
 from didrive.platform.world.config import MAP_NAMES, WorldConfig
 from didrive.platform.world.env import DrivingEnv
 from didrive.platform.world.policies import DrivingPolicy
+from didrive.platform.world.scenarios import ScenarioSpec, judge
 
 
 @dataclass(frozen=True)
 class EvalEpisode:
-    """One planned evaluation episode."""
+    """One planned evaluation episode: a random scene drawn from `seed`, or a staged scenario
+    instance (`scenario`, evaluate/suite.py; its `seed` is the spec's)."""
 
     map: str
     vehicles: int
     episode_id: int
     seed: int
+    scenario: ScenarioSpec | None = None
 
 
 def eval_episode_seed(eval_seed: int, map_name: str, vehicles: int, episode_id: int) -> int:
@@ -253,7 +256,20 @@ class EpisodeStats:
             "episode_seconds": seconds,
             "sim_seconds": self.sim_seconds,
             "lockstep_group": group,
+            **({} if self.episode.scenario is None
+               else staged_columns(self.episode.scenario, info, self.steps, self.dt)),
         }
+
+
+def staged_columns(spec: ScenarioSpec, info: dict[str, Any], steps: int, dt: float
+                   ) -> dict[str, Any]:
+    """A staged instance's columns: which instance, and its verdict under the suite's pass rule
+    (scenarios.judge), `success` being its pass (no collision, no off-road, the conflict
+    cleared) rather than the random episode's "ran to the horizon"."""
+    verdict = judge(str(info["end_cause"]), bool(info["scenario_cleared"]), steps, dt)
+    return {"family": spec.family, "instance": spec.instance, "background": spec.background,
+            "horizon": spec.horizon, "success": verdict.passed, "cleared": verdict.cleared,
+            "time_to_failure": verdict.time_to_failure}
 
 
 def _check_env(env: DrivingEnv, episode: EvalEpisode) -> None:
@@ -262,14 +278,23 @@ def _check_env(env: DrivingEnv, episode: EvalEpisode) -> None:
                          f"{episode.map}/{episode.vehicles}")
 
 
+def start(env: DrivingEnv, episode: EvalEpisode) -> tuple[np.ndarray, dict[str, Any]]:
+    """Reset `env` to the episode's first state: its seed's random scene, or its staged
+    scenario."""
+    if episode.scenario is None:
+        return env.reset(seed=episode.seed)
+    return env.reset(options={"scenario": episode.scenario})
+
+
 def run_eval_episode(
     env: DrivingEnv, policy: DrivingPolicy, episode: EvalEpisode, method: str,
     risk_ttc: str = "front",
 ) -> dict[str, Any]:
-    """Drive one episode to its end; returns the metrics row (plain values, Parquet-ready)."""
+    """Drive one episode to its end; returns the metrics row (plain values, Parquet-ready).
+    A staged episode (`episode.scenario`) starts from its spec and ends at its horizon."""
     _check_env(env, episode)
     stats = EpisodeStats(episode, env.world.reward.v_des, env.world.dt, risk_ttc)
-    observation, info = env.reset(seed=episode.seed)
+    observation, info = start(env, episode)
     policy.reset(env, episode.seed)
     diagnose = getattr(policy, "diagnose", None)
     terminated = truncated = False
@@ -304,7 +329,7 @@ def run_eval_lockstep(
         _check_env(env, episode)
     stats = [EpisodeStats(e, env.world.reward.v_des, env.world.dt, risk_ttc)
              for env, e in zip(envs, episodes, strict=True)]
-    observations = [env.reset(seed=e.seed)[0] for env, e in zip(envs, episodes, strict=True)]
+    observations = [start(env, e)[0] for env, e in zip(envs, episodes, strict=True)]
     policy.reset(envs[0], episodes[0].seed)
     running = list(range(len(envs)))
     started = time.perf_counter()

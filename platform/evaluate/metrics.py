@@ -383,7 +383,8 @@ def paired_difference(
     keys = [*PAIR_KEYS, SEED_KEY] if seeded else list(PAIR_KEYS)
     if all(BRANCH_KEY in frame.columns for frame in (rows, reference)):
         keys.append(BRANCH_KEY)  # branch rows: one per point of an episode
-    left = rows.select([*keys, *metrics])
+    grouping = [k for k in by if k not in keys]  # e.g. a suite's family: the same on both sides
+    left = rows.select([*keys, *grouping, *metrics])
     right = reference.select([*keys, *metrics])
     joined = left.join(right, on=keys, how="inner", suffix="_reference")
     if joined.height == 0:

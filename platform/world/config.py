@@ -11,6 +11,9 @@ TRAFFIC_MODELS: tuple[str, ...] = ("v1", "v2")
 """Background traffic: v2 brakes for the ego behind an overlapping background vehicle;
 v1 is the world of the v1 study (docs/results/study), where such a ghost hid the ego from the
 follower (see traffic.TownVehicle.neighbours). v1 exists only to reproduce that study."""
+MAX_BACKGROUND_SPEED = 15.0
+"""Highest background target speed a world may ask for [m/s] (3x the ego's desired 5 m/s; the
+town roads' curves are not driven faster)."""
 
 
 @dataclass(frozen=True)
@@ -52,6 +55,11 @@ class WorldConfig:
     """Simulation steps per second [Hz]; an integer multiple of policy_frequency."""
     traffic: str = "v2"
     """Background traffic model (TRAFFIC_MODELS); v1 only reproduces the v1 study."""
+    background_speeds: tuple[float, float] | None = None
+    """Range [m/s] the background vehicles' target speeds are drawn from, uniformly, in a random
+    scene (None: traffic.TownVehicle.TARGET_SPEED_RANGE, 4-6.5 m/s, traffic at about the ego's
+    own pace, as every dataset before 2026-12-24 had). A wider range gives closing and slow
+    traffic, the risky transitions a heavy-tailed dataset needs."""
     fast: bool = True
     """Use the indexed road and vectorised sensors (bit-identical to the stock simulator)."""
     lidar_range: float = 50.0
@@ -72,7 +80,12 @@ class WorldConfig:
         return 1.0 / self.policy_frequency
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The fields; `background_speeds` only where set, so that a world of before it existed
+        records (and fingerprints) as it did."""
+        values = asdict(self)
+        if values["background_speeds"] is None:
+            del values["background_speeds"]
+        return values
 
     @classmethod
     def from_dict(cls, values: dict) -> WorldConfig:
@@ -80,6 +93,8 @@ class WorldConfig:
         unknown = set(values) - set(cls.__dataclass_fields__)
         if unknown:
             raise ValueError(f"WorldConfig: unknown field(s) {sorted(unknown)}")
+        if values.get("background_speeds") is not None:
+            values["background_speeds"] = tuple(values["background_speeds"])
         reward = values.pop("reward", None)
         if isinstance(reward, dict):
             values["reward"] = RewardConfig(**reward)
@@ -108,6 +123,12 @@ def validate_world_config(config: WorldConfig) -> None:
     _require(config.vehicles > 0, "vehicles", f"must be > 0, got {config.vehicles}")
     _require(config.vehicles <= 120, "vehicles", f"at most 120 fit the maps, got {config.vehicles}")
     _require(config.max_steps > 0, "max_steps", f"must be > 0, got {config.max_steps}")
+    speeds = config.background_speeds
+    if speeds is not None:
+        _require(len(speeds) == 2 and all(math.isfinite(v) for v in speeds)
+                 and 0 < speeds[0] <= speeds[1] <= MAX_BACKGROUND_SPEED, "background_speeds",
+                 f"a range LOW,HIGH with 0 < LOW <= HIGH <= {MAX_BACKGROUND_SPEED:g} m/s, got "
+                 f"{speeds!r}")
     _require(config.policy_frequency > 0, "policy_frequency", "must be > 0")
     _require(
         config.simulation_frequency >= config.policy_frequency

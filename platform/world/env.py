@@ -292,6 +292,7 @@ class DrivingEnv(AbstractEnv):
             self.np_random,
             keep_clear=[(self.ego.position.copy(), EGO_CLEARANCE)],
             vehicle_cls=traffic.VEHICLE_CLASSES[self.world.traffic],
+            target_speeds=self.world.background_speeds or traffic.TownVehicle.TARGET_SPEED_RANGE,
         )
 
     def _stage(self, spec: scenarios.ScenarioSpec) -> None:
