@@ -289,6 +289,10 @@ class AgentBase:
     compilable: bool = False
     """Whether `update` trains through `self.optimise`, so that `set_compile(True)` can make
     each of its steps one compiled graph."""
+    diagnostics: tuple[str, ...] = ()
+    """Names of the per-state scalars its `diagnose(observations)` returns besides the risk
+    gate and modality weights: the evaluator averages each into a row column of that name and
+    summarises it (DiDrive: whether 3DICE steers). None for an algorithm without `diagnose`."""
 
     def __init__(self, config: Any, spec: Spec, seed: int = 0) -> None:
         self.config = config

@@ -348,6 +348,7 @@ class DiDrive(AgentBase):
     name = "didrive"
     compilable = True
     data_parallel = True
+    diagnostics = STEERING
 
     def __init__(self, config: Config, spec: Spec, seed: int = 0) -> None:
         super().__init__(config, spec, seed)

@@ -41,6 +41,12 @@ def algorithm_module(name: str) -> ModuleType:
         raise ValueError(missing) from None
 
 
+def declared_diagnostics(name: str) -> tuple[str, ...]:
+    """The per-state diagnostics an algorithm's `diagnose` returns (`ALGORITHM.diagnostics`),
+    which the evaluator averages into rows and summaries."""
+    return tuple(algorithm_module(name).ALGORITHM.diagnostics)
+
+
 def config_class(name: str) -> type:
     return algorithm_module(name).Config  # type: ignore[no-any-return]
 

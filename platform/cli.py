@@ -155,6 +155,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "bench_throughput",
     "bench_allocator",
     "bench_suite",
+    "bench_flow",
 )
 """Modules of didrive.platform.commands whose register(commands, bench) adds subcommands."""
 

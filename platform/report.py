@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from didrive.algorithms.registry import ALGORITHM_NAMES, declared_diagnostics
 from didrive.platform.ablation import FULL_MODEL, ROWS, row_of
 from didrive.platform.evaluate.driver import EPISODES_NAME, SUMMARY_NAME
 from didrive.platform.evaluate.metrics import (
@@ -608,8 +609,11 @@ def write_aggregates(rows: pl.DataFrame, out: Path) -> Path:
     from didrive.platform.evaluate.metrics import across_seeds, summarize
 
     keyed = rows.with_columns(pl.col("table_key").alias("method"))
+    diagnostics = [name for algorithm in rows["algorithm"].drop_nulls().unique().sort()
+                   if algorithm in ALGORITHM_NAMES for name in declared_diagnostics(algorithm)]
     document: dict[str, object] = {
-        "over_episodes": summarize(with_whole_suite(keyed), by=("method", *cell_keys(rows)))}
+        "over_episodes": summarize(with_whole_suite(keyed), by=("method", *cell_keys(rows)),
+                                   diagnostics=diagnostics)}
     seeded = keyed.filter(pl.col("train_seed").is_not_null())
     several = seeded.group_by("method").agg(pl.col("train_seed").n_unique().alias("seeds"))
     methods = several.filter(pl.col("seeds") > 1)["method"].to_list()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import itertools
+import json
 import math
 
 import numpy as np
@@ -14,6 +15,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
+from didrive.platform.bench.flow import measure_flow
 from didrive.platform.world import maps, traffic
 from didrive.platform.world.config import MAP_NAMES
 
@@ -296,13 +298,24 @@ def test_routes_extend_and_stay_on_successor_roads() -> None:
 
 @pytest.mark.parametrize("map_name", MAP_NAMES)
 def test_dense_traffic_keeps_flowing(map_name: str) -> None:
-    stats = traffic.measure_flow(map_name, 60, steps=200, seed=1)
+    stats = measure_flow(map_name, 60, steps=200, seed=1)
     assert stats.final_count == 60
     assert stats.offroad == 0
     assert stats.mean_speed > 3.0
     assert stats.min_window_speed > 2.5
     assert stats.least_travelled > 200 * 0.1 * 1.0, "a vehicle sat still for most of the run"
     assert 4.0 < stats.within_100m < 20.0
+
+
+def test_bench_flow_prints_a_line_per_run_and_json(capsys: pytest.CaptureFixture[str]) -> None:
+    from didrive.platform.cli import main
+
+    assert main(["bench", "flow", "--map", "town05", "--vehicles", "10", "--steps", "20",
+                 "--fast", "--json"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith("town05 10 vehicles, 20 steps: mean speed")
+    (run,) = json.loads(lines[-1])["runs"]
+    assert run["final_count"] == 10 and run["steps"] == 20
 
 
 def test_overlapping_background_vehicles_do_not_deadlock() -> None:

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from didrive.algorithms.checkpoint import read_checkpoint
-from didrive.algorithms.didrive import STEERING
+from didrive.algorithms.registry import declared_diagnostics
 from didrive.platform.ablation import ROW_A_ACTING
 from didrive.platform.evaluate.driver import (
     EvalConfig,
@@ -132,7 +132,8 @@ def run_steering_bench(
              f"maps {','.join(maps)}, vehicles {','.join(map(str, vehicles))}, seed {seed}; "
              f"{report['machine']}, revision {report['git_revision']}"]
     for label, (result, seconds) in results.items():
-        summary = summarize(result.rows, by=("map", "vehicles"), seed=seed)
+        summary = summarize(result.rows, by=("map", "vehicles"), seed=seed,
+                            diagnostics=declared_diagnostics("didrive"))
         paired = (None if label == "A" else
                   paired_difference(result.rows, reference, seed=seed))
         report["variants"][label] = {"seconds": seconds, "episodes_kept": result.kept,
@@ -148,7 +149,8 @@ def run_steering_bench(
             if diff is not None:
                 line += (f"  | vs A: SR {_ci(diff['success'], 100)} pts, "
                          f"return {_ci(diff['return'], 1)}")
-            steering = [f"{name} {cell[name]['mean']:.3g}" for name in STEERING
+            steering = [f"{name} {cell[name]['mean']:.3g}"
+                        for name in declared_diagnostics("didrive")
                         if name in cell and cell[name]["n"]]
             if steering:
                 line += "  | " + ", ".join(steering)

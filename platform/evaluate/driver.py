@@ -40,6 +40,7 @@ from ray.exceptions import RayActorError, RayTaskError
 
 from didrive.algorithms.checkpoint import load_checkpoint, read_checkpoint
 from didrive.algorithms.devices import resolve_device
+from didrive.algorithms.registry import declared_diagnostics
 from didrive.data.atomic import atomic_path, write_json_atomic
 from didrive.data.shards import stale_temporaries
 from didrive.platform.ablation import row_of
@@ -286,6 +287,12 @@ class PolicySource:
             loaded = load_checkpoint(path, overrides=self.overrides)
         loaded.algorithm.to(resolve_device(device))
         return LearnedPolicy(loaded.algorithm, self.label)
+
+
+def source_diagnostics(source: PolicySource) -> tuple[str, ...]:
+    """The diagnostics a learned policy's algorithm declares (none for a world policy)."""
+    name = source.meta.get("algorithm")
+    return declared_diagnostics(name) if source.world_policy is None and name else ()
 
 
 def _train_facts(meta: dict[str, Any]) -> dict[str, Any]:
@@ -790,7 +797,8 @@ def finish(
         pl.lit(source.meta.get("ablation_row"), dtype=pl.String).alias("ablation_row"),
         pl.lit(source.meta.get("train_seed"), dtype=pl.Int64).alias("train_seed"),
     )
-    summary = summarize(frame, by=kind.summary_by, seed=config.seed)
+    summary = summarize(frame, by=kind.summary_by, seed=config.seed,
+                        diagnostics=source_diagnostics(source))
     result = EvalResult(frame, summary, seconds, failures, out, kept)
     if out is not None:
         out = Path(out)

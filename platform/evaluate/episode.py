@@ -20,7 +20,6 @@ import polars as pl
 import torch
 
 from didrive.algorithms.base import Algorithm
-from didrive.algorithms.didrive import STEERING
 from didrive.platform.evaluate.risk import (
     TTC_THRESHOLD,
     check_risk_ttc,
@@ -92,6 +91,8 @@ class LearnedPolicy:
         self.name = name or algorithm.name
         self.latencies: list[float] = []
         self._diagnose = getattr(algorithm, "diagnose", None)
+        self.diagnostics: tuple[str, ...] = tuple(getattr(algorithm, "diagnostics", ()))
+        """What `diagnose_many` returns per state beyond the risk gate and weights."""
 
     def reset(self, env: DrivingEnv, seed: int) -> None:
         del env
@@ -172,13 +173,15 @@ class EpisodeStats:
     gate_values: list[float] = field(default_factory=list)
     alignments: list[float] = field(default_factory=list)
     latencies: list[float] = field(default_factory=list)
-    steering: dict[str, list[float]] = field(
-        default_factory=lambda: {name: [] for name in STEERING})
-    """DiDrive's per-decision steering diagnostics (NaN where not probed)."""
+    diagnostic_names: tuple[str, ...] = ()
+    """The policy's own per-decision diagnostics (`Algorithm.diagnostics`; DiDrive's steering,
+    NaN where not probed), each averaged into a row column of its name."""
+    diagnostics: dict[str, list[float]] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         check_risk_ttc(self.risk_ttc)
+        self.diagnostics = {name: [] for name in self.diagnostic_names}
 
     def add(self, observation: np.ndarray, reward: float, info: dict[str, Any],
             diagnostics: dict[str, np.ndarray] | None) -> None:
@@ -195,7 +198,7 @@ class EpisodeStats:
         if diagnostics is not None:
             self.gate_values.append(float(diagnostics["risk_gate_activation"]))
             self.alignments.append(cosine(diagnostics["modality_risk_weights"], risk.r_true))
-            for name, values in self.steering.items():
+            for name, values in self.diagnostics.items():
                 if name in diagnostics:
                     values.append(float(diagnostics[name]))
         self.info = info
@@ -248,7 +251,7 @@ class EpisodeStats:
             "high_risk_throttle_mean": _mean(self.high_risk_throttle),
             "risk_gate_activation": _mean(self.gate_values),
             "risk_attention_alignment": _nanmean(self.alignments),
-            **{name: _nanmean(values) for name, values in self.steering.items()},
+            **{name: _nanmean(values) for name, values in self.diagnostics.items()},
             "latency_ms_mean": float(np.mean(latencies)),
             "latency_ms_median": float(np.median(latencies)),
             "latency_ms_p95": float(np.percentile(latencies, 95)),
@@ -293,7 +296,8 @@ def run_eval_episode(
     """Drive one episode to its end; returns the metrics row (plain values, Parquet-ready).
     A staged episode (`episode.scenario`) starts from its spec and ends at its horizon."""
     _check_env(env, episode)
-    stats = EpisodeStats(episode, env.world.reward.v_des, env.world.dt, risk_ttc)
+    stats = EpisodeStats(episode, env.world.reward.v_des, env.world.dt, risk_ttc,
+                         diagnostic_names=tuple(getattr(policy, "diagnostics", ())))
     observation, info = start(env, episode)
     policy.reset(env, episode.seed)
     diagnose = getattr(policy, "diagnose", None)
@@ -327,7 +331,9 @@ def run_eval_lockstep(
     """
     for env, episode in zip(envs, episodes, strict=True):
         _check_env(env, episode)
-    stats = [EpisodeStats(e, env.world.reward.v_des, env.world.dt, risk_ttc)
+    names = tuple(getattr(policy, "diagnostics", ()))
+    stats = [EpisodeStats(e, env.world.reward.v_des, env.world.dt, risk_ttc,
+                          diagnostic_names=names)
              for env, e in zip(envs, episodes, strict=True)]
     observations = [start(env, e)[0] for env, e in zip(envs, episodes, strict=True)]
     policy.reset(envs[0], episodes[0].seed)

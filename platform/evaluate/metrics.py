@@ -23,7 +23,6 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from didrive.algorithms.didrive import STEERING
 from didrive.data.schema import END_CAUSES, UNTYPED
 
 METRICS: tuple[str, ...] = (
@@ -42,14 +41,15 @@ METRICS: tuple[str, ...] = (
     "high_risk_throttle_mean",
     "risk_gate_activation",
     "risk_attention_alignment",
-    *STEERING,
     "latency_ms_median",
 )
 """Aggregated quantities; booleans become rates (success rate = mean of `success`). The
 `collision_warned_*` columns are NaN without a collision, and NaN is dropped everywhere
 (undefined for that episode), so their mean is the share of collisions that TTC warned of in
 the 3 s before them (evaluate/risk.py); `warning_lead_*`, NaN also without a warning, is how
-many seconds before the impact the warned ones were first warned of."""
+many seconds before the impact the warned ones were first warned of. An algorithm's own
+diagnostics (`Algorithm.diagnostics`, `registry.declared_diagnostics`) are summarised beside
+them where a caller names them (`summarize(..., diagnostics=)`)."""
 GROUP: tuple[str, ...] = ("method", "map", "vehicles")
 BOOTSTRAP_SAMPLES = 2000
 CONFIDENCE = 0.95
@@ -324,13 +324,15 @@ def canonical_order(rows: pl.DataFrame, by: Sequence[str]) -> pl.DataFrame:
     return rows.sort([*by, *identity], nulls_last=True, maintain_order=True)
 
 
-def summarize(rows: pl.DataFrame, by: Sequence[str] = GROUP, seed: int = 0) -> list[dict[str, Any]]:
-    """One summary per group: {group keys, episodes, <metric>: {mean, ci_low, ci_high, n}}."""
+def summarize(rows: pl.DataFrame, by: Sequence[str] = GROUP, seed: int = 0,
+              diagnostics: Sequence[str] = ()) -> list[dict[str, Any]]:
+    """One summary per group: {group keys, episodes, <metric>: {mean, ci_low, ci_high, n}}, for
+    METRICS and the named `diagnostics` columns the rows hold."""
     out = []
     for keys, group in canonical_order(rows, by).group_by(list(by), maintain_order=True):
         entry: dict[str, Any] = dict(zip(by, keys, strict=True))
         entry["episodes"] = group.height
-        for metric in METRICS:
+        for metric in dict.fromkeys((*METRICS, *diagnostics)):
             if metric in group.columns:
                 entry[metric] = _stats(group[metric].cast(pl.Float64).to_numpy(), seed)
         entry["return_iqm"] = iqm(group["return"].to_numpy())

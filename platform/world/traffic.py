@@ -17,7 +17,6 @@ import math
 import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from highway_env.road.lane import AbstractLane, CircularLane, StraightLane
@@ -665,14 +664,16 @@ CANDIDATE_STEP: float = 3.0
 
 
 @dataclass(frozen=True)
-class _Slots:
+class StartSlots:
+    """Candidate start positions every CANDIDATE_STEP metres along every lane of a network."""
+
     lanes: list[LaneIndex]
     s: np.ndarray
     positions: np.ndarray
     headings: np.ndarray
 
 
-def _slots(network: RoadNetwork) -> _Slots:
+def start_slots(network: RoadNetwork) -> StartSlots:
     lanes, longs, points, headings = [], [], [], []
     for index in maps.lane_index_list(network):
         lane = network.get_lane(index)
@@ -681,7 +682,7 @@ def _slots(network: RoadNetwork) -> _Slots:
             longs.append(float(s))
             points.append(lane.position(float(s), 0.0))
             headings.append(lane.heading_at(float(s)))
-    return _Slots(lanes, np.array(longs), np.array(points), np.array(headings))
+    return StartSlots(lanes, np.array(longs), np.array(points), np.array(headings))
 
 
 def _conflicts(point: np.ndarray, heading: float, points: np.ndarray, headings: np.ndarray) -> bool:
@@ -718,7 +719,7 @@ def populate_traffic(
     `np_random`'s state.
     """
     network = road.network
-    slots = _slots(network)
+    slots = start_slots(network)
     allowed = np.ones(len(slots.lanes), dtype=bool)
     for center, radius in keep_clear:
         allowed &= np.linalg.norm(slots.positions - np.asarray(center), axis=1) >= radius
@@ -758,99 +759,3 @@ def populate_traffic(
         vehicles.append(vehicle)
     road.vehicles.extend(vehicles)
     return vehicles
-
-
-# -- flow measurement ----------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class FlowStats:
-    """What a traffic-only run measured."""
-
-    map: str
-    vehicles: int
-    steps: int
-    mean_speed: float
-    """Mean speed over all vehicles and steps [m/s]."""
-    min_window_speed: float
-    """Lowest mean speed over any 100-step window [m/s]: a jam shows up here."""
-    stopped_fraction: float
-    """Share of vehicle-steps below 0.5 m/s."""
-    within_100m: float
-    """Mean number of vehicles within 100 m of a random point on the road."""
-    offroad: int
-    """Vehicle-steps off the road."""
-    least_travelled: float
-    """Shortest distance driven by any one vehicle [m]: a vehicle stuck for good shows up here."""
-    final_count: int
-
-
-def measure_flow(
-    map_name: str,
-    count: int,
-    steps: int = 1000,
-    seed: int = 0,
-    dt: float = 0.1,
-    road_cls: type[Road] = Road,
-    network_cls: type[RoadNetwork] = RoadNetwork,
-) -> FlowStats:
-    """Run background traffic alone (one act/step per step) and summarise the flow."""
-    rng = np.random.default_rng(seed)
-    network = maps.build_network(map_name, network_cls=network_cls)
-    road = road_cls(
-        network=network,
-        np_random=rng,
-        record_history=False,
-        neighbour_vehicles_connected_lanes=True,
-    )
-    vehicles = populate_traffic(road, count, rng)
-    slots = _slots(network)
-    speeds = np.zeros((steps, len(vehicles)))
-    nearby: list[int] = []
-    offroad = 0
-    for t in range(steps):
-        road.act()
-        road.step(dt)
-        speeds[t] = [v.speed for v in vehicles]
-        offroad += sum(not v.on_road for v in vehicles)
-        if t % 10 == 0:
-            point = slots.positions[maps._rand_index(rng, len(slots.lanes))]
-            nearby.append(sum(int(np.linalg.norm(v.position - point) < 100.0) for v in vehicles))
-    window = min(100, steps)
-    windows = [speeds[i : i + window].mean() for i in range(0, steps - window + 1, window)]
-    return FlowStats(
-        map=map_name,
-        vehicles=count,
-        steps=steps,
-        mean_speed=float(speeds.mean()),
-        min_window_speed=float(min(windows)),
-        stopped_fraction=float((speeds < 0.5).mean()),
-        within_100m=float(np.mean(nearby)),
-        offroad=int(offroad),
-        least_travelled=float(speeds.sum(axis=0).min() * dt),
-        final_count=len(road.vehicles),
-    )
-
-
-def _main() -> None:
-    import argparse
-
-    parser = argparse.ArgumentParser(description="Measure background traffic flow on the maps.")
-    parser.add_argument("--maps", nargs="+", default=list(maps._MAPS))
-    parser.add_argument("--vehicles", nargs="+", type=int, default=[20, 40, 60])
-    parser.add_argument("--steps", type=int, default=1000)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--fast", action="store_true", help="use the bit-identical FastRoad")
-    args = parser.parse_args()
-    classes: dict[str, Any] = {}
-    if args.fast:
-        from didrive.platform.world.fast_road import FastRoad, FastRoadNetwork
-
-        classes = {"road_cls": FastRoad, "network_cls": FastRoadNetwork}
-    for map_name in args.maps:
-        for count in args.vehicles:
-            print(measure_flow(map_name, count, args.steps, args.seed, **classes), flush=True)
-
-
-if __name__ == "__main__":
-    _main()
