@@ -410,6 +410,14 @@ def periodic_evaluations(steps: int, eval_every: int) -> int:
     return steps // eval_every if eval_every else 0
 
 
+def suite_decisions(suite: str, instances: int) -> int:
+    """Decisions of one evaluation on a scenario suite, at most: every cell's `instances`
+    instances driven to their horizons (one that fails ends sooner)."""
+    from didrive.platform.world.scenarios import suite_specs
+
+    return sum(spec.horizon for spec in suite_specs(suite, instances))
+
+
 def training_job(figures: Figures, label: str, algo: str, config: Any, train: Any,
                  count: int = 1) -> Job:
     """One training run (a TrainConfig `train` and its algorithm `config`) as work on its
@@ -427,6 +435,13 @@ def training_job(figures: Figures, label: str, algo: str, config: Any, train: An
             f"{train.eval_max_steps} steps)", algo, decisions, PERIODIC_EVAL_LOCKSTEP,
             didrive_stand_in(algo, config, acting=True))
         items.append(held_on(periodic, train.threads))
+    if evaluations and getattr(train, "eval_suite", None):
+        suite = decision_work(
+            figures, f"periodic suite evaluation ({evaluations} x {train.eval_suite}, "
+            f"{train.eval_suite_instances} per cell, to the horizons)", algo,
+            evaluations * suite_decisions(train.eval_suite, train.eval_suite_instances),
+            PERIODIC_EVAL_LOCKSTEP, didrive_stand_in(algo, config, acting=True))
+        items.append(held_on(suite, train.threads))
     detail = (f"{algo}, {train.steps:,} updates, batch {config.batch_size}, {train.precision}"
               f"{', compiled' if train.compile else ''}"
               f"{f', {train.threads} threads' if train.threads > 1 else ''}")
@@ -485,9 +500,16 @@ def pipeline_plan(preset: Any, figures: Figures | None = None,
         if method.trained:
             train = method_train_config(method, "dataset", "out", preset)
             jobs.append(training_job(figures, method.label, method.algo, config, train))
-        evaluations.append(Job(method.label, method.algo, (decision_work(
-            figures, f"evaluate {method.label}", method.algo, decisions, preset.eval_lockstep,
-            didrive_stand_in(method.algo, acting, acting=True)),)))
+        stand_in = didrive_stand_in(method.algo, acting, acting=True)
+        items = [decision_work(figures, f"evaluate {method.label}", method.algo, decisions,
+                               preset.eval_lockstep, stand_in)]
+        if preset.eval_suite is not None:
+            items.append(decision_work(
+                figures, f"evaluate {method.label} on {preset.eval_suite} "
+                f"({preset.eval_suite_instances} per cell, to the horizons)", method.algo,
+                suite_decisions(preset.eval_suite, preset.eval_suite_instances),
+                preset.eval_lockstep, stand_in))
+        evaluations.append(Job(method.label, method.algo, tuple(items)))
     evaluate = EvalStage(tuple(preset.eval_maps), tuple(preset.eval_densities),
                          preset.eval_episodes, preset.eval_max_steps, preset.eval_lockstep,
                          tuple(evaluations))

@@ -69,6 +69,10 @@ def test_smoke_preset_work_is_the_preset_counted_by_hand() -> None:
     per_s = 24.8 * 200 / 60  # bench eval: 24.8 episodes/min of 200 steps
     assert decisions["didrive"].cpu_seconds == pytest.approx(50 / per_s, rel=1e-3)
     assert decisions["td3_bc"].kind == "lower bound"  # the simulator alone
+    # the scenario suite (safety-v2: 4 cells, 1 instance each, 250-step horizons) after them
+    suite = {job.label: job.work[1] for job in smoke.evaluate.jobs}
+    assert suite["didrive"].amount == 4 * 250 == plan.suite_decisions("safety-v2", 1)
+    assert suite["didrive"].cpu_seconds == pytest.approx(1000 / per_s, rel=1e-3)
     text = "\n".join(plan.render(smoke, [], "test machine"))
     assert "updates: 20 updates: no measured figure" in text
     assert "total: >= " in text
