@@ -25,8 +25,9 @@ import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-CLUSTER_COMMANDS = ("collect", "evaluate", "pipeline", "sweep", "rerun")
-"""Subcommands that take --address and --out (the ones that run Ray jobs)."""
+CLUSTER_COMMANDS = ("collect", "evaluate", "pipeline", "sweep", "rerun", "train")
+"""Subcommands that take --address and --out (the ones that run Ray jobs; `train` only with
+--data-parallel, its workers spread over the cluster)."""
 
 STORAGE_ENV = "DIDRIVE_STORAGE"
 
@@ -55,7 +56,8 @@ def cluster_argv(argv: Sequence[str], environ: Mapping[str, str] | None = None) 
         packaged = _packaged_sweep(sweep_file)
         if packaged is not None:
             args[1] = packaged
-    if not _has_option(args, "--address"):
+    one_process = command == "train" and not _has_option(args, "--data-parallel")
+    if not _has_option(args, "--address") and not one_process:
         args += ["--address", "auto"]
     storage = environ.get(STORAGE_ENV)
     if storage and not _has_option(args, "--out"):

@@ -140,6 +140,10 @@ def test_submit_adds_cluster_defaults_only_where_missing(
     assert cluster_argv(given, env) == given
     assert cluster_argv(["report", "--out", "x"], env) == ["report", "--out", "x"]
     assert cluster_argv(["pipeline"], {}) == ["pipeline", "--address", "auto"]
+    # One training run across the cluster's nodes joins it; a one-process run trains where it is.
+    assert cluster_argv(["train", "--algo", "td3_bc", "--data-parallel", "4"], env)[-4:] == [
+        "--address", "auto", "--out", "/mnt/didrive/runs/train"]
+    assert "--address" not in cluster_argv(["train", "--algo", "td3_bc"], env)
     # No checkout on the head: the packaged sweep file is used.
     monkeypatch.chdir(tmp_path)
     resolved = cluster_argv(["sweep", "sweeps/ablation.yaml"], {})[1]

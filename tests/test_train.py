@@ -251,3 +251,14 @@ def test_a_run_stored_before_a_train_field_existed_resumes_with_that_fields_defa
     other["train"]["optimizer"] = "adamw"
     with pytest.raises(RunDirError, match=r"train\.optimizer = 'adam', this one has 'adamw'"):
         check_same_run(stored, other, tmp_path)
+
+
+def test_an_address_without_data_parallel_is_refused_in_one_line(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from didrive.platform.cli import main
+
+    assert main(["train", "--algo", "td3_bc", "--data", str(tmp_path / "d"), "--out",
+                 str(tmp_path / "run"), "--address", "auto", "--no-tracking"]) == 2
+    err = capsys.readouterr().err
+    assert "--address: only with --data-parallel N > 1" in err and "Traceback" not in err
+    assert not (tmp_path / "run").exists()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -41,6 +42,8 @@ def register(commands: Any, bench: Any) -> None:
     add_existing_arguments(train, "continue the run in --out from its latest step checkpoint "
                            "(the same command otherwise; the result equals an uninterrupted "
                            "run)", "run")
+    train.add_argument("--address", help="with --data-parallel: the Ray cluster its workers run "
+                       "on ('auto', 'ray://head:10001'; default: a local Ray)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.add_argument(
         "--print-config", action="store_true", help="print the resolved algorithm config and exit"
@@ -79,6 +82,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     run = TrainConfig(algo=args.algo, data=args.data, out=args.out,
                       progress=not args.no_progress, existing=existing_mode(args),
                       **{name: getattr(args, name) for name in train_flags()})
+    if args.address is not None:
+        if run.data_parallel == 1:
+            raise ValueError("--address: only with --data-parallel N > 1 (a one-process run "
+                             "trains here)")
+        from didrive.platform.raycluster import init_ray
+
+        init_ray(args.address, os.cpu_count() or 1)  # the workers' cluster, joined before
     try:
         tracking = tracking_from_args(args)
         result = train_tracked(run, config, tracking)
