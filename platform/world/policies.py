@@ -7,8 +7,9 @@ policies read only the observation.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from highway_env import utils
@@ -50,6 +51,19 @@ class ExpertConfig:
     """Predicted centre distance [m] that counts as a conflict."""
     conflict_margin: float = 6.0
     """Stop this far [m] before the predicted conflict point."""
+    prediction: str = "straight"
+    """How other vehicles' positions are predicted: "straight", at constant velocity along
+    their heading (every dataset's expert so far), or "route", at constant speed along the
+    lanes each background vehicle has planned (`TownVehicle.route`, ROUTE_HORIZON metres
+    ahead), which follows a curve or a turn where a straight line leaves it (on a 25 m arc, 20 m
+    of travel departs about 7.6 m from the line, beyond `conflict_radius`)."""
+
+    def __post_init__(self) -> None:
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"prediction: one of {list(PREDICTIONS)}, got {self.prediction!r}")
+
+
+PREDICTIONS: tuple[str, ...] = ("straight", "route")
 
 
 def idm_acceleration(speed: float, gap: float, closing_speed: float, config: ExpertConfig) -> float:
@@ -140,6 +154,11 @@ class ExpertPolicy:
         # only candidates with a predicted encounter need the behind-in-my-lane test.
         velocities = np.array([others[i].velocity for i in candidates.tolist()])
         predicted = positions[candidates][:, None, :] + velocities[:, None, :] * times[:, None]
+        if config.prediction == "route":
+            for row, index in enumerate(candidates.tolist()):
+                along = route_prediction(others[index], env.network, times)
+                if along is not None:
+                    predicted[row] = along
         offsets = predicted - ego_path
         close = np.hypot(offsets[..., 0], offsets[..., 1]) < config.conflict_radius
         for row in np.flatnonzero(close.any(axis=1)).tolist():
@@ -150,6 +169,29 @@ class ExpertPolicy:
             first = int(np.argmax(close[row]))
             return float(max(0.0, travel[first] - config.conflict_margin))
         return None
+
+
+def route_prediction(vehicle: Any, network: Any, times: np.ndarray) -> np.ndarray | None:
+    """(len(times), 2) positions of `vehicle` driving on at its current speed along its planned
+    lanes (a background vehicle's `route`: its lane, then the roads after it, the same lane id
+    where the road has it); past the plan's end, straight on from its last lane's end. None for
+    a vehicle without a plan (a staged or parked one)."""
+    route = getattr(vehicle, "route", None)
+    lane_index = getattr(vehicle, "lane_index", None)
+    if not route or lane_index is None:
+        return None
+    lane = network.get_lane(lane_index)
+    pieces = [(lane, -float(lane.local_coordinates(vehicle.position)[0]))]
+    covered = pieces[0][0].length + pieces[0][1]
+    roads = [(a, b) for a, b, _ in route]
+    after = roads.index(lane_index[:2]) + 1 if lane_index[:2] in roads else len(roads)
+    for start, end, lane_id in route[after:]:
+        lanes = network.graph[start][end]
+        chosen = lane_index[2] if lane_index[2] < len(lanes) else (lane_id or 0)
+        pieces.append((lanes[min(chosen, len(lanes) - 1)], covered))
+        covered += pieces[-1][0].length
+    travel = max(float(vehicle.speed), 0.0) * times
+    return np.array([position_along(pieces, d) for d in travel])
 
 
 def _piece_at(pieces: list, distance: float) -> tuple:
@@ -279,8 +321,18 @@ class StoppedPolicy:
         return np.array([-1.0, 0.0])
 
 
+class RoutePredictingExpert(ExpertPolicy):
+    """The expert predicting other vehicles along their planned lanes (ExpertConfig.prediction
+    "route"): a reference row to measure that prediction against the straight-line one."""
+
+    name = "expert_route"
+
+    def __init__(self, config: ExpertConfig | None = None) -> None:
+        super().__init__(dataclasses.replace(config or ExpertConfig(), prediction="route"))
+
+
 POLICIES = {"expert": ExpertPolicy, "random": ExplorationPolicy, "uniform": UniformRandomPolicy,
-            "stopped": StoppedPolicy}
+            "stopped": StoppedPolicy, "expert_route": RoutePredictingExpert}
 """Policies by name, as the CLI and the collectors refer to them."""
 
 
