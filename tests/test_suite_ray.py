@@ -196,3 +196,20 @@ def test_report_refuses_to_mix_a_suite_with_random_episodes(
     (episodes / SUMMARY_NAME).write_text((expert / SUMMARY_NAME).read_text())
     assert main(["report", str(expert), str(episodes), "--out", str(tmp_path / "r")]) == 2
     assert "some results are a scenario suite's" in capsys.readouterr().err
+
+
+def test_a_disjoint_instance_set_from_suite_first(expert: Path, tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """`--suite-first 1000`: instances 1000 and 1001 of every cell, none of the usual ones'
+    seeds, recorded in the plan; without --suite the flag is refused."""
+    out = tmp_path / "selection"
+    assert main([*cli(out, "stopped"), "--suite-first", "1000"]) == 0
+    rows = pl.read_parquet(out / EPISODES_NAME)
+    assert set(rows["instance"]) == {1000, 1001}
+    assert not set(rows["seed"]) & set(pl.read_parquet(expert / EPISODES_NAME)["seed"])
+    assert json.loads((out / SUMMARY_NAME).read_text())["plan"]["suite.first"] == 1000
+    arguments = cli(tmp_path / "x", "expert")
+    arguments.remove("--suite")
+    arguments.remove(SUITE)
+    assert main([*arguments, "--suite-first", "5"]) == 2
+    assert "--suite-first: only with --suite" in capsys.readouterr().err

@@ -98,6 +98,10 @@ def register(commands: Any, bench: Any) -> None:
         f"{DEFAULT_SUITE}; one of {', '.join(SUITES)}): one row per instance, `success` its "
         "pass (no collision or off-road, the conflict cleared), summarised per family and "
         "map; --map selects the cells, --episodes the instances per cell")
+    evaluate.add_argument("--suite-first", type=int, default=0, metavar="N",
+                          help="with --suite: the first instance of every cell (default 0; e.g. "
+                          "1000 for a set disjoint from the usual one, to choose a comparator "
+                          "on)")
     add_tracking_arguments(evaluate)
     evaluate.set_defaults(func=cmd_evaluate)
 
@@ -157,7 +161,9 @@ def row_kind(args: argparse.Namespace) -> RowKind:
     if not args.branches:
         if given:
             raise ValueError(f"{', '.join(BRANCH_FLAGS[n] for n in given)}: only with --branches")
-        return EPISODES if args.suite is None else SuiteRows(args.suite)
+        if args.suite is None and args.suite_first:
+            raise ValueError("--suite-first: only with --suite")
+        return EPISODES if args.suite is None else SuiteRows(args.suite, args.suite_first)
     if "before_failure" in given:
         given["before_failure"] = _seconds(given["before_failure"])
     return BranchRows(BranchConfig(**given))

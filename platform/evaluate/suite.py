@@ -130,11 +130,13 @@ def pass_rates(rows: Sequence[SuiteRow]) -> list[PassRate]:
     return summary
 
 
-def suite_episodes(suite: str, instances: int, maps: Sequence[str]) -> list[EvalEpisode]:
-    """The suite's instances on `maps`, cell by cell, as evaluation episodes: `episode_id`
-    numbers every instance of the whole suite (so ids do not depend on `maps`)."""
-    return [instance_episode(spec, i) for i, spec in enumerate(suite_specs(suite, instances))
-            if spec.map in maps]
+def suite_episodes(suite: str, instances: int, maps: Sequence[str], first: int = 0
+                   ) -> list[EvalEpisode]:
+    """The suite's instances on `maps` (numbered from `first` in every cell), cell by cell, as
+    evaluation episodes: `episode_id` numbers every instance of the whole suite (so ids do not
+    depend on `maps`)."""
+    specs = suite_specs(suite, instances, first)
+    return [instance_episode(spec, i) for i, spec in enumerate(specs) if spec.map in maps]
 
 
 @dataclass(frozen=True)
@@ -148,14 +150,19 @@ class SuiteRows:
     seed, so rows depend on `lockstep`, which the plan records)."""
 
     suite: str = DEFAULT_SUITE
+    first: int = 0
+    """The first instance of every cell (`--suite-first`): instances first .. first + episodes
+    - 1 (0: the suite's own numbering, the one every report so far used)."""
     name: str = "suite"
     summary_by: tuple[str, ...] = ("method", "family", "map")
 
     def __post_init__(self) -> None:
         suite_cells(self.suite)  # ValueError naming the suites for an unknown one
+        if self.first < 0:
+            raise ValueError(f"--suite-first: must be >= 0, got {self.first}")
 
     def episodes(self, config: EvalConfig) -> list[EvalEpisode]:
-        episodes = suite_episodes(self.suite, config.episodes, config.maps)
+        episodes = suite_episodes(self.suite, config.episodes, config.maps, self.first)
         if not episodes:
             cells = suite_cells(self.suite).cells
             raise ValueError(f"--map: suite {self.suite!r} has no cell on {list(config.maps)} "
@@ -178,7 +185,7 @@ class SuiteRows:
         return tuple((m, SUITE_ENV_VEHICLES) for m in maps)
 
     def plan(self) -> dict[str, Any]:
-        return {"suite": self.suite}
+        return {"suite": self.suite, **({"suite.first": self.first} if self.first else {})}
 
     def extra_steps(self) -> int:
         return 0  # a staged episode ends at its spec's horizon

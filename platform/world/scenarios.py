@@ -652,11 +652,15 @@ def suite_cells(name: str) -> Suite:
     return SUITES[name]
 
 
-def suite_specs(name: str, instances: int | None = None) -> list[ScenarioSpec]:
-    """Every instance of a suite, cell by cell (`instances` per cell, default the suite's)."""
+def suite_specs(name: str, instances: int | None = None, first: int = 0
+                ) -> list[ScenarioSpec]:
+    """Every instance of a suite, cell by cell: `instances` per cell (default the suite's),
+    numbered from `first` (a set disjoint from another's, e.g. to choose a comparator on)."""
     suite = suite_cells(name)
     count = suite.instances if instances is None else instances
     if count < 1:
         raise ValueError(f"instances: must be >= 1, got {count}")
-    return [build_instance(family, map_name, i) for family, map_name in suite.cells
+    if first < 0:
+        raise ValueError(f"first instance: must be >= 0, got {first}")
+    return [build_instance(family, map_name, first + i) for family, map_name in suite.cells
             for i in range(count)]
