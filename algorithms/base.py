@@ -360,6 +360,13 @@ class AgentBase:
         for optimizer in self.optimizers.values():
             adam_settings(optimizer)
 
+    def stage_optimizers(self, stage: str) -> tuple[str, ...]:
+        """The optimisers whose gradients an update of training stage `stage` (a key of its
+        config's `stage_updates`, "" for one stage) steps: what a data-parallel update
+        all-reduces. Every optimiser, unless an algorithm with stages says otherwise."""
+        del stage
+        return tuple(self.optimizers)
+
     def set_reducer(self, reducer: Reducer) -> None:
         """Train as one of `reducer.world` data-parallel workers from the next update on (the
         platform's launcher, `didrive.platform.distributed`). Eager steps only, and only for

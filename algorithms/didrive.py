@@ -650,6 +650,14 @@ class DiDrive(AgentBase):
     # -- diagnostics -------------------------------------------------------------------------
 
     @torch.inference_mode()
+    def stage_optimizers(self, stage: str) -> tuple[str, ...]:
+        """Stage 1 steps the behaviour model; stage 2 the critics, value and guidance, and the
+        behaviour model too where `stage2_behaviour`."""
+        if stage == "stage1":
+            return ("behaviour",)
+        third = ("critic", "value", "guidance")
+        return (*third, "behaviour") if self.config.stage2_behaviour else third
+
     def diagnose(self, observations: torch.Tensor) -> dict[str, torch.Tensor]:
         """Per-state risk diagnostics for the evaluation (paper section "Risk-Aware Module
         Analysis"), from raw observations (B, obs):

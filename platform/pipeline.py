@@ -68,6 +68,9 @@ class Method:
     threads: int | None = None
     """Torch threads of this method's training, and the CPUs its Ray task asks for (None: the
     preset's `threads`)."""
+    data_parallel: int | None = None
+    """Data-parallel workers of this method's training run (TrainConfig.data_parallel; None:
+    the preset's). Priced by `--plan`; a pipeline run refuses more than 1 for now."""
 
     @property
     def trained(self) -> bool:
@@ -108,10 +111,15 @@ class PipelinePreset:
     threads: int = 1
     """Torch threads of every method's training (TrainConfig.threads) where the method sets
     none; each training task asks Ray for that many CPUs."""
+    data_parallel: int = 1
+    """Data-parallel workers of every method's training where the method sets none."""
 
     def __post_init__(self) -> None:
         if self.threads < 1:
             raise ValueError(f"preset {self.name}: threads must be >= 1, got {self.threads}")
+        if self.data_parallel < 1:
+            raise ValueError(f"preset {self.name}: data_parallel must be >= 1, got "
+                             f"{self.data_parallel}")
         if self.eval_suite is not None and self.eval_suite not in SUITES:
             raise ValueError(f"preset {self.name}: eval_suite {self.eval_suite!r} is not one of "
                              f"{', '.join(SUITES)}")
@@ -473,6 +481,7 @@ def method_train_config(
         eval_max_steps=200, precision=preset.precision,
         compile=preset.compile and algorithm_module(method.algo).ALGORITHM.compilable,
         device=device, threads=method_threads(method, preset),
+        data_parallel=method_data_parallel(method, preset),
         **scale,
     )
 
@@ -482,29 +491,61 @@ def method_threads(method: Method, preset: PipelinePreset) -> int:
     return preset.threads if method.threads is None else method.threads
 
 
+def method_data_parallel(method: Method, preset: PipelinePreset) -> int:
+    """The data-parallel workers of `method`'s training run: its own, else the preset's where
+    its algorithm trains data-parallel (`ALGORITHM.data_parallel`), else 1."""
+    from didrive.algorithms.registry import algorithm_module
+
+    if method.data_parallel is not None:
+        return method.data_parallel
+    return preset.data_parallel if algorithm_module(method.algo).ALGORITHM.data_parallel else 1
+
+
 def with_threads(preset: PipelinePreset, spec: str) -> PipelinePreset:
     """`preset` with `--threads SPEC`: "N" for every method, "LABEL=N" for one, or both
     comma-separated ("1,didrive=4"); ValueError naming --threads otherwise."""
+    return with_per_method(preset, spec, "threads", "--threads")
+
+
+def with_data_parallel(preset: PipelinePreset, spec: str) -> PipelinePreset:
+    """`preset` with `--data-parallel SPEC` (as `with_threads`: "N", "LABEL=N" or both; a bare
+    N for the methods whose algorithm trains data-parallel); ValueError for a LABEL=N whose
+    algorithm does not."""
+    from didrive.algorithms.registry import algorithm_module
+
+    changed = with_per_method(preset, spec, "data_parallel", "--data-parallel")
+    refused = [m.label for m in changed.methods if (m.data_parallel or 1) > 1
+               and not algorithm_module(m.algo).ALGORITHM.data_parallel]
+    if refused:
+        raise ValueError(f"--data-parallel: {', '.join(refused)} cannot train data-parallel "
+                         "(its whole-batch statistics are not routed through the reducer yet)")
+    return changed
+
+
+def with_per_method(preset: PipelinePreset, spec: str, field: str, flag: str
+                    ) -> PipelinePreset:
+    """`preset` with the per-method setting `field` (a PipelinePreset default and a Method
+    override of the same name) from `flag SPEC`; ValueError naming `flag` otherwise."""
     labels = {m.label for m in preset.methods if m.trained}
-    default, per_label = preset.threads, {}
+    default, per_label = getattr(preset, field), {}
     for part in filter(None, (p.strip() for p in spec.split(","))):
         label, _, count = part.rpartition("=")
         try:
             value = int(count)
         except ValueError:
-            raise ValueError(f"--threads: expected N or LABEL=N, got {part!r}") from None
+            raise ValueError(f"{flag}: expected N or LABEL=N, got {part!r}") from None
         if value < 1:
-            raise ValueError(f"--threads: must be >= 1, got {part!r}")
+            raise ValueError(f"{flag}: must be >= 1, got {part!r}")
         if not label:
             default = value
         elif label not in labels:
-            raise ValueError(f"--threads: {label!r} is not a trained method of preset "
+            raise ValueError(f"{flag}: {label!r} is not a trained method of preset "
                              f"{preset.name} ({', '.join(sorted(labels))})")
         else:
             per_label[label] = value
-    methods = tuple(replace(m, threads=per_label[m.label]) if m.label in per_label
+    methods = tuple(replace(m, **{field: per_label[m.label]}) if m.label in per_label
                     else m for m in preset.methods)
-    return replace(preset, threads=default, methods=methods)
+    return replace(preset, **{field: default}, methods=methods)
 
 
 def _train_one(

@@ -201,6 +201,50 @@ def training_figure(
     return TrainingFigure(None)
 
 
+CLUSTER_NETWORK_GBIT = 10.0
+"""The network a data-parallel plan assumes between nodes [Gbit/s]: c6i.4xlarge advertises up to
+12.5, and cluster networks run 10-25; a slower one makes each update's all-reduce longer."""
+GRADIENT_BYTES = 4
+"""Bytes per gradient value all-reduced (float32, whatever the training precision)."""
+
+
+@dataclass(frozen=True)
+class DataParallel:
+    """The model of one update on N data-parallel workers (docs/notes/data-parallel.md): the
+    measured update's compute split N ways (each worker's shard of the minibatch; an upper
+    bound on the gain, since a smaller batch uses a core less well) plus a ring all-reduce of
+    the stage's gradients, 2 (N - 1) / N of their bytes through each worker's link at
+    `gbit`. The other collectives (whole-batch statistics, logged values) are a few floats."""
+
+    workers: int
+    gradient_bytes: int
+    gbit: float = CLUSTER_NETWORK_GBIT
+
+    def allreduce_seconds(self) -> float:
+        share = 2 * (self.workers - 1) / self.workers
+        return share * self.gradient_bytes * 8 / (self.gbit * 1e9)
+
+    def speedup(self, per_second: float) -> float:
+        """Updates/s on N workers over `per_second` on one."""
+        one = 1.0 / per_second
+        return one / (one / self.workers + self.allreduce_seconds())
+
+
+def stage_gradient_bytes(algo: str, config: Any, stage: str) -> int:
+    """The bytes one update of `stage` all-reduces: the parameters of the optimisers the
+    algorithm says the stage steps (`stage_optimizers`), as float32."""
+    from didrive.algorithms.base import Spec
+    from didrive.algorithms.registry import make_algorithm
+    from didrive.data.layout import OBS_DIM
+    from didrive.data.schema import ACTION_DIM
+
+    algorithm = make_algorithm(algo, Spec(OBS_DIM, ACTION_DIM), config)
+    values = sum(p.numel() for name in algorithm.stage_optimizers(stage)  # type: ignore[attr-defined]
+                 for group in algorithm.optimizers[name].param_groups  # type: ignore[attr-defined]
+                 for p in group["params"])
+    return GRADIENT_BYTES * int(values)
+
+
 # -- the plan ------------------------------------------------------------------------------------
 
 
@@ -370,20 +414,35 @@ def stage_updates(config: Any, steps: int) -> list[tuple[str, str, int]]:
 
 
 def update_work(figures: Figures, algo: str, config: Any, steps: int, precision: str,
-                compiled: bool, stand_in: str = "", threads: int = 1) -> list[Work]:
+                compiled: bool, stand_in: str = "", threads: int = 1,
+                data_parallel: int = 1) -> list[Work]:
     """Each training stage of one run: its updates at the figure for (algo, stage, batch,
-    threads)."""
+    threads), on `data_parallel` workers of `threads` CPUs each by the DataParallel model."""
     batch = int(config.batch_size)
 
+    eager = compiled and data_parallel > 1  # a data-parallel run refuses compiled steps
+
     def piece(stage: str, label: str, amount: int) -> Work:
-        figure = training_figure(figures, algo, stage, batch, precision, compiled, threads)
+        figure = training_figure(figures, algo, stage, batch, precision,
+                                 compiled and not eager, threads)
         kind = ("missing" if figure.key is None else "extrapolated" if figure.extrapolated
                 else "stand-in" if stand_in else "measured")
+        speedup, notes = figure.speedup, [stand_in if figure.key else "", figure.note]
+        if data_parallel > 1 and figure.key is not None:
+            model = DataParallel(data_parallel, stage_gradient_bytes(algo, config, stage))
+            gain = model.speedup(figures[figure.key].per_second * figure.speedup)
+            speedup, kind = speedup * gain, "extrapolated"
+            notes.append(f"data-parallel model{' (eager: compile is refused)' if eager else ''}:"
+                         f" {data_parallel} workers, the update split "
+                         f"{data_parallel} ways plus a ring all-reduce of "
+                         f"{model.gradient_bytes / 1e6:.1f} MB "
+                         f"({model.allreduce_seconds() * 1e3:.1f} ms at {model.gbit:g} Gbit/s): "
+                         f"{gain:.2f} x")
         return work(figures, label, amount, "updates", figure.key,
-                    wants=train_key(algo, stage, batch, precision, compiled, threads),
-                    kind=kind, speedup=figure.speedup, cpus=threads,
-                    note="; ".join(n for n in (stand_in if figure.key else "", figure.note)
-                                   if n))
+                    wants=train_key(algo, stage, batch, precision, compiled and not eager,
+                                    threads),
+                    kind=kind, speedup=speedup, cpus=threads * data_parallel,
+                    note="; ".join(n for n in notes if n))
 
     return [piece(stage, label, amount) for stage, label, amount in stage_updates(config, steps)]
 
@@ -426,7 +485,8 @@ def training_job(figures: Figures, label: str, algo: str, config: Any, train: An
     from didrive.platform.train import PERIODIC_EVAL_LOCKSTEP
 
     items = update_work(figures, algo, config, train.steps, train.precision, train.compile,
-                        didrive_stand_in(algo, config), train.threads)
+                        didrive_stand_in(algo, config), train.threads,
+                        getattr(train, "data_parallel", 1))
     evaluations = periodic_evaluations(train.steps, train.eval_every)
     if evaluations:
         decisions = evaluations * train.eval_episodes * train.eval_max_steps
@@ -444,8 +504,11 @@ def training_job(figures: Figures, label: str, algo: str, config: Any, train: An
         items.append(held_on(suite, train.threads))
     detail = (f"{algo}, {train.steps:,} updates, batch {config.batch_size}, {train.precision}"
               f"{', compiled' if train.compile else ''}"
-              f"{f', {train.threads} threads' if train.threads > 1 else ''}")
-    return Job(label, detail, tuple(items), count, train.threads)
+              f"{f', {train.threads} threads' if train.threads > 1 else ''}"
+              + (f", {train.data_parallel} data-parallel workers"
+                 if getattr(train, "data_parallel", 1) > 1 else ""))
+    return Job(label, detail, tuple(items), count,
+               train.threads * getattr(train, "data_parallel", 1))
 
 
 def held_on(item: Work, cpus: int) -> Work:

@@ -602,3 +602,43 @@ def test_the_planner_sizes_an_evaluation_to_a_detectable_difference(
     assert "goes with --plan" in capsys.readouterr().err
     assert main(["pipeline", "--preset", "smoke", "--plan", "--detect-success", "10"]) == 2
     assert "a rate: 0.10 is 10 points" in capsys.readouterr().err
+
+
+def test_the_data_parallel_model_by_hand() -> None:
+    """Two workers: half the update's compute plus a ring all-reduce of the gradients, one byte
+    in (2 (N - 1) / N) per worker; the pipeline's DiDrive stage 2 all-reduces its critic,
+    value and guidance parameters only (`stage_optimizers`)."""
+    from didrive.algorithms.registry import make_config
+
+    model = plan.DataParallel(workers=2, gradient_bytes=10_000_000, gbit=10.0)
+    assert model.allreduce_seconds() == pytest.approx(1.0 * 10e6 * 8 / 10e9)
+    assert model.speedup(2.0) == pytest.approx(0.5 / (0.25 + 0.008))
+    assert plan.DataParallel(1, 10**9).speedup(3.0) == pytest.approx(1.0)
+    config = make_config("didrive", {}, {"critics": 2, "candidates": 4})
+    stage1 = plan.stage_gradient_bytes("didrive", config, "stage1")
+    stage2 = plan.stage_gradient_bytes("didrive", config, "stage2")
+    assert stage1 > 0 and stage2 > 0 and stage1 != stage2
+    td3_bc = plan.stage_gradient_bytes("td3_bc", make_config("td3_bc"), "")
+    assert td3_bc % plan.GRADIENT_BYTES == 0
+
+
+def test_a_data_parallel_plan_prices_each_eligible_run_and_a_run_refuses_it(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    from didrive.platform.cli import main
+    from didrive.platform.pipeline import method_data_parallel, with_data_parallel
+
+    paper = with_data_parallel(preset("paper"), "4")
+    widths = {m.label: method_data_parallel(m, paper) for m in paper.methods if m.trained}
+    assert widths["didrive"] == widths["td3_bc"] == widths["iql"] == 4
+    assert widths["cql"] == widths["qgpo"] == widths["diffusion_ql"] == 1
+    jobs = {job.label: job for job in plan.pipeline_plan(paper).train.jobs}
+    stage2 = jobs["didrive"].work[1]
+    alone = {job.label: job for job in plan.pipeline_plan(preset("paper")).train.jobs}
+    assert jobs["didrive"].threads == 4 and stage2.kind == "extrapolated"
+    assert "data-parallel model (eager: compile is refused): 4 workers" in stage2.note
+    assert stage2.seconds < alone["didrive"].work[1].seconds / 2
+    with pytest.raises(ValueError, match="cql cannot train data-parallel"):
+        with_data_parallel(preset("paper"), "cql=2")
+    assert main(["pipeline", "--preset", "smoke", "--data-parallel", "didrive=2",
+                 "--out", "x"]) == 2
+    assert "a pipeline run trains each method in one Ray task" in capsys.readouterr().err
