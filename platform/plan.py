@@ -502,8 +502,9 @@ def training_job(figures: Figures, label: str, algo: str, config: Any, train: An
             evaluations * suite_decisions(train.eval_suite, train.eval_suite_instances),
             PERIODIC_EVAL_LOCKSTEP, didrive_stand_in(algo, config, acting=True))
         items.append(held_on(suite, train.threads))
+    wide = getattr(train, "data_parallel", 1) > 1
     detail = (f"{algo}, {train.steps:,} updates, batch {config.batch_size}, {train.precision}"
-              f"{', compiled' if train.compile else ''}"
+              f"{', compiled' if train.compile and not wide else ''}"
               f"{f', {train.threads} threads' if train.threads > 1 else ''}"
               + (f", {train.data_parallel} data-parallel workers"
                  if getattr(train, "data_parallel", 1) > 1 else ""))
