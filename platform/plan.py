@@ -537,6 +537,10 @@ def didrive_stand_in(algo: str, config: Any, acting: bool = False) -> str:
              "diffusion steps": config.diffusion.sample_steps or config.diffusion.steps}
     used = ("critics", "candidates", "diffusion steps") if acting else ("critics",)
     changes += [f"{sizes[k]} {k}" for k in used if sizes[k] != MEASURED_DIDRIVE[k]]
+    sampled = config.decision_candidates() if acting else config.candidates
+    if sampled < config.candidates:  # selection "first", or no 3DICE: one sample per state
+        changes.append(f"{sampled} of {config.candidates} candidates sampled per decision "
+                       f"(selection {config.selection!r}): its figure is an upper bound")
     if acting and (not config.dice_enabled or config.guidance_scale == 0):
         changes.append("no 3DICE guidance")
     if not changes:

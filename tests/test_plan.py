@@ -105,6 +105,10 @@ def test_row_a_read_off_row_e_is_priced_as_a_stand_in_for_its_unguided_decisions
     assert "no 3DICE" not in evaluations["didrive"].note
     assert evaluations["didrive-A"].kind == "stand-in"
     assert "no 3DICE guidance" in evaluations["didrive-A"].note
+    # selection "first" samples one candidate per decision: the 32-candidate figure bounds it
+    assert "1 of 32 candidates sampled per decision" in evaluations["didrive"].note
+    paper = {job.label: job.work[0] for job in plan.pipeline_plan(preset("paper")).evaluate.jobs}
+    assert "candidates sampled" not in paper["didrive"].note  # the paper's rule, "mean"
 
 
 def test_paper_preset_stages_and_cluster_walls() -> None:
