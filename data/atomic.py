@@ -10,6 +10,7 @@ never a shard or manifest name, and found by `stale_temporaries` after a killed 
 from __future__ import annotations
 
 import json
+import math
 import os
 import secrets
 from collections.abc import Iterator
@@ -52,6 +53,18 @@ def write_bytes_atomic(path: Path | str, data: bytes) -> Path:
 def write_text_atomic(path: Path | str, text: str) -> Path:
     """Write `text` (UTF-8) to `path` atomically."""
     return write_bytes_atomic(path, text.encode())
+
+
+def json_safe(value: Any) -> Any:
+    """NaN and infinities -> None (JSON has neither), recursively through dicts, lists and
+    tuples."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
 
 
 def write_json_atomic(path: Path | str, value: Any, **dumps: Any) -> Path:

@@ -527,7 +527,8 @@ def with_per_method(preset: PipelinePreset, spec: str, field: str, flag: str
     """`preset` with the per-method setting `field` (a PipelinePreset default and a Method
     override of the same name) from `flag SPEC`; ValueError naming `flag` otherwise."""
     labels = {m.label for m in preset.methods if m.trained}
-    default, per_label = getattr(preset, field), {}
+    default: Any = getattr(preset, field)
+    per_label: dict[str, Any] = {}
     for part in filter(None, (p.strip() for p in spec.split(","))):
         label, _, count = part.rpartition("=")
         try:

@@ -41,6 +41,7 @@ import numpy as np
 import polars as pl
 
 from didrive.algorithms.registry import ALGORITHM_NAMES, declared_diagnostics
+from didrive.data.atomic import json_safe
 from didrive.platform.ablation import FULL_MODEL, ROWS, row_of
 from didrive.platform.evaluate.driver import EPISODES_NAME, SUMMARY_NAME
 from didrive.platform.evaluate.metrics import (
@@ -605,7 +606,6 @@ def paired_against_reference(rows: pl.DataFrame, metrics: Sequence[str] = INTERV
 def write_aggregates(rows: pl.DataFrame, out: Path) -> Path:
     """Every cell's metrics with 95 % bootstrap intervals: over episodes, and over training
     seeds where a method was evaluated with more than one (`aggregates.json`)."""
-    from didrive.platform.evaluate.driver import json_safe
     from didrive.platform.evaluate.metrics import across_seeds, summarize
 
     keyed = rows.with_columns(pl.col("table_key").alias("method"))

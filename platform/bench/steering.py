@@ -25,6 +25,7 @@ from typing import Any
 
 from didrive.algorithms.checkpoint import read_checkpoint
 from didrive.algorithms.registry import declared_diagnostics
+from didrive.data.atomic import json_safe
 from didrive.platform.ablation import ROW_A_ACTING
 from didrive.platform.evaluate.driver import (
     EvalConfig,
@@ -32,7 +33,6 @@ from didrive.platform.evaluate.driver import (
     check_out,
     eval_plan,
     evaluate,
-    json_safe,
 )
 from didrive.platform.evaluate.metrics import paired_difference, summarize
 from didrive.platform.provenance import git_revision, machine

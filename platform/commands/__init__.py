@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from didrive.algorithms.devices import DEVICE_CHOICES
+from didrive.data.atomic import json_safe
 
 DEFAULT_DENSITIES = "20,40,60"
 
@@ -33,8 +34,8 @@ def emit(lines: Sequence[str], payload: dict[str, Any], as_json: bool) -> None:
     """Human-readable lines, then (with --json) the payload as the last line."""
     for line in lines:
         print(line)
-    if as_json:
-        print(json.dumps(payload, sort_keys=True))
+    if as_json:  # valid JSON: an undefined statistic (NaN) is null
+        print(json.dumps(json_safe(payload), sort_keys=True, allow_nan=False))
 
 
 def emit_report(report: dict[str, Any], as_json: bool) -> None:

@@ -41,7 +41,7 @@ from ray.exceptions import RayActorError, RayTaskError
 from didrive.algorithms.checkpoint import load_checkpoint, read_checkpoint
 from didrive.algorithms.devices import resolve_device
 from didrive.algorithms.registry import declared_diagnostics
-from didrive.data.atomic import atomic_path, write_json_atomic
+from didrive.data.atomic import atomic_path, json_safe, write_json_atomic
 from didrive.data.shards import stale_temporaries
 from didrive.platform.ablation import row_of
 from didrive.platform.evaluate.episode import (
@@ -827,12 +827,4 @@ def finish(
     return result
 
 
-def json_safe(value: Any) -> Any:
-    """NaN -> None (JSON has no NaN), recursively."""
-    if isinstance(value, float):
-        return value if value == value and abs(value) != float("inf") else None
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_safe(v) for v in value]
-    return value
+
