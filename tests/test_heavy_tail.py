@@ -35,6 +35,7 @@ def test_a_plan_without_the_settings_records_as_before() -> None:
     recorded = manifest_config(plain)
     assert not {"background_speeds", "scenario_fraction", "scenario_suite"} & set(recorded)
     assert "background_speeds" not in recorded["world"]
+    assert "prediction" not in recorded["expert"] and "expert_prediction" not in recorded
     assert all(e.scenario is None for e in make_plan(plain).episodes)
     assert CollectConfig.from_dict(HEAVY.to_dict()) == HEAVY
 
@@ -95,3 +96,17 @@ def test_a_heavy_tailed_dataset_replays_exactly(heavy: Path, tmp_path: Path) -> 
         for key, values in first.items():
             floats = values.dtype.kind == "f"  # NaN impacts where nothing was hit
             assert np.array_equal(values, second[key], equal_nan=floats), key
+
+
+def test_the_route_predicting_expert_is_a_recorded_collection_setting() -> None:
+    from didrive.platform.collect.recorder import ShardCollector
+
+    route = CollectConfig(map="town03", densities=(5,), episodes=4, max_steps=20,
+                          expert_prediction="route")
+    assert manifest_config(route)["expert"]["prediction"] == "route"
+    collector = ShardCollector()
+    assert collector.policy("expert", route).config.prediction == "route"
+    plain = CollectConfig(map="town03", densities=(5,), episodes=4, max_steps=20)
+    assert collector.policy("expert", plain).config.prediction == "straight"
+    with pytest.raises(ValueError, match="--expert-prediction"):
+        CollectConfig(expert_prediction="curved")

@@ -28,6 +28,7 @@ from didrive.platform.figures import (
 )
 from didrive.platform.world.config import MAP_NAMES, TRAFFIC_MODELS, WorldConfig
 from didrive.platform.world.policies import (
+    PREDICTIONS,
     ExpertConfig,
     ExplorationConfig,
 )
@@ -82,9 +83,16 @@ class CollectConfig:
     scene (exactly round(fraction * episodes), picked by a seeded permutation; the cells in
     turn). Their instances are never an evaluation's (COLLECTION_INSTANCES)."""
     scenario_suite: str = DEFAULT_SUITE
+    expert_prediction: str = "straight"
+    """How the expert predicts other vehicles (ExpertConfig.prediction): "straight", every
+    dataset's so far, or "route", along their planned lanes (docs/notes/dataset.md)."""
 
     def __post_init__(self) -> None:
         validate_collect_config(self)
+
+    def expert_config(self) -> ExpertConfig:
+        """The expert this dataset's expert episodes drive with."""
+        return ExpertConfig(prediction=self.expert_prediction)
 
     def to_dict(self) -> dict[str, Any]:
         """The fields; the heavy-tail settings only where they are set, so that a dataset of
@@ -97,6 +105,8 @@ class CollectConfig:
             values["background_speeds"] = list(self.background_speeds)
         if not self.scenario_fraction:
             del values["scenario_fraction"], values["scenario_suite"]
+        if self.expert_prediction == "straight":
+            del values["expert_prediction"]
         return values
 
     @classmethod
@@ -146,6 +156,9 @@ def validate_collect_config(config: CollectConfig) -> None:
     fraction = config.scenario_fraction
     if not (isinstance(fraction, float | int) and math.isfinite(fraction) and 0 <= fraction <= 1):
         raise ValueError(f"--scenario-fraction: must be in [0, 1], got {fraction!r}")
+    if config.expert_prediction not in PREDICTIONS:
+        raise ValueError(f"--expert-prediction: one of {list(PREDICTIONS)}, got "
+                         f"{config.expert_prediction!r}")
     if fraction:
         cells = scenario_cells(config)
         if not cells:
@@ -333,10 +346,19 @@ def manifest_config(config: CollectConfig) -> dict[str, Any]:
         {
             **config.to_dict(),
             "world": world,
-            "expert": asdict(ExpertConfig()),
+            "expert": expert_record(config.expert_config()),
             "exploration": asdict(ExplorationConfig()),
         }
     )
+
+
+def expert_record(expert: ExpertConfig) -> dict[str, Any]:
+    """The expert's settings as the manifest records them: `prediction` only where it is not
+    the straight line, so that a dataset of before the setting existed resumes."""
+    values = asdict(expert)
+    if values["prediction"] == "straight":
+        del values["prediction"]
+    return values
 
 
 def jsonable(value: Any) -> Any:

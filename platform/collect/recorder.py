@@ -25,7 +25,6 @@ from didrive.data.manifest import (
 from didrive.data.schema import (
     ACTION_DIM,
     INFO_ARRAYS,
-    POLICY_NAMES,
     SCHEMA_VERSION,
     EpisodeMeta,
     EpisodeRecord,
@@ -46,6 +45,7 @@ from didrive.platform.world.config import WorldConfig
 from didrive.platform.world.env import DrivingEnv
 from didrive.platform.world.policies import (
     DrivingPolicy,
+    ExpertPolicy,
     make_policy,
 )
 
@@ -210,10 +210,8 @@ class ShardCollector:
     """
 
     def __init__(self, progress_board: str | None = None) -> None:
-        self._envs: dict[tuple[str, int, int], DrivingEnv] = {}
-        self._policies: dict[str, DrivingPolicy] = {
-            name: make_policy(name) for name in POLICY_NAMES
-        }
+        self._envs: dict[WorldConfig, DrivingEnv] = {}
+        self._policies: dict[tuple[str, str], DrivingPolicy] = {}
         self._buffers: EpisodeBuffers | None = None
         self._board_name = progress_board
         self._board: Any = None
@@ -226,10 +224,18 @@ class ShardCollector:
         return os.getpid()
 
     def _env(self, world: WorldConfig) -> DrivingEnv:
-        key = (world.map, world.vehicles, world.max_steps)
-        if key not in self._envs:
-            self._envs[key] = DrivingEnv(world)
-        return self._envs[key]
+        if world not in self._envs:
+            self._envs[world] = DrivingEnv(world)
+        return self._envs[world]
+
+    def policy(self, name: str, config: CollectConfig) -> DrivingPolicy:
+        """The behaviour policy `name` of this dataset (its expert with the dataset's
+        `expert_config`), built once per setting."""
+        key = (name, config.expert_prediction)
+        if key not in self._policies:
+            self._policies[key] = (ExpertPolicy(config.expert_config()) if name == "expert"
+                                   else make_policy(name))
+        return self._policies[key]
 
     def run_shard(self, task: ShardTask) -> list[EpisodeRecord]:
         """Every episode of the shard, in id order (nothing written)."""
@@ -239,7 +245,8 @@ class ShardCollector:
             env = self._env(world_config(task.config, episode.vehicles))
             if self._buffers is None or self._buffers.horizon != env.world.max_steps:
                 self._buffers = EpisodeBuffers(env.world.max_steps)
-            record = record_episode(env, self._policies[episode.policy], episode, self._buffers)
+            record = record_episode(env, self.policy(episode.policy, task.config), episode,
+                                    self._buffers)
             records.append(record)
             steps += record.meta.length
             self._report(task.shard.index, len(records), steps)

@@ -29,6 +29,7 @@ OVERRIDES: dict[str, str] = {
     "background_speeds": "background_speeds",
     "scenario_fraction": "scenario_fraction",
     "scenario_suite": "scenario_suite",
+    "expert_prediction": "expert_prediction",
 }
 """CLI argument -> CollectConfig field; a flag given on the command line overrides the preset."""
 
@@ -170,6 +171,9 @@ def register(commands: Any, bench: Any) -> None:
                          "runs)")
     collect.add_argument("--scenario-suite", help="the suite staged episodes come from "
                          "(default safety-v2)")
+    collect.add_argument("--expert-prediction", choices=("straight", "route"),
+                         help="how the expert predicts other vehicles: straight (default, every "
+                         "dataset before 2026-12-24) or route, along their planned lanes")
     collect.add_argument("--workers", type=int, help="collector actors (default: CPU count)")
     collect.add_argument("--address", help="existing Ray cluster (default: start a local Ray)")
     add_existing_arguments(collect, "finish an interrupted --out: keep its complete shards "
