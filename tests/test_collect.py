@@ -183,6 +183,11 @@ def test_plan_is_a_pure_function_of_seed_and_episode_id() -> None:
         ("seed", -1, "--seed"),
         ("shard_episodes", 0, "--shard-episodes"),
         ("max_steps", 0, "--max-steps"),
+        ("background_speeds", (5.0, 2.0), "--background-speeds"),
+        ("background_speeds", (1.0, 40.0), "--background-speeds"),
+        ("scenario_fraction", 1.5, "--scenario-fraction"),
+        ("scenario_fraction", 0.5, "--max-steps"),  # 20 steps cannot hold a staged episode
+        ("expert_prediction", "curved", "--expert-prediction"),
     ],
 )
 def test_bad_plans_are_refused_naming_the_flag(field: str, value: object, flag: str) -> None:
