@@ -144,8 +144,9 @@ def test_collect_resume_recollects_a_changed_shard(
 
 @pytest.mark.parametrize(
     ("change", "named"),
-    [(["--seed", "12"], "seed 11 != 12"), (["--vehicles", "5,10"], "densities [5] != [5, 10]"),
-     (["--max-steps", "30"], "max_steps 20 != 30")],
+    [(["--seed", "12"], "seed = 11, this one has 12"),
+     (["--vehicles", "5,10"], "densities = [5], this one has [5, 10]"),
+     (["--max-steps", "30"], "max_steps = 20, this one has 30")],
 )
 def test_collect_resume_refuses_a_changed_plan_in_one_line(
     dataset: Path, change: list[str], named: str, capsys: pytest.CaptureFixture[str]
