@@ -161,7 +161,7 @@ def test_a_group_file_is_kept_only_with_every_point_of_its_episodes() -> None:
     kind = BranchRows(config)
     group = tuple(plan_episodes(PLAN.seed, PLAN.maps, PLAN.densities, PLAN.episodes)[3:6])
     pool = EnvPool(PLAN.max_steps + kind.extra_steps())
-    rows = kind.run(pool, StoppedPolicy(), group, "stopped", PLAN.max_steps)
+    rows = kind.run(pool, StoppedPolicy(), group, "stopped", PLAN)
     assert len({r["episode_id"] for r in rows}) >= 2 and kind.complete(rows, group, PLAN.max_steps)
     assert any(r["point"].startswith("before_failure") for r in rows)
     assert not kind.complete(rows[1:], group, PLAN.max_steps)

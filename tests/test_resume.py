@@ -125,9 +125,9 @@ def test_an_existing_run_is_refused_overwritten_or_resumed_never_mixed(
     assert (out / "checkpoint.pt").read_bytes() == first
 
     assert main([*args, "--resume", "--seed", "1"]) == 2  # another plan: refused, named
-    assert "train.seed=0" in capsys.readouterr().err
+    assert "train.seed = 0" in capsys.readouterr().err
     assert main([*args[:-1], "--resume", "batch_size=16", "alpha=1.0"]) == 2
-    assert "algorithm.alpha=2.5" in capsys.readouterr().err
+    assert "algorithm.alpha = 2.5" in capsys.readouterr().err
 
     (out / "checkpoints" / "step_5.pt").write_bytes(b"")  # a stale file of the earlier run
     assert main([*args, "--overwrite", "--seed", "1"]) == 0
