@@ -11,7 +11,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 ROWS: dict[str, dict[str, bool]] = {
@@ -48,3 +48,13 @@ def row_of(config: Mapping[str, Any]) -> str | None:
         if flags == wanted:
             return row
     return None
+
+
+def acting_row(config: Mapping[str, Any], acting: Sequence[str]) -> str | None:
+    """The row a DiDrive checkpoint evaluates as under acting overrides: a row-E checkpoint
+    acting with `ROW_A_ACTING` (whatever else it overrides, in any order) is row A; otherwise
+    the row it was trained as (`row_of`)."""
+    row = row_of(config)
+    if row == FULL_MODEL and set(ROW_A_ACTING) <= {a.replace(" ", "") for a in acting}:
+        return "A"
+    return row

@@ -43,7 +43,7 @@ from didrive.algorithms.devices import resolve_device
 from didrive.algorithms.registry import declared_diagnostics
 from didrive.data.atomic import atomic_path, json_safe, write_json_atomic
 from didrive.data.shards import stale_temporaries
-from didrive.platform.ablation import row_of
+from didrive.platform.ablation import acting_row
 from didrive.platform.evaluate.episode import (
     EnvPool,
     EvalEpisode,
@@ -263,7 +263,8 @@ class PolicySource:
         if overrides:
             load_checkpoint(path, overrides=overrides)
         meta = {"checkpoint": str(path), "algorithm": name, "step": int(payload["step"]),
-                "ablation_row": row_of(payload["config"]) if name == "didrive" else None,
+                "ablation_row": (acting_row(payload["config"], overrides) if name == "didrive"
+                                 else None),
                 **_train_facts(payload.get("meta", {})),
                 "overrides": " ".join(overrides) or None}
         return cls(label or payload["algorithm"], Path(path).read_bytes(), None, meta,
