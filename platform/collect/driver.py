@@ -8,11 +8,12 @@ density within one of its own share). Shard `k` holds the fixed episode ids
 actor, any number of times, gives the same data.
 
 Each `CollectorActor` (one CPU, one environment per (map, density), built lazily) runs a whole
-shard and writes it itself with `write_shard` (temporary file + `os.replace`): a task that Ray
-retries after the actor died, or that the driver resubmits, rewrites the same bytes under the
-same name, never a second copy. The driver keeps W actors busy, waits with `ray.wait`, replaces a
-dead actor and resubmits its shard, and rewrites the manifest atomically after every completed
-shard; a killed driver leaves only complete shards, which `existing="resume"` keeps.
+shard and writes it itself with `write_shard` (temporary file + `os.replace`): a shard rerun
+after its actor died or hung rewrites the same bytes under the same name, never a second copy.
+The supervisor (`platform/supervisor.py`, whose retry policy is the only one: Ray restarts no
+collector) keeps W actors busy, kills and replaces a dead or stuck one and reruns its shard; the
+driver here rewrites the manifest atomically after every completed shard, so a killed driver
+leaves only complete shards, which `existing="resume"` keeps.
 
 Ray lives here and in the CLI; `didrive.data` (the format) knows nothing about it.
 
@@ -33,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import ray
-from ray.exceptions import GetTimeoutError, RayActorError, RayTaskError
+from ray.exceptions import GetTimeoutError
 
 from didrive.data.errors import DatasetError, ShardChecksumError
 from didrive.data.manifest import (
@@ -67,14 +68,15 @@ from didrive.platform.collect.recorder import (
 from didrive.platform.faults import planned
 from didrive.platform.raycluster import init_ray
 from didrive.platform.runfolder import RunFolderError, check_existing, check_same_plan, claim
+from didrive.platform.supervisor import Actors, After, Failure, Retry, StartError, Supervisor
 
 DEFAULT_MAX_RESTARTS = 2
 DEFAULT_MAX_TASK_RETRIES = 2
-CollectorActor = ray.remote(
-    num_cpus=1, max_restarts=DEFAULT_MAX_RESTARTS, max_task_retries=DEFAULT_MAX_TASK_RETRIES
-)(ShardCollector)
-"""ShardCollector as a Ray actor: a process that dies mid-shard is restarted and the shard task
-retried on it (up to the limits); the driver replaces an actor that is gone for good."""
+"""The defaults of RunOptions.max_restarts and max_task_retries: a shard whose collector died is
+rerun as a restart twice before a death counts as a failed attempt."""
+CollectorActor = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(ShardCollector)
+"""ShardCollector as a Ray actor. Ray restarts and retries nothing: a collector that dies or hangs
+is killed and replaced by the supervisor, and its shard rerun on a fresh one."""
 
 
 class ShardProgress:
@@ -109,7 +111,9 @@ class CollectError(RuntimeError):
 
 
 class ShardTimeoutError(RuntimeError):
-    """A shard ran longer than RunOptions.shard_timeout (its actor is presumed stuck)."""
+    """A shard ran longer than RunOptions.shard_timeout (its actor is presumed stuck). Not raised
+    by `collect`, which reruns such a shard and lists the attempt in `failures` ("still running
+    after N s"); kept for the callers that name it among the stage errors."""
 
 
 PlanMismatchError = RunFolderError
@@ -141,11 +145,14 @@ class RunOptions:
     """Told (episodes done, episodes planned) each time a shard is written: a caller's own
     progress report (the pipeline's log), beside or instead of the bar."""
     max_restarts: int = DEFAULT_MAX_RESTARTS
-    """Ray restarts of a dead collector actor."""
     max_task_retries: int = DEFAULT_MAX_TASK_RETRIES
-    """Ray retries of a shard task whose actor died."""
+    """Deaths of a shard's collector rerun as restarts (`supervisor.Retry.restarts`): the actor
+    replaced, the shard rerun, neither a failed attempt nor listed in `failures`. Two names, Ray's
+    from when Ray did it, for one number: the smaller of the two (Ray retried a shard only on an
+    actor it could still restart). Ray's own restarts are off."""
     max_shard_attempts: int = 3
-    """Driver submissions of one shard (each to a live or a fresh actor) before giving up."""
+    """Failed attempts of one shard (it hung, raised, or its collector died beyond the restarts),
+    each rerun on a live or a fresh actor, before the run stops with CollectError."""
     wait_timeout: float = 0.5
     """Seconds per ray.wait; also the progress bar's refresh period."""
     shard_timeout: float | None = None
@@ -162,6 +169,8 @@ class RunOptions:
             raise ValueError(f"--workers: must be an integer > 0, got {self.workers!r}")
         if self.max_shard_attempts <= 0:
             raise ValueError("max_shard_attempts: must be > 0")
+        if self.max_restarts < 0 or self.max_task_retries < 0:
+            raise ValueError("max_restarts, max_task_retries: must be >= 0")
         if self.shard_timeout is not None and not self.shard_timeout > 0:
             raise ValueError(f"--shard-timeout: must be > 0, got {self.shard_timeout!r}")
         if not self.start_timeout > 0:
@@ -178,7 +187,8 @@ class CollectResult:
     shards_kept: list[int] = field(default_factory=list)
     """Complete shards found in `out` by `resume` and not redone."""
     failures: list[str] = field(default_factory=list)
-    """Shard attempts that failed and were resubmitted (actor deaths Ray could not absorb)."""
+    """Shard attempts that failed: past the shard timeout, raised, or a collector's death beyond
+    the restarts (RunOptions.max_restarts); restarts are not listed."""
     episodes: int = 0
     steps: int = 0
     """Episodes and steps collected in this run."""
@@ -383,15 +393,16 @@ def collect(
         cpus = ray.cluster_resources().get("CPU", 0)
         if cpus < min(options.workers, len(todo)):
             log(f"warning: the cluster has {cpus:g} CPUs for {options.workers} workers; some wait")
-        _Driver(plan, todo, kept, out, options, result).run()
+        _Shards(plan, todo, kept, out, options, result).run()
     finally:
         if started_ray:
             ray.shutdown()
     return result
 
 
-class _Driver:
-    """The driver loop: keep every actor busy, record results, resubmit failed shards."""
+class _Shards:
+    """Collection's part of the supervisor's work (`supervisor.Work`): a shard's task, its
+    timeout, recording a written shard, the failures, the progress bar."""
 
     def __init__(
         self,
@@ -406,12 +417,9 @@ class _Driver:
         self.attrs = shard_attrs(plan.config)
         self.fault = planned(FaultInjection)  # tests only: platform/faults.py
         self.entries = dict(kept)
-        self.queue = list(todo)
-        self.attempts: dict[int, int] = {}
-        self.pending: dict[Any, tuple[Any, ShardPlan]] = {}
-        self.submitted: dict[Any, float] = {}
-        """perf_counter() at submission of each pending task, for shard_timeout."""
-        self.idle: list[Any] = []
+        self.todo = list(todo)
+        self.timeout = (default_shard_timeout(plan.config) if options.shard_timeout is None
+                        else options.shard_timeout)
         self.board_name = f"didrive-progress-{uuid.uuid4().hex}"
         self.board: Any = None
         self.progress = _Progress(
@@ -422,99 +430,58 @@ class _Driver:
 
     def run(self) -> None:
         """Collect every shard in `todo`, then check that the manifest is complete."""
+        options = self.options
+        retry = Retry(attempts=options.max_shard_attempts,
+                      restarts=min(options.max_restarts, options.max_task_retries))
+        actors = Actors(options.workers, lambda: CollectorActor.remote(self.board_name),
+                        lambda actor: actor.ready.remote(self.config), options.start_timeout)
+        supervisor = Supervisor(self, retry, actors, wait_s=options.wait_timeout)
         try:
-            self.start()
-            self.loop()
+            self.board = ProgressBoard.options(name=self.board_name).remote()
+            supervisor.run(self.todo)
+        except StartError as error:
+            if error.failure.cause == "expired":
+                raise CollectError(f"the collectors did not start within "
+                                   f"{options.start_timeout:g} s (does the cluster have "
+                                   f"{min(options.workers, len(self.todo))} free CPUs?)"
+                                   ) from None
+            raise CollectError(f"a collector failed to start: {error.failure.why}") from None
         finally:
-            self.stop()
+            self.progress.close()
+            if self.board is not None:
+                ray.kill(self.board, no_restart=True)
+        self.result.seconds = supervisor.seconds
         _check_complete(self.result.manifest, self.config)
 
-    def new_actor(self) -> Any:
-        options = self.options
-        return CollectorActor.options(
-            max_restarts=options.max_restarts, max_task_retries=options.max_task_retries
-        ).remote(self.board_name)
-
-    def start(self) -> None:
-        """Start the board and the actors; wait until every actor has built its environments."""
-        self.board = ProgressBoard.options(name=self.board_name).remote()
-        self.idle = [self.new_actor() for _ in range(min(self.options.workers, len(self.queue)))]
-        try:
-            ray.get([actor.ready.remote(self.config) for actor in self.idle],
-                    timeout=self.options.start_timeout)
-        except (RayActorError, RayTaskError) as error:
-            raise CollectError(f"a collector failed to start: {_first_line(error)}") from None
-        except GetTimeoutError:
-            raise CollectError(f"the collectors did not start within "
-                               f"{self.options.start_timeout:g} s (does the cluster have "
-                               f"{len(self.idle)} free CPUs?)") from None
-
-    def loop(self) -> None:
-        started = time.perf_counter()
-        while self.queue or self.pending:
-            self.fill()
-            timeout = self.options.wait_timeout
-            ready, _ = ray.wait(list(self.pending), num_returns=1, timeout=timeout)
-            for ref in ready:
-                self.finish(ref)
-            self.expire()
-            if self.progress.bar is not None:
-                with contextlib.suppress(GetTimeoutError):  # the bar waits, the run does not
-                    self.progress.update(ray.get(self.board.snapshot.remote(), timeout=10))
-        self.result.seconds = time.perf_counter() - started
-
-    def fill(self) -> None:
-        while self.queue and self.idle:
-            self.submit(self.queue.pop(0), self.idle.pop())
-
-    def submit(self, shard: ShardPlan, actor: Any) -> None:
-        self.attempts[shard.index] = self.attempts.get(shard.index, 0) + 1
+    def submit(self, actor: Any, shard: ShardPlan, attempt: int) -> Any:
         task = ShardTask(shard, self.config, str(self.out), self.attrs, self.fault)
-        ref = actor.collect_shard.remote(task)
-        self.pending[ref] = (actor, shard)
-        self.submitted[ref] = time.perf_counter()
+        return actor.collect_shard.remote(task)
 
-    def expire(self) -> None:
-        """Kill the actors of shards running longer than shard_timeout and resubmit the shards."""
-        limit = self.options.shard_timeout
-        if limit is None:
-            limit = default_shard_timeout(self.config)
-        now = time.perf_counter()
-        for ref in [r for r, at in self.submitted.items() if now - at > limit]:
-            actor, shard = self.pending.pop(ref)
-            del self.submitted[ref]
-            self.board.forget.remote(shard.index)
-            self.retry(actor, shard, ShardTimeoutError(f"still running after {limit:g} s"))
+    def deadline(self, shard: ShardPlan, attempt: int, now: float) -> After:
+        return After(self.timeout, now, "still running after {:g} s")
 
-    def finish(self, ref: Any) -> None:
-        actor, shard = self.pending.pop(ref)
-        del self.submitted[ref]
+    def waited(self, running: list[ShardPlan]) -> None:
+        if self.progress.bar is not None:
+            with contextlib.suppress(GetTimeoutError):  # the bar waits, the run does not
+                self.progress.update(ray.get(self.board.snapshot.remote(), timeout=10))
+
+    def failed(self, failure: Failure[ShardPlan]) -> None:
+        """A failed attempt is listed; one past the attempts stops the run."""
+        shard = failure.item
+        if shard is None:
+            return  # an actor's start: StartError says it
         self.board.forget.remote(shard.index)
-        try:
-            shard_result = ray.get(ref)
-        except (RayActorError, RayTaskError) as error:
-            self.retry(actor, shard, error)
+        if failure.restart:
             return
-        self.idle.append(actor)
-        self.fill()  # the actor's next shard first, then the manifest (fsync) while it runs
-        self.record(shard, shard_result)
+        self.result.failures.append(f"shard {shard.index} attempt {failure.attempt}: "
+                                    f"{failure.why}")
+        if failure.final:
+            raise CollectError(f"shard {shard.name} failed {failure.attempt} times; last "
+                               f"error: {failure.why}")
 
-    def retry(self, actor: Any, shard: ShardPlan, error: Exception) -> None:
-        """Requeue a failed shard (first in line); a dead actor is replaced by a fresh one."""
-        attempt = self.attempts[shard.index]
-        self.result.failures.append(f"shard {shard.index} attempt {attempt}: {_first_line(error)}")
-        if attempt >= self.options.max_shard_attempts:
-            raise CollectError(
-                f"shard {shard.name} failed {attempt} times; last error: {_first_line(error)}"
-            )
-        self.queue.insert(0, shard)
-        if isinstance(error, RayActorError | ShardTimeoutError):
-            ray.kill(actor, no_restart=True)
-            actor = self.new_actor()
-        self.idle.append(actor)
-
-    def record(self, shard: ShardPlan, shard_result: dict[str, Any]) -> None:
+    def done(self, shard: ShardPlan, shard_result: dict[str, Any]) -> None:
         """Count a written shard and list it in the manifest (rewritten atomically)."""
+        self.board.forget.remote(shard.index)
         _check_result(shard_result, shard)
         result = self.result
         self.entries[shard.index] = _entry(shard_result)
@@ -531,19 +498,6 @@ class _Driver:
         if self.options.on_shard is not None:
             self.options.on_shard(self.progress.initial_episodes + self.progress.done_episodes,
                                   self.progress.total)
-
-    def stop(self) -> None:
-        """Close the bar and kill every actor of this run (they hold the cluster's CPUs)."""
-        self.progress.close()
-        for actor in [*self.idle, *(actor for actor, _ in self.pending.values())]:
-            ray.kill(actor, no_restart=True)
-        if self.board is not None:
-            ray.kill(self.board, no_restart=True)
-
-
-def _first_line(error: BaseException) -> str:
-    text = str(error).strip().splitlines()
-    return text[-1] if text else type(error).__name__
 
 
 def _check_result(shard_result: dict[str, Any], shard: ShardPlan) -> None:
