@@ -2,12 +2,14 @@
 
 Every evaluator actor receives the policy's weights once (one object in the Ray object store,
 built into an algorithm when the actor starts) and keeps one environment per (map, density).
-The driver keeps W actors busy with one lockstep group of episodes per task. A task whose actor
-dies mid-episode is retried by Ray on the restarted actor (`max_restarts` / `max_task_retries`).
-Every wait is bounded: an actor that does not start, or a group that has no result within the
-group timeout, is presumed stuck; the actor is killed (`ray.kill`) and replaced, and the group
-rerun on a fresh actor, as collection does for a stuck shard. The rerun uses the same seeds and
-gives the same rows; a group that fails MAX_GROUP_ATTEMPTS times is reported by its episode ids.
+The supervisor (`platform/supervisor.py`, whose retry policy is the only one: Ray restarts no
+evaluator) keeps W actors busy with one lockstep group of episodes per task. Every wait is
+bounded: an actor that does not start, or a group that has no result within the group timeout,
+is presumed stuck; the actor is killed (`ray.kill`) and replaced, and the group rerun on a fresh
+actor, as for a collection's stuck shard. An actor that dies mid-group is replaced the same way,
+the first MAX_RESTARTS times as a restart (not a failed attempt). The rerun uses the same seeds
+and gives the same rows; a group that fails MAX_GROUP_ATTEMPTS times is reported by its episode
+ids.
 
 With `out`, every finished group is written at once to `out/partial/` (one Parquet file each,
 atomically, beside the plan they belong to), so a killed evaluation loses only the groups in
@@ -36,7 +38,6 @@ from typing import Any, Protocol
 import polars as pl
 import ray
 import torch
-from ray.exceptions import RayActorError, RayTaskError
 
 from didrive.algorithms.checkpoint import load_checkpoint, read_checkpoint
 from didrive.algorithms.devices import resolve_device
@@ -60,6 +61,7 @@ from didrive.platform.faults import planned
 from didrive.platform.provenance import git_revision, package_versions
 from didrive.platform.raycluster import gpu_share, init_ray, worker_device
 from didrive.platform.runfolder import RunFolderError, check_same_plan, claim
+from didrive.platform.supervisor import Actors, After, Failure, Retry, StartError, Supervisor
 from didrive.platform.world.config import MAP_NAMES, TRAFFIC_MODELS
 from didrive.platform.world.env import DrivingEnv
 from didrive.platform.world.policies import POLICIES, DrivingPolicy, make_policy
@@ -69,21 +71,21 @@ SUMMARY_NAME = "summary.json"
 PARTIAL_DIR = "partial"
 PLAN_NAME = "plan.json"
 MAX_RESTARTS = 2
-MAX_TASK_RETRIES = 2
+"""Deaths of a group's actor rerun as restarts (a fresh actor, the same seeds), not counted
+among the group's attempts nor listed in the result's failures."""
 MAX_GROUP_ATTEMPTS = 3
-"""Submissions of one episode group (each after its actor died or hung, to a fresh actor)
-before it is reported failed."""
+"""Failed attempts of one episode group (its actor hung, or died beyond MAX_RESTARTS; each
+rerun on a fresh actor) before it is reported failed."""
 TIMEOUT_FLOOR_S = 120.0
-"""Part of every group timeout (a compile when a lockstep group shrinks, Ray's restart of an
-actor that died mid-group), and the least time an actor may take to start (imports, weights,
-environments, a compiled policy's graphs)."""
+"""Part of every group timeout (a compile when a lockstep group shrinks), and the least time an
+actor may take to start (imports, weights, environments, a compiled policy's graphs)."""
 SECONDS_PER_EPISODE_STEP = 0.05
 """Per step of each episode of a group. Paper-size DiDrive in float32 measured 11 ms per
 episode step at lockstep 4-16 and 22 ms at lockstep 1 (decision + simulator, 2-core machine;
 docs/notes/evaluation-pipeline.md): with the floor, a group may run at least 4x slower than
 that before it is taken for hung."""
 WAIT_S = 1.0
-"""Seconds per ray.wait: how often the driver looks at its deadlines."""
+"""Seconds per ray.wait: how often the supervisor looks at the deadlines."""
 
 
 class EvaluateError(RuntimeError):
@@ -92,11 +94,6 @@ class EvaluateError(RuntimeError):
 
 EvalDirError = RunFolderError
 """An output directory this evaluation may not write into or resume (runfolder.py)."""
-
-
-def _first_line(error: BaseException) -> str:
-    text = str(getattr(error, "cause", None) or error).strip().splitlines()
-    return text[-1] if text else type(error).__name__
 
 
 @dataclass(frozen=True)
@@ -390,9 +387,10 @@ class EvalWorker:
         return os.getpid()
 
 
-EvaluatorActor = ray.remote(
-    num_cpus=1, max_restarts=MAX_RESTARTS, max_task_retries=MAX_TASK_RETRIES
-)(EvalWorker)
+EvaluatorActor = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(EvalWorker)
+"""EvalWorker as a Ray actor. Ray restarts and retries nothing: the supervisor replaces an actor
+that dies or hangs (and so Ray has no restartable actor to warn about for the policy that comes
+from the object store, ray-project/ray#53727)."""
 
 
 @dataclass
@@ -484,7 +482,7 @@ def evaluate(
     sink = _Sink(out, progress, done, sum(len(group) for group in groups),
                  sum(len(group) for group in groups if group_name(group) in done))
     fault = planned(EvalFault)  # tests only: platform/faults.py
-    driver = _Driver(source, config, timeout, fault, sink, actor_device, kind)
+    driver = _Groups(source, config, timeout, fault, sink, actor_device, kind)
     if todo:
         started_ray = init_ray(address, workers)
         try:
@@ -492,10 +490,10 @@ def evaluate(
         finally:
             if started_ray:
                 ray.shutdown()
-    if driver.failed:
+    if driver.given_up:
         where = "" if out is None else f"; the finished ones are in {out / PARTIAL_DIR}: --resume"
-        raise EvaluateError(f"{len(driver.failed)} episode group(s) failed: "
-                            + "; ".join(f"{k}: {v}" for k, v in driver.failed.items()) + where)
+        raise EvaluateError(f"{len(driver.given_up)} episode group(s) failed: "
+                            + "; ".join(f"{k}: {v}" for k, v in driver.given_up.items()) + where)
     rows = [row for group in groups for row in done[group_name(group)]]
     result = finish(source, config, rows, driver.seconds, driver.failures, out, kept=kept,
                     kind=kind)
@@ -650,15 +648,9 @@ class _Sink:
             self.progress(self.episodes_done, self.total)
 
 
-@dataclass
-class _Running:
-    actor: Any
-    group: Group
-    deadline: float
-
-
-class _Driver:
-    """Keeps the actors busy with groups; every wait is bounded by `timeout` (see module doc)."""
+class _Groups:
+    """Evaluation's part of the supervisor's work (`supervisor.Work`): an actor for the row
+    kind, a group's task and timeout, its rows checked and kept, the failures reported."""
 
     def __init__(self, source: PolicySource, config: EvalConfig, timeout: float,
                  fault: EvalFault | None, sink: _Sink, device: str = "cpu",
@@ -672,114 +664,57 @@ class _Driver:
         self.start_timeout = max(timeout, TIMEOUT_FLOOR_S)
         """An actor's start does not scale with the group, and a short group timeout (tests)
         must not kill an actor still importing on a loaded node."""
-        self.starting: dict[Any, tuple[Any, float]] = {}
-        """warm_up ref -> (actor, deadline) of actors not ready yet."""
-        self.pending: dict[Any, _Running] = {}
-        self.idle: list[Any] = []
-        self.todo: list[Group] = []
-        """A stack: the next group is last (a rerun goes there, first in line)."""
-        self.attempts: dict[str, int] = {}
-        self.start_failures = 0
         self.failures: list[str] = []
-        self.failed: dict[str, str] = {}
-        """describe(group) -> why, for groups that failed MAX_GROUP_ATTEMPTS times."""
+        self.given_up: dict[str, str] = {}
+        """describe(group) -> why, for groups given up (MAX_GROUP_ATTEMPTS, or raised)."""
 
     def run(self, todo: Sequence[Group], workers: int) -> None:
         """Run `todo` on `workers` actors (replaced as they die or hang)."""
-        self.todo, self.workers = list(reversed(todo)), workers
+        self.workers = workers
         self.source_ref = ray.put(self.source)
+        retry = Retry(attempts=MAX_GROUP_ATTEMPTS, restarts=MAX_RESTARTS, raised=False,
+                      starts=MAX_GROUP_ATTEMPTS * workers)
+        actors = Actors(workers, self.new_actor, self.warm_up, self.start_timeout)
+        supervisor = Supervisor(self, retry, actors, wait_s=WAIT_S)
         try:
-            for _ in range(workers):
-                self.new_actor()
-            while self.starting:  # timing starts with ready actors (compiled off the clock)
-                self.step()
-            started = time.perf_counter()
-            while self.todo or self.pending:
-                self.fill()
-                self.step()
-            self.seconds = time.perf_counter() - started
-        finally:
-            for actor in [*self.idle, *(r.actor for r in self.pending.values()),
-                          *(actor for actor, _ in self.starting.values())]:
-                ray.kill(actor, no_restart=True)
+            supervisor.run(todo)
+        except StartError as error:
+            raise EvaluateError(f"evaluator actors failed to start {error.failure.attempt} "
+                                f"times; last: {error.failure.why}") from None
+        self.seconds = supervisor.seconds
 
-    def new_actor(self) -> None:
-        config = self.config
+    def new_actor(self) -> Any:
         share = gpu_share(self.device, self.workers)
-        actor: Any = EvaluatorActor.options(num_gpus=share).remote(
-            self.source_ref, config, self.device, self.kind)
-        ref = actor.warm_up.remote(self.kind.envs(config), self.kind.slots(config))
-        self.starting[ref] = (actor, time.perf_counter() + self.start_timeout)
+        return EvaluatorActor.options(num_gpus=share).remote(
+            self.source_ref, self.config, self.device, self.kind)
 
-    def fill(self) -> None:
-        while self.idle and self.todo:
-            actor, group = self.idle.pop(), self.todo.pop()
-            name = group_name(group)
-            self.attempts[name] = self.attempts.get(name, 0) + 1
-            ref = actor.run.remote(group, self.fault)
-            self.pending[ref] = _Running(actor, group, time.perf_counter() + self.timeout)
+    def warm_up(self, actor: Any) -> Any:
+        return actor.warm_up.remote(self.kind.envs(self.config), self.kind.slots(self.config))
 
-    def step(self) -> None:
-        """One bounded wait, then every result that came and every deadline that passed."""
-        refs = [*self.pending, *self.starting]
-        ready, _ = ray.wait(refs, num_returns=1, timeout=WAIT_S) if refs else ([], [])
-        for ref in ready:
-            if ref in self.starting:
-                self.started(ref)
-            else:
-                self.collect(ref)
-        now = time.perf_counter()
-        for ref in [r for r, (_, deadline) in self.starting.items() if now > deadline]:
-            actor, _ = self.starting.pop(ref)
-            self.start_failed(actor, f"not ready after {self.start_timeout:g} s")
-        for ref in [r for r, running in self.pending.items() if now > running.deadline]:
-            self.retry(self.pending.pop(ref), f"no result after {self.timeout:g} s")
+    def submit(self, actor: Any, group: Group, attempt: int) -> Any:
+        return actor.run.remote(group, self.fault)
 
-    def started(self, ref: Any) -> None:
-        actor, _ = self.starting.pop(ref)
-        try:
-            ray.get(ref, timeout=WAIT_S)
-        except (RayActorError, RayTaskError) as error:
-            self.start_failed(actor, _first_line(error))
-            return
-        self.idle.append(actor)
+    def deadline(self, group: Group, attempt: int, now: float) -> After:
+        return After(self.timeout, now)
 
-    def start_failed(self, actor: Any, why: str) -> None:
-        ray.kill(actor, no_restart=True)
-        self.start_failures += 1
-        self.failures.append(f"actor start {self.start_failures}: {why}")
-        if self.start_failures >= MAX_GROUP_ATTEMPTS * self.workers:
-            raise EvaluateError(f"evaluator actors failed to start {self.start_failures} "
-                                f"times; last: {why}")
-        self.new_actor()
+    def waited(self, running: list[Group]) -> None:
+        pass
 
-    def collect(self, ref: Any) -> None:
-        running = self.pending.pop(ref)
-        try:
-            rows = ray.get(ref, timeout=WAIT_S)
-        except RayTaskError as error:  # the episode itself raised: rerunning cannot help
-            self.failed[describe(running.group)] = f"{_first_line(error)} (raised; not rerun)"
-            self.idle.append(running.actor)
-            return
-        except RayActorError as error:
-            self.retry(running, f"{type(error).__name__}: {_first_line(error)}")
-            return
-        if not self.kind.complete(rows, running.group, self.config.max_steps):
-            raise EvaluateError(f"{describe(running.group)}: the actor returned other "
-                                f"{self.kind.name}")
-        self.idle.append(running.actor)
-        self.sink.add(running.group, rows)
+    def done(self, group: Group, rows: Rows) -> None:
+        if not self.kind.complete(rows, group, self.config.max_steps):
+            raise EvaluateError(f"{describe(group)}: the actor returned other {self.kind.name}")
+        self.sink.add(group, rows)
 
-    def retry(self, running: _Running, why: str) -> None:
-        """Kill the group's actor and replace it; rerun the group next, or report it failed."""
-        ray.kill(running.actor, no_restart=True)
-        self.new_actor()
-        attempt = self.attempts[group_name(running.group)]
-        self.failures.append(f"{describe(running.group)} attempt {attempt}: {why}")
-        if attempt >= MAX_GROUP_ATTEMPTS:
-            self.failed[describe(running.group)] = f"{why}, {attempt} attempts"
-        else:
-            self.todo.append(running.group)
+    def failed(self, failure: Failure[Group]) -> None:
+        group = failure.item
+        if group is None:
+            self.failures.append(f"actor start {failure.attempt}: {failure.why}")
+        elif failure.cause == "raised":  # the episode itself raised: rerunning cannot help
+            self.given_up[describe(group)] = f"{failure.why} (raised; not rerun)"
+        elif not failure.restart:
+            self.failures.append(f"{describe(group)} attempt {failure.attempt}: {failure.why}")
+            if failure.final:
+                self.given_up[describe(group)] = f"{failure.why}, {failure.attempt} attempts"
 
 
 def finish(
