@@ -9,7 +9,10 @@ is cancelled with `force=True`, which kills its worker process; its MLflow run, 
 process can no longer end, ends FAILED tagged `stalled`; and it is submitted again, resuming
 from its latest step checkpoint (`train.continuing`). A job that stalls `attempts` times stops
 the stage with `StalledJobError`, naming it. A job not started yet (waiting for a CPU or a node) is
-not judged, and a worker or node that dies is Ray's to see (the task's `max_retries`).
+not judged. A job whose worker or node dies is submitted again the same way, the first
+`restarts` times as a restart (not an attempt); a job whose code raises stops the stage with
+its error. `JobWatch` is the supervisor's work for jobs (`platform/supervisor.py`, task mode):
+the tasks are submitted with `max_retries=0`, so that retry policy is the only one.
 
 The clock is the driver's: a change is timed when the driver sees it, so the nodes' clocks and
 the storage's timestamps need not agree with the driver's.
@@ -27,12 +30,15 @@ from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from didrive.data.atomic import write_text_atomic
 
-# Lazy (docs/notes/architecture-imports.md): ray, which the stall watch of a training process does
-# not need.
+if TYPE_CHECKING:
+    from didrive.platform.supervisor import Failure
+
+# Lazy (docs/notes/architecture-imports.md): ray (and the supervisor, which imports it), which the
+# stall watch of a training process does not need.
 
 STARTED_NAME = "task.json"
 """Written by a job's task as it starts: attempt, host, process id, time."""
@@ -41,6 +47,8 @@ STALL_SECONDS = 1800.0
 (a logging interval plus a curve evaluation), measured in docs/notes/reliability.md."""
 STALL_ATTEMPTS = 3
 """Attempts per job, the first included, before a stall stops the stage."""
+RESTARTS = 1
+"""Deaths of a job's worker (or node) rerun as restarts, not counted among its attempts."""
 
 
 class StalledJobError(RuntimeError):
@@ -74,10 +82,20 @@ class Silence:
 
 
 @dataclass
-class _Running:
-    job: Job
+class Stall:
+    """An attempt's deadline (`supervisor.Deadline`): hung once started and silent for
+    `seconds`."""
+
+    run_dir: Path
     attempt: int
+    seconds: float
     silence: Silence
+
+    def overdue(self, now: float) -> str | None:
+        if started_attempt(self.run_dir) != self.attempt:
+            return None  # queued, or the task of an earlier attempt is still being killed
+        silent = self.silence.seconds(now)
+        return f"no progress for {silent:.0f} s" if silent > self.seconds else None
 
 
 def mark_started(run_dir: Path, attempt: int) -> None:
@@ -128,7 +146,9 @@ class JobWatch:
     on_stall: Callable[[Job, int, str], None] = lambda job, attempt, why: None
     report: Callable[[list[str]], None] = lambda labels: None
     clock: Callable[[], float] = time.monotonic
-    running: dict[Any, _Running] = field(default_factory=dict)
+    restarts: int = RESTARTS
+    results: dict[str, Any] = field(default_factory=dict, init=False)
+    last_report: float = field(default=0.0, init=False)
 
     def __post_init__(self) -> None:
         if not self.stall_seconds > 0:
@@ -138,50 +158,46 @@ class JobWatch:
 
     def run(self, jobs: Sequence[Job]) -> dict[str, Any]:
         """Every job's result, by label."""
-        import ray
+        from didrive.platform.supervisor import Retry, Supervisor
 
-        for job in jobs:
-            self.running[job.submit(1)] = _Running(job, 1, Silence(job.run_dir))
-        results: dict[str, Any] = {}
+        self.results, self.last_report = {}, self.clock()
+        retry = Retry(attempts=self.attempts, restarts=self.restarts, raised=False)
         poll = min(self.report_seconds, self.stall_seconds / 4)
-        last_report = self.clock()
-        while self.running:
-            ready, _ = ray.wait(list(self.running), num_returns=1, timeout=poll)
-            for ref in ready:
-                job = self.running.pop(ref).job
-                results[job.label] = ray.get(ref)
-                self.say(f"trained {job.label}: {results[job.label]}")
-            self.check_stalls()
-            if self.running and self.clock() - last_report >= self.report_seconds:
-                self.report(sorted(r.job.label for r in self.running.values()))
-                last_report = self.clock()
-        return results
+        Supervisor(self, retry, wait_s=poll, clock=self.clock).run(jobs)
+        return self.results
 
-    def check_stalls(self) -> None:
-        now = self.clock()
-        for ref, entry in list(self.running.items()):
-            if started_attempt(entry.job.run_dir) != entry.attempt:
-                continue  # queued, or the task of an earlier attempt is still being killed
-            silent = entry.silence.seconds(now)
-            if silent > self.stall_seconds:
-                self.restart(ref, entry, f"no progress for {silent:.0f} s")
+    def submit(self, actor: None, job: Job, attempt: int) -> Any:
+        return job.submit(attempt)
 
-    def restart(self, ref: Any, entry: _Running, why: str) -> None:
-        import ray
+    def deadline(self, job: Job, attempt: int, now: float) -> Stall:
+        return Stall(job.run_dir, attempt, self.stall_seconds, Silence(job.run_dir))
 
-        ray.cancel(ref, force=True)
-        del self.running[ref]
-        job = entry.job
-        self.on_stall(job, entry.attempt, why)
-        if entry.attempt >= self.attempts:
+    def done(self, job: Job, result: Any) -> None:
+        self.results[job.label] = result
+        self.say(f"trained {job.label}: {result}")
+
+    def waited(self, running: list[Job]) -> None:
+        if running and self.clock() - self.last_report >= self.report_seconds:
+            self.report(sorted(job.label for job in running))
+            self.last_report = self.clock()
+
+    def failed(self, failure: Failure[Job]) -> None:
+        """A stall ends its MLflow run and reruns the job, or stops the stage after `attempts`;
+        an error the job raised stops it at once."""
+        job, attempt, why = failure.item, failure.attempt, failure.why
+        assert job is not None  # no actors, no starts
+        if failure.cause == "expired":
+            self.on_stall(job, attempt, why)
+        if failure.final and failure.error is not None:
+            raise failure.error
+        if failure.final:
             raise StalledJobError(
-                f"training {job.label}: {why} on each of {entry.attempt} attempts (run "
+                f"training {job.label}: {why} on each of {attempt} attempts (run "
                 f"directory {job.run_dir}); its checkpoints are kept: rerun the same command "
                 "to continue")
-        self.say(f"training {job.label}: {why}; cancelled attempt {entry.attempt}, resuming "
-                 "it from its latest checkpoint")
-        self.running[job.submit(entry.attempt + 1)] = _Running(job, entry.attempt + 1,
-                                                                Silence(job.run_dir))
+        what = "cancelled" if failure.cause == "expired" else "lost"
+        self.say(f"training {job.label}: {why}; {what} attempt {attempt}, resuming it from its "
+                 "latest checkpoint")
 
 
 STALLED_EXIT = 75

@@ -572,10 +572,11 @@ def _train_all(
     stall_seconds: float = STALL_SECONDS, device: str = "cpu",
 ) -> dict[str, Path]:
     """Each trained method's final checkpoint: kept where finished, else trained by a Ray task
-    under a bounded wait (`jobs.JobWatch`)."""
+    under a bounded wait (`jobs.JobWatch`, on the supervisor). Ray retries no task
+    (`max_retries=0`): a job whose worker dies is the watch's to rerun, as a stalled one is."""
     from didrive.platform.train import CHECKPOINT_NAME
 
-    task = ray.remote(num_gpus=gpu_share(device, 1), max_retries=1)(_train_one)
+    task = ray.remote(num_gpus=gpu_share(device, 1), max_retries=0)(_train_one)
     fault = planned(TrainFault)  # tests only: platform/faults.py
     done: dict[str, Path] = {}
     jobs: list[Job] = []
