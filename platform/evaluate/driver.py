@@ -399,8 +399,8 @@ class EvalResult:
     summary: list[dict[str, Any]]
     seconds: float
     failures: list[str] = field(default_factory=list)
-    """Group attempts and actor starts that failed (died or hung) and were redone on a fresh
-    actor."""
+    """Group attempts and actor starts that failed (hung, or died beyond MAX_RESTARTS) and were
+    redone on a fresh actor; restarts are not listed."""
     out: Path | None = None
     kept: int = 0
     """Rows taken from an earlier, interrupted sitting (`existing="resume"`), not rerun."""
@@ -621,7 +621,7 @@ def save_group(out: Path, group: Group, rows: Rows) -> None:
         pl.DataFrame(rows).write_parquet(tmp)
 
 
-# -- the driver loop -----------------------------------------------------------------------------
+# -- the supervisor's work: finished groups and failures -----------------------------------------
 
 
 @dataclass
