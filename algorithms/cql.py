@@ -178,6 +178,9 @@ class LogScalar(nn.Module):
 class CQL(AgentBase):
     name = "cql"
     compilable = True
+    # Every term a per-sample mean (the logsumexp is over each state's own 3N actions; the
+    # Lagrange and entropy losses are linear in batch means): no whole-batch statistic.
+    data_parallel = True
 
     def __init__(self, config: Config, spec: Spec, seed: int = 0) -> None:
         super().__init__(config, spec, seed)

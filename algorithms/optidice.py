@@ -167,6 +167,9 @@ class _StateActionNet(nn.Module):
 class OptiDICE(AgentBase):
     name = "optidice"
     compilable = True
+    # Every term a per-sample mean plus the normalisers λ themselves (∂L/∂λ = 1 − E[w] is
+    # then the whole batch's once averaged): no whole-batch statistic.
+    data_parallel = True
 
     def __init__(self, config: Config, spec: Spec, seed: int = 0) -> None:
         super().__init__(config, spec, seed)
