@@ -195,6 +195,10 @@ class SupportCache:
 
 class QGPO(AgentBase):
     name = "qgpo"
+    # Every loss a per-sample mean (the softmaxes are over each state's own K support actions),
+    # the support and the energy's (t, ε) drawn at the full minibatch before the stages (each
+    # worker draws the whole batch's, so the support caches stay equal): nothing to reduce.
+    data_parallel = True
 
     def __init__(self, config: Config, spec: Spec, seed: int = 0) -> None:
         super().__init__(config, spec, seed)
@@ -296,16 +300,17 @@ class QGPO(AgentBase):
             loss = self.diffusion.loss_with(self.behavior, batch.actions, context, t, noise)
         return {"behavior_loss": loss.mean()}, {}
 
-    def critic_losses(
-        self, batch: Batch, live: torch.Tensor, support_next: torch.Tensor
-    ) -> Losses:
-        """Q's TD loss towards the in-support soft value of the support at s' (`live`: the
-        non-terminal rows, the only ones whose targets use it)."""
+    def critic_losses(self, batch: Batch, support_next: torch.Tensor) -> Losses:
+        """Q's TD loss towards the in-support soft value of the support at s', (B·K, act)
+        grouped by row, read for the non-terminal rows only (the only ones whose targets use
+        it; a terminal row's entries are zeros)."""
         cfg, k = self.config, self.config.support_actions
+        live = (batch.dones < 1.0).nonzero().squeeze(1)
         with self.autocast():
             with torch.no_grad():
                 next_obs = self.normalizer(batch.next_observations[live])
-                q_next = self.critic_target.forward_repeated(next_obs, support_next)
+                q_next = self.critic_target.forward_repeated(
+                    next_obs, support_next.view(batch.size, k, -1)[live].flatten(0, 1))
                 q_next = q_next.min(0).values.view(-1, k)
                 q_beta = cfg.beta if cfg.q_beta is None else cfg.q_beta
                 next_value = torch.zeros_like(batch.rewards)
@@ -366,7 +371,9 @@ class QGPO(AgentBase):
                 q_support = q_support.min(0).values.view(size, k)
         stages = []
         if q_due:
-            stages.append(Stage(self.critic_losses, (batch, live, support_next), ("critic",),
+            per_row = support_next.new_zeros(size, k, support_next.shape[-1])
+            per_row[live] = support_next.view(-1, k, support_next.shape[-1])
+            stages.append(Stage(self.critic_losses, (batch, per_row.flatten(0, 1)), ("critic",),
                                 targets=[(self.critic_target, self.critic)], tau=cfg.tau))
         if energy_due:
             t = torch.randint(0, self.diffusion.steps, (size,), generator=generator)
