@@ -8,9 +8,11 @@ through the whole reverse chain:
 
     L_π = E[‖ε − ε_θ(a_t, t, s)‖²] − η · Q_i(s, a⁰_θ(s)) / E|Q_j(s, a⁰_θ(s))|,
 
-with (i, j) a random order of the twin critics and the normaliser detached. Twin critics regress
-to r + γ (1 − d) min_j Q'_j(s', a'), a' sampled from the EMA actor (decay 0.995, every 5 updates
-after 1000); Polyak targets τ = 0.005; gradient norms clipped.
+with (i, j) a random order of the twin critics and the normaliser detached (E over the whole
+minibatch, also across data-parallel workers). Twin critics regress to r + γ (1 − d)
+min_j Q'_j(s', a'), a' sampled from the EMA actor (decay 0.995, every 5 updates after 1000);
+Polyak targets τ = 0.005; gradient norms clipped. Every draw of an update (t, ε, both reverse
+chains' noise, the order of the twins) is made before its losses (`training_stages`).
 
 Protocol: the DiDrive paper runs every diffusion baseline with DiDrive's K = 15 denoising steps
 and 32 candidates, so those are the defaults here; the original uses T = 5 steps and draws one of
@@ -26,7 +28,7 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 
-from didrive.algorithms.base import AgentBase, Batch, Spec, adam, check_finite, scalars
+from didrive.algorithms.base import AgentBase, Batch, Spec, adam, scalars
 from didrive.algorithms.diffusion import (
     Diffusion,
     DiffusionConfig,
@@ -34,7 +36,8 @@ from didrive.algorithms.diffusion import (
     MLPDenoiserConfig,
     repeat_rows,
 )
-from didrive.algorithms.nets import CriticEnsemble, MLPConfig, clip_grad, ema_update, frozen_copy
+from didrive.algorithms.nets import CriticEnsemble, MLPConfig, ema_update, frozen_copy
+from didrive.algorithms.reducer import IDENTITY, Reducer
 from didrive.algorithms.step import Losses, Stage
 
 Selection = Literal["argmax", "softmax"]
@@ -84,9 +87,10 @@ def critic_loss(q_values: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     return F.mse_loss(q_values, targets.expand_as(q_values), reduction="none").mean(-1).sum()
 
 
-def q_term(q_new: torch.Tensor, first: int) -> torch.Tensor:
-    """−mean Q_i / mean |Q_j| (detached) with i = `first`, j the other member; q_new (2, B)."""
-    return -q_new[first].mean() / q_new[1 - first].abs().mean().detach()
+def q_term(q_new: torch.Tensor, first: int, reducer: Reducer = IDENTITY) -> torch.Tensor:
+    """−mean Q_i / mean |Q_j| (detached) with i = `first`, j the other member; q_new (2, B).
+    mean |Q_j| is the whole minibatch's (`reducer`: across data-parallel workers)."""
+    return -q_new[first].mean() / reducer.mean(q_new[1 - first].abs()).detach()
 
 
 def actor_loss(bc_loss: torch.Tensor, q_loss: torch.Tensor, eta: float) -> torch.Tensor:
@@ -96,6 +100,7 @@ def actor_loss(bc_loss: torch.Tensor, q_loss: torch.Tensor, eta: float) -> torch
 
 class DiffusionQL(AgentBase):
     name = "diffusion_ql"
+    data_parallel = True  # E|Q_j| through the reducer (`q_term`); every other term per sample
 
     def __init__(self, config: Config, spec: Spec, seed: int = 0) -> None:
         super().__init__(config, spec, seed)
@@ -114,17 +119,14 @@ class DiffusionQL(AgentBase):
             "critic": adam(self.critic.parameters(), config.critic_lr),
         }
 
-    def _actor_parameters(self) -> list[torch.nn.Parameter]:
-        return [p for p in self.actor.parameters() if p.requires_grad]
-
-    def critic_losses(self, batch: Batch, generator: torch.Generator) -> Losses:
-        """The twin critics' TD loss, a' sampled from the EMA actor with `generator`."""
+    def critic_losses(self, batch: Batch, next_noise: torch.Tensor) -> Losses:
+        """The twin critics' TD loss, a' the EMA actor's reverse chain from `next_noise`."""
         cfg = self.config
         with self.autocast():
             obs = self.normalizer(batch.observations)
             next_obs = self.normalizer(batch.next_observations)
             with torch.no_grad():
-                next_actions = self.diffusion.sample(self.actor_ema, next_obs, generator=generator)
+                next_actions = self._sample_with(self.actor_ema, next_obs, next_noise)
                 next_q = self.critic_target(next_obs, next_actions).min(0).values
                 targets = batch.rewards + cfg.gamma * (1.0 - batch.dones) * next_q
             q_data = self.critic(obs, batch.actions)
@@ -132,64 +134,58 @@ class DiffusionQL(AgentBase):
         return {"critic_loss": loss}, {"q_mean": q_data.detach().mean(),
                                        "target_q_mean": targets.mean()}
 
-    def actor_losses(self, batch: Batch, generator: torch.Generator) -> Losses:
-        """BC diffusion loss plus η times the normalised Q of a reverse chain sampled with
-        `generator` (gradients through the whole chain), against the current critics."""
+    def actor_losses(self, batch: Batch, t: torch.Tensor, noise: torch.Tensor,
+                     chain_noise: torch.Tensor, first: int) -> Losses:
+        """BC diffusion loss at the drawn (t, ε) plus η times the normalised Q of the reverse
+        chain from `chain_noise` (gradients through the whole chain), against the current
+        critics, Q_first over the other twin's mean |Q|."""
         with self.autocast():
             obs = self.normalizer(batch.observations)
-            bc = self.diffusion.loss(self.actor, batch.actions, obs, generator).mean()
-            new_actions = self.diffusion.sample(self.actor, obs, generator=generator)
-            first = int(torch.randint(0, 2, (), generator=generator))
-            ql = q_term(self.critic(obs, new_actions), first)
+            bc = self.diffusion.loss_with(self.actor, batch.actions, obs, t, noise).mean()
+            new_actions = self._sample_with(self.actor, obs, chain_noise)
+            ql = q_term(self.critic(obs, new_actions), first, self.reducer)
             loss = actor_loss(bc, ql, self.config.eta)
         return {"actor_loss": loss}, {"bc_loss": bc.detach(), "q_loss": ql.detach()}
 
+    def _sample_with(self, denoiser: MLPDenoiser, obs: torch.Tensor,
+                     noise: torch.Tensor) -> torch.Tensor:
+        """`Diffusion.sample` of `denoiser` at normalised states from its drawn noise, (B,
+        draws, act): the chain as a function of tensors (differentiable where grad is on)."""
+        def eps(x: torch.Tensor, step: int) -> torch.Tensor:
+            return denoiser(x, torch.full((x.shape[0],), step, device=x.device), obs)
+
+        return self.diffusion.denoise(noise.unbind(1), eps)
+
+    def _chain_noise(self, rows: int, generator: torch.Generator) -> torch.Tensor:
+        """Every draw of one reverse chain per row (`Diffusion.sampling_noise`), (rows, draws,
+        act), so that data-parallel workers can shard it like the minibatch."""
+        return torch.stack(self.diffusion.sampling_noise(rows, generator), 1).to(self.device)
+
     def training_stages(self, batch: Batch, generator: torch.Generator) -> list[Stage]:
-        """The critic stage, then the actor stage against the stepped critics. Their loss
-        functions draw from `generator` as they run (Diffusion-QL trains eager only), and
-        `update` steps them by hand for the gradient norms it reports; the actor's EMA every
-        `ema_every` updates is not part of a stage."""
+        """The critic stage, then the actor stage against the stepped critics, their draws
+        from `generator` in this order: the critic's chain noise for a', the actor's (t, ε),
+        its chain noise and the twin whose Q it maximises. The actor's EMA every `ema_every`
+        updates is not part of a stage."""
         cfg = self.config
+        next_noise = self._chain_noise(batch.size, generator)
+        t, noise = self.diffusion.draw(batch.actions, generator)
+        chain_noise = self._chain_noise(batch.size, generator)
+        first = int(torch.randint(0, 2, (), generator=generator))
         return [
-            Stage(self.critic_losses, (batch, generator), ("critic",),
+            Stage(self.critic_losses, (batch, next_noise), ("critic",),
                   targets=[(self.critic_target, self.critic)], tau=cfg.tau,
                   max_grad_norm=cfg.grad_norm),
-            Stage(self.actor_losses, (batch, generator), ("actor",),
+            Stage(self.actor_losses, (batch, t, noise, chain_noise, first), ("actor",),
                   max_grad_norm=cfg.grad_norm),
         ]
 
     def update(self, batch: Batch) -> dict[str, float]:
         cfg = self.config
-        critic_losses, critic_extra = self.critic_losses(batch, self.generator)
-        loss_critic = critic_losses["critic_loss"]
-        check_finite({"critic_loss": loss_critic.detach()}, self.updates)
-        self.optimizers["critic"].zero_grad(set_to_none=True)
-        loss_critic.backward()
-        critic_norm = clip_grad(self.critic, cfg.grad_norm)
-        self.optimizers["critic"].step()
-
-        actor_losses, actor_extra = self.actor_losses(batch, self.generator)
-        loss_actor = actor_losses["actor_loss"]
-        check_finite({"actor_loss": loss_actor.detach()}, self.updates)
-        self.optimizers["actor"].zero_grad(set_to_none=True)
-        loss_actor.backward()
-        actor_norm = clip_grad(self._actor_parameters(), cfg.grad_norm)
-        self.optimizers["actor"].step()
-
+        losses, extra = self.optimise(*self.training_stages(batch, self.generator))
         if self.updates % cfg.ema_every == 0 and self.updates >= cfg.ema_start:
             ema_update(self.actor_ema, self.actor, cfg.ema_decay)
-        ema_update(self.critic_target, self.critic, 1.0 - cfg.tau)
         self.updates += 1
-        return scalars({
-            "critic_loss": loss_critic.detach(),
-            "actor_loss": loss_actor.detach(),
-            "bc_loss": actor_extra["bc_loss"],
-            "q_loss": actor_extra["q_loss"],
-            "q_mean": critic_extra["q_mean"],
-            "target_q_mean": critic_extra["target_q_mean"],
-            "critic_grad_norm": critic_norm,
-            "actor_grad_norm": actor_norm,
-        })
+        return scalars({**losses, **extra})
 
     @torch.no_grad()
     def act(self, observations: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
