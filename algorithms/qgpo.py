@@ -371,6 +371,7 @@ class QGPO(AgentBase):
                 q_support = q_support.min(0).values.view(size, k)
         stages = []
         if q_due:
+            # K rows per transition (zeros where terminal), so data-parallel shards slice it
             per_row = support_next.new_zeros(size, k, support_next.shape[-1])
             per_row[live] = support_next.view(-1, k, support_next.shape[-1])
             stages.append(Stage(self.critic_losses, (batch, per_row.flatten(0, 1)), ("critic",),
