@@ -6,6 +6,7 @@ SDL_VIDEODRIVER=dummy, so nothing here forces a video driver.
 """
 
 import os
+from pathlib import Path
 
 for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
@@ -24,10 +25,43 @@ def mlflow_store(tmp_path_factory: pytest.TempPathFactory) -> str:
 
 
 @pytest.fixture(scope="session")
-def driving_dataset(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+def driving_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A real dataset from the driving world (10 episodes of ≤ 80 steps, 2 shards, town03 at 20
-    vehicles, 8 expert / 2 random), written in-process by the collector class (no Ray)."""
+    vehicles, 8 expert / 2 random), written in-process by the collector class (no Ray).
+
+    Under pytest-xdist the test processes share one copy: the first to get here collects it
+    into the run's common temp folder under a file lock, the others read it (tests only read
+    it; one that writes copies it first)."""
+    from filelock import FileLock
+
     from didrive.platform.collect import CollectConfig, collect_in_process
 
     config = CollectConfig(episodes=10, densities=(20,), shard_episodes=5, max_steps=80, seed=3)
-    return collect_in_process(config, tmp_path_factory.mktemp("driving") / "ds")
+    if "PYTEST_XDIST_WORKER" not in os.environ:  # one test process
+        return Path(collect_in_process(config, tmp_path_factory.mktemp("driving") / "ds"))
+    root = tmp_path_factory.getbasetemp().parent / "driving"
+    root.mkdir(exist_ok=True)
+    done = root / "collected"
+    with FileLock(str(root / "lock")):
+        if not done.is_file():
+            collect_in_process(config, root / "ds")
+            done.touch()
+    return root / "ds"
+
+
+SLOWEST_FILES = (
+    "test_pipeline.py", "test_collect.py", "test_didrive.py", "test_plan.py",
+    "test_data_parallel.py", "test_cluster.py", "test_sweep.py", "test_q_baselines.py",
+    "test_reliability_eval.py", "test_reliability_sweep.py", "test_collisions.py",
+    "test_suite_ray.py", "test_evaluate.py", "test_reliability_signals.py",
+    "test_sweep_resume.py", "test_reliability_jobs.py", "test_types.py", "test_branches_ray.py",
+    "test_diffusion_ql.py", "test_suite.py", "test_fast_identity.py", "test_supervisor.py",
+)
+"""Test files by their time, slowest first (`--durations` of full runs, 2026-12-24, AMD EPYC 2
+cores). scripts/test hands whole files to two xdist processes in collection order
+(`--dist loadfile --no-loadscope-reorder`): the longest first, so that the two end together."""
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(SLOWEST_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: files keep order
