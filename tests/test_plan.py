@@ -627,20 +627,22 @@ def test_the_data_parallel_model_by_hand() -> None:
 
 
 def test_a_data_parallel_plan_prices_each_eligible_run_and_a_run_refuses_it(
-        capsys: pytest.CaptureFixture[str]) -> None:
+        capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
     from didrive.platform.cli import main
     from didrive.platform.pipeline import method_data_parallel, with_data_parallel
 
     paper = with_data_parallel(preset("paper"), "4")
     widths = {m.label: method_data_parallel(m, paper) for m in paper.methods if m.trained}
-    assert widths["didrive"] == widths["td3_bc"] == widths["iql"] == 4
-    assert widths["cql"] == widths["qgpo"] == widths["diffusion_ql"] == 1
+    assert set(widths.values()) == {4}  # all seven algorithms train data-parallel
     jobs = {job.label: job for job in plan.pipeline_plan(paper).train.jobs}
     stage2 = jobs["didrive"].work[1]
     alone = {job.label: job for job in plan.pipeline_plan(preset("paper")).train.jobs}
     assert jobs["didrive"].threads == 4 and stage2.kind == "extrapolated"
     assert "data-parallel model (eager: compile is refused): 4 workers" in stage2.note
     assert stage2.seconds < alone["didrive"].work[1].seconds / 2
+    from didrive.algorithms.cql import CQL
+
+    monkeypatch.setattr(CQL, "data_parallel", False)  # an algorithm that could not: refused
     with pytest.raises(ValueError, match="cql cannot train data-parallel"):
         with_data_parallel(preset("paper"), "cql=2")
     assert main(["pipeline", "--preset", "smoke", "--data-parallel", "didrive=2",

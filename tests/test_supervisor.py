@@ -140,13 +140,14 @@ def test_an_attempt_past_its_deadline_is_ended_and_the_item_rerun_once(
     local_ray: None, tmp_path: Path, actors: bool
 ) -> None:
     marker = tmp_path / "fired"
-    recorder = Recorder({("b", 1): "hang"}, str(marker), timeout=4.0)
+    # 15 s: longer than a task worker takes to start on a loaded 2-core host
+    recorder = Recorder({("b", 1): "hang"}, str(marker), timeout=15.0)
     started = time.monotonic()
     Supervisor(recorder, Retry(), pool() if actors else None, wait_s=0.2).run(ITEMS)
     assert time.monotonic() - started < 60, "the hang was waited out"
     assert finished(recorder) == ITEMS  # each once
     assert summary(recorder.failures) == [("b", 1, "expired", False, False)]
-    assert recorder.failures[0].why == "no result after 4 s"
+    assert recorder.failures[0].why == "no result after 15 s"
     ((hung_pid, *_),) = fired(marker)
     assert wait_dead(int(hung_pid)), "the hung worker was not killed"
     (rerun,) = [r for r in recorder.results if r[0] == "b"]
