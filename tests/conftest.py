@@ -58,10 +58,12 @@ SLOWEST_FILES = (
     "test_diffusion_ql.py", "test_suite.py", "test_fast_identity.py", "test_supervisor.py",
 )
 """Test files by their time, slowest first (`--durations` of full runs, 2026-12-24, AMD EPYC 2
-cores). scripts/test hands whole files to two xdist processes in collection order
-(`--dist loadfile --no-loadscope-reorder`): the longest first, so that the two end together."""
+cores). Under `scripts/test -n 2 --dist loadfile --no-loadscope-reorder` xdist hands whole files
+to its processes in collection order: the longest first, so that they end together."""
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    if "PYTEST_XDIST_WORKER" not in os.environ:  # one process: the files in their own order
+        return
     rank = {name: i for i, name in enumerate(SLOWEST_FILES)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: files keep order
