@@ -61,6 +61,10 @@ class Method:
     """TrainConfig.reward_scale of this method's training (None: TrainConfig's default)."""
     checkpoint_of: str | None = None
     """Evaluate this method's checkpoint (a label earlier in the preset) instead of training."""
+    checkpoint_step: int | None = None
+    """With `checkpoint_of`: that run's step checkpoint at this many updates instead of its
+    final one (a baseline at equal CPU seconds, read off its equal-updates run); the run keeps
+    it (TrainConfig.keep_steps)."""
     acting: tuple[str, ...] = ()
     """Dotted acting overrides of the checkpoint's config at evaluation (`checkpoint_of`)."""
     ablation_row: str | None = None
@@ -86,6 +90,8 @@ class PipelinePreset:
     eval_maps: tuple[str, ...] = ("town03", "town05")
     eval_densities: tuple[int, ...] = (20, 40, 60)
     eval_episodes: int = 2
+    """Random episodes per cell; 0 with `eval_suite`: the suite alone, its rows in `eval/` and
+    its report the pipeline's `report/`."""
     eval_max_steps: int = 300
     eval_seed: int = 0
     """Evaluation seed: the same episodes for every method and training seed (paired)."""
@@ -120,6 +126,9 @@ class PipelinePreset:
         if self.data_parallel < 1:
             raise ValueError(f"preset {self.name}: data_parallel must be >= 1, got "
                              f"{self.data_parallel}")
+        if self.eval_episodes < 0 or (self.eval_episodes == 0 and self.eval_suite is None):
+            raise ValueError(f"preset {self.name}: eval_episodes must be >= 1, or 0 with an "
+                             f"eval_suite (the suite alone), got {self.eval_episodes}")
         if self.eval_suite is not None and self.eval_suite not in SUITES:
             raise ValueError(f"preset {self.name}: eval_suite {self.eval_suite!r} is not one of "
                              f"{', '.join(SUITES)}")
@@ -136,6 +145,13 @@ class PipelinePreset:
             if source is not None and trained.get(source) != method.algo:
                 raise ValueError(f"preset {self.name}: {method.label} reads the checkpoint of "
                                  f"{source!r}, which is not a trained {method.algo} method here")
+            step = method.checkpoint_step
+            if step is not None:
+                total = next((m.steps for m in self.methods if m.label == source), None)
+                if total is None or not 0 < step < total:
+                    raise ValueError(f"preset {self.name}: {method.label}'s checkpoint_step "
+                                     f"{step} needs checkpoint_of a trained method with more "
+                                     f"updates than that")
 
 
 def _small() -> PipelinePreset:
@@ -246,6 +262,51 @@ def _study() -> PipelinePreset:
     )
 
 
+STUDY_V2_BEHAVIOUR_UPDATES = 16_000
+"""DiDrive's stage 1 in study v2: the best of row A's convergence curve at 4k / 16k / 64k on
+the suite, beside the held-out loss's lowest window (docs/results/study-v2/convergence)."""
+STUDY_V2_UPDATES = 24_000
+"""Updates of DiDrive (16,000 behaviour + 8,000 3DICE, v1's stage 2) and of the baselines
+trained at equal updates (docs/results/study-v2/PLAN.md)."""
+STUDY_V2_CQL_UPDATES = 12_000
+"""CQL at v1's length: at 24,000 (≈ 94 CPU-min) it does not fit the seed's 150 minutes beside
+Diffusion-QL's (PLAN.md, "Sizes")."""
+STUDY_V2_INSTANCES = 28
+"""Suite instances per cell of study v2 (PLAN.md, "Sizes")."""
+STUDY_V2_EQUAL_CPU_STEP = 6_500
+"""Diffusion-QL's update at which its training CPU seconds equal DiDrive's 24,000 updates, from
+the planner's figures (sweeps/figures/amd-epyc.json: 16,000 / 20.8 + 8,000 / 9.05 = 1,653 s
+of DiDrive; × 4.04 Diffusion-QL updates/s ≈ 6,680, rounded down to 500)."""
+
+
+def _study_v2() -> PipelinePreset:
+    """Study v2 (issue 28), one training seed within 150 minutes on 2 cores: the pre-registered
+    plan (docs/results/study-v2/PLAN.md). DiDrive's stage 1 from the convergence curve; the
+    baselines at DiDrive's updates, and H2's comparator (Diffusion-QL) also at DiDrive's CPU
+    seconds; evaluated on the scenario suite alone (the primary metric; random episodes of
+    1,000 steps would cost ~8 CPU-min per DiDrive row at 10 per cell, and need ~350 per cell
+    to see 10 points)."""
+    v1 = _study()
+    didrive = {"batch_size": 256, "pretrain_steps": STUDY_V2_BEHAVIOUR_UPDATES, "critics": 16,
+               "candidates": 32}
+    trained = [  # longest first: Ray starts them in this order on the free CPUs
+        Method("diffusion_ql", "diffusion_ql", {}, STUDY_V2_UPDATES),
+        Method("cql", "cql", {}, STUDY_V2_CQL_UPDATES, STUDY_REWARD_SCALES["cql"]),
+        Method("didrive", "didrive", didrive, STUDY_V2_UPDATES),
+        Method("iql", "iql", {}, STUDY_V2_UPDATES, STUDY_REWARD_SCALES["iql"]),
+        Method("td3_bc", "td3_bc", {}, STUDY_V2_UPDATES),
+    ]
+    read_off = [
+        Method("didrive-A", "didrive", checkpoint_of="didrive", acting=ROW_A_ACTING,
+               ablation_row="A"),
+        Method("diffusion_ql-cpu", "diffusion_ql", checkpoint_of="diffusion_ql",
+               checkpoint_step=STUDY_V2_EQUAL_CPU_STEP),
+    ]
+    return replace(v1, name="study-v2", methods=(*trained, *read_off), eval_episodes=0,
+                   eval_suite="safety-v2", eval_suite_instances=STUDY_V2_INSTANCES,
+                   eval_every=4_000)
+
+
 def _smoke() -> PipelinePreset:
     """Seconds, for tests: every stage runs for real on a handful of steps, row A read off
     DiDrive's checkpoint included."""
@@ -275,6 +336,7 @@ PRESETS: dict[str, Callable[[], PipelinePreset]] = {
     "smoke": _smoke,
     "small": _small,
     "study": _study,
+    "study-v2": _study_v2,
     "paper": _paper,
 }
 
@@ -403,17 +465,21 @@ def run_pipeline(
             checkpoints = _train_all(config, dataset, out / "train", child, say, stall_seconds,
                                      device)
             stages["train"] = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            evaluations = _evaluate_all(config, checkpoints, out / "eval", child, workers,
-                                        address, say, device)
-            stages["evaluate"] = time.perf_counter() - t0
-            suite_evaluations = []
-            if config.eval_suite is not None:
+            evaluations, suite_evaluations = [], []
+            if config.eval_episodes:
                 t0 = time.perf_counter()
-                suite_evaluations = _evaluate_all(config, checkpoints, out / SUITE_EVAL_DIR,
-                                                  child, workers, address, say, device,
-                                                  suite=config.eval_suite)
+                evaluations = _evaluate_all(config, checkpoints, out / "eval", child, workers,
+                                            address, say, device)
+                stages["evaluate"] = time.perf_counter() - t0
+            if config.eval_suite is not None:
+                # without random episodes the suite's rows are the evaluation (eval/, report/)
+                where = out / (SUITE_EVAL_DIR if config.eval_episodes else "eval")
+                t0 = time.perf_counter()
+                suite_evaluations = _evaluate_all(config, checkpoints, where, child, workers,
+                                                  address, say, device, suite=config.eval_suite)
                 stages["evaluate_suite"] = time.perf_counter() - t0
+            if not config.eval_episodes:
+                evaluations, suite_evaluations = suite_evaluations, []
         except BaseException as error:  # the stages' runs in Ray tasks cannot end their own
             end_running_children(child, parent.run_id, run_status(error), "interrupted",
                                  f"the pipeline stopped: {type(error).__name__}")
@@ -476,6 +542,7 @@ def method_train_config(
         algo=method.algo, data=dataset, out=out, steps=method.steps, seed=preset.seed,
         log_every=preset.log_every, progress=False,
         checkpoint_every=max(method.steps // CHECKPOINTS_PER_RUN, 1), keep_checkpoints=2,
+        keep_steps=kept_steps(method, preset),
         existing=continuing(Path(out)),
         eval_every=eval_every, eval_episodes=preset.curve_episodes, eval_vehicles=40,
         eval_max_steps=200, precision=preset.precision,
@@ -484,6 +551,12 @@ def method_train_config(
         data_parallel=method_data_parallel(method, preset),
         **scale,
     )
+
+
+def kept_steps(method: Method, preset: PipelinePreset) -> tuple[int, ...]:
+    """The step checkpoints of `method`'s run that other methods of `preset` are evaluated at."""
+    return tuple(sorted({m.checkpoint_step for m in preset.methods
+                         if m.checkpoint_of == method.label and m.checkpoint_step is not None}))
 
 
 def method_threads(method: Method, preset: PipelinePreset) -> int:
@@ -612,9 +685,21 @@ def _train_all(
                                                                             progress)))
     done.update({label: Path(path) for label, path in watch.run(jobs).items()})
     for method in config.methods:
-        if method.checkpoint_of is not None:
+        if method.checkpoint_step is not None:
+            assert method.checkpoint_of is not None
+            done[method.label] = step_checkpoint(out / method.checkpoint_of, method.checkpoint_step)
+        elif method.checkpoint_of is not None:
             done[method.label] = done[method.checkpoint_of]
     return done
+
+
+def step_checkpoint(run: Path, step: int) -> Path:
+    """A training run's kept step checkpoint, or one line saying that it is not there."""
+    path = run / "checkpoints" / f"step_{step}.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no step checkpoint {step} in the finished run {run} "
+                                "(trained before the preset kept it?); train it again")
+    return path
 
 
 def finished_training(final: Path, steps: int) -> bool:
@@ -666,14 +751,14 @@ def _evaluate_all(
     from didrive.platform.evaluate.suite import SUITE_ENV_VEHICLES, SuiteRows
 
     kind: RowKind = EPISODES
-    plan = EvalConfig(maps=config.eval_maps, densities=config.eval_densities,
-                      episodes=config.eval_episodes, seed=config.eval_seed,
-                      max_steps=config.eval_max_steps, lockstep=config.eval_lockstep)
     what = "episodes"
+    densities, episodes = config.eval_densities, config.eval_episodes
     if suite is not None:
         kind, what = SuiteRows(suite), f"{suite} instances"
-        plan = replace(plan, densities=(SUITE_ENV_VEHICLES,),
-                       episodes=config.eval_suite_instances)
+        densities, episodes = (SUITE_ENV_VEHICLES,), config.eval_suite_instances
+    plan = EvalConfig(maps=config.eval_maps, densities=densities, episodes=episodes,
+                      seed=config.eval_seed, max_steps=config.eval_max_steps,
+                      lockstep=config.eval_lockstep)
     directories = []
     for method in config.methods:
         label, checkpoint = method.label, checkpoints[method.label]

@@ -354,6 +354,9 @@ class EvalStage:
     lockstep: int
     jobs: tuple[Job, ...]
     """One per method, evaluated one after another."""
+    unit: str = "episodes"
+    cell_name: str = "maps"
+    """What `maps` holds: maps, or a suite's scenario cells (`suite_stage`)."""
 
     @property
     def cells(self) -> int:
@@ -471,10 +474,25 @@ def periodic_evaluations(steps: int, eval_every: int) -> int:
 
 def suite_decisions(suite: str, instances: int) -> int:
     """Decisions of one evaluation on a scenario suite, at most: every cell's `instances`
-    instances driven to their horizons (one that fails ends sooner)."""
+    instances driven to their horizons (one that fails ends sooner). A family's horizon is
+    one number for all its instances, so each cell's first instance tells it (building an
+    instance searches its staging line: ~60 ms each)."""
     from didrive.platform.world.scenarios import suite_specs
 
-    return sum(spec.horizon for spec in suite_specs(suite, instances))
+    return instances * sum(spec.horizon for spec in suite_specs(suite, 1))
+
+
+def suite_stage(suite: str, instances: int, lockstep: int, jobs: tuple[Job, ...]) -> EvalStage:
+    """The evaluation stage of a pipeline that evaluates on the suite alone: one "map" per
+    scenario cell (family/map), `instances` per cell, in lockstep groups as the evaluator
+    groups them."""
+    from didrive.platform.evaluate.suite import SUITE_ENV_VEHICLES
+    from didrive.platform.world.scenarios import suite_specs
+
+    specs = suite_specs(suite, 1)  # one per cell: its cell and horizon
+    cells = tuple(sorted({f"{spec.family}/{spec.map}" for spec in specs}))
+    return EvalStage(cells, (SUITE_ENV_VEHICLES,), instances, max(s.horizon for s in specs),
+                     lockstep, jobs, unit=f"{suite} instances", cell_name="scenario cells")
 
 
 def training_job(figures: Figures, label: str, algo: str, config: Any, train: Any,
@@ -570,7 +588,7 @@ def pipeline_plan(preset: Any, figures: Figures | None = None,
             jobs.append(training_job(figures, method.label, method.algo, config, train))
         stand_in = didrive_stand_in(method.algo, acting, acting=True)
         items = [decision_work(figures, f"evaluate {method.label}", method.algo, decisions,
-                               preset.eval_lockstep, stand_in)]
+                               preset.eval_lockstep, stand_in)] if decisions else []
         if preset.eval_suite is not None:
             items.append(decision_work(
                 figures, f"evaluate {method.label} on {preset.eval_suite} "
@@ -578,9 +596,13 @@ def pipeline_plan(preset: Any, figures: Figures | None = None,
                 suite_decisions(preset.eval_suite, preset.eval_suite_instances),
                 preset.eval_lockstep, stand_in))
         evaluations.append(Job(method.label, method.algo, tuple(items)))
-    evaluate = EvalStage(tuple(preset.eval_maps), tuple(preset.eval_densities),
-                         preset.eval_episodes, preset.eval_max_steps, preset.eval_lockstep,
-                         tuple(evaluations))
+    if decisions:
+        evaluate = EvalStage(tuple(preset.eval_maps), tuple(preset.eval_densities),
+                             preset.eval_episodes, preset.eval_max_steps, preset.eval_lockstep,
+                             tuple(evaluations))
+    else:  # the suite alone: its cells are the stage's
+        evaluate = suite_stage(preset.eval_suite, preset.eval_suite_instances,
+                               preset.eval_lockstep, tuple(evaluations))
     return Plan("pipeline", preset.name, collect_stage(figures, preset.collect),
                 TrainStage(tuple(jobs)), evaluate, figures=figures, figures_source=figures_source)
 
@@ -980,8 +1002,8 @@ def train_lines(train: TrainStage, per_trial: bool) -> list[str]:
 
 def evaluate_lines(stage: EvalStage) -> list[str]:
     return [f"evaluate: {len(stage.jobs)} methods x {stage.cells} cells "
-            f"({len(stage.maps)} maps x {len(stage.densities)} densities) x "
-            f"{stage.episodes} episodes x <= {stage.max_steps} steps "
+            f"({len(stage.maps)} {stage.cell_name} x {len(stage.densities)} densities) x "
+            f"{stage.episodes} {stage.unit} x <= {stage.max_steps} steps "
             f"({len(stage.jobs) * stage.cells} cells, lockstep {stage.lockstep}: "
             f"{stage.groups} groups per method): "
             f"{cpu_hours([i for j in stage.jobs for i in j.work])}",

@@ -24,25 +24,32 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+import ray
 import yaml
 
 from didrive.data.atomic import write_json_atomic
 from didrive.platform.evaluate.driver import (
+    EPISODES,
     EPISODES_NAME,
     SUMMARY_NAME,
     EvalConfig,
     PolicySource,
+    RowKind,
     evaluate,
 )
+from didrive.platform.evaluate.suite import SUITE_ENV_VEHICLES, SuiteRows
 from didrive.platform.jobs import STALL_SECONDS
 from didrive.platform.pipeline import LOG_NAME, PipelinePreset, Say, preset, run_pipeline
 from didrive.platform.provenance import machine
+from didrive.platform.raycluster import init_ray
 from didrive.platform.report import write_report
 from didrive.platform.tracking import TrackingConfig
 from didrive.platform.train import CONFIG_NAME, METRICS_NAME
 from didrive.platform.world.config import TRAFFIC_MODELS
 
 STUDY_PRESET = "study"
+STUDY_PRESETS: tuple[str, ...] = ("study", "study-v2")
+"""The committed studies: v1 (docs/results/study) and v2 (docs/results/study-v2, its plan)."""
 KEPT_FILES: dict[str, tuple[str, ...]] = {
     "eval": (EPISODES_NAME, SUMMARY_NAME),
     "train": (CONFIG_NAME, METRICS_NAME),
@@ -116,6 +123,9 @@ REFERENCE_DIR = "reference"
 REFERENCE_POLICIES: tuple[str, ...] = ("expert", "stopped")
 """World policies scored on the study's episodes beside the methods: the privileged expert
 (what driving well scores) and an ego that brakes to a stop (what caution alone scores)."""
+SUITE_REFERENCE_POLICIES: tuple[str, ...] = (*REFERENCE_POLICIES, "random")
+"""On a suite (v2) also the exploration policy: the behaviour data is 8 expert : 2 exploration
+episodes, so the two rows give the data's own pass rate (0.8 · expert + 0.2 · random)."""
 
 
 def reference_label(policy: str, traffic: str) -> str:
@@ -126,20 +136,37 @@ def run_reference_rows(results: Path, *, workers: int = 2, address: str | None =
                        say: Say = print, study: PipelinePreset | None = None) -> list[Path]:
     """The reference policies on the study's evaluation episodes (`study`'s, default the
     study preset's) in every traffic model (v1: the world the v1 study ran in; v2: the fixed
-    one), into `results/reference/<traffic>/<policy>/`; an interrupted run resumes."""
+    one), into `results/reference/<traffic>/<policy>/`; an interrupted run resumes. A study
+    evaluated on its suite alone (v2) gets them on the suite's instances, in the fixed world
+    its suite is staged in."""
     study = study or preset(STUDY_PRESET)
     written = []
-    for traffic in TRAFFIC_MODELS:
-        config = EvalConfig(maps=study.eval_maps, densities=study.eval_densities,
-                            episodes=study.eval_episodes, seed=study.eval_seed,
-                            max_steps=study.eval_max_steps, lockstep=1, traffic=traffic)
-        for policy in REFERENCE_POLICIES:
-            label = reference_label(policy, traffic)
-            out = results / REFERENCE_DIR / traffic / policy
-            say(f"reference rows: {label} -> {out}")
-            evaluate(PolicySource.from_world_policy(policy, label), config, workers=workers,
-                     address=address, out=out, existing="resume")
-            written.append(out)
+    kind: RowKind = EPISODES
+    traffics, policies = TRAFFIC_MODELS, REFERENCE_POLICIES
+    densities, episodes, lockstep = study.eval_densities, study.eval_episodes, 1
+    if not study.eval_episodes:
+        assert study.eval_suite is not None  # PipelinePreset refuses episodes 0 without one
+        kind, traffics = SuiteRows(study.eval_suite), ("v2",)
+        policies = SUITE_REFERENCE_POLICIES
+        densities, episodes = (SUITE_ENV_VEHICLES,), study.eval_suite_instances
+        lockstep = study.eval_lockstep
+    started_ray = init_ray(address, workers)  # one Ray for all the rows
+    try:
+        for traffic in traffics:
+            config = EvalConfig(maps=study.eval_maps, densities=densities, episodes=episodes,
+                                seed=study.eval_seed, max_steps=study.eval_max_steps,
+                                lockstep=lockstep, traffic=traffic)
+            for policy in policies:
+                label = reference_label(policy, traffic)
+                out = results / REFERENCE_DIR / traffic / policy
+                say(f"reference rows: {label} -> {out}")
+                evaluate(PolicySource.from_world_policy(policy, label), config,
+                         workers=workers, address=address, out=out, existing="resume",
+                         kind=kind)
+                written.append(out)
+    finally:
+        if started_ray:
+            ray.shutdown()
     return written
 
 
@@ -173,10 +200,11 @@ def rebuild_report(results: Path) -> list[Path]:
 def run_study_seed(
     seed: int, runs: Path, results: Path, tracking: TrackingConfig, *, workers: int = 2,
     address: str | None = None, say: Say = print, stall_seconds: float = STALL_SECONDS,
-    device: str = "cpu", argv: Sequence[str] = (),
+    device: str = "cpu", argv: Sequence[str] = (), study_preset: str = STUDY_PRESET,
 ) -> list[Path]:
-    """Run (or continue) one seed of the study, export it, rebuild the report over seeds."""
-    config = replace(preset(STUDY_PRESET), seed=seed)
+    """Run (or continue) one seed of the study (`study_preset`: v1's, or v2's), export it,
+    rebuild the report over seeds."""
+    config = replace(preset(study_preset), seed=seed)
     run = runs / f"seed{seed}"
     run_pipeline(config, run, tracking, workers=workers, address=address, say=say,
                  stall_seconds=stall_seconds, device=device)

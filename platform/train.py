@@ -61,7 +61,7 @@ from didrive.platform.runfolder import RunFolderError, check_existing, check_sam
 
 CHECKPOINT_NAME = "checkpoint.pt"
 METRICS_NAME = "metrics.jsonl"
-RESUME_FREE = ("progress", "existing", "out", "data", "keep_checkpoints", "device",
+RESUME_FREE = ("progress", "existing", "out", "data", "keep_checkpoints", "keep_steps", "device",
                "eval_loss_every", "eval_loss_samples")
 """TrainConfig fields a resume may change: they change nothing that is computed (the data
 itself is compared by its fingerprint; another device changes floating-point rounding only;
@@ -102,6 +102,10 @@ class TrainConfig:
     keep_checkpoints: int = 0
     """Step checkpoints kept on disk, the newest ones (0: every one). A resume needs only the
     newest; jobs that checkpoint often keep 2 (a kill while writing leaves the one before)."""
+    keep_steps: tuple[int, ...] = ()
+    """Updates at which a step checkpoint is also written and kept whatever `checkpoint_every`
+    and `keep_checkpoints` say: a run evaluated at an intermediate point as well as at its end
+    (the study's baseline at equal CPU seconds, `pipeline.Method.checkpoint_step`)."""
     threads: int = 1
     """torch intra-op threads, and the CPUs the run holds (the pipeline's and a sweep's Ray
     requests follow it). Large batches gain from two (DiDrive's stage 2 at batch 1024:
@@ -174,6 +178,9 @@ class TrainConfig:
             value = getattr(self, name)
             if value < 1:
                 raise ValueError(f"{name.replace('_', '-')}: must be >= 1, got {value}")
+        if any(not 0 < step < self.steps for step in self.keep_steps):
+            raise ValueError(f"keep-steps: every step must be between 0 and steps ({self.steps}), "
+                             f"exclusive; got {list(self.keep_steps)}")
         check_precision(self.precision)
         check_optimizer(self.optimizer, self.weight_decay)
         check_device_name(self.device)
@@ -378,11 +385,12 @@ def train(
                     result.final_metrics = line
                     window, reported = {}, {}
                     window_start = time.perf_counter()  # evaluation time excluded
-                if step % config.checkpoint_every == 0 and step != config.steps and lead:
+                due = step % config.checkpoint_every == 0 or step in config.keep_steps
+                if due and step != config.steps and lead:
                     require_finite_weights(algorithm, step)
                     save_checkpoint(out / "checkpoints" / f"step_{step}.pt", algorithm, step,
                                     facts, trainer=trainer_state(algorithm, sampler))
-                    prune_checkpoints(out, config.keep_checkpoints)
+                    prune_checkpoints(out, config.keep_checkpoints, config.keep_steps)
                 result.steps = step
                 if progress is not None:
                     progress.update(1)
@@ -672,11 +680,13 @@ def step_checkpoints(out: Path) -> list[tuple[int, Path]]:
     return sorted(found)
 
 
-def prune_checkpoints(out: Path, keep: int) -> None:
-    """Delete all but the newest `keep` step checkpoints (0: keep every one)."""
+def prune_checkpoints(out: Path, keep: int, keep_steps: tuple[int, ...] = ()) -> None:
+    """Delete all but the newest `keep` step checkpoints (0: keep every one) and those of
+    `keep_steps`."""
     if keep:
-        for _, path in step_checkpoints(out)[:-keep]:
-            path.unlink()
+        for step, path in step_checkpoints(out)[:-keep]:
+            if step not in keep_steps:
+                path.unlink()
 
 
 def run_files(out: Path) -> list[Path]:

@@ -58,7 +58,8 @@ def register(commands: Any, bench: Any) -> None:
     )
     pipeline.add_argument("--preset", default="small",
                           help="small (minutes), study (one seed of the committed study, <= 150 "
-                          "min on 2 cores), paper (full study, a cluster), smoke (tests)")
+                          "min on 2 cores), study-v2 (one seed of the pre-registered v2), paper "
+                          "(full study, a cluster), smoke (tests)")
     pipeline.add_argument("--out", default="runs/pipeline")
     pipeline.add_argument("--seed", type=int,
                           help="training seed of every method (default: the preset's, 0); the "
