@@ -102,6 +102,9 @@ class PipelinePreset:
     the random episodes, `eval_suite_instances` instances per cell, into `eval-suite/<label>`
     and its own report, `report-suite/` (None: random episodes only)."""
     eval_suite_instances: int = 20
+    eval_suite_first: int = 0
+    """The suite's first instance of every cell (`SuiteRows.first`): a study tested on
+    instances that no earlier run chose anything on (v2: 1000 on)."""
     log_every: int = 100
     eval_every: int = 0
     curve_episodes: int = 1
@@ -273,6 +276,9 @@ STUDY_V2_CQL_UPDATES = 12_000
 Diffusion-QL's (PLAN.md, "Sizes")."""
 STUDY_V2_INSTANCES = 28
 """Suite instances per cell of study v2 (PLAN.md, "Sizes")."""
+STUDY_V2_FIRST_INSTANCE = 1_000
+"""v2 is tested on instances 1000-1027 of every cell: the convergence curve (which sized stage
+1) and the evidence run (which measured the SDs and named H2's comparator) used 0-99."""
 STUDY_V2_EQUAL_CPU_STEP = 6_500
 """Diffusion-QL's update at which its training CPU seconds equal DiDrive's 24,000 updates, from
 the planner's figures (sweeps/figures/amd-epyc.json: 16,000 / 20.8 + 8,000 / 9.05 = 1,653 s
@@ -304,7 +310,7 @@ def _study_v2() -> PipelinePreset:
     ]
     return replace(v1, name="study-v2", methods=(*trained, *read_off), eval_episodes=0,
                    eval_suite="safety-v2", eval_suite_instances=STUDY_V2_INSTANCES,
-                   eval_every=4_000)
+                   eval_suite_first=STUDY_V2_FIRST_INSTANCE, eval_every=4_000)
 
 
 def _smoke() -> PipelinePreset:
@@ -754,7 +760,7 @@ def _evaluate_all(
     what = "episodes"
     densities, episodes = config.eval_densities, config.eval_episodes
     if suite is not None:
-        kind, what = SuiteRows(suite), f"{suite} instances"
+        kind, what = SuiteRows(suite, config.eval_suite_first), f"{suite} instances"
         densities, episodes = (SUITE_ENV_VEHICLES,), config.eval_suite_instances
     plan = EvalConfig(maps=config.eval_maps, densities=densities, episodes=episodes,
                       seed=config.eval_seed, max_steps=config.eval_max_steps,

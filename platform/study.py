@@ -146,7 +146,7 @@ def run_reference_rows(results: Path, *, workers: int = 2, address: str | None =
     densities, episodes, lockstep = study.eval_densities, study.eval_episodes, 1
     if not study.eval_episodes:
         assert study.eval_suite is not None  # PipelinePreset refuses episodes 0 without one
-        kind, traffics = SuiteRows(study.eval_suite), ("v2",)
+        kind, traffics = SuiteRows(study.eval_suite, study.eval_suite_first), ("v2",)
         policies = SUITE_REFERENCE_POLICIES
         densities, episodes = (SUITE_ENV_VEHICLES,), study.eval_suite_instances
         lockstep = study.eval_lockstep

@@ -63,6 +63,7 @@ def test_study_v2_trains_and_evaluates_what_the_plan_says() -> None:
     assert method_train_config(methods["diffusion_ql"], "d", "o", v2).keep_steps == (6_500,)
     assert method_train_config(methods["cql"], "d", "o", v2).keep_steps == ()
     assert (v2.eval_episodes, v2.eval_suite, v2.eval_suite_instances) == (0, "safety-v2", 28)
+    assert v2.eval_suite_first == 1000  # disjoint from the curve's and the evidence's 0-99
     v1 = preset("study")  # the same dataset and seeds as v1
     assert (v2.collect, v2.eval_seed, v2.eval_lockstep) == (v1.collect, v1.eval_seed,
                                                             v1.eval_lockstep)
@@ -126,7 +127,7 @@ def test_pipeline_on_the_suite_alone_reads_a_step_checkpoint(
     td3 = next(m for m in smoke.methods if m.label == "td3_bc")
     early = Method("td3_bc-10", "td3_bc", checkpoint_of="td3_bc", checkpoint_step=10)
     config = dataclasses.replace(smoke, name="suite-only", methods=(td3, early),
-                                 eval_episodes=0)
+                                 eval_episodes=0, eval_suite_first=5)
     out = tmp_path / "pipe"
     tracking = TrackingConfig(f"sqlite:///{tmp_path / 'mlflow.db'}", "suite-only")
     result = run_pipeline(config, out, tracking, workers=2, say=lambda _: None)
@@ -137,6 +138,7 @@ def test_pipeline_on_the_suite_alone_reads_a_step_checkpoint(
         rows = pl.read_parquet(out / "eval" / label / "episodes.parquet")
         assert rows.height == 4 and set(rows["family"]) == {
             "merge_at_line", "roundabout_at_line", "crossing_at_line"}
+        assert rows["instance"].to_list() == [5] * 4  # from eval_suite_first
     step = out / "train" / "td3_bc" / "checkpoints" / "step_10.pt"
     summary = json.loads((out / "eval" / "td3_bc-10" / "summary.json").read_text())
     assert summary["source"]["step"] == 10
@@ -148,11 +150,13 @@ def test_suite_reference_rows_add_the_exploration_policy_in_the_fixed_world(
 ) -> None:
     from didrive.platform.study import REFERENCE_DIR, run_reference_rows
 
-    suite_only: PipelinePreset = dataclasses.replace(preset("smoke"), eval_episodes=0)
+    suite_only: PipelinePreset = dataclasses.replace(preset("smoke"), eval_episodes=0,
+                                                     eval_suite_first=5)
     written = run_reference_rows(tmp_path, workers=1, study=suite_only, say=lambda _: None)
     assert [p.relative_to(tmp_path / REFERENCE_DIR).as_posix() for p in written] == [
         "v2/expert", "v2/stopped", "v2/random"]
     frames = [pl.read_parquet(p / "episodes.parquet") for p in written]
     for frame in frames:
         assert frame.height == 4 and frame["family"].null_count() == 0
+        assert frame["instance"].to_list() == [5] * 4
         assert frame["seed"].to_list() == frames[0]["seed"].to_list()  # the same instances
