@@ -24,6 +24,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+import polars as pl
 import ray
 import yaml
 
@@ -38,6 +39,7 @@ from didrive.platform.evaluate.driver import (
     evaluate,
 )
 from didrive.platform.evaluate.suite import SUITE_ENV_VEHICLES, SuiteRows
+from didrive.platform.hypotheses import PREREGISTERED, Hypothesis, run_tests, tests_markdown
 from didrive.platform.jobs import STALL_SECONDS
 from didrive.platform.pipeline import LOG_NAME, PipelinePreset, Say, preset, run_pipeline
 from didrive.platform.provenance import machine
@@ -186,15 +188,52 @@ def report_command(results: Path) -> str:
             f"--out {results}/report")
 
 
-def rebuild_report(results: Path) -> list[Path]:
-    """`didrive report` over every exported seed, into `results/report`."""
+def rebuild_report(results: Path, study_preset: str = STUDY_PRESET, say: Say = print
+                   ) -> list[Path]:
+    """`didrive report` over every exported seed, into `results/report`; for a study with
+    pre-registered tests (`hypotheses.PREREGISTERED`) also its tests, once all its planned
+    seeds are exported (never before: the plan's stopping rule)."""
     seeds = exported_seeds(results)
     if not seeds:
         raise ValueError(f"{results}: no exported seed (seed*/{PROVENANCE_NAME})")
     evaluations = [p for seed in seeds for p in sorted((seed / "eval").iterdir())]
     evaluations += reference_evaluations(results)
     runs = [p for seed in seeds for p in sorted((seed / "train").iterdir())]
-    return write_report(evaluations, results / "report", runs)
+    return write_report(evaluations, results / "report", runs) + preregistered_tests(
+        results, study_preset, say)
+
+
+TESTS_NAME = "tests"
+
+
+def preregistered_tests(results: Path, study_preset: str, say: Say = print) -> list[Path]:
+    """The study's pre-registered tests over its exported seeds' evaluation rows, as
+    report/tests.md and report/tests.json, once all its planned seeds are exported; before,
+    nothing (a line saying so). A study without pre-registered tests: nothing."""
+    if study_preset not in PREREGISTERED:
+        return []
+    hypotheses, planned = PREREGISTERED[study_preset]
+    seeds = exported_seeds(results)
+    if len(seeds) < planned:
+        say(f"study: the pre-registered tests wait for all {planned} seeds "
+            f"({len(seeds)} exported); none is computed before")
+        return []
+    return write_tests(seeds, hypotheses, results / "report")
+
+
+def write_tests(seeds: Sequence[Path], hypotheses: Sequence[Hypothesis], out: Path
+                ) -> list[Path]:
+    """The tests over `seeds`' evaluation rows, as tests.md and tests.json in `out`."""
+    rows = pl.concat([pl.read_parquet(path) for seed in seeds
+                      for path in sorted((seed / "eval").glob(f"*/{EPISODES_NAME}"))],
+                     how="diagonal_relaxed")
+    tests = run_tests(rows, hypotheses)
+    out.mkdir(parents=True, exist_ok=True)
+    markdown, payload = out / f"{TESTS_NAME}.md", out / f"{TESTS_NAME}.json"
+    markdown.write_text(tests_markdown(tests, len(seeds)))
+    write_json_atomic(payload, {"seeds": [seed.name for seed in seeds], "tests": tests},
+                      indent=2)
+    return [markdown, payload]
 
 
 def run_study_seed(
@@ -210,7 +249,7 @@ def run_study_seed(
                  stall_seconds=stall_seconds, device=device)
     command = " ".join(["didrive", *argv]) if argv else f"didrive study --seed {seed}"
     export_seed(run, results / f"seed{seed}", command)
-    written = rebuild_report(results)
+    written = rebuild_report(results, study_preset, say)
     say(f"study: seed {seed} exported to {results / f'seed{seed}'}; report over "
         f"{len(exported_seeds(results))} seed(s) in {results / 'report'} "
         f"(rebuild: {report_command(results)})")

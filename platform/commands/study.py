@@ -67,7 +67,7 @@ def cmd_study(args: argparse.Namespace) -> int:
         except stage_errors() as error:
             print(f"didrive: error: {error}", file=sys.stderr)
             return 1
-        written += rebuild_report(results)
+        written += rebuild_report(results, args.preset)
         for path in written:
             print(f"wrote {path}")
         return 0

@@ -65,11 +65,28 @@ def bootstrap_ci(
         return math.nan, math.nan
     if len(values) == 1:
         return float(values[0]), float(values[0])
+    return percentile_interval(bootstrap_means(values, seed, samples))
+
+
+def bootstrap_means(values: np.ndarray, seed: int = 0, samples: int = BOOTSTRAP_SAMPLES
+                    ) -> np.ndarray:
+    """The means of `samples` resamples (with replacement) of the finite `values`."""
     rng = np.random.default_rng(seed)
-    means = values[rng.integers(0, len(values), size=(samples, len(values)))].mean(axis=1)
+    return values[rng.integers(0, len(values), size=(samples, len(values)))].mean(axis=1)
+
+
+def percentile_interval(means: np.ndarray) -> tuple[float, float]:
+    """The CONFIDENCE percentile interval of resampled means."""
     tail = (1 - CONFIDENCE) / 2 * 100
     low, high = np.percentile(means, [tail, 100 - tail])
     return float(low), float(high)
+
+
+def bootstrap_p(means: np.ndarray) -> float:
+    """Two-sided p-value of "the mean is 0" read off resampled means: twice the share on the
+    far side of 0 (ties count half), at least 1 / len(means) (a bootstrap cannot say less)."""
+    below = float(np.mean(means < 0) + 0.5 * np.mean(means == 0))
+    return float(min(1.0, max(2 * min(below, 1 - below), 1 / len(means))))
 
 
 def seed_means(values: np.ndarray, groups: np.ndarray) -> list[np.ndarray]:
@@ -96,15 +113,24 @@ def mean_of_seed_means(values: np.ndarray, groups: np.ndarray) -> float:
 def seeded_bootstrap_ci(
     values: np.ndarray, groups: np.ndarray, seed: int = 0, samples: int = BOOTSTRAP_SAMPLES
 ) -> tuple[float, float]:
-    """Percentile interval of `mean_of_seed_means` by a two-level bootstrap: draw training
-    seeds with replacement, then episodes with replacement within each drawn seed. The
-    interval carries both the seed-to-seed and the episode-to-episode variance; with one
-    seed it is the episode bootstrap (`bootstrap_ci`)."""
+    """Percentile interval of `mean_of_seed_means` by a two-level bootstrap
+    (`seeded_bootstrap_means`); with one seed it is the episode bootstrap (`bootstrap_ci`)."""
     per_seed = seed_means(values, groups)
     if not per_seed:
         return math.nan, math.nan
     if len(per_seed) == 1:
         return bootstrap_ci(per_seed[0], seed, samples)
+    return percentile_interval(seeded_bootstrap_means(per_seed, seed, samples))
+
+
+def seeded_bootstrap_means(per_seed: Sequence[np.ndarray], seed: int = 0,
+                           samples: int = BOOTSTRAP_SAMPLES) -> np.ndarray:
+    """Resampled `mean_of_seed_means` of a two-level bootstrap: draw training seeds with
+    replacement, then episodes with replacement within each drawn seed, so that each resample
+    carries both the seed-to-seed and the episode-to-episode variance. `per_seed`: each seed's
+    finite values (`seed_means`); one seed: the episode bootstrap's means."""
+    if len(per_seed) == 1:
+        return bootstrap_means(per_seed[0], seed, samples)
     rng = np.random.default_rng(seed)
     count = len(per_seed)
     # draws[b, j]: the seed in slot j of resample b; each slot resamples its episodes afresh
@@ -116,9 +142,7 @@ def seeded_bootstrap_ci(
             if chosen.any():
                 picks = rng.integers(0, len(episodes), size=(int(chosen.sum()), len(episodes)))
                 totals[chosen] += episodes[picks].mean(axis=1)
-    tail = (1 - CONFIDENCE) / 2 * 100
-    low, high = np.percentile(totals / count, [tail, 100 - tail])
-    return float(low), float(high)
+    return totals / count
 
 
 def seeded_stats(values: np.ndarray, groups: np.ndarray, seed: int = 0) -> dict[str, float]:
