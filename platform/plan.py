@@ -30,6 +30,7 @@ plan names it. How the stages spread over CPUs:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 from collections.abc import Callable, Mapping, Sequence
@@ -476,10 +477,16 @@ def suite_decisions(suite: str, instances: int) -> int:
     """Decisions of one evaluation on a scenario suite, at most: every cell's `instances`
     instances driven to their horizons (one that fails ends sooner). A family's horizon is
     one number for all its instances, so each cell's first instance tells it (building an
-    instance searches its staging line: ~60 ms each)."""
+    instance searches its staging line: ~60 ms each, so the horizons are cached per suite)."""
+    return instances * sum(cell_horizons(suite))
+
+
+@functools.cache
+def cell_horizons(suite: str) -> tuple[int, ...]:
+    """Each cell's horizon in a suite (of its first instance: a family's horizon is fixed)."""
     from didrive.platform.world.scenarios import suite_specs
 
-    return instances * sum(spec.horizon for spec in suite_specs(suite, 1))
+    return tuple(spec.horizon for spec in suite_specs(suite, 1))
 
 
 def suite_stage(suite: str, instances: int, lockstep: int, jobs: tuple[Job, ...]) -> EvalStage:
