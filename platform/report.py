@@ -33,7 +33,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +43,7 @@ import polars as pl
 from didrive.algorithms.registry import ALGORITHM_NAMES, declared_diagnostics
 from didrive.data.atomic import json_safe
 from didrive.platform.ablation import FULL_MODEL, ROWS, row_of
+from didrive.platform.compute import MethodCompute, compute_section, compute_table
 from didrive.platform.evaluate.driver import EPISODES_NAME, SUMMARY_NAME
 from didrive.platform.evaluate.metrics import (
     BRANCH_KEY,
@@ -603,9 +604,11 @@ def paired_against_reference(rows: pl.DataFrame, metrics: Sequence[str] = INTERV
     return out
 
 
-def write_aggregates(rows: pl.DataFrame, out: Path) -> Path:
+def write_aggregates(rows: pl.DataFrame, out: Path,
+                     compute: Sequence[MethodCompute] = ()) -> Path:
     """Every cell's metrics with 95 % bootstrap intervals: over episodes, and over training
-    seeds where a method was evaluated with more than one (`aggregates.json`)."""
+    seeds where a method was evaluated with more than one (`aggregates.json`); the Compute
+    table's rows (`compute_of`) under "compute", a missing figure null."""
     from didrive.platform.evaluate.metrics import across_seeds, summarize
 
     keyed = rows.with_columns(pl.col("table_key").alias("method"))
@@ -628,9 +631,24 @@ def write_aggregates(rows: pl.DataFrame, out: Path) -> Path:
         "trusted": f"effective pairs = pairs / design effect >= {MIN_EFFECTIVE_PAIRS}",
     }
     document["end_causes"] = end_cause_table(rows).to_dicts()
+    document["compute"] = [asdict(entry) for entry in compute]
     path = out / "aggregates.json"
     path.write_text(json.dumps(json_safe(document), indent=2))
     return path
+
+
+def compute_of(results: Sequence[Path], rows: pl.DataFrame, runs: Sequence[Path]
+               ) -> tuple[list[MethodCompute], list[str]]:
+    """The Compute table (`platform/compute.py`) of these evaluations in table order (the
+    paper's methods, ablation rows, others; labels of one key by name), with the reasons for
+    its missing cells."""
+    pairs = [(json.loads((Path(path) / SUMMARY_NAME).read_text()),
+              rows.filter(pl.col("source") == str(Path(path)))) for path in results]
+    table, problems = compute_table(pairs, runs)
+    keys = dict(rows.select("method", "table_key").unique().iter_rows())
+    order = {key: i for i, key in enumerate(ordered_keys(rows))}
+    table.sort(key=lambda entry: (order.get(keys.get(entry.label, ""), len(order)), entry.label))
+    return table, problems
 
 
 def _read_curve(run: Path) -> list[dict[str, float]]:
@@ -790,6 +808,8 @@ def write_report(
         markdown.append(table.markdown())
     markdown.append(interval_tables(rows))
     markdown.append(end_cause_tables(rows))
+    compute, problems = compute_of(results, rows, runs)
+    markdown.append(compute_section(compute, problems, display_name))
     if detect:
         section = "\n".join(detect_lines(rows, detect))
         markdown.append(section)
@@ -797,7 +817,7 @@ def write_report(
         written.append(out / DETECT_NAME)
     (out / "tables.md").write_text("\n".join(markdown))
     written.append(out / "tables.md")
-    written.append(write_aggregates(rows, out))
+    written.append(write_aggregates(rows, out, compute))
     curve = learning_curves(runs, out)
     if curve is not None:
         written.append(curve)

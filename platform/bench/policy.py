@@ -45,7 +45,8 @@ from didrive.algorithms.config import with_overrides
 from didrive.algorithms.didrive import Config, DiDrive
 from didrive.algorithms.replay import Transitions
 from didrive.data.layout import OBS_DIM, RISK_INPUTS
-from didrive.platform.bench.train import gemm_rate, matmul_flops
+from didrive.platform.bench.train import gemm_rate
+from didrive.platform.compute import matmul_flops
 
 BATCHED_STATES = 16
 """States per call of the batched measurement (a lockstep evaluation group)."""

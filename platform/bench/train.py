@@ -48,7 +48,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.flop_counter import FlopCounterMode
 
 from didrive.algorithms.reducer import GroupReducer
 from didrive.algorithms.registry import (
@@ -60,6 +59,7 @@ from didrive.algorithms.registry import (
 from didrive.algorithms.replay import Transitions
 from didrive.data.export import to_d3rlpy
 from didrive.data.loader import load_dataset
+from didrive.platform.compute import matmul_flops
 from didrive.platform.provenance import cpu_has_amx
 from didrive.platform.train import training_data
 
@@ -232,17 +232,6 @@ def cross_check(
         "d3rlpy_mean_q_data": round(float(np.mean(their_q)), 4),
         "d3rlpy_action_mse": round(float((their_actions - actions).pow(2).mean()), 4),
     }
-
-
-def matmul_flops(step: Callable[[], None], calls: int = 2) -> float:
-    """Matmul FLOPs per call of `step`, forward and backward, averaged over `calls` calls (TD3-BC
-    updates its actor every second step): torch's FlopCounterMode counts mm/addmm/bmm/baddbmm,
-    2 per multiply-add; elementwise work and optimiser steps are not counted."""
-    counter = FlopCounterMode(display=False)
-    with counter:
-        for _ in range(calls):
-            step()
-    return counter.get_total_flops() / calls
 
 
 def gemm_rate(rows: int, width: int = 256, calls: int = 200, rounds: int = 5) -> float:
