@@ -289,7 +289,7 @@ def seed_compute(summary: dict[str, Any], rows: pl.DataFrame,
             train = run.cpu_seconds(int(step))
             stages = stage_flops(run.algorithm, run.algorithm_config, int(step))
             gflop, total = mean_flops(stages) / 1e9, total_flops(stages) / 1e9
-        except (ComputeError, ValueError, TypeError) as error:
+        except (ValueError, TypeError, ArithmeticError) as error:  # ComputeError is one
             problems.append(f"{label} (seed {seed}): {error}")
     elif checkpoint:
         problems.append(f"{label} (seed {seed}): no run folder {run_folder_name(checkpoint)!r} "
