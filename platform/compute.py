@@ -211,19 +211,33 @@ class StageFlops:
 
 def stage_flops(algorithm: str, config: dict[str, Any], step: int) -> list[StageFlops]:
     """Each stage of `step` updates (`plan.stage_updates`, one for an algorithm without
-    stages) with the FLOPs of an update at its start: the stage starting at update u is
-    counted on an agent set to u (`at_update`; u = step − the updates of it and later stages,
-    so an idle gap before QGPO's critic stage is skipped). One-off work outside the steady
-    update (QGPO's support drawn once per dataset row) is not in it."""
+    stages) with the FLOPs of an update at its first update (`stage_start`), counted on an
+    agent set to that point (`at_update`). One-off work outside the steady update (QGPO's
+    support drawn once per dataset row) is not in it."""
     from didrive.platform.plan import stage_updates
 
-    stages = stage_updates(make_config(algorithm, config), step)
+    declared = make_config(algorithm, config)
     key = json.dumps(config, sort_keys=True)
-    out, later = [], 0
-    for name, _, updates in reversed(stages):
-        later += updates
-        out.append(StageFlops(name, updates, _flops_at(algorithm, key, step - later)))
-    return out[::-1]
+    return [StageFlops(name, updates, _flops_at(algorithm, key,
+                                                stage_start(declared, name, step)))
+            for name, _, updates in stage_updates(declared, step)]
+
+
+def stage_start(config: Any, stage: str, step: int) -> int:
+    """The first update (0-based) of `stage` in a run of `step` updates: the least u whose
+    run of u + 1 updates has the stage (a stage keeps its updates once it has one), so an
+    idle gap before it (QGPO's updates between `behavior_updates` and `critic_start`) is
+    skipped."""
+    from didrive.platform.plan import stage_updates
+
+    low, high = 0, step - 1
+    while low < high:
+        middle = (low + high) // 2
+        if any(name == stage for name, _, _ in stage_updates(config, middle + 1)):
+            high = middle
+        else:
+            low = middle + 1
+    return low
 
 
 def mean_flops(stages: Sequence[StageFlops]) -> float:

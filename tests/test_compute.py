@@ -19,6 +19,7 @@ from didrive.platform.compute import (
     read_run,
     read_windows,
     stage_flops,
+    stage_start,
     total_flops,
     training_wall_seconds,
 )
@@ -127,6 +128,16 @@ def test_didrive_stage_two_costs_more_and_a_run_is_their_weighted_mean() -> None
     assert total_flops(stages) == pytest.approx(5 * first + 7 * second)
     assert [s.flops for s in stage_flops("didrive", config, 4)] == [first]  # stage 1 only
     assert make_config("didrive", config).pretrain_steps == 5
+
+
+def test_each_stage_is_counted_from_its_first_update_past_an_idle_gap() -> None:
+    """QGPO trains its behaviour model alone for 3 updates, idles until 6, then Q and f."""
+    config = make_config("qgpo", {"behavior_updates": 3, "critic_start": 6})
+    assert [stage_start(config, key, 10) for key in ("behaviour", "critic")] == [0, 6]
+    assert stage_start(make_config("didrive", {"pretrain_steps": 5}), "stage2", 12) == 5
+    stages = stage_flops("qgpo", {"batch_size": 16, "behavior_updates": 3, "critic_start": 6}, 10)
+    assert [(s.key, s.updates) for s in stages] == [("behaviour", 3), ("critic", 4)]
+    assert all(s.flops > 0 for s in stages)
 
 
 @pytest.fixture(scope="module")
