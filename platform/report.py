@@ -640,14 +640,15 @@ def write_aggregates(rows: pl.DataFrame, out: Path,
 def compute_of(results: Sequence[Path], rows: pl.DataFrame, runs: Sequence[Path]
                ) -> tuple[list[MethodCompute], list[str]]:
     """The Compute table (`platform/compute.py`) of these evaluations in table order (the
-    paper's methods, ablation rows, others; labels of one key by name), with the reasons for
+    paper's methods, ablation rows, others; labels of one key by updates), with the reasons for
     its missing cells."""
     pairs = [(json.loads((Path(path) / SUMMARY_NAME).read_text()),
               rows.filter(pl.col("source") == str(Path(path)))) for path in results]
     table, problems = compute_table(pairs, runs)
     keys = dict(rows.select("method", "table_key").unique().iter_rows())
     order = {key: i for i, key in enumerate(ordered_keys(rows))}
-    table.sort(key=lambda entry: (order.get(keys.get(entry.label, ""), len(order)), entry.label))
+    table.sort(key=lambda entry: (order.get(keys.get(entry.label, ""), len(order)),
+                                  entry.updates, entry.label))
     return table, problems
 
 
