@@ -131,11 +131,12 @@ class TrainingRun:
 
     def cpu_seconds(self, step: int) -> float:
         """CPU seconds of the run's first `step` updates (`training_wall_seconds` × cpus)."""
+        path = self.folder / "metrics.jsonl"
+        windows = read_windows(path)  # its errors name the file
         try:
-            windows = read_windows(self.folder / "metrics.jsonl")
             return training_wall_seconds(windows, step) * self.cpus
         except ComputeError as error:
-            raise ComputeError(f"{self.folder}: {error}") from None
+            raise ComputeError(f"{path}: {error}") from None
 
 
 def read_run(folder: Path) -> TrainingRun:

@@ -15,6 +15,10 @@ nothing is invented: a cell without measured episodes reads "—" and the table 
 
 With several training seeds per method, a cell is the mean over seeds of each seed's mean.
 
+Compute (every report): per evaluated method, its updates, training and evaluation CPU seconds
+and matmul GFLOP per update and in total (`platform/compute.py` says how each is computed;
+docs/notes/study.md), also under "compute" in aggregates.json.
+
 Power: every cell states n (episodes × seeds); every paired difference against DiDrive states
 its minimum detectable difference at 80 % power, two-sided alpha 0.05, from its own variance
 (`metrics.TwoLevelVariance`), and is bold only where it excludes 0 on at least

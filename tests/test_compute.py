@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from pathlib import Path
 
 import polars as pl
@@ -12,6 +13,7 @@ import pytest
 import yaml
 
 from didrive.algorithms.registry import make_config
+from didrive.platform.cli import main
 from didrive.platform.compute import (
     ComputeError,
     compute_table,
@@ -189,6 +191,27 @@ def test_a_report_without_its_runs_shows_dashes_and_says_why(
     row = next(line for line in section.splitlines() if line.startswith("| TD3-BC"))
     assert row.split(" | ")[2] == "20" and row.count("—") == 3  # train CPU s, GFLOPs
     assert "no run folder 'td3_bc' of that training seed given (--runs)" in section
+    entry = json.loads((tmp_path / "r" / "aggregates.json").read_text())["compute"][0]
+    assert entry["updates"] == 20 and entry["train_cpu_seconds"] is None
+    assert entry["eval_cpu_seconds"] > 0
+
+
+def test_a_run_folder_without_metrics_is_a_dash_or_one_line(
+        evaluated: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The table alone shows "—" and says why; the whole report stops at the learning curves'
+    one-line error, as it did before the table."""
+    bare = tmp_path / "train" / "td3_bc"
+    bare.mkdir(parents=True)
+    shutil.copy2(evaluated["run_td3_bc"] / "config.yaml", bare / "config.yaml")
+    summary = json.loads((evaluated["td3_bc"] / "summary.json").read_text())
+    rows = pl.read_parquet(evaluated["td3_bc"] / "episodes.parquet")
+    table, problems = compute_table([(summary, rows)], [bare])
+    assert math.isnan(table[0].train_cpu_seconds) and table[0].updates == 20
+    assert problems == [f"td3_bc (seed 0): {bare}: no metrics.jsonl"]
+    code = main(["report", str(evaluated["td3_bc"]), "--out", str(tmp_path / "r"),
+                 "--runs", str(bare)])
+    error = capsys.readouterr().err
+    assert code == 2 and error.count("\n") == 1 and "no metrics.jsonl" in error
 
 
 def test_evaluation_cpu_seconds_count_a_lockstep_groups_clock_once(
