@@ -77,20 +77,28 @@ class Window:
     updates_per_s: float
 
 
-def read_windows(path: Path) -> list[Window]:
-    """The log windows of a metrics.jsonl, in order. A last line that is not JSON is one being
-    written and is left out; any other bad line is a ComputeError naming it."""
+def metrics_lines(path: Path) -> list[dict[str, Any]]:
+    """The JSON lines of a metrics.jsonl. A last line that is not JSON is one being written
+    (by a run still going, or killed mid-write) and is left out; any other bad line is a
+    ComputeError naming it."""
     if not path.is_file():
         raise ComputeError(f"{path.parent}: no metrics.jsonl")
     lines = [line for line in path.read_text().splitlines() if line.strip()]
-    windows = []
+    entries = []
     for number, line in enumerate(lines, start=1):
         try:
-            entry = json.loads(line)
+            entries.append(json.loads(line))
         except ValueError:
-            if number == len(lines):
-                break  # half-written by a run still going (or killed mid-write)
-            raise ComputeError(f"{path}: line {number} is not JSON") from None
+            if number < len(lines):
+                raise ComputeError(f"{path}: line {number} is not JSON") from None
+    return entries
+
+
+def read_windows(path: Path) -> list[Window]:
+    """The log windows of a metrics.jsonl (`metrics_lines`), in order; a line without a step
+    and a rate is a ComputeError."""
+    windows = []
+    for number, entry in enumerate(metrics_lines(path), start=1):
         if "error" in entry:
             continue  # the line a non-finite loss writes: no window
         try:

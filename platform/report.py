@@ -47,7 +47,12 @@ import polars as pl
 from didrive.algorithms.registry import ALGORITHM_NAMES, declared_diagnostics
 from didrive.data.atomic import json_safe
 from didrive.platform.ablation import FULL_MODEL, ROWS, row_of
-from didrive.platform.compute import MethodCompute, compute_section, compute_table
+from didrive.platform.compute import (
+    MethodCompute,
+    compute_section,
+    compute_table,
+    metrics_lines,
+)
 from didrive.platform.evaluate.driver import EPISODES_NAME, SUMMARY_NAME
 from didrive.platform.evaluate.metrics import (
     BRANCH_KEY,
@@ -660,8 +665,7 @@ def _read_curve(run: Path) -> list[dict[str, float]]:
     path = Path(run) / "metrics.jsonl"
     if not path.is_file():
         raise ValueError(f"{run}: no metrics.jsonl (not a training run directory)")
-    lines = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
-    return [x for x in lines if "eval/return" in x]
+    return [x for x in metrics_lines(path) if "eval/return" in x]
 
 
 def learning_curves(run_dirs: Sequence[Path], out: Path) -> Path | None:

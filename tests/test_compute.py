@@ -214,6 +214,17 @@ def test_a_run_folder_without_metrics_is_a_dash_or_one_line(
     assert code == 2 and error.count("\n") == 1 and "no metrics.jsonl" in error
 
 
+def test_a_report_over_a_run_with_a_half_written_last_line_reads_the_rest(
+        evaluated: dict[str, Path], tmp_path: Path) -> None:
+    live = tmp_path / "train" / "td3_bc"
+    shutil.copytree(evaluated["run_td3_bc"], live)
+    with open(live / "metrics.jsonl", "a") as metrics:
+        metrics.write('{"step": 25, "critic_lo')
+    write_report([evaluated["td3_bc"]], tmp_path / "r", [live])
+    entry = json.loads((tmp_path / "r" / "aggregates.json").read_text())["compute"][0]
+    assert entry["train_cpu_seconds"] > 0 and entry["gflop_per_update"] > 0
+
+
 def test_evaluation_cpu_seconds_count_a_lockstep_groups_clock_once(
         evaluated: dict[str, Path]) -> None:
     """Both episodes ran in one lockstep group of 2: their decision and simulator seconds fit
