@@ -44,8 +44,6 @@ from didrive.algorithms.base import Algorithm, Batch, Spec
 from didrive.algorithms.registry import make_algorithm, make_config
 from didrive.data.layout import OBS_DIM
 
-# Lazy (docs/notes/architecture-imports.md): plan (its closure takes seconds to import).
-
 ACT_DIM = 2
 """The driving world's action: (steering, acceleration)."""
 MISSING = "—"
@@ -219,12 +217,10 @@ class StageFlops:
 
 
 def stage_flops(algorithm: str, config: dict[str, Any], step: int) -> list[StageFlops]:
-    """Each stage of `step` updates (`plan.stage_updates`, one for an algorithm without
-    stages) with the FLOPs of an update at its first update (`stage_start`), counted on an
-    agent set to that point (`at_update`). One-off work outside the steady update (QGPO's
-    support drawn once per dataset row) is not in it."""
-    from didrive.platform.plan import stage_updates
-
+    """Each stage of `step` updates (`stage_updates`) with the FLOPs of an update at its
+    first update (`stage_start`), counted on an agent set to that point (`at_update`). One-off
+    work outside the steady update (QGPO's support drawn once per dataset row) is not in
+    it."""
     declared = make_config(algorithm, config)
     key = json.dumps(config, sort_keys=True)
     return [StageFlops(name, updates, _flops_at(algorithm, key,
@@ -232,13 +228,20 @@ def stage_flops(algorithm: str, config: dict[str, Any], step: int) -> list[Stage
             for name, _, updates in stage_updates(declared, step)]
 
 
+def stage_updates(config: Any, steps: int) -> list[tuple[str, str, int]]:
+    """(stage key, label, updates) of a run of `steps` updates as the config declares them
+    (`Config.stage_updates`), one stage ("", "updates", steps) where it declares none: what
+    `plan.stage_updates` says, not imported from there since plan reaches this module
+    through pipeline and report (an import cycle)."""
+    declared = getattr(config, "stage_updates", None)
+    return list(declared(steps)) if declared is not None else [("", "updates", steps)]
+
+
 def stage_start(config: Any, stage: str, step: int) -> int:
     """The first update (0-based) of `stage` in a run of `step` updates: the least u whose
     run of u + 1 updates has the stage (a stage keeps its updates once it has one), so an
     idle gap before it (QGPO's updates between `behavior_updates` and `critic_start`) is
     skipped."""
-    from didrive.platform.plan import stage_updates
-
     low, high = 0, step - 1
     while low < high:
         middle = (low + high) // 2
