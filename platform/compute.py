@@ -43,9 +43,8 @@ from torch.utils.flop_counter import FlopCounterMode
 from didrive.algorithms.base import Algorithm, Batch, Spec
 from didrive.algorithms.registry import make_algorithm, make_config
 from didrive.data.layout import OBS_DIM
+from didrive.data.schema import ACTION_DIM
 
-ACT_DIM = 2
-"""The driving world's action: (steering, acceleration)."""
 MISSING = "—"
 
 
@@ -180,7 +179,7 @@ def synthetic_batch(size: int, generator: torch.Generator) -> Batch:
         return torch.randn((size, OBS_DIM), generator=generator)
 
     return Batch(observations=observations(),
-                 actions=torch.rand((size, ACT_DIM), generator=generator) * 1.8 - 0.9,
+                 actions=torch.rand((size, ACTION_DIM), generator=generator) * 1.8 - 0.9,
                  rewards=torch.randn(size, generator=generator) * 0.05,
                  next_observations=observations(), dones=torch.zeros(size),
                  initial_observations=observations(), rows=torch.arange(size))
@@ -200,7 +199,7 @@ def _flops_at(algorithm: str, config_json: str, update: int) -> float:
     """Matmul FLOPs of one update at `update` (see `stage_flops`); cached so that a report
     over several seeds of the same config counts once."""
     config = make_config(algorithm, json.loads(config_json))
-    agent = make_algorithm(algorithm, Spec(OBS_DIM, ACT_DIM), config, seed=0)
+    agent = make_algorithm(algorithm, Spec(OBS_DIM, ACTION_DIM), config, seed=0)
     batch = synthetic_batch(int(config.batch_size), torch.Generator().manual_seed(0))
     at_update(agent, update).update(batch)  # warm-up: first-call work (QGPO's support draws)
     at_update(agent, update)
@@ -394,7 +393,9 @@ def compute_section(table: Sequence[MethodCompute], problems: Sequence[str],
              "FlopCounterMode matmul FLOPs (forward + backward) of one update at the run's "
              "algorithm config and batch, on a synthetic minibatch (307-dim observations, "
              "2-dim actions); with stages, each stage's weighted by its updates up to the "
-             "step. Training GFLOP: Σ stage updates × stage FLOPs. "
+             "step. Training GFLOP: Σ stage updates × stage FLOPs. A row read off DiDrive's "
+             "checkpoint acting without 3DICE (row A) shows the whole run's figures, though "
+             "its policy is stage 1's alone (the first pretrain_steps updates). "
              f"{MISSING}: no run folder given, or not readable (below).", "",
              "| Method | seeds | updates | training CPU s | evaluation CPU s | GFLOP / update | "
              "training GFLOP |", "|" + "---|" * 7]
