@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import io
 import json
+from collections.abc import Iterator
 from pathlib import Path
 
 import polars as pl
 import pytest
+import ray
 from mlflow import MlflowClient
 from test_resume import assert_identical_state
 
@@ -15,11 +17,22 @@ from didrive.algorithms.checkpoint import read_checkpoint
 from didrive.algorithms.registry import ALGORITHM_NAMES, make_config
 from didrive.platform.cli import main
 from didrive.platform.pipeline import PRESETS, method_train_config, preset
+from didrive.platform.raycluster import init_ray
 from didrive.platform.study import export_seed, rebuild_report, stage_seconds
 
 
+@pytest.fixture(scope="module")
+def local_ray() -> Iterator[None]:
+    """One local Ray for the smoke pipeline's four runs: each joins it and leaves it running
+    (as on a cluster), instead of starting and stopping its own."""
+    started = init_ray(None, 2)
+    yield
+    if started:
+        ray.shutdown()
+
+
 def test_pipeline_smoke_runs_every_stage_tracked_and_continues(
-    tmp_path: Path, capsys
+    local_ray: None, tmp_path: Path, capsys
 ) -> None:
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     out = tmp_path / "pipe"
@@ -85,19 +98,19 @@ def test_pipeline_smoke_runs_every_stage_tracked_and_continues(
     assert "train didrive: kept" in again and "evaluate td3_bc: kept" in again
 
     # A final checkpoint damaged after the fact is not trusted for being there: the job
-    # resumes from its step checkpoints and writes it again, the same bytes of weights.
+    # resumes from its step checkpoints and writes it again, the same bytes of weights; and
+    # so is a kept evaluation: a truncated episodes file is evaluated again (one rerun).
     final = out / "train" / "didrive" / "checkpoint.pt"
     weights = read_checkpoint(final)["state"]
     final.write_bytes(final.read_bytes()[:1000])
-    assert main(args) == 0
-    assert "is damaged or short; resuming" in capsys.readouterr().out
-    assert_identical_state(read_checkpoint(final)["state"], weights)
-    # ... and so is a kept evaluation: a truncated episodes file is evaluated again.
     episodes = out / "eval" / "td3_bc" / "episodes.parquet"
     kept = episodes.read_bytes()
     episodes.write_bytes(kept[:100])
     assert main(args) == 0
-    assert "evaluate td3_bc:" in (log := capsys.readouterr().out) and "is damaged" in log
+    log = capsys.readouterr().out
+    assert "train didrive:" in log and "is damaged or short; resuming" in log
+    assert_identical_state(read_checkpoint(final)["state"], weights)
+    assert "evaluate td3_bc:" in log and "is damaged; evaluating it again" in log
     same = ["map", "vehicles", "episode_id", "seed", "return", "success", "distance"]
     assert pl.read_parquet(episodes).select(same).equals(
         pl.read_parquet(io.BytesIO(kept)).select(same))  # the same episodes, the same rows

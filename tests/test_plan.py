@@ -358,17 +358,19 @@ def test_figures_without_plan_is_refused(capsys: pytest.CaptureFixture[str]) -> 
 
 
 def test_bench_throughput_measures_what_the_plan_wants_and_the_plan_prices_with_it(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    driving_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """The real bench (training steps, evaluator and collector actors on a local Ray) on the
-    smoke preset, tiny: every figure its plan wants, on this machine, and the plan of that
-    preset from the file is complete."""
+    smoke preset, tiny, training on the session's dataset (not one it collects itself): every
+    figure its plan wants, on this machine, and the plan of that preset from the file is
+    complete."""
     from didrive.platform.bench.throughput import wanted_keys
     from didrive.platform.provenance import machine
 
     out = tmp_path / "figures.json"
     assert main(["bench", "throughput", "--preset", "smoke", "--steps", "1", "--eval-steps",
-                 "10", "--collect-steps", "10", "--out", str(out)]) == 0
+                 "10", "--collect-steps", "10", "--data", str(driving_dataset),
+                 "--out", str(out)]) == 0
     capsys.readouterr()
     raw = json.loads(out.read_text())
     assert raw["failed"] == {}
