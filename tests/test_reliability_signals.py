@@ -97,7 +97,11 @@ def test_sigterm_on_the_pipeline_leaves_no_run_running(tmp_path: Path) -> None:
     try:
         deadline = time.time() + 240
         while not any(r.info.status == "RUNNING" for r in training_runs()):
-            assert process.poll() is None and time.time() < deadline, "no training run started"
+            if process.poll() is not None:  # ended before training: say how
+                assert process.stderr is not None
+                raise AssertionError(f"the pipeline exited {process.returncode} before any "
+                                     f"training run started: {process.stderr.read()[-3000:]}")
+            assert time.time() < deadline, "no training run started"
             time.sleep(0.1)
         process.send_signal(signal.SIGTERM)
         _, err = process.communicate(timeout=120)
