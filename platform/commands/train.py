@@ -38,7 +38,8 @@ def register(commands: Any, bench: Any) -> None:
     choices = {"precision": PRECISIONS, "optimizer": tuple(OPTIMIZERS),
                "eval_suite": tuple(SUITES)}
     add_train_config_arguments(train, train_flags(), choices=choices,
-                               types={"reward_scale": reward_scale_arg, "eval_suite": str})
+                               types={"reward_scale": reward_scale_arg, "eval_suite": str,
+                                      "keep_steps": steps_arg})
     add_existing_arguments(train, "continue the run in --out from its latest step checkpoint "
                            "(the same command otherwise; the result equals an uninterrupted "
                            "run)", "run")
@@ -131,6 +132,8 @@ def train_flags() -> dict[str, str | None]:
         "log_every": None,
         "checkpoint_every": None,
         "keep_checkpoints": "step checkpoints kept on disk, the newest (0: all)",
+        "keep_steps": "comma-separated updates whose step checkpoints are also written and "
+                      "kept (a run evaluated at an intermediate point too)",
         "threads": "torch threads, the CPUs the run holds (didrive bench throughput "
                    "measures 1 and 2 for a plan); with --data-parallel, each worker's",
         "data_parallel": "train this one run as N data-parallel workers on Ray Train (each "
@@ -174,6 +177,15 @@ def add_train_config_arguments(
         parser.add_argument(flag, type=types.get(name, type(default)), default=default,
                             choices=choices.get(name),
                             help=f"{text + ' ' if text else ''}(default {default})")
+
+
+def steps_arg(text: str) -> tuple[int, ...]:
+    """'6500,12000' -> (6500, 12000)."""
+    try:
+        return tuple(int(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"comma-separated update counts, got {text!r}") from None
 
 
 def reward_scale_arg(text: str) -> float | str:
