@@ -106,10 +106,13 @@ def train_data_parallel(
     tracked: TrackedRunRef | None = None,
     restarts: int = RESTARTS,
     reducer_type: type[GroupReducer] = GroupReducer,
+    started: Callable[[], None] | None = None,
 ) -> TrainResult:
     """`train` as `config.data_parallel` workers; the hooks run on rank 0 (they travel to it
     pickled). Raises what a worker raised when the restarts are spent. `reducer_type`: the
-    workers' reducer (a test passes one whose statistics stay local, to show they matter)."""
+    workers' reducer (a test passes one whose statistics stay local, to show they matter).
+    `started()` runs on rank 0 as the workers start, which may be long after this call
+    while they queue for their CPUs (a pipeline job marks its attempt started there)."""
     check_ready(config, algorithm_config)
     out = Path(config.out).resolve()
     if config.existing == "overwrite":
@@ -117,11 +120,11 @@ def train_data_parallel(
             path.unlink()
     payload = {"config": dataclasses.replace(config, out=str(out)),
                "algorithm_config": algorithm_config, "hooks": list(hooks), "tracked": tracked,
-               "reducer_type": reducer_type}
-    started = time.perf_counter()
+               "reducer_type": reducer_type, "started": started}
+    began = time.perf_counter()
     run_workers(_worker, payload, config.data_parallel, config.threads, out / RAY_TRAIN_DIR,
                 restarts)
-    return finished_run(out, time.perf_counter() - started)
+    return finished_run(out, time.perf_counter() - began)
 
 
 def run_workers(loop: Callable[[dict[str, Any]], None], payload: dict[str, Any], workers: int,
@@ -166,6 +169,8 @@ def _worker(payload: dict[str, Any]) -> None:
 
     context = ray.train.get_context()
     rank, world = context.get_world_rank(), context.get_world_size()
+    if rank == 0 and payload["started"] is not None:
+        payload["started"]()
     config: TrainConfig = payload["config"]
     decision = [continuing(Path(config.out)) if rank == 0 else None]
     dist.broadcast_object_list(decision, src=0)

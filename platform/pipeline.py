@@ -2,10 +2,11 @@
 
 Every stage is an MLflow run, a child of one `pipeline` parent run, and every stage writes its
 files under `out/`: `dataset/`, `train/<method>/`, `eval/<method>/`, `report/`. Training jobs
-run as Ray tasks (one CPU each, or `--threads`) so that a cluster trains methods in parallel;
-evaluation uses the evaluator actors. A stage whose output is already complete is kept, so
-rerunning the same command after an interruption continues where it stopped (`collect --resume`
-semantics for the dataset, finished checkpoints and evaluations are not redone).
+run as Ray tasks (one CPU each, or `--threads`; a data-parallel one as Ray Train workers,
+`job_cpus`) so that a cluster trains methods in parallel; evaluation uses the evaluator actors.
+A stage whose output is already complete is kept, so rerunning the same command after an
+interruption continues where it stopped (`collect --resume` semantics for the dataset, finished
+checkpoints and evaluations are not redone).
 
 Presets: `small` runs a few thousand updates per method and a few evaluation episodes per cell
 in minutes: enough for every table and figure to hold measured numbers, not for paper-quality
@@ -23,6 +24,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -74,7 +76,8 @@ class Method:
     preset's `threads`)."""
     data_parallel: int | None = None
     """Data-parallel workers of this method's training run (TrainConfig.data_parallel; None:
-    the preset's). Priced by `--plan`; a pipeline run refuses more than 1 for now."""
+    the preset's): one run on that many Ray Train workers of `threads` CPUs each, eager
+    (`job_cpus`)."""
 
     @property
     def trained(self) -> bool:
@@ -443,6 +446,7 @@ def run_pipeline(
     (`raycluster.worker_device`): where training jobs and evaluator actors run; on a GPU each
     training job asks Ray for a whole one and the evaluator actors share one."""
     device = worker_device(device, address)  # one line before anything starts
+    check_training_settings(config, Path(out) / "dataset", Path(out) / "train", device)
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -458,12 +462,11 @@ def run_pipeline(
     with tracked_run(tracking, "pipeline", f"pipeline-{config.name}", params,
                      {"out": str(out)}) as parent:
         child = replace(tracking, parent_run_id=parent.run_id)
-        most_threads = max((method_threads(m, config) for m in config.methods if m.trained),
-                           default=1)
-        # a local Ray gets the CPUs the widest training task asks for (a cluster has its own)
-        started_ray = init_ray(address, max(workers, most_threads))
+        widest = max((method_cpus(m, config) for m in config.methods if m.trained), default=1)
+        # a local Ray gets the CPUs the widest training job holds (a cluster has its own)
+        started_ray = init_ray(address, max(workers, widest))
         try:
-            check_cpus_fit(most_threads, "--threads")
+            check_training_fits(config)
             t0 = time.perf_counter()
             dataset = _collect(config, out / "dataset", child, workers, address, say)
             stages["collect"] = time.perf_counter() - t0
@@ -536,13 +539,16 @@ def method_train_config(
     method: Method, dataset: str, out: str, preset: PipelinePreset, device: str = "cpu"
 ) -> Any:
     """The TrainConfig of one method's job: the preset's seed, logging, evaluation, precision,
-    and compiled steps where the method has them. A job that finds its directory from an
+    and compiled steps where the method has them and trains in one process (a data-parallel
+    run is eager, as `--plan` prices it). A job that finds its directory from an
     earlier attempt (a retried task, a rerun pipeline) resumes it from its latest checkpoint,
     or starts it over where it had none."""
     from didrive.algorithms.registry import algorithm_module
     from didrive.platform.train import TrainConfig, continuing
 
     eval_every = preset.eval_every if preset.eval_every <= method.steps else 0
+    workers = method_data_parallel(method, preset)
+    compiled = preset.compile and algorithm_module(method.algo).ALGORITHM.compilable
     scale = {} if method.reward_scale is None else {"reward_scale": method.reward_scale}
     return TrainConfig(
         algo=method.algo, data=dataset, out=out, steps=method.steps, seed=preset.seed,
@@ -552,9 +558,8 @@ def method_train_config(
         existing=continuing(Path(out)),
         eval_every=eval_every, eval_episodes=preset.curve_episodes, eval_vehicles=40,
         eval_max_steps=200, precision=preset.precision,
-        compile=preset.compile and algorithm_module(method.algo).ALGORITHM.compilable,
-        device=device, threads=method_threads(method, preset),
-        data_parallel=method_data_parallel(method, preset),
+        compile=compiled and workers == 1, device=device, threads=method_threads(method, preset),
+        data_parallel=workers,
         **scale,
     )
 
@@ -578,6 +583,59 @@ def method_data_parallel(method: Method, preset: PipelinePreset) -> int:
     if method.data_parallel is not None:
         return method.data_parallel
     return preset.data_parallel if algorithm_module(method.algo).ALGORITHM.data_parallel else 1
+
+
+def job_cpus(method: Method, preset: PipelinePreset) -> int:
+    """The CPUs `method`'s Ray task asks for: its threads, or 0 for a data-parallel run.
+
+    A data-parallel job's task is only the driver of its run: it opens the MLflow run and
+    waits on Ray Train, whose N workers each ask for `threads` CPUs in one placement group
+    (reserved all at once or not at all). Were the driver to hold CPUs too, a cluster with
+    just N x threads free would hand them to the driver and leave the group waiting forever
+    for CPUs the driver will not give back; with a driver of 0 CPUs a job waits only for its
+    workers' CPUs, which running jobs return as they finish. The stall watch therefore times
+    such a job from its workers' start (rank 0 writes `task.json`), not from the driver's."""
+    return 0 if method_data_parallel(method, preset) > 1 else method_threads(method, preset)
+
+
+def method_cpus(method: Method, preset: PipelinePreset) -> int:
+    """All the CPUs `method`'s training holds at once: threads x data-parallel workers."""
+    return method_threads(method, preset) * method_data_parallel(method, preset)
+
+
+def check_training_settings(preset: PipelinePreset, dataset: Path, out: Path,
+                            device: str) -> None:
+    """Each data-parallel method's refusals (its batch divides into its workers, CPUs, eager),
+    one line each, before Ray or any file is touched."""
+    from didrive.algorithms.registry import make_config
+    from didrive.platform.distributed import check_data_parallel
+
+    for method in preset.methods:
+        if method.trained and method_data_parallel(method, preset) > 1:
+            train_config = method_train_config(method, str(dataset), str(out / method.label),
+                                               preset, device)
+            try:
+                check_data_parallel(train_config, make_config(method.algo, {}, method.overrides))
+            except ValueError as error:
+                raise ValueError(f"{method.label}: {error}") from None
+
+
+def check_training_fits(preset: PipelinePreset) -> None:
+    """ValueError in one line when the Ray cluster cannot hold a method's training job: a
+    task of its threads on one node, or its data-parallel workers (`check_workers_fit`)."""
+    from didrive.platform.distributed import check_workers_fit
+
+    for method in preset.methods:
+        if not method.trained:
+            continue
+        threads, workers = method_threads(method, preset), method_data_parallel(method, preset)
+        try:
+            if workers > 1:
+                check_workers_fit(workers, threads)
+            else:
+                check_cpus_fit(threads, "--threads")
+        except ValueError as error:
+            raise ValueError(f"{method.label}: {error}") from None
 
 
 def with_threads(preset: PipelinePreset, spec: str) -> PipelinePreset:
@@ -632,16 +690,17 @@ def _train_one(
     method: Method, dataset: str, out: str, preset: PipelinePreset, tracking: TrackingConfig,
     attempt: int, fault: TrainFault | None, device: str = "cpu",
 ) -> str:
-    """One training job (a Ray task): returns the final checkpoint's path."""
+    """One training job (a Ray task; a data-parallel run's driver, `job_cpus`): returns the
+    final checkpoint's path. The attempt is marked started as training starts (`jobs`)."""
     from didrive.algorithms.registry import make_config
     from didrive.platform.train import train_tracked
 
-    mark_started(Path(out), attempt)
     train_config = method_train_config(method, dataset, out, preset, device)
     algorithm = make_config(method.algo, {}, method.overrides)
     hooks = [fault.hook()] if fault is not None and fault.label == method.label else []
     result = train_tracked(train_config, algorithm, tracking, hooks=hooks,
-                           tags={"method": method.label, "attempt": attempt})
+                           tags={"method": method.label, "attempt": attempt},
+                           started=partial(mark_started, Path(out), attempt))
     assert result.checkpoint is not None
     return str(result.checkpoint)
 
@@ -673,7 +732,7 @@ def _train_all(
         say(f"[2/4] train {method.label} ({method.algo}, {method.steps} updates)")
 
         def submit(attempt: int, method: Method = method) -> Any:
-            return task.options(num_cpus=method_threads(method, config)).remote(
+            return task.options(num_cpus=job_cpus(method, config)).remote(
                 method, str(dataset), str(out / method.label), config, tracking, attempt, fault,
                 device)
 

@@ -599,14 +599,23 @@ def train_tracked(
     hooks: Sequence[Hook] = (),
     tags: dict[str, Any] | None = None,
     name: str | None = None,
+    started: Callable[[], None] | None = None,
 ) -> TrainResult:
     """`train` as an MLflow run (params, per-step metrics, config/metrics/checkpoint artifacts),
     named `name` (default train-<algo>-seed<seed>).
 
     `tracking` is a `didrive.platform.tracking.TrackingConfig` (None or disabled: untracked).
     The artifacts written so far are uploaded even when training fails; the run is then FAILED.
+    `started()` runs as the training processes start: here at once, or on rank 0 of a
+    data-parallel run once its workers got their CPUs (`distributed.train_data_parallel`).
     """
+    if config.data_parallel == 1 and started is not None:
+        started()
     if tracking is None or not tracking.enabled:
+        if config.data_parallel > 1:
+            from didrive.platform.distributed import train_data_parallel
+
+            return train_data_parallel(config, algorithm_config, hooks=hooks, started=started)
         return train(config, algorithm_config, hooks=hooks)
     if config.data_parallel > 1:
         from didrive.platform.distributed import check_ready
@@ -640,7 +649,8 @@ def train_tracked(
                 from didrive.platform.distributed import TrackedRunRef, train_data_parallel
 
                 ref = TrackedRunRef(tracking.resolved_uri(), run.run_id, run.experiment_id)
-                result = train_data_parallel(config, algorithm_config, hooks=hooks, tracked=ref)
+                result = train_data_parallel(config, algorithm_config, hooks=hooks, tracked=ref,
+                                             started=started)
             else:
                 result = train(config, algorithm_config, hooks=[metrics_hook(run), *hooks],
                                on_start=tag_resumed)

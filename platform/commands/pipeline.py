@@ -81,10 +81,10 @@ def register(commands: Any, bench: Any) -> None:
     pipeline.add_argument("--data-parallel", metavar="N|LABEL=N,...",
                           help="data-parallel workers of each training run, as --threads (e.g. "
                           "didrive=4; a bare N for the methods whose algorithm trains "
-                          "data-parallel: DiDrive, TD3-BC, IQL): priced by --plan (the "
-                          "update split N ways plus each update's gradient all-reduce); a "
-                          "pipeline run refuses it for now, "
-                          "`didrive train --data-parallel N` trains such a run")
+                          "data-parallel, all seven): one run on N Ray Train workers of "
+                          "--threads CPUs each, eager, its batch split N ways (it must divide); "
+                          "--plan prices it (the update split N ways plus each update's "
+                          "gradient all-reduce)")
     add_device_argument(pipeline, "training and learned policies' evaluation")
     add_stall_argument(pipeline)
     add_plan_arguments(pipeline)
@@ -139,13 +139,7 @@ def add_stall_argument(parser: argparse.ArgumentParser) -> None:
 
 
 def cmd_pipeline(args: argparse.Namespace) -> int:
-    from didrive.platform.pipeline import (
-        method_data_parallel,
-        preset,
-        run_pipeline,
-        with_data_parallel,
-        with_threads,
-    )
+    from didrive.platform.pipeline import preset, run_pipeline, with_data_parallel, with_threads
 
     if args.json and not args.plan:
         raise ValueError("--json: goes with --plan (the pipeline prints its tables)")
@@ -165,11 +159,6 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
     sized = sizings(args, config.eval_episodes)
     if args.plan:
         return plan_pipeline(config, args, sized)
-    wide = [m.label for m in config.methods if m.trained and method_data_parallel(m, config) > 1]
-    if wide:
-        raise ValueError(f"--data-parallel: a pipeline run trains each method in one Ray task "
-                         f"({', '.join(wide)} asked for more workers); price it with --plan, "
-                         "train it with `didrive train --data-parallel N`")
     tracking = tracking_from_args(args)
     if not tracking.enabled:
         raise ValueError("pipeline: tracking is part of the main job; drop --no-tracking")
