@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from didrive.algorithms.reducer import GroupReducer
+from didrive.data.atomic import write_text_atomic
 from didrive.platform.train import (
     CHECKPOINT_NAME,
     METRICS_NAME,
@@ -41,6 +42,9 @@ RESTARTS = 2
 """Times Ray Train starts the worker group again after a worker fails (`FailureConfig`)."""
 RAY_TRAIN_DIR = "ray_train"
 """Ray Train's own result folder inside the run directory."""
+PLACEMENT_GROUP_NAME = "placement_group"
+"""In RAY_TRAIN_DIR: the id of the placement group holding the workers' CPUs (rank 0 writes it
+as the workers start; `release_workers`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,6 +125,7 @@ def train_data_parallel(
     payload = {"config": dataclasses.replace(config, out=str(out)),
                "algorithm_config": algorithm_config, "hooks": list(hooks), "tracked": tracked,
                "reducer_type": reducer_type, "started": started}
+    release_workers(out)
     began = time.perf_counter()
     run_workers(_worker, payload, config.data_parallel, config.threads, out / RAY_TRAIN_DIR,
                 restarts)
@@ -149,6 +154,29 @@ def run_workers(loop: Callable[[dict[str, Any]], None], payload: dict[str, Any],
         raise outcome.error
 
 
+def release_workers(out: Path) -> None:
+    """Free the CPUs that an earlier driver of the run in `out`, killed while its workers ran
+    (a pipeline job's cancelled or lost attempt), left reserved: the placement group rank 0
+    recorded. Ray frees the group of a dead creator (Ray Train's controller, an actor) only
+    once the whole Ray job has ended too, and Ray Train's own cleaner asks Ray's State API,
+    which a local Ray without the dashboard does not serve; the next attempt would wait for
+    those CPUs forever. A group already removed (its job ended, or a finished run) is left."""
+    from ray._raylet import PlacementGroupID
+    from ray.util.placement_group import (
+        PlacementGroup,
+        placement_group_table,
+        remove_placement_group,
+    )
+
+    try:
+        recorded = (out / RAY_TRAIN_DIR / PLACEMENT_GROUP_NAME).read_text().strip()
+    except OSError:
+        return
+    group = PlacementGroup(PlacementGroupID(bytes.fromhex(recorded)))
+    if placement_group_table(group).get("state") not in (None, "REMOVED"):
+        remove_placement_group(group)
+
+
 def finished_run(out: Path, seconds: float) -> TrainResult:
     """The result of a run that rank 0 finished, from its files (what it wrote is the run)."""
     from didrive.algorithms.checkpoint import read_checkpoint
@@ -165,13 +193,20 @@ def _worker(payload: dict[str, Any]) -> None:
     """One worker: agree with rank 0 on fresh start or resume (rank 0 looks at the run
     directory before anyone writes to it), then the training loop with a group reducer."""
     import ray.train
+    import ray.util
     import torch.distributed as dist
 
     context = ray.train.get_context()
     rank, world = context.get_world_rank(), context.get_world_size()
-    if rank == 0 and payload["started"] is not None:
-        payload["started"]()
     config: TrainConfig = payload["config"]
+    if rank == 0:
+        group = ray.util.get_current_placement_group()
+        if group is not None:
+            storage = Path(config.out) / RAY_TRAIN_DIR
+            storage.mkdir(parents=True, exist_ok=True)
+            write_text_atomic(storage / PLACEMENT_GROUP_NAME, group.id.hex() + "\n")
+        if payload["started"] is not None:
+            payload["started"]()
     decision = [continuing(Path(config.out)) if rank == 0 else None]
     dist.broadcast_object_list(decision, src=0)
     config = dataclasses.replace(config, existing=decision[0], progress=False)

@@ -128,3 +128,45 @@ def test_a_bad_setting_is_one_line_before_any_work(
     error = capsys.readouterr().err.strip()
     assert message in error and len(error.splitlines()) == 1, error
     assert not (out / "dataset").exists() and not (out / "train").exists()
+
+
+def test_a_hung_data_parallel_job_is_cancelled_and_resumes_from_its_checkpoint(
+    driving_dataset: Path, tmp_path: Path
+) -> None:
+    """Rank 0 hangs at the line of update 10 (step checkpoints every 3): the stall watch
+    cancels the driver task, which takes its Ray Train controller, workers and their CPUs
+    down with it (else attempt 2 would wait for them forever), and attempt 2 continues from
+    update 9 with each line once."""
+    import time
+
+    from didrive.platform.faults import inject
+    from didrive.platform.jobs import TrainFault
+    from didrive.platform.pipeline import _train_all
+    from didrive.platform.tracking import TrackingConfig, tracked_run
+
+    steps = 30
+    method = replace(METHOD, steps=steps, data_parallel=WORKERS)
+    config = replace(_tiny(), methods=(method,))
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    marker = tmp_path / "hung"
+    fault = TrainFault("td3_bc", at_step=10, marker=str(marker), hang_seconds=150.0)
+    said: list[str] = []
+    with tracked_run(TrackingConfig(uri, "jobs"), "pipeline", "parent") as parent:
+        tracking = TrackingConfig(uri, "jobs", parent_run_id=parent.run_id)
+        started = time.monotonic()
+        with inject(fault):
+            _train_all(config, driving_dataset, tmp_path / "train", tracking, said.append,
+                       stall_seconds=20.0)
+        elapsed = time.monotonic() - started
+    assert marker.read_text().split() == ["10"]  # it hung once
+    assert elapsed < 150, "the hung attempt was waited out"
+    assert any("no progress for" in line and "cancelled attempt 1" in line for line in said)
+    run = tmp_path / "train" / "td3_bc"
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [line["step"] for line in lines] == list(range(5, steps + 1, 5))  # each once
+    runs = MlflowClient(tracking_uri=uri).search_runs(
+        [parent.experiment_id], f"tags.mlflow.parentRunId = '{parent.run_id}'",
+        order_by=["attributes.start_time ASC"])
+    assert [(r.info.status, r.data.tags["attempt"]) for r in runs] == [("FAILED", "1"),
+                                                                        ("FINISHED", "2")]
+    assert runs[1].data.tags["resumed_from_step"] == "9"
