@@ -605,8 +605,9 @@ def method_cpus(method: Method, preset: PipelinePreset) -> int:
 
 def check_training_settings(preset: PipelinePreset, dataset: Path, out: Path,
                             device: str) -> None:
-    """Each data-parallel method's refusals (its batch divides into its workers, CPUs, eager),
-    one line each, before Ray or any file is touched."""
+    """Each data-parallel method's refusals (`distributed.check_data_parallel`: its batch
+    divides into its workers, its algorithm reduces its statistics, it trains on CPUs), one
+    line each, before Ray or any file is touched."""
     from didrive.algorithms.registry import make_config
     from didrive.platform.distributed import check_data_parallel
 

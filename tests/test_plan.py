@@ -626,10 +626,15 @@ def test_the_data_parallel_model_by_hand() -> None:
     assert td3_bc % plan.GRADIENT_BYTES == 0
 
 
-def test_a_data_parallel_plan_prices_each_eligible_run_and_a_run_refuses_it(
-        capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_data_parallel_plan_prices_each_eligible_run_and_a_run_checks_its_batch(
+        capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
+        tmp_path: Path) -> None:
     from didrive.platform.cli import main
-    from didrive.platform.pipeline import method_data_parallel, with_data_parallel
+    from didrive.platform.pipeline import (
+        method_data_parallel,
+        method_train_config,
+        with_data_parallel,
+    )
 
     paper = with_data_parallel(preset("paper"), "4")
     widths = {m.label: method_data_parallel(m, paper) for m in paper.methods if m.trained}
@@ -638,13 +643,19 @@ def test_a_data_parallel_plan_prices_each_eligible_run_and_a_run_refuses_it(
     stage2 = jobs["didrive"].work[1]
     alone = {job.label: job for job in plan.pipeline_plan(preset("paper")).train.jobs}
     assert jobs["didrive"].threads == 4 and stage2.kind == "extrapolated"
-    assert "data-parallel model (eager: compile is refused): 4 workers" in stage2.note
+    assert "data-parallel model: 4 workers" in stage2.note
+    didrive = next(m for m in paper.methods if m.label == "didrive")
+    assert not method_train_config(didrive, "d", "o", paper).compile  # trained eager, so priced
     assert stage2.seconds < alone["didrive"].work[1].seconds / 2
     from didrive.algorithms.cql import CQL
 
     monkeypatch.setattr(CQL, "data_parallel", False)  # an algorithm that could not: refused
     with pytest.raises(ValueError, match="cql cannot train data-parallel"):
         with_data_parallel(preset("paper"), "cql=2")
-    assert main(["pipeline", "--preset", "smoke", "--data-parallel", "didrive=2",
-                 "--out", "x"]) == 2
-    assert "a pipeline run trains each method in one Ray task" in capsys.readouterr().err
+    # a run trains it (tests/test_data_parallel_pipeline.py); a batch it cannot split is one
+    # line before Ray or any file
+    assert main(["pipeline", "--preset", "smoke", "--data-parallel", "didrive=3",
+                 "--out", str(tmp_path / "x")]) == 2
+    assert "didrive: data-parallel: batch_size 32 does not divide into 3 workers" in (
+        capsys.readouterr().err)
+    assert not (tmp_path / "x").exists()
