@@ -3,7 +3,7 @@ td3_bc=2` on a tiny preset (the smoke preset on the session's small dataset, TD3
 local Ray with 2 CPUs) ends with TD3-BC's checkpoint equal, within test_data_parallel's
 tolerance, to one process's `train` on the whole batch (same seed, same data, same settings);
 its run is one MLflow child run with each log step once; the same command rerun keeps it; bad
-settings are one line before any work."""
+settings are one line before any work; a hung attempt is cancelled and resumed."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 from mlflow import MlflowClient
-from test_data_parallel import TOLERANCE
+from test_data_parallel import TOLERANCE, _largest_difference
 
 from didrive.algorithms.registry import make_config
 from didrive.platform import pipeline
@@ -73,8 +73,6 @@ def piped(driving_dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Pa
 def test_the_pipeline_trains_a_data_parallel_method_as_one_process_on_the_whole_batch(
     piped: Path, tmp_path: Path
 ) -> None:
-    from test_data_parallel import _largest_difference
-
     run = piped / "train" / "td3_bc"
     config = pipeline.with_data_parallel(_tiny(), f"td3_bc={WORKERS}")
     (method,) = config.methods
@@ -134,9 +132,9 @@ def test_a_hung_data_parallel_job_is_cancelled_and_resumes_from_its_checkpoint(
     driving_dataset: Path, tmp_path: Path
 ) -> None:
     """Rank 0 hangs at the line of update 10 (step checkpoints every 3): the stall watch
-    cancels the driver task, which takes its Ray Train controller, workers and their CPUs
-    down with it (else attempt 2 would wait for them forever), and attempt 2 continues from
-    update 9 with each line once."""
+    cancels the driver task (its Ray Train controller and workers die with it), attempt 2's
+    driver frees the CPUs their placement group still held (else it would wait for them
+    forever: `distributed.release_workers`) and continues from update 9, each line once."""
     import time
 
     from didrive.platform.faults import inject
