@@ -14,7 +14,11 @@ from pathlib import Path
 
 import pytest
 from mlflow import MlflowClient
-from test_data_parallel import TOLERANCE, _largest_difference
+from test_data_parallel import (  # noqa: F401  (local_ray: the module's Ray, 2 CPUs)
+    TOLERANCE,
+    _largest_difference,
+    local_ray,
+)
 
 from didrive.algorithms.registry import make_config
 from didrive.platform import pipeline
@@ -42,19 +46,6 @@ def tiny_preset():  # type: ignore[no-untyped-def]
     with pytest.MonkeyPatch.context() as patch:
         patch.setitem(pipeline.PRESETS, "dp-tiny", _tiny)
         yield
-
-
-@pytest.fixture(scope="module", autouse=True)
-def local_ray():  # type: ignore[no-untyped-def]
-    """2 CPUs, shared by the module's pipeline runs (which join a Ray already started)."""
-    from didrive.platform.raycluster import init_ray
-
-    started = init_ray(None, 2)
-    yield
-    if started:
-        import ray
-
-        ray.shutdown()
 
 
 def _args(out: Path, data_parallel: str, experiment: str) -> list[str]:
@@ -135,36 +126,13 @@ def test_a_hung_data_parallel_job_is_cancelled_and_resumes_from_its_checkpoint(
     cancels the driver task (its Ray Train controller and workers die with it), attempt 2's
     driver frees the CPUs their placement group still held (else it would wait for them
     forever: `distributed.release_workers`) and continues from update 9, each line once."""
-    import time
-
-    from didrive.platform.faults import inject
-    from didrive.platform.jobs import TrainFault
-    from didrive.platform.pipeline import _train_all
-    from didrive.platform.tracking import TrackingConfig, tracked_run
+    from test_reliability_jobs import train_hanging_once
 
     steps = 30
-    method = replace(METHOD, steps=steps, data_parallel=WORKERS)
-    config = replace(_tiny(), methods=(method,))
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    marker = tmp_path / "hung"
-    fault = TrainFault("td3_bc", at_step=10, marker=str(marker), hang_seconds=150.0)
-    said: list[str] = []
-    with tracked_run(TrackingConfig(uri, "jobs"), "pipeline", "parent") as parent:
-        tracking = TrackingConfig(uri, "jobs", parent_run_id=parent.run_id)
-        started = time.monotonic()
-        with inject(fault):
-            _train_all(config, driving_dataset, tmp_path / "train", tracking, said.append,
-                       stall_seconds=20.0)
-        elapsed = time.monotonic() - started
-    assert marker.read_text().split() == ["10"]  # it hung once
-    assert elapsed < 150, "the hung attempt was waited out"
-    assert any("no progress for" in line and "cancelled attempt 1" in line for line in said)
+    config = replace(_tiny(), methods=(replace(METHOD, steps=steps, data_parallel=WORKERS),))
+    done, runs = train_hanging_once(config, driving_dataset, tmp_path, at_step=10)
     run = tmp_path / "train" / "td3_bc"
+    assert done == {"td3_bc": run / "checkpoint.pt"}
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [line["step"] for line in lines] == list(range(5, steps + 1, 5))  # each once
-    runs = MlflowClient(tracking_uri=uri).search_runs(
-        [parent.experiment_id], f"tags.mlflow.parentRunId = '{parent.run_id}'",
-        order_by=["attributes.start_time ASC"])
-    assert [(r.info.status, r.data.tags["attempt"]) for r in runs] == [("FAILED", "1"),
-                                                                        ("FINISHED", "2")]
     assert runs[1].data.tags["resumed_from_step"] == "9"

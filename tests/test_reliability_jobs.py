@@ -9,6 +9,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import pytest
 import ray
@@ -29,40 +30,48 @@ def local_ray() -> Iterator[None]:
     ray.shutdown()
 
 
-def test_a_hung_training_job_is_cancelled_and_resumes_from_its_checkpoint(
-    local_ray: None, driving_dataset: Path, tmp_path: Path
-) -> None:
-    # step checkpoints every 30; the hang comes at the line of step 100. The bound, 20 s,
-    # leaves a retried task time to start and load its data on a loaded 2-core host.
-    steps = 300
-    config = replace(preset("smoke"), log_every=10,
-                     methods=(Method("td3_bc", "td3_bc", {"batch_size": 32}, steps=steps),))
+def train_hanging_once(config: Any, dataset: Path, tmp_path: Path, at_step: int
+                       ) -> tuple[dict[str, Path], list[Any]]:
+    """`_train_all(config)` with its td3_bc job hung once at its metrics line of `at_step`,
+    under a 20 s stall bound (it leaves a retried task time to start and load its data on a
+    loaded 2-core host), in a parent MLflow run: the checkpoints and the parent's child runs,
+    oldest first, once it was seen to be cancelled and rerun."""
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     marker = tmp_path / "hung"
     # a watch that missed the hang would wait the 150 s out: the timing below then fails
-    fault = TrainFault("td3_bc", at_step=100, marker=str(marker), hang_seconds=150.0)
+    fault = TrainFault("td3_bc", at_step=at_step, marker=str(marker), hang_seconds=150.0)
     said: list[str] = []
     with tracked_run(TrackingConfig(uri, "jobs"), "pipeline", "parent") as parent:
         tracking = TrackingConfig(uri, "jobs", parent_run_id=parent.run_id)
         started = time.monotonic()
         with inject(fault):
-            done = _train_all(config, driving_dataset, tmp_path / "train", tracking,
-                              said.append, stall_seconds=20.0)
+            done = _train_all(config, dataset, tmp_path / "train", tracking, said.append,
+                              stall_seconds=20.0)
         elapsed = time.monotonic() - started
-    assert marker.read_text().split() == ["100"]  # it hung once
+    assert marker.read_text().split() == [str(at_step)]  # it hung once
     assert elapsed < 150, "the hung attempt was waited out"
     assert any("no progress for" in line and "cancelled attempt 1" in line for line in said)
+    runs = MlflowClient(tracking_uri=uri).search_runs(
+        [parent.experiment_id], f"tags.mlflow.parentRunId = '{parent.run_id}'",
+        order_by=["attributes.start_time ASC"])
+    assert [(r.info.status, r.data.tags["attempt"]) for r in runs] == [("FAILED", "1"),
+                                                                        ("FINISHED", "2")]
+    assert "no progress for" in runs[0].data.tags["stalled"]
+    return done, runs
+
+
+def test_a_hung_training_job_is_cancelled_and_resumes_from_its_checkpoint(
+    local_ray: None, driving_dataset: Path, tmp_path: Path
+) -> None:
+    # step checkpoints every 30; the hang comes at the line of step 100
+    steps = 300
+    config = replace(preset("smoke"), log_every=10,
+                     methods=(Method("td3_bc", "td3_bc", {"batch_size": 32}, steps=steps),))
+    done, runs = train_hanging_once(config, driving_dataset, tmp_path, at_step=100)
     run_dir = tmp_path / "train" / "td3_bc"
     assert done == {"td3_bc": run_dir / CHECKPOINT_NAME}
     lines = [json.loads(line) for line in (run_dir / METRICS_NAME).read_text().splitlines()]
     assert [line["step"] for line in lines] == list(range(10, steps + 1, 10))  # each once
-    client = MlflowClient(tracking_uri=uri)
-    runs = client.search_runs([parent.experiment_id],
-                              f"tags.mlflow.parentRunId = '{parent.run_id}'",
-                              order_by=["attributes.start_time ASC"])
-    assert [(r.info.status, r.data.tags["attempt"]) for r in runs] == [("FAILED", "1"),
-                                                                        ("FINISHED", "2")]
-    assert "no progress for" in runs[0].data.tags["stalled"]
     assert runs[1].data.tags["resumed_from_step"] == "90"  # not from update 0
 
 
