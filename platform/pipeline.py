@@ -234,6 +234,21 @@ Diffusion-QL and DiDrive (`dice_units="relative"`) divide by the Q scale and kee
 0.05."""
 
 
+def study_methods(behaviour: int, updates: int, cql_updates: int) -> list[Method]:
+    """The studies' trained methods, longest first (Ray starts them in this order on the free
+    CPUs): DiDrive (batch 256, 16 critics, 32 candidates) with `behaviour` of its `updates` in
+    stage 1, the baselines at `updates` but CQL at `cql_updates`, the reward scales of
+    STUDY_REWARD_SCALES."""
+    didrive = {"batch_size": 256, "pretrain_steps": behaviour, "critics": 16, "candidates": 32}
+    return [
+        Method("diffusion_ql", "diffusion_ql", {}, updates),
+        Method("cql", "cql", {}, cql_updates, STUDY_REWARD_SCALES["cql"]),
+        Method("didrive", "didrive", didrive, updates),
+        Method("iql", "iql", {}, updates, STUDY_REWARD_SCALES["iql"]),
+        Method("td3_bc", "td3_bc", {}, updates),
+    ]
+
+
 def _study() -> PipelinePreset:
     """One training seed in at most 150 minutes on 2 cores (docs/notes/study.md): the paper's
     protocol at this machine's scale. Equal updates for every trained method; row A read off
@@ -241,14 +256,7 @@ def _study() -> PipelinePreset:
     evaluation seed 1000, unseen by the issue-18 runs that chose DiDrive's defaults."""
     from didrive.platform.collect import CollectConfig
 
-    didrive = {"batch_size": 256, "pretrain_steps": 4_000, "critics": 16, "candidates": 32}
-    trained = [  # longest first: Ray starts them in this order on the free CPUs
-        Method("diffusion_ql", "diffusion_ql", {}, STUDY_UPDATES),
-        Method("cql", "cql", {}, STUDY_UPDATES, STUDY_REWARD_SCALES["cql"]),
-        Method("didrive", "didrive", didrive, STUDY_UPDATES),
-        Method("iql", "iql", {}, STUDY_UPDATES, STUDY_REWARD_SCALES["iql"]),
-        Method("td3_bc", "td3_bc", {}, STUDY_UPDATES),
-    ]
+    trained = study_methods(4_000, STUDY_UPDATES, STUDY_UPDATES)
     row_a = Method("didrive-A", "didrive", checkpoint_of="didrive", acting=ROW_A_ACTING,
                    ablation_row="A")
     return PipelinePreset(
@@ -296,15 +304,7 @@ def _study_v2() -> PipelinePreset:
     1,000 steps would cost ~8 CPU-min per DiDrive row at 10 per cell, and need ~350 per cell
     to see 10 points)."""
     v1 = _study()
-    didrive = {"batch_size": 256, "pretrain_steps": STUDY_V2_BEHAVIOUR_UPDATES, "critics": 16,
-               "candidates": 32}
-    trained = [  # longest first: Ray starts them in this order on the free CPUs
-        Method("diffusion_ql", "diffusion_ql", {}, STUDY_V2_UPDATES),
-        Method("cql", "cql", {}, STUDY_V2_CQL_UPDATES, STUDY_REWARD_SCALES["cql"]),
-        Method("didrive", "didrive", didrive, STUDY_V2_UPDATES),
-        Method("iql", "iql", {}, STUDY_V2_UPDATES, STUDY_REWARD_SCALES["iql"]),
-        Method("td3_bc", "td3_bc", {}, STUDY_V2_UPDATES),
-    ]
+    trained = study_methods(STUDY_V2_BEHAVIOUR_UPDATES, STUDY_V2_UPDATES, STUDY_V2_CQL_UPDATES)
     read_off = [
         Method("didrive-A", "didrive", checkpoint_of="didrive", acting=ROW_A_ACTING,
                ablation_row="A"),
