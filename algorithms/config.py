@@ -83,6 +83,14 @@ def with_overrides(config: C, overrides: Iterable[str] | Mapping[str, Any]) -> C
     return from_dict(type(config), raw)
 
 
+def stage_updates(config: Any, steps: int) -> list[tuple[str, str, int]]:
+    """(stage key, label, updates) of a run of `steps` updates, as the algorithm's config
+    declares them (`Config.stage_updates`: DiDrive, QGPO); one stage ("", "updates", steps)
+    where it declares none."""
+    declared = getattr(config, "stage_updates", None)
+    return list(declared(steps)) if declared is not None else [("", "updates", steps)]
+
+
 def _parse_pairs(pairs: Iterable[str]) -> list[tuple[str, Any]]:
     import yaml
 

@@ -41,6 +41,7 @@ import yaml
 from torch.utils.flop_counter import FlopCounterMode
 
 from didrive.algorithms.base import Algorithm, Batch, Spec
+from didrive.algorithms.config import stage_updates
 from didrive.algorithms.registry import make_algorithm, make_config
 from didrive.data.layout import OBS_DIM
 from didrive.data.schema import ACTION_DIM
@@ -225,15 +226,6 @@ def stage_flops(algorithm: str, config: dict[str, Any], step: int) -> list[Stage
     return [StageFlops(name, updates, _flops_at(algorithm, key,
                                                 stage_start(declared, name, step)))
             for name, _, updates in stage_updates(declared, step)]
-
-
-def stage_updates(config: Any, steps: int) -> list[tuple[str, str, int]]:
-    """(stage key, label, updates) of a run of `steps` updates as the config declares them
-    (`Config.stage_updates`), one stage ("", "updates", steps) where it declares none: what
-    `plan.stage_updates` says, not imported from there since plan reaches this module
-    through pipeline and report (an import cycle)."""
-    declared = getattr(config, "stage_updates", None)
-    return list(declared(steps)) if declared is not None else [("", "updates", steps)]
 
 
 def stage_start(config: Any, stage: str, step: int) -> int:

@@ -99,8 +99,7 @@ def evaluate_hypothesis(rows: pl.DataFrame, hypothesis: Hypothesis, seed: int = 
     low, high = percentile_interval(means)
     return {**asdict(hypothesis), "estimate": mean_of_seed_means(values, seeds),
             "ci_low": low, "ci_high": high, "p": bootstrap_p(means),
-            "pairs": len(values), "seeds": len(per_seed),
-            **power_fields(two_level_variance(values, seeds))}
+            "pairs": len(values), **power_fields(two_level_variance(values, seeds))}
 
 
 def holm(p_values: Sequence[float], alpha: float = FAMILY_ALPHA) -> list[dict[str, Any]]:

@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING, Any
 
 import yaml
 
-from didrive.algorithms.config import with_overrides
+from didrive.algorithms.config import stage_updates, with_overrides
 from didrive.platform.collect.plan import (
     SURVIVAL,
     CollectConfig,
@@ -407,14 +407,6 @@ def collect_stage(figures: Figures, config: CollectConfig,
                              wants=COLLECT_KEY, note=f"at most {at_most:,} steps: "
                              f"{hours(at_most / figures[COLLECT_KEY].per_second)} CPU-h"),
                         workers)
-
-
-def stage_updates(config: Any, steps: int) -> list[tuple[str, str, int]]:
-    """(stage key, label, updates) of a run of `steps` updates, as the algorithm's config
-    declares them (`Config.stage_updates`); one stage ("", "updates", steps) where it declares
-    none."""
-    declared = getattr(config, "stage_updates", None)
-    return list(declared(steps)) if declared is not None else [("", "updates", steps)]
 
 
 def update_work(figures: Figures, algo: str, config: Any, steps: int, precision: str,

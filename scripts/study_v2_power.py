@@ -5,13 +5,14 @@ evidence run measured on the suite (seed 0, 100 instances per cell).
     .venv/bin/python scripts/study_v2_power.py docs/results/evidence/run2-suite100/suite \\
         --out docs/results/study-v2/power.json
 
-SUITE holds `didrive`, `didrive-A` and `diffusion_ql` suite evaluations of one training seed.
-For each test: the per-pair SD (H1: row E - row A over all cells; H2: DiDrive - Diffusion-QL
-over all cells; H3: the difference in differences town03 - town05 on the merge cell, whose
-instances on the two maps are different scenes, so its per-instance SD is the root of the two
-cells' variances), the between-seed SD assumed (SD_SEEDS; sqrt 2 of it for H3's difference of
-two differences) and the MDD (80 % power) at two-sided alpha 0.05 and at Holm's strictest
-level, alpha / TESTS (`metrics.minimum_detectable_difference`).
+SUITE holds `didrive`, `didrive-A` and `diffusion_ql` suite evaluations of one training seed,
+paired as the tests pair them (`hypotheses.paired_values`). For each test: the per-pair SD
+(H1: row E - row A over all cells; H2: DiDrive - Diffusion-QL over all cells; H3: the
+difference in differences town03 - town05 on the merge cell, whose instances on the two maps
+are different scenes, so its per-instance SD is the root of the two cells' variances), the
+between-seed SD assumed (SD_SEEDS; sqrt 2 of it for H3's difference of two differences) and
+the MDD (80 % power) at two-sided alpha 0.05 and at Holm's strictest level, alpha / TESTS
+(`metrics.minimum_detectable_difference`).
 """
 
 from __future__ import annotations
@@ -19,12 +20,20 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import polars as pl
 
 from didrive.platform.evaluate.driver import EPISODES_NAME
-from didrive.platform.evaluate.metrics import PowerSpec, minimum_detectable_difference
+from didrive.platform.evaluate.metrics import (
+    SEED_KEY,
+    PowerSpec,
+    minimum_detectable_difference,
+)
+from didrive.platform.hypotheses import STUDY_V2, paired_values
 
 SEEDS = 5
 INSTANCES = 28
@@ -35,19 +44,16 @@ TESTS = 4
 """H1, H2 at equal updates, H2 at equal CPU seconds, H3: Holm over the four."""
 
 
-def paired(suite: Path, method: str, reference: str) -> pl.DataFrame:
-    """Pass(method) - pass(reference) per instance, with its family and map."""
-    keys = ["family", "map", "instance"]
-    left = pl.read_parquet(suite / method / EPISODES_NAME).select([*keys, "success"])
-    right = pl.read_parquet(suite / reference / EPISODES_NAME).select([*keys, "success"])
-    joined = left.join(right, on=keys, suffix="_reference")
-    return joined.with_columns(
-        (pl.col("success").cast(pl.Float64) - pl.col("success_reference").cast(pl.Float64))
-        .alias("difference"))
+def suite_rows(suite: Path, labels: Sequence[str]) -> pl.DataFrame:
+    """The evaluations' rows, labelled by their folder and with training seed 0 where a row
+    carries none (one seed)."""
+    frames = [pl.read_parquet(suite / label / EPISODES_NAME).with_columns(
+        pl.lit(label).alias("method"), pl.col(SEED_KEY).fill_null(0)) for label in labels]
+    return pl.concat(frames, how="diagonal_relaxed")
 
 
-def sd(values: pl.Series) -> float:
-    return float(values.std(ddof=1))
+def sd(values: np.ndarray) -> float:
+    return float(pl.Series(values).std(ddof=1))  # type: ignore[arg-type]
 
 
 def mdd(variance: float, alpha: float) -> float:
@@ -59,15 +65,16 @@ def main() -> None:
     parser.add_argument("suite", type=Path)
     parser.add_argument("--out", type=Path)
     args = parser.parse_args()
-    e_vs_a = paired(args.suite, "didrive", "didrive-A")
-    e_vs_dql = paired(args.suite, "didrive", "diffusion_ql")
-    merge = e_vs_dql.filter(pl.col("family") == "merge_at_line")
-    merge_sd = {m: sd(merge.filter(pl.col("map") == m)["difference"]) for m in ("town03", "town05")}
+    h1, h2u, _, h3 = STUDY_V2
+    rows_all = suite_rows(args.suite, ("didrive", "didrive-A", "diffusion_ql"))
+    merge = replace(h3, maps=None)  # each map's merge cell on its own
+    merge_sd = {m: sd(paired_values(rows_all.filter(pl.col("map") == m), merge)[0])
+                for m in h3.maps or ()}
     pairs = INSTANCES * CELLS
     tests = {
-        "H1 (E - A)": (sd(e_vs_a["difference"]), SD_SEEDS, pairs),
+        "H1 (E - A)": (sd(paired_values(rows_all, h1)[0]), SD_SEEDS, pairs),
         "H2 (DiDrive - Diffusion-QL), equal updates and equal CPU": (
-            sd(e_vs_dql["difference"]), SD_SEEDS, pairs),
+            sd(paired_values(rows_all, h2u)[0]), SD_SEEDS, pairs),
         "H3 (drop town03 -> town05 on the merge, DiDrive - Diffusion-QL)": (
             math.hypot(*merge_sd.values()), math.sqrt(2) * SD_SEEDS, INSTANCES),
     }
