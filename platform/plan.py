@@ -872,6 +872,13 @@ def makespan(durations: Sequence[float], slots: int, widths: Sequence[int] | Non
     return max(free, default=0.0)
 
 
+def squeezed(cpus: int, slots: int) -> float:
+    """How much longer a run of `cpus` CPUs takes on `slots` fewer: its processes share them
+    (the pipeline's local Ray is sized to fit a data-parallel run's workers, so a wide run
+    still starts on a small machine, at its CPU seconds over the CPUs there)."""
+    return max(1.0, cpus / max(1, slots))
+
+
 def train_wall(stage: TrainStage, slots: int, per_process: float | None = None,
                max_runs: int | None = None) -> tuple[float, float | None]:
     """(every run to its end, with early stopping's expected share where there is one) on
@@ -881,7 +888,8 @@ def train_wall(stage: TrainStage, slots: int, per_process: float | None = None,
     widths = [min(job.threads, max(1, slots)) for job in stage.jobs for _ in range(job.count)]
     at_once = min(runs, max_runs or runs, max(1, slots) // max(1, min(widths, default=1)))
     slowdown = per_process if per_process and at_once > 1 else 1.0
-    durations = [job_seconds(job) / slowdown for job in stage.jobs for _ in range(job.count)]
+    durations = [job_seconds(job) / slowdown * squeezed(job.threads, slots)
+                 for job in stage.jobs for _ in range(job.count)]
     full = makespan(durations, slots, widths, max_runs)
     if stage.early_stopping is None:
         return full, None

@@ -17,7 +17,12 @@ import yaml
 from didrive.platform import plan
 from didrive.platform.bench.throughput import training_cell, wanted_keys, with_threads
 from didrive.platform.figures import Throughput
-from didrive.platform.pipeline import method_threads, method_train_config, preset
+from didrive.platform.pipeline import (
+    method_threads,
+    method_train_config,
+    preset,
+    with_data_parallel,
+)
 from didrive.platform.pipeline import with_threads as preset_with_threads
 from didrive.platform.sweep import SweepError, load_sweep, trial_resources
 
@@ -87,6 +92,21 @@ def test_makespan_places_a_wide_job_on_as_many_free_cpus() -> None:
     assert plan.makespan([3, 3, 2, 2, 2], 2) == 7  # one CPU each: as before
 
 
+
+def test_a_run_wider_than_the_machine_shares_its_cpus_and_takes_longer() -> None:
+    """A data-parallel run of 32 CPUs on a 2-core machine (the pipeline sizes its local Ray to
+    fit it) shares the 2 cores, 16 processes to a core: data parallelism cannot shorten it there."""
+    base = preset("paper")
+    one = plan.pipeline_plan(base)
+    wide = plan.pipeline_plan(with_data_parallel(base, "didrive=32"))
+    didrive = {job.label: job for job in wide.train.jobs}["didrive"]
+    assert didrive.threads == 32
+    alone = plan.TrainStage((didrive,))
+    on_two, _ = plan.train_wall(alone, 2)
+    assert on_two == pytest.approx(plan.job_seconds(didrive) * 32 / 2)
+    assert on_two > plan.job_seconds({j.label: j for j in one.train.jobs}["didrive"])
+    on_64, _ = plan.train_wall(alone, 64)
+    assert on_64 == pytest.approx(plan.job_seconds(didrive))
 @pytest.mark.parametrize(("spec", "message"), [
     ("0", "must be >= 1"), ("two", "expected N or LABEL=N"),
     ("nosuch=2", "'nosuch' is not a trained method"),
