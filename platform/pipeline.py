@@ -639,6 +639,24 @@ def check_training_fits(preset: PipelinePreset) -> None:
             raise ValueError(f"{method.label}: {error}") from None
 
 
+def with_behaviour_updates(preset: PipelinePreset, updates: int) -> PipelinePreset:
+    """`preset` with every trained DiDrive method's stage 1 at `updates` behaviour updates: a
+    row with 3DICE keeps its stage-2 length (its steps move with stage 1), row A (no 3DICE,
+    every update a behaviour update) trains `updates` in all."""
+    from didrive.algorithms.registry import make_config
+
+    def changed(method: Method) -> Method:
+        if method.algo != "didrive" or not method.trained:
+            return method
+        config = make_config("didrive", {}, method.overrides)
+        stage2 = (method.steps - min(config.pretrain_steps, method.steps)
+                  if config.dice_enabled else 0)
+        return replace(method, steps=updates + stage2,
+                       overrides={**method.overrides, "pretrain_steps": updates})
+
+    return replace(preset, methods=tuple(changed(m) for m in preset.methods))
+
+
 def with_threads(preset: PipelinePreset, spec: str) -> PipelinePreset:
     """`preset` with `--threads SPEC`: "N" for every method, "LABEL=N" for one, or both
     comma-separated ("1,didrive=4"); ValueError naming --threads otherwise."""

@@ -233,7 +233,18 @@ class DataParallel:
 
 def stage_gradient_bytes(algo: str, config: Any, stage: str) -> int:
     """The bytes one update of `stage` all-reduces: the parameters of the optimisers the
-    algorithm says the stage steps (`stage_optimizers`), as float32."""
+    algorithm says the stage steps (`stage_optimizers`), as float32. Counted once per (algo,
+    config, stage): building the algorithm to count them takes 0.1 s (DiDrive's)."""
+    key = (algo, repr(config), stage)
+    if key not in _GRADIENT_BYTES:
+        _GRADIENT_BYTES[key] = _count_gradient_bytes(algo, config, stage)
+    return _GRADIENT_BYTES[key]
+
+
+_GRADIENT_BYTES: dict[tuple[str, str, str], int] = {}
+
+
+def _count_gradient_bytes(algo: str, config: Any, stage: str) -> int:
     from didrive.algorithms.base import Spec
     from didrive.algorithms.registry import make_algorithm
     from didrive.data.layout import OBS_DIM
@@ -782,6 +793,117 @@ def sizing_lines(sizing: Sizing, evaluate_hours: Callable[[int], str] | None = N
             f"  over training seeds (seeds x episodes per seed and cell): {seeded}",
             f"  the preset's {sizing.current_episodes} per cell detect "
             f"{_amount(metric, sizing.current_mdd)} (one seed's checkpoints)", ""]
+
+
+SUITE_VARIANCE = PairedVariance(
+    "success", 0.615, 0.05, "the suite's per-instance SD of DiDrive minus Diffusion-QL on the "
+    "evidence run's 400 pairs, the largest of its comparisons, and the between-seed SD that "
+    "study v2 assumes (docs/results/study-v2/power.json, PLAN.md)")
+"""The paired pass-rate variance of a suite evaluation."""
+POWER_SEEDS: tuple[int, ...] = (3, 5, 10)
+
+
+def seeded_mdd(variance: PairedVariance, pairs: int, seeds: int = 1) -> float:
+    """The MDD of a paired mean over `seeds` training seeds of `pairs` pairs each: z ·
+    sqrt(sd_seeds² / S + sd² / (S m)); one seed: the seed level not counted (what one run
+    compares)."""
+    from didrive.platform.evaluate.metrics import minimum_detectable_difference
+
+    between = variance.sd_seeds**2 / seeds if seeds > 1 else 0.0
+    return minimum_detectable_difference(between + variance.sd**2 / (seeds * max(pairs, 1)))
+
+
+def _power_line(what: str, per_cell: int, cells: int, variance: PairedVariance) -> list[str]:
+    pairs = per_cell * cells
+    seeded = " / ".join(f"{100 * seeded_mdd(variance, pairs, s):.1f}" for s in POWER_SEEDS)
+    return [f"  {what}, {per_cell:,} per cell x {cells} cells: MDD "
+            f"{100 * seeded_mdd(variance, per_cell):.1f} points per cell, "
+            f"{100 * seeded_mdd(variance, pairs):.1f} over all {pairs:,} pairs of one training "
+            f"seed; over {' / '.join(map(str, POWER_SEEDS))} seeds: {seeded}",
+            f"    variance: SD {variance.sd:.3g} per pair, {variance.sd_seeds:.3g} between "
+            f"training seeds; from {variance.source}"]
+
+
+def power_lines(plan: Plan, suite: str | None, suite_instances: int) -> list[str]:
+    """What the plan's evaluation can detect: the minimum detectable paired success difference
+    against DiDrive per cell and over every pair, for one training seed and for several, from
+    the stated variances (`--detect-from` measures others), and what the suite would detect
+    at the same number of decisions where the plan evaluates on random episodes."""
+    stage = plan.evaluate
+    if stage is None:
+        return []
+    lines = ["power (a paired success difference against DiDrive, 80 % power, two-sided "
+             "alpha 0.05):"]
+    if stage.cell_name == "maps":
+        lines += _power_line(f"random episodes of <= {stage.max_steps} steps", stage.episodes,
+                             stage.cells, NOTES_VARIANCE["success"])
+    if suite is not None:
+        lines += _power_line(f"the {suite} suite", suite_instances, len(cell_horizons(suite)),
+                             SUITE_VARIANCE)
+    elif stage.cell_name == "maps":
+        per_instance = suite_decisions(DEFAULT_SUITE, 1)  # one instance of every cell
+        decisions = stage.cells * stage.episodes * stage.max_steps
+        lines += _power_line(f"the {DEFAULT_SUITE} suite at the same decisions (at most)",
+                             max(1, decisions // per_instance), len(cell_horizons(DEFAULT_SUITE)),
+                             SUITE_VARIANCE)
+    return [*lines, ""]
+
+
+DEFAULT_SUITE = "safety-v2"
+DATA_PARALLEL_WIDTHS: tuple[int, ...] = (1, 2, 4, 8, 16, 32, 64)
+"""Data-parallel widths the converged study's plan tries on each target (a bare --data-parallel
+N: every method whose algorithm trains data-parallel)."""
+
+
+def converged_lines(preset: Any, curve: Any, figures: Figures, figures_source: str,
+                    targets: Sequence[Target]) -> tuple[list[str], dict[str, Any]]:
+    """The converged study: `preset` with DiDrive's stage 1 at the epochs where row A's
+    convergence curve (`convergence.Curve`) peaked, on this preset's dataset, and its wall time
+    on each target at the data-parallel width that ends it soonest."""
+    from didrive.algorithms.registry import make_config
+    from didrive.platform.pipeline import (
+        method_train_config,
+        with_behaviour_updates,
+        with_data_parallel,
+    )
+
+    didrive = next((m for m in preset.methods if m.algo == "didrive" and m.trained), None)
+    if didrive is None:
+        return [], {}
+    base = pipeline_plan(preset, figures, figures_source)
+    config = make_config("didrive", {}, didrive.overrides)
+    fraction = method_train_config(didrive, "dataset", "out", preset).validation_fraction
+    transitions = round(base.collect.steps_expected * (1 - fraction)) if base.collect else 0
+    updates = curve.updates_at_equal_epochs(transitions, config.batch_size)
+    converged = with_behaviour_updates(preset, updates)
+    low, high = curve.heldout_window
+    rate, ci_low, ci_high = curve.best_pass
+    lines = [
+        f"the converged study (DiDrive's stage 1 from row A's convergence curve, {curve.source}):",
+        f"  the curve: of the checkpoints scored ({', '.join(f'{s:,}' for s in curve.scored)} "
+        f"updates at batch {curve.batch}), {curve.best_step:,} passed most of the suite "
+        f"({100 * rate:.0f} % [{100 * ci_low:.0f}, {100 * ci_high:.0f}]); the held-out loss is "
+        f"lowest over updates {low:,}-{high:,}; {curve.epochs:.1f} epochs of its "
+        f"{curve.train_transitions:,} training transitions",
+        f"  this preset: {transitions:,} training transitions expected; {curve.epochs:.1f} epochs"
+        f" at batch {config.batch_size} = {updates:,} behaviour updates (the preset: "
+        f"{min(config.pretrain_steps, didrive.steps):,}). An extrapolation at equal epochs: a "
+        "larger dataset may take more epochs to overfit, not fewer",
+        "  stage 2 and the baselines: no convergence measured; the preset's updates stand",
+    ]
+    payload: dict[str, Any] = {"behaviour_updates": updates, "epochs": curve.epochs,
+                               "train_transitions": transitions, "walls": []}
+    plans = {width: pipeline_plan(converged if width == 1 else
+                                  with_data_parallel(converged, str(width)), figures,
+                                  figures_source) for width in DATA_PARALLEL_WIDTHS}
+    for target in targets:
+        best = min((wall_time(variant, target).total, width) for width, variant in plans.items())
+        note = f" [{target.note}]" if target.note else ""
+        lines.append(f"  {target.label}{note}: {format_seconds(best[0])} at --data-parallel "
+                     f"{best[1]}")
+        payload["walls"].append({"target": target.label, "seconds": best[0],
+                                 "data_parallel": best[1]})
+    return [*lines, ""], payload
 
 
 # -- where it runs -------------------------------------------------------------------------------

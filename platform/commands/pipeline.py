@@ -14,6 +14,7 @@ from didrive.algorithms.base import PRECISIONS
 from didrive.algorithms.registry import COMPILABLE
 from didrive.platform.commands import add_device_argument, emit
 from didrive.platform.commands.report import detect_targets
+from didrive.platform.convergence import DEFAULT_CURVE, load_curve
 from didrive.platform.evaluate.driver import EvaluateError
 from didrive.platform.figures import figures_table
 from didrive.platform.jobs import STALL_SECONDS, StalledJobError
@@ -89,6 +90,12 @@ def register(commands: Any, bench: Any) -> None:
     add_stall_argument(pipeline)
     add_plan_arguments(pipeline)
     add_sizing_arguments(pipeline)
+    pipeline.add_argument("--curve", default=str(DEFAULT_CURVE), metavar="DIR",
+                          help="with --plan: row A's convergence curve (scripts/"
+                          "convergence_curve), from which the plan sizes the converged study: "
+                          "DiDrive's stage 1 at the curve's best epochs on this preset's "
+                          f"dataset, on each target at its best --data-parallel (default "
+                          f"{DEFAULT_CURVE}, left out where it does not exist; '' for none)")
     add_tracking_arguments(pipeline)
     pipeline.set_defaults(func=cmd_pipeline)
 
@@ -189,7 +196,8 @@ def plan_pipeline(config: Any, args: argparse.Namespace, sized: Sequence[Any] = 
     targets, extra = plan.targets_for(Path(args.cluster), plan.parse_nodes(args.nodes),
                                       plan.local_target(args.workers))
     figures, source = figures_table(Path(args.figures) if args.figures else None, machine())
-    lines, payload = plan.present(plan.pipeline_plan(config, figures, source), targets, extra)
+    built = plan.pipeline_plan(config, figures, source)
+    lines, payload = plan.present(built, targets, extra)
 
     def evaluate_hours(episodes: int) -> str:
         sized_plan = plan.pipeline_plan(dataclasses.replace(config, eval_episodes=episodes),
@@ -201,5 +209,10 @@ def plan_pipeline(config: Any, args: argparse.Namespace, sized: Sequence[Any] = 
         lines += plan.sizing_lines(sizing, evaluate_hours)
     if sized:
         payload["sizing"] = [dataclasses.asdict(sizing) for sizing in sized]
+    lines += plan.power_lines(built, config.eval_suite, config.eval_suite_instances)
+    if args.curve and Path(args.curve).is_dir():
+        converged, payload["converged"] = plan.converged_lines(
+            config, load_curve(Path(args.curve)), figures, source, targets)
+        lines += converged
     print_plan(lines, payload, args.json)
     return 0
