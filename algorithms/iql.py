@@ -36,6 +36,10 @@ from didrive.algorithms.step import Stage
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 """CORL iql.py's clamp of the actor's log std."""
+SIGMOID_LOG_STD_MIN, SIGMOID_LOG_STD_MAX = -5.0, 2.0
+"""d3rlpy 2.8.1 IQL's range of the actor's log std (`create_normal_policy(min_logstd=-5,
+max_logstd=2, use_std_parameter=True)`)."""
+LOG_STD_MODES = ("clamp", "sigmoid")
 
 
 @dataclass(frozen=True)
@@ -68,6 +72,14 @@ class Config:
     """T_max of CORL's CosineAnnealingLR on the actor (CORL max_timesteps); 0 keeps it constant."""
     critics: int = 2
     """Twin critics (CORL TwinQ); the targets take their minimum."""
+    log_std: str = "clamp"
+    """The actor's state-independent log std: "clamp" (CORL: a parameter from 0, clamped to
+    [-20, 2]) or "sigmoid" (d3rlpy 2.8.1's NormalPolicy: -5 + 7 sigmoid(θ), θ from 0, so -1.5,
+    a std of 0.22, at the start and never below -5)."""
+    critic_first: bool = False
+    """d3rlpy 2.8.1's order within an update: Q and V step first and the actor's advantage
+    weights then use the stepped V (the target critics are averaged after both). False:
+    CORL's, every loss from the same pre-update values."""
     critic: MLPConfig = field(default_factory=MLPConfig)
     """Q networks: 2×256 ReLU (CORL TwinQ hidden_dim 256, n_hidden 2)."""
     value: MLPConfig = field(default_factory=MLPConfig)
@@ -79,13 +91,21 @@ class Config:
 class IQLActor(nn.Module):
     """N(tanh(MLP(s)), exp(log_std)) with one learned log std per action dimension (CORL)."""
 
-    def __init__(self, obs_dim: int, act_dim: int, config: MLPConfig) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, config: MLPConfig,
+                 log_std: str = "clamp") -> None:
         super().__init__()
+        if log_std not in LOG_STD_MODES:
+            raise ValueError(f"log_std: one of {', '.join(LOG_STD_MODES)}, got {log_std!r}")
         self.net = mlp(obs_dim, act_dim, config)
         self.log_std = nn.Parameter(torch.zeros(act_dim))
+        """The log std itself ("clamp") or the θ of its sigmoid ("sigmoid")."""
+        self.log_std_mode = log_std
 
     def forward(self, observations: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         mean = torch.tanh(self.net(observations).float())
+        if self.log_std_mode == "sigmoid":
+            span = SIGMOID_LOG_STD_MAX - SIGMOID_LOG_STD_MIN
+            return mean, SIGMOID_LOG_STD_MIN + span * torch.sigmoid(self.log_std)
         return mean, self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def log_prob(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -134,7 +154,7 @@ class IQL(AgentBase):
         self.critic = CriticEnsemble(obs_dim, act_dim, config.critics, config.critic)
         self.critic_target = frozen_copy(self.critic)
         self.value = ValueNet(obs_dim, config.value)
-        self.actor = IQLActor(obs_dim, act_dim, config.actor)
+        self.actor = IQLActor(obs_dim, act_dim, config.actor, config.log_std)
         self.nets.update({
             "critic": self.critic,
             "critic_target": self.critic_target,
@@ -149,7 +169,28 @@ class IQL(AgentBase):
 
     def losses(self, batch: Batch) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """The three losses of one minibatch and two diagnostics (a pure function of the
-        minibatch's tensors, for `self.optimise`)."""
+        minibatch's tensors, for `self.optimise`), all from the same pre-update values."""
+        critic, extra, advantage = self._critic_terms(batch)
+        return {**critic, **self._actor_terms(batch, advantage)}, extra
+
+    def critic_losses(self, batch: Batch
+                      ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """L_V and L_Q alone (`critic_first`'s first stage)."""
+        critic, extra, _ = self._critic_terms(batch)
+        return critic, extra
+
+    def actor_losses(self, batch: Batch
+                     ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """L_π alone, its advantage from the target critics and V as they are now
+        (`critic_first`'s second stage: V has just stepped)."""
+        with torch.no_grad(), self.autocast():
+            obs = self.normalizer(batch.observations)
+            advantage = self.critic_target(obs, batch.actions).min(0).values - self.value(obs)
+        return self._actor_terms(batch, advantage), {}
+
+    def _critic_terms(self, batch: Batch) -> tuple[dict[str, torch.Tensor],
+                                                   dict[str, torch.Tensor], torch.Tensor]:
+        """L_V, L_Q, the diagnostics and the advantage min Q̄(s, a) - V(s), detached."""
         config = self.config
         actions, rewards, dones = batch.actions, batch.rewards, batch.dones
         with self.autocast():
@@ -164,23 +205,26 @@ class IQL(AgentBase):
             losses = {
                 "value_loss": expectile_loss(advantage, config.expectile),
                 "critic_loss": critic_loss(self.critic(obs, actions), targets),
-                "actor_loss": actor_loss(
-                    self.actor.log_prob(obs, actions),
-                    advantage_weights(advantage.detach(), config.temperature, config.max_weight),
-                ),
             }
-        return losses, {"v_mean": v.detach().mean(), "target_q_mean": target_q.mean()}
+        extra = {"v_mean": v.detach().mean(), "target_q_mean": target_q.mean()}
+        return losses, extra, advantage.detach()
+
+    def _actor_terms(self, batch: Batch, advantage: torch.Tensor) -> dict[str, torch.Tensor]:
+        config = self.config
+        with self.autocast():
+            obs = self.normalizer(batch.observations)
+            weights = advantage_weights(advantage, config.temperature, config.max_weight)
+            return {"actor_loss": actor_loss(self.actor.log_prob(obs, batch.actions), weights)}
 
     def training_stages(self, batch: Batch, generator: torch.Generator) -> list[Stage]:
-        """One stage: all three losses (IQL draws no noise, so `generator` is unused)."""
+        """One stage of all three losses (CORL), or with `critic_first` the Q and V stage,
+        then the actor's (d3rlpy). IQL draws no noise, so `generator` is unused."""
         del generator
-        return [Stage(
-            self.losses,
-            (batch,),
-            ("critic", "value", "actor"),
-            targets=[(self.critic_target, self.critic)],
-            tau=self.config.tau,
-        )]
+        average = {"targets": [(self.critic_target, self.critic)], "tau": self.config.tau}
+        if self.config.critic_first:
+            return [Stage(self.critic_losses, (batch,), ("critic", "value")),
+                    Stage(self.actor_losses, (batch,), ("actor",), **average)]
+        return [Stage(self.losses, (batch,), ("critic", "value", "actor"), **average)]
 
     def update(self, batch: Batch) -> dict[str, float]:
         config = self.config

@@ -156,6 +156,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "bench_allocator",
     "bench_suite",
     "bench_flow",
+    "bench_cross_check",
 )
 """Modules of didrive.platform.commands whose register(commands, bench) adds subcommands."""
 

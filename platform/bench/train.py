@@ -104,8 +104,10 @@ def dataset_path(data: Path | None) -> Iterator[Path]:
         yield out
 
 
-def d3rlpy_algorithm(name: str, batch_size: int, spec: Any) -> Any:
-    """d3rlpy 2.8.1's counterpart of our default config for `name`."""
+def d3rlpy_algorithm(name: str, batch_size: int, spec: Any,
+                     reward_scale: float = REWARD_SCALE) -> Any:
+    """d3rlpy 2.8.1's counterpart of our default config for `name`, its rewards multiplied by
+    `reward_scale`."""
     import d3rlpy
     from d3rlpy.models.encoders import VectorEncoderFactory
     from d3rlpy.preprocessing import MultiplyRewardScaler, StandardObservationScaler
@@ -118,7 +120,7 @@ def d3rlpy_algorithm(name: str, batch_size: int, spec: Any) -> Any:
             mean=np.asarray(spec.obs_mean, np.float32), std=np.asarray(spec.obs_std, np.float32),
             eps=0.0,
         ),
-        "reward_scaler": MultiplyRewardScaler(REWARD_SCALE),
+        "reward_scaler": MultiplyRewardScaler(reward_scale),
     }
     if name == "iql":
         config = d3rlpy.algos.IQLConfig(
