@@ -474,19 +474,24 @@ def run_pipeline(
             checkpoints = _train_all(config, dataset, out / "train", child, say, stall_seconds,
                                      device)
             stages["train"] = time.perf_counter() - t0
+            from didrive.platform.evaluate.driver import EvaluatorPool
+
             evaluations, suite_evaluations = [], []
-            if config.eval_episodes:
-                t0 = time.perf_counter()
-                evaluations = _evaluate_all(config, checkpoints, out / "eval", child, workers,
-                                            address, say, device)
-                stages["evaluate"] = time.perf_counter() - t0
-            if config.eval_suite is not None:
-                # without random episodes the suite's rows are the evaluation (eval/, report/)
-                where = out / (SUITE_EVAL_DIR if config.eval_episodes else "eval")
-                t0 = time.perf_counter()
-                suite_evaluations = _evaluate_all(config, checkpoints, where, child, workers,
-                                                  address, say, device, suite=config.eval_suite)
-                stages["evaluate_suite"] = time.perf_counter() - t0
+            with EvaluatorPool() as pool:  # every method's evaluations on the same actors
+                if config.eval_episodes:
+                    t0 = time.perf_counter()
+                    evaluations = _evaluate_all(config, checkpoints, out / "eval", child,
+                                                workers, address, say, device, pool=pool)
+                    stages["evaluate"] = time.perf_counter() - t0
+                if config.eval_suite is not None:
+                    # without random episodes the suite's rows are the evaluation (eval/,
+                    # report/)
+                    where = out / (SUITE_EVAL_DIR if config.eval_episodes else "eval")
+                    t0 = time.perf_counter()
+                    suite_evaluations = _evaluate_all(config, checkpoints, where, child,
+                                                      workers, address, say, device,
+                                                      suite=config.eval_suite, pool=pool)
+                    stages["evaluate_suite"] = time.perf_counter() - t0
             if not config.eval_episodes:
                 evaluations, suite_evaluations = suite_evaluations, []
         except BaseException as error:  # the stages' runs in Ray tasks cannot end their own
@@ -822,8 +827,10 @@ def training_progress(out: Path, running: list[str], progress: dict[str, Progres
 def _evaluate_all(
     config: PipelinePreset, checkpoints: dict[str, Path], out: Path, tracking: TrackingConfig,
     workers: int, address: str | None, say: Say, device: str = "cpu", suite: str | None = None,
+    pool: Any = None,
 ) -> list[Path]:
-    """Every method on the preset's random episodes, or on the scenario suite `suite`."""
+    """Every method on the preset's random episodes, or on the scenario suite `suite`, on the
+    actors of `pool` (an `EvaluatorPool`) where one is given."""
     from didrive.platform.evaluate.driver import (
         EPISODES,
         SUMMARY_NAME,
@@ -869,7 +876,7 @@ def _evaluate_all(
             result = evaluate(source, plan, workers=workers, address=address, out=target,
                               progress=episode_progress(f"[3/4] evaluate {label}", say),
                               existing="overwrite" if damaged else "resume", device=device,
-                              kind=kind)
+                              kind=kind, pool=pool)
             run.log_metrics(summary_metrics(result.summary), step=0)
             run.log_artifacts(target, "evaluation")
     return directories

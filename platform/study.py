@@ -34,6 +34,7 @@ from didrive.platform.evaluate.driver import (
     EPISODES_NAME,
     SUMMARY_NAME,
     EvalConfig,
+    EvaluatorPool,
     PolicySource,
     RowKind,
     evaluate,
@@ -152,7 +153,8 @@ def run_reference_rows(results: Path, *, workers: int = 2, address: str | None =
         policies = SUITE_REFERENCE_POLICIES
         densities, episodes = (SUITE_ENV_VEHICLES,), study.eval_suite_instances
         lockstep = study.eval_lockstep
-    started_ray = init_ray(address, workers)  # one Ray for all the rows
+    started_ray = init_ray(address, workers)  # one Ray and one set of actors for all the rows
+    pool = EvaluatorPool()
     try:
         for traffic in traffics:
             config = EvalConfig(maps=study.eval_maps, densities=densities, episodes=episodes,
@@ -164,9 +166,10 @@ def run_reference_rows(results: Path, *, workers: int = 2, address: str | None =
                 say(f"reference rows: {label} -> {out}")
                 evaluate(PolicySource.from_world_policy(policy, label), config,
                          workers=workers, address=address, out=out, existing="resume",
-                         kind=kind)
+                         kind=kind, pool=pool)
                 written.append(out)
     finally:
+        pool.close()
         if started_ray:
             ray.shutdown()
     return written

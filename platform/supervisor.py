@@ -2,7 +2,9 @@
 
 A driver hands the supervisor its work items and a `Work` (how to submit an item, its deadline,
 what to do with a result or a failure). With `Actors`, the items run on a pool of actors: each
-actor is started with a ready call under a start deadline and is given one item at a time. With
+actor is started with a ready call under a start deadline and is given one item at a time (a
+pool may outlive one run: `Actors.given` are live actors of an earlier run, made ready by the
+same call, and `Actors.keep` takes the healthy ones back at the end; evaluate's EvaluatorPool). With
 no `Actors`, every item is a Ray task of its own, all submitted at once (Ray queues them on the
 cluster's resources). The loop is one bounded `ray.wait` after another; after each, every result
 that came is handed to the driver and every attempt past its deadline is ended: its actor is
@@ -145,7 +147,14 @@ class Actors:
     """A fresh actor (Ray's restarts off: max_restarts=0, max_task_retries=0)."""
     ready: Callable[[Any], Any]
     start_timeout: float
-    """Seconds from an actor's creation to its ready call's value."""
+    """Seconds from an actor's creation (or, for a given one, its ready call) to its ready
+    call's value."""
+    given: tuple[Any, ...] = ()
+    """Live actors to use before starting new ones (an earlier run's, kept by `keep`): each
+    is made ready by the same call, under the same deadline, and replaced as a new one is."""
+    keep: Callable[[list[Any]], None] | None = None
+    """Where the run's healthy actors go when it ends (its idle ones and the given ones it did
+    not need); None: killed with the rest."""
 
 
 class StartError(RuntimeError):
@@ -196,6 +205,8 @@ class Supervisor(Generic[Item]):
         self.starting: dict[Any, tuple[Any, float]] = {}
         """ready ref -> (actor, deadline) of actors not ready yet."""
         self.idle: list[Any] = []
+        self.idle_spare: list[Any] = []
+        """Given actors this run does not need: handed back untouched."""
         self.start_failures = 0
         self.seconds = 0.0
         """From the first actors ready (or the first submission) to the last result."""
@@ -205,7 +216,12 @@ class Supervisor(Generic[Item]):
         self.queue.extend(_Entry(item) for item in items)
         try:
             if self.actors is not None:
-                for _ in range(min(self.actors.count, len(self.queue))):
+                wanted = min(self.actors.count, len(self.queue))
+                given = list(self.actors.given)
+                self.idle_spare = given[wanted:]
+                for actor in given[:wanted]:
+                    self._make_ready(actor)
+                for _ in range(wanted - len(given[:wanted])):
                     self._start_actor()
             while self.starting:  # timing starts with ready actors
                 self._step()
@@ -218,15 +234,20 @@ class Supervisor(Generic[Item]):
             self.stop()
 
     def stop(self) -> None:
-        """Kill every actor of the run and cancel every task still running."""
+        """Kill every actor of the run (but the healthy ones `Actors.keep` takes back) and
+        cancel every task still running."""
         for ref, running in self.running.items():
             if running.actor is None:
                 ray.cancel(ref, force=True)
-        actors = [*self.idle, *(r.actor for r in self.running.values() if r.actor is not None),
-                  *(actor for actor, _ in self.starting.values())]
-        for actor in actors:
+        busy = [*(r.actor for r in self.running.values() if r.actor is not None),
+                *(actor for actor, _ in self.starting.values())]
+        healthy = [*self.idle, *self.idle_spare]
+        keep = self.actors.keep if self.actors is not None else None
+        if keep is not None:
+            keep(healthy)
+        for actor in busy if keep is not None else [*healthy, *busy]:
             ray.kill(actor, no_restart=True)
-        self.idle, self.running, self.starting = [], {}, {}
+        self.idle, self.idle_spare, self.running, self.starting = [], [], {}, {}
 
     def _fill(self) -> None:
         while self.queue and (self.actors is None or self.idle):
@@ -303,7 +324,10 @@ class Supervisor(Generic[Item]):
 
     def _start_actor(self) -> None:
         assert self.actors is not None
-        actor = self.actors.new()
+        self._make_ready(self.actors.new())
+
+    def _make_ready(self, actor: Any) -> None:
+        assert self.actors is not None
         ready = self.actors.ready(actor)
         self.starting[ready] = (actor, self.clock() + self.actors.start_timeout)
 

@@ -18,6 +18,8 @@ from didrive.platform.evaluate.driver import (
     SUMMARY_NAME,
     EvalConfig,
     EvalFault,
+    EvalResult,
+    EvaluatorPool,
     PolicySource,
     evaluate,
 )
@@ -29,6 +31,7 @@ from didrive.platform.evaluate.episode import (
 from didrive.platform.evaluate.metrics import bootstrap_ci, iqm, summarize
 from didrive.platform.evaluate.risk import cosine, step_risk
 from didrive.platform.faults import inject
+from didrive.platform.raycluster import init_ray
 from didrive.platform.train import TrainConfig, train
 
 TIMING = ("latency_ms_mean", "latency_ms_median", "latency_ms_p95", "episode_seconds",
@@ -138,6 +141,47 @@ def test_ray_actors_match_in_process_and_survive_a_killed_actor(
                                                                         ("town05", 20)}
     assert 0 <= summary["policy_time_share"] < 1
     assert result.rows.height == 4
+
+
+def test_a_pool_serves_evaluations_on_its_actors_and_replaces_one_that_died(
+    checkpoint: Path
+) -> None:
+    """Two evaluations through one EvaluatorPool run on the same two actor processes (their
+    rows' pids) and give the rows a fresh process gives; an actor killed while the pool holds it
+    is replaced when the next evaluation starts, which still runs every episode exactly once."""
+    import ray
+
+    learned = PolicySource.from_checkpoint(checkpoint, label="td3_bc")
+    expert = PolicySource.from_world_policy("expert")
+    expected = {"td3_bc": evaluate_in_process(learned.build(), "td3_bc", SMALL),
+                "expert": evaluate_in_process(expert.build(), "expert", SMALL)}
+
+    def same_rows(result: EvalResult, label: str) -> bool:
+        got = result.rows.drop(*TIMING, "train_seed", "algorithm", "ablation_row")
+        return got.sort("map", "episode_id").equals(
+            expected[label].drop(*TIMING[:-1]).sort("map", "episode_id"))
+
+    started = init_ray(None, 2)
+    try:
+        with EvaluatorPool() as pool:
+            first = evaluate(learned, SMALL, workers=2, pool=pool)
+            second = evaluate(expert, SMALL, workers=2, pool=pool)
+            pids = set(first.rows["pid"])
+            assert len(pids) == 2 and set(second.rows["pid"]) == pids
+            assert same_rows(first, "td3_bc") and same_rows(second, "expert")
+            assert len(pool.actors[("cpu", 0.0)]) == 2 and not second.failures
+            ray.kill(pool.actors[("cpu", 0.0)][0], no_restart=True)
+            third = evaluate(learned, SMALL, workers=2, pool=pool)
+            keys = third.rows.select("map", "vehicles", "episode_id").rows()
+            assert sorted(keys) == sorted(set(keys)) and len(keys) == 4
+            assert same_rows(third, "td3_bc")
+            assert any(f.startswith("actor start") for f in third.failures)
+            assert len(set(third.rows["pid"]) - pids) == 1  # the replacement
+            assert len(pool.actors[("cpu", 0.0)]) == 2
+        assert pool.actors == {}
+    finally:
+        if started:
+            ray.shutdown()
 
 
 def test_cli_refuses_a_bad_checkpoint(tmp_path: Path, capsys) -> None:

@@ -37,7 +37,7 @@ from didrive.data.atomic import json_safe, write_json_atomic
 from didrive.data.export import to_d3rlpy
 from didrive.data.loader import load_dataset
 from didrive.platform.bench.train import d3rlpy_algorithm
-from didrive.platform.evaluate.driver import EvalConfig, PolicySource, evaluate
+from didrive.platform.evaluate.driver import EvalConfig, EvaluatorPool, PolicySource, evaluate
 from didrive.platform.evaluate.suite import SUITE_ENV_VEHICLES, SuiteRows
 from didrive.platform.hypotheses import Hypothesis, evaluate_hypothesis
 from didrive.platform.provenance import git_revision, machine
@@ -200,13 +200,15 @@ def run_cross_check(
                         episodes=instances, seed=0, max_steps=1000, lockstep=4)
     started_ray = init_ray(None, workers)
     frames = []
+    pool = EvaluatorPool()
     try:
         for name, (side, path, _) in trained.items():
             source = PolicySource.from_checkpoint(path, side.label)
             result = evaluate(source, config, workers=workers, out=out / "eval" / name,
-                              kind=SuiteRows(suite))
+                              kind=SuiteRows(suite), pool=pool)
             frames.append(result.rows)
     finally:
+        pool.close()
         if started_ray:
             import ray
 

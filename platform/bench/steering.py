@@ -29,6 +29,7 @@ from didrive.data.atomic import json_safe
 from didrive.platform.ablation import ROW_A_ACTING
 from didrive.platform.evaluate.driver import (
     EvalConfig,
+    EvaluatorPool,
     PolicySource,
     check_out,
     eval_plan,
@@ -112,13 +113,15 @@ def run_steering_bench(
             check_out(out / label, existing, eval_plan(source, config))
     started = init_ray(None, workers)
     results = {}
+    pool = EvaluatorPool()  # the variants on the same actors
     try:
         for label, source in sources.items():
             clock = time.perf_counter()
             result = evaluate(source, config, workers=workers, existing=existing,
-                              out=None if out is None else out / label)
+                              out=None if out is None else out / label, pool=pool)
             results[label] = (result, time.perf_counter() - clock)
     finally:
+        pool.close()
         if started:
             import ray
 

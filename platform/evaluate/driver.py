@@ -24,6 +24,7 @@ resume and the summary are the same for every kind.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -355,17 +356,35 @@ class _FaultyPolicy:
 
 
 class EvalWorker:
-    """Runs evaluation episode groups in one process (the Ray actor class, usable without Ray)."""
+    """Runs evaluation episode groups in one process (the Ray actor class, usable without Ray).
 
-    def __init__(self, source: PolicySource, config: EvalConfig, device: str = "cpu",
-                 kind: RowKind = EPISODES) -> None:
+    One worker may serve several evaluations in turn (an `EvaluatorPool` keeps its actor):
+    `prepare` loads the next one's policy, and keeps the environments already built where
+    their step budget and traffic model are the same (an instance or episode replays the same
+    on a fresh environment and on one that ran others: tests/test_suite.py)."""
+
+    def __init__(self, source: PolicySource | None = None, config: EvalConfig | None = None,
+                 device: str = "cpu", kind: RowKind = EPISODES) -> None:
         torch.set_num_threads(1)
+        self.device = device
+        self.pool: EnvPool | None = None
+        self.pool_key: tuple[int, str] | None = None
+        if source is not None:
+            assert config is not None
+            self.prepare(source, config, kind)
+
+    def prepare(self, source: PolicySource, config: EvalConfig, kind: RowKind = EPISODES
+                ) -> None:
+        """The policy and settings of the evaluation this worker serves now."""
         self.source, self.kind, self.config = source, kind, config
-        self.policy = source.build(device)
-        self.pool = EnvPool(config.max_steps + kind.extra_steps(), config.traffic)
+        self.policy = source.build(self.device)
+        key = (config.max_steps + kind.extra_steps(), config.traffic)
+        if key != self.pool_key:
+            self.pool, self.pool_key = EnvPool(*key), key
 
     def run(self, group: Sequence[EvalEpisode], fault: EvalFault | None = None
             ) -> list[dict[str, Any]]:
+        assert self.pool is not None, "prepare() first"
         policy: Any = self.policy
         if fault is not None and any(e.episode_id == fault.episode_id for e in group):
             policy = _FaultyPolicy(self.policy, fault)
@@ -381,17 +400,56 @@ class EvalWorker:
         """Build every (map, vehicles) environment this actor may need, `slots` of each, and
         compile a compiled policy for groups of `slots` (so timing starts with ready
         actors)."""
+        assert self.pool is not None, "prepare() first"
         for map_name, vehicles in envs:
             for slot in range(slots):
                 self.pool.get(map_name, vehicles, slot)
         warm_up(self.policy, slots)
         return os.getpid()
 
+    def start(self, source: PolicySource, config: EvalConfig, kind: RowKind,
+              envs: Sequence[tuple[str, int]], slots: int) -> int:
+        """`prepare`, then `warm_up`: the supervisor's ready call, for a new actor and for one
+        an `EvaluatorPool` kept from an earlier evaluation alike."""
+        self.prepare(source, config, kind)
+        return self.warm_up(envs, slots)
+
 
 EvaluatorActor = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(EvalWorker)
 """EvalWorker as a Ray actor. Ray restarts and retries nothing: the supervisor replaces an actor
 that dies or hangs (and so Ray has no restartable actor to warn about for the policy that comes
 from the object store, ray-project/ray#53727)."""
+
+
+class EvaluatorPool:
+    """Evaluator actors kept from one `evaluate` call to the next (`evaluate(pool=…)`), per
+    device and GPU share, so that a pipeline's or a bench's evaluations in one Ray session do
+    not each start their actors: an actor's start is ~6 s on a 2-core AMD EPYC (imports 3.9 s,
+    the policy 1.5 s, 0.4 s per map's environment; docs/notes/test-suite.md), of which a kept
+    one pays the policy's load and any new environment. An evaluation takes what it needs, the
+    supervisor replaces what dies or hangs as before, and the healthy actors come back at its
+    end. `close` (or leaving the `with` block) kills them; so does Ray's shutdown."""
+
+    def __init__(self) -> None:
+        self.actors: dict[tuple[str, float], list[Any]] = {}
+
+    def take(self, device: str, share: float) -> tuple[Any, ...]:
+        return tuple(self.actors.pop((device, share), []))
+
+    def keep(self, device: str, share: float, actors: Sequence[Any]) -> None:
+        self.actors.setdefault((device, share), []).extend(actors)
+
+    def close(self) -> None:
+        for actors in self.actors.values():
+            for actor in actors:
+                ray.kill(actor, no_restart=True)
+        self.actors = {}
+
+    def __enter__(self) -> EvaluatorPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 @dataclass
@@ -447,6 +505,7 @@ def evaluate(
     group_timeout: float | None = None,
     device: str = "cpu",
     kind: RowKind = EPISODES,
+    pool: EvaluatorPool | None = None,
 ) -> EvalResult:
     """Run every planned episode on `workers` Ray actors; write Parquet + summary if `out`.
 
@@ -462,9 +521,12 @@ def evaluate(
     the missing groups; a finished one is returned as stored), "overwrite" (its files deleted
     first) or "refuse" (EvalDirError, the CLI's default). `group_timeout`: seconds a group may
     run before its actor is replaced (default: `default_group_timeout(config)`; an actor's
-    start may take at least TIMEOUT_FLOOR_S)."""
+    start may take at least TIMEOUT_FLOOR_S). `pool`: actors to take and give back (the
+    caller's Ray session must be running), instead of starting and killing this call's own."""
     if workers < 1:
         raise ValueError(f"--workers: must be >= 1, got {workers}")
+    if pool is not None and not ray.is_initialized():
+        raise ValueError("evaluate: a pool's actors live in the caller's Ray; start it first")
     actor_device = "cpu" if source.world_policy is not None else worker_device(device, address)
     timeout = default_group_timeout(config, kind) if group_timeout is None else group_timeout
     if not timeout > 0:
@@ -483,7 +545,7 @@ def evaluate(
     sink = _Sink(out, progress, done, sum(len(group) for group in groups),
                  sum(len(group) for group in groups if group_name(group) in done))
     fault = planned(EvalFault)  # tests only: platform/faults.py
-    driver = _Groups(source, config, timeout, fault, sink, actor_device, kind)
+    driver = _Groups(source, config, timeout, fault, sink, actor_device, kind, pool)
     if todo:
         started_ray = init_ray(address, workers)
         try:
@@ -655,9 +717,9 @@ class _Groups:
 
     def __init__(self, source: PolicySource, config: EvalConfig, timeout: float,
                  fault: EvalFault | None, sink: _Sink, device: str = "cpu",
-                 kind: RowKind = EPISODES) -> None:
+                 kind: RowKind = EPISODES, pool: EvaluatorPool | None = None) -> None:
         self.source, self.config, self.timeout, self.fault = source, config, timeout, fault
-        self.sink, self.device, self.kind = sink, device, kind
+        self.sink, self.device, self.kind, self.pool = sink, device, kind, pool
         self.workers = 0
         self.seconds = 0.0
         """From every first actor ready to the last result."""
@@ -675,7 +737,11 @@ class _Groups:
         self.source_ref = ray.put(self.source)
         retry = Retry(attempts=MAX_GROUP_ATTEMPTS, restarts=MAX_RESTARTS, raised=False,
                       starts=MAX_GROUP_ATTEMPTS * workers)
-        actors = Actors(workers, self.new_actor, self.warm_up, self.start_timeout)
+        share = gpu_share(self.device, workers)
+        given = self.pool.take(self.device, share) if self.pool is not None else ()
+        keep = None if self.pool is None else functools.partial(self.pool.keep, self.device,
+                                                                  share)
+        actors = Actors(workers, self.new_actor, self.warm_up, self.start_timeout, given, keep)
         supervisor = Supervisor(self, retry, actors, wait_s=WAIT_S)
         try:
             supervisor.run(todo)
@@ -686,11 +752,13 @@ class _Groups:
 
     def new_actor(self) -> Any:
         share = gpu_share(self.device, self.workers)
-        return EvaluatorActor.options(num_gpus=share).remote(
-            self.source_ref, self.config, self.device, self.kind)
+        return EvaluatorActor.options(num_gpus=share).remote(device=self.device)
 
     def warm_up(self, actor: Any) -> Any:
-        return actor.warm_up.remote(self.kind.envs(self.config), self.kind.slots(self.config))
+        """The ready call: this evaluation's policy and environments, on a new actor or a kept
+        one alike."""
+        return actor.start.remote(self.source_ref, self.config, self.kind,
+                                  self.kind.envs(self.config), self.kind.slots(self.config))
 
     def submit(self, actor: Any, group: Group, attempt: int) -> Any:
         return actor.run.remote(group, self.fault)
