@@ -614,20 +614,27 @@ def test_losses_fall_on_real_driving_steps() -> None:
 def test_bench_policy_reports_every_figure(capsys) -> None:
     """`didrive bench policy --json` at the paper's sizes, with few repeats: the latency keys
     (compiled and eager), the batched float32 / bfloat16 per-state times and both training
-    stages (also in bf16)."""
+    stages (also in bf16 where the CPU has AMX)."""
     from didrive.platform.cli import main
+    from didrive.platform.provenance import cpu_has_amx
 
     assert main(["bench", "policy", "--repeats", "4", "--train-steps", "1", "--json"]) == 0
-    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    printed = capsys.readouterr().out
+    report = json.loads(printed.strip().splitlines()[-1])
     assert report["steps"] == 15 and report["candidates"] == 32 and report["critics"] == 16
     for key in ("latency_ms_median", "latency_ms_median_eager", "latency_ms_median_unguided",
                 "latency_ms_median_naive", "compile_s",
                 "train_steps_per_s_stage1", "train_steps_per_s_stage2"):
         assert report[key] > 0, key
-    assert set(report["batched_ms_per_state"]) == {"float32", "bfloat16"}
+    # the bf16 figures where the CPU has AMX (elsewhere they are ~10x float32's time, and
+    # the report says they were not timed)
+    bf16 = cpu_has_amx()
+    assert set(report["batched_ms_per_state"]) == ({"float32", "bfloat16"} if bf16
+                                                   else {"float32"})
     assert min(report["batched_ms_per_state"].values()) > 0
-    assert set(report["train_steps_per_s_bf16"]) == {"stage1", "stage2"}
-    assert min(report["train_steps_per_s_bf16"].values()) > 0
+    assert set(report["train_steps_per_s_bf16"]) == ({"stage1", "stage2"} if bf16 else set())
+    assert all(rate > 0 for rate in report["train_steps_per_s_bf16"].values())
+    assert bf16 or "bf16 mixed precision: not timed (no AMX" in printed
     # the matmul floor: ~0.63 GFLOP a decision (docs/notes/didrive.md: denoiser 307 M,
     # guidance 252 M, critics 67 M) at this thread's best rate of the dominant shape
     assert 0.5 < report["matmul_gflop_per_decision"] < 0.8, report["matmul_gflop_per_decision"]

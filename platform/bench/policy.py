@@ -29,6 +29,11 @@ Throughput: gradient steps per second at batch 1024 for stage 1 (RHDif behaviour
 stage 2 (3DICE: 16 critics, value, guidance with its noised copies), in float32 and in bf16
 mixed precision (`train_steps_per_s_bf16`, `AgentBase.autocast`). Random inputs in the driving
 layout; the numbers do not depend on values. The thread count is set to 1.
+
+The bf16 figures are timed by default only where the CPU has AMX (`bench train`'s rule): on a
+2-core AMD EPYC without it, the bf16 batched decision took 70 of the bench's 116 s at
+`--repeats 4 --train-steps 1` (2026-12-24), about ten times float32's time; `--bf16` times them
+there too.
 """
 
 from __future__ import annotations
@@ -47,6 +52,7 @@ from didrive.algorithms.replay import Transitions
 from didrive.data.layout import OBS_DIM, RISK_INPUTS
 from didrive.platform.bench.train import gemm_rate
 from didrive.platform.compute import matmul_flops
+from didrive.platform.provenance import cpu_has_amx
 
 BATCHED_STATES = 16
 """States per call of the batched measurement (a lockstep evaluation group)."""
@@ -106,9 +112,12 @@ def _throughput(agent: DiDrive, data: Transitions, steps: int) -> float:
 
 
 def run_policy_bench(
-    repeats: int = 100, train_steps: int = 5, seed: int = 0
+    repeats: int = 100, train_steps: int = 5, seed: int = 0, bf16: bool | None = None
 ) -> dict[str, Any]:
-    """Lines for people and the figures for --json (see the module docstring)."""
+    """Lines for people and the figures for --json (see the module docstring). `bf16`: time the
+    bf16 figures too; None: where the CPU has AMX (`cpu_has_amx`)."""
+    if bf16 is None:
+        bf16 = cpu_has_amx()
     torch.set_num_threads(1)
     generator = torch.Generator().manual_seed(seed)
     spec = Spec(obs_dim=OBS_DIM, act_dim=2)
@@ -135,16 +144,15 @@ def run_policy_bench(
     load_after = os.getloadavg()[0]
     floor_ms, decision_gflop, gemm_gflops = matmul_floor_ms(agent, obs)
     floor_ratio = latency["guided"]["median"] / floor_ms
-    half = DiDrive(with_overrides(PAPER_DECISION, {"pretrain_steps": 0,
-                                             "acting.inference_dtype": "bfloat16"}), spec,
-                   seed=seed)
+    batched_variants = {"float32": lambda o: agent.act(o)}
+    if bf16:
+        half = DiDrive(with_overrides(PAPER_DECISION, {"pretrain_steps": 0,
+                                                 "acting.inference_dtype": "bfloat16"}), spec,
+                       seed=seed)
+        batched_variants["bfloat16"] = lambda o: half.act(o)
     many = _observations(BATCHED_STATES, generator)
-    batched = {
-        name: value["median"] / BATCHED_STATES
-        for name, value in _latency({"float32": lambda o: agent.act(o),
-                                     "bfloat16": lambda o: half.act(o)},
-                                    many, max(5, repeats // 10)).items()
-    }
+    batched = {name: value["median"] / BATCHED_STATES for name, value in
+               _latency(batched_variants, many, max(5, repeats // 10)).items()}
     rows = 4 * agent.config.batch_size
     data = Transitions.from_arrays(
         _observations(rows, generator).numpy(),
@@ -157,7 +165,7 @@ def run_policy_bench(
     stage1_rate = _throughput(stage1, data, train_steps)
     stage2_rate = _throughput(agent, data, train_steps)
     mixed = {}
-    for stage, pretrain in (("stage1", 10**9), ("stage2", 0)):
+    for stage, pretrain in (("stage1", 10**9), ("stage2", 0)) if bf16 else ():
         twin = DiDrive(with_overrides(Config(), {"pretrain_steps": pretrain}), spec, seed=seed)
         twin.set_precision("bfloat16")
         mixed[stage] = round(_throughput(twin, data, train_steps), 3)
@@ -207,8 +215,9 @@ def run_policy_bench(
         + ", ".join(f"{name} {v:.2f} ms" for name, v in batched.items())
         + " (acting.inference_dtype)",
         f"training at batch {report['batch_size']}: stage 1 {stage1_rate:.2f} steps/s, "
-        f"stage 2 {stage2_rate:.2f} steps/s; bf16 mixed precision: stage 1 "
-        f"{mixed['stage1']:.2f}, stage 2 {mixed['stage2']:.2f} steps/s",
+        f"stage 2 {stage2_rate:.2f} steps/s; bf16 mixed precision: "
+        + (f"stage 1 {mixed['stage1']:.2f}, stage 2 {mixed['stage2']:.2f} steps/s" if bf16 else
+           "not timed (no AMX on this CPU: about a tenth of float32's rate; --bf16 times it)"),
         "parameters: " + ", ".join(f"{k} {v:,}" for k, v in params.items()),
     ]
     return report

@@ -13,7 +13,8 @@ from didrive.platform.commands import emit_report
 def cmd_bench_policy(args: argparse.Namespace) -> int:
     from didrive.platform.bench.policy import run_policy_bench
 
-    report = run_policy_bench(repeats=args.repeats, train_steps=args.train_steps, seed=args.seed)
+    report = run_policy_bench(repeats=args.repeats, train_steps=args.train_steps, seed=args.seed,
+                              bf16=args.bf16)
     emit_report(report, args.json)
     return 0
 
@@ -27,5 +28,8 @@ def register(commands: Any, bench: Any) -> None:
     kind.add_argument("--repeats", type=int, default=100, help="timed decisions per variant")
     kind.add_argument("--train-steps", type=int, default=5, help="timed updates per stage")
     kind.add_argument("--seed", type=int, default=0)
+    kind.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
+                      help="time the bf16 figures too (default: where the CPU has AMX bf16; "
+                      "elsewhere they take about ten times float32's time)")
     kind.add_argument("--json", action="store_true")
     kind.set_defaults(func=cmd_bench_policy)
