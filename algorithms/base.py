@@ -465,6 +465,14 @@ class AgentBase:
         `heldout_losses` evaluates."""
         raise NotImplementedError(f"{self.name}: no training_stages")
 
+    def update(self, batch: Batch) -> dict[str, float]:
+        """One training step: every stage of `training_stages` with the agent's generator, its
+        losses and diagnostics as floats. An algorithm with a schedule inside the step (a
+        delayed actor, a learning-rate schedule, a stage switch) overrides it."""
+        losses, extra = self.optimise(*self.training_stages(batch, self.generator))
+        self.updates += 1
+        return scalars({**losses, **extra})
+
     def heldout_losses(self, batch: Batch, generator: torch.Generator) -> dict[str, float]:
         """Each stage of `training_stages(batch, generator)` evaluated at the current weights,
         under `torch.no_grad()` and without a step: the same loss functions `update` trains,

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from didrive.algorithms.base import AgentBase, Batch, Spec, adam, scalars
+from didrive.algorithms.base import AgentBase, Batch, Spec, adam
 from didrive.algorithms.nets import (
     CriticEnsemble,
     GaussianActor,
@@ -295,11 +295,6 @@ class CQL(AgentBase):
             targets=[(self.critic_target, self.critic)],
             tau=self.config.tau,
         )]
-
-    def update(self, batch: Batch) -> dict[str, float]:
-        losses, extra = self.optimise(*self.training_stages(batch, self.generator))
-        self.updates += 1
-        return scalars({**losses, **extra})
 
     @torch.no_grad()
     def act(self, observations: torch.Tensor, deterministic: bool = True) -> torch.Tensor:

@@ -29,7 +29,7 @@ from typing import Literal
 import torch
 from torch import nn
 
-from didrive.algorithms.base import AgentBase, Batch, Spec, adam, scalars
+from didrive.algorithms.base import AgentBase, Batch, Spec, adam
 from didrive.algorithms.nets import GaussianActor, MLPConfig, ValueNet
 from didrive.algorithms.step import Losses, Stage
 
@@ -263,11 +263,6 @@ class OptiDICE(AgentBase):
         if self.updates >= self.config.warmup_updates:
             return [Stage(self.all_losses, (batch, noise), ("value", "e", "actor"))]
         return [Stage(self.dice_losses, (batch, noise), ("value", "e"))]
-
-    def update(self, batch: Batch) -> dict[str, float]:
-        losses, extra = self.optimise(*self.training_stages(batch, self.generator))
-        self.updates += 1
-        return scalars({**losses, **extra})
 
     @torch.no_grad()
     def act(self, observations: torch.Tensor, deterministic: bool = True) -> torch.Tensor:

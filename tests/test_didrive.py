@@ -195,6 +195,29 @@ def test_the_fused_sampler_is_rebuilt_when_the_weights_change() -> None:
         assert_acts_as_the_reference()
 
 
+def test_a_guidance_net_edited_beyond_the_closed_form_acts_through_autograd() -> None:
+    """An edit of GuidanceNet's forward that its config cannot show (SiLU, no LayerNorm still;
+    here an extra energy term in the action) no longer matches the closed form: the probe
+    check routes acting through autograd, whose gradient is the edited net's own."""
+    agent = DiDrive(small_config(pretrain_steps=1), toy_spec())
+    net, config = agent.nets["guidance_ema"], agent.config.guidance.net
+    assert isinstance(guidance_gradient(net, config, 307, 15), GuidanceGradient)
+
+    class Edited(type(net)):  # type: ignore[misc]
+        def forward(self, states, noisy, t):  # type: ignore[no-untyped-def]
+            return super().forward(states, noisy, t) + noisy.pow(2).sum(-1)
+
+    net.__class__ = Edited
+    gradient = guidance_gradient(net, config, 307, 15)
+    assert isinstance(gradient, AutogradGuidanceGradient)
+    states, noisy = torch.randn(2, 307), torch.randn(2, 2)
+    with torch.enable_grad():
+        probe = noisy.clone().requires_grad_(True)
+        (expected,) = torch.autograd.grad(net(states, probe, torch.zeros(2, dtype=torch.long))
+                                          .sum(), probe)
+    assert torch.allclose(gradient(noisy, 0, gradient.state_rows(states, 1)), expected)
+
+
 def test_a_guidance_net_beyond_the_closed_form_trains_and_steers() -> None:
     """A guidance net with LayerNorm and GELU: 3DICE's stage 2 trains it, the ∇g diagnostic
     and the steering probe go through autograd's gradient (`guidance_gradient`), and a

@@ -21,10 +21,43 @@ def closed_form_applies(net: MLPConfig) -> bool:
 def guidance_gradient(
     net: GuidanceNet, config: MLPConfig, obs_dim: int, steps: int
 ) -> GuidanceGradient | AutogradGuidanceGradient:
-    """∇_a g for sampling: the closed form where it applies, else autograd (same values)."""
-    if closed_form_applies(config):
-        return GuidanceGradient(net, obs_dim, steps)
-    return AutogradGuidanceGradient(net)
+    """∇_a g for sampling: the closed form where it applies, else autograd (same values).
+
+    The closed form is written for `GuidanceNet` as it is (one MLP on [s, a × r, emb(t)]), so
+    it is checked against autograd on a probe each time it is built: a guidance network edited
+    into another shape, whose configuration still says SiLU and no LayerNorm, then acts through
+    autograd instead of through a gradient that is no longer its own."""
+    plain = AutogradGuidanceGradient(net)
+    if not closed_form_applies(config):
+        return plain
+    try:
+        closed = GuidanceGradient(net, obs_dim, steps)
+    except (ValueError, RuntimeError, AttributeError, IndexError):
+        return plain
+    return closed if agrees_on_a_probe(closed, plain, obs_dim, steps) else plain
+
+
+PROBE_STATES = 3
+
+
+def agrees_on_a_probe(closed: GuidanceGradient, plain: AutogradGuidanceGradient, obs_dim: int,
+                      steps: int) -> bool:
+    """Whether the closed form gives autograd's ∇_a g on a few fixed random inputs, at the
+    first and the last step (float32; tolerance of reordered sums)."""
+    weight = closed.action_weight
+    generator = torch.Generator().manual_seed(0)
+    states = torch.randn(PROBE_STATES, obs_dim, generator=generator).to(weight)
+    noisy = torch.randn(PROBE_STATES, weight.shape[1], generator=generator).to(weight)
+    with torch.no_grad():
+        for t in (0, steps - 1):
+            try:
+                got = closed(noisy, t, closed.state_rows(states, 1))
+            except RuntimeError:
+                return False
+            if not torch.allclose(got, plain(noisy, t, plain.state_rows(states, 1)),
+                                  rtol=1e-4, atol=1e-6):
+                return False
+    return True
 
 
 class AutogradGuidanceGradient:
