@@ -136,8 +136,7 @@ class Config:
     disagree on is one they extrapolate to); "first", one guided sample, no critic (the
     guidance alone steers). The first of K i.i.d. samples is distributed as one sample, so
     "first" draws only one (`decision_candidates`): the same policy at 1/K of the sampling.
-    Default "first": closed loop, the critics' spread over a state's candidates was below
-    their own disagreement, and their argmax drove off the road (`didrive bench steering`)."""
+    Default "first", for what `didrive bench steering` measured (docs/notes/didrive.md)."""
     selection_k: float = 1.0
     """k of the "lcb" rule (ours)."""
     steering_probe_every: int = 10

@@ -131,8 +131,7 @@ class Encoded(NamedTuple):
 class Dense(nn.Module):
     """A linear layer storing its weight as (in, out), so x @ W is one addmm with no transpose.
 
-    Same initialisation as nn.Linear; on the 32-row inputs of a denoising step the transposed
-    weight of nn.Linear measured ~30% slower on one CPU thread.
+    Same initialisation as nn.Linear; why the (in, out) layout: docs/notes/didrive.md.
     """
 
     def __init__(self, in_dim: int, out_dim: int) -> None:

@@ -19,20 +19,21 @@ from didrive.platform.world.policies import StoppedPolicy
 
 
 class ProbedPolicy(StoppedPolicy):
-    """A stopped ego that declares one diagnostic of its own, `probe`, reading 1, 2, 3, ..."""
+    """A stopped ego that declares one diagnostic of its own, `probe`, reading 1, 2, 3, ...,
+    and (`with_rgse`) RGSE's gate and CMCM's modality weights as DiDrive reports them."""
 
     diagnostics = ("probe",)
 
-    def __init__(self) -> None:
+    def __init__(self, with_rgse: bool = True) -> None:
         super().__init__()
-        self.calls = 0
+        self.calls, self.with_rgse = 0, with_rgse
 
     def diagnose(self, observation: np.ndarray) -> dict[str, np.ndarray]:
         del observation
         self.calls += 1
-        return {"risk_gate_activation": np.float64(math.nan),
-                "modality_risk_weights": np.full(len(MODALITIES), 1 / len(MODALITIES)),
-                "probe": np.float64(self.calls)}
+        rgse = {"risk_gate_activation": np.float64(0.25),
+                "modality_risk_weights": np.full(len(MODALITIES), 1 / len(MODALITIES))}
+        return {**(rgse if self.with_rgse else {}), "probe": np.float64(self.calls)}
 
 
 def test_a_declared_diagnostic_becomes_a_row_column_and_a_summary_entry() -> None:
@@ -44,6 +45,17 @@ def test_a_declared_diagnostic_becomes_a_row_column_and_a_summary_entry() -> Non
     assert not set(STEERING) & set(plain) and "probe" not in plain
     (entry,) = summarize(pl.DataFrame([row]), diagnostics=("probe",))
     assert entry["probe"]["mean"] == 3.5
+    assert row["risk_gate_activation"] == 0.25
+
+
+def test_a_policy_without_didrives_modules_reports_only_its_own_diagnostics() -> None:
+    """No gate or modality weights in its diagnostics (another algorithm's `diagnose`): the
+    row has its own columns and NaN for the RGSE / CMCM ones, no KeyError."""
+    env = DrivingEnv(WorldConfig(map="town03", vehicles=5, max_steps=6))
+    row = run_eval_episode(env, ProbedPolicy(with_rgse=False), EvalEpisode("town03", 5, 0, 11),
+                           "probed")
+    assert row["probe"] == np.mean([1, 2, 3, 4, 5, 6])
+    assert math.isnan(row["risk_gate_activation"]) and math.isnan(row["risk_attention_alignment"])
 
 
 def test_only_didrive_declares_diagnostics_and_the_metrics_name_none() -> None:

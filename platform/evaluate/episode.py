@@ -196,8 +196,13 @@ class EpisodeStats:
         if risk.high_risk:
             self.high_risk_throttle.append(float(info["throttle"]))
         if diagnostics is not None:
-            self.gate_values.append(float(diagnostics["risk_gate_activation"]))
-            self.alignments.append(cosine(diagnostics["modality_risk_weights"], risk.r_true))
+            # RGSE's gate and CMCM's modality weights, where a policy reports them (DiDrive
+            # with those modules); the alignment needs the world's true risk, so it is made here
+            if "risk_gate_activation" in diagnostics:
+                self.gate_values.append(float(diagnostics["risk_gate_activation"]))
+            if "modality_risk_weights" in diagnostics:
+                self.alignments.append(cosine(diagnostics["modality_risk_weights"],
+                                              risk.r_true))
             for name, values in self.diagnostics.items():
                 if name in diagnostics:
                     values.append(float(diagnostics[name]))
