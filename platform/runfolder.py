@@ -56,10 +56,12 @@ def claim(out: Path, existing: str, found: str | None, command: str, what: str) 
 
 
 def check_same_plan(where: Path, what: str, recorded: Mapping[str, Any],
-                    planned: Mapping[str, Any]) -> None:
+                    planned: Mapping[str, Any],
+                    otherwise: str = "start over with --overwrite") -> None:
     """RunFolderError naming every field (flat keys) whose recorded value differs from this
-    run's. A field one side lacks counts as None (a field added since, at a None default,
-    still resumes) and reads '(unset)'."""
+    run's, and `otherwise`, what the user can do instead of resuming. A field one side lacks
+    counts as None (a field added since, at a None default, still resumes) and reads
+    '(unset)'."""
     differing = [key for key in sorted(set(recorded) | set(planned))
                  if recorded.get(key) != planned.get(key)]
     if not differing:
@@ -70,5 +72,5 @@ def check_same_plan(where: Path, what: str, recorded: Mapping[str, Any],
     if more > 0:
         named.append(f"and {more} more")
     raise RunFolderError(f"--resume: {where} holds {what} with {'; '.join(named)}; resume with "
-                         "the same settings, or start over with --overwrite")
+                         f"the same settings, or {otherwise}")
 

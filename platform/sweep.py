@@ -45,6 +45,7 @@ from didrive.data.atomic import write_json_atomic
 from didrive.platform.ablation import ROWS
 from didrive.platform.ablation import overrides as ablation_overrides
 from didrive.platform.jobs import STALL_SECONDS, exit_when_stalled
+from didrive.platform.runfolder import check_same_plan, claim
 from didrive.platform.tracking import (
     TrackedRun,
     TrackingConfig,
@@ -452,9 +453,10 @@ def run_sweep(
     state = _read_state(state_path)
     if resume and not state:
         raise SweepError(f"--resume: {root} holds no sweep to continue")
-    if not resume and state:
-        raise SweepError(f"{root} already holds sweep {sweep.name!r}; use --resume to continue "
-                         f"it or another --out")
+    # the run-folder policy (runfolder.py); a sweep has no --overwrite: Tune's own state
+    # beside the trials' folders is not one file to delete
+    claim(root, "resume" if resume else "refuse", SWEEP_STATE if state else None, "sweep",
+          f"sweep {sweep.name!r}")
     if resume:
         check_plan(state, sweep, state_path)
     tracking = tracking.resolved()  # trials run in Tune's per-trial working directories
@@ -616,20 +618,13 @@ def _read_state(path: Path) -> dict[str, Any]:
 
 
 def check_plan(state: dict[str, Any], sweep: Sweep, state_path: Path) -> None:
-    """SweepError naming the first field where this sweep differs from the recorded plan.
-
-    A sweep.json from before plans were recorded has nothing to compare and is continued."""
-    if "plan" not in state:
-        return
-    recorded, current = flatten(state["plan"]), flatten(sweep_plan(sweep))
-    for key in sorted(set(recorded) | set(current)):
-        if recorded.get(key) != current.get(key):
-            raise SweepError(
-                f"--resume: {state_path.parent} was started with {key} = "
-                f"{recorded.get(key, '(unset)')!r}, {sweep.path} now gives "
-                f"{current.get(key, '(unset)')!r}; resume with the original sweep file and "
-                "--size, or use another --out"
-            )
+    """RunFolderError naming the fields where this sweep differs from the recorded plan
+    (runfolder.check_same_plan). A sweep.json from before plans were recorded has nothing to
+    compare and is continued."""
+    if "plan" in state:
+        check_same_plan(state_path.parent, f"sweep {sweep.name!r} of another sweep file or "
+                        "--size", flatten(state["plan"]), flatten(sweep_plan(sweep)),
+                        otherwise="use another --out")
 
 
 def trial_run_states(tracking: TrackingConfig, scheduled: bool) -> Any:

@@ -43,6 +43,30 @@ def test_every_sweep_file_validates_in_both_sizes(name: str) -> None:
                                     "alpha", "guidance_scale", "selection"}
 
 
+def test_a_sweep_folder_is_claimed_by_the_run_folder_policy(tmp_path: Path) -> None:
+    """Before Ray starts: a folder holding a sweep is refused without --resume, and resumed
+    only with the plan it was started with (the differing fields named)."""
+    import json
+
+    from didrive.platform.runfolder import RunFolderError
+    from didrive.platform.sweep import SWEEP_STATE, run_sweep, sweep_plan
+    from didrive.platform.tracking import TrackingConfig
+
+    smoke = load_sweep(SWEEPS / "ablation.yaml", "smoke")
+    root = tmp_path / smoke.name
+    root.mkdir()
+    (root / SWEEP_STATE).write_text(json.dumps({"sweep": smoke.name, "plan": sweep_plan(smoke)}))
+    tracking = TrackingConfig(enabled=False)
+    with pytest.raises(RunFolderError, match=r"already holds sweep 'ablation' \(sweep.json\); "
+                       "pass --resume"):
+        run_sweep(smoke, tmp_path, tracking)
+    full = load_sweep(SWEEPS / "ablation.yaml", "full")
+    with pytest.raises(RunFolderError, match=r"--resume: .* holds sweep 'ablation' of another "
+                       r"sweep file or --size with data\.collect\.densities = \[20\], this "
+                       r"one has \[20, 40, 60\];.* or use another --out$"):
+        run_sweep(full, tmp_path, tracking, resume=True)
+
+
 def test_bad_sweep_files_are_refused(tmp_path: Path) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text("name: x\ndata: {path: /nope}\ntrain: {steps: 10, eval_every: 5}\n"

@@ -31,7 +31,8 @@ from typing import Any
 import polars as pl
 import torch
 
-from didrive.algorithms.checkpoint import save_checkpoint
+from didrive.algorithms.checkpoint import read_checkpoint, save_checkpoint
+from didrive.algorithms.config import flatten, to_dict
 from didrive.algorithms.registry import make_algorithm, make_config
 from didrive.data.atomic import json_safe, write_json_atomic
 from didrive.data.export import to_d3rlpy
@@ -42,6 +43,7 @@ from didrive.platform.evaluate.suite import SUITE_ENV_VEHICLES, SuiteRows
 from didrive.platform.hypotheses import Hypothesis, evaluate_hypothesis
 from didrive.platform.provenance import git_revision, machine
 from didrive.platform.raycluster import init_ray
+from didrive.platform.runfolder import check_same_plan
 from didrive.platform.train import resolve_reward_scale, train, training_data
 
 # Lazy (docs/notes/architecture-imports.md): d3rlpy (bench.train imports it inside), ray.
@@ -112,10 +114,24 @@ def train_ours(side: Side, data: Path, out: Path, steps: int) -> Path:
         method_train_config(dataclasses.replace(method, steps=steps), str(data), str(out),
                             study),
         seed=side.seed, eval_every=0, keep_steps=())
-    if (out / "checkpoint.pt").is_file():
-        return out / "checkpoint.pt"
-    train(config, make_config(side.algo, {}, {**method.overrides, **side.overrides}))
-    return out / "checkpoint.pt"
+    algorithm = make_config(side.algo, {}, {**method.overrides, **side.overrides})
+    checkpoint = out / "checkpoint.pt"
+    if checkpoint.is_file():  # finished: kept if it is this side's run
+        meta = read_checkpoint(checkpoint)["meta"]
+        check_same_plan(out, "a finished run", kept_plan(meta["train"], meta["algorithm"]),
+                        kept_plan(config.__dict__, to_dict(algorithm)),
+                        otherwise="use another --out")
+        return checkpoint
+    train(config, algorithm)
+    return checkpoint
+
+
+def kept_plan(train: dict[str, Any], algorithm: dict[str, Any]) -> dict[str, Any]:
+    """What makes a kept training this side's: the data, the length, the seed, the reward
+    scale and every algorithm setting."""
+    return {"data": str(Path(train["data"]).resolve()), "steps": train["steps"],
+            "seed": train["seed"], "reward_scale": train["reward_scale"],
+            **{f"algorithm.{k}": v for k, v in flatten(algorithm).items()}}
 
 
 def linear_layers(module: torch.nn.Module) -> list[torch.nn.Linear]:
@@ -147,14 +163,19 @@ def train_d3rlpy(side: Side, data: Path, out: Path, steps: int) -> Path:
     import d3rlpy
 
     checkpoint = out / "checkpoint.pt"
-    if checkpoint.is_file():
-        return checkpoint
     method, _ = study_method(side.algo)
+    overrides = {**method.overrides, **({"log_std": "sigmoid"} if side.algo == "iql" else {})}
+    config = make_config(side.algo, {}, overrides)
+    planned = kept_plan({"data": data, "steps": steps, "seed": side.seed,
+                         "reward_scale": method.reward_scale or 0.05}, to_dict(config))
+    if checkpoint.is_file():  # finished: kept if it is this side's run
+        meta = read_checkpoint(checkpoint)["meta"]
+        check_same_plan(out, "a finished d3rlpy run", meta.get("plan") or {}, planned,
+                        otherwise="use another --out")
+        return checkpoint
     dataset = load_dataset(data, 0.1, side.seed)
     scale = resolve_reward_scale(method.reward_scale or 0.05, dataset)
     _, spec = training_data(dataset, scale)
-    overrides = {**method.overrides, **({"log_std": "sigmoid"} if side.algo == "iql" else {})}
-    config = make_config(side.algo, {}, overrides)
     d3rlpy.seed(side.seed)
     torch.set_num_threads(1)
     theirs = d3rlpy_algorithm(side.algo, config.batch_size, spec, reward_scale=scale)
@@ -167,8 +188,8 @@ def train_d3rlpy(side: Side, data: Path, out: Path, steps: int) -> Path:
     ours = make_algorithm(side.algo, spec, config, seed=side.seed)
     transplant(theirs, ours)
     meta = {"train": {"seed": side.seed, "steps": steps, "reward_scale": scale},
-            "trained_by": f"d3rlpy {d3rlpy.__version__}", "transplanted": "actor",
-            "train_seconds": seconds}
+            "plan": planned, "trained_by": f"d3rlpy {d3rlpy.__version__}",
+            "transplanted": "actor", "train_seconds": seconds}
     return save_checkpoint(checkpoint, ours, steps, meta)
 
 
