@@ -12,8 +12,7 @@ The names below are the package's public API; import them from `didrive.platform
 
 from didrive.data.manifest import MANIFEST_NAME
 from didrive.platform.collect.driver import (
-    DEFAULT_MAX_RESTARTS,
-    DEFAULT_MAX_TASK_RETRIES,
+    DEFAULT_RESTARTS,
     CollectError,
     CollectorActor,
     CollectResult,
@@ -57,8 +56,7 @@ from didrive.platform.collect.recorder import (
 
 __all__ = [
     "COLLECT_PACKAGES",
-    "DEFAULT_MAX_RESTARTS",
-    "DEFAULT_MAX_TASK_RETRIES",
+    "DEFAULT_RESTARTS",
     "MANIFEST_NAME",
     "PRESETS",
     "CollectConfig",

@@ -70,10 +70,9 @@ from didrive.platform.raycluster import init_ray
 from didrive.platform.runfolder import RunFolderError, check_existing, check_same_plan, claim
 from didrive.platform.supervisor import Actors, After, Failure, Retry, StartError, Supervisor
 
-DEFAULT_MAX_RESTARTS = 2
-DEFAULT_MAX_TASK_RETRIES = 2
-"""The defaults of RunOptions.max_restarts and max_task_retries: a shard whose collector died is
-rerun as a restart twice before a death counts as a failed attempt."""
+DEFAULT_RESTARTS = 2
+"""RunOptions.restarts' default: a shard whose collector died is rerun as a restart twice before
+a death counts as a failed attempt (evaluation's MAX_RESTARTS is the same 2)."""
 CollectorActor = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(ShardCollector)
 """ShardCollector as a Ray actor. Ray restarts and retries nothing: a collector that dies or hangs
 is killed and replaced by the supervisor, and its shard rerun on a fresh one."""
@@ -144,12 +143,10 @@ class RunOptions:
     on_shard: Callable[[int, int], None] | None = None
     """Told (episodes done, episodes planned) each time a shard is written: a caller's own
     progress report (the pipeline's log), beside or instead of the bar."""
-    max_restarts: int = DEFAULT_MAX_RESTARTS
-    max_task_retries: int = DEFAULT_MAX_TASK_RETRIES
+    restarts: int = DEFAULT_RESTARTS
     """Deaths of a shard's collector rerun as restarts (`supervisor.Retry.restarts`): the actor
-    replaced, the shard rerun, neither a failed attempt nor listed in `failures`. Two names, Ray's
-    from when Ray did it, for one number: the smaller of the two (Ray retried a shard only on an
-    actor it could still restart). Ray's own restarts are off."""
+    replaced, the shard rerun, neither a failed attempt nor listed in `failures`. Ray's own
+    restarts are off."""
     max_shard_attempts: int = 3
     """Failed attempts of one shard (it hung, raised, or its collector died beyond the restarts),
     each rerun on a live or a fresh actor, before the run stops with CollectError."""
@@ -169,8 +166,8 @@ class RunOptions:
             raise ValueError(f"--workers: must be an integer > 0, got {self.workers!r}")
         if self.max_shard_attempts <= 0:
             raise ValueError("max_shard_attempts: must be > 0")
-        if self.max_restarts < 0 or self.max_task_retries < 0:
-            raise ValueError("max_restarts, max_task_retries: must be >= 0")
+        if self.restarts < 0:
+            raise ValueError(f"restarts: must be >= 0, got {self.restarts}")
         if self.shard_timeout is not None and not self.shard_timeout > 0:
             raise ValueError(f"--shard-timeout: must be > 0, got {self.shard_timeout!r}")
         if not self.start_timeout > 0:
@@ -188,7 +185,7 @@ class CollectResult:
     """Complete shards found in `out` by `resume` and not redone."""
     failures: list[str] = field(default_factory=list)
     """Shard attempts that failed: past the shard timeout, raised, or a collector's death beyond
-    the restarts (RunOptions.max_restarts); restarts are not listed."""
+    the restarts (RunOptions.restarts); restarts are not listed."""
     episodes: int = 0
     steps: int = 0
     """Episodes and steps collected in this run."""
@@ -431,8 +428,7 @@ class _Shards:
     def run(self) -> None:
         """Collect every shard in `todo`, then check that the manifest is complete."""
         options = self.options
-        retry = Retry(attempts=options.max_shard_attempts,
-                      restarts=min(options.max_restarts, options.max_task_retries))
+        retry = Retry(attempts=options.max_shard_attempts, restarts=options.restarts)
         actors = Actors(options.workers, lambda: CollectorActor.remote(self.board_name),
                         lambda actor: actor.ready.remote(self.config), options.start_timeout)
         supervisor = Supervisor(self, retry, actors, wait_s=options.wait_timeout)
