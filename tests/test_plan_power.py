@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from didrive.platform import plan
+from didrive.platform import plan, power
 from didrive.platform.cli import main
 from didrive.platform.convergence import load_curve
 from didrive.platform.pipeline import preset, with_behaviour_updates
@@ -28,7 +28,7 @@ Z = 1.959964 + 0.841621  # two-sided alpha 0.05, 80 % power
 
 def test_the_paper_plan_states_what_its_evaluation_can_detect() -> None:
     built = plan.pipeline_plan(preset("paper"))
-    text = "\n".join(plan.power_lines(built, None, 0))
+    text = "\n".join(power.power_lines(built, None, 0))
     per_cell = 100 * Z * 0.665 / math.sqrt(100)  # 100 episodes per cell, SD 0.665 per pair
     over_all = 100 * Z * 0.665 / math.sqrt(600)  # 2 maps x 3 densities
     assert f"MDD {per_cell:.1f} points per cell, {over_all:.1f} over all 600 pairs" in text
@@ -41,10 +41,10 @@ def test_the_paper_plan_states_what_its_evaluation_can_detect() -> None:
 
 def test_the_study_v2_plan_states_the_power_its_preregistration_states() -> None:
     built = plan.pipeline_plan(preset("study-v2"))
-    lines = plan.power_lines(built, "safety-v2", 28)
-    power = json.loads((REPO / "docs/results/study-v2/power.json").read_text())
-    h2 = next(t for t in power["tests"] if t["test"].startswith("H2"))
-    assert plan.seeded_mdd(plan.SUITE_VARIANCE, 112, 5) == pytest.approx(
+    lines = power.power_lines(built, "safety-v2", 28)
+    registered = json.loads((REPO / "docs/results/study-v2/power.json").read_text())
+    h2 = next(t for t in registered["tests"] if t["test"].startswith("H2"))
+    assert power.seeded_mdd(power.SUITE_VARIANCE, 112, 5) == pytest.approx(
         h2["mdd_alpha_0.05"], abs=0.002)
     assert "28 per cell x 4 cells" in lines[1] and "random episodes" not in "".join(lines)
 

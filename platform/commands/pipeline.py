@@ -21,7 +21,8 @@ from didrive.platform.jobs import STALL_SECONDS, StalledJobError
 from didrive.platform.provenance import machine
 from didrive.platform.tracking import add_tracking_arguments, dashboard_line, tracking_from_args
 
-# Lazy for `didrive --help` (docs/notes/architecture-imports.md): pipeline, plan, collect.
+# Lazy for `didrive --help` (docs/notes/architecture-imports.md): pipeline, plan, power,
+# collect.
 
 DEFAULT_CLUSTER = "sweeps/cluster.yaml"
 DEFAULT_NODES = "1,4,16"
@@ -114,8 +115,8 @@ def add_sizing_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def sizings(args: argparse.Namespace, current_episodes: int) -> list[Any]:
-    """The `plan.Sizing` of each `--detect-*` given; refuses them without --plan."""
-    from didrive.platform import plan
+    """The `power.Sizing` of each `--detect-*` given; refuses them without --plan."""
+    from didrive.platform import power
 
     targets = detect_targets(args)
     if args.detect_from and not targets:
@@ -124,9 +125,9 @@ def sizings(args: argparse.Namespace, current_episodes: int) -> list[Any]:
         raise ValueError("--detect-*: goes with --plan (it sizes the evaluation of a plan)")
     out = []
     for metric, difference in targets.items():
-        variance = (plan.variance_from_results([Path(p) for p in args.detect_from], metric)
-                    if args.detect_from else plan.NOTES_VARIANCE[metric])
-        out.append(plan.size_evaluation(difference, variance, current_episodes))
+        variance = (power.variance_from_results([Path(p) for p in args.detect_from], metric)
+                    if args.detect_from else power.NOTES_VARIANCE[metric])
+        out.append(power.size_evaluation(difference, variance, current_episodes))
     return out
 
 
@@ -189,7 +190,7 @@ def cmd_pipeline(args: argparse.Namespace) -> int:
 def plan_pipeline(config: Any, args: argparse.Namespace, sized: Sequence[Any] = ()) -> int:
     """`--plan`: the preset's work and cost, printed, with the evaluation sized to each
     `--detect-*` difference; nothing runs."""
-    from didrive.platform import plan
+    from didrive.platform import plan, power
 
     if args.workers < 1:
         raise ValueError(f"--workers: must be >= 1, got {args.workers}")
@@ -206,10 +207,10 @@ def plan_pipeline(config: Any, args: argparse.Namespace, sized: Sequence[Any] = 
         return plan.cpu_hours([i for j in sized_plan.evaluate.jobs for i in j.work])
 
     for sizing in sized:
-        lines += plan.sizing_lines(sizing, evaluate_hours)
+        lines += power.sizing_lines(sizing, evaluate_hours)
     if sized:
         payload["sizing"] = [dataclasses.asdict(sizing) for sizing in sized]
-    lines += plan.power_lines(built, config.eval_suite, config.eval_suite_instances)
+    lines += power.power_lines(built, config.eval_suite, config.eval_suite_instances)
     if args.curve and Path(args.curve).is_dir():
         converged, payload["converged"] = plan.converged_lines(
             config, load_curve(Path(args.curve)), figures, source, targets)
