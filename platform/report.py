@@ -59,10 +59,16 @@ from didrive.platform.evaluate.metrics import (
     DEFAULT_POWER,
     MIN_EFFECTIVE_PAIRS,
     PowerSpec,
+    across_seeds,
+    bootstrap_ci,
     canonical_order,
+    end_causes,
+    paired_difference,
     pairs_needed,
+    seeded_stats,
     seeds_needed,
     significant,
+    summarize,
 )
 
 METHODS: dict[str, str] = {
@@ -435,7 +441,6 @@ def untrusted_reason(key: str, entry: dict[str, Any], metrics: Sequence[str]) ->
 
 def cell_stats(rows: pl.DataFrame, metric: str, seed: int = 0) -> dict[str, float]:
     """A cell's `seeded_stats`: mean over training seeds of seed means, two-level interval."""
-    from didrive.platform.evaluate.metrics import seeded_stats
 
     seeds = rows["train_seed"].fill_null(-1).to_numpy()
     return seeded_stats(rows[metric].cast(pl.Float64).to_numpy(), seeds, seed)
@@ -451,7 +456,6 @@ def interval_tables(rows: pl.DataFrame) -> str:
     and episodes) and n, and its paired difference against DiDrive on the same episodes and
     seeds with its minimum detectable difference; a difference is bold only where it excludes
     0 on enough pairs (`metrics.significant`)."""
-    from didrive.platform.evaluate.metrics import paired_difference
 
     methods = ordered_keys(rows)
     names = [METRIC_LABELS[m] for m in INTERVAL_METRICS]
@@ -563,7 +567,6 @@ def detect_lines(rows: pl.DataFrame, targets: Mapping[str, float],
 
 def end_cause_table(rows: pl.DataFrame) -> pl.DataFrame:
     """Per method (table key) and map: episodes and the share each cause ended."""
-    from didrive.platform.evaluate.metrics import end_causes
 
     return end_causes(rows.with_columns(pl.col("table_key").alias("method")))
 
@@ -594,7 +597,6 @@ def paired_against_reference(rows: pl.DataFrame, metrics: Sequence[str] = INTERV
                              ) -> list[dict[str, Any]]:
     """Every method's paired difference against DiDrive per cell (`cell_keys`: map and vehicles,
     or a suite's family and map, and the whole suite), with its power (aggregates.json)."""
-    from didrive.platform.evaluate.metrics import paired_difference
 
     rows = with_whole_suite(rows)
     reference = rows.filter(pl.col("table_key") == REFERENCE)
@@ -618,7 +620,6 @@ def write_aggregates(rows: pl.DataFrame, out: Path,
     """Every cell's metrics with 95 % bootstrap intervals: over episodes, and over training
     seeds where a method was evaluated with more than one (`aggregates.json`); the Compute
     table's rows (`compute_of`) under "compute", a missing figure null."""
-    from didrive.platform.evaluate.metrics import across_seeds, summarize
 
     keyed = rows.with_columns(pl.col("table_key").alias("method"))
     diagnostics = [name for algorithm in rows["algorithm"].drop_nulls().unique().sort()
@@ -678,7 +679,6 @@ def learning_curves(run_dirs: Sequence[Path], out: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from didrive.platform.evaluate.metrics import bootstrap_ci
 
     by_method: dict[str, list[list[dict[str, float]]]] = {}
     keys: dict[str, str] = {}
