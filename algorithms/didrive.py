@@ -372,6 +372,8 @@ class DiDrive(AgentBase):
             self.optimizers["critic"] = adam(critic.parameters(), config.critic_lr)
             self.optimizers["value"] = adam(value.parameters(), config.value_lr)
             self.optimizers["guidance"] = adam(guidance.parameters(), config.guidance_lr)
+            # the closed-form ∇g's probe check, here rather than inside a step
+            guidance_gradient(guidance, config.guidance.net, spec.obs_dim, config.diffusion.steps)
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """AgentBase's, accepting a state from before `QScale` existed (its value then 0: not

@@ -24,19 +24,31 @@ def guidance_gradient(
     """∇_a g for sampling: the closed form where it applies, else autograd (same values).
 
     The closed form is written for `GuidanceNet` as it is (one MLP on [s, a × r, emb(t)]), so
-    it is checked against autograd on a probe each time it is built: a guidance network edited
-    into another shape, whose configuration still says SiLU and no LayerNorm, then acts through
-    autograd instead of through a gradient that is no longer its own."""
+    it is checked against autograd on a probe, once per network class and layer shapes in a
+    process (the closed form is exact for any weights of a structure it covers): a guidance
+    network edited into another shape, whose configuration still says SiLU and no LayerNorm,
+    then acts through autograd instead of through a gradient that is no longer its own. DiDrive
+    checks at construction, so no training step or FLOP count pays for the probe."""
     plain = AutogradGuidanceGradient(net)
     if not closed_form_applies(config):
+        return plain
+    key = (type(net), tuple((type(m).__name__, tuple(getattr(m, "weight", torch.empty(0)).shape))
+                            for m in net.modules()), obs_dim, steps)
+    if _VERIFIED.get(key) is False:
         return plain
     try:
         closed = GuidanceGradient(net, obs_dim, steps)
     except (ValueError, RuntimeError, AttributeError, IndexError):
+        _VERIFIED[key] = False
         return plain
-    return closed if agrees_on_a_probe(closed, plain, obs_dim, steps) else plain
+    if key not in _VERIFIED:
+        _VERIFIED[key] = agrees_on_a_probe(closed, plain, obs_dim, steps)
+    return closed if _VERIFIED[key] else plain
 
 
+_VERIFIED: dict[tuple[object, ...], bool] = {}
+"""Per (network class, its modules' types and weight shapes, obs_dim, steps): whether the closed
+form gave autograd's gradient on the probe."""
 PROBE_STATES = 3
 
 
