@@ -303,7 +303,7 @@ def test_actor_gone_for_good_is_replaced_by_the_driver(
 ) -> None:
     out, marker = tmp_path / "data", tmp_path / "fault"
     fault = FaultInjection(shard_index=0, after_steps=1, marker=str(marker))
-    options = RunOptions(workers=2, progress=False, max_restarts=0, max_task_retries=0)
+    options = RunOptions(workers=2, progress=False, restarts=0)
     with inject(fault):
         result = collect(PLAN, out, options)
     assert marker.exists()
