@@ -694,11 +694,12 @@ DATA_PARALLEL_WIDTHS: tuple[int, ...] = (1, 2, 4, 8, 16, 32, 64)
 N: every method whose algorithm trains data-parallel)."""
 
 
-def converged_lines(preset: Any, curve: Any, figures: Figures, figures_source: str,
-                    targets: Sequence[Target]) -> tuple[list[str], dict[str, Any]]:
-    """The converged study: `preset` with DiDrive's stage 1 at the epochs where row A's
-    convergence curve (`convergence.Curve`) peaked, on this preset's dataset, and its wall time
-    on each target at the data-parallel width that ends it soonest."""
+def converged_lines(preset: Any, base: Plan, curve: Any, targets: Sequence[Target]
+                    ) -> tuple[list[str], dict[str, Any]]:
+    """The converged study: `preset` (whose plan is `base`) with DiDrive's stage 1 at the
+    epochs where row A's convergence curve (`convergence.Curve`) peaked, on this preset's
+    dataset, and its wall time on each target at the data-parallel width that ends it
+    soonest."""
     from didrive.algorithms.registry import make_config
     from didrive.platform.pipeline import (
         method_train_config,
@@ -709,7 +710,7 @@ def converged_lines(preset: Any, curve: Any, figures: Figures, figures_source: s
     didrive = next((m for m in preset.methods if m.algo == "didrive" and m.trained), None)
     if didrive is None:
         return [], {}
-    base = pipeline_plan(preset, figures, figures_source)
+    figures, figures_source = base.figures, base.figures_source
     config = make_config("didrive", {}, didrive.overrides)
     fraction = method_train_config(didrive, "dataset", "out", preset).validation_fraction
     transitions = round(base.collect.steps_expected * (1 - fraction)) if base.collect else 0

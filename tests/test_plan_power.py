@@ -81,7 +81,8 @@ def test_the_converged_study_is_priced_at_each_targets_best_data_parallel_width(
     paper = preset("paper")
     figures = plan.built_in_figures()
     targets = [plan.Target("2 cores", 2, 2), plan.Target("16 nodes", 256, 256)]
-    lines, payload = plan.converged_lines(paper, load_curve(CURVE), figures, "", targets)
+    lines, payload = plan.converged_lines(paper, plan.pipeline_plan(paper, figures),
+                                          load_curve(CURVE), targets)
     transitions = round(plan.pipeline_plan(paper).collect.steps_expected * 0.9)
     updates = round(16_000 * 256 / 105_102 * transitions / 1024)
     assert payload["behaviour_updates"] == updates

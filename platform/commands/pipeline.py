@@ -213,7 +213,7 @@ def plan_pipeline(config: Any, args: argparse.Namespace, sized: Sequence[Any] = 
     lines += power.power_lines(built, config.eval_suite, config.eval_suite_instances)
     if args.curve and Path(args.curve).is_dir():
         converged, payload["converged"] = plan.converged_lines(
-            config, load_curve(Path(args.curve)), figures, source, targets)
+            config, built, load_curve(Path(args.curve)), targets)
         lines += converged
     print_plan(lines, payload, args.json)
     return 0
