@@ -33,8 +33,8 @@ from didrive.platform.train import (
     TrainConfig,
     TrainResult,
     check_run_dir,
+    clear_run,
     continuing,
-    run_files,
     train,
 )
 
@@ -119,9 +119,8 @@ def train_data_parallel(
     while they queue for their CPUs (a pipeline job marks its attempt started there)."""
     check_ready(config, algorithm_config)
     out = Path(config.out).resolve()
-    if config.existing == "overwrite":
-        for path in run_files(out):
-            path.unlink()
+    if config.existing == "overwrite":  # once, here: the workers then start it fresh
+        clear_run(out)
     payload = {"config": dataclasses.replace(config, out=str(out)),
                "algorithm_config": algorithm_config, "hooks": list(hooks), "tracked": tracked,
                "reducer_type": reducer_type, "started": started}

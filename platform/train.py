@@ -705,6 +705,12 @@ def run_files(out: Path) -> list[Path]:
     return [p for p in named if p.exists()] + [p for _, p in step_checkpoints(out)]
 
 
+def clear_run(out: Path) -> None:
+    """`--overwrite`: delete an earlier run's files from `out` (nothing else there)."""
+    for path in run_files(out):
+        path.unlink()
+
+
 def resumable(out: Path) -> bool:
     """Whether `out` holds a step checkpoint a resume can continue from (or a finished run)."""
     return (out / CHECKPOINT_NAME).is_file() or bool(step_checkpoints(out))
@@ -784,8 +790,7 @@ def prepare_run_dir(config: TrainConfig, facts: dict[str, Any], algorithm: Algor
     if config.existing == "refuse" or (config.existing == "overwrite" and not lead):
         return 0
     if config.existing == "overwrite":
-        for path in run_files(out):
-            path.unlink()
+        clear_run(out)
         return 0
     final = out / CHECKPOINT_NAME
     if final.is_file():
