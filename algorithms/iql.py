@@ -170,13 +170,13 @@ class IQL(AgentBase):
     def losses(self, batch: Batch) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """The three losses of one minibatch and two diagnostics (a pure function of the
         minibatch's tensors, for `self.optimise`), all from the same pre-update values."""
-        critic, extra, advantage = self._critic_terms(batch)
-        return {**critic, **self._actor_terms(batch, advantage)}, extra
+        critic, extra, obs, advantage = self._critic_terms(batch)
+        return {**critic, **self._actor_terms(obs, batch.actions, advantage)}, extra
 
     def critic_losses(self, batch: Batch
                       ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         """L_V and L_Q alone (`critic_first`'s first stage)."""
-        critic, extra, _ = self._critic_terms(batch)
+        critic, extra, _, _ = self._critic_terms(batch)
         return critic, extra
 
     def actor_losses(self, batch: Batch
@@ -186,11 +186,13 @@ class IQL(AgentBase):
         with torch.no_grad(), self.autocast():
             obs = self.normalizer(batch.observations)
             advantage = self.critic_target(obs, batch.actions).min(0).values - self.value(obs)
-        return self._actor_terms(batch, advantage), {}
+        return self._actor_terms(obs, batch.actions, advantage), {}
 
     def _critic_terms(self, batch: Batch) -> tuple[dict[str, torch.Tensor],
-                                                   dict[str, torch.Tensor], torch.Tensor]:
-        """L_V, L_Q, the diagnostics and the advantage min Q̄(s, a) - V(s), detached."""
+                                                   dict[str, torch.Tensor], torch.Tensor,
+                                                   torch.Tensor]:
+        """L_V, L_Q, the diagnostics, the normalised states and the advantage min Q̄(s, a) -
+        V(s), detached."""
         config = self.config
         actions, rewards, dones = batch.actions, batch.rewards, batch.dones
         with self.autocast():
@@ -207,14 +209,15 @@ class IQL(AgentBase):
                 "critic_loss": critic_loss(self.critic(obs, actions), targets),
             }
         extra = {"v_mean": v.detach().mean(), "target_q_mean": target_q.mean()}
-        return losses, extra, advantage.detach()
+        return losses, extra, obs, advantage.detach()
 
-    def _actor_terms(self, batch: Batch, advantage: torch.Tensor) -> dict[str, torch.Tensor]:
+    def _actor_terms(self, obs: torch.Tensor, actions: torch.Tensor, advantage: torch.Tensor
+                     ) -> dict[str, torch.Tensor]:
+        """L_π on normalised states, its weights from `advantage` (held fixed)."""
         config = self.config
         with self.autocast():
-            obs = self.normalizer(batch.observations)
             weights = advantage_weights(advantage, config.temperature, config.max_weight)
-            return {"actor_loss": actor_loss(self.actor.log_prob(obs, batch.actions), weights)}
+            return {"actor_loss": actor_loss(self.actor.log_prob(obs, actions), weights)}
 
     def training_stages(self, batch: Batch, generator: torch.Generator) -> list[Stage]:
         """One stage of all three losses (CORL), or with `critic_first` the Q and V stage,

@@ -97,33 +97,23 @@ def sides(algorithms: Sequence[str], seeds: Sequence[int], with_variants: bool) 
     return out
 
 
-def study_method(algo: str) -> Any:
-    """The study-v2 preset's Method of `algo` and the preset."""
-    from didrive.platform.pipeline import preset
+def side_configs(side: Side, data: Path, out: Path, steps: int) -> tuple[Any, Any]:
+    """(TrainConfig, algorithm config) of `side`: study v2's settings for its algorithm (the
+    pipeline's own `method_train_config`, so the split, the reward scale and the batch are the
+    study's) at `steps` updates and `side.seed`, with the side's overrides (d3rlpy's IQL: its
+    log-std form, which the copied actor is read with)."""
+    from didrive.platform.pipeline import method_train_config, preset
 
     study = preset(STUDY_PRESET)
-    return next(m for m in study.methods if m.algo == algo and m.trained), study
-
-
-def train_ours(side: Side, data: Path, out: Path, steps: int) -> Path:
-    """Our run with the study's settings for `side.algo` and `side.overrides`; resumes."""
-    from didrive.platform.pipeline import method_train_config
-
-    method, study = study_method(side.algo)
-    config = dataclasses.replace(
+    method = next(m for m in study.methods if m.algo == side.algo and m.trained)
+    train_config = dataclasses.replace(
         method_train_config(dataclasses.replace(method, steps=steps), str(data), str(out),
                             study),
         seed=side.seed, eval_every=0, keep_steps=())
-    algorithm = make_config(side.algo, {}, {**method.overrides, **side.overrides})
-    checkpoint = out / "checkpoint.pt"
-    if checkpoint.is_file():  # finished: kept if it is this side's run
-        meta = read_checkpoint(checkpoint)["meta"]
-        check_same_plan(out, "a finished run", kept_plan(meta["train"], meta["algorithm"]),
-                        kept_plan(config.__dict__, to_dict(algorithm)),
-                        otherwise="use another --out")
-        return checkpoint
-    train(config, algorithm)
-    return checkpoint
+    overrides = dict(side.overrides)
+    if side.d3rlpy and side.algo == "iql":
+        overrides["log_std"] = "sigmoid"
+    return train_config, make_config(side.algo, {}, {**method.overrides, **overrides})
 
 
 def kept_plan(train: dict[str, Any], algorithm: dict[str, Any]) -> dict[str, Any]:
@@ -132,6 +122,27 @@ def kept_plan(train: dict[str, Any], algorithm: dict[str, Any]) -> dict[str, Any
     return {"data": str(Path(train["data"]).resolve()), "steps": train["steps"],
             "seed": train["seed"], "reward_scale": train["reward_scale"],
             **{f"algorithm.{k}": v for k, v in flatten(algorithm).items()}}
+
+
+def kept(checkpoint: Path, train_config: Any, algorithm: Any) -> bool:
+    """Whether `checkpoint` is this side's finished training (RunFolderError if it is
+    another's: it is never trained over)."""
+    if not checkpoint.is_file():
+        return False
+    meta = read_checkpoint(checkpoint)["meta"]
+    check_same_plan(checkpoint.parent, "a finished run",
+                    kept_plan(meta["train"], meta["algorithm"]),
+                    kept_plan(train_config.__dict__, to_dict(algorithm)),
+                    otherwise="use another --out")
+    return True
+
+
+def train_ours(side: Side, data: Path, out: Path, steps: int) -> Path:
+    """Our run with the study's settings for `side.algo` and `side.overrides`; resumes."""
+    train_config, algorithm = side_configs(side, data, out, steps)
+    if not kept(out / "checkpoint.pt", train_config, algorithm):
+        train(train_config, algorithm)
+    return out / "checkpoint.pt"
 
 
 def linear_layers(module: torch.nn.Module) -> list[torch.nn.Linear]:
@@ -163,18 +174,11 @@ def train_d3rlpy(side: Side, data: Path, out: Path, steps: int) -> Path:
     import d3rlpy
 
     checkpoint = out / "checkpoint.pt"
-    method, _ = study_method(side.algo)
-    overrides = {**method.overrides, **({"log_std": "sigmoid"} if side.algo == "iql" else {})}
-    config = make_config(side.algo, {}, overrides)
-    planned = kept_plan({"data": data, "steps": steps, "seed": side.seed,
-                         "reward_scale": method.reward_scale or 0.05}, to_dict(config))
-    if checkpoint.is_file():  # finished: kept if it is this side's run
-        meta = read_checkpoint(checkpoint)["meta"]
-        check_same_plan(out, "a finished d3rlpy run", meta.get("plan") or {}, planned,
-                        otherwise="use another --out")
+    train_config, config = side_configs(side, data, out, steps)
+    if kept(checkpoint, train_config, config):
         return checkpoint
-    dataset = load_dataset(data, 0.1, side.seed)
-    scale = resolve_reward_scale(method.reward_scale or 0.05, dataset)
+    dataset = load_dataset(data, train_config.validation_fraction, side.seed)
+    scale = resolve_reward_scale(train_config.reward_scale, dataset)
     _, spec = training_data(dataset, scale)
     d3rlpy.seed(side.seed)
     torch.set_num_threads(1)
@@ -187,9 +191,9 @@ def train_d3rlpy(side: Side, data: Path, out: Path, steps: int) -> Path:
     seconds = time.perf_counter() - started
     ours = make_algorithm(side.algo, spec, config, seed=side.seed)
     transplant(theirs, ours)
-    meta = {"train": {"seed": side.seed, "steps": steps, "reward_scale": scale},
-            "plan": planned, "trained_by": f"d3rlpy {d3rlpy.__version__}",
-            "transplanted": "actor", "train_seconds": seconds}
+    meta = {"train": {**train_config.__dict__, "data": str(data)},
+            "algorithm": to_dict(config), "trained_by": f"d3rlpy {d3rlpy.__version__}",
+            "transplanted": "actor", "train_seconds": seconds, "reward_scale": scale}
     return save_checkpoint(checkpoint, ours, steps, meta)
 
 
