@@ -363,15 +363,11 @@ class EvalWorker:
     their step budget and traffic model are the same (an instance or episode replays the same
     on a fresh environment and on one that ran others: tests/test_suite.py)."""
 
-    def __init__(self, source: PolicySource | None = None, config: EvalConfig | None = None,
-                 device: str = "cpu", kind: RowKind = EPISODES) -> None:
+    def __init__(self, device: str = "cpu") -> None:
         torch.set_num_threads(1)
         self.device = device
         self.pool: EnvPool | None = None
         self.pool_key: tuple[int, str] | None = None
-        if source is not None:
-            assert config is not None
-            self.prepare(source, config, kind)
 
     def prepare(self, source: PolicySource, config: EvalConfig, kind: RowKind = EPISODES
                 ) -> None:
