@@ -650,7 +650,6 @@ class DiDrive(AgentBase):
 
     # -- diagnostics -------------------------------------------------------------------------
 
-    @torch.inference_mode()
     def stage_optimizers(self, stage: str) -> tuple[str, ...]:
         """Stage 1 steps the behaviour model; stage 2 the critics, value and guidance, and the
         behaviour model too where `stage2_behaviour`."""
@@ -659,6 +658,7 @@ class DiDrive(AgentBase):
         third = ("critic", "value", "guidance")
         return (*third, "behaviour") if self.config.stage2_behaviour else third
 
+    @torch.inference_mode()
     def diagnose(self, observations: torch.Tensor) -> dict[str, torch.Tensor]:
         """Per-state risk diagnostics for the evaluation (paper section "Risk-Aware Module
         Analysis"), from raw observations (B, obs):

@@ -351,3 +351,30 @@ class Supervisor(Generic[Item]):
         if final:
             raise StartError(failure)
         self._start_actor()
+
+
+class ProgressBoard:
+    """The latest progress of each item in flight, reported by the workers that run them (a
+    collector after each episode): `report` overwrites, so an item that is retried starts again
+    from zero and a driver's totals never count it twice.
+
+    As a Ray actor (`ProgressBoardActor`) it lives in this module, which imports only Ray: the
+    actor's worker process imports the module that defines its class, and a board defined beside
+    the collectors paid for highway-env and pandas at every collection's start
+    (docs/notes/test-suite.md)."""
+
+    def __init__(self) -> None:
+        self._items: dict[int, tuple[int, ...]] = {}
+
+    def report(self, key: int, *progress: int) -> None:
+        self._items[key] = tuple(progress)
+
+    def forget(self, key: int) -> None:
+        self._items.pop(key, None)
+
+    def snapshot(self) -> dict[int, tuple[int, ...]]:
+        return dict(self._items)
+
+
+ProgressBoardActor = ray.remote(num_cpus=0)(ProgressBoard)
+"""ProgressBoard as a (named, CPU-less) Ray actor, one per run that reports progress."""

@@ -68,7 +68,15 @@ from didrive.platform.collect.recorder import (
 from didrive.platform.faults import planned
 from didrive.platform.raycluster import init_ray
 from didrive.platform.runfolder import RunFolderError, check_existing, check_same_plan, claim
-from didrive.platform.supervisor import Actors, After, Failure, Retry, StartError, Supervisor
+from didrive.platform.supervisor import (
+    Actors,
+    After,
+    Failure,
+    ProgressBoardActor,
+    Retry,
+    StartError,
+    Supervisor,
+)
 
 DEFAULT_RESTARTS = 2
 """RunOptions.restarts' default: a shard whose collector died is rerun as a restart twice before
@@ -76,30 +84,6 @@ a death counts as a failed attempt (evaluation's MAX_RESTARTS is the same 2)."""
 CollectorActor = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(ShardCollector)
 """ShardCollector as a Ray actor. Ray restarts and retries nothing: a collector that dies or hangs
 is killed and replaced by the supervisor, and its shard rerun on a fresh one."""
-
-
-class ShardProgress:
-    """Latest (episodes, steps) per shard in flight, reported by collectors after each episode.
-
-    Reports overwrite (a retried shard starts again from zero), so the driver's totals never
-    double-count.
-    """
-
-    def __init__(self) -> None:
-        self._shards: dict[int, tuple[int, int]] = {}
-
-    def report(self, shard_index: int, episodes: int, steps: int) -> None:
-        self._shards[shard_index] = (episodes, steps)
-
-    def forget(self, shard_index: int) -> None:
-        self._shards.pop(shard_index, None)
-
-    def snapshot(self) -> dict[int, tuple[int, int]]:
-        return dict(self._shards)
-
-
-ProgressBoard = ray.remote(num_cpus=0)(ShardProgress)
-"""ShardProgress as a (named, CPU-less) Ray actor, one per collection run."""
 
 
 # -- the driver ----------------------------------------------------------------------------------
@@ -433,7 +417,7 @@ class _Shards:
                         lambda actor: actor.ready.remote(self.config), options.start_timeout)
         supervisor = Supervisor(self, retry, actors, wait_s=options.wait_timeout)
         try:
-            self.board = ProgressBoard.options(name=self.board_name).remote()
+            self.board = ProgressBoardActor.options(name=self.board_name).remote()
             supervisor.run(self.todo)
         except StartError as error:
             if error.failure.cause == "expired":

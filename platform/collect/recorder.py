@@ -274,7 +274,8 @@ class ShardCollector:
         }
 
     def _report(self, shard_index: int, episodes: int, steps: int) -> None:
-        """Tell the driver's ProgressBoard (a named actor, looked up once); never fails a shard."""
+        """Tell the driver's progress board (`supervisor.ProgressBoard`, a named actor, looked up
+        once); never fails a shard."""
         if self._board_name is None:
             return
         if self._board is None:
