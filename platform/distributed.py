@@ -24,8 +24,22 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import ray
+import ray.util
+import torch.distributed as dist
+from ray._raylet import PlacementGroupID
+from ray.util.placement_group import (
+    PlacementGroup,
+    placement_group_table,
+    remove_placement_group,
+)
+
+from didrive.algorithms.checkpoint import read_checkpoint
 from didrive.algorithms.reducer import GroupReducer
+from didrive.algorithms.registry import algorithm_module
 from didrive.data.atomic import write_text_atomic
+from didrive.platform.raycluster import init_ray
+from didrive.platform.tracking import TrackedRun, metrics_hook
 from didrive.platform.train import (
     CHECKPOINT_NAME,
     METRICS_NAME,
@@ -37,6 +51,9 @@ from didrive.platform.train import (
     continuing,
     train,
 )
+
+# Lazy (docs/notes/architecture-imports.md): Ray Train (+1 s after `didrive --help`, which
+# loads ray and torch already), mlflow (+2.8 s); only a run's driver and its workers use them.
 
 RESTARTS = 2
 """Times Ray Train starts the worker group again after a worker fails (`FailureConfig`)."""
@@ -59,8 +76,6 @@ class TrackedRunRef:
 def check_data_parallel(config: TrainConfig, algorithm_config: Any) -> None:
     """The refusals of a data-parallel run, one line each, before Ray or any data is touched
     (the CPUs the cluster has for it: `check_workers_fit`)."""
-    from didrive.algorithms.registry import algorithm_module
-
     workers = config.data_parallel
     batch_size = int(algorithm_config.batch_size)
     if batch_size % workers:
@@ -80,8 +95,6 @@ def check_ready(config: TrainConfig, algorithm_config: Any) -> None:
     """Every refusal of a data-parallel run, before any data is loaded or an MLflow run is
     opened: its settings, its run directory, then (Ray started or joined) the cluster's
     CPUs."""
-    from didrive.platform.raycluster import init_ray
-
     check_data_parallel(config, algorithm_config)
     check_run_dir(config)
     init_ray(None, os.cpu_count() or 1)
@@ -92,8 +105,6 @@ def check_workers_fit(workers: int, threads: int) -> None:
     """ValueError in one line when the alive Ray nodes cannot hold `workers` workers of
     `threads` CPUs each (a worker is placed on one node), which Ray Train would wait for
     forever."""
-    import ray
-
     nodes = [int(node["Resources"].get("CPU", 0)) for node in ray.nodes() if node.get("Alive")]
     room = sum(cpus // threads for cpus in nodes)
     if workers > room:
@@ -160,13 +171,6 @@ def release_workers(out: Path) -> None:
     once the whole Ray job has ended too, and Ray Train's own cleaner asks Ray's State API,
     which a local Ray without the dashboard does not serve; the next attempt would wait for
     those CPUs forever. A group already removed (its job ended, or a finished run) is left."""
-    from ray._raylet import PlacementGroupID
-    from ray.util.placement_group import (
-        PlacementGroup,
-        placement_group_table,
-        remove_placement_group,
-    )
-
     try:
         recorded = (out / RAY_TRAIN_DIR / PLACEMENT_GROUP_NAME).read_text().strip()
     except OSError:
@@ -178,8 +182,6 @@ def release_workers(out: Path) -> None:
 
 def finished_run(out: Path, seconds: float) -> TrainResult:
     """The result of a run that rank 0 finished, from its files (what it wrote is the run)."""
-    from didrive.algorithms.checkpoint import read_checkpoint
-
     checkpoint = out / CHECKPOINT_NAME
     lines = [json.loads(line) for line in (out / METRICS_NAME).read_text().splitlines()]
     final = {name: value for name, value in lines[-1].items()
@@ -192,8 +194,6 @@ def _worker(payload: dict[str, Any]) -> None:
     """One worker: agree with rank 0 on fresh start or resume (rank 0 looks at the run
     directory before anyone writes to it), then the training loop with a group reducer."""
     import ray.train
-    import ray.util
-    import torch.distributed as dist
 
     context = ray.train.get_context()
     rank, world = context.get_world_rank(), context.get_world_size()
@@ -215,8 +215,6 @@ def _worker(payload: dict[str, Any]) -> None:
         hooks = list(payload["hooks"])
         if payload["tracked"] is not None:
             run = _reopen(payload["tracked"])
-            from didrive.platform.tracking import metrics_hook
-
             hooks = [metrics_hook(run), *hooks]
 
             def on_start(step: int) -> None:
@@ -229,7 +227,5 @@ def _worker(payload: dict[str, Any]) -> None:
 
 def _reopen(ref: TrackedRunRef) -> Any:
     from mlflow import MlflowClient
-
-    from didrive.platform.tracking import TrackedRun
 
     return TrackedRun(MlflowClient(tracking_uri=ref.uri), ref.run_id, ref.experiment_id)

@@ -47,7 +47,8 @@ from didrive.platform.tracking import (
 from didrive.platform.world.scenarios import SUITES
 
 # Lazy so that `--plan` and sweep/plan imports stay light (docs/notes/architecture-imports.md):
-# torch (train, registry, checkpoint), highway-env (collect), polars (evaluate.driver, report).
+# torch (train, launch, distributed, registry, checkpoint), polars (evaluate.driver, report),
+# collect (+0.1 s: the collectors and the world env).
 
 
 @dataclass(frozen=True)
@@ -717,7 +718,7 @@ def _train_one(
     """One training job (a Ray task; a data-parallel run's driver, `job_cpus`): returns the
     final checkpoint's path. The attempt is marked started as training starts (`jobs`)."""
     from didrive.algorithms.registry import make_config
-    from didrive.platform.train import train_tracked
+    from didrive.platform.launch import train_tracked
 
     train_config = method_train_config(method, dataset, out, preset, device)
     algorithm = make_config(method.algo, {}, method.overrides)

@@ -18,7 +18,7 @@ import yaml
 from didrive.platform.sweep import load_sweep, run_sweep
 from didrive.platform.tracking import TrackingConfig
 
-# Lazy (docs/notes/architecture-imports.md): mlflow, torch (train, registry).
+# Lazy (docs/notes/architecture-imports.md): mlflow, torch (train, launch, registry).
 
 
 def rerun_run(run_id: str, out: Path, tracking: TrackingConfig) -> tuple[str, Path]:
@@ -26,7 +26,8 @@ def rerun_run(run_id: str, out: Path, tracking: TrackingConfig) -> tuple[str, Pa
     from mlflow.exceptions import MlflowException
 
     from didrive.algorithms.registry import make_config
-    from didrive.platform.train import CONFIG_NAME, TrainConfig, train_tracked
+    from didrive.platform.launch import train_tracked
+    from didrive.platform.train import CONFIG_NAME, TrainConfig
 
     client = MlflowClient(tracking_uri=tracking.resolved_uri())
     try:

@@ -56,7 +56,7 @@ from didrive.platform.tracking import (
 )
 
 # Lazy so that loading or planning a sweep stays light (docs/notes/architecture-imports.md): torch
-# (train, registry), ray and Ray Tune, mlflow, highway-env (collect).
+# (train, launch, registry), ray and Ray Tune, mlflow, highway-env (collect).
 
 SPECIAL_KEYS = ("algo", "row", "seed", "map", "vehicles")
 SET_BY_TRIAL = ("algo", "data", "out", "seed", "progress", "existing", "eval_map",
@@ -333,7 +333,8 @@ def run_trial(params: dict[str, Any], sweep: Sweep, dataset: str, root: str,
     import ray
     from ray import tune
 
-    from didrive.platform.train import TrainConfig, continuing, train_tracked
+    from didrive.platform.launch import train_tracked
+    from didrive.platform.train import TrainConfig, continuing
 
     point = {k: params[k] for k in sweep.grid if k in params}
     sampled = {k: params[k] for k in sweep.search if k in params}

@@ -32,6 +32,7 @@ import numpy as np
 import polars as pl
 import torch
 import yaml
+from tqdm import tqdm
 
 from didrive.algorithms.base import (
     Algorithm,
@@ -41,8 +42,8 @@ from didrive.algorithms.base import (
     check_optimizer,
     check_precision,
 )
-from didrive.algorithms.checkpoint import save_checkpoint
-from didrive.algorithms.config import to_dict
+from didrive.algorithms.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
+from didrive.algorithms.config import flatten, to_dict
 from didrive.algorithms.devices import check_device_name, resolve_device
 from didrive.algorithms.reducer import Reducer
 from didrive.algorithms.registry import (
@@ -58,6 +59,9 @@ from didrive.data.loader import OfflineDataset, Split, load_dataset
 from didrive.data.schema import EPISODE_START
 from didrive.platform.provenance import dataset_fingerprint, git_revision, package_versions
 from didrive.platform.runfolder import RunFolderError, check_existing, check_same_plan, claim
+
+# Lazy (docs/notes/architecture-imports.md): the evaluation and world modules of periodic
+# evaluation (+1.3 to 2.7 s: highway-env, Ray), which a run with eval_every 0 does not load.
 
 CHECKPOINT_NAME = "checkpoint.pt"
 METRICS_NAME = "metrics.jsonl"
@@ -306,19 +310,17 @@ def train(
     on_start: Callable[[int], None] | None = None,
     reducer: Reducer | None = None,
 ) -> TrainResult:
-    """Train one algorithm; raises NonFiniteLossError (after keeping the checkpoints so far).
-    `on_start(step)` is told the update it continues after (0: a fresh run) before the first.
+    """Train one algorithm in this process; raises NonFiniteLossError (after keeping the
+    checkpoints so far). `on_start(step)` is told the update it continues after (0: a fresh
+    run) before the first.
 
-    With `config.data_parallel` > 1 and no `reducer`, the run goes to Ray Train
-    (`distributed.train_data_parallel`), whose workers call this with their group's
+    A run with `config.data_parallel` > 1 is started by `launch.train_tracked` (or
+    `distributed.train_data_parallel`), whose Ray Train workers call this with their group's
     `reducer`: rank 0 writes the run's files and runs the hooks, the others write nothing."""
     if reducer is None and config.data_parallel > 1:
-        from didrive.platform.distributed import train_data_parallel
-
-        if dataset is not None or on_start is not None:
-            raise ValueError("data-parallel: each worker loads the dataset itself; pass no "
-                             "dataset or on_start")
-        return train_data_parallel(config, algorithm_config, hooks=hooks)
+        raise ValueError(f"data-parallel: {config.data_parallel} workers train through "
+                         "launch.train_tracked (Ray Train); train() runs one process or one "
+                         "worker of the group")
     lead = reducer is None or reducer.rank == 0
     torch.set_num_threads(config.threads)
     out = Path(config.out)
@@ -591,78 +593,6 @@ def require_finite_weights(algorithm: Algorithm, step: int) -> None:
         raise NonFiniteLossError(f"non-finite weights after update {step}: {', '.join(bad[:5])}")
 
 
-def train_tracked(
-    config: TrainConfig,
-    algorithm_config: Any,
-    tracking: Any | None,
-    *,
-    hooks: Sequence[Hook] = (),
-    tags: dict[str, Any] | None = None,
-    name: str | None = None,
-    started: Callable[[], None] | None = None,
-) -> TrainResult:
-    """`train` as an MLflow run (params, per-step metrics, config/metrics/checkpoint artifacts),
-    named `name` (default train-<algo>-seed<seed>).
-
-    `tracking` is a `didrive.platform.tracking.TrackingConfig` (None or disabled: untracked).
-    The artifacts written so far are uploaded even when training fails; the run is then FAILED.
-    `started()` runs as the training processes start: here at once, or on rank 0 of a
-    data-parallel run once its workers got their CPUs (`distributed.train_data_parallel`).
-    """
-    if config.data_parallel == 1 and started is not None:
-        started()
-    if tracking is None or not tracking.enabled:
-        if config.data_parallel > 1:
-            from didrive.platform.distributed import train_data_parallel
-
-            return train_data_parallel(config, algorithm_config, hooks=hooks, started=started)
-        return train(config, algorithm_config, hooks=hooks)
-    if config.data_parallel > 1:
-        from didrive.platform.distributed import check_ready
-
-        check_ready(config, algorithm_config)  # before an MLflow run is opened
-    from didrive.platform.ablation import row_of
-    from didrive.platform.tracking import metrics_hook, tracked_run, train_params
-
-    facts = run_facts(config, algorithm_config)
-    raw = to_dict(algorithm_config)
-    run_tags = {
-        "algorithm": config.algo,
-        "ablation_row": row_of(raw) if config.algo == "didrive" else None,
-        "seed": config.seed,
-        "dataset": config.data,
-        "dataset_fingerprint": facts["dataset_fingerprint"],
-        "run_dir": config.out,
-        **(tags or {}),
-    }
-    name = name or f"train-{config.algo}-seed{config.seed}"
-    out = Path(config.out)
-    with tracked_run(tracking, "train", name, train_params(facts), run_tags) as run:
-        try:
-            # MLflow first: a caller's hook may not return (Tune's ASHA stops a trial inside
-            # tune.report), and the line it stopped at must be logged already
-            def tag_resumed(step: int) -> None:
-                if step:
-                    run.set_tags({"resumed_from_step": step})
-
-            if config.data_parallel > 1:  # rank 0 reopens the run and logs to it
-                from didrive.platform.distributed import TrackedRunRef, train_data_parallel
-
-                ref = TrackedRunRef(tracking.resolved_uri(), run.run_id, run.experiment_id)
-                result = train_data_parallel(config, algorithm_config, hooks=hooks, tracked=ref,
-                                             started=started)
-            else:
-                result = train(config, algorithm_config, hooks=[metrics_hook(run), *hooks],
-                               on_start=tag_resumed)
-            result.run_id = run.run_id
-        finally:
-            run.log_artifact(out / CONFIG_NAME)
-            run.log_artifact(out / METRICS_NAME)
-            run.log_artifact(out / CHECKPOINT_NAME, "checkpoints")
-            run.log_artifacts(out / "checkpoints", "checkpoints")
-    return result
-
-
 def _finite(line: dict[str, float]) -> dict[str, float | None]:
     """JSON has no NaN: non-finite diagnostics are written as null."""
     return {name: (value if math.isfinite(value) else None) for name, value in line.items()}
@@ -671,8 +601,6 @@ def _finite(line: dict[str, float]) -> dict[str, float | None]:
 def _progress(config: TrainConfig, start: int) -> Any:
     if not config.progress:
         return None
-    from tqdm import tqdm
-
     return tqdm(total=config.steps, initial=start, desc=f"train {config.algo}", unit="step",
                 mininterval=1.0)
 
@@ -750,8 +678,6 @@ def restore_trainer_state(state: dict[str, Any], algorithm: Algorithm,
 
 def _comparable(facts: dict[str, Any]) -> dict[str, Any]:
     """The facts a resume must share with the run it continues, flattened to dotted keys."""
-    from didrive.algorithms.config import flatten
-
     train = {k: v for k, v in facts["train"].items() if k not in RESUME_FREE}
     kept = {"train": train, "algorithm": facts["algorithm"],
             "dataset_fingerprint": facts["dataset_fingerprint"]}
@@ -782,8 +708,6 @@ def prepare_run_dir(config: TrainConfig, facts: dict[str, Any], algorithm: Algor
     a fresh run). A resume loads the latest readable step checkpoint (weights, optimisers,
     targets, step, RNGs, sampler) and cuts metrics.jsonl back to the lines it had written.
     A data-parallel worker other than rank 0 (`lead` False) reads and never writes."""
-    from didrive.algorithms.checkpoint import CheckpointError, read_checkpoint
-
     out = Path(config.out)
     if lead:
         check_run_dir(config)

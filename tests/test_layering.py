@@ -142,10 +142,6 @@ KNOWN_CYCLES: dict[frozenset[str], str] = {
                "didrive.algorithms.fast.policy"}):
         "type-only: fast/policy.py imports didrive.Config under TYPE_CHECKING for its annotations; "
         "algorithms/ is another change's to break (the sampler's settings as their own config)",
-    frozenset({"didrive.platform.distributed", "didrive.platform.train"}):
-        "the Ray Train launcher runs train() in every worker, and train() hands a config with "
-        "data_parallel > 1 to the launcher (one entry point for the CLI, the sweep and the "
-        "pipeline); to break by moving that dispatch into train_tracked's callers",
 }
 """Import circles that stay for now, each with why; nothing else is exempt."""
 

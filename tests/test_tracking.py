@@ -11,8 +11,9 @@ from mlflow import MlflowClient
 from didrive.algorithms.base import NonFiniteLossError
 from didrive.algorithms.registry import make_config
 from didrive.platform.cli import main
+from didrive.platform.launch import train_tracked
 from didrive.platform.tracking import TrackingConfig, resolve_tracking_uri, tracked_run
-from didrive.platform.train import TrainConfig, train_tracked
+from didrive.platform.train import TrainConfig
 
 
 def _runs(uri: str, experiment: str) -> list:  # type: ignore[type-arg]

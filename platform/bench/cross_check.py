@@ -41,10 +41,11 @@ from didrive.platform.bench.train import d3rlpy_algorithm
 from didrive.platform.evaluate.driver import EvalConfig, EvaluatorPool, PolicySource, evaluate
 from didrive.platform.evaluate.suite import SUITE_ENV_VEHICLES, SuiteRows
 from didrive.platform.hypotheses import Hypothesis, evaluate_hypothesis
+from didrive.platform.launch import train_tracked
 from didrive.platform.provenance import git_revision, machine
 from didrive.platform.raycluster import init_ray
 from didrive.platform.runfolder import check_same_plan
-from didrive.platform.train import resolve_reward_scale, train, training_data
+from didrive.platform.train import resolve_reward_scale, training_data
 
 # Lazy (docs/notes/architecture-imports.md): d3rlpy (bench.train imports it inside), ray.
 
@@ -141,7 +142,7 @@ def train_ours(side: Side, data: Path, out: Path, steps: int) -> Path:
     """Our run with the study's settings for `side.algo` and `side.overrides`; resumes."""
     train_config, algorithm = side_configs(side, data, out, steps)
     if not kept(out / "checkpoint.pt", train_config, algorithm):
-        train(train_config, algorithm)
+        train_tracked(train_config, algorithm, None)  # untracked; data-parallel where set
     return out / "checkpoint.pt"
 
 

@@ -19,8 +19,10 @@ from didrive.algorithms.base import OPTIMIZERS, PRECISIONS, NonFiniteLossError
 from didrive.algorithms.config import to_dict
 from didrive.algorithms.registry import ALGORITHM_NAMES, COMPILABLE, make_config
 from didrive.platform.commands import add_existing_arguments, device_help, existing_mode
+from didrive.platform.launch import train_tracked
+from didrive.platform.raycluster import init_ray
 from didrive.platform.tracking import add_tracking_arguments, tracking_from_args
-from didrive.platform.train import RETURN_RANGE, TrainConfig, train_tracked
+from didrive.platform.train import RETURN_RANGE, TrainConfig
 from didrive.platform.world.scenarios import SUITES
 
 
@@ -87,8 +89,6 @@ def cmd_train(args: argparse.Namespace) -> int:
         if run.data_parallel == 1:
             raise ValueError("--address: only with --data-parallel N > 1 (a one-process run "
                              "trains here)")
-        from didrive.platform.raycluster import init_ray
-
         init_ray(args.address, os.cpu_count() or 1)  # the workers' cluster, joined before
     try:
         tracking = tracking_from_args(args)
