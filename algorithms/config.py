@@ -14,6 +14,8 @@ import typing
 from collections.abc import Iterable, Mapping
 from typing import Any, TypeVar
 
+import yaml
+
 C = TypeVar("C")
 
 
@@ -92,8 +94,6 @@ def stage_updates(config: Any, steps: int) -> list[tuple[str, str, int]]:
 
 
 def _parse_pairs(pairs: Iterable[str]) -> list[tuple[str, Any]]:
-    import yaml
-
     out = []
     for pair in pairs:
         key, sep, text = pair.partition("=")

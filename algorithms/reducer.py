@@ -29,6 +29,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import torch
+import torch.distributed as dist
 
 
 class Reducer:
@@ -93,8 +94,6 @@ class GroupReducer(Reducer):
             self._active = False
 
     def _average(self, value: torch.Tensor) -> torch.Tensor:
-        import torch.distributed as dist
-
         total = value.detach().clone()
         dist.all_reduce(total)
         return total / self.world
@@ -125,8 +124,6 @@ class GroupReducer(Reducer):
 
     def all_reduce_grads(self, params: Sequence[torch.Tensor]) -> None:
         """One all-reduce of all the gradients flattened together, then each divided by N."""
-        import torch.distributed as dist
-
         with_grads = [param for param in params if param.grad is not None]
         if not with_grads:
             return

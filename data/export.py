@@ -28,6 +28,9 @@ from didrive.data.layout import OBS_DIM
 from didrive.data.loader import OfflineDataset, Split, load_dataset
 from didrive.data.schema import ACTION_DIM, EPISODE_START
 
+# Lazy (docs/notes/architecture-imports.md): d3rlpy and minari (optional: INSTALL_HINTS), and
+# gymnasium, which only Minari's spaces need.
+
 MINARI_BATCH_EPISODES = 256
 """Episodes materialised at a time while writing Minari (bounds the extra memory)."""
 

@@ -11,6 +11,9 @@ from typing import Any
 
 import numpy as np
 
+# Lazy (docs/notes/architecture-imports.md): torch (+1.4 s), only for a tensor input; data/ loads
+# without it.
+
 LIDAR_RAYS = 120
 """LiDAR rays, ray 0 along the ego heading, counter-clockwise in the ego frame."""
 NEAREST_VEHICLES = 5

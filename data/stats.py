@@ -22,6 +22,8 @@ from didrive.data.loader import shard_paths
 from didrive.data.schema import EPISODE_FIELDS
 from didrive.data.shards import open_shard, read_index, require
 
+# Lazy (docs/notes/architecture-imports.md): matplotlib (+0.4 s), for the histogram only.
+
 QUANTILES: tuple[float, ...] = (0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99)
 
 

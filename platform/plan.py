@@ -42,6 +42,8 @@ from typing import TYPE_CHECKING, Any
 import yaml
 
 from didrive.algorithms.config import stage_updates, with_overrides
+from didrive.data.layout import OBS_DIM
+from didrive.data.schema import ACTION_DIM
 from didrive.platform.collect.plan import (
     SURVIVAL,
     CollectConfig,
@@ -57,14 +59,20 @@ from didrive.platform.figures import (
     built_in_figures,
     per_worker_efficiency,
 )
+from didrive.platform.pipeline import (
+    method_train_config,
+    with_behaviour_updates,
+    with_data_parallel,
+)
 from didrive.platform.provenance import machine
 from didrive.platform.sweep import algorithm_config, asha_config
+from didrive.platform.world.scenarios import suite_specs
 
 if TYPE_CHECKING:
     from didrive.platform.sweep import AshaConfig
 
-# Lazy so that `--plan` stays light (docs/notes/architecture-imports.md): torch (train, registry),
-# polars (metrics, report), ray (pipeline).
+# Lazy so that `--plan` stays light (docs/notes/architecture-imports.md): torch (train, registry,
+# base, evaluate.suite), polars (evaluate.suite).
 
 # -- the figures' keys and what they say about parallel work ----------------------------------
 
@@ -248,8 +256,6 @@ _GRADIENT_BYTES: dict[tuple[str, str, str], int] = {}
 def _count_gradient_bytes(algo: str, config: Any, stage: str) -> int:
     from didrive.algorithms.base import Spec
     from didrive.algorithms.registry import make_algorithm
-    from didrive.data.layout import OBS_DIM
-    from didrive.data.schema import ACTION_DIM
 
     algorithm = make_algorithm(algo, Spec(OBS_DIM, ACTION_DIM), config)
     values = sum(p.numel() for name in algorithm.stage_optimizers(stage)  # type: ignore[attr-defined]
@@ -488,8 +494,6 @@ def suite_decisions(suite: str, instances: int) -> int:
 @functools.cache
 def cell_horizons(suite: str) -> tuple[int, ...]:
     """Each cell's horizon in a suite (of its first instance: a family's horizon is fixed)."""
-    from didrive.platform.world.scenarios import suite_specs
-
     return tuple(spec.horizon for spec in suite_specs(suite, 1))
 
 
@@ -498,7 +502,6 @@ def suite_stage(suite: str, instances: int, lockstep: int, jobs: tuple[Job, ...]
     scenario cell (family/map), `instances` per cell, in lockstep groups as the evaluator
     groups them."""
     from didrive.platform.evaluate.suite import SUITE_ENV_VEHICLES
-    from didrive.platform.world.scenarios import suite_specs
 
     specs = suite_specs(suite, 1)  # one per cell: its cell and horizon
     cells = tuple(sorted({f"{spec.family}/{spec.map}" for spec in specs}))
@@ -582,7 +585,6 @@ def pipeline_plan(preset: Any, figures: Figures | None = None,
     """The plan of a `didrive.platform.pipeline.PipelinePreset` at `figures` (None: the
     built-in table)."""
     from didrive.algorithms.registry import make_config
-    from didrive.platform.pipeline import method_train_config
 
     figures = built_in_figures() if figures is None else figures
     jobs = []
@@ -701,11 +703,6 @@ def converged_lines(preset: Any, base: Plan, curve: Any, targets: Sequence[Targe
     dataset, and its wall time on each target at the data-parallel width that ends it
     soonest."""
     from didrive.algorithms.registry import make_config
-    from didrive.platform.pipeline import (
-        method_train_config,
-        with_behaviour_updates,
-        with_data_parallel,
-    )
 
     didrive = next((m for m in preset.methods if m.algo == "didrive" and m.trained), None)
     if didrive is None:

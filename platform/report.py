@@ -36,13 +36,17 @@ from __future__ import annotations
 
 import json
 import math
+import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
 import polars as pl
+import yaml
 
 from didrive.algorithms.registry import ALGORITHM_NAMES, declared_diagnostics
 from didrive.data.atomic import json_safe
@@ -156,8 +160,6 @@ def method_colour(key: str) -> str:
     """The one colour of a table key in every figure: the paper's methods, the ablation rows
     and the world policies each hold a fixed place in matplotlib's tab20 palette; any other
     key takes a place drawn from its name (crc32), the same in every report."""
-    import zlib
-
     fixed = [*METHODS, *(f"didrive[{row}]" for row in ROWS if row != FULL_MODEL),
              *WORLD_POLICY_KEYS]
     index = fixed.index(key) if key in fixed else zlib.crc32(key.encode()) % 20
@@ -166,8 +168,6 @@ def method_colour(key: str) -> str:
 
 def _rgb(colour: str) -> Any:
     """`method_colour`'s name as a matplotlib colour."""
-    import matplotlib
-
     palette, index = colour.split(":")
     return matplotlib.colormaps[palette](int(index))
 
@@ -177,8 +177,6 @@ def run_table_key(run: Path) -> str:
     DiDrive is `didrive[X]`); its directory name where the config does not say."""
     path = Path(run) / "config.yaml"
     try:
-        import yaml
-
         facts = yaml.safe_load(path.read_text())
         algo = str(facts["train"]["algo"])
         row = row_of(facts["algorithm"]) if algo == "didrive" else None
@@ -674,11 +672,7 @@ def learning_curves(run_dirs: Sequence[Path], out: Path) -> Path | None:
     the same method (the same directory name, one per training seed) make one curve: the mean
     over seeds, with a band of the 95 % bootstrap interval over seeds where there are two or
     more."""
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
 
     by_method: dict[str, list[list[dict[str, float]]]] = {}
     keys: dict[str, str] = {}
@@ -743,10 +737,7 @@ def _bars(axis: Any, rows: pl.DataFrame, keys: Sequence[str], metric: str) -> No
 def diagnostic_panels(rows: pl.DataFrame, out: Path, vehicles: int = 60) -> list[Path]:
     """The paper's CMCM and RGSE analysis figures (complex scenario by default), each bar
     with its 95 % interval."""
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     paths = []
     data = rows.filter((pl.col("map") == "town03") & (pl.col("vehicles") == vehicles))
@@ -767,10 +758,7 @@ def diagnostic_panels(rows: pl.DataFrame, out: Path, vehicles: int = 60) -> list
 def comparison_figure(rows: pl.DataFrame, out: Path) -> Path | None:
     """Success rate, return and off-road rate of every method on each map at the densest
     traffic measured, with 95 % intervals over training seeds and episodes."""
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     if rows.is_empty():
         return None

@@ -34,6 +34,9 @@ from typing import Any
 
 from didrive.algorithms.config import flatten
 
+# Lazy (docs/notes/architecture-imports.md): mlflow (+2.4 s) and provenance (+0.4 s: data.manifest
+# and what it loads), which loading a sweep or building the CLI's parser load this module without.
+
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
 DEFAULT_EXPERIMENT = "didrive"
 PARAM_VALUE_LIMIT = 6000

@@ -23,7 +23,10 @@ from __future__ import annotations
 import os
 import sys
 from collections.abc import Mapping, Sequence
+from importlib import resources
 from pathlib import Path
+
+from didrive.platform.cli import main as didrive_main
 
 CLUSTER_COMMANDS = ("collect", "evaluate", "pipeline", "sweep", "rerun", "train")
 """Subcommands that take --address and --out (the ones that run Ray jobs; `train` only with
@@ -38,8 +41,6 @@ def _has_option(args: Sequence[str], option: str) -> bool:
 
 def _packaged_sweep(name: str) -> str | None:
     """The installed copy of sweeps/<name>.yaml, if the package ships one."""
-    from importlib import resources
-
     candidate = resources.files("didrive.sweeps") / Path(name).name
     return str(candidate) if candidate.is_file() else None
 
@@ -66,8 +67,6 @@ def cluster_argv(argv: Sequence[str], environ: Mapping[str, str] | None = None) 
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from didrive.platform.cli import main as didrive_main
-
     args = cluster_argv(sys.argv[1:] if argv is None else argv)
     print("didrive " + " ".join(args), flush=True)
     return didrive_main(args)

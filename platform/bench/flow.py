@@ -16,6 +16,7 @@ import numpy as np
 from highway_env.road.road import Road, RoadNetwork
 
 from didrive.platform.world import maps
+from didrive.platform.world.fast_road import FastRoad, FastRoadNetwork
 from didrive.platform.world.traffic import populate_traffic, start_slots
 
 
@@ -93,8 +94,6 @@ def run_flow_bench(maps_: list[str], vehicles: list[int], steps: int, seed: int,
     """Every (map, count) measured; {"lines": one per run, "runs": their FlowStats}."""
     classes: dict[str, Any] = {}
     if fast:
-        from didrive.platform.world.fast_road import FastRoad, FastRoadNetwork
-
         classes = {"road_cls": FastRoad, "network_cls": FastRoadNetwork}
     runs = [measure_flow(m, count, steps, seed, **classes) for m in maps_ for count in vehicles]
     lines = [f"{r.map} {r.vehicles} vehicles, {r.steps} steps: mean speed {r.mean_speed:.2f} m/s, "

@@ -24,9 +24,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import ray
+
 from didrive.data.layout import OBS_DIM
 from didrive.data.loader import load_dataset
 from didrive.platform.allocator import keep_freed_memory
+from didrive.platform.bench.collect import run_collect_bench
 from didrive.platform.figures import (
     COLLECT_KEY,
     COLLECT_PAIR_KEY,
@@ -41,8 +44,10 @@ from didrive.platform.plan import (
     train_efficiency,
 )
 from didrive.platform.provenance import machine
+from didrive.platform.raycluster import init_ray
 
-# Lazy (docs/notes/architecture-imports.md): torch and ray, per measured cell.
+# Lazy (docs/notes/architecture-imports.md): torch (bench.train, bench.eval, algorithms.*, +1.4 s)
+# for the training and evaluation cells only; ray is loaded already (through plan).
 
 TRAIN_KEY = re.compile(r"train/(?P<algo>[a-z_0-9]+)(?:/(?P<stage>[a-z0-9]+))?/b(?P<batch>\d+)/"
                        r"(?P<precision>float32|bfloat16)/(?P<mode>eager|compiled)"
@@ -295,8 +300,6 @@ def measure_evaluation(keys: Sequence[str], max_steps: int, log: Callable[[str],
 def measure_collection(max_steps: int, log: Callable[[str], None],
                        failures: Failures) -> dict[str, Throughput]:
     """`bench collect`: 12 episodes at 40 vehicles, 6 per shard, once."""
-    from didrive.platform.bench.collect import run_collect_bench
-
     try:
         report = run_collect_bench(episodes=12, max_steps=max_steps, densities=(40,),
                                    shard_episodes=6, repeats=1)
@@ -341,10 +344,6 @@ def run_throughput_bench(plans: Sequence[Plan], command: str, data: Path | None 
     acting = [k for k in keys if k.startswith("evaluate/")]
     collecting = any(key in COLLECT_KEYS for key in keys)
     if acting or collecting:
-        import ray
-
-        from didrive.platform.raycluster import init_ray
-
         # one local Ray of 2 CPUs for every 1- and 2-worker measurement, its workers started
         # as the pipeline's are (raycluster.WORKER_ENV)
         started_ray = init_ray(None, 2)

@@ -35,6 +35,7 @@ from typing import Any
 
 import ray
 from ray.exceptions import GetTimeoutError
+from tqdm.auto import tqdm
 
 from didrive.data.errors import DatasetError, ShardChecksumError
 from didrive.data.manifest import (
@@ -335,8 +336,6 @@ class _Progress:
 
     def __post_init__(self) -> None:
         if self.enabled:
-            from tqdm.auto import tqdm
-
             self.bar = tqdm(total=self.total, initial=self.initial_episodes, unit="ep")
 
     def update(self, in_flight: dict[int, tuple[int, int]]) -> None:

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import ray
 
 from didrive.data.layout import OBS_DIM
 from didrive.data.manifest import (
@@ -278,9 +279,7 @@ class ShardCollector:
         if self._board_name is None:
             return
         if self._board is None:
-            try:
-                import ray  # only when a progress board was named, i.e. inside a Ray actor
-
+            try:  # a progress board is named only inside a Ray actor
                 self._board = ray.get_actor(self._board_name)
             except ValueError:
                 self._board_name = None

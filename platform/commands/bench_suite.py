@@ -7,6 +7,8 @@ from typing import Any
 
 from didrive.platform.commands import emit_report
 
+# Lazy for `didrive --help` (docs/notes/architecture-imports.md): bench.suite.
+
 
 def cmd_bench_suite(args: argparse.Namespace) -> int:
     from didrive.platform.bench.suite import run_suite_bench

@@ -11,9 +11,10 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
+from PIL import Image, ImageDraw
 
 from didrive.platform.world.config import WorldConfig
+from didrive.platform.world.env import DrivingEnv
 from didrive.platform.world.policies import DrivingPolicy
 from didrive.platform.world.rollout import EpisodeSummary, run_episode
 
@@ -26,8 +27,6 @@ def episode_frames(
     frame_every: int = 2,
 ) -> tuple[list[Image.Image], EpisodeSummary]:
     """Drive one episode (at most `max_steps`), keeping every `frame_every`-th rendered frame."""
-    from didrive.platform.world.env import DrivingEnv
-
     os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
     # SDL complains on stderr when there is no runtime dir (headless machines, CI).
     os.environ.setdefault("XDG_RUNTIME_DIR", tempfile.gettempdir())
@@ -79,8 +78,6 @@ def record_side_by_side(
 
     A policy whose episode ends early keeps showing its last frame (the crash stays visible).
     """
-    from PIL import ImageDraw
-
     runs = [episode_frames(world, policy, seed, max_steps, frame_every) for _, policy in policies]
     length = max(len(frames) for frames, _ in runs)
     width, height = runs[0][0][0].size
