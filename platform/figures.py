@@ -26,7 +26,7 @@ from didrive.platform.provenance import cpu_model
 
 FIGURES_FORMAT = "didrive-throughput/1"
 """The `format` of a figures file (`didrive bench throughput --out` writes it)."""
-UNITS = ("env steps", "updates", "decisions")
+UNITS = ("env steps", "updates", "decisions", "bytes")
 BUILT_IN = "intel-xeon.json"
 """The built-in table in `didrive.sweeps/figures`: the figures of docs/notes (training and
 evaluation on a 2-core Intel Xeon with AMX, 2026-12-16; collection on a 2-core host of
@@ -39,8 +39,8 @@ class Throughput:
 
     per_second: float
     unit: str
-    """"env steps", "updates" or "decisions" (one decision: one policy + env step of one
-    episode)."""
+    """"env steps", "updates", "decisions" (one decision: one policy + env step of one
+    episode) or "bytes" (a collective's bus bytes, `ALLREDUCE_KEY`)."""
     source: str
     """The docs/notes file and section (or the bench that wrote the file)."""
     command: str
@@ -55,6 +55,10 @@ Figures = Mapping[str, Throughput]
 COLLECT_KEY = "collect/1-worker"
 COLLECT_PAIR_KEY = "collect/2-workers"
 SIMULATOR_KEY = "simulator/40"
+ALLREDUCE_KEY = "allreduce/gloo/2-workers"
+"""A gradient all-reduce on loopback between 2 gloo processes (`bench/allreduce.py`): unit
+"bytes", the bus bytes per second, which a data-parallel plan states beside the cluster network
+it assumes."""
 
 
 def per_worker_efficiency(figures: Figures, one: str, two: str) -> float:

@@ -53,6 +53,7 @@ from didrive.platform.collect.plan import (
     format_seconds,
 )
 from didrive.platform.figures import (
+    ALLREDUCE_KEY,
     COLLECT_KEY,
     SIMULATOR_KEY,
     Figures,
@@ -238,6 +239,16 @@ class DataParallel:
         """Updates/s on N workers over `per_second` on one."""
         one = 1.0 / per_second
         return one / (one / self.workers + self.allreduce_seconds())
+
+
+def loopback_line(figures: Figures) -> str:
+    """The measured loopback all-reduce (`ALLREDUCE_KEY`) as a clause beside the assumed
+    network: what one host's processes reached, not a cluster's link."""
+    measured = figures.get(ALLREDUCE_KEY)
+    if measured is None:
+        return ""
+    return (f"; measured on loopback: {measured.per_second * 8 / 1e9:.1f} Gbit/s between 2 "
+            f"gloo processes of one host [{ALLREDUCE_KEY}]")
 
 
 def stage_gradient_bytes(algo: str, config: Any, stage: str) -> int:
@@ -450,8 +461,8 @@ def update_work(figures: Figures, algo: str, config: Any, steps: int, precision:
                          f" {data_parallel} workers, the update split "
                          f"{data_parallel} ways plus a ring all-reduce of "
                          f"{model.gradient_bytes / 1e6:.1f} MB "
-                         f"({model.allreduce_seconds() * 1e3:.1f} ms at {model.gbit:g} Gbit/s): "
-                         f"{gain:.2f} x")
+                         f"({model.allreduce_seconds() * 1e3:.1f} ms at {model.gbit:g} Gbit/s, "
+                         f"the cluster network assumed{loopback_line(figures)}): {gain:.2f} x")
         return work(figures, label, amount, "updates", figure.key,
                     wants=train_key(algo, stage, batch, precision, compiled and not eager,
                                     threads),

@@ -628,6 +628,19 @@ def test_the_data_parallel_model_by_hand() -> None:
     assert td3_bc % plan.GRADIENT_BYTES == 0
 
 
+def test_the_measured_loopback_all_reduce_is_stated_beside_the_assumed_network() -> None:
+    """A table with the loopback figure (bench throughput's `allreduce/gloo/2-workers`, bus
+    bytes/s) states it in Gbit/s beside the assumed cluster network; without it, nothing."""
+    from didrive.platform.figures import ALLREDUCE_KEY, Throughput, built_in_figures
+
+    assert plan.loopback_line(built_in_figures()) == ""
+    measured = {**built_in_figures(),
+                ALLREDUCE_KEY: Throughput(2.5e9, "bytes", "bench", "", "", "")}
+    assert plan.loopback_line(measured) == (
+        f"; measured on loopback: 20.0 Gbit/s between 2 gloo processes of one host "
+        f"[{ALLREDUCE_KEY}]")
+
+
 def test_a_data_parallel_plan_prices_each_eligible_run_and_a_run_checks_its_batch(
         capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
         tmp_path: Path) -> None:
@@ -646,6 +659,7 @@ def test_a_data_parallel_plan_prices_each_eligible_run_and_a_run_checks_its_batc
     alone = {job.label: job for job in plan.pipeline_plan(preset("paper")).train.jobs}
     assert jobs["didrive"].threads == 4 and stage2.kind == "extrapolated"
     assert "data-parallel model: 4 workers" in stage2.note
+    assert "Gbit/s, the cluster network assumed" in stage2.note
     didrive = next(m for m in paper.methods if m.label == "didrive")
     assert not method_train_config(didrive, "d", "o", paper).compile  # trained eager, so priced
     assert stage2.seconds < alone["didrive"].work[1].seconds / 2

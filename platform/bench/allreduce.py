@@ -25,8 +25,6 @@ from typing import Any
 import torch
 import torch.distributed as dist
 
-ALLREDUCE_KEY = "allreduce/gloo/{workers}-workers"
-"""The figures key of a loopback all-reduce on `workers` processes (unit "bytes": bus bytes/s)."""
 START_TIMEOUT_S = 120.0
 """Seconds the processes have to join the group and report (a wedged child is killed)."""
 

@@ -31,6 +31,7 @@ from didrive.data.loader import load_dataset
 from didrive.platform.allocator import keep_freed_memory
 from didrive.platform.bench.collect import run_collect_bench
 from didrive.platform.figures import (
+    ALLREDUCE_KEY,
     COLLECT_KEY,
     COLLECT_PAIR_KEY,
     SIMULATOR_KEY,
@@ -41,13 +42,15 @@ from didrive.platform.plan import (
     TRAIN_PAIR_KEYS,
     Plan,
     evaluate_key,
+    stage_gradient_bytes,
     train_efficiency,
 )
 from didrive.platform.provenance import machine
 from didrive.platform.raycluster import init_ray
 
-# Lazy (docs/notes/architecture-imports.md): torch (bench.train, bench.eval, algorithms.*, +1.4 s)
-# for the training and evaluation cells only; ray is loaded already (through plan).
+# Lazy (docs/notes/architecture-imports.md): torch (bench.train, bench.eval, bench.allreduce,
+# algorithms.*, +1.4 s) for the training, all-reduce and evaluation cells only; ray is loaded
+# already (through plan).
 
 TRAIN_KEY = re.compile(r"train/(?P<algo>[a-z_0-9]+)(?:/(?P<stage>[a-z0-9]+))?/b(?P<batch>\d+)/"
                        r"(?P<precision>float32|bfloat16)/(?P<mode>eager|compiled)"
@@ -147,6 +150,8 @@ def wanted_keys(plans: Sequence[Plan], threads: Sequence[int] = (1, 2)) -> list[
         wanted |= set(COLLECT_KEYS)
     if any(plan.train.runs > 1 for plan in plans):
         wanted |= set(TRAIN_PAIR_KEYS)
+    if any(TRAIN_KEY.fullmatch(key) for key in wanted):  # what a data-parallel plan states
+        wanted.add(ALLREDUCE_KEY)
     order = {"train": 0, "evaluate": 1}
     return sorted(wanted, key=lambda key: (order.get(key.split("/")[0], 2), key))
 
@@ -320,6 +325,30 @@ def measure_collection(max_steps: int, log: Callable[[str], None],
     return figures
 
 
+def measure_allreduce_figure(log: Callable[[str], None],
+                             failures: Failures) -> dict[str, Throughput]:
+    """The loopback all-reduce (`bench/allreduce.py`) of DiDrive's stage-2 gradients at its
+    default (paper) size, the largest a plan all-reduces: 2 gloo processes, 20 timed."""
+    from didrive.algorithms.registry import make_config
+    from didrive.platform.bench.allreduce import measure_allreduce
+
+    tensor_bytes = stage_gradient_bytes("didrive", make_config("didrive", {}), "stage2")
+    try:
+        figure = measure_allreduce(tensor_bytes, workers=2, repeats=20)
+    except Exception as error:
+        failures.record((ALLREDUCE_KEY,), error, log)
+        return {}
+    if not figure.checked:
+        failures.record((ALLREDUCE_KEY,), RuntimeError("the all-reduce's sum was wrong"), log)
+        return {}
+    log(f"all-reduce: {figure.tensor_bytes / 1e6:.1f} MB in {figure.seconds * 1e3:.1f} ms on "
+        f"2 gloo processes, {figure.bus_gbit:.2f} Gbit/s bus bandwidth on loopback")
+    note = (f"median of 20 all-reduces of {figure.tensor_bytes / 1e6:.1f} MB (DiDrive's "
+            f"stage-2 gradients, float32) between 2 gloo processes on loopback, one thread each: "
+            f"{figure.seconds * 1e3:.1f} ms, {figure.bus_gbit:.2f} Gbit/s")
+    return {ALLREDUCE_KEY: Throughput(figure.bus_bytes_per_second, "bytes", SOURCE, "", "", note)}
+
+
 def run_throughput_bench(plans: Sequence[Plan], command: str, data: Path | None = None,
                          steps: int = 10, eval_steps: int = 200,
                          collect_steps: int = 200,
@@ -341,6 +370,8 @@ def run_throughput_bench(plans: Sequence[Plan], command: str, data: Path | None 
     failures = Failures()
     figures = measure_training([k for k in keys if k.startswith("train/")], data, steps, log,
                                failures, plans)
+    if ALLREDUCE_KEY in keys:
+        figures |= measure_allreduce_figure(log, failures)
     acting = [k for k in keys if k.startswith("evaluate/")]
     collecting = any(key in COLLECT_KEYS for key in keys)
     if acting or collecting:
