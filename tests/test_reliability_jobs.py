@@ -30,6 +30,10 @@ def local_ray() -> Iterator[None]:
     ray.shutdown()
 
 
+HANG_S = 600.0
+"""How long the injected hang lasts: the run must end well before it."""
+
+
 def train_hanging_once(config: Any, dataset: Path, tmp_path: Path, at_step: int
                        ) -> tuple[dict[str, Path], list[Any]]:
     """`_train_all(config)` with its td3_bc job hung once at its metrics line of `at_step`,
@@ -38,8 +42,9 @@ def train_hanging_once(config: Any, dataset: Path, tmp_path: Path, at_step: int
     oldest first, once it was seen to be cancelled and rerun."""
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     marker = tmp_path / "hung"
-    # a watch that missed the hang would wait the 150 s out: the timing below then fails
-    fault = TrainFault("td3_bc", at_step=at_step, marker=str(marker), hang_seconds=150.0)
+    # a watch that missed the hang would wait the 600 s out: the timing below then fails (a
+    # caught hang ends in 60-170 s, the longest on a 2-core host under load ~8)
+    fault = TrainFault("td3_bc", at_step=at_step, marker=str(marker), hang_seconds=HANG_S)
     said: list[str] = []
     with tracked_run(TrackingConfig(uri, "jobs"), "pipeline", "parent") as parent:
         tracking = TrackingConfig(uri, "jobs", parent_run_id=parent.run_id)
@@ -49,7 +54,7 @@ def train_hanging_once(config: Any, dataset: Path, tmp_path: Path, at_step: int
                               stall_seconds=20.0)
         elapsed = time.monotonic() - started
     assert marker.read_text().split() == [str(at_step)]  # it hung once
-    assert elapsed < 150, "the hung attempt was waited out"
+    assert elapsed < HANG_S, "the hung attempt was waited out"
     assert any("no progress for" in line and "cancelled attempt 1" in line for line in said)
     runs = MlflowClient(tracking_uri=uri).search_runs(
         [parent.experiment_id], f"tags.mlflow.parentRunId = '{parent.run_id}'",
