@@ -144,11 +144,15 @@ def cell_title(keys: tuple[str, str], values: Sequence[Any]) -> str:
 
 
 def display_name(key: str) -> str:
-    """A table key as a row name: the method's, or 'DiDrive row X' for an ablation row."""
+    """A table key as a row name: the method's, 'DiDrive row X' for an ablation row, or
+    'Diffusion-QL (cpu)' for a method's other evaluation (label `diffusion_ql-cpu`)."""
     if key in METHODS:
         return METHODS[key]
     if key.startswith("didrive[") and key.endswith("]"):
         return f"DiDrive row {key[8:-1]}"
+    algorithm, _, variant = key.partition("-")
+    if variant and algorithm in METHODS:  # another evaluation of the method: its label's tail
+        return f"{METHODS[algorithm]} ({variant})"
     return key
 
 
@@ -189,11 +193,16 @@ def ordered_keys(rows: pl.DataFrame) -> list[str]:
     """The table keys present: the paper's method order, then ablation rows, then others."""
     present = set(rows["table_key"].unique().to_list())
     order = [*METHODS, *(f"didrive[{row}]" for row in ROWS if row != FULL_MODEL)]
+    variants = sorted(k for k in present - set(order) if k.partition("-")[0] in METHODS)
+    order += variants  # a method's other evaluations after the paper's rows
     return [k for k in order if k in present] + sorted(present - set(order))
 
 
 def load_results(paths: Sequence[Path]) -> pl.DataFrame:
-    """All episode rows of the given evaluation directories, with a `table_key` column."""
+    """All episode rows of the given evaluation directories, with a `table_key` column: the
+    evaluation's label (`method`), so that two evaluations of one algorithm are two rows (study
+    v2's Diffusion-QL at 24,000 updates and `diffusion_ql-cpu` at 6,500), except for DiDrive,
+    whose key is its ablation row's (`didrive`, `didrive[A]`, …) whatever the label."""
     frames = []
     for path in paths:
         path = Path(path)
@@ -211,9 +220,11 @@ def load_results(paths: Sequence[Path]) -> pl.DataFrame:
         raise ValueError("report: some results are a scenario suite's (evaluate --suite), some "
                          "random episodes; report them separately")
     rows = pl.concat(frames, how="diagonal_relaxed")
+    label = (pl.coalesce(pl.col("method"), pl.col("algorithm")) if "method" in rows.columns
+             else pl.col("algorithm"))
     key = (
         pl.when(pl.col("algorithm") != "didrive")
-        .then(pl.col("algorithm"))
+        .then(label)
         .when(pl.col("ablation_row") == FULL_MODEL)
         .then(pl.lit("didrive"))
         .otherwise(pl.concat_str(pl.lit("didrive["), pl.col("ablation_row").fill_null("?"),

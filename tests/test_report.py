@@ -125,6 +125,33 @@ def test_seeds_evaluated_apart_merge_into_one_set_of_tables(results: dict[str, P
     assert (tmp_path / "r" / "comparison.png").stat().st_size > 1000
 
 
+def test_two_evaluations_of_one_algorithm_are_two_rows(results: dict[str, Path],
+                                                      tmp_path: Path) -> None:
+    """Study v2 evaluates Diffusion-QL at 24,000 updates (label `diffusion_ql`) and at 6,500
+    (`diffusion_ql-cpu`): two rows, never one pooled over both checkpoints."""
+    from didrive.platform.evaluate.driver import EPISODES_NAME, SUMMARY_NAME
+    from didrive.platform.report import display_name, load_results, ordered_keys
+
+    early = tmp_path / "td3_bc-early"
+    early.mkdir()
+    rows = pl.read_parquet(results["td3_bc"] / EPISODES_NAME)
+    rows.with_columns(pl.lit("td3_bc-early").alias("method")).write_parquet(early / EPISODES_NAME)
+    (early / SUMMARY_NAME).write_text((results["td3_bc"] / SUMMARY_NAME).read_text())
+    loaded = load_results([results["td3_bc"], early, results["iql"]])
+    assert ordered_keys(loaded) == ["iql", "td3_bc", "td3_bc-early"]
+    assert loaded.filter(pl.col("table_key") == "td3_bc").height == rows.height
+    assert display_name("td3_bc-early") == "TD3-BC (early)"
+    assert display_name("diffusion_ql-cpu") == "Diffusion-QL (cpu)"
+    assert main(["report", str(results["td3_bc"]), str(early), "--out", str(tmp_path / "r"),
+                 "--panel-vehicles", "20"]) == 0
+    intervals = (tmp_path / "r" / "tables.md").read_text().split(
+        "## Intervals and paired differences")[1]
+    lines = [line for line in intervals.splitlines()
+             if line.startswith("| TD3-BC") and " × " in line]  # the interval rows
+    assert [line.split(" |")[0] for line in lines] == ["| TD3-BC", "| TD3-BC (early)"]
+    assert all("| 2 × 1 |" in line for line in lines)
+
+
 def test_side_by_side_video_of_two_checkpoints(results: dict[str, Path], tmp_path: Path) -> None:
     code = main(["report", str(results["td3_bc"]), "--out", str(tmp_path / "r"), "--video",
                  str(results["ckpt_td3_bc"]), str(results["ckpt_iql"]), "--video-steps", "6",
