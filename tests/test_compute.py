@@ -173,8 +173,9 @@ def test_the_report_has_the_compute_table_with_each_methods_updates(
     section = (tmp_path / "r" / "tables.md").read_text().split("## Compute")[1]
     lines = {line.split(" | ")[0]: line.split(" | ") for line in section.splitlines()
              if line.startswith("| ") and not line.startswith("| Method")}
-    assert set(lines) == {"| TD3-BC", "| td3_bc-early", "| DiDrive"}
-    assert [lines[k][2] for k in ("| TD3-BC", "| td3_bc-early", "| DiDrive")] == ["20", "10", "20"]
+    assert set(lines) == {"| TD3-BC", "| TD3-BC (early)", "| DiDrive"}
+    assert [lines[k][2] for k in ("| TD3-BC", "| TD3-BC (early)", "| DiDrive")] == [
+        "20", "10", "20"]
     assert not any("—" in " | ".join(cells) for cells in lines.values())
     compute = {e["label"]: e for e in
                json.loads((tmp_path / "r" / "aggregates.json").read_text())["compute"]}
