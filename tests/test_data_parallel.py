@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,9 @@ from didrive.algorithms.registry import make_config
 from didrive.platform.cli import main
 from didrive.platform.distributed import train_data_parallel
 from didrive.platform.train import TrainConfig, train
+
+RAY_WORKER_LOG = re.compile(r"^(\x1b\[[0-9;]*m)?\(\w+ pid=\d+")
+"""A worker's log line that Ray forwards to the driver's stderr (colour code, then its name)."""
 
 STEPS, LOG_EVERY, CHECKPOINT_EVERY, KILL_AT, BATCH = 20, 5, 10, 15, 16
 OVERRIDES: dict[str, dict[str, Any]] = {
@@ -181,5 +185,8 @@ def test_bad_settings_are_one_line_before_any_work(
                  "--steps", "4", "--no-progress", *extra, "batch_size=16"])
     error = capsys.readouterr().err.strip()
     assert code != 0
-    assert message in error and len(error.splitlines()) == 1, error
+    # the command's own lines: the module's local Ray forwards worker logs of earlier tests'
+    # runs to this stderr now and then (`(PlacementGroupCleaner pid=…) …`), which are not ours
+    ours = [line for line in error.splitlines() if not RAY_WORKER_LOG.match(line)]
+    assert len(ours) == 1 and message in ours[0], error
     assert not out.exists()

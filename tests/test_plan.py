@@ -267,10 +267,11 @@ def test_json_without_plan_is_refused_in_one_line(capsys: pytest.CaptureFixture[
 
 def hand_figures(keys: list[str]) -> dict[str, Throughput]:
     """Round rates by kind of work: 100 updates/s, 50 decisions/s with 1 evaluator (80 with
-    2), 400 env steps/s collected with 1 worker (600 with 2), 500 in the bare simulator."""
-    rates = {"train": 100.0, "simulator": 500.0}
+    2), 400 env steps/s collected with 1 worker (600 with 2), 500 in the bare simulator, a
+    loopback all-reduce of 1.25 GB/s (10 Gbit/s)."""
+    rates = {"train": 100.0, "simulator": 500.0, "allreduce": 1.25e9}
     units = {"train": "updates", "evaluate": "decisions", "collect": "env steps",
-             "simulator": "env steps"}
+             "simulator": "env steps", "allreduce": "bytes"}
     table = {}
     for key in keys:
         kind = key.split("/")[0]
