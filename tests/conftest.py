@@ -6,6 +6,8 @@ SDL_VIDEODRIVER=dummy, so nothing here forces a video driver.
 """
 
 import os
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
@@ -62,8 +64,60 @@ cores). Under `scripts/test -n 2 --dist loadfile --no-loadscope-reorder` xdist h
 to its processes in collection order: the longest first, so that they end together."""
 
 
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+TESTS = Path(__file__).parent
+PLAIN_FILES = frozenset({
+    "test_ablation.py", "test_algorithm_contract.py", "test_algorithms_core.py",
+    "test_allreduce_bench.py", "test_branching.py", "test_checkpoint.py", "test_collisions.py",
+    "test_compute.py", "test_conflict_ttc.py", "test_cross_check.py", "test_data_export.py",
+    "test_data_format.py", "test_data_parallel_algorithms.py", "test_data_stats_cli.py",
+    "test_devices.py", "test_diagnostics.py", "test_didrive.py", "test_didrive_known_answer.py",
+    "test_diffusion_ql.py", "test_expert.py", "test_fast_identity.py", "test_faults.py",
+    "test_heavy_tail.py", "test_heldout.py", "test_hypotheses.py", "test_json_output.py",
+    "test_layering.py", "test_maps.py", "test_optidice.py", "test_packaging.py",
+    "test_plan_power.py", "test_q_baselines.py", "test_qgpo.py", "test_report.py",
+    "test_resume.py", "test_runfolder.py", "test_suite.py", "test_train.py", "test_types.py",
+    "test_world_env.py",
+})
+"""Test files that never start Ray (in-process work: algorithms, the world, the format, the
+planner's arithmetic, mypy, `didrive train` in subprocesses). `scripts/test` runs them as the
+plain lane beside the Ray lane (every other file); a file not named here is in the Ray lane,
+which is always safe. The plain lane fails any test after which Ray is running in its process
+(`_plain_lane_starts_no_ray`)."""
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption(
+        "--lane", choices=("ray", "plain"), default=None,
+        help="only the tests that may start Ray (ray) or those that never do (plain, "
+             "PLAIN_FILES in tests/conftest.py); scripts/test runs the two side by side")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    lane = config.getoption("--lane")
+    if lane is not None:
+        missing = sorted(name for name in PLAIN_FILES if not (TESTS / name).is_file())
+        if missing:
+            raise pytest.UsageError(f"PLAIN_FILES names no test file: {', '.join(missing)}")
+        plain = lane == "plain"
+        deselected = [item for item in items if (item.path.name in PLAIN_FILES) != plain]
+        if deselected:
+            config.hook.pytest_deselected(items=deselected)
+            items[:] = [item for item in items if (item.path.name in PLAIN_FILES) == plain]
     if "PYTEST_XDIST_WORKER" not in os.environ:  # one process: the files in their own order
         return
     rank = {name: i for i, name in enumerate(SLOWEST_FILES)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: files keep order
+
+
+@pytest.fixture(autouse=True)
+def _plain_lane_starts_no_ray(request: pytest.FixtureRequest) -> Iterator[None]:
+    """In the plain lane, a test after which Ray runs in this process is an error: its file
+    belongs in the Ray lane (out of PLAIN_FILES), where Ray tests run one at a time."""
+    yield
+    if request.config.getoption("--lane") != "plain":
+        return
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        ray.shutdown()
+        pytest.fail(f"{request.node.path.name} started Ray: take it out of PLAIN_FILES "
+                    "(tests/conftest.py)")
