@@ -293,8 +293,9 @@ STUDY_V2_FIRST_INSTANCE = 1_000
 1) and the evidence run (which measured the SDs and named H2's comparator) used 0-99."""
 STUDY_V2_EQUAL_CPU_STEP = 6_500
 """Diffusion-QL's update at which its training CPU seconds equal DiDrive's 24,000 updates, from
-the planner's figures (sweeps/figures/amd-epyc.json: 16,000 / 20.8 + 8,000 / 9.05 = 1,653 s
-of DiDrive; × 4.04 Diffusion-QL updates/s ≈ 6,680, rounded down to 500)."""
+the planner's figures as registered (sweeps/figures/amd-epyc.json of 2026-12-22, kept as
+docs/results/study-v2/figures-2026-12-22.json: 16,000 / 20.8 + 8,000 / 9.05 = 1,653 s of
+DiDrive; × 4.04 Diffusion-QL updates/s ≈ 6,680, rounded down to 500)."""
 
 
 def _study_v2() -> PipelinePreset:

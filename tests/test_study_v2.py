@@ -33,7 +33,9 @@ from didrive.platform.tracking import TrackingConfig
 from didrive.platform.train import TrainConfig, train
 from didrive.platform.world.scenarios import suite_specs
 
-FIGURES = Path(__file__).resolve().parents[1] / "sweeps" / "figures" / "amd-epyc.json"
+# the AMD figures the plan was registered with (sweeps/figures/amd-epyc.json of 2026-12-22)
+FIGURES = (Path(__file__).resolve().parents[1] / "docs" / "results" / "study-v2"
+           / "figures-2026-12-22.json")
 
 
 @pytest.fixture(scope="module")
