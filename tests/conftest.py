@@ -99,10 +99,12 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         if missing:
             raise pytest.UsageError(f"PLAIN_FILES names no test file: {', '.join(missing)}")
         plain = lane == "plain"
-        deselected = [item for item in items if (item.path.name in PLAIN_FILES) != plain]
+        kept, deselected = [], []
+        for item in items:
+            (kept if (item.path.name in PLAIN_FILES) == plain else deselected).append(item)
         if deselected:
             config.hook.pytest_deselected(items=deselected)
-            items[:] = [item for item in items if (item.path.name in PLAIN_FILES) == plain]
+            items[:] = kept
     if "PYTEST_XDIST_WORKER" not in os.environ:  # one process: the files in their own order
         return
     rank = {name: i for i, name in enumerate(SLOWEST_FILES)}

@@ -16,6 +16,7 @@ compute; so the figure is the ceiling a single host offers a data-parallel run, 
 from __future__ import annotations
 
 import multiprocessing
+import queue
 import socket
 import statistics
 import time
@@ -106,7 +107,7 @@ def measure_allreduce(tensor_bytes: int, workers: int = 2, repeats: int = 20,
         member.start()
     try:
         times, checked = results.get(timeout=START_TIMEOUT_S)
-    except Exception:  # queue.Empty: a member died or hung
+    except queue.Empty:  # a member died or hung
         codes = [member.exitcode for member in members]
         raise RuntimeError(f"the {workers} gloo processes did not report within "
                            f"{START_TIMEOUT_S:g} s (exit codes {codes})") from None
