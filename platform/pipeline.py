@@ -402,18 +402,27 @@ class Progress:
     last: tuple[float, int] | None = None
 
     def observe(self, done: int, now: float) -> None:
+        """`done` as seen at `now`. A poll that sees no new work leaves `last` where it was:
+        work is logged in steps (a metrics line every `log_every` updates), so the time a
+        count was first seen is the one to rate it by; a later poll's time would shrink the
+        rate until the next line, so the ETA grew between lines."""
         if self.first is None:
             self.first = (now, done)
-        self.last = (now, done)
+        if self.last is None or done != self.last[1]:
+            self.last = (now, done)
 
-    def eta(self, fallback_rate: float = math.nan) -> float:
-        """Seconds left: the rate between the first and the last observation, else
-        `fallback_rate` (per second)."""
+    def eta(self, fallback_rate: float = math.nan, now: float | None = None) -> float:
+        """Seconds left: the rate between the first observation and the last one that saw new
+        work, else `fallback_rate` (per second); less the time since that last one where `now`
+        is given (at least 0)."""
         if self.last is None:
             return math.nan
         (t0, d0), (t1, d1) = self.first or self.last, self.last
         rate = (d1 - d0) / (t1 - t0) if t1 > t0 and d1 > d0 else fallback_rate
-        return (self.total - d1) / rate if rate > 0 else math.nan
+        if not rate > 0:
+            return math.nan
+        left = (self.total - d1) / rate
+        return left if now is None else max(0.0, left - (now - t1))
 
 
 def last_metrics(run_dir: Path) -> dict[str, Any] | None:
@@ -821,7 +830,7 @@ def training_progress(out: Path, running: list[str], progress: dict[str, Progres
             continue
         job = progress[label]
         job.observe(int(line["step"]), now)
-        eta = job.eta(float(line.get("updates_per_s", math.nan)))
+        eta = job.eta(float(line.get("updates_per_s", math.nan)), now)
         parts.append(f"{label} {line['step']}/{job.total} ETA {format_eta(eta)}")
     return "training: " + ", ".join(parts)
 

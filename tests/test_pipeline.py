@@ -195,3 +195,7 @@ def test_training_progress_names_each_job_and_its_eta(tmp_path: Path) -> None:
     progress.observe(10, now=0.0)
     progress.observe(30, now=10.0)
     assert progress.eta() == 35.0  # 70 left at the observed 2 per second
+    # a later poll that sees no new line keeps the rate; the ETA counts down from it
+    progress.observe(30, now=40.0)
+    assert progress.eta() == 35.0 and progress.eta(now=40.0) == 5.0
+    assert progress.eta(now=100.0) == 0.0
