@@ -137,12 +137,7 @@ def test_bottom_layer_imports_without_ray_or_mlflow() -> None:
 # -- the import graph between the project's modules ----------------------------------------------
 
 
-KNOWN_CYCLES: dict[frozenset[str], str] = {
-    frozenset({"didrive.algorithms.didrive", "didrive.algorithms.fast",
-               "didrive.algorithms.fast.policy"}):
-        "type-only: fast/policy.py imports didrive.Config under TYPE_CHECKING for its annotations; "
-        "algorithms/ is another change's to break (the sampler's settings as their own config)",
-}
+KNOWN_CYCLES: dict[frozenset[str], str] = {}
 """Import circles that stay for now, each with why; nothing else is exempt."""
 
 UNRESOLVED_LOADS: dict[tuple[str, str], str] = {

@@ -5,22 +5,35 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Callable, Mapping
-from typing import TYPE_CHECKING, cast
+from typing import Protocol, cast
 
 import torch
 from torch import nn
 
 from didrive.algorithms.base import Spec
 from didrive.algorithms.compiling import compile_graph
-from didrive.algorithms.diffusion import Diffusion, GuidanceNet
+from didrive.algorithms.diffusion import Diffusion, GuidanceNet, GuidanceNetConfig
+from didrive.algorithms.fast.acting import ActingConfig
 from didrive.algorithms.fast.critics import Score, critic_action_weight, select_candidates
 from didrive.algorithms.fast.denoiser import FastDenoiser
 from didrive.algorithms.fast.guidance import guidance_gradient
 from didrive.algorithms.nets import CriticEnsemble
 from didrive.algorithms.rhdif import RHDif
 
-if TYPE_CHECKING:
-    from didrive.algorithms.didrive import Config
+
+class PolicySettings(Protocol):
+    """What the fused sampler reads of DiDrive's `Config` (which satisfies it): declared here
+    so that this package does not import the method it speeds up."""
+
+    @property
+    def guidance(self) -> GuidanceNetConfig: ...
+    @property
+    def dice_enabled(self) -> bool: ...
+    @property
+    def guidance_scale(self) -> float: ...
+    @property
+    def acting(self) -> ActingConfig: ...
+    def decision_candidates(self, select: bool = True) -> int: ...
 
 
 class FastPolicy:
@@ -38,7 +51,7 @@ class FastPolicy:
     (`DiDrive.weights_changed`), and `config` is the config it was built from.
     """
 
-    def __init__(self, config: Config, spec: Spec, nets: Mapping[str, nn.Module],
+    def __init__(self, config: PolicySettings, spec: Spec, nets: Mapping[str, nn.Module],
                  score: Score | None) -> None:
         """`nets`: DiDrive's networks by name; `score`: the method's selection rule over the
         critics' Q, or None to take the first candidate (no critic)."""
