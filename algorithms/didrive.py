@@ -20,6 +20,8 @@ Stage 2 (3DICE), one step of each of:
 Selection: guided reverse diffusion (ε̂ = ε − s · √(1 − ᾱ_t) ∇_a g̃, the paper's s = 1),
 K = 32 candidates per state, the action with the highest ensemble-mean Q (`selection="mean"`;
 "min", "lcb" and "first", one guided sample, are the alternatives; "first" is the default).
+The equations are `didrive.algorithms.dice`'s pure functions; this file is the agent that
+applies them (RHDif, the denoiser they steer, is `didrive.algorithms.rhdif`).
 
 Where the paper is ambiguous the default is the paper as written and the alternative a field
 (`clamp_at_zero`, `value_states`, `guidance_scale`); docs/notes/didrive.md records what each
@@ -44,9 +46,20 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import torch
-from torch import nn
 
 from didrive.algorithms.base import AgentBase, Batch, Spec, adam, scalars
+from didrive.algorithms.dice import (
+    QScale,
+    Selection,
+    candidate_scores,
+    critic_actions,
+    critic_loss,
+    effective_sample_share,
+    guidance_loss,
+    log_density_ratio,
+    q_scale,
+    value_loss,
+)
 from didrive.algorithms.diffusion import (
     Diffusion,
     DiffusionConfig,
@@ -63,16 +76,9 @@ from didrive.algorithms.fast import (
     guidance_gradient,
 )
 from didrive.algorithms.nets import CriticEnsemble, MLPConfig, ValueNet, frozen_copy
-from didrive.algorithms.reducer import IDENTITY, Reducer
 from didrive.algorithms.rhdif import CMCMConfig, RGSEConfig, RHDif, RHDifConfig
 from didrive.algorithms.step import Losses, Stage
 
-EXP_LINEAR_ABOVE = 20.0
-"""exp(z) is continued linearly above this exponent in the IGL loss (finite loss and gradient)."""
-LOG_W_MIN = math.log(1e-40)
-"""Lower clip of log w (Diffusion-DICE clamps w at 1e-40)."""
-Selection = Literal["mean", "min", "lcb", "first"]
-"""Candidate selection rules (`Config.selection`)."""
 LEGACY_DEFAULTS: dict[str, str] = {"selection": "mean", "dice_units": "absolute"}
 """What a stored config written before these settings existed (2d853c5 and earlier) meant by
 leaving them out: `load_checkpoint` fills them in, so an old checkpoint acts as it did.
@@ -229,115 +235,6 @@ class Config:
         stages = [("stage1", "stage 1 (behaviour)", first),
                   ("stage2", "stage 2 (3DICE)", steps - first)]
         return [stage for stage in stages if stage[2]]
-
-
-# -- pure loss functions -------------------------------------------------------------------------
-
-
-def soft_chi2_conjugate(y: torch.Tensor) -> torch.Tensor:
-    """f*(y) of Diffusion-DICE's soft-χ²: y + y²/4 for y ≥ 0, eʸ − 1 for y < 0."""
-    return torch.where(y >= 0, y + 0.25 * y * y, torch.expm1(y.clamp(max=0.0)))
-
-
-def log_density_ratio(y: torch.Tensor, w_max: float) -> torch.Tensor:
-    """log w with w = (f')⁻¹(y) = y/2 + 1 (y ≥ 0), eʸ (y < 0); clipped to [1e-40, w_max]."""
-    log_w = torch.where(y >= 0, torch.log1p(0.5 * y.clamp(min=0.0)), y)
-    return log_w.clamp(LOG_W_MIN, math.log(w_max))
-
-
-def critic_actions(actions: torch.Tensor, repeat: int) -> torch.Tensor:
-    """The critics' action input: `repeat` copies of each action side by side (B, repeat·act)."""
-    return actions.repeat(1, repeat) if repeat > 1 else actions
-
-
-def critic_loss(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Σ_members mean_batch (Q_j(s, a) − y)² for q (M, B) and y (B,)."""
-    return (q - target).pow(2).mean(1).sum()
-
-
-def value_loss(
-    q_tilde: torch.Tensor,
-    v: torch.Tensor,
-    v_term: torch.Tensor,
-    *,
-    alpha: float | torch.Tensor,
-    gamma: float,
-    c_clip: float,
-    lambda_v: float | torch.Tensor,
-    clamp_at_zero: bool,
-) -> torch.Tensor:
-    """Paper eq. value_loss_smooth: α E[clamp(f*((Q̃−V)/α), 0, c)] + (1−γ)E[V] + λ_v E[V²].
-
-    `v` is V on the batch states (in f* and the V² term), `v_term` V on the states of the
-    (1 − γ) E[V] term (the same tensor, or V at episode starts).
-    """
-    conj = soft_chi2_conjugate((q_tilde - v) / alpha)
-    clipped = conj.clamp(0.0 if clamp_at_zero else None, c_clip)
-    return alpha * clipped.mean() + (1.0 - gamma) * v_term.mean() + lambda_v * v.pow(2).mean()
-
-
-def safe_exp(z: torch.Tensor) -> torch.Tensor:
-    """exp(z), continued linearly above EXP_LINEAR_ABOVE (finite value and gradient)."""
-    capped = z.clamp(max=EXP_LINEAR_ABOVE)
-    return torch.exp(capped) * (1.0 + (z - capped))
-
-
-def guidance_loss(
-    g: torch.Tensor, log_w: torch.Tensor, *, lambda_var: float, lambda_mean: float,
-    reducer: Reducer = IDENTITY,
-) -> torch.Tensor:
-    """Paper eq. dual_loss_smooth: E[w e^{−g} + g] + λ_var Var(g) + λ_mean |E g|, overflow-safe.
-    Var(g) and E g are the whole minibatch's (`reducer`: across data-parallel workers)."""
-    igl = (safe_exp(log_w - g) + g).mean()
-    return igl + lambda_var * reducer.var(g) + lambda_mean * reducer.mean(g).abs()
-
-
-class QScale(nn.Module):
-    """A running mean |Q̃| (over minibatches, PPI decay η), kept for acting: `steering` measures
-    w with the scale training used, where a decision has no minibatch of its own. Training
-    itself divides by the minibatch's mean |Q̃| (`q_scale`), as TD3-BC does: a running value
-    lags critics that are still growing. 0 until the first stage-2 update. A buffer, so
-    checkpoints keep it."""
-
-    value: torch.Tensor
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.register_buffer("value", torch.tensor(0.0))
-
-    @torch.no_grad()
-    def track(self, batch_value: float, decay: float) -> None:
-        if math.isfinite(batch_value):
-            self.value.copy_(torch.tensor(batch_value) if not bool(self.value > 0)
-                             else decay * self.value + (1.0 - decay) * batch_value)
-
-
-SCALE_FLOOR = 1e-3
-"""Lower bound of mean |Q̃| as a scale (critics still near zero at the start of stage 2)."""
-
-
-def q_scale(q_tilde: torch.Tensor, reducer: Reducer = IDENTITY) -> torch.Tensor:
-    """mean |Q̃| over the pairs at hand (detached by the caller), floored; in training over the
-    whole minibatch (`reducer`: across data-parallel workers)."""
-    return reducer.mean(q_tilde.abs()).clamp_min(SCALE_FLOOR)
-
-
-def candidate_scores(q: torch.Tensor, rule: Selection, k: float) -> torch.Tensor:
-    """Paper eq. Selection: the score of each candidate from the M critics' Q (M, N) -> (N,):
-    the ensemble mean (the paper), the ensemble minimum, or the lower confidence bound
-    mean − k · std over the members."""
-    if rule == "min":
-        return q.amin(0)
-    if rule == "lcb":
-        return q.mean(0) - k * q.std(0)
-    return q.mean(0)
-
-
-def effective_sample_share(weights: torch.Tensor, dim: int = -1) -> torch.Tensor:
-    """ESS / N = (Σ w)² / (N Σ w²) along `dim`: 1 when all weights are equal (reweighting is
-    inert), 1/N when one sample carries all the weight."""
-    n = weights.shape[dim]
-    return weights.sum(dim).pow(2) / (n * weights.pow(2).sum(dim)).clamp_min(1e-30)
 
 
 # -- the agent -----------------------------------------------------------------------------------

@@ -23,10 +23,7 @@ from training_state import assert_same_training_state
 from didrive.algorithms.base import NonFiniteLossError, Spec
 from didrive.algorithms.checkpoint import load_checkpoint, save_checkpoint
 from didrive.algorithms.config import ConfigError, to_dict, with_overrides
-from didrive.algorithms.didrive import (
-    STEERING,
-    Config,
-    DiDrive,
+from didrive.algorithms.dice import (
     candidate_scores,
     critic_actions,
     guidance_loss,
@@ -34,6 +31,7 @@ from didrive.algorithms.didrive import (
     soft_chi2_conjugate,
     value_loss,
 )
+from didrive.algorithms.didrive import STEERING, Config, DiDrive
 from didrive.algorithms.diffusion import repeat_rows
 from didrive.algorithms.fast import (
     ActingConfig,
