@@ -15,6 +15,7 @@ for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUME
 os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 
 
+import cpu_durations  # noqa: E402  (tests/ is on sys.path, as for toy_tasks: no __init__.py)
 import pytest  # noqa: E402  (after the thread settings above, on purpose)
 
 
@@ -68,8 +69,9 @@ TESTS = Path(__file__).parent
 PLAIN_FILES = frozenset({
     "test_ablation.py", "test_algorithm_contract.py", "test_algorithms_core.py",
     "test_allreduce_bench.py", "test_branching.py", "test_checkpoint.py", "test_collisions.py",
-    "test_compute.py", "test_conflict_ttc.py", "test_cross_check.py", "test_data_export.py",
-    "test_data_format.py", "test_data_parallel_algorithms.py", "test_data_stats_cli.py",
+    "test_compute.py", "test_conflict_ttc.py", "test_cpu_durations.py", "test_cross_check.py",
+    "test_data_export.py", "test_data_format.py", "test_data_parallel_algorithms.py",
+    "test_data_stats_cli.py",
     "test_devices.py", "test_diagnostics.py", "test_didrive.py", "test_didrive_known_answer.py",
     "test_diffusion_ql.py", "test_expert.py", "test_fast_identity.py", "test_faults.py",
     "test_heavy_tail.py", "test_heldout.py", "test_hypotheses.py", "test_json_output.py",
@@ -90,6 +92,14 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         "--lane", choices=("ray", "plain"), default=None,
         help="only the tests that may start Ray (ray) or those that never do (plain, "
              "PLAIN_FILES in tests/conftest.py); scripts/test runs the two side by side")
+    parser.addoption(
+        "--cpu-durations", type=int, default=0, metavar="N",
+        help="list the N tests that used the most CPU (this process tree's, tests/"
+             "cpu_durations.py); 0: off")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    cpu_durations.configure(config)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
