@@ -157,6 +157,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "bench_suite",
     "bench_flow",
     "bench_cross_check",
+    "bench_data_parallel",
 )
 """Modules of didrive.platform.commands whose register(commands, bench) adds subcommands."""
 

@@ -71,7 +71,7 @@ PLAIN_FILES = frozenset({
     "test_allreduce_bench.py", "test_branching.py", "test_checkpoint.py", "test_collisions.py",
     "test_compute.py", "test_conflict_ttc.py", "test_cpu_durations.py", "test_cross_check.py",
     "test_data_export.py", "test_data_format.py", "test_data_parallel_algorithms.py",
-    "test_data_stats_cli.py",
+    "test_data_parallel_bench.py", "test_data_stats_cli.py",
     "test_devices.py", "test_diagnostics.py", "test_didrive.py", "test_didrive_known_answer.py",
     "test_diffusion_ql.py", "test_expert.py", "test_fast_identity.py", "test_faults.py",
     "test_heavy_tail.py", "test_heldout.py", "test_hypotheses.py", "test_json_output.py",

@@ -60,7 +60,7 @@ from didrive.algorithms.replay import Transitions
 from didrive.data.export import to_d3rlpy
 from didrive.data.loader import load_dataset
 from didrive.platform.compute import matmul_flops
-from didrive.platform.provenance import cpu_has_amx
+from didrive.platform.provenance import cpu_has_amx, machine
 from didrive.platform.train import training_data
 
 # Lazy (docs/notes/architecture-imports.md): d3rlpy (optional), collect (Ray, highway-env).
@@ -487,20 +487,30 @@ def _timed_updates(payload: dict[str, Any]) -> None:
 
 
 def data_parallel_bench(data: Path | None, batch_size: int = 1024, steps: int = 10,
-                        warmup: int = 2) -> list[dict[str, Any]]:
-    """Updates/s of DiDrive stage 2 (default networks) at `batch_size` for each of
-    DATA_PARALLEL_SIDES, in this one process (one worker) or on Ray Train workers, with the
-    share of each update's wall time spent in all-reduces; the 1-minute load average before
-    and after each side. Figures in docs/notes/data-parallel.md."""
+                        warmup: int = 2,
+                        sides: Sequence[tuple[int, int]] = DATA_PARALLEL_SIDES,
+                        ) -> list[dict[str, Any]]:
+    """Updates/s of DiDrive stage 2 (default networks) at `batch_size` for each of `sides`
+    ((workers, threads each)), in this one process (one worker) or on Ray Train workers (a
+    local Ray is started only for those), with the share of each update's wall time spent in
+    all-reduces; the 1-minute load average before and after each side. Figures in
+    docs/notes/data-parallel.md."""
     import json
 
     from didrive.platform.distributed import run_workers
     from didrive.platform.raycluster import init_ray
 
+    if steps < 1 or warmup < 0 or batch_size < 1:
+        raise ValueError(f"--steps, --warmup, --batch-size: need steps >= 1, warmup >= 0 and "
+                         f"a batch >= 1, got {steps}, {warmup}, {batch_size}")
+    uneven = [w for w, _ in sides if w > 1 and batch_size % w]
+    if uneven:
+        raise ValueError(f"--batch-size {batch_size} does not divide into {uneven[0]} workers")
     rows = []
     with dataset_path(data) as path, tempfile.TemporaryDirectory() as tmp:
-        init_ray(None, os.cpu_count() or 1)
-        for workers, threads in DATA_PARALLEL_SIDES:
+        if any(workers > 1 for workers, _ in sides):
+            init_ray(None, os.cpu_count() or 1)
+        for workers, threads in sides:
             out = Path(tmp) / f"{workers}x{threads}.json"
             payload = {"data": str(path), "batch_size": batch_size, "steps": steps,
                        "warmup": warmup, "workers": workers, "threads": threads,
@@ -517,3 +527,21 @@ def data_parallel_bench(data: Path | None, batch_size: int = 1024, steps: int = 
             rows.append({"workers": workers, "threads": threads, **json.loads(out.read_text()),
                          "load_before": load_before, "load_after": os.getloadavg()[0]})
     return rows
+
+
+def data_parallel_report(rows: Sequence[dict[str, Any]], batch_size: int, steps: int
+                         ) -> dict[str, Any]:
+    """`didrive bench data-parallel`'s report: each side's rate and its ratio to the first
+    side's (one worker on one thread), measured side by side in one run."""
+    base = rows[0]["updates_per_s"]
+    sides = [{**row, "ratio": row["updates_per_s"] / base} for row in rows]
+    lines = [f"bench data-parallel: DiDrive stage 2, batch {batch_size}, {steps} timed updates "
+             f"per side; {machine()}"]
+    for side in sides:
+        reduce_share = (f"{100 * side['all_reduce_share']:.0f} % in all-reduces"
+                        if side["workers"] > 1 else "no all-reduce")
+        lines.append(f"  {side['workers']} worker(s) x {side['threads']} thread(s): "
+                     f"{side['updates_per_s']:.2f} updates/s ({side['ratio']:.2f}x), "
+                     f"{reduce_share}; load {side['load_before']:.1f} -> "
+                     f"{side['load_after']:.1f}")
+    return {"lines": lines, "batch_size": batch_size, "steps": steps, "sides": sides}
