@@ -74,6 +74,7 @@ from didrive.platform.evaluate.metrics import (
     significant,
     summarize,
 )
+from didrive.platform.paper import comparison_titles, paper_rates, ranking_lines
 
 METHODS: dict[str, str] = {
     "iql": "IQL",
@@ -580,6 +581,39 @@ def end_cause_table(rows: pl.DataFrame) -> pl.DataFrame:
     return end_causes(rows.with_columns(pl.col("table_key").alias("method")))
 
 
+PAPER_VEHICLES = 60
+"""The paper's column a report's ranking is read against: its complex scenario, the density
+the studies evaluate at."""
+
+
+def against_paper_section(rows: pl.DataFrame) -> str:
+    """Whether this report's methods come in the paper's order (`didrive.platform.paper`):
+    per map, the methods of Tables 1 and 2 and the ablation rows of Table 3 present here, each
+    with its mean over training seeds (of seed means) beside the paper's success rate at
+    PAPER_VEHICLES; "" where no comparison has two methods in common."""
+    suite = is_suite(rows)
+    metric = "suite pass rate" if suite else f"success at {PAPER_VEHICLES} vehicles"
+    lines = []
+    for title, map_name, ablation in comparison_titles(sorted(set(rows["map"].to_list()))):
+        cell = rows.filter(pl.col("map") == map_name)
+        if not suite:
+            cell = cell.filter(pl.col("vehicles") == PAPER_VEHICLES)
+        ours = {key: cell_stats(cell.filter(pl.col("table_key") == key), "success")["mean"]
+                for key in set(cell["table_key"].to_list())}
+        names = {key: display_name(key) for key in ours}
+        lines += ranking_lines(title, paper_rates(map_name, PAPER_VEHICLES, ablation), ours,
+                               names, metric)
+    if not lines:
+        return ""
+    return "\n".join([
+        "## Against the paper's Tables 1–3", "",
+        f"The paper's success rate at {PAPER_VEHICLES} vehicles (100 episodes; platform/paper.py "
+        f"transcribes it) beside ours ({metric}, the mean over training seeds). The metrics "
+        "differ, so only the order reads across; a pair's order here is a point estimate, "
+        "resolved only where its paired difference above (or a pre-registered test) says so.",
+        "", *lines])
+
+
 def end_cause_tables(rows: pl.DataFrame) -> str:
     """Per map: what ended each method's episodes, in % (world/collisions.py names them)."""
     table = end_cause_table(rows)
@@ -816,6 +850,9 @@ def write_report(
         markdown.append(table.markdown())
     markdown.append(interval_tables(rows))
     markdown.append(end_cause_tables(rows))
+    against = against_paper_section(rows)
+    if against:
+        markdown.append(against)
     compute, problems = compute_of(results, rows, runs)
     markdown.append(compute_section(compute, problems, display_name))
     if detect:
