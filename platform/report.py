@@ -67,6 +67,7 @@ from didrive.platform.evaluate.metrics import (
     bootstrap_ci,
     canonical_order,
     end_causes,
+    mean_of_seed_means,
     paired_difference,
     pairs_needed,
     seeded_stats,
@@ -456,6 +457,12 @@ def cell_stats(rows: pl.DataFrame, metric: str, seed: int = 0) -> dict[str, floa
     return seeded_stats(rows[metric].cast(pl.Float64).to_numpy(), seeds, seed)
 
 
+def seed_mean(rows: pl.DataFrame, metric: str) -> float:
+    """A cell's mean over training seeds of seed means (`cell_stats`'s mean, no interval)."""
+    seeds = rows["train_seed"].fill_null(-1).to_numpy()
+    return mean_of_seed_means(rows[metric].cast(pl.Float64).to_numpy(), seeds)
+
+
 DELTA_METRICS: tuple[str, ...] = ("success", "return")
 """The paired differences shown in the interval tables (aggregates.json has all of
 INTERVAL_METRICS)."""
@@ -598,7 +605,7 @@ def against_paper_section(rows: pl.DataFrame) -> str:
         cell = rows.filter(pl.col("map") == map_name)
         if not suite:
             cell = cell.filter(pl.col("vehicles") == PAPER_VEHICLES)
-        ours = {key: cell_stats(cell.filter(pl.col("table_key") == key), "success")["mean"]
+        ours = {key: seed_mean(cell.filter(pl.col("table_key") == key), "success")
                 for key in set(cell["table_key"].to_list())}
         names = {key: display_name(key) for key in ours}
         lines += ranking_lines(title, paper_rates(map_name, PAPER_VEHICLES, ablation), ours,
