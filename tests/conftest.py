@@ -52,17 +52,37 @@ def driving_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root / "ds"
 
 
-SLOWEST_FILES = (
-    "test_pipeline.py", "test_collect.py", "test_didrive.py", "test_plan.py",
-    "test_data_parallel.py", "test_cluster.py", "test_sweep.py", "test_q_baselines.py",
-    "test_reliability_eval.py", "test_reliability_sweep.py", "test_collisions.py",
-    "test_suite_ray.py", "test_evaluate.py", "test_reliability_signals.py",
-    "test_sweep_resume.py", "test_reliability_jobs.py", "test_types.py", "test_branches_ray.py",
-    "test_diffusion_ql.py", "test_suite.py", "test_fast_identity.py", "test_supervisor.py",
-)
-"""Test files by their time, slowest first (`--durations` of full runs, 2026-12-24, AMD EPYC 2
-cores). Under `scripts/test -n 2 --dist loadfile --no-loadscope-reorder` xdist hands whole files
-to its processes in collection order: the longest first, so that they end together."""
+FILE_SECONDS: dict[str, float] = {
+    "test_cluster.py": 196, "test_collect.py": 185, "test_pipeline.py": 176,
+    "test_q_baselines.py": 168, "test_plan.py": 156, "test_didrive.py": 156,
+    "test_data_parallel.py": 140, "test_sweep.py": 126, "test_reliability_eval.py": 125,
+    "test_reliability_sweep.py": 123, "test_evaluate.py": 117, "test_data_parallel_pipeline.py": 95,
+    "test_collisions.py": 83, "test_fast_identity.py": 74, "test_resume.py": 72,
+    "test_suite_ray.py": 71, "test_diffusion_ql.py": 67, "test_reliability_jobs.py": 63,
+    "test_suite.py": 57, "test_supervisor.py": 55, "test_branches_ray.py": 54,
+    "test_sweep_resume.py": 53, "test_reliability_signals.py": 46, "test_allocator.py": 42,
+    "test_maps.py": 39,
+}
+"""Seconds per test file of a serial run (`--durations=0`, 2026-12-24 11:39, AMD EPYC 2 cores;
+test_data_parallel_pipeline.py from the quiet run at fb508d7): the weights by which xdist's
+processes and the Ray shards get their files. A file not named weighs UNLISTED_SECONDS."""
+UNLISTED_SECONDS = 10.0
+SLOWEST_FILES = tuple(sorted(FILE_SECONDS, key=lambda name: -FILE_SECONDS[name]))
+"""Under `scripts/test -n 2 --dist loadfile --no-loadscope-reorder` xdist hands whole files to
+its processes in collection order: the longest first, so that they end together."""
+
+
+def shard_of_files(names: set[str], shards: int) -> dict[str, int]:
+    """Each file's shard (0-based) of `shards`, the heaviest first onto the lightest shard (the
+    longest-processing-time rule), ties by name: every process that collected the same files
+    computes the same split."""
+    load = [0.0] * shards
+    shard = {}
+    for name in sorted(names, key=lambda n: (-FILE_SECONDS.get(n, UNLISTED_SECONDS), n)):
+        lightest = min(range(shards), key=lambda k: (load[k], k))
+        shard[name] = lightest
+        load[lightest] += FILE_SECONDS.get(name, UNLISTED_SECONDS)
+    return shard
 
 
 TESTS = Path(__file__).parent
@@ -93,6 +113,10 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         help="only the tests that may start Ray (ray) or those that never do (plain, "
              "PLAIN_FILES in tests/conftest.py); scripts/test runs the two side by side")
     parser.addoption(
+        "--shard", default=None, metavar="K/N",
+        help="with --lane ray: only the K-th of N shards of its files (1-based; split by "
+             "FILE_SECONDS in tests/conftest.py), each shard its own process and local Ray")
+    parser.addoption(
         "--cpu-durations", type=int, default=0, metavar="N",
         help="list the N tests that used the most CPU (this process tree's, tests/"
              "cpu_durations.py); 0: off")
@@ -100,6 +124,7 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 def pytest_configure(config: pytest.Config) -> None:
     cpu_durations.configure(config)
+    _shard_option(config)  # a bad --shard is a usage error before collection
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -109,16 +134,36 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         if missing:
             raise pytest.UsageError(f"PLAIN_FILES names no test file: {', '.join(missing)}")
         plain = lane == "plain"
-        kept, deselected = [], []
-        for item in items:
-            (kept if (item.path.name in PLAIN_FILES) == plain else deselected).append(item)
+        in_lane = [item for item in items if (item.path.name in PLAIN_FILES) == plain]
+        index, shards = _shard_option(config)
+        if shards > 1:
+            shard = shard_of_files({item.path.name for item in in_lane}, shards)
+            in_lane = [item for item in in_lane if shard[item.path.name] == index]
+        kept = set(map(id, in_lane))
+        deselected = [item for item in items if id(item) not in kept]
         if deselected:
             config.hook.pytest_deselected(items=deselected)
-            items[:] = kept
+            items[:] = in_lane
     if "PYTEST_XDIST_WORKER" not in os.environ:  # one process: the files in their own order
         return
     rank = {name: i for i, name in enumerate(SLOWEST_FILES)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: files keep order
+
+
+def _shard_option(config: pytest.Config) -> tuple[int, int]:
+    """(0-based shard, shard count) from `--shard K/N`; (0, 1) without it."""
+    value = config.getoption("--shard")
+    if value is None:
+        return 0, 1
+    if config.getoption("--lane") != "ray":
+        raise pytest.UsageError("--shard splits the Ray lane: give it with --lane ray")
+    try:
+        k, n = (int(part) for part in value.split("/"))
+    except ValueError:
+        raise pytest.UsageError(f"--shard: K/N with integers, got {value!r}") from None
+    if not 1 <= k <= n:
+        raise pytest.UsageError(f"--shard: need 1 <= K <= N, got {value!r}")
+    return k - 1, n
 
 
 @pytest.fixture(autouse=True)
