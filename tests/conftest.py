@@ -95,6 +95,7 @@ PLAIN_FILES = frozenset({
     "test_devices.py", "test_diagnostics.py", "test_didrive.py", "test_didrive_known_answer.py",
     "test_diffusion_ql.py", "test_expert.py", "test_fast_identity.py", "test_faults.py",
     "test_heavy_tail.py", "test_heldout.py", "test_hypotheses.py", "test_json_output.py",
+    "test_lanes.py",
     "test_layering.py", "test_maps.py", "test_optidice.py", "test_packaging.py", "test_paper.py",
     "test_plan_power.py", "test_q_baselines.py", "test_qgpo.py", "test_report.py",
     "test_resume.py", "test_runfolder.py", "test_suite.py", "test_train.py", "test_types.py",
