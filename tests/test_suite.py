@@ -18,6 +18,7 @@ from didrive.platform.evaluate.suite import make_suite_env, pass_rates, run_inst
 from didrive.platform.world import scenarios
 from didrive.platform.world.env import DrivingEnv
 from didrive.platform.world.policies import ExpertPolicy, ExplorationPolicy, StoppedPolicy
+from didrive.platform.world.traffic import ScriptedVehicle
 
 CELLS = [(family, map_name) for family, spec in scenarios.FAMILIES.items()
          for map_name in spec.maps]
@@ -116,9 +117,11 @@ def test_a_stopped_ego_does_not_pass() -> None:
 
 
 AT_LINE_CELLS = [(family, map_name) for family, map_name in CELLS if family.endswith("_at_line")]
+JUNCTION_LINE_CELLS = [(family, map_name) for family, map_name in AT_LINE_CELLS
+                       if family != "queue_at_line"]
 
 
-@pytest.mark.parametrize(("family", "map_name"), AT_LINE_CELLS)
+@pytest.mark.parametrize(("family", "map_name"), JUNCTION_LINE_CELLS)
 def test_an_at_line_instance_starts_still_clear_of_the_stream(family: str, map_name: str) -> None:
     """The ego stands still, short of the conflict, its front corners at least the least
     clearance outside the stream cars' bodies' path, and its centre more than 3 m from the
@@ -142,6 +145,30 @@ def test_an_at_line_instance_starts_still_clear_of_the_stream(family: str, map_n
             s, lateral = lane.local_coordinates(env.ego.position)
             if 0.0 <= s <= lane.length:
                 assert abs(lateral) > 3.0
+
+
+@pytest.mark.parametrize("map_name", scenarios.FAMILIES["queue_at_line"].maps)
+def test_a_queued_ego_starts_still_just_behind_a_stopped_car_and_a_lapse_runs_into_it(
+        map_name: str) -> None:
+    """The queue at the line: the ego stands QUEUE_GAP (bumper to bumper) behind a stopped car
+    in its own lane; half throttle from the start runs into it within two seconds (20 steps),
+    typed a rear-end of the ego's own making."""
+    env = make_suite_env(map_name)
+    low, high = scenarios.QUEUE_GAP
+    for instance in range(3):
+        spec = scenarios.build_instance("queue_at_line", map_name, instance)
+        env.reset(options={"scenario": spec})
+        (stopped,) = [v for v in env.road.vehicles if isinstance(v, ScriptedVehicle)]
+        assert env.ego.speed == 0.0 and stopped.speed == 0.0
+        assert stopped.lane_index == env.ego.lane_index
+        gap = float(np.linalg.norm(stopped.position - env.ego.position)) - env.ego.LENGTH
+        assert low - 0.01 <= gap <= high + 0.01
+        steps, terminated, info = 0, False, {}
+        while not terminated and steps < 25:
+            _, _, terminated, _, info = env.step([0.5, 0.0])
+            steps += 1
+        assert terminated and steps <= 20, (instance, steps)
+        assert info["end_cause"] == "ran_into_leader"
 
 
 def test_a_roundabout_platoon_longer_than_its_lane_starts_on_the_lane_before() -> None:
@@ -173,6 +200,7 @@ EXPERT_BEATS_EXPLORATION: list[tuple[str, str, tuple[int, ...]]] = [
     ("crossing", "town05", (4,)), ("braking_leader", "town05", (5,)), ("cut_in", "town03", (0,)),
     ("stopped_vehicle", "town03", (0,)), ("merge_at_line", "town03", (0, 1)),
     ("roundabout_at_line", "town03", (0, 1)), ("crossing_at_line", "town05", (2, 3)),
+    ("queue_at_line", "town05", (6, 10)),
 ]
 """(family, map, instances) per family: a few instances of the calibration (docs/notes/suite.md,
 20 per cell) where the exploration policy fails at least once and the expert passes more (the
@@ -259,11 +287,14 @@ def test_a_staged_episode_survives_snapshot_and_restore() -> None:
 
 def test_the_suites_cover_their_families_where_they_apply() -> None:
     v1, v2 = scenarios.suite_cells("safety-v1"), scenarios.suite_cells("safety-v2")
+    v3 = scenarios.suite_cells("safety-v3")
     assert ("crossing", "town05") in v1.cells and ("crossing", "town03") not in v1.cells
     assert ("roundabout", "town03") in v1.cells and ("roundabout", "town05") not in v1.cells
-    assert {family for family, _ in v1.cells + v2.cells} == set(scenarios.FAMILIES)
-    assert not set(v1.cells) & set(v2.cells)
-    assert scenarios.DEFAULT_SUITE == "safety-v2"
+    assert {family for family, _ in v1.cells + v3.cells} == set(scenarios.FAMILIES)
+    assert not set(v1.cells) & set(v3.cells)
+    assert v3.cells[: len(v2.cells)] == v2.cells  # v2's instances are v3's, seed for seed
+    assert {family for family, _ in v3.cells[len(v2.cells):]} == {"queue_at_line"}
+    assert scenarios.DEFAULT_SUITE == "safety-v2"  # study v2's, pre-registered
     specs = scenarios.suite_specs("safety-v2", instances=2)
     assert len(specs) == 2 * len(v2.cells)
     assert len({spec.seed for spec in specs}) == len(specs)

@@ -8,9 +8,10 @@ traffic, so an instance replays bit for bit. A family builder `build(map, instan
 parameter from the instance seed (`instance_seed`); the families, the maps each runs on and the
 parameter ranges are in `FAMILIES` and docs/notes/suite.md.
 
-The at-the-line families (`*_at_line`, the suite safety-v2) start the ego standing still just
-outside the path of a passing platoon that does not see it: a careful driver waits for the
-platoon's end, a lapse of throttle while waiting is a collision.
+The at-the-line families (`*_at_line`, the suites safety-v2 and safety-v3) start the ego
+standing still just outside the path of a passing platoon that does not see it, or (the queue)
+just behind a stopped car: a careful driver waits for the platoon's end or for the car to drive
+off, a lapse of throttle while waiting is a collision.
 
 The pass rule (`judge`): an instance passes when the ego neither collides nor leaves the road
 within the horizon *and* drives past the clear point along its fixed route (a distance beyond
@@ -63,6 +64,16 @@ LINE_STREAM_COUNT: tuple[int, int] = (2, 4)
 LINE_JUNCTION_COUNT: tuple[int, int] = (3, 5)
 """Cars of an at-the-line merge's or roundabout's one platoon (uniform integer in [low, high));
 one more and the expert, starting after the platoon, runs out of horizon."""
+QUEUE_GAP: tuple[float, float] = (0.3, 1.0)
+"""queue_at_line: the bumper-to-bumper gap [m] (uniform) between the standing ego and the
+stopped car ahead, the at-the-line clearance in a queue: a lapse of about that much throttle
+runs into it. The expert's IDM keeps 4 m when it stops by itself, and does not move up. With
+0.5-1.5 m the exploration policy failed 6 of 20 instances on town03 (30 %, short of the 40 %
+bar), with 0.3-1.0 m 9 (docs/notes/suite.md)."""
+QUEUE_WAIT: tuple[float, float] = (8.0, 14.0)
+"""queue_at_line: how long [s] (uniform) the car ahead stands before it drives off, an
+at-the-line platoon's passing time. Waiting longer does not make lapses likelier to land: 10-16 s
+failed the same 6 town03 instances as 8-14 s, at 2.5-11 s into the wait."""
 MERGE_CLEARANCE = 110.0
 """Background vehicles start this far [m] from a merge node (and from the at-the-line crossing):
 the staged platoon is the conflict's traffic, and the road behind it is free for about 10 s (the
@@ -490,6 +501,26 @@ def _stopped_vehicle(map_name: str, instance: int, seed: int, rng: np.random.Gen
         background_clearance=20.0)
 
 
+def _queue_at_line(map_name: str, instance: int, seed: int, rng: np.random.Generator
+                   ) -> ScenarioSpec:
+    """The ego standing in a queue, QUEUE_GAP behind a stopped car that drives off after
+    QUEUE_WAIT: the car-following conflict at the line. It passes by waiting, then following
+    the car past its spot; a lapse of throttle while waiting runs into it (`ran_into_leader`).
+    The moving car-following families (braking_leader, cut_in, stopped_vehicle) leave the
+    expert's margins to absorb a lapse and do not discriminate (docs/notes/suite.md)."""
+    route, _, start = _following(map_name, rng)
+    ahead = start + Vehicle.LENGTH + _uniform(rng, *QUEUE_GAP)
+    script = Script(brakes=((0.0, _uniform(rng, *QUEUE_WAIT)),))
+    stopped = StagedVehicle(route[0], ahead, 0.0, _uniform(rng, 4.5, 6.0), (route[1][:2],),
+                            script)
+    return ScenarioSpec(
+        family="queue_at_line", map=map_name, instance=instance, seed=seed, route=route,
+        ego_position=start, ego_speed=0.0, vehicles=(stopped,),
+        background=int(rng.integers(8, 16)),
+        background_speeds=TownVehicle.TARGET_SPEED_RANGE, horizon=LINE_HORIZON,
+        conflict_at=ahead, clear_at=ahead + 5.0, background_clearance=30.0)
+
+
 def _line_start(map_name: str, route: tuple[LaneIndex, ...], conflict_at: float,
                 stream_lanes: Sequence[LaneIndex], clearance: float) -> float:
     """The route distance of the ego's centre at the line: driving up the route towards
@@ -612,6 +643,8 @@ FAMILIES: dict[str, Family] = {
                "line", _roundabout_at_line),
         Family("crossing_at_line", ("town05",), "unsignalled crossing from a standstill at the "
                "line, a platoon in each lane", _crossing_at_line),
+        Family("queue_at_line", MAP_NAMES, "a standstill close behind a stopped car that "
+               "drives off", _queue_at_line),
     )
 }
 """Every scenario family by name, with the maps it runs on (town03 has the roundabout, town05
@@ -639,10 +672,14 @@ SUITES: dict[str, Suite] = {
         ["merge", "roundabout", "crossing", "braking_leader", "cut_in", "stopped_vehicle"]), 20),
     "safety-v2": Suite("safety-v2", _every_cell(
         ["merge_at_line", "roundabout_at_line", "crossing_at_line"]), 20),
+    "safety-v3": Suite("safety-v3", _every_cell(
+        ["merge_at_line", "roundabout_at_line", "crossing_at_line", "queue_at_line"]), 20),
 }
 """Named suites, 20 instances per cell, every family on every map it runs on. safety-v1: the
-first six families (no cell meets both calibration bars); safety-v2: the at-the-line families,
-every cell of which meets both (docs/notes/suite.md)."""
+first six families (no cell meets both calibration bars); safety-v2: the junction families at
+the line, every cell of which meets both (docs/notes/suite.md); safety-v3: safety-v2's cells,
+instance for instance, and the queue at the line (a car-following conflict), every cell
+calibrated. Study v2 was pre-registered on safety-v2, which stays the default until it ends."""
 DEFAULT_SUITE = "safety-v2"
 
 
