@@ -7,6 +7,8 @@ from /proc: every live descendant's own time plus the time of the children each 
 so a local Ray's raylet, its workers and a CLI subprocess count towards the test that ran
 them. Missed: processes that leave the tree (a daemonised `ray start` node, re-parented to
 init) and work a test's processes do after it ends. Linux only; elsewhere the option says so.
+Under xdist each worker measures its own tree and sends the figures on its reports; the
+controller prints them.
 """
 
 from __future__ import annotations
@@ -49,18 +51,38 @@ def tree_cpu_seconds(root: int) -> float:
     return ticks / TICKS
 
 
+CPU_PROPERTY = "cpu_seconds"
+WALL_PROPERTY = "wall_seconds"
+"""The report's user properties that carry a test's CPU and wall time: written where the test
+ran (this process, or an xdist worker), read where the summary is printed (this process, or
+xdist's controller, which receives the workers' reports)."""
+
+
 class CpuDurations:
     def __init__(self, count: int) -> None:
         self.count = count
+        self.started: dict[str, tuple[float, float]] = {}  # test id -> (tree CPU s, clock s)
         self.rows: list[tuple[float, float, str]] = []  # (cpu s, wall s, test id)
 
+    @pytest.hookimpl(tryfirst=True)
+    def pytest_runtest_protocol(self, item: pytest.Item, nextitem: pytest.Item | None) -> None:
+        self.started[item.nodeid] = (tree_cpu_seconds(os.getpid()), time.perf_counter())
+
     @pytest.hookimpl(hookwrapper=True)
-    def pytest_runtest_protocol(self, item: pytest.Item,
-                                nextitem: pytest.Item | None) -> Generator[None, Any, None]:
-        cpu, wall = tree_cpu_seconds(os.getpid()), time.perf_counter()
-        yield
-        self.rows.append((tree_cpu_seconds(os.getpid()) - cpu, time.perf_counter() - wall,
-                          item.nodeid))
+    def pytest_runtest_makereport(self, item: pytest.Item,
+                                  call: pytest.CallInfo[None]) -> Generator[None, Any, None]:
+        outcome = yield
+        if call.when == "teardown" and item.nodeid in self.started:
+            cpu, wall = self.started.pop(item.nodeid)
+            outcome.get_result().user_properties += [
+                (CPU_PROPERTY, tree_cpu_seconds(os.getpid()) - cpu),
+                (WALL_PROPERTY, time.perf_counter() - wall)]
+
+    def pytest_runtest_logreport(self, report: pytest.TestReport) -> None:
+        properties = dict(report.user_properties)
+        if report.when == "teardown" and CPU_PROPERTY in properties:
+            self.rows.append((float(properties[CPU_PROPERTY]),
+                              float(properties[WALL_PROPERTY]), report.nodeid))
 
     def pytest_terminal_summary(self, terminalreporter: pytest.TerminalReporter) -> None:
         total = sum(cpu for cpu, _, _ in self.rows)
