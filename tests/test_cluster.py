@@ -12,6 +12,7 @@ import contextlib
 import copy
 import json
 import os
+import random
 import secrets
 import shlex
 import signal
@@ -154,13 +155,33 @@ def test_submit_adds_cluster_defaults_only_where_missing(
 # -- a real two-node cluster ---------------------------------------------------------------------
 
 
-def _free_ports(count: int) -> list[int]:
-    """Distinct free TCP ports (held open together so none is handed out twice)."""
-    with contextlib.ExitStack() as stack:
-        sockets = [stack.enter_context(socket.socket()) for _ in range(count)]
-        for sock in sockets:
-            sock.bind(("127.0.0.1", 0))
-        return [sock.getsockname()[1] for sock in sockets]
+PRIVATE_PORTS = range(20_000, 32_768)
+"""Where the cluster's ports are drawn from: above Ray's worker ports (10002-19999) and below the
+kernel's ephemeral range (32768-60999), from which every outgoing connection and every other
+Ray's randomly placed servers take theirs. A port drawn with bind(0) lies in that range and can
+be taken by the other test lane in the seconds before `ray start` binds it (stop 38: the GCS
+failed with "Address already in use")."""
+
+START_ATTEMPTS = 3
+PORT_TAKEN = ("Address already in use", "Failed to start the grpc server")
+
+
+def _free_ports(count: int, rng: random.Random, taken: set[int]) -> list[int]:
+    """Distinct free TCP ports in PRIVATE_PORTS, none in `taken` (which grows by them), each
+    checked by binding it."""
+    ports: list[int] = []
+    while len(ports) < count:
+        port = rng.choice(PRIVATE_PORTS)
+        if port in taken:
+            continue
+        with socket.socket() as sock:
+            try:
+                sock.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        ports.append(port)
+        taken.add(port)
+    return ports
 
 
 def _session_pids(sid: int) -> list[int]:
@@ -226,7 +247,25 @@ class LocalCluster:
         return f"http://127.0.0.1:{self.dashboard_port}"
 
     def start(self) -> None:
-        (self.gcs_port, self.dashboard_port, client_port, *head_ports) = _free_ports(9)
+        """Start the nodes; a node that fails to bind a port (taken since it was checked) is
+        stopped with the rest and the cluster started again on other ports."""
+        rng = random.Random(secrets.randbits(32))
+        for attempt in range(1, START_ATTEMPTS + 1):
+            try:
+                self._start_all(rng)
+                return
+            except RuntimeError as error:
+                if attempt == START_ATTEMPTS or not any(text in str(error) for text in PORT_TAKEN):
+                    raise
+                left = self.stop()
+                assert not left, f"Ray processes alive after a failed start: {left}"
+                for node in self.nodes:
+                    subprocess.run(["rm", "-rf", str(node.temp_dir)], check=False)
+                self.nodes.clear()
+
+    def _start_all(self, rng: random.Random) -> None:
+        taken: set[int] = set()
+        (self.gcs_port, self.dashboard_port, client_port, *head_ports) = _free_ports(9, rng, taken)
         self._start_node("head", [
             "--head", f"--port={self.gcs_port}", "--dashboard-host=127.0.0.1",
             f"--dashboard-port={self.dashboard_port}", f"--ray-client-server-port={client_port}",
@@ -235,7 +274,7 @@ class LocalCluster:
         for number in range(self.workers):
             self._start_node("worker", [
                 f"--address=127.0.0.1:{self.gcs_port}", '--resources={"worker_node": 1}',
-            ], _free_ports(6))
+            ], _free_ports(6, rng, taken))
             self.wait_for_nodes(2 + number)
 
     def node_of(self, pid: int) -> Node:
