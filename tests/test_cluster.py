@@ -257,11 +257,8 @@ class LocalCluster:
             except RuntimeError as error:
                 if attempt == START_ATTEMPTS or not any(text in str(error) for text in PORT_TAKEN):
                     raise
-                left = self.stop()
+                left = self.remove()
                 assert not left, f"Ray processes alive after a failed start: {left}"
-                for node in self.nodes:
-                    subprocess.run(["rm", "-rf", str(node.temp_dir)], check=False)
-                self.nodes.clear()
 
     def _start_all(self, rng: random.Random) -> None:
         taken: set[int] = set()
@@ -345,6 +342,14 @@ class LocalCluster:
         time.sleep(0.5)
         return self.leftovers()
 
+    def remove(self) -> list[int]:
+        """`stop`, then delete the nodes' temp dirs and forget the nodes; the pids still alive."""
+        left = self.stop()
+        for node in self.nodes:
+            subprocess.run(["rm", "-rf", str(node.temp_dir)], check=False)
+        self.nodes.clear()
+        return left
+
 
 @contextlib.contextmanager
 def local_cluster(root: Path, head_cpus: int = 1, workers: int = 1) -> Iterator[LocalCluster]:
@@ -364,9 +369,7 @@ def local_cluster(root: Path, head_cpus: int = 1, workers: int = 1) -> Iterator[
         local.start()
         yield local
     finally:
-        left = local.stop()
-        for node in local.nodes:
-            subprocess.run(["rm", "-rf", str(node.temp_dir)], check=False)
+        left = local.remove()
         assert not left, f"Ray processes still alive after stopping the test cluster: {left}"
 
 
