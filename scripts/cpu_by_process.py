@@ -24,8 +24,10 @@ from pathlib import Path
 
 PROC = Path("/proc")
 TICKS = os.sysconf("SC_CLK_TCK")
-RAY_DAEMONS = ("gcs_server", "raylet", "dashboard", "log_monitor", "monitor.py", "agent.py",
-               "runtime_env", "default_worker.py", "setup_worker.py")
+RAY_DAEMONS = ("default_worker.py", "setup_worker.py", "gcs_server", "raylet", "dashboard",
+               "log_monitor", "monitor.py", "agent.py", "runtime_env")
+"""Matched in this order against the command line: a worker's (before it takes its `ray::`
+title) names the raylet's socket, so the workers come first or they count as the raylet."""
 
 
 @dataclass
