@@ -95,6 +95,32 @@ def machine() -> str:
     return f"{names[0] if names else 'unknown CPU'}, {os.cpu_count()} cores"
 
 
+VECTOR_FLAGS: tuple[str, ...] = ("amx_bf16", "avx512f", "avx2")
+"""The widest vector extensions, widest first: the one a host has is the one its float kernels
+(oneDNN, MKL, numpy's SIMD loops) take."""
+
+
+def cpu_kind(cpuinfo: list[str] | None = None) -> str:
+    """The CPU's family and model numbers and its widest vector extension ("family 26 model 2,
+    avx512f") from `cpuinfo`'s lines (this host's /proc/cpuinfo by default); "unknown" where
+    there are none.
+
+    Why beside `machine()`: the kernels a host's float arithmetic runs through are chosen by
+    these, and a run replays bit for bit only on the same kind. Two AMD EPYC hosts of different
+    generations gave one IQL training seed 55 and 23 % suite pass rates (docs/results/study-v2/
+    cross-check/README.md): the name alone does not say which host a result came from."""
+    lines = _cpuinfo() if cpuinfo is None else cpuinfo
+    if not lines:
+        return "unknown"
+    fields: dict[str, str] = {}
+    for line in lines:
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    flags = set(fields.get("flags", "").split())
+    widest = next((flag for flag in VECTOR_FLAGS if flag in flags), "no avx2")
+    return f"family {fields.get('cpu family', '?')} model {fields.get('model', '?')}, {widest}"
+
+
 def cpu_model(machine: str) -> str:
     """`machine()`'s CPU model without the core count: "AMD EPYC, 2 cores" -> "AMD EPYC"
     (per-process figures do not depend on how many cores the host has)."""

@@ -43,7 +43,7 @@ from didrive.platform.evaluate.suite import SUITE_ENV_VEHICLES, SuiteRows
 from didrive.platform.hypotheses import PREREGISTERED, Hypothesis, run_tests, tests_markdown
 from didrive.platform.jobs import STALL_SECONDS
 from didrive.platform.pipeline import LOG_NAME, PipelinePreset, Say, preset, run_pipeline
-from didrive.platform.provenance import machine
+from didrive.platform.provenance import cpu_kind, machine
 from didrive.platform.raycluster import init_ray
 from didrive.platform.report import write_report
 from didrive.platform.tracking import TrackingConfig
@@ -115,6 +115,7 @@ def export_seed(run: Path, into: Path, command: str) -> Path:
         "git_revision": {stage: sorted(found) for stage, found in revisions.items()},
         "training_seed": sorted(seeds),
         "machine": machine(),
+        "cpu_kind": cpu_kind(),
         "stage_seconds": seconds,
         "total_seconds": sum(seconds.values()),
     }

@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from didrive.algorithms.devices import available_devices, check_device_name, resolve_device
+from didrive.platform.provenance import cpu_kind
 from didrive.platform.raycluster import gpu_share, worker_device
 from didrive.platform.sweep import SweepError, load_sweep, train_fields, trial_resources
 
@@ -29,6 +30,20 @@ def test_device_names() -> None:
             check_device_name(bad)
         with pytest.raises(ValueError, match="is not a device"):
             resolve_device(bad)
+
+
+def test_cpu_kind_names_the_generation_and_the_widest_vector_extension() -> None:
+    def cpuinfo(family: str, model: str, flags: str) -> list[str]:  # two cores, as /proc has it
+        core = ["vendor_id\t: AuthenticAMD", f"cpu family\t: {family}", f"model\t\t: {model}",
+                "model name\t: AMD EPYC", f"flags\t\t: fpu sse2 {flags}", ""]
+        return core + core
+
+    assert cpu_kind(cpuinfo("26", "2", "avx2 avx512f avx512_bf16")) == "family 26 model 2, avx512f"
+    assert cpu_kind(cpuinfo("25", "1", "avx2")) == "family 25 model 1, avx2"
+    assert cpu_kind(cpuinfo("6", "143", "avx2 avx512f amx_bf16")) == "family 6 model 143, amx_bf16"
+    assert cpu_kind(cpuinfo("23", "49", "sse4_2")) == "family 23 model 49, no avx2"
+    assert cpu_kind([]) == "unknown"
+    assert cpu_kind().startswith(("family ", "unknown"))  # this host's, whatever it is
 
 
 @NO_GPU

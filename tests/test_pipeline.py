@@ -122,6 +122,7 @@ def test_pipeline_smoke_runs_every_stage_tracked_and_continues(
     assert not list(results.rglob("*.pt")) and not list(results.rglob("*.h5"))
     provenance = json.loads((results / "seed0" / "provenance.json").read_text())
     assert provenance["training_seed"] == [0] and provenance["machine"]
+    assert provenance["cpu_kind"]  # the host's kind: a replay is bit for bit on the same kind
     assert provenance["stage_seconds"]["train"] > 0
     rebuild_report(results)
     rebuilt = (results / "report" / "tables.md").read_text()

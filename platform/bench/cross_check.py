@@ -42,7 +42,7 @@ from didrive.platform.evaluate.driver import EvalConfig, EvaluatorPool, PolicySo
 from didrive.platform.evaluate.suite import SUITE_ENV_VEHICLES, SuiteRows
 from didrive.platform.hypotheses import Hypothesis, evaluate_hypothesis
 from didrive.platform.launch import train_tracked
-from didrive.platform.provenance import git_revision, machine
+from didrive.platform.provenance import cpu_kind, git_revision, machine
 from didrive.platform.raycluster import init_ray
 from didrive.platform.runfolder import check_same_plan
 from didrive.platform.train import resolve_reward_scale, training_data
@@ -243,7 +243,7 @@ def run_cross_check(
     report = compare(rows, planned)
     report |= {"data": str(data), "steps": steps, "instances_per_cell": instances,
                "suite": suite, "seeds": list(seeds), "git_revision": revision,
-               "machine": machine(),
+               "machine": machine(), "cpu_kind": cpu_kind(),
                "train_seconds": {name: seconds for name, (_, _, seconds) in trained.items()}}
     lines = report_lines(report)
     out.mkdir(parents=True, exist_ok=True)
@@ -278,7 +278,8 @@ def compare(rows: pl.DataFrame, planned: Sequence[Side]) -> dict[str, Any]:
 def report_lines(report: dict[str, Any]) -> list[str]:
     lines = [f"bench cross-check: {report['data']}, {report['steps']:,} updates, seeds "
              f"{report['seeds']}, {report['suite']} at {report['instances_per_cell']} per cell; "
-             f"{report['machine']}, revision {report['git_revision']}"]
+             f"{report['machine']} ({report.get('cpu_kind', 'kind not recorded')}), revision "
+             f"{report['git_revision']}"]
     for label, stats in report["pass_rate"].items():
         seeds = ", ".join(f"{100 * v:.0f}" for v in stats["per_seed"].values())
         lines.append(f"  {label:>18}: pass {100 * stats['mean']:.1f} % (seeds: {seeds}; "
