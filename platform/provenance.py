@@ -106,9 +106,10 @@ def cpu_kind(cpuinfo: list[str] | None = None) -> str:
     there are none.
 
     Why beside `machine()`: the kernels a host's float arithmetic runs through are chosen by
-    these, and a run replays bit for bit only on the same kind. Two AMD EPYC hosts of different
-    generations gave one IQL training seed 55 and 23 % suite pass rates (docs/results/study-v2/
-    cross-check/README.md): the name alone does not say which host a result came from."""
+    these, so a run that replays bit for bit on one kind of host may not on another. Two hosts
+    both named "AMD EPYC, 2 cores" gave one IQL training seed, at the same code on the same data,
+    55 and 23 % suite pass rates (docs/results/study-v2/cross-check/README.md), and which kind
+    each was is not on record."""
     lines = _cpuinfo() if cpuinfo is None else cpuinfo
     if not lines:
         return "unknown"
