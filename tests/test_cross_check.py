@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import polars as pl
 import pytest
 import torch
 
@@ -19,7 +20,7 @@ from didrive.algorithms.base import Batch, Spec
 from didrive.algorithms.registry import make_algorithm, make_config
 from didrive.data.export import to_d3rlpy
 from didrive.data.loader import load_dataset
-from didrive.platform.bench.cross_check import VARIANTS, sides, transplant
+from didrive.platform.bench.cross_check import VARIANTS, compare, report_lines, sides, transplant
 from didrive.platform.bench.train import d3rlpy_algorithm
 from didrive.platform.train import training_data
 
@@ -68,6 +69,29 @@ def minibatch(seed: int) -> Batch:
     obs = torch.randn(32, 6, generator=g)
     return Batch(obs, torch.rand(32, 2, generator=g) * 2 - 1, torch.randn(32, generator=g),
                  torch.randn(32, 6, generator=g), torch.zeros(32), obs)
+
+
+def test_the_report_gives_each_sides_seeds_their_spread_and_the_paired_difference() -> None:
+    """Two seeds of 10 instances: ours passes 8 and 4 of them, d3rlpy's 2 and 2 (ours ⊇ theirs
+    on each seed), so ours is 0.6 ± 0.283 between seeds, theirs 0.2 ± 0, the difference +0.4."""
+    passes = {("iql-ours", 0): 8, ("iql-ours", 1): 4, ("iql-d3rlpy", 0): 2, ("iql-d3rlpy", 1): 2}
+    rows = pl.DataFrame([
+        {"method": label, "train_seed": seed, "family": "merge_at_line", "map": "town03",
+         "instance": i, "success": i < passed}
+        for (label, seed), passed in passes.items() for i in range(10)])
+    report = compare(rows, sides(["iql"], [0, 1], with_variants=False))
+    ours, theirs = report["pass_rate"]["iql-ours"], report["pass_rate"]["iql-d3rlpy"]
+    assert ours["per_seed"] == {0: 0.8, 1: 0.4} and ours["mean"] == pytest.approx(0.6)
+    assert ours["sd_seeds"] == pytest.approx(0.2 * 2**0.5) and theirs["sd_seeds"] == 0.0
+    [test] = report["comparisons"]
+    assert test["name"] == "iql-ours - iql-d3rlpy" and test["estimate"] == pytest.approx(0.4)
+    assert test["pairs"] == 20 and test["ci_low"] > 0  # every pair >= 0, 8 of 20 above
+    lines = report_lines({**report, "data": "d", "steps": 10, "seeds": [0, 1],
+                          "suite": "safety-v2", "instances_per_cell": 10, "machine": "m",
+                          "cpu_kind": "family 1 model 2, avx2", "git_revision": "r",
+                          "train_seconds": {}})
+    assert "m (family 1 model 2, avx2)" in lines[0]
+    assert "pass 60.0 % (seeds: 80, 40; 20 rows, SD between seeds 28.3 points)" in lines[1]
 
 
 def test_the_sigmoid_log_std_starts_at_minus_1_5_and_stays_in_d3rlpys_range() -> None:

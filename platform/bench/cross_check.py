@@ -23,6 +23,7 @@ d3rlpy is imported only here and in bench.train (a benchmark-only dependency).
 from __future__ import annotations
 
 import dataclasses
+import statistics
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -261,8 +262,10 @@ def compare(rows: pl.DataFrame, planned: Sequence[Side]) -> dict[str, Any]:
         frame = rows.filter(pl.col("method") == label)
         per_seed = {int(seed): float(rate) for seed, rate in frame.group_by("train_seed").agg(
             pl.col("success").cast(pl.Float64).mean()).sort("train_seed").iter_rows()}
-        passes[label] = {"mean": sum(per_seed.values()) / len(per_seed), "n": frame.height,
-                         "per_seed": per_seed}
+        rates = list(per_seed.values())
+        passes[label] = {"mean": sum(rates) / len(rates), "n": frame.height,
+                         "per_seed": per_seed,
+                         "sd_seeds": statistics.stdev(rates) if len(rates) > 1 else None}
     comparisons = []
     for label in labels:
         algo = algo_of[label]
@@ -282,8 +285,10 @@ def report_lines(report: dict[str, Any]) -> list[str]:
              f"{report['git_revision']}"]
     for label, stats in report["pass_rate"].items():
         seeds = ", ".join(f"{100 * v:.0f}" for v in stats["per_seed"].values())
+        spread = ("" if stats.get("sd_seeds") is None
+                  else f", SD between seeds {100 * stats['sd_seeds']:.1f} points")
         lines.append(f"  {label:>18}: pass {100 * stats['mean']:.1f} % (seeds: {seeds}; "
-                     f"{stats['n']} rows)")
+                     f"{stats['n']} rows{spread})")
     for test in report["comparisons"]:
         lines.append(f"  {test['name']:>36}: {100 * test['estimate']:+.1f} "
                      f"[{100 * test['ci_low']:+.1f}, {100 * test['ci_high']:+.1f}] points, "
