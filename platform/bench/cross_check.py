@@ -39,6 +39,7 @@ from didrive.data.atomic import json_safe, write_json_atomic
 from didrive.data.export import to_d3rlpy
 from didrive.data.loader import load_dataset
 from didrive.platform.bench.train import d3rlpy_algorithm
+from didrive.platform.compute import read_windows, training_wall_seconds
 from didrive.platform.evaluate.driver import EvalConfig, EvaluatorPool, PolicySource, evaluate
 from didrive.platform.evaluate.suite import SUITE_ENV_VEHICLES, SuiteRows
 from didrive.platform.hypotheses import Hypothesis, evaluate_hypothesis
@@ -199,6 +200,17 @@ def train_d3rlpy(side: Side, data: Path, out: Path, steps: int) -> Path:
     return save_checkpoint(checkpoint, ours, steps, meta)
 
 
+def training_seconds(checkpoint: Path, steps: int) -> float:
+    """Wall seconds of a side's `steps` updates as its training recorded them, so that a kept
+    training reports its own time: d3rlpy's loop time in the checkpoint's meta, ours from its
+    metrics.jsonl's log windows (`compute.training_wall_seconds`, periodic evaluation and
+    held-out losses excluded)."""
+    meta = read_checkpoint(checkpoint)["meta"]
+    if "train_seconds" in meta:
+        return float(meta["train_seconds"])
+    return training_wall_seconds(read_windows(checkpoint.parent / "metrics.jsonl"), steps)
+
+
 def run_cross_check(
     data: Path,
     out: Path,
@@ -219,10 +231,9 @@ def run_cross_check(
     revision = git_revision()
     trained: dict[str, tuple[Side, Path, float]] = {}
     for side in planned:
-        started = time.perf_counter()
         runner = train_d3rlpy if side.d3rlpy else train_ours
         path = runner(side, Path(data), out / "train" / side.name, steps)
-        trained[side.name] = (side, path, time.perf_counter() - started)
+        trained[side.name] = (side, path, training_seconds(path, steps))
     config = EvalConfig(maps=("town03", "town05"), densities=(SUITE_ENV_VEHICLES,),
                         episodes=instances, seed=0, max_steps=1000, lockstep=4)
     started_ray = init_ray(None, workers)
