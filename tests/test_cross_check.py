@@ -89,9 +89,10 @@ def test_the_report_gives_each_sides_seeds_their_spread_and_the_paired_differenc
     lines = report_lines({**report, "data": "d", "steps": 10, "seeds": [0, 1],
                           "suite": "safety-v2", "instances_per_cell": 10, "machine": "m",
                           "cpu_kind": "family 1 model 2, avx2", "git_revision": "r",
-                          "train_seconds": {}})
+                          "train_seconds": {}, "heldout_action_mse": {"iql-ours-seed0": 0.025}})
     assert "m (family 1 model 2, avx2)" in lines[0]
     assert "pass 60.0 % (seeds: 80, 40; 20 rows, SD between seeds 28.3 points)" in lines[1]
+    assert lines[-1] == "  held-out action MSE: iql-ours-seed0 0.0250"
 
 
 def test_the_sigmoid_log_std_starts_at_minus_1_5_and_stays_in_d3rlpys_range() -> None:

@@ -32,7 +32,7 @@ from typing import Any
 import polars as pl
 import torch
 
-from didrive.algorithms.checkpoint import read_checkpoint, save_checkpoint
+from didrive.algorithms.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
 from didrive.algorithms.config import flatten, to_dict
 from didrive.algorithms.registry import make_algorithm, make_config
 from didrive.data.atomic import json_safe, write_json_atomic
@@ -47,7 +47,7 @@ from didrive.platform.launch import train_tracked
 from didrive.platform.provenance import cpu_kind, git_revision, machine
 from didrive.platform.raycluster import init_ray
 from didrive.platform.runfolder import check_same_plan
-from didrive.platform.train import resolve_reward_scale, training_data
+from didrive.platform.train import resolve_reward_scale, split_transitions, training_data
 
 # Lazy (docs/notes/architecture-imports.md): d3rlpy (bench.train imports it inside), ray.
 
@@ -211,6 +211,19 @@ def training_seconds(checkpoint: Path, steps: int) -> float:
     return training_wall_seconds(read_windows(checkpoint.parent / "metrics.jsonl"), steps)
 
 
+def heldout_action_error(checkpoint: Path, data: Path) -> float:
+    """Mean squared difference between a side's action and the data's on its training seed's
+    validation episodes: the open-loop fit, read beside the closed loop (two actors can fit the
+    held-out actions alike and pass the suite very differently)."""
+    train = read_checkpoint(checkpoint)["meta"]["train"]
+    dataset = load_dataset(data, float(train["validation_fraction"]), int(train["seed"]))
+    held_out = split_transitions(dataset, "validation", 1.0)
+    agent = load_checkpoint(checkpoint).algorithm
+    with torch.no_grad():
+        actions = agent.act(held_out.observations_at(torch.arange(len(held_out.actions))))
+    return float(((actions - held_out.actions) ** 2).mean())
+
+
 def run_cross_check(
     data: Path,
     out: Path,
@@ -253,6 +266,8 @@ def run_cross_check(
             ray.shutdown()
     rows = pl.concat(frames, how="diagonal_relaxed")
     report = compare(rows, planned)
+    report["heldout_action_mse"] = {name: heldout_action_error(path, Path(data))
+                                    for name, (_, path, _) in trained.items()}
     report |= {"data": str(data), "steps": steps, "instances_per_cell": instances,
                "suite": suite, "seeds": list(seeds), "git_revision": revision,
                "machine": machine(), "cpu_kind": cpu_kind(),
@@ -306,4 +321,8 @@ def report_lines(report: dict[str, Any]) -> list[str]:
                      f"p {test['p']:.3f}, MDD {100 * test['mdd']:.1f}, {test['pairs']} pairs")
     seconds = report["train_seconds"]
     lines.append("  training seconds: " + ", ".join(f"{k} {v:.0f}" for k, v in seconds.items()))
+    fits = report.get("heldout_action_mse", {})  # absent from reports before 2026-12-25
+    if fits:
+        lines.append("  held-out action MSE: " + ", ".join(f"{k} {v:.4f}"
+                                                           for k, v in fits.items()))
     return lines
