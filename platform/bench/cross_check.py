@@ -211,17 +211,25 @@ def training_seconds(checkpoint: Path, steps: int) -> float:
     return training_wall_seconds(read_windows(checkpoint.parent / "metrics.jsonl"), steps)
 
 
-def heldout_action_error(checkpoint: Path, data: Path) -> float:
-    """Mean squared difference between a side's action and the data's on its training seed's
-    validation episodes: the open-loop fit, read beside the closed loop (two actors can fit the
-    held-out actions alike and pass the suite very differently)."""
-    train = read_checkpoint(checkpoint)["meta"]["train"]
-    dataset = load_dataset(data, float(train["validation_fraction"]), int(train["seed"]))
-    held_out = split_transitions(dataset, "validation", 1.0)
-    agent = load_checkpoint(checkpoint).algorithm
-    with torch.no_grad():
-        actions = agent.act(held_out.observations_at(torch.arange(len(held_out.actions))))
-    return float(((actions - held_out.actions) ** 2).mean())
+def heldout_action_errors(checkpoints: dict[str, Path], data: Path) -> dict[str, float]:
+    """Per side, the mean squared difference between its action and the data's on its training
+    seed's validation episodes: the open-loop fit, read beside the closed loop (two actors can
+    fit the held-out actions alike and pass the suite very differently). Each seed's split is
+    loaded once, for all the sides trained on it."""
+    splits: dict[tuple[float, int], Any] = {}
+    errors = {}
+    for name, path in checkpoints.items():
+        loaded = load_checkpoint(path)
+        train = loaded.meta["train"]
+        key = (float(train["validation_fraction"]), int(train["seed"]))
+        if key not in splits:
+            splits[key] = split_transitions(load_dataset(data, *key), "validation", 1.0)
+        held_out = splits[key]
+        with torch.no_grad():
+            actions = loaded.algorithm.act(
+                held_out.observations_at(torch.arange(len(held_out.actions))))
+        errors[name] = float(((actions - held_out.actions) ** 2).mean())
+    return errors
 
 
 def run_cross_check(
@@ -266,8 +274,8 @@ def run_cross_check(
             ray.shutdown()
     rows = pl.concat(frames, how="diagonal_relaxed")
     report = compare(rows, planned)
-    report["heldout_action_mse"] = {name: heldout_action_error(path, Path(data))
-                                    for name, (_, path, _) in trained.items()}
+    report["heldout_action_mse"] = heldout_action_errors(
+        {name: path for name, (_, path, _) in trained.items()}, Path(data))
     report |= {"data": str(data), "steps": steps, "instances_per_cell": instances,
                "suite": suite, "seeds": list(seeds), "git_revision": revision,
                "machine": machine(), "cpu_kind": cpu_kind(),
